@@ -1,0 +1,594 @@
+//! The one separable-filter engine that Frangi, Farneback and the pyramid code share.
+//!
+//! Kernels are applied as **correlation**: `out[x] = sum_j k[j] * in[x + j - r]` with
+//! `r = k.len() / 2` (odd lengths only). For symmetric kernels this is the same as convolution;
+//! for odd (derivative) kernels the caller builds the kernel already mirrored, as scipy does.
+//!
+//! Both passes are written as row-wise multiply-adds (`out_row += k_j * shifted_row`), which
+//! the compiler vectorises, touch memory row by row (cache friendly), allocate one scratch row
+//! per call (never per pixel), and fold symmetric and antisymmetric kernels so that each pair
+//! of taps costs one multiply.
+//!
+//! Borders ([`Border`]) follow OpenCV's names; scipy's `mode` names map as: `reflect` =
+//! [`Border::Reflect`], `mirror` = [`Border::Reflect101`], `nearest` = [`Border::Replicate`],
+//! `wrap` = [`Border::Wrap`], `constant` = [`Border::Constant`]. OpenCV's `GaussianBlur` and
+//! Farneback pyramid smoothing use `Reflect101` (OpenCV's `BORDER_DEFAULT`); Farneback's
+//! polynomial expansion and window averaging use `Replicate` (as OpenCV's implementation does);
+//! scikit-image's Frangi default `mode='reflect'` is `Reflect`.
+
+use crate::error::{Result, invalid};
+use crate::image::Plane;
+
+/// How values outside the image are made up.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Border {
+    /// `gfedcb|abcdefgh|gfedcba`: OpenCV `BORDER_REFLECT_101` (its default), scipy `mirror`.
+    Reflect101,
+    /// `fedcba|abcdefgh|hgfedcb`: OpenCV `BORDER_REFLECT`, scipy/scikit-image `reflect`.
+    Reflect,
+    /// `aaaaaa|abcdefgh|hhhhhhh`: OpenCV `BORDER_REPLICATE`, scipy `nearest`.
+    Replicate,
+    /// `cdefgh|abcdefgh|abcdefg`: OpenCV `BORDER_WRAP`, scipy `wrap`.
+    Wrap,
+    /// A constant outside value: OpenCV `BORDER_CONSTANT`, scipy `constant` with `cval`.
+    Constant(f32),
+}
+
+/// Maps a possibly out-of-range index `i` onto `0..n` (`n > 0`); `None` means "use the
+/// constant". Works for any distance outside the image (reflections repeat periodically).
+#[inline]
+pub fn border_index(i: isize, n: usize, border: Border) -> Option<usize> {
+    let ni = n as isize;
+    if (0..ni).contains(&i) {
+        return Some(i as usize);
+    }
+    match border {
+        Border::Constant(_) => None,
+        Border::Replicate => Some(i.clamp(0, ni - 1) as usize),
+        Border::Wrap => Some(i.rem_euclid(ni) as usize),
+        Border::Reflect => {
+            let p = 2 * ni;
+            let m = i.rem_euclid(p);
+            Some(if m < ni { m } else { p - 1 - m } as usize)
+        }
+        Border::Reflect101 => {
+            if ni == 1 {
+                return Some(0);
+            }
+            let p = 2 * (ni - 1);
+            let m = i.rem_euclid(p);
+            Some(if m < ni { m } else { p - m } as usize)
+        }
+    }
+}
+
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Symmetry {
+    Even,
+    Odd,
+    General,
+}
+
+fn symmetry(k: &[f32]) -> Symmetry {
+    let n = k.len();
+    if (0..n / 2).all(|i| k[i] == k[n - 1 - i]) {
+        Symmetry::Even
+    } else if (0..n / 2).all(|i| k[i] == -k[n - 1 - i]) && k[n / 2] == 0.0 {
+        Symmetry::Odd
+    } else {
+        Symmetry::General
+    }
+}
+
+fn check_kernel(k: &[f32]) -> Result<()> {
+    if k.is_empty() || k.len().is_multiple_of(2) {
+        return Err(invalid("kernel", format!("length {} is not odd", k.len())));
+    }
+    Ok(())
+}
+
+/// Fills `ext` (length `n + 2r`) with `src` extended by `r` values on each side.
+fn extend_into(src: &[f32], r: usize, border: Border, ext: &mut [f32]) {
+    let n = src.len();
+    ext[r..r + n].copy_from_slice(src);
+    for i in 0..r {
+        let left = i as isize - r as isize;
+        let right = (n + i) as isize;
+        ext[i] = border_index(left, n, border).map_or(constant(border), |j| src[j]);
+        ext[r + n + i] = border_index(right, n, border).map_or(constant(border), |j| src[j]);
+    }
+}
+
+fn constant(border: Border) -> f32 {
+    match border {
+        Border::Constant(c) => c,
+        _ => 0.0,
+    }
+}
+
+/// `out = sum_j k[j] * ext[j..j + out.len()]`, folded by symmetry. `ext.len() >= out.len() + k.len() - 1`.
+#[inline]
+fn correlate_line(ext: &[f32], k: &[f32], sym: Symmetry, out: &mut [f32]) {
+    let n = out.len();
+    let r = k.len() / 2;
+    let centre = &ext[r..r + n];
+    for (o, &c) in out.iter_mut().zip(centre) {
+        *o = k[r] * c;
+    }
+    match sym {
+        Symmetry::Even | Symmetry::Odd => {
+            for j in 1..=r {
+                let kj = k[r + j];
+                if kj == 0.0 {
+                    continue;
+                }
+                let hi = &ext[r + j..r + j + n];
+                let lo = &ext[r - j..r - j + n];
+                if sym == Symmetry::Even {
+                    for ((o, &a), &b) in out.iter_mut().zip(hi).zip(lo) {
+                        *o += kj * (a + b);
+                    }
+                } else {
+                    for ((o, &a), &b) in out.iter_mut().zip(hi).zip(lo) {
+                        *o += kj * (a - b);
+                    }
+                }
+            }
+        }
+        Symmetry::General => {
+            for (j, &kj) in k.iter().enumerate() {
+                if j == r || kj == 0.0 {
+                    continue;
+                }
+                for (o, &a) in out.iter_mut().zip(&ext[j..j + n]) {
+                    *o += kj * a;
+                }
+            }
+        }
+    }
+}
+
+/// Filters every row of `src` with `kernel` (horizontal pass).
+pub fn filter_rows(src: &Plane, kernel: &[f32], border: Border) -> Result<Plane> {
+    check_kernel(kernel)?;
+    let (w, h) = (src.width(), src.height());
+    let r = kernel.len() / 2;
+    let sym = symmetry(kernel);
+    let mut dst = Plane::zeros_unchecked(w, h);
+    let mut ext = vec![0.0f32; w + 2 * r];
+    for y in 0..h {
+        extend_into(src.row(y), r, border, &mut ext);
+        correlate_line(&ext, kernel, sym, dst.row_mut(y));
+    }
+    Ok(dst)
+}
+
+/// Filters every column of `src` with `kernel` (vertical pass), computing only the output rows
+/// listed in `rows` (all rows when `None`). The result has `rows.len()` rows.
+pub fn filter_cols_at(src: &Plane, kernel: &[f32], border: Border, rows: Option<&[usize]>) -> Result<Plane> {
+    check_kernel(kernel)?;
+    let (w, h) = (src.width(), src.height());
+    let all: Vec<usize>;
+    let rows = match rows {
+        Some(r) => r,
+        None => {
+            all = (0..h).collect();
+            &all
+        }
+    };
+    if rows.is_empty() || rows.iter().any(|&y| y >= h) {
+        return Err(invalid("rows", "empty or outside the image"));
+    }
+    let r = kernel.len() / 2;
+    let sym = symmetry(kernel);
+    let const_row = vec![constant(border); w];
+    let mut dst = Plane::zeros_unchecked(w, rows.len());
+    let src_row = |i: isize| -> &[f32] {
+        match border_index(i, h, border) {
+            Some(j) => src.row(j),
+            None => &const_row,
+        }
+    };
+    for (oy, &y) in rows.iter().enumerate() {
+        let out = dst.row_mut(oy);
+        let y = y as isize;
+        for (o, &c) in out.iter_mut().zip(src.row(y as usize)) {
+            *o = kernel[r] * c;
+        }
+        match sym {
+            Symmetry::Even | Symmetry::Odd => {
+                for j in 1..=r {
+                    let kj = kernel[r + j];
+                    if kj == 0.0 {
+                        continue;
+                    }
+                    let hi = src_row(y + j as isize);
+                    let lo = src_row(y - j as isize);
+                    if sym == Symmetry::Even {
+                        for ((o, &a), &b) in out.iter_mut().zip(hi).zip(lo) {
+                            *o += kj * (a + b);
+                        }
+                    } else {
+                        for ((o, &a), &b) in out.iter_mut().zip(hi).zip(lo) {
+                            *o += kj * (a - b);
+                        }
+                    }
+                }
+            }
+            Symmetry::General => {
+                for (j, &kj) in kernel.iter().enumerate() {
+                    if j == r || kj == 0.0 {
+                        continue;
+                    }
+                    let s = src_row(y + j as isize - r as isize);
+                    for (o, &a) in out.iter_mut().zip(s) {
+                        *o += kj * a;
+                    }
+                }
+            }
+        }
+    }
+    Ok(dst)
+}
+
+/// Filters every column of `src` with `kernel` (vertical pass).
+pub fn filter_cols(src: &Plane, kernel: &[f32], border: Border) -> Result<Plane> {
+    filter_cols_at(src, kernel, border, None)
+}
+
+/// Filters the rows of `src` horizontally, computing only the output columns in `cols`
+/// (a dot product per output; used when a resize keeps few columns).
+pub fn filter_rows_at(src: &Plane, kernel: &[f32], border: Border, cols: &[usize]) -> Result<Plane> {
+    check_kernel(kernel)?;
+    let (w, h) = (src.width(), src.height());
+    if cols.is_empty() || cols.iter().any(|&x| x >= w) {
+        return Err(invalid("cols", "empty or outside the image"));
+    }
+    let r = kernel.len() / 2;
+    let mut dst = Plane::zeros_unchecked(cols.len(), h);
+    let mut ext = vec![0.0f32; w + 2 * r];
+    for y in 0..h {
+        extend_into(src.row(y), r, border, &mut ext);
+        let out = dst.row_mut(y);
+        for (o, &x) in out.iter_mut().zip(cols) {
+            *o = ext[x..x + kernel.len()].iter().zip(kernel).map(|(a, k)| a * k).sum();
+        }
+    }
+    Ok(dst)
+}
+
+/// Separable filter: `kx` along rows (x), then `ky` along columns (y), same border for both.
+pub fn separable(src: &Plane, kx: &[f32], ky: &[f32], border: Border) -> Result<Plane> {
+    let t = filter_rows(src, kx, border)?;
+    filter_cols(&t, ky, border)
+}
+
+/// Sum over a `(2 r + 1)` box along rows then columns, by running sums in `f64` (cost independent
+/// of `r`). Equal to [`separable`] with a kernel of ones, up to rounding.
+pub fn box_sum(src: &Plane, r: usize, border: Border) -> Plane {
+    let (w, h) = (src.width(), src.height());
+    let mut tmp = Plane::zeros_unchecked(w, h);
+    let mut ext = vec![0.0f32; w + 2 * r];
+    for y in 0..h {
+        extend_into(src.row(y), r, border, &mut ext);
+        let out = tmp.row_mut(y);
+        let mut acc: f64 = ext[..2 * r].iter().map(|&v| f64::from(v)).sum();
+        for (x, o) in out.iter_mut().enumerate() {
+            acc += f64::from(ext[x + 2 * r]);
+            *o = acc as f32;
+            acc -= f64::from(ext[x]);
+        }
+    }
+    let mut dst = Plane::zeros_unchecked(w, h);
+    let const_row = vec![constant(border); w];
+    let row_of = |i: isize| -> &[f32] {
+        match border_index(i, h, border) {
+            Some(j) => tmp.row(j),
+            None => &const_row,
+        }
+    };
+    let mut acc = vec![0.0f64; w];
+    for j in -(r as isize)..(r as isize) {
+        for (a, &v) in acc.iter_mut().zip(row_of(j)) {
+            *a += f64::from(v);
+        }
+    }
+    for y in 0..h as isize {
+        let add = row_of(y + r as isize);
+        let sub = row_of(y - r as isize);
+        let out = dst.row_mut(y as usize);
+        for (((o, a), &p), &m) in out.iter_mut().zip(acc.iter_mut()).zip(add).zip(sub) {
+            *a += f64::from(p);
+            *o = *a as f32;
+            *a -= f64::from(m);
+        }
+    }
+    dst
+}
+
+/// OpenCV's `getGaussianKernel(ksize, sigma, CV_32F)`: for `sigma <= 0` and `ksize` 1, 3, 5 or 7
+/// the fixed binomial-like tables, otherwise sampled and normalised with
+/// `sigma = 0.3 ((ksize - 1) / 2 - 1) + 0.8` when `sigma <= 0`.
+pub fn gaussian_kernel_opencv(ksize: usize, sigma: f64) -> Result<Vec<f32>> {
+    if ksize == 0 || ksize.is_multiple_of(2) {
+        return Err(invalid("ksize", format!("{ksize} is not odd")));
+    }
+    if sigma <= 0.0 {
+        let table: Option<&[f32]> = match ksize {
+            1 => Some(&[1.0]),
+            3 => Some(&[0.25, 0.5, 0.25]),
+            5 => Some(&[0.0625, 0.25, 0.375, 0.25, 0.0625]),
+            7 => Some(&[0.03125, 0.109375, 0.21875, 0.28125, 0.21875, 0.109375, 0.03125]),
+            _ => None,
+        };
+        if let Some(t) = table {
+            return Ok(t.to_vec());
+        }
+    }
+    let sigma = if sigma > 0.0 { sigma } else { ((ksize as f64 - 1.0) * 0.5 - 1.0) * 0.3 + 0.8 };
+    let c = (ksize / 2) as f64;
+    let scale = -0.5 / (sigma * sigma);
+    let raw: Vec<f64> = (0..ksize).map(|i| ((i as f64 - c).powi(2) * scale).exp()).collect();
+    let s: f64 = raw.iter().sum();
+    Ok(raw.iter().map(|v| (v / s) as f32).collect())
+}
+
+/// scipy's `_gaussian_kernel1d(sigma, order, radius)` for order 0 or 1, already mirrored for
+/// use as a correlation kernel here (scipy correlates with the reversed kernel). Order 1 is the
+/// derivative `x / sigma^2 * g(x)` of the normalised Gaussian (positive for rising intensity).
+pub fn gaussian_kernel_scipy(sigma: f64, order: u32, radius: usize) -> Result<Vec<f32>> {
+    if !(sigma > 0.0 && sigma.is_finite()) {
+        return Err(invalid("sigma", format!("{sigma} must be positive and finite")));
+    }
+    let s2 = sigma * sigma;
+    let xs: Vec<f64> = (-(radius as isize)..=radius as isize).map(|x| x as f64).collect();
+    let phi: Vec<f64> = xs.iter().map(|x| (-0.5 / s2 * x * x).exp()).collect();
+    let sum: f64 = phi.iter().sum();
+    match order {
+        0 => Ok(phi.iter().map(|p| (p / sum) as f32).collect()),
+        1 => Ok(xs.iter().zip(&phi).map(|(x, p)| (x / s2 * p / sum) as f32).collect()),
+        _ => Err(invalid("order", "only orders 0 and 1 are supported")),
+    }
+}
+
+/// Bilinear resize with OpenCV's `INTER_LINEAR` geometry: pixel centres aligned
+/// (`sx = (dx + 0.5) * src_w / dst_w - 0.5`), samples clamped at the borders.
+pub fn resize_bilinear(src: &Plane, dst_w: usize, dst_h: usize) -> Result<Plane> {
+    crate::image::checked_area(dst_w, dst_h)?;
+    let (sw, sh) = (src.width(), src.height());
+    if sw == dst_w && sh == dst_h {
+        return Ok(src.clone());
+    }
+    let xs = linear_taps(sw, dst_w);
+    let ys = linear_taps(sh, dst_h);
+    let mut dst = Plane::zeros_unchecked(dst_w, dst_h);
+    let mut tmp = vec![0.0f32; dst_w];
+    let mut tmp2 = vec![0.0f32; dst_w];
+    for (dy, &(y0, y1, fy)) in ys.iter().enumerate() {
+        horizontal_linear(src.row(y0), &xs, &mut tmp);
+        horizontal_linear(src.row(y1), &xs, &mut tmp2);
+        for ((o, &a), &b) in dst.row_mut(dy).iter_mut().zip(&tmp).zip(&tmp2) {
+            *o = a + fy * (b - a);
+        }
+    }
+    Ok(dst)
+}
+
+#[inline]
+fn horizontal_linear(row: &[f32], xs: &[(usize, usize, f32)], out: &mut [f32]) {
+    for (o, &(x0, x1, fx)) in out.iter_mut().zip(xs) {
+        let a = row[x0];
+        *o = a + fx * (row[x1] - a);
+    }
+}
+
+/// Source index pairs and weights of OpenCV's linear interpolation from `n_src` to `n_dst`.
+pub(crate) fn linear_taps(n_src: usize, n_dst: usize) -> Vec<(usize, usize, f32)> {
+    let scale = n_src as f64 / n_dst as f64;
+    (0..n_dst)
+        .map(|d| {
+            let f = ((d as f64 + 0.5) * scale - 0.5) as f32;
+            let s = f.floor();
+            let mut frac = f - s;
+            let mut s0 = s as isize;
+            if s0 < 0 {
+                s0 = 0;
+                frac = 0.0;
+            }
+            if s0 >= n_src as isize - 1 {
+                s0 = n_src as isize - 1;
+                frac = 0.0;
+            }
+            let s0 = s0 as usize;
+            (s0, (s0 + 1).min(n_src - 1), frac)
+        })
+        .collect()
+}
+
+/// Area-averaging resize (OpenCV `INTER_AREA` for shrinking: every destination pixel is the
+/// mean of the source area it covers, with fractional weights at its edges); for enlarging it
+/// falls back to [`resize_bilinear`], as OpenCV does.
+pub fn resize_area(src: &Plane, dst_w: usize, dst_h: usize) -> Result<Plane> {
+    crate::image::checked_area(dst_w, dst_h)?;
+    let (sw, sh) = (src.width(), src.height());
+    if dst_w > sw || dst_h > sh {
+        return resize_bilinear(src, dst_w, dst_h);
+    }
+    let xw = area_weights(sw, dst_w);
+    let yw = area_weights(sh, dst_h);
+    let mut tmp = Plane::zeros_unchecked(dst_w, sh);
+    for y in 0..sh {
+        let row = src.row(y);
+        for (o, taps) in tmp.row_mut(y).iter_mut().zip(&xw) {
+            *o = taps.iter().map(|&(i, wgt)| row[i] * wgt).sum();
+        }
+    }
+    let mut dst = Plane::zeros_unchecked(dst_w, dst_h);
+    for (dy, taps) in yw.iter().enumerate() {
+        let out = dst.row_mut(dy);
+        for &(i, wgt) in taps {
+            for (o, &v) in out.iter_mut().zip(tmp.row(i)) {
+                *o += wgt * v;
+            }
+        }
+    }
+    Ok(dst)
+}
+
+fn area_weights(n_src: usize, n_dst: usize) -> Vec<Vec<(usize, f32)>> {
+    let scale = n_src as f64 / n_dst as f64;
+    (0..n_dst)
+        .map(|d| {
+            let (a, b) = (d as f64 * scale, ((d + 1) as f64 * scale).min(n_src as f64));
+            let mut taps = Vec::new();
+            let mut i = a.floor() as usize;
+            while (i as f64) < b && i < n_src {
+                let lo = a.max(i as f64);
+                let hi = b.min(i as f64 + 1.0);
+                if hi > lo {
+                    taps.push((i, ((hi - lo) / scale) as f32));
+                }
+                i += 1;
+            }
+            taps
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    fn reference(src: &Plane, kx: &[f32], ky: &[f32], border: Border) -> Plane {
+        let (w, h) = (src.width(), src.height());
+        let (rx, ry) = (kx.len() / 2, ky.len() / 2);
+        let at = |x: isize, y: isize| -> f32 {
+            match (border_index(x, w, border), border_index(y, h, border)) {
+                (Some(x), Some(y)) => src.get(x, y).unwrap(),
+                _ => constant(border),
+            }
+        };
+        let mut out = Plane::zeros_unchecked(w, h);
+        for y in 0..h {
+            for x in 0..w {
+                let mut s = 0.0f64;
+                for (j, &b) in ky.iter().enumerate() {
+                    // Row pass first, then columns: the border applies to the intermediate.
+                    let yy = border_index(y as isize + j as isize - ry as isize, h, border);
+                    let row_val: f64 = match yy {
+                        Some(yy) => kx
+                            .iter()
+                            .enumerate()
+                            .map(|(i, &a)| {
+                                f64::from(a) * f64::from(at(x as isize + i as isize - rx as isize, yy as isize))
+                            })
+                            .sum(),
+                        None => f64::from(constant(border)),
+                    };
+                    s += f64::from(b) * row_val;
+                }
+                out.data_mut()[y * w + x] = s as f32;
+            }
+        }
+        out
+    }
+
+    fn test_plane(w: usize, h: usize) -> Plane {
+        let data = (0..w * h).map(|i| ((i * 37 + 11) % 97) as f32 * 0.5 - 10.0).collect();
+        Plane::from_vec(w, h, data).unwrap()
+    }
+
+    #[test]
+    fn border_indices() {
+        let n = 4;
+        let map = |b| (-6..10).map(|i| border_index(i, n, b)).collect::<Vec<_>>();
+        let s = |v: &[usize]| v.iter().map(|&i| Some(i)).collect::<Vec<_>>();
+        assert_eq!(map(Border::Reflect101), s(&[0, 1, 2, 3, 2, 1, 0, 1, 2, 3, 2, 1, 0, 1, 2, 3]));
+        assert_eq!(map(Border::Reflect), s(&[2, 3, 3, 2, 1, 0, 0, 1, 2, 3, 3, 2, 1, 0, 0, 1]));
+        assert_eq!(map(Border::Replicate), s(&[0, 0, 0, 0, 0, 0, 0, 1, 2, 3, 3, 3, 3, 3, 3, 3]));
+        assert_eq!(map(Border::Wrap), s(&[2, 3, 0, 1, 2, 3, 0, 1, 2, 3, 0, 1, 2, 3, 0, 1]));
+        assert_eq!(border_index(-1, 1, Border::Reflect101), Some(0));
+        assert_eq!(border_index(-1, 3, Border::Constant(1.0)), None);
+    }
+
+    #[test]
+    fn separable_matches_reference_for_all_borders() {
+        let src = test_plane(7, 5);
+        let kernels: [&[f32]; 4] =
+            [&[0.25, 0.5, 0.25], &[-0.5, 0.0, 0.5], &[0.1, 0.2, 0.3, 0.2, 0.1, 0.05, 0.05, 0.2, 0.1, 0.3, 0.3], &[1.0]];
+        for border in [Border::Reflect101, Border::Reflect, Border::Replicate, Border::Wrap, Border::Constant(3.0)] {
+            for kx in kernels {
+                for ky in kernels {
+                    let fast = separable(&src, kx, ky, border).unwrap();
+                    let slow = reference(&src, kx, ky, border);
+                    for (a, b) in fast.data().iter().zip(slow.data()) {
+                        assert!((a - b).abs() < 1e-3, "{border:?} {a} {b}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn sampled_passes_match_full_passes() {
+        let src = test_plane(9, 8);
+        let k = gaussian_kernel_opencv(5, 1.3).unwrap();
+        let full = filter_cols(&src, &k, Border::Reflect101).unwrap();
+        let rows = [0usize, 3, 7];
+        let part = filter_cols_at(&src, &k, Border::Reflect101, Some(&rows)).unwrap();
+        for (i, &y) in rows.iter().enumerate() {
+            assert_eq!(part.row(i), full.row(y));
+        }
+        let full = filter_rows(&src, &k, Border::Reflect101).unwrap();
+        let cols = [0usize, 4, 8];
+        let part = filter_rows_at(&src, &k, Border::Reflect101, &cols).unwrap();
+        for y in 0..8 {
+            for (i, &x) in cols.iter().enumerate() {
+                assert!((part.get(i, y).unwrap() - full.get(x, y).unwrap()).abs() < 1e-4);
+            }
+        }
+    }
+
+    #[test]
+    fn box_sum_matches_ones_kernel() {
+        let src = test_plane(10, 6);
+        for border in [Border::Replicate, Border::Reflect101, Border::Constant(0.0)] {
+            let ones = [1.0f32; 7];
+            let a = box_sum(&src, 3, border);
+            let b = separable(&src, &ones, &ones, border).unwrap();
+            for (x, y) in a.data().iter().zip(b.data()) {
+                assert!((x - y).abs() < 1e-3);
+            }
+        }
+    }
+
+    #[test]
+    fn opencv_kernels() {
+        assert_eq!(gaussian_kernel_opencv(3, 0.0).unwrap(), vec![0.25, 0.5, 0.25]);
+        let k = gaussian_kernel_opencv(9, 1.5).unwrap();
+        assert!((k.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+        assert!(gaussian_kernel_opencv(4, 1.0).is_err());
+        let d = gaussian_kernel_scipy(1.0, 1, 4).unwrap();
+        assert!(d[5] > 0.0 && d[3] < 0.0 && d[4] == 0.0);
+    }
+
+    #[test]
+    fn resizes() {
+        let src = test_plane(8, 6);
+        let same = resize_bilinear(&src, 8, 6).unwrap();
+        assert_eq!(same, src);
+        let half = resize_bilinear(&src, 4, 3).unwrap();
+        // Exact halving samples at the middle of each 2x2 block.
+        let expect =
+            (src.get(0, 0).unwrap() + src.get(1, 0).unwrap() + src.get(0, 1).unwrap() + src.get(1, 1).unwrap()) / 4.0;
+        assert!((half.get(0, 0).unwrap() - expect).abs() < 1e-4);
+        let area = resize_area(&src, 4, 3).unwrap();
+        assert!((area.get(0, 0).unwrap() - expect).abs() < 1e-4);
+        let area = resize_area(&src, 3, 2).unwrap();
+        let mean_src: f32 = src.data().iter().sum::<f32>() / 48.0;
+        let mean_dst: f32 = area.data().iter().sum::<f32>() / 6.0;
+        assert!((mean_src - mean_dst).abs() < 1e-3);
+        assert!(resize_bilinear(&src, 0, 3).is_err());
+    }
+}

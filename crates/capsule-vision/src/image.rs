@@ -1,0 +1,259 @@
+//! Grey-level `f32` planes and decoding of JPEG, PNG and raw 8-bit buffers into them.
+//!
+//! Intensities keep the 0..255 scale of 8-bit input (as OpenCV's `convertTo(CV_32F)` does):
+//! Farneback's regularisation constant is tuned for that scale. [`Plane::scaled`] gives the
+//! 0..1 scale that scikit-image's `img_as_float` uses when a Frangi call must be reproduced.
+
+use crate::error::{Result, VisionError};
+
+/// A row-major single-channel `f32` image. Invariant: `data.len() == width * height`, both > 0.
+#[derive(Clone, PartialEq)]
+pub struct Plane {
+    width: usize,
+    height: usize,
+    data: Vec<f32>,
+}
+
+impl std::fmt::Debug for Plane {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        // Never dump pixel buffers into logs.
+        f.debug_struct("Plane").field("width", &self.width).field("height", &self.height).finish_non_exhaustive()
+    }
+}
+
+pub(crate) fn checked_area(width: usize, height: usize) -> Result<usize> {
+    if width == 0 || height == 0 {
+        return Err(VisionError::EmptyImage { width, height });
+    }
+    width.checked_mul(height).filter(|&n| n <= isize::MAX as usize / 16).ok_or(VisionError::TooLarge { width, height })
+}
+
+impl Plane {
+    /// A plane filled with `value`.
+    pub fn filled(width: usize, height: usize, value: f32) -> Result<Self> {
+        let n = checked_area(width, height)?;
+        Ok(Self { width, height, data: vec![value; n] })
+    }
+
+    /// Wraps row-major values; fails if `data.len() != width * height` or a side is zero.
+    pub fn from_vec(width: usize, height: usize, data: Vec<f32>) -> Result<Self> {
+        let n = checked_area(width, height)?;
+        if data.len() != n {
+            return Err(VisionError::SizeMismatch {
+                format: "f32 plane",
+                width,
+                height,
+                expected: n,
+                actual: data.len(),
+            });
+        }
+        Ok(Self { width, height, data })
+    }
+
+    /// Internal constructor for sizes already validated.
+    pub(crate) fn zeros_unchecked(width: usize, height: usize) -> Self {
+        Self { width, height, data: vec![0.0; width * height] }
+    }
+
+    /// Width in pixels.
+    pub fn width(&self) -> usize {
+        self.width
+    }
+
+    /// Height in pixels.
+    pub fn height(&self) -> usize {
+        self.height
+    }
+
+    /// Row-major pixel values.
+    pub fn data(&self) -> &[f32] {
+        &self.data
+    }
+
+    /// Mutable row-major pixel values.
+    pub fn data_mut(&mut self) -> &mut [f32] {
+        &mut self.data
+    }
+
+    /// Consumes the plane, returning its values.
+    pub fn into_vec(self) -> Vec<f32> {
+        self.data
+    }
+
+    /// Row `y`. Panics if `y >= height` (an internal invariant, never external data).
+    #[inline]
+    pub fn row(&self, y: usize) -> &[f32] {
+        &self.data[y * self.width..(y + 1) * self.width]
+    }
+
+    /// Mutable row `y`.
+    #[inline]
+    pub fn row_mut(&mut self, y: usize) -> &mut [f32] {
+        let w = self.width;
+        &mut self.data[y * w..(y + 1) * w]
+    }
+
+    /// Pixel at (x, y), or `None` outside the image.
+    pub fn get(&self, x: usize, y: usize) -> Option<f32> {
+        (x < self.width && y < self.height).then(|| self.data[y * self.width + x])
+    }
+
+    /// A copy with every value multiplied by `factor` (e.g. `1.0 / 255.0`).
+    pub fn scaled(&self, factor: f32) -> Plane {
+        Plane { width: self.width, height: self.height, data: self.data.iter().map(|v| v * factor).collect() }
+    }
+}
+
+/// Weights used for colour to grey: ITU-R BT.601 luma, the same as OpenCV's
+/// `cvtColor(COLOR_RGB2GRAY)` (0.299 R + 0.587 G + 0.114 B). Results are not rounded to integers
+/// (OpenCV rounds when its output is 8-bit; here the plane is `f32`).
+pub const GRAY_WEIGHTS: [f32; 3] = [0.299, 0.587, 0.114];
+
+/// Pixel layout of a raw (undecoded) buffer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RawFormat {
+    /// One byte per pixel.
+    Gray8,
+    /// Three bytes per pixel, R G B.
+    Rgb8,
+}
+
+/// Converts a raw 8-bit buffer of `width x height` pixels into a grey plane (0..255 scale).
+/// The byte count must match the declared size exactly.
+pub fn from_raw(bytes: &[u8], width: usize, height: usize, format: RawFormat) -> Result<Plane> {
+    let n = checked_area(width, height)?;
+    let (channels, name) = match format {
+        RawFormat::Gray8 => (1usize, "gray8"),
+        RawFormat::Rgb8 => (3usize, "rgb8"),
+    };
+    let expected = n.checked_mul(channels).ok_or(VisionError::TooLarge { width, height })?;
+    if bytes.len() != expected {
+        return Err(VisionError::SizeMismatch { format: name, width, height, expected, actual: bytes.len() });
+    }
+    let data = match format {
+        RawFormat::Gray8 => bytes.iter().map(|&b| f32::from(b)).collect(),
+        RawFormat::Rgb8 => bytes.chunks_exact(3).map(rgb_to_gray).collect(),
+    };
+    Ok(Plane { width, height, data })
+}
+
+#[inline]
+fn rgb_to_gray(p: &[u8]) -> f32 {
+    GRAY_WEIGHTS[0] * f32::from(p[0]) + GRAY_WEIGHTS[1] * f32::from(p[1]) + GRAY_WEIGHTS[2] * f32::from(p[2])
+}
+
+/// Decodes a PNG or JPEG (format guessed from the bytes) into a grey plane (0..255 scale).
+/// Grey images keep their values; colour images use [`GRAY_WEIGHTS`]; 16-bit images are scaled
+/// to 0..255; alpha is ignored.
+pub fn decode(bytes: &[u8]) -> Result<Plane> {
+    let img = image::load_from_memory(bytes).map_err(|e| VisionError::Decode(e.to_string()))?;
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    checked_area(w, h)?;
+    match img {
+        image::DynamicImage::ImageLuma8(g) => from_raw(g.as_raw(), w, h, RawFormat::Gray8),
+        image::DynamicImage::ImageLumaA8(_)
+        | image::DynamicImage::ImageLuma16(_)
+        | image::DynamicImage::ImageLumaA16(_) => {
+            let g = img.to_luma16();
+            let data = g.as_raw().iter().map(|&v| f32::from(v) / 257.0).collect();
+            Plane::from_vec(w, h, data)
+        }
+        image::DynamicImage::ImageRgb8(rgb) => from_raw(rgb.as_raw(), w, h, RawFormat::Rgb8),
+        other => {
+            let rgb = other.to_rgb32f();
+            let data = rgb
+                .as_raw()
+                .chunks_exact(3)
+                .map(|p| 255.0 * (GRAY_WEIGHTS[0] * p[0] + GRAY_WEIGHTS[1] * p[1] + GRAY_WEIGHTS[2] * p[2]))
+                .collect();
+            Plane::from_vec(w, h, data)
+        }
+    }
+}
+
+/// An encoded or raw frame as it arrives from outside.
+#[derive(Debug, Clone, Copy)]
+pub enum FrameBytes<'a> {
+    /// PNG or JPEG bytes.
+    Encoded(&'a [u8]),
+    /// Raw pixels with a declared size.
+    Raw {
+        /// The pixel bytes.
+        bytes: &'a [u8],
+        /// Declared width.
+        width: usize,
+        /// Declared height.
+        height: usize,
+        /// Pixel layout.
+        format: RawFormat,
+    },
+}
+
+/// Decodes any [`FrameBytes`] into a grey plane (0..255 scale).
+pub fn decode_frame(frame: FrameBytes<'_>) -> Result<Plane> {
+    match frame {
+        FrameBytes::Encoded(b) => decode(b),
+        FrameBytes::Raw { bytes, width, height, format } => from_raw(bytes, width, height, format),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    #[test]
+    fn raw_sizes_are_checked() {
+        assert!(matches!(
+            from_raw(&[1, 2, 3], 2, 2, RawFormat::Gray8),
+            Err(VisionError::SizeMismatch { expected: 4, actual: 3, .. })
+        ));
+        assert!(matches!(from_raw(&[], 0, 5, RawFormat::Rgb8), Err(VisionError::EmptyImage { .. })));
+        assert!(matches!(from_raw(&[0; 4], usize::MAX, 2, RawFormat::Gray8), Err(VisionError::TooLarge { .. })));
+        let p = from_raw(&[10, 20, 30, 40], 2, 2, RawFormat::Gray8).unwrap();
+        assert_eq!(p.data(), &[10.0, 20.0, 30.0, 40.0]);
+    }
+
+    #[test]
+    fn rgb_uses_bt601_weights() {
+        let p = from_raw(&[255, 0, 0, 0, 255, 0, 0, 0, 255], 3, 1, RawFormat::Rgb8).unwrap();
+        let expect = [0.299 * 255.0, 0.587 * 255.0, 0.114 * 255.0];
+        for (a, b) in p.data().iter().zip(expect) {
+            assert!((a - b).abs() < 1e-3);
+        }
+    }
+
+    #[test]
+    fn garbage_is_a_decode_error() {
+        assert!(matches!(decode(b"not an image"), Err(VisionError::Decode(_))));
+        assert!(matches!(decode(&[]), Err(VisionError::Decode(_))));
+        // A truncated PNG signature.
+        assert!(matches!(decode(&[0x89, b'P', b'N', b'G']), Err(VisionError::Decode(_))));
+    }
+
+    #[test]
+    fn png_round_trip() {
+        let mut buf = Vec::new();
+        let img = image::GrayImage::from_raw(3, 2, vec![0, 50, 100, 150, 200, 250]).unwrap();
+        img.write_to(&mut std::io::Cursor::new(&mut buf), image::ImageFormat::Png).unwrap();
+        let p = decode(&buf).unwrap();
+        assert_eq!((p.width(), p.height()), (3, 2));
+        assert_eq!(p.data(), &[0.0, 50.0, 100.0, 150.0, 200.0, 250.0]);
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn decode_never_panics(bytes in proptest::collection::vec(proptest::num::u8::ANY, 0..256)) {
+            let _ = decode(&bytes);
+        }
+
+        #[test]
+        fn raw_never_panics(len in 0usize..64, w in 0usize..9, h in 0usize..9, rgb in proptest::bool::ANY) {
+            let bytes = vec![7u8; len];
+            let fmt = if rgb { RawFormat::Rgb8 } else { RawFormat::Gray8 };
+            let r = from_raw(&bytes, w, h, fmt);
+            let ch = if rgb { 3 } else { 1 };
+            proptest::prop_assert_eq!(r.is_ok(), w > 0 && h > 0 && len == w * h * ch);
+        }
+    }
+}
