@@ -1,0 +1,260 @@
+//! Multi-scale Frangi vesselness (Frangi et al., MICCAI 1998) reproducing
+//! `skimage.filters.frangi` (scikit-image 0.26) for 2-D images, and the vessel enhancement of
+//! the fusion paper (its Fig. 2) built on it.
+//!
+//! Per scale `sigma`, as scikit-image does:
+//! - **Hessian by Gaussian derivatives**: two successive first-order Gaussian-derivative
+//!   filters of `sigma / sqrt(2)` each (`hessian_matrix(..., use_gaussian_derivatives=True)`),
+//!   i.e. `H_rr = d_r(d_r(I))`, `H_rc = d_c(d_r(I))`, `H_cc = d_c(d_c(I))`, where `d_a` is the
+//!   derivative of a Gaussian along axis `a` with plain Gaussian smoothing along the other; the
+//!   border mode applies at every pass (scipy `gaussian_filter`). No `sigma^2` normalisation
+//!   (scikit-image's Frangi has none; its `sato` filter does).
+//! - scipy's kernel radius is `int(truncate * sigma / sqrt 2 + 0.5)` with `truncate = 100` when
+//!   `sigma <= 1`, else 8; taps below `1e-10` of the kernel's peak are dropped here (a deliberate
+//!   departure, changing results by less than 1e-9 relative, that saves up to 13x on `sigma = 1`).
+//! - **Eigenvalues** `(H_rr + H_cc) / 2 +- sqrt(H_rc^2 + ((H_rr - H_cc) / 2)^2)` ordered by
+//!   magnitude, `|l1| <= |l2|`; `l2` clipped to at least `1e-10` (so a wrong-polarity `l2` gives
+//!   zero response); `R_b = |l1| / l2`, `S = sqrt(l1^2 + l2^2)`.
+//! - **Response** `exp(-R_b^2 / (2 beta^2)) * (1 - exp(-S^2 / (2 gamma^2)))` (the plate term is
+//!   1 in 2-D), maximum over the scales (starting from 0).
+//! - `gamma = None` is resolved **once**, from the first sigma in the given order, as half the
+//!   maximum of `S` over the image (1 if that is 0), and kept for the other sigmas.
+//! - `black_ridges = false` negates the image first.
+//!
+//! Arithmetic is `f32` (scikit-image uses `float64` for `uint8 / 255` input); the tests bound the
+//! difference to the golden maps.
+
+use crate::conv::{Border, filter_cols, filter_rows, gaussian_kernel_scipy};
+use crate::error::{Result, invalid};
+use crate::image::Plane;
+
+/// Parameters of [`frangi`], with `skimage.filters.frangi`'s names and defaults except `sigmas`
+/// (scikit-image's default is `range(1, 10, 2)`; the pipeline uses 1-4).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrangiParams {
+    /// Scales (pixels), applied in this order (the order matters for `gamma = None`).
+    pub sigmas: Vec<f64>,
+    /// Plate sensitivity (no effect in 2-D, kept for parity with scikit-image).
+    pub alpha: f64,
+    /// Blob sensitivity.
+    pub beta: f64,
+    /// Structure sensitivity; `None` = half the maximum Hessian norm at the first scale.
+    pub gamma: Option<f64>,
+    /// Detect dark ridges on a bright background (true) or bright ridges (false).
+    pub black_ridges: bool,
+    /// Border handling; scikit-image's default `mode='reflect'` is [`Border::Reflect`].
+    pub border: Border,
+}
+
+impl Default for FrangiParams {
+    fn default() -> Self {
+        Self {
+            sigmas: vec![1.0, 2.0, 3.0, 4.0],
+            alpha: 0.5,
+            beta: 0.5,
+            gamma: None,
+            black_ridges: true,
+            border: Border::Reflect,
+        }
+    }
+}
+
+impl FrangiParams {
+    /// Checks the ranges.
+    pub fn validate(&self) -> Result<()> {
+        if self.sigmas.is_empty() || self.sigmas.len() > 64 {
+            return Err(invalid("sigmas", "must list 1 to 64 scales"));
+        }
+        if let Some(s) = self.sigmas.iter().find(|s| !(**s > 0.0 && **s <= 256.0)) {
+            return Err(invalid("sigmas", format!("{s} is not in (0, 256]")));
+        }
+        for (name, v) in [("alpha", self.alpha), ("beta", self.beta)] {
+            if !(v > 0.0 && v.is_finite()) {
+                return Err(invalid(name, format!("{v} must be positive and finite")));
+            }
+        }
+        if let Some(g) = self.gamma
+            && !(g > 0.0 && g.is_finite())
+        {
+            return Err(invalid("gamma", format!("{g} must be positive and finite")));
+        }
+        Ok(())
+    }
+}
+
+/// scipy's Gaussian kernel of the given order for `sigma / sqrt 2`, negligible taps trimmed.
+fn half_sigma_kernel(sigma: f64, order: u32) -> Result<Vec<f32>> {
+    let s = sigma / std::f64::consts::SQRT_2;
+    let truncate = if sigma > 1.0 { 8.0 } else { 100.0 };
+    let radius = (truncate * s + 0.5) as usize;
+    // Beyond x = s * sqrt(2 ln 1e10) the Gaussian is below 1e-10 of its peak (the derivative
+    // adds a factor x / s^2, covered by the extra 2 taps).
+    let keep = ((s * (2.0 * 1e10f64.ln()).sqrt()).ceil() as usize + 2).min(radius);
+    let full = gaussian_kernel_scipy(s, order, radius)?;
+    Ok(full[radius - keep..=radius + keep].to_vec())
+}
+
+/// The three Hessian planes `(H_rr, H_rc, H_cc)` at one scale (rows = y, columns = x).
+pub fn hessian(image: &Plane, sigma: f64, border: Border) -> Result<[Plane; 3]> {
+    let g = half_sigma_kernel(sigma, 0)?;
+    let d = half_sigma_kernel(sigma, 1)?;
+    // scipy order: axis 0 (rows, y: a column pass here) then axis 1 (x: a row pass). Passes
+    // along different axes commute, so the x pass runs first where that shares work.
+    let gx = filter_rows(image, &g, border)?;
+    let grad_r = filter_cols(&gx, &d, border)?;
+    drop(gx);
+    let dx = filter_rows(image, &d, border)?;
+    let grad_c = filter_cols(&dx, &g, border)?;
+    drop(dx);
+    let h_rr = filter_cols(&filter_rows(&grad_r, &g, border)?, &d, border)?;
+    let h_rc = filter_cols(&filter_rows(&grad_r, &d, border)?, &g, border)?;
+    drop(grad_r);
+    let h_cc = filter_cols(&filter_rows(&grad_c, &d, border)?, &g, border)?;
+    Ok([h_rr, h_rc, h_cc])
+}
+
+/// Frangi vesselness of `image` (any scale; scikit-image is usually given `uint8 / 255`).
+/// Output values are in [0, 1].
+pub fn frangi(image: &Plane, params: &FrangiParams) -> Result<Plane> {
+    params.validate()?;
+    let negated;
+    let img = if params.black_ridges {
+        image
+    } else {
+        negated = image.scaled(-1.0);
+        &negated
+    };
+    let (w, h) = (img.width(), img.height());
+    let mut out = Plane::zeros_unchecked(w, h);
+    let mut gamma = params.gamma;
+    let inv_2beta2 = (1.0 / (2.0 * params.beta * params.beta)) as f32;
+    let mut l1s = vec![0.0f32; w * h];
+    let mut l2s = vec![0.0f32; w * h];
+    for &sigma in &params.sigmas {
+        let [hrr, hrc, hcc] = hessian(img, sigma, params.border)?;
+        let mut s2_max = 0.0f32;
+        for ((((l1o, l2o), &a), &b), &c) in
+            l1s.iter_mut().zip(l2s.iter_mut()).zip(hrr.data()).zip(hrc.data()).zip(hcc.data())
+        {
+            let mean = 0.5 * (a + c);
+            let half_diff = 0.5 * (a - c);
+            let root = (b * b + half_diff * half_diff).sqrt();
+            let (e0, e1) = (mean + root, mean - root);
+            let (l1, l2) = if e0.abs() <= e1.abs() { (e0, e1) } else { (e1, e0) };
+            *l1o = l1;
+            *l2o = l2;
+            s2_max = s2_max.max(l1 * l1 + l2 * l2);
+        }
+        let g = *gamma.get_or_insert_with(|| {
+            let gm = f64::from(s2_max.sqrt()) / 2.0;
+            if gm == 0.0 { 1.0 } else { gm }
+        });
+        let inv_2gamma2 = (1.0 / (2.0 * g * g)) as f32;
+        for ((o, &l1), &l2) in out.data_mut().iter_mut().zip(&l1s).zip(&l2s) {
+            let l2c = l2.max(1e-10);
+            let rb = l1.abs() / l2c;
+            let s2 = l1 * l1 + l2 * l2;
+            let blob = (-rb * rb * inv_2beta2).exp();
+            let structure = 1.0 - (-s2 * inv_2gamma2).exp();
+            let v = blob * structure;
+            // `v` is NaN only if the input had NaN: keep the maximum well defined.
+            if v > *o {
+                *o = v;
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Vessel enhancement (the paper's Fig. 2): vessels are darkened in proportion to their
+/// vesselness, so that the flow sees their texture on otherwise homogeneous tissue.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EnhanceParams {
+    /// Frangi parameters (dark ridges by default: blood vessels are darker than the mucosa).
+    pub frangi: FrangiParams,
+    /// `k` in the formula of [`enhance_vessels`]; 0 leaves the frame unchanged.
+    pub strength: f32,
+}
+
+impl Default for EnhanceParams {
+    fn default() -> Self {
+        Self { frangi: FrangiParams::default(), strength: 0.5 }
+    }
+}
+
+/// Enhanced frame `E = clamp(I - k * 255 * V / max(V), 0, 255)` for dark ridges
+/// (`I + k * 255 * V / max(V)` for bright ridges), where `I` is the grey frame on the 0..255
+/// scale, `V` its Frangi vesselness computed on `I / 255` (as scikit-image would be called) and
+/// `k = strength`. If `V` is 0 everywhere the frame is returned unchanged. Returns `(E, V)`.
+pub fn enhance_vessels(gray: &Plane, params: &EnhanceParams) -> Result<(Plane, Plane)> {
+    if !(params.strength >= 0.0 && params.strength.is_finite()) {
+        return Err(invalid("strength", format!("{} must be >= 0", params.strength)));
+    }
+    let v = frangi(&gray.scaled(1.0 / 255.0), &params.frangi)?;
+    let vmax = v.data().iter().copied().fold(0.0f32, f32::max);
+    let mut out = gray.clone();
+    if vmax > 0.0 {
+        let sign = if params.frangi.black_ridges { -1.0 } else { 1.0 };
+        let k = sign * params.strength * 255.0 / vmax;
+        for (o, &vv) in out.data_mut().iter_mut().zip(v.data()) {
+            *o = (*o + k * vv).clamp(0.0, 255.0);
+        }
+    }
+    Ok((out, v))
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    fn dark_line(w: usize, h: usize) -> Plane {
+        let data = (0..w * h)
+            .map(|i| {
+                let (x, y) = ((i % w) as f32, (i / w) as f32);
+                let d = (x - (w / 2) as f32).abs();
+                // Depth varies slowly along the line, so that no eigenvalue is exactly 0 (with
+                // l1 == 0 exactly, scikit-image's R_b = 0 / 1e-10 = 0 answers either polarity).
+                let depth = 0.6 * (1.0 + 0.1 * (y / 5.0).sin());
+                1.0 - depth * (-d * d / 4.0).exp()
+            })
+            .collect();
+        Plane::from_vec(w, h, data).unwrap()
+    }
+
+    #[test]
+    fn dark_line_responds_on_its_centre_only_for_black_ridges() {
+        let img = dark_line(41, 30);
+        let v = frangi(&img, &FrangiParams::default()).unwrap();
+        let centre = v.get(20, 15).unwrap();
+        assert!(centre > 0.5, "{centre}");
+        assert!(v.get(2, 15).unwrap() < 0.01 * centre);
+        let bright = FrangiParams { black_ridges: false, ..FrangiParams::default() };
+        let vb = frangi(&img, &bright).unwrap();
+        assert!(vb.get(20, 15).unwrap() < 1e-6);
+        let (e, _) = enhance_vessels(&img.scaled(255.0), &EnhanceParams::default()).unwrap();
+        assert!(e.get(20, 15).unwrap() < img.get(20, 15).unwrap() * 255.0 - 50.0);
+        assert!((e.get(2, 15).unwrap() - img.get(2, 15).unwrap() * 255.0).abs() < 2.0);
+    }
+
+    #[test]
+    fn flat_and_tiny_images_are_fine() {
+        let flat = Plane::filled(5, 3, 0.5).unwrap();
+        let v = frangi(&flat, &FrangiParams::default()).unwrap();
+        assert!(v.data().iter().all(|&x| x == 0.0));
+        let one = Plane::filled(1, 1, 0.5).unwrap();
+        assert!(frangi(&one, &FrangiParams::default()).is_ok());
+        let bad = FrangiParams { sigmas: vec![], ..FrangiParams::default() };
+        assert!(frangi(&flat, &bad).is_err());
+        let bad = FrangiParams { sigmas: vec![f64::NAN], ..FrangiParams::default() };
+        assert!(frangi(&flat, &bad).is_err());
+    }
+
+    #[test]
+    fn trimmed_kernels_keep_the_mass() {
+        for sigma in [0.5, 1.0, 2.0, 4.0] {
+            let k = half_sigma_kernel(sigma, 0).unwrap();
+            assert!((k.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+        }
+    }
+}
