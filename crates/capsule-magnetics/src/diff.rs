@@ -21,12 +21,24 @@
 //! all four neighbours; `Shifted` keeps every node and, along a direction where the node has only
 //! one neighbour, uses the three-point second difference centred on the adjacent interior node
 //! (first-order accurate at the edge). Both annihilate any field that is affine in the plane
-//! (a uniform background, the smooth remainder of a far coil), and the bilinear term `xy`.
+//! (a uniform background, a uniform gradient) and the harmonic quadratics `xy`, `x^2 - y^2`;
+//! more generally the stencil's gain on a spatial frequency `w` grows like `w^2`, so smooth
+//! residuals (the remainder of a far coil's field after subtraction) are strongly attenuated.
+//! On an 8 x 8 grid, `Shifted` gives 64 outputs of rank 59, `InteriorOnly` 36 of rank 36.
 //!
 //! The operator is linear, so the solver differentiates the model's predicted readings with the
 //! very same stencil: discretization error cancels between data and model, and only the
 //! rejection property matters. The price is noise: the stencil's gain on white noise is
-//! `sqrt(20)/h^2` (equal pitches), and the output is spatially correlated.
+//! `sqrt(20)/h^2` (equal pitches) while a dipole at height `z` gains only about `12/z^2`, so at
+//! `z >> h` plain differentiation loses signal-to-noise, and its output is spatially correlated.
+//!
+//! **Whitened variant** ([`SecondDerivative::whitened`]): the outputs multiplied by
+//! `(K K^T)^(-1/2)` (on the range of `K`). White channel noise stays white at unit gain, and
+//! the null space (uniform and gradient fields, `xy`, `x^2 - y^2`) is still rejected exactly, but
+//! other smooth fields are weighted as in raw fitting. Measured on the simulated 8 x 8 array with
+//! actuators on (`tests/simulated.rs`), it is the most accurate of the three models.
+
+use nalgebra::DMatrix;
 
 use crate::error::{Error, Result};
 use crate::layout::GridInfo;
@@ -60,24 +72,14 @@ impl SecondDerivative {
             )));
         }
         let cpn = grid.channels_per_node;
-        let (ax, ay) = (
-            1.0 / (grid.pitch_x * grid.pitch_x),
-            1.0 / (grid.pitch_y * grid.pitch_y),
-        );
+        let (ax, ay) = (1.0 / (grid.pitch_x * grid.pitch_x), 1.0 / (grid.pitch_y * grid.pitch_y));
         let channel = |i: usize, j: usize, k: usize| (j * grid.nx + i) * cpn + k;
-        let mut op = Self {
-            inputs: grid.nx * grid.ny * cpn,
-            row_start: vec![0],
-            index: Vec::new(),
-            coeff: Vec::new(),
-        };
+        let mut op = Self { inputs: grid.nx * grid.ny * cpn, row_start: vec![0], index: Vec::new(), coeff: Vec::new() };
         let interior = |i: usize, n: usize| i > 0 && i + 1 < n;
         for k in 0..cpn {
             for j in 0..grid.ny {
                 for i in 0..grid.nx {
-                    if edges == EdgeHandling::InteriorOnly
-                        && !(interior(i, grid.nx) && interior(j, grid.ny))
-                    {
+                    if edges == EdgeHandling::InteriorOnly && !(interior(i, grid.nx) && interior(j, grid.ny)) {
                         continue;
                     }
                     // Centre of each one-dimensional stencil, clamped to the interior.
@@ -111,6 +113,42 @@ impl SecondDerivative {
         Ok(op)
     }
 
+    /// The whitened operator `P = Lambda^-1/2 U^T K`, where `K K^T = U Lambda U^T` keeps the
+    /// eigenvalues above `1e-9` of the largest: the stencil's outputs decorrelated, so white
+    /// channel noise stays white with unit gain. Still annihilates the affine and bilinear
+    /// fields (`P` has `K`'s null space), but no longer de-emphasises other smooth fields: it sits
+    /// between raw fitting and plain differentiation. `None` if the eigen-solver fails.
+    pub fn whitened(&self) -> Option<Self> {
+        let (m, n) = (self.outputs(), self.inputs);
+        let mut k = DMatrix::<f64>::zeros(m, n);
+        for r in 0..m {
+            for (c, v) in self.row(r) {
+                k[(r, c)] += v;
+            }
+        }
+        let kkt = &k * k.transpose();
+        let eigen = kkt.try_symmetric_eigen(1e-15, 10_000)?;
+        let max = eigen.eigenvalues.max();
+        if !(max.is_finite() && max > 0.0) {
+            return None;
+        }
+        let mut op = Self { inputs: n, row_start: vec![0], index: Vec::new(), coeff: Vec::new() };
+        for (e, &lambda) in eigen.eigenvalues.iter().enumerate() {
+            if lambda <= 1e-9 * max {
+                continue;
+            }
+            let row = eigen.eigenvectors.column(e).transpose() * &k / lambda.sqrt();
+            for (c, &v) in row.iter().enumerate() {
+                if v != 0.0 {
+                    op.index.push(c);
+                    op.coeff.push(v);
+                }
+            }
+            op.row_start.push(op.index.len());
+        }
+        Some(op)
+    }
+
     /// Number of channel readings the operator takes.
     pub fn inputs(&self) -> usize {
         self.inputs
@@ -124,10 +162,7 @@ impl SecondDerivative {
     /// The `(channel, coefficient)` terms of output `row`.
     pub fn row(&self, row: usize) -> impl Iterator<Item = (usize, f64)> + '_ {
         let range = self.row_start[row]..self.row_start[row + 1];
-        self.index[range.clone()]
-            .iter()
-            .copied()
-            .zip(self.coeff[range].iter().copied())
+        self.index[range.clone()].iter().copied().zip(self.coeff[range].iter().copied())
     }
 
     /// Root-mean-square over outputs of each row's coefficient norm: the factor by which white
@@ -143,11 +178,7 @@ impl SecondDerivative {
         if x.len() != self.inputs {
             return None;
         }
-        Some(
-            (0..self.outputs())
-                .map(|r| self.row(r).map(|(c, k)| k * x[c]).sum())
-                .collect(),
-        )
+        Some((0..self.outputs()).map(|r| self.row(r).map(|(c, k)| k * x[c]).sum()).collect())
     }
 }
 
@@ -157,13 +188,7 @@ mod tests {
     use super::*;
 
     fn grid(nx: usize, ny: usize) -> GridInfo {
-        GridInfo {
-            nx,
-            ny,
-            pitch_x: 0.01,
-            pitch_y: 0.02,
-            channels_per_node: 1,
-        }
+        GridInfo { nx, ny, pitch_x: 0.01, pitch_y: 0.02, channels_per_node: 1 }
     }
 
     #[test]
@@ -184,17 +209,27 @@ mod tests {
             assert!(op.apply(&affine).unwrap().iter().all(|d| d.abs() < 1e-9));
             // f = x^2 - 2 y^2: laplacian = 2 - 4 = -2, so D = +2 everywhere (exact for quadratics).
             let quad = field(&|x, y| x * x - 2.0 * y * y);
-            assert!(
-                op.apply(&quad)
-                    .unwrap()
-                    .iter()
-                    .all(|d| (d - 2.0).abs() < 1e-9)
-            );
+            assert!(op.apply(&quad).unwrap().iter().all(|d| (d - 2.0).abs() < 1e-9));
             let expected = match edges {
                 EdgeHandling::InteriorOnly => 3 * 2,
                 EdgeHandling::Shifted => 20,
             };
             assert_eq!(op.outputs(), expected);
+        }
+    }
+
+    #[test]
+    fn whitened_operator_has_unit_noise_gain_and_keeps_the_null_space() {
+        let g = grid(8, 8);
+        for edges in [EdgeHandling::InteriorOnly, EdgeHandling::Shifted] {
+            let op = SecondDerivative::new(&g, edges).unwrap();
+            let w = op.whitened().unwrap();
+            assert!((w.noise_gain() - 1.0).abs() < 1e-9);
+            let affine: Vec<f64> = (0..64).map(|i| 1.0 + (i % 8) as f64 - 2.0 * (i / 8) as f64).collect();
+            assert!(w.apply(&affine).unwrap().iter().all(|v| v.abs() < 1e-6));
+            // Shifted: null space {1, x, y, xy, x^2 - y^2}; interior-only: 64 - 28 boundary nodes.
+            let expected = if edges == EdgeHandling::Shifted { 59 } else { 36 };
+            assert_eq!(w.outputs(), expected, "{edges:?}");
         }
     }
 

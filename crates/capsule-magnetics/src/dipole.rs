@@ -47,11 +47,7 @@ pub fn dipole_matrix(magnet_position: &Vector3<f64>, point: &Vector3<f64>) -> Ma
 ///
 /// Non-finite when `point == magnet_position` (the model's singularity).
 #[inline]
-pub fn dipole_field(
-    magnet_position: &Vector3<f64>,
-    moment: &Vector3<f64>,
-    point: &Vector3<f64>,
-) -> Vector3<f64> {
+pub fn dipole_field(magnet_position: &Vector3<f64>, moment: &Vector3<f64>, point: &Vector3<f64>) -> Vector3<f64> {
     let r = point - magnet_position;
     let d2 = r.norm_squared();
     let d = d2.sqrt();
@@ -79,15 +75,10 @@ pub fn dipole_field_and_jacobian(
     let k = MU0_OVER_4PI;
     let field = (r * (3.0 * mr * inv_d5) - moment * inv_d3) * k;
     let rm = r * moment.transpose();
-    let d_r = (rm + rm.transpose() + Matrix3::identity() * mr
-        - r * r.transpose() * (5.0 * mr / d2))
-        * (3.0 * k * inv_d5);
+    let d_r =
+        (rm + rm.transpose() + Matrix3::identity() * mr - r * r.transpose() * (5.0 * mr / d2)) * (3.0 * k * inv_d5);
     let d_moment = (r * r.transpose() * (3.0 * inv_d5) - Matrix3::identity() * inv_d3) * k;
-    DipoleJacobian {
-        field,
-        d_position: -d_r,
-        d_moment,
-    }
+    DipoleJacobian { field, d_position: -d_r, d_moment }
 }
 
 /// Unit axis from spherical angles in a reference frame `chart` (a rotation taking chart
@@ -96,11 +87,7 @@ pub fn dipole_field_and_jacobian(
 /// Returns `(u, du/dt, du/df)`. The parametrization is singular at `t = 0, pi` (the chart's
 /// poles), so the solver centres the chart on the current estimate at `t = pi/2, f = 0` where
 /// `du/dt` and `du/df` are orthonormal, and the poles are 90 degrees away.
-pub fn axis_from_angles(
-    chart: &Rotation3<f64>,
-    theta: f64,
-    phi: f64,
-) -> (Vector3<f64>, Vector3<f64>, Vector3<f64>) {
+pub fn axis_from_angles(chart: &Rotation3<f64>, theta: f64, phi: f64) -> (Vector3<f64>, Vector3<f64>, Vector3<f64>) {
     let (st, ct) = theta.sin_cos();
     let (sf, cf) = phi.sin_cos();
     let u = Vector3::new(st * cf, st * sf, ct);
@@ -152,11 +139,7 @@ mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
 
-    fn numeric_position_jacobian(
-        p: &Vector3<f64>,
-        m: &Vector3<f64>,
-        s: &Vector3<f64>,
-    ) -> Matrix3<f64> {
+    fn numeric_position_jacobian(p: &Vector3<f64>, m: &Vector3<f64>, s: &Vector3<f64>) -> Matrix3<f64> {
         let h = 1e-7;
         let mut out = Matrix3::zeros();
         for j in 0..3 {
@@ -170,11 +153,7 @@ mod tests {
 
     #[test]
     fn on_axis_field_is_2k_m_over_d3() {
-        let b = dipole_field(
-            &Vector3::zeros(),
-            &Vector3::new(0.0, 0.0, 1.0),
-            &Vector3::new(0.0, 0.0, 0.1),
-        );
+        let b = dipole_field(&Vector3::zeros(), &Vector3::new(0.0, 0.0, 1.0), &Vector3::new(0.0, 0.0, 0.1));
         assert!((b.z - 2.0 * MU0_OVER_4PI / 1e-3).abs() < 1e-15);
         assert!(b.x.abs() < 1e-20 && b.y.abs() < 1e-20);
     }

@@ -53,11 +53,7 @@ pub struct Sensor {
 
 impl Sensor {
     /// A mono-axial sensor measuring `axis` (sensor frame), reading tesla (gain 1, offset 0).
-    pub fn single_axis(
-        position: Vector3<f64>,
-        orientation: UnitQuaternion<f64>,
-        axis: Vector3<f64>,
-    ) -> Self {
+    pub fn single_axis(position: Vector3<f64>, orientation: UnitQuaternion<f64>, axis: Vector3<f64>) -> Self {
         Self {
             position,
             orientation,
@@ -70,14 +66,7 @@ impl Sensor {
 
     /// A three-axis magnetometer reading tesla (gain 1, offset 0).
     pub fn triaxial(position: Vector3<f64>, orientation: UnitQuaternion<f64>) -> Self {
-        Self {
-            position,
-            orientation,
-            axes: SensorAxes::Triaxial,
-            gain: [1.0; 3],
-            offset: [0.0; 3],
-            full_scale: None,
-        }
+        Self { position, orientation, axes: SensorAxes::Triaxial, gain: [1.0; 3], offset: [0.0; 3], full_scale: None }
     }
 
     /// Sets per-channel gains (raw units per tesla).
@@ -193,8 +182,9 @@ pub struct SensorArray {
     sensors: Vec<Sensor>,
     channels: Vec<Channel>,
     grid: Option<GridInfo>,
-    /// Differentiation operators `[InteriorOnly, Shifted]`, built once with the grid.
-    operators: Option<Box<[SecondDerivative; 2]>>,
+    /// Differentiation operators `[InteriorOnly, Shifted]`, then their whitened versions,
+    /// built once with the grid.
+    operators: Option<Box<[SecondDerivative; 4]>>,
 }
 
 fn finite3(v: &Vector3<f64>) -> bool {
@@ -212,10 +202,7 @@ impl SensorArray {
         }
         let mut channels = Vec::with_capacity(sensors.len() * 3);
         for (index, sensor) in sensors.iter().enumerate() {
-            let invalid = |reason: &str| Error::InvalidSensor {
-                sensor: index,
-                reason: reason.to_owned(),
-            };
+            let invalid = |reason: &str| Error::InvalidSensor { sensor: index, reason: reason.to_owned() };
             if !finite3(&sensor.position) {
                 return Err(invalid("position is not finite"));
             }
@@ -257,26 +244,17 @@ impl SensorArray {
                 });
             }
         }
-        Ok(Self {
-            sensors,
-            channels,
-            grid: None,
-            operators: None,
-        })
+        Ok(Self { sensors, channels, grid: None, operators: None })
     }
 
     /// Builds a planar grid (see [`GridSpec`]); second-order differentiation needs this.
     pub fn planar_grid(spec: &GridSpec) -> Result<Self> {
         if spec.nx < 1 || spec.ny < 1 {
-            return Err(Error::InvalidGrid(
-                "the grid needs at least one node".into(),
-            ));
+            return Err(Error::InvalidGrid("the grid needs at least one node".into()));
         }
         let valid_pitch = |h: f64| h.is_finite() && h > 0.0;
         if !valid_pitch(spec.pitch_x) || !valid_pitch(spec.pitch_y) {
-            return Err(Error::InvalidGrid(
-                "pitches must be finite and positive".into(),
-            ));
+            return Err(Error::InvalidGrid("pitches must be finite and positive".into()));
         }
         if !finite3(&spec.centre) {
             return Err(Error::InvalidGrid("centre is not finite".into()));
@@ -286,11 +264,7 @@ impl SensorArray {
         let cy = (spec.ny as f64 - 1.0) / 2.0;
         for j in 0..spec.ny {
             for i in 0..spec.nx {
-                let local = Vector3::new(
-                    (i as f64 - cx) * spec.pitch_x,
-                    (j as f64 - cy) * spec.pitch_y,
-                    0.0,
-                );
+                let local = Vector3::new((i as f64 - cx) * spec.pitch_x, (j as f64 - cy) * spec.pitch_y, 0.0);
                 sensors.push(Sensor {
                     position: spec.centre + spec.frame * local,
                     orientation: spec.frame,
@@ -313,8 +287,9 @@ impl SensorArray {
         if let (Ok(interior), Ok(shifted)) = (
             SecondDerivative::new(&grid, EdgeHandling::InteriorOnly),
             SecondDerivative::new(&grid, EdgeHandling::Shifted),
-        ) {
-            array.operators = Some(Box::new([interior, shifted]));
+        ) && let (Some(interior_w), Some(shifted_w)) = (interior.whitened(), shifted.whitened())
+        {
+            array.operators = Some(Box::new([interior, shifted, interior_w, shifted_w]));
         }
         array.grid = Some(grid);
         Ok(array)
@@ -349,15 +324,17 @@ impl SensorArray {
         self.grid.as_ref()
     }
 
-    /// The second-order differentiation operator of this grid (see [`crate::diff`]).
+    /// The second-order differentiation operator of this grid (see [`crate::diff`]), plain or
+    /// whitened ([`SecondDerivative::whitened`]).
     ///
     /// Errors with [`Error::NotAGrid`] unless the array is a planar grid of at least 3 x 3.
-    pub fn second_derivative(&self, edges: EdgeHandling) -> Result<&SecondDerivative> {
+    pub fn second_derivative(&self, edges: EdgeHandling, whitened: bool) -> Result<&SecondDerivative> {
         let ops = self.operators.as_ref().ok_or(Error::NotAGrid)?;
-        Ok(match edges {
-            EdgeHandling::InteriorOnly => &ops[0],
-            EdgeHandling::Shifted => &ops[1],
-        })
+        let index = match edges {
+            EdgeHandling::InteriorOnly => 0,
+            EdgeHandling::Shifted => 1,
+        } + if whitened { 2 } else { 0 };
+        Ok(&ops[index])
     }
 
     /// Smallest axis-aligned box holding every sensor (m).
@@ -381,11 +358,7 @@ mod tests {
     fn default_grid_has_64_normal_channels() {
         let a = SensorArray::default_hall_8x8();
         assert_eq!(a.channel_count(), 64);
-        assert!(
-            a.channels()
-                .iter()
-                .all(|c| (c.direction.into_inner() - Vector3::z()).norm() < 1e-12)
-        );
+        assert!(a.channels().iter().all(|c| (c.direction.into_inner() - Vector3::z()).norm() < 1e-12));
         let (lo, hi) = a.bounding_box();
         assert!((lo.x + 0.07).abs() < 1e-12 && (hi.y - 0.07).abs() < 1e-12);
         assert_eq!(a.sensors()[9].position, Vector3::new(-0.05, -0.05, 0.0));
@@ -396,24 +369,17 @@ mod tests {
         let q = UnitQuaternion::identity();
         assert_eq!(SensorArray::new(vec![]), Err(Error::EmptyLayout));
         let bad = Sensor::triaxial(Vector3::new(f64::NAN, 0.0, 0.0), q);
-        assert!(matches!(
-            SensorArray::new(vec![bad]),
-            Err(Error::InvalidSensor { sensor: 0, .. })
-        ));
+        assert!(matches!(SensorArray::new(vec![bad]), Err(Error::InvalidSensor { sensor: 0, .. })));
         let bad = Sensor::single_axis(Vector3::zeros(), q, Vector3::zeros());
         assert!(SensorArray::new(vec![bad]).is_err());
         let bad = Sensor::triaxial(Vector3::zeros(), q).with_gain([1.0, 0.0, 1.0]);
         assert!(SensorArray::new(vec![bad]).is_err());
         let bad = Sensor::triaxial(Vector3::zeros(), q).with_full_scale(-1.0);
         assert!(SensorArray::new(vec![bad]).is_err());
-        let q_nan =
-            UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(f64::NAN, 0.0, 0.0, 0.0));
+        let q_nan = UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(f64::NAN, 0.0, 0.0, 0.0));
         assert!(SensorArray::new(vec![Sensor::triaxial(Vector3::zeros(), q_nan)]).is_err());
         let mut spec = GridSpec::default_hall_8x8();
         spec.pitch_x = 0.0;
-        assert!(matches!(
-            SensorArray::planar_grid(&spec),
-            Err(Error::InvalidGrid(_))
-        ));
+        assert!(matches!(SensorArray::planar_grid(&spec), Err(Error::InvalidGrid(_))));
     }
 }

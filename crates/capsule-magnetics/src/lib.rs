@@ -28,6 +28,6 @@ pub use error::{Error, Result};
 pub use layout::{Channel, GridInfo, GridSpec, Sensor, SensorArray, SensorAxes};
 pub use setup::{Background, Coil, CoilField, MagneticSetup, Sample};
 pub use solver::{
-    Estimate, FitMethod, FitStatus, Localizer, LocalizerConfig, MagnetPose, MomentModel,
-    ResidualModel, Tracker, Workspace, quaternion_from_axis,
+    Estimate, FitMethod, FitStatus, Localizer, LocalizerConfig, MagnetPose, MomentModel, ResidualModel, Tracker,
+    Workspace, quaternion_from_axis,
 };

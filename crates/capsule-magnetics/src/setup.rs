@@ -55,11 +55,7 @@ pub struct Coil {
 impl Coil {
     /// A coil modelled as a point dipole.
     pub fn dipole(position: Vector3<f64>, axis: Vector3<f64>, moment_per_ampere: f64) -> Self {
-        Self {
-            position,
-            axis,
-            field: CoilField::Dipole { moment_per_ampere },
-        }
+        Self { position, axis, field: CoilField::Dipole { moment_per_ampere } }
     }
 }
 
@@ -75,10 +71,7 @@ pub struct Sample<'a> {
 impl<'a> Sample<'a> {
     /// A sample with no coil currents.
     pub fn new(readings: &'a [f64]) -> Self {
-        Self {
-            readings,
-            currents: &[],
-        }
+        Self { readings, currents: &[] }
     }
 
     /// A sample with coil currents.
@@ -104,23 +97,13 @@ impl MagneticSetup {
             Background::None => vec![0.0; n],
             Background::Uniform(b) => {
                 if !b.iter().all(|x| x.is_finite()) {
-                    return Err(Error::InvalidBackground(
-                        "uniform field is not finite".into(),
-                    ));
+                    return Err(Error::InvalidBackground("uniform field is not finite".into()));
                 }
-                array
-                    .channels()
-                    .iter()
-                    .map(|c| c.direction.dot(&b))
-                    .collect()
+                array.channels().iter().map(|c| c.direction.dot(&b)).collect()
             }
             Background::PerChannel(values) => {
                 if values.len() != n {
-                    return Err(Error::InvalidBackground(format!(
-                        "{} values for {} channels",
-                        values.len(),
-                        n
-                    )));
+                    return Err(Error::InvalidBackground(format!("{} values for {} channels", values.len(), n)));
                 }
                 if let Some(i) = values.iter().position(|x| !x.is_finite()) {
                     return Err(Error::InvalidBackground(format!("value {i} is not finite")));
@@ -152,11 +135,7 @@ impl MagneticSetup {
                                 "coincides with channel {c}'s sensor: the dipole model is singular there"
                             )));
                         }
-                        out.push(ch.direction.dot(&dipole_field(
-                            &coil.position,
-                            &moment,
-                            &ch.position,
-                        )));
+                        out.push(ch.direction.dot(&dipole_field(&coil.position, &moment, &ch.position)));
                     }
                     out
                 }
@@ -176,20 +155,12 @@ impl MagneticSetup {
             };
             coil_fields.push(per_channel);
         }
-        Ok(Self {
-            array,
-            background,
-            coil_fields,
-        })
+        Ok(Self { array, background, coil_fields })
     }
 
     /// A setup with no background and no coils.
     pub fn bare(array: SensorArray) -> Self {
-        Self {
-            background: vec![0.0; array.channel_count()],
-            array,
-            coil_fields: Vec::new(),
-        }
+        Self { background: vec![0.0; array.channel_count()], array, coil_fields: Vec::new() }
     }
 
     /// The sensor array.
@@ -227,41 +198,23 @@ impl MagneticSetup {
     pub fn magnet_field_into(&self, sample: &Sample<'_>, out: &mut Vec<f64>) -> Result<()> {
         let channels = self.array.channels();
         if sample.readings.len() != channels.len() {
-            return Err(Error::WrongReadingCount {
-                expected: channels.len(),
-                got: sample.readings.len(),
-            });
+            return Err(Error::WrongReadingCount { expected: channels.len(), got: sample.readings.len() });
         }
         if sample.currents.len() != self.coil_fields.len() {
-            return Err(Error::WrongCurrentCount {
-                expected: self.coil_fields.len(),
-                got: sample.currents.len(),
-            });
+            return Err(Error::WrongCurrentCount { expected: self.coil_fields.len(), got: sample.currents.len() });
         }
-        if let Some((coil, &value)) = sample
-            .currents
-            .iter()
-            .enumerate()
-            .find(|(_, v)| !v.is_finite())
-        {
+        if let Some((coil, &value)) = sample.currents.iter().enumerate().find(|(_, v)| !v.is_finite()) {
             return Err(Error::NonFiniteCurrent { coil, value });
         }
         out.clear();
         for (c, (ch, &raw)) in channels.iter().zip(sample.readings).enumerate() {
             if !raw.is_finite() {
-                return Err(Error::NonFiniteReading {
-                    channel: c,
-                    value: raw,
-                });
+                return Err(Error::NonFiniteReading { channel: c, value: raw });
             }
             if let Some(full_scale) = ch.full_scale
                 && raw.abs() >= full_scale
             {
-                return Err(Error::Saturated {
-                    channel: c,
-                    value: raw,
-                    full_scale,
-                });
+                return Err(Error::Saturated { channel: c, value: raw, full_scale });
             }
             let mut b = (raw - ch.offset) / ch.gain - self.background[c];
             for (field, current) in self.coil_fields.iter().zip(sample.currents) {
@@ -286,11 +239,7 @@ mod tests {
                 .with_gain([1e6; 3])
                 .with_offset([1.0, 2.0, 3.0])
                 .with_full_scale(5000.0),
-            Sensor::single_axis(
-                Vector3::new(0.01, 0.0, 0.0),
-                UnitQuaternion::identity(),
-                Vector3::z(),
-            ),
+            Sensor::single_axis(Vector3::new(0.01, 0.0, 0.0), UnitQuaternion::identity(), Vector3::z()),
         ])
         .unwrap()
     }
@@ -303,17 +252,12 @@ mod tests {
             axis: Vector3::x(),
             field: CoilField::Table(vec![1e-6, 0.0, 0.0, 2e-6]),
         };
-        let setup = MagneticSetup::new(
-            array(),
-            Background::Uniform(Vector3::new(0.0, 0.0, 5e-5)),
-            &[coil.clone(), table],
-        )
-        .unwrap();
+        let setup =
+            MagneticSetup::new(array(), Background::Uniform(Vector3::new(0.0, 0.0, 5e-5)), &[coil.clone(), table])
+                .unwrap();
         let bz0 = dipole_field(&coil.position, &(Vector3::z() * 2.0), &Vector3::zeros()).z;
         let readings = [11.0, 22.0, 3.0 + 1e6 * (5e-5 + 0.5 * bz0), 0.0];
-        let out = setup
-            .magnet_field(&Sample::with_currents(&readings, &[0.5, 1.0]))
-            .unwrap();
+        let out = setup.magnet_field(&Sample::with_currents(&readings, &[0.5, 1.0])).unwrap();
         assert!((out[0] - (10e-6 - 1e-6)).abs() < 1e-15);
         assert!((out[1] - 20e-6).abs() < 1e-15);
         assert!(out[2].abs() < 1e-12);
@@ -324,13 +268,7 @@ mod tests {
         let setup = MagneticSetup::bare(array());
         let ok = [0.0; 4];
         assert!(setup.magnet_field(&Sample::new(&ok)).is_ok());
-        assert_eq!(
-            setup.magnet_field(&Sample::new(&[0.0; 3])),
-            Err(Error::WrongReadingCount {
-                expected: 4,
-                got: 3
-            })
-        );
+        assert_eq!(setup.magnet_field(&Sample::new(&[0.0; 3])), Err(Error::WrongReadingCount { expected: 4, got: 3 }));
         assert!(matches!(
             setup.magnet_field(&Sample::new(&[0.0, f64::NAN, 0.0, 0.0])),
             Err(Error::NonFiniteReading { channel: 1, .. })
@@ -341,10 +279,7 @@ mod tests {
         ));
         assert!(matches!(
             setup.magnet_field(&Sample::with_currents(&ok, &[1.0])),
-            Err(Error::WrongCurrentCount {
-                expected: 0,
-                got: 1
-            })
+            Err(Error::WrongCurrentCount { expected: 0, got: 1 })
         ));
         assert!(MagneticSetup::new(array(), Background::PerChannel(vec![0.0; 3]), &[]).is_err());
         let bad = Coil::dipole(Vector3::zeros(), Vector3::z(), 1.0);

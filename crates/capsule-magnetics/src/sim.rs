@@ -16,10 +16,7 @@ pub struct SimRng {
 impl SimRng {
     /// Seeds the generator.
     pub fn new(seed: u64) -> Self {
-        Self {
-            state: seed,
-            spare: None,
-        }
+        Self { state: seed, spare: None }
     }
 
     /// Next 64 random bits.
@@ -69,12 +66,5 @@ impl SimRng {
 /// The magnet's noise-free field along each channel of `array` (T).
 pub fn magnet_channel_field(array: &SensorArray, pose: &MagnetPose) -> Vec<f64> {
     let m = pose.moment();
-    array
-        .channels()
-        .iter()
-        .map(|c| {
-            c.direction
-                .dot(&dipole_field(&pose.position, &m, &c.position))
-        })
-        .collect()
+    array.channels().iter().map(|c| c.direction.dot(&dipole_field(&pose.position, &m, &c.position))).collect()
 }

@@ -32,9 +32,7 @@ use nalgebra::storage::Owned;
 use nalgebra::{DMatrix, DVector, Dyn, Matrix3, Rotation3, Unit, UnitQuaternion, Vector3};
 
 use crate::diff::{EdgeHandling, SecondDerivative};
-use crate::dipole::{
-    axis_from_angles, chart_centred_on, dipole_field_and_pose_jacobian, dipole_matrix,
-};
+use crate::dipole::{axis_from_angles, chart_centred_on, dipole_field_and_pose_jacobian, dipole_matrix};
 use crate::error::{Error, Result};
 use crate::layout::Channel;
 use crate::setup::{MagneticSetup, Sample};
@@ -57,26 +55,17 @@ impl Workspace {
     }
 
     fn validate(&self) -> Result<()> {
-        let finite = self
-            .min
-            .iter()
-            .chain(self.max.iter())
-            .all(|x| x.is_finite());
+        let finite = self.min.iter().chain(self.max.iter()).all(|x| x.is_finite());
         if !finite || (0..3).any(|i| self.min[i] >= self.max[i]) {
-            return Err(Error::InvalidConfig(
-                "workspace box must be finite with min < max".into(),
-            ));
+            return Err(Error::InvalidConfig("workspace box must be finite with min < max".into()));
         }
         Ok(())
     }
 
-    /// The workspace over the default 8 x 8 array: x, y in [-60, 60] mm, z in [30, 110] mm
-    /// above the sensor plane.
+    /// The workspace over the default 8 x 8 array (140 mm x 140 mm): x, y in [-50, 50] mm,
+    /// z in [30, 90] mm above the sensor plane.
     pub fn default_above_grid() -> Self {
-        Self {
-            min: Vector3::new(-0.06, -0.06, 0.03),
-            max: Vector3::new(0.06, 0.06, 0.11),
-        }
+        Self { min: Vector3::new(-0.05, -0.05, 0.03), max: Vector3::new(0.05, 0.05, 0.09) }
     }
 
     /// Whether `p` lies in the box grown by `margin` on every side.
@@ -102,6 +91,9 @@ pub enum ResidualModel {
     Raw,
     /// The second normal derivative per grid node (planar grids only), see [`crate::diff`].
     SecondDerivative(EdgeHandling),
+    /// The same, decorrelated by [`SecondDerivative::whitened`]: rejects affine and bilinear
+    /// fields exactly, with raw fitting's noise level otherwise.
+    WhitenedSecondDerivative(EdgeHandling),
 }
 
 /// Solver settings.
@@ -117,11 +109,11 @@ pub struct LocalizerConfig {
     pub init_grid: [usize; 3],
     /// Number of grid-search local minima refined by LM (>= 1).
     pub init_starts: usize,
-    /// A fit whose residual norm exceeds this fraction of the measured features' norm is
-    /// `ResidualTooHigh`.
+    /// Without `noise_sigma`: a fit whose residual norm exceeds this fraction of the measured
+    /// features' norm is `ResidualTooHigh`.
     pub max_relative_residual: f64,
-    /// Per-channel noise standard deviation (T), if known: enables the normalized residual test
-    /// and the `NoSignal` test.
+    /// Per-channel noise standard deviation (T), if known: replaces the relative residual test by
+    /// the normalized one, and enables the `NoSignal` test.
     pub noise_sigma: Option<f64>,
     /// With `noise_sigma`, a residual RMS above this multiple of the expected noise RMS is
     /// `ResidualTooHigh`.
@@ -205,11 +197,7 @@ impl LocalizerConfig {
         if positive.iter().any(|x| !(x.is_finite() && *x > 0.0)) {
             return bad("thresholds and tolerance must be finite and positive");
         }
-        let non_negative = [
-            self.workspace_margin,
-            self.ambiguity_distance,
-            self.ambiguity_angle,
-        ];
+        let non_negative = [self.workspace_margin, self.ambiguity_distance, self.ambiguity_angle];
         if non_negative.iter().any(|x| !(x.is_finite() && *x >= 0.0)) {
             return bad("margins must be finite and non-negative");
         }
@@ -251,9 +239,8 @@ impl MagnetPose {
 
 /// The minimal rotation taking `+z` to `axis` (a half turn about `+x` when `axis == -z`).
 pub fn quaternion_from_axis(axis: &Unit<Vector3<f64>>) -> UnitQuaternion<f64> {
-    UnitQuaternion::rotation_between(&Vector3::z(), &axis.into_inner()).unwrap_or_else(|| {
-        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI)
-    })
+    UnitQuaternion::rotation_between(&Vector3::z(), &axis.into_inner())
+        .unwrap_or_else(|| UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI))
 }
 
 /// Outcome of a fit. Only `Ok` poses are reliable.
@@ -365,7 +352,10 @@ impl DipoleFit<'_, '_> {
     }
 
     fn strength(&self) -> f64 {
-        self.known_strength.unwrap_or(self.params[5])
+        match self.known_strength {
+            Some(s) => s,
+            None => self.params[5],
+        }
     }
 
     fn position(&self) -> Vector3<f64> {
@@ -377,14 +367,9 @@ impl DipoleFit<'_, '_> {
         let p = self.position();
         let (theta, phi, strength) = (self.params[3], self.params[4], self.strength());
         let mut values = Vec::with_capacity(self.data.channels.len());
-        let mut rows = Vec::with_capacity(if with_jacobian {
-            self.data.channels.len()
-        } else {
-            0
-        });
+        let mut rows = Vec::with_capacity(if with_jacobian { self.data.channels.len() } else { 0 });
         for ch in self.data.channels {
-            let (b, j) =
-                dipole_field_and_pose_jacobian(&ch.position, &p, &self.chart, theta, phi, strength);
+            let (b, j) = dipole_field_and_pose_jacobian(&ch.position, &p, &self.chart, theta, phi, strength);
             let n = ch.direction.into_inner();
             values.push(n.dot(&b));
             if with_jacobian {
@@ -392,11 +377,7 @@ impl DipoleFit<'_, '_> {
                 rows.push([row[0], row[1], row[2], row[3], row[4], row[5]]);
             }
         }
-        if values.iter().all(|v| v.is_finite()) {
-            Some((values, rows))
-        } else {
-            None
-        }
+        if values.iter().all(|v| v.is_finite()) { Some((values, rows)) } else { None }
     }
 }
 
@@ -459,11 +440,7 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for DipoleFit<'_, '_> {
                 }
             }
         }
-        if jac.iter().all(|v| v.is_finite()) {
-            Some(jac)
-        } else {
-            None
-        }
+        if jac.iter().all(|v| v.is_finite()) { Some(jac) } else { None }
     }
 }
 
@@ -508,24 +485,18 @@ impl Localizer {
         let field = setup.magnet_field(sample)?;
         let op = match self.config.residual {
             ResidualModel::Raw => None,
-            ResidualModel::SecondDerivative(edges) => Some(setup.array().second_derivative(edges)?),
+            ResidualModel::SecondDerivative(edges) => Some(setup.array().second_derivative(edges, false)?),
+            ResidualModel::WhitenedSecondDerivative(edges) => Some(setup.array().second_derivative(edges, true)?),
         };
         let features = match op {
             None => field,
             Some(op) => op.apply(&field).ok_or(Error::NotAGrid)?,
         };
         if features.len() < self.n_params() + 1 {
-            return Err(Error::TooFewResiduals {
-                residuals: features.len(),
-                parameters: self.n_params(),
-            });
+            return Err(Error::TooFewResiduals { residuals: features.len(), parameters: self.n_params() });
         }
         let rms = (features.iter().map(|v| v * v).sum::<f64>() / features.len() as f64).sqrt();
-        let scale = if rms > 0.0 && rms.is_finite() {
-            rms
-        } else {
-            1.0
-        };
+        let scale = if rms > 0.0 && rms.is_finite() { rms } else { 1.0 };
         Ok(Prepared {
             channels: setup.array().channels(),
             op,
@@ -542,7 +513,12 @@ impl Localizer {
 
     fn no_signal(&self, data: &Prepared<'_>) -> bool {
         match self.noise_rms(data) {
-            Some(noise) => data.scale < 3.0 * noise,
+            // Mean square of the features against what noise alone gives, with a margin of
+            // four standard deviations of a chi-square mean of `m` terms.
+            Some(noise) => {
+                let m = data.features() as f64;
+                data.scale * data.scale < noise * noise * (1.0 + 4.0 * (2.0 / m).sqrt())
+            }
             None => data.target.iter().all(|v| *v == 0.0),
         }
     }
@@ -552,12 +528,7 @@ impl Localizer {
     pub fn locate(&self, setup: &MagneticSetup, sample: &Sample<'_>) -> Result<Estimate> {
         let data = self.prepare(setup, sample)?;
         if self.no_signal(&data) {
-            return Ok(self.unusable(
-                &data,
-                FitStatus::NoSignal,
-                None,
-                FitMethod::Global { starts: 0 },
-            ));
+            return Ok(self.unusable(&data, FitStatus::NoSignal, None, FitMethod::Global { starts: 0 }));
         }
         let starts = self.grid_search(&data);
         let mut refined: Vec<Refined> = starts.iter().map(|s| self.refine(&data, s)).collect();
@@ -565,16 +536,13 @@ impl Localizer {
         let margin = self.config.workspace_margin;
         refined.sort_by(|a, b| {
             let key = |r: &Refined| {
-                let usable =
-                    r.converged && self.config.workspace.contains(&r.pose.position, margin);
+                let usable = r.converged && self.config.workspace.contains(&r.pose.position, margin);
                 (!usable, r.cost)
             };
             let (ka, kb) = (key(a), key(b));
             ka.0.cmp(&kb.0).then(ka.1.total_cmp(&kb.1))
         });
-        let method = FitMethod::Global {
-            starts: refined.len(),
-        };
+        let method = FitMethod::Global { starts: refined.len() };
         let Some(best) = refined.first().copied() else {
             return Ok(self.unusable(&data, FitStatus::Diverged, None, method));
         };
@@ -595,12 +563,7 @@ impl Localizer {
     }
 
     /// Refines `prior` (the previous estimate) by one LM fit.
-    pub fn track(
-        &self,
-        setup: &MagneticSetup,
-        sample: &Sample<'_>,
-        prior: &MagnetPose,
-    ) -> Result<Estimate> {
+    pub fn track(&self, setup: &MagneticSetup, sample: &Sample<'_>, prior: &MagnetPose) -> Result<Estimate> {
         if !prior.position.iter().all(|x| x.is_finite())
             || !prior.axis.iter().all(|x| x.is_finite())
             || !prior.strength.is_finite()
@@ -680,9 +643,7 @@ impl Localizer {
         for k in 0..nz {
             for j in 0..ny {
                 for i in 0..nx {
-                    let p = ws.min
-                        + Vector3::new(i as f64 + 0.5, j as f64 + 0.5, k as f64 + 0.5)
-                            .component_mul(&step);
+                    let p = ws.min + Vector3::new(i as f64 + 0.5, j as f64 + 0.5, k as f64 + 0.5).component_mul(&step);
                     let (ata, aty) = self.normal_equations(data, &p, &mut rows);
                     let candidate = ata.cholesky().map(|c| c.solve(&aty)).and_then(|m_ls| {
                         let s = m_ls.norm();
@@ -697,22 +658,11 @@ impl Localizer {
                         let cost = yty - 2.0 * m.dot(&aty) + (m.transpose() * ata * m)[0];
                         // Rows and target share the scale, so `m` is in A*m^2.
                         let strength = m.norm();
-                        Some((
-                            cost,
-                            MagnetPose {
-                                position: p,
-                                axis: Unit::new_normalize(m),
-                                strength,
-                            },
-                        ))
+                        Some((cost, MagnetPose { position: p, axis: Unit::new_normalize(m), strength }))
                     });
                     nodes.push(candidate.unwrap_or((
                         f64::INFINITY,
-                        MagnetPose {
-                            position: p,
-                            axis: Vector3::z_axis(),
-                            strength: 0.0,
-                        },
+                        MagnetPose { position: p, axis: Vector3::z_axis(), strength: 0.0 },
                     )));
                 }
             }
@@ -763,14 +713,7 @@ impl Localizer {
                 MomentModel::Known(s) => s,
                 MomentModel::Free => self.linear_strength(data, &centre).unwrap_or(1.0),
             };
-            minima.push((
-                0.0,
-                MagnetPose {
-                    position: centre,
-                    axis: Vector3::z_axis(),
-                    strength,
-                },
-            ));
+            minima.push((0.0, MagnetPose { position: centre, axis: Vector3::z_axis(), strength }));
         }
         minima.into_iter().map(|(_, pose)| pose).collect()
     }
@@ -796,13 +739,7 @@ impl Localizer {
         let mut converged = false;
         for _ in 0..4 {
             let chart = chart_centred_on(&pose.axis);
-            let mut params = vec![
-                pose.position.x,
-                pose.position.y,
-                pose.position.z,
-                FRAC_PI_2,
-                0.0,
-            ];
+            let mut params = vec![pose.position.x, pose.position.y, pose.position.z, FRAC_PI_2, 0.0];
             if known.is_none() {
                 params.push(pose.strength);
             }
@@ -823,16 +760,15 @@ impl Localizer {
             }
             let (u, _, _) = axis_from_angles(&chart, x[3], x[4]);
             let mut axis = Unit::new_normalize(u);
-            let mut strength = known.unwrap_or(x[5]);
+            let mut strength = match known {
+                Some(s) => s,
+                None => x[5],
+            };
             if strength < 0.0 {
                 axis = -axis;
                 strength = -strength;
             }
-            pose = MagnetPose {
-                position: Vector3::new(x[0], x[1], x[2]),
-                axis,
-                strength,
-            };
+            pose = MagnetPose { position: Vector3::new(x[0], x[1], x[2]), axis, strength };
             cost = 2.0 * report.objective_function;
             converged = report.termination.was_successful();
             let off_centre = (x[3] - FRAC_PI_2).abs().max(x[4].abs());
@@ -840,36 +776,18 @@ impl Localizer {
                 break;
             }
         }
-        Refined {
-            pose,
-            cost,
-            converged,
-            iterations,
-            evaluations,
-        }
+        Refined { pose, cost, converged, iterations, evaluations }
     }
 
     /// Diagnostics, covariance and status at a refined pose.
-    fn finish(
-        &self,
-        data: &Prepared<'_>,
-        refined: &Refined,
-        method: FitMethod,
-        evaluations: usize,
-    ) -> Estimate {
+    fn finish(&self, data: &Prepared<'_>, refined: &Refined, method: FitMethod, evaluations: usize) -> Estimate {
         let known = match self.config.moment {
             MomentModel::Known(s) => Some(s),
             MomentModel::Free => None,
         };
         let pose = refined.pose;
         let chart = chart_centred_on(&pose.axis);
-        let mut params = vec![
-            pose.position.x,
-            pose.position.y,
-            pose.position.z,
-            FRAC_PI_2,
-            0.0,
-        ];
+        let mut params = vec![pose.position.x, pose.position.y, pose.position.z, FRAC_PI_2, 0.0];
         if known.is_none() {
             params.push(pose.strength);
         }
@@ -906,11 +824,7 @@ impl Localizer {
         let ssr = r.norm_squared();
         estimate.residual_rms = (ssr / m as f64).sqrt();
         let signal = data.target.norm() * data.scale;
-        estimate.relative_residual = if signal > 0.0 {
-            ssr.sqrt() / signal
-        } else {
-            f64::INFINITY
-        };
+        estimate.relative_residual = if signal > 0.0 { ssr.sqrt() / signal } else { f64::INFINITY };
 
         let jtj = j.tr_mul(&j);
         let norms: Vec<f64> = (0..n).map(|c| jtj[(c, c)].sqrt()).collect();
@@ -945,17 +859,24 @@ impl Localizer {
             FitStatus::OutOfWorkspace
         } else if condition.is_nan() || condition > self.config.max_condition {
             FitStatus::IllConditioned
-        } else if estimate.relative_residual.is_nan()
-            || estimate.relative_residual > self.config.max_relative_residual
-            || self.noise_rms(data).is_some_and(|noise| {
-                estimate.residual_rms > self.config.max_normalized_residual * noise
-            })
-        {
+        } else if self.residual_too_high(data, &estimate) {
             FitStatus::ResidualTooHigh
         } else {
             FitStatus::Ok
         };
         estimate
+    }
+
+    /// With known noise, the residual RMS against the noise's; otherwise the relative residual.
+    fn residual_too_high(&self, data: &Prepared<'_>, estimate: &Estimate) -> bool {
+        match self.noise_rms(data) {
+            Some(noise) => {
+                estimate.residual_rms.is_nan() || estimate.residual_rms > self.config.max_normalized_residual * noise
+            }
+            None => {
+                estimate.relative_residual.is_nan() || estimate.relative_residual > self.config.max_relative_residual
+            }
+        }
     }
 
     fn unusable(
@@ -1005,10 +926,7 @@ pub struct Tracker {
 impl Tracker {
     /// A tracker with no prior.
     pub fn new(localizer: Localizer) -> Self {
-        Self {
-            localizer,
-            last: None,
-        }
+        Self { localizer, last: None }
     }
 
     /// The last `Ok` pose, if any.
@@ -1026,11 +944,7 @@ impl Tracker {
         let estimate = match self.last {
             Some(prior) => {
                 let tracked = self.localizer.track(setup, sample, &prior)?;
-                if tracked.is_ok() {
-                    tracked
-                } else {
-                    self.localizer.locate(setup, sample)?
-                }
+                if tracked.is_ok() { tracked } else { self.localizer.locate(setup, sample)? }
             }
             None => self.localizer.locate(setup, sample)?,
         };

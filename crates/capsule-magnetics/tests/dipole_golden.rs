@@ -8,24 +8,17 @@ use capsule_magnetics::dipole::{
 use nalgebra::{Unit, Vector3};
 use proptest::prelude::*;
 
-const GOLDEN: &str = concat!(
-    env!("CARGO_MANIFEST_DIR"),
-    "/../../tests/data/golden/dipole/magpylib_dipole.json"
-);
+const GOLDEN: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/data/golden/dipole/magpylib_dipole.json");
 
 fn v3(v: &serde_json::Value) -> Vector3<f64> {
     let a = v.as_array().unwrap();
-    Vector3::new(
-        a[0].as_f64().unwrap(),
-        a[1].as_f64().unwrap(),
-        a[2].as_f64().unwrap(),
-    )
+    Vector3::new(a[0].as_f64().unwrap(), a[1].as_f64().unwrap(), a[2].as_f64().unwrap())
 }
 
 #[test]
 fn matches_magpylib_to_1e9_relative() {
-    let text = std::fs::read_to_string(GOLDEN)
-        .unwrap_or_else(|e| panic!("cannot read {GOLDEN}: {e} (see its README.md)"));
+    let text =
+        std::fs::read_to_string(GOLDEN).unwrap_or_else(|e| panic!("cannot read {GOLDEN}: {e} (see its README.md)"));
     let json: serde_json::Value = serde_json::from_str(&text).unwrap();
     let cases = json["cases"].as_array().unwrap();
     assert_eq!(cases.len(), 40);

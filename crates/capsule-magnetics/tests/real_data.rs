@@ -21,8 +21,7 @@ fn workspace(steps: &[common::Step]) -> Workspace {
 
 fn evaluate(recording: usize, tracking: bool) -> (f64, f64, f64, usize) {
     let steps = load(recording);
-    let localizer =
-        Localizer::new(LocalizerConfig::new(workspace(&steps), MomentModel::Free)).unwrap();
+    let localizer = Localizer::new(LocalizerConfig::new(workspace(&steps), MomentModel::Free)).unwrap();
     let mut tracker = Tracker::new(localizer.clone());
     let mut pos = Vec::new();
     let mut ang = Vec::new();
@@ -36,19 +35,10 @@ fn evaluate(recording: usize, tracking: bool) -> (f64, f64, f64, usize) {
         };
         if !est.is_ok() {
             not_ok += 1;
-            eprintln!(
-                "recording {recording}: status {:?} rel {:.3}",
-                est.status, est.relative_residual
-            );
+            eprintln!("recording {recording}: status {:?} rel {:.3}", est.status, est.relative_residual);
         }
         pos.push((est.position() - step.true_position).norm() * 1e3);
-        ang.push(
-            est.axis()
-                .dot(&step.true_axis)
-                .clamp(-1.0, 1.0)
-                .acos()
-                .to_degrees(),
-        );
+        ang.push(est.axis().dot(&step.true_axis).clamp(-1.0, 1.0).acos().to_degrees());
     }
     let max = pos.iter().copied().fold(0.0, f64::max);
     (median(&mut pos), max, median(&mut ang), not_ok)

@@ -1,13 +1,12 @@
 //! Loader for the `magnetic-real` recordings (xpy-zju/Dual-stage-magnetic-localization).
 #![allow(clippy::unwrap_used, dead_code)]
 
+pub mod scenario;
+
 use capsule_magnetics::{Background, MagneticSetup, Sensor, SensorArray};
 use nalgebra::{Unit, UnitQuaternion, Vector3};
 
-pub const DATA_DIR: &str = concat!(
-    env!("CARGO_MANIFEST_DIR"),
-    "/../../tests/data/magnetic-real"
-);
+pub const DATA_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/data/magnetic-real");
 
 /// One time step: the patch's layout at that step, the readings, and the ground truth.
 pub struct Step {
@@ -19,9 +18,8 @@ pub struct Step {
 }
 
 fn read(path: &str) -> String {
-    std::fs::read_to_string(path).unwrap_or_else(|e| {
-        panic!("cannot read {path}: {e} (see tests/data/magnetic-real/README.md)")
-    })
+    std::fs::read_to_string(path)
+        .unwrap_or_else(|e| panic!("cannot read {path}: {e} (see tests/data/magnetic-real/README.md)"))
 }
 
 pub fn load(recording: usize) -> Vec<Step> {
@@ -37,13 +35,7 @@ pub fn load(recording: usize) -> Vec<Step> {
     let mut lines = table.lines();
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
     let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
-    let (ib, is, io, im, imo) = (
-        col("Bx"),
-        col("sensor_x"),
-        col("sensor_ox"),
-        col("m_x"),
-        col("m_ox"),
-    );
+    let (ib, is, io, im, imo) = (col("Bx"), col("sensor_x"), col("sensor_ox"), col("m_x"), col("m_ox"));
     let id = col("id");
     let rows: Vec<Vec<f64>> = lines
         .filter(|l| !l.trim().is_empty())
@@ -59,11 +51,7 @@ pub fn load(recording: usize) -> Vec<Step> {
         for r in group {
             let s = r[id] as usize - 1;
             sensors.push(
-                Sensor::triaxial(
-                    v3(r, is) * 1e-3,
-                    UnitQuaternion::from_scaled_axis(v3(r, io)),
-                )
-                .with_gain([1e6; 3]),
+                Sensor::triaxial(v3(r, is) * 1e-3, UnitQuaternion::from_scaled_axis(v3(r, io))).with_gain([1e6; 3]),
             );
             readings.extend_from_slice(&r[ib..ib + 3]);
             background.extend((0..3).map(|k| bg[k][s] * 1e-6));
@@ -75,9 +63,7 @@ pub fn load(recording: usize) -> Vec<Step> {
             setup,
             readings,
             true_position: v3(first, im) * 1e-3,
-            true_axis: Unit::new_normalize(
-                UnitQuaternion::from_scaled_axis(v3(first, imo)) * Vector3::z(),
-            ),
+            true_axis: Unit::new_normalize(UnitQuaternion::from_scaled_axis(v3(first, imo)) * Vector3::z()),
         });
     }
     steps
@@ -86,9 +72,5 @@ pub fn load(recording: usize) -> Vec<Step> {
 pub fn median(v: &mut [f64]) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    }
+    if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
 }
