@@ -37,6 +37,10 @@ use crate::error::{Error, Result};
 use crate::layout::Channel;
 use crate::setup::{MagneticSetup, Sample};
 
+/// Costs are in units of the features' mean square; below this per residual, two fits are
+/// equally exact (a relative residual of 1e-6), whatever their ratio.
+const AMBIGUITY_COST_FLOOR: f64 = 1e-12;
+
 /// Axis-aligned box the magnet is searched in (m, world frame).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Workspace {
@@ -554,7 +558,7 @@ impl Localizer {
                     && self.distinct(&r.pose, &best.pose)
             });
             if let Some(rival) = rival
-                && rival.cost < best.cost * self.config.ambiguity_ratio
+                && rival.cost < best.cost * self.config.ambiguity_ratio + AMBIGUITY_COST_FLOOR * data.features() as f64
             {
                 estimate.status = FitStatus::Ambiguous;
             }
@@ -950,5 +954,90 @@ impl Tracker {
         };
         self.last = estimate.is_ok().then_some(estimate.pose);
         Ok(estimate)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use crate::layout::SensorArray;
+    use crate::sim::{SimRng, magnet_channel_field};
+    use levenberg_marquardt::differentiate_numerically;
+
+    fn check_jacobian(residual: ResidualModel, moment: MomentModel) {
+        let array = SensorArray::default_hall_8x8();
+        let setup = MagneticSetup::bare(array.clone());
+        let truth = MagnetPose {
+            position: Vector3::new(0.01, -0.02, 0.05),
+            axis: Unit::new_normalize(Vector3::new(0.3, 0.4, 0.8)),
+            strength: 0.3,
+        };
+        let readings = magnet_channel_field(&array, &truth);
+        let config = LocalizerConfig::new(Workspace::default_above_grid(), moment).with_residual(residual);
+        let localizer = Localizer::new(config).unwrap();
+        let data = localizer.prepare(&setup, &Sample::new(&readings)).unwrap();
+        let known = match moment {
+            MomentModel::Known(s) => Some(s),
+            MomentModel::Free => None,
+        };
+        let mut params = vec![0.012, -0.018, 0.055, 1.4, 0.2];
+        if known.is_none() {
+            params.push(0.25);
+        }
+        let mut problem = DipoleFit {
+            data: &data,
+            chart: chart_centred_on(&Unit::new_normalize(Vector3::new(-0.2, 0.5, 0.7))),
+            known_strength: known,
+            params: DVector::from_vec(params),
+            jacobian_calls: Cell::new(0),
+        };
+        let numeric = differentiate_numerically(&mut problem).unwrap();
+        let analytic = problem.jacobian().unwrap();
+        let rel = (&numeric - &analytic).norm() / analytic.norm();
+        assert!(rel < 1e-6, "{residual:?} {moment:?}: relative Jacobian error {rel}");
+    }
+
+    #[test]
+    fn lm_jacobian_matches_numerical_differentiation() {
+        for residual in [
+            ResidualModel::Raw,
+            ResidualModel::SecondDerivative(EdgeHandling::Shifted),
+            ResidualModel::WhitenedSecondDerivative(EdgeHandling::InteriorOnly),
+        ] {
+            check_jacobian(residual, MomentModel::Known(0.3));
+            check_jacobian(residual, MomentModel::Free);
+        }
+    }
+
+    #[test]
+    fn noise_free_fits_are_exact_from_any_start() {
+        let array = SensorArray::default_hall_8x8();
+        let setup = MagneticSetup::bare(array.clone());
+        let mut rng = SimRng::new(3);
+        let ws = Workspace::default_above_grid();
+        for moment in [MomentModel::Known(0.3), MomentModel::Free] {
+            let localizer = Localizer::new(LocalizerConfig::new(ws, moment)).unwrap();
+            for _ in 0..20 {
+                let truth = MagnetPose {
+                    position: Vector3::new(
+                        rng.range(ws.min.x, ws.max.x),
+                        rng.range(ws.min.y, ws.max.y),
+                        rng.range(ws.min.z, ws.max.z),
+                    ),
+                    axis: Unit::new_normalize(rng.unit_vector()),
+                    strength: 0.3,
+                };
+                let readings = magnet_channel_field(&array, &truth);
+                let est = localizer.locate(&setup, &Sample::new(&readings)).unwrap();
+                assert_eq!(est.status, FitStatus::Ok);
+                assert!((est.position() - truth.position).norm() < 1e-7);
+                assert!(est.axis().dot(&truth.axis) > 1.0 - 1e-9);
+                assert!((est.pose.strength - 0.3).abs() < 1e-6);
+                let q = est.orientation * Vector3::z();
+                assert!((q - truth.axis.into_inner()).norm() < 1e-6);
+                assert!(est.covariance.iter().all(|v| v.is_finite()));
+            }
+        }
     }
 }
