@@ -14,6 +14,43 @@
 //!    over a stream. Every [`Estimate`] carries a [`FitStatus`].
 //!
 //! Units are SI: metres, tesla, amperes, A*m^2.
+//!
+//! ```
+//! use capsule_magnetics::{
+//!     Background, Coil, EdgeHandling, Localizer, LocalizerConfig, MagnetPose, MagneticSetup,
+//!     MomentModel, ResidualModel, Sample, SensorArray, Tracker, Workspace,
+//! };
+//! use nalgebra::{Unit, Vector3};
+//!
+//! // Layout, background and coils: validated once (or per sample for a flexible array).
+//! let array = SensorArray::default_hall_8x8();
+//! let coil = Coil::dipole(Vector3::new(0.15, 0.0, 0.07), Vector3::new(-1.0, 0.0, 0.0), 10.0);
+//! let setup = MagneticSetup::new(array.clone(), Background::Uniform(Vector3::new(2e-5, 0.0, -4.5e-5)), &[coil])?;
+//!
+//! // Solver: known strength, whitened second-derivative residuals, 2 uT sensor noise.
+//! let config = LocalizerConfig::new(Workspace::default_above_grid(), MomentModel::Known(0.43))
+//!     .with_residual(ResidualModel::WhitenedSecondDerivative(EdgeHandling::Shifted))
+//!     .with_noise_sigma(2e-6);
+//! let mut tracker = Tracker::new(Localizer::new(config)?);
+//!
+//! // A sample: one raw reading per channel, one current per coil (here simulated).
+//! let truth = MagnetPose {
+//!     position: Vector3::new(0.01, 0.02, 0.05),
+//!     axis: Unit::new_normalize(Vector3::new(0.0, 1.0, 1.0)),
+//!     strength: 0.43,
+//! };
+//! let currents = [1.5];
+//! let readings: Vec<f64> = capsule_magnetics::sim::magnet_channel_field(&array, &truth)
+//!     .iter()
+//!     .enumerate()
+//!     .map(|(c, b)| b + setup.background()[c] + currents[0] * setup.coil_field(0).unwrap()[c])
+//!     .collect();
+//!
+//! let estimate = tracker.update(&setup, &Sample::with_currents(&readings, &currents))?;
+//! assert!(estimate.is_ok());
+//! assert!((estimate.position() - truth.position).norm() < 1e-6);
+//! # Ok::<(), capsule_magnetics::Error>(())
+//! ```
 
 pub mod diff;
 pub mod dipole;

@@ -92,3 +92,47 @@ fn simulated_array_meets_son_et_al_targets() {
     // Noise only, the raw fit is the efficient one.
     assert!(results[0].1.position_rmse_mm <= 1.0);
 }
+
+/// The reported covariance matches the scatter of repeated fits under white noise.
+#[test]
+fn covariance_matches_empirical_scatter() {
+    use capsule_magnetics::sim::{SimRng, magnet_channel_field};
+    use capsule_magnetics::{MagnetPose, MagneticSetup, SensorArray};
+    use nalgebra::{Matrix3, Unit, Vector3};
+    let array = SensorArray::default_hall_8x8();
+    let setup = MagneticSetup::bare(array.clone());
+    let truth = MagnetPose {
+        position: Vector3::new(0.01, -0.015, 0.07),
+        axis: Unit::new_normalize(Vector3::new(0.5, 0.2, 0.7)),
+        strength: MAGNET_STRENGTH,
+    };
+    let clean = magnet_channel_field(&array, &truth);
+    let mut rng = SimRng::new(5);
+    for moment in [MomentModel::Known(MAGNET_STRENGTH), MomentModel::Free] {
+        let config = LocalizerConfig::new(Scenario::workspace(), moment).with_noise_sigma(NOISE_SIGMA);
+        let localizer = Localizer::new(config).unwrap();
+        let n = 400;
+        let (mut mean_cov, mut scatter, mut mean) = (Matrix3::zeros(), Matrix3::zeros(), Vector3::zeros());
+        let mut errors = Vec::new();
+        for _ in 0..n {
+            let noisy: Vec<f64> = clean.iter().map(|b| b + NOISE_SIGMA * rng.normal()).collect();
+            let est = localizer.track(&setup, &Sample::new(&noisy), &truth).unwrap();
+            assert!(est.is_ok());
+            mean_cov += est.covariance.fixed_view::<3, 3>(0, 0).into_owned() / n as f64;
+            errors.push(est.position() - truth.position);
+            mean += (est.position() - truth.position) / n as f64;
+        }
+        for e in &errors {
+            scatter += (e - mean) * (e - mean).transpose() / (n - 1) as f64;
+        }
+        for i in 0..3 {
+            let ratio = (scatter[(i, i)] / mean_cov[(i, i)]).sqrt();
+            println!(
+                "{moment:?} axis {i}: empirical sd {:.3} mm, reported sd {:.3} mm",
+                scatter[(i, i)].sqrt() * 1e3,
+                mean_cov[(i, i)].sqrt() * 1e3
+            );
+            assert!((0.8..1.25).contains(&ratio), "sd ratio {ratio}");
+        }
+    }
+}
