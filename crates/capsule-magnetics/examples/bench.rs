@@ -68,7 +68,7 @@ fn main() {
         );
 
         // Global initialization: no prior.
-        let n_global = 200;
+        let n_global = 400;
         let mut times: Vec<f64> = Vec::with_capacity(n_global);
         for (_, s) in data.iter().step_by(samples / n_global).take(n_global) {
             let t0 = Instant::now();
@@ -79,8 +79,9 @@ fn main() {
         times.sort_by(|a, b| a.total_cmp(b));
         let mean = times.iter().sum::<f64>() / times.len() as f64;
         println!(
-            "{residual:?}: global initialization mean {mean:.2} ms, median {:.2} ms, max {:.2} ms ({} grid nodes, {} starts)",
+            "{residual:?}: global initialization mean {mean:.2} ms, median {:.2} ms, p99 {:.2} ms, max {:.2} ms ({} grid nodes, {} starts)",
             times[times.len() / 2],
+            times[times.len() * 99 / 100],
             times[times.len() - 1],
             localizer.config().init_grid.iter().product::<usize>(),
             localizer.config().init_starts
