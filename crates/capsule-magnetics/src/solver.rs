@@ -8,8 +8,19 @@
 //!
 //! **Residuals.** `Raw`: model minus measured magnet field per channel (T). `SecondDerivative`:
 //! the same, both passed through the grid's second-order differentiation operator (T/m^2, see
-//! [`crate::diff`]). Internally residuals are divided by the RMS of the measured features so
-//! the solver's tolerances are scale-free.
+//! [`crate::diff`]). `WhitenedSecondDerivative`: the same through the decorrelated operator
+//! (dimensionless, so T again). The model is differentiated with the very operator applied to the
+//! data. Internally residuals are divided by the RMS of the measured features so the solver's
+//! tolerances are scale-free.
+//!
+//! **Status tests**, in order: LM did not converge -> `Diverged`; outside the workspace grown by
+//! `workspace_margin` -> `OutOfWorkspace`; condition number of the column-normalized `J^T J`
+//! above `max_condition` -> `IllConditioned`; residual RMS above `max_normalized_residual`
+//! times the expected noise RMS (if `noise_sigma` is set) or relative residual above
+//! `max_relative_residual` (otherwise) -> `ResidualTooHigh`; for global fits, another distinct
+//! refined solution (farther than `ambiguity_distance` or `ambiguity_angle`) with a cost below
+//! `ambiguity_ratio` times the best -> `Ambiguous`. Before fitting, features no stronger than
+//! noise (or all zero when the noise is unknown) give `NoSignal`.
 //!
 //! **Initialization.** With no prior ([`Localizer::locate`]), a grid search over the workspace
 //! box: at each node the field is linear in the moment vector, so the best moment is a 3x3
@@ -21,8 +32,10 @@
 //! **Covariance.** `sigma^2 (J^T J)^-1`, with `J` the Jacobian of the (unscaled) residuals at the
 //! solution in a chart centred on the estimated axis, and `sigma^2 = SSR / (m - n)`. Parameter
 //! order `[x, y, z, a, b]` (+ `strength`), where the axis perturbation is
-//! `axis + a t_a + b t_b` with `tangent_basis = [t_a, t_b]`. For the differentiated residuals this
-//! ignores the correlation the stencil introduces, so it is only indicative there.
+//! `axis + a t_a + b t_b` with `tangent_basis = [t_a, t_b]`. Checked against the scatter of
+//! repeated noisy fits (`tests/simulated.rs`). For the plain differentiated residuals it ignores
+//! the correlation the stencil introduces, so it is only indicative there; the whitened ones have
+//! no such correlation.
 
 use std::cell::Cell;
 use std::f64::consts::FRAC_PI_2;
@@ -289,7 +302,8 @@ pub struct Estimate {
     pub pose: MagnetPose,
     /// Orientation, roll fixed by [`quaternion_from_axis`]'s rule.
     pub orientation: UnitQuaternion<f64>,
-    /// RMS of the residuals at the solution (T for `Raw`, T/m^2 for `SecondDerivative`).
+    /// RMS of the residuals at the solution (T for `Raw` and `WhitenedSecondDerivative`, T/m^2
+    /// for `SecondDerivative`).
     pub residual_rms: f64,
     /// Residual norm divided by the measured features' norm.
     pub relative_residual: f64,

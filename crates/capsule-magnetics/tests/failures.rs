@@ -166,3 +166,72 @@ fn tracker_tracks_and_reinitializes_after_a_gap() {
     assert!(matches!(methods[16], FitMethod::Global { .. }));
     assert_eq!(methods.iter().filter(|m| **m == FitMethod::Tracking).count(), 28 - 1);
 }
+
+mod never_panics {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn any_reading() -> impl Strategy<Value = f64> {
+        prop_oneof![
+            4 => -1e-3f64..1e-3,
+            1 => Just(0.0),
+            1 => Just(f64::NAN),
+            1 => Just(f64::INFINITY),
+            1 => proptest::num::f64::ANY,
+        ]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+
+        #[test]
+        fn arbitrary_samples_on_the_default_grid(readings in proptest::collection::vec(any_reading(), 60..68)) {
+            let setup = MagneticSetup::bare(SensorArray::default_hall_8x8());
+            for residual in [
+                capsule_magnetics::ResidualModel::Raw,
+                capsule_magnetics::ResidualModel::WhitenedSecondDerivative(capsule_magnetics::EdgeHandling::Shifted),
+            ] {
+                let config = LocalizerConfig::new(Workspace::default_above_grid(), MomentModel::Free).with_residual(residual);
+                let loc = Localizer::new(config).unwrap();
+                let sample = Sample::new(&readings);
+                if let Ok(est) = loc.locate(&setup, &sample) {
+                    prop_assert!(est.pose.position.iter().all(|v| v.is_finite()) || est.status != FitStatus::Ok);
+                }
+                let _ = loc.track(&setup, &sample, &pose(0.0, 0.0, 0.05));
+            }
+        }
+
+        #[test]
+        fn arbitrary_layouts_and_magnets(
+            positions in proptest::collection::vec((-0.05f64..0.05, -0.05f64..0.05, -0.01f64..0.01), 1..12),
+            coincident in proptest::bool::ANY,
+            magnet in (-0.05f64..0.05, -0.05f64..0.05, 0.0f64..0.1),
+        ) {
+            let sensors: Vec<Sensor> = positions
+                .iter()
+                .map(|&(x, y, z)| {
+                    let p = if coincident { Vector3::zeros() } else { Vector3::new(x, y, z) };
+                    Sensor::triaxial(p, UnitQuaternion::from_euler_angles(x * 10.0, y * 10.0, z))
+                })
+                .collect();
+            let array = SensorArray::new(sensors).unwrap();
+            let setup = MagneticSetup::bare(array.clone());
+            // The magnet may sit on a sensor (the model's singularity).
+            let truth = pose(magnet.0, magnet.1, magnet.2);
+            let readings = capsule_magnetics::sim::magnet_channel_field(&array, &truth);
+            let loc = localizer(None);
+            match loc.locate(&setup, &Sample::new(&readings)) {
+                Ok(est) => {
+                    if est.status == FitStatus::Ok {
+                        prop_assert!(est.pose.position.iter().all(|v| v.is_finite()));
+                        prop_assert!(est.covariance.iter().all(|v| v.is_finite()));
+                    }
+                }
+                Err(e) => {
+                    let expected = matches!(e, Error::TooFewResiduals { .. } | Error::NonFiniteReading { .. });
+                    prop_assert!(expected, "unexpected error {:?}", e);
+                }
+            }
+        }
+    }
+}
