@@ -106,36 +106,69 @@ fn constant(border: Border) -> f32 {
     }
 }
 
+/// Outputs computed per block, accumulated in registers over all taps before one store.
+const BLOCK: usize = 16;
+
+/// `out[i] = k[r] * centre[i] + sum_{j=1..=r} k[r + j] * (hi_j[i] +- lo_j[i])` for a symmetric
+/// (`+`) or antisymmetric (`-`) kernel, where `pair(j)` gives `(hi_j, lo_j)`, each at least
+/// `out.len()` long. Blocks of [`BLOCK`] outputs stay in registers across the taps.
+#[inline]
+fn folded<'a>(centre: &[f32], k: &[f32], odd: bool, pair: impl Fn(usize) -> (&'a [f32], &'a [f32]), out: &mut [f32]) {
+    let n = out.len();
+    let r = k.len() / 2;
+    let k0 = k[r];
+    let mut x = 0;
+    while x + BLOCK <= n {
+        let mut acc = [0.0f32; BLOCK];
+        for (a, &c) in acc.iter_mut().zip(&centre[x..x + BLOCK]) {
+            *a = k0 * c;
+        }
+        for j in 1..=r {
+            let kj = k[r + j];
+            let (hi, lo) = pair(j);
+            let (hi, lo) = (&hi[x..x + BLOCK], &lo[x..x + BLOCK]);
+            if odd {
+                for ((a, &p), &q) in acc.iter_mut().zip(hi).zip(lo) {
+                    *a += kj * (p - q);
+                }
+            } else {
+                for ((a, &p), &q) in acc.iter_mut().zip(hi).zip(lo) {
+                    *a += kj * (p + q);
+                }
+            }
+        }
+        out[x..x + BLOCK].copy_from_slice(&acc);
+        x += BLOCK;
+    }
+    if x < n {
+        let tail = &mut out[x..];
+        for (o, &c) in tail.iter_mut().zip(&centre[x..]) {
+            *o = k0 * c;
+        }
+        for j in 1..=r {
+            let kj = k[r + j];
+            let (hi, lo) = pair(j);
+            for ((o, &p), &q) in tail.iter_mut().zip(&hi[x..]).zip(&lo[x..]) {
+                *o += if odd { kj * (p - q) } else { kj * (p + q) };
+            }
+        }
+    }
+}
+
 /// `out = sum_j k[j] * ext[j..j + out.len()]`, folded by symmetry. `ext.len() >= out.len() + k.len() - 1`.
 #[inline]
 fn correlate_line(ext: &[f32], k: &[f32], sym: Symmetry, out: &mut [f32]) {
     let n = out.len();
     let r = k.len() / 2;
     let centre = &ext[r..r + n];
-    for (o, &c) in out.iter_mut().zip(centre) {
-        *o = k[r] * c;
-    }
     match sym {
         Symmetry::Even | Symmetry::Odd => {
-            for j in 1..=r {
-                let kj = k[r + j];
-                if kj == 0.0 {
-                    continue;
-                }
-                let hi = &ext[r + j..r + j + n];
-                let lo = &ext[r - j..r - j + n];
-                if sym == Symmetry::Even {
-                    for ((o, &a), &b) in out.iter_mut().zip(hi).zip(lo) {
-                        *o += kj * (a + b);
-                    }
-                } else {
-                    for ((o, &a), &b) in out.iter_mut().zip(hi).zip(lo) {
-                        *o += kj * (a - b);
-                    }
-                }
-            }
+            folded(centre, k, sym == Symmetry::Odd, |j| (&ext[r + j..r + j + n], &ext[r - j..r - j + n]), out);
         }
         Symmetry::General => {
+            for (o, &c) in out.iter_mut().zip(centre) {
+                *o = k[r] * c;
+            }
             for (j, &kj) in k.iter().enumerate() {
                 if j == r || kj == 0.0 {
                     continue;
@@ -189,33 +222,24 @@ pub fn filter_cols_at(src: &Plane, kernel: &[f32], border: Border, rows: Option<
             None => &const_row,
         }
     };
+    // The source rows of the taps, resolved once per output row (not per block).
+    let mut pairs: Vec<(&[f32], &[f32])> = Vec::with_capacity(r + 1);
     for (oy, &y) in rows.iter().enumerate() {
         let out = dst.row_mut(oy);
         let y = y as isize;
-        for (o, &c) in out.iter_mut().zip(src.row(y as usize)) {
-            *o = kernel[r] * c;
-        }
         match sym {
             Symmetry::Even | Symmetry::Odd => {
-                for j in 1..=r {
-                    let kj = kernel[r + j];
-                    if kj == 0.0 {
-                        continue;
-                    }
-                    let hi = src_row(y + j as isize);
-                    let lo = src_row(y - j as isize);
-                    if sym == Symmetry::Even {
-                        for ((o, &a), &b) in out.iter_mut().zip(hi).zip(lo) {
-                            *o += kj * (a + b);
-                        }
-                    } else {
-                        for ((o, &a), &b) in out.iter_mut().zip(hi).zip(lo) {
-                            *o += kj * (a - b);
-                        }
-                    }
+                pairs.clear();
+                pairs.push((&const_row, &const_row)); // index 0 is unused
+                for j in 1..=r as isize {
+                    pairs.push((src_row(y + j), src_row(y - j)));
                 }
+                folded(src.row(y as usize), kernel, sym == Symmetry::Odd, |j| pairs[j], out);
             }
             Symmetry::General => {
+                for (o, &c) in out.iter_mut().zip(src.row(y as usize)) {
+                    *o = kernel[r] * c;
+                }
                 for (j, &kj) in kernel.iter().enumerate() {
                     if j == r || kj == 0.0 {
                         continue;
@@ -264,7 +288,8 @@ pub fn separable(src: &Plane, kx: &[f32], ky: &[f32], border: Border) -> Result<
 }
 
 /// Sum over a `(2 r + 1)` box along rows then columns, by running sums in `f64` (cost independent
-/// of `r`). Equal to [`separable`] with a kernel of ones, up to rounding.
+/// of `r`). Equal to [`separable`] with a kernel of ones, up to rounding, except that
+/// [`Border::Constant`] pads the image itself (outside pixels are `c`), not each pass.
 pub fn box_sum(src: &Plane, r: usize, border: Border) -> Plane {
     let (w, h) = (src.width(), src.height());
     let mut tmp = Plane::zeros_unchecked(w, h);
@@ -280,7 +305,8 @@ pub fn box_sum(src: &Plane, r: usize, border: Border) -> Plane {
         }
     }
     let mut dst = Plane::zeros_unchecked(w, h);
-    let const_row = vec![constant(border); w];
+    // A row outside the image is all `c`: its horizontal window sums are `(2 r + 1) c`.
+    let const_row = vec![constant(border) * (2 * r + 1) as f32; w];
     let row_of = |i: isize| -> &[f32] {
         match border_index(i, h, border) {
             Some(j) => tmp.row(j),
@@ -304,6 +330,150 @@ pub fn box_sum(src: &Plane, r: usize, border: Border) -> Plane {
         }
     }
     dst
+}
+
+/// Streaming box sums over `(2 r + 1)^2` windows of an interleaved `C`-channel image: calls
+/// `emit(y, sums)` for every output row `y` in order, `sums[x][c]` being the window sum of
+/// channel `c` around `(x, y)`. Running sums in `f64` (vertical sums updated row by row, then a
+/// running horizontal sum), so the cost does not depend on `r` and no output image is stored.
+pub fn box_sums_streaming<const C: usize>(
+    src: &[[f32; C]],
+    width: usize,
+    height: usize,
+    r: usize,
+    border: Border,
+    mut emit: impl FnMut(usize, &[[f64; C]]),
+) -> Result<()> {
+    let n = crate::image::checked_area(width, height)?;
+    if src.len() != n {
+        return Err(invalid("src", format!("{} pixels for {width}x{height}", src.len())));
+    }
+    let c = f64::from(constant(border));
+    let row =
+        |i: isize| -> Option<&[[f32; C]]> { border_index(i, height, border).map(|j| &src[j * width..(j + 1) * width]) };
+    let mut vsum = vec![[0.0f64; C]; width];
+    let mut ext = vec![[0.0f64; C]; width + 2 * r];
+    let mut out = vec![[0.0f64; C]; width];
+    for j in -(r as isize)..=(r as isize) {
+        accumulate(&mut vsum, row(j), c, 1.0);
+    }
+    for y in 0..height {
+        if y > 0 {
+            let y = y as isize;
+            accumulate(&mut vsum, row(y + r as isize), c, 1.0);
+            accumulate(&mut vsum, row(y - r as isize - 1), c, -1.0);
+        }
+        for (i, e) in ext.iter_mut().enumerate() {
+            *e = match border_index(i as isize - r as isize, width, border) {
+                Some(x) => vsum[x],
+                None => [c * (2 * r + 1) as f64; C],
+            };
+        }
+        running_window_sums(&ext, r, &mut out);
+        emit(y, &out);
+    }
+    Ok(())
+}
+
+/// Like [`box_sums_streaming`] with [`Border::Replicate`], but the input rows are produced on
+/// demand by `fill_row(j, row)`, called once per row in increasing `j`, and held in a ring of
+/// `2 r + 2` rows: the image itself is never stored (Farneback computes its per-pixel products
+/// this way, so they stay in cache). `emit(y, sums)` is called for every output row in order,
+/// after every row up to `min(y + r, height - 1)` has been filled and never before row
+/// `y + r` is needed.
+pub fn box_sums_lazy<const C: usize>(
+    width: usize,
+    height: usize,
+    r: usize,
+    mut fill_row: impl FnMut(usize, &mut [[f32; C]]),
+    mut emit: impl FnMut(usize, &[[f64; C]]),
+) -> Result<()> {
+    crate::image::checked_area(width, height)?;
+    let slots = 2 * r + 2;
+    let mut ring = vec![[0.0f32; C]; slots * width];
+    let mut filled = 0usize; // rows 0..filled have been produced
+    let mut vsum = vec![[0.0f64; C]; width];
+    let mut ext = vec![[0.0f64; C]; width + 2 * r];
+    let mut out = vec![[0.0f64; C]; width];
+    let last = height - 1;
+    // Makes sure row `j` (already clamped) is in the ring, then returns its slot.
+    let mut fetch = |j: usize, ring: &mut Vec<[f32; C]>| -> usize {
+        while filled <= j {
+            let slot = filled % slots;
+            fill_row(filled, &mut ring[slot * width..(slot + 1) * width]);
+            filled += 1;
+        }
+        j % slots
+    };
+    let clamp = |i: isize| -> usize { i.clamp(0, last as isize) as usize };
+    for j in -(r as isize)..=(r as isize) {
+        let slot = fetch(clamp(j), &mut ring);
+        accumulate(&mut vsum, Some(&ring[slot * width..(slot + 1) * width]), 0.0, 1.0);
+    }
+    for y in 0..height {
+        if y > 0 {
+            let yi = y as isize;
+            let add = fetch(clamp(yi + r as isize), &mut ring);
+            // The row leaving the window was filled at most 2r + 1 rows ago: still in the ring.
+            let sub = clamp(yi - r as isize - 1) % slots;
+            let (a, b) = (add * width, sub * width);
+            for ((sm, pa), pb) in vsum.iter_mut().zip(&ring[a..a + width]).zip(&ring[b..b + width]) {
+                for k in 0..C {
+                    sm[k] += f64::from(pa[k]) - f64::from(pb[k]);
+                }
+            }
+        }
+        ext[r..r + width].copy_from_slice(&vsum);
+        for i in 0..r {
+            ext[i] = vsum[0];
+            ext[r + width + i] = vsum[width - 1];
+        }
+        running_window_sums(&ext, r, &mut out);
+        emit(y, &out);
+    }
+    Ok(())
+}
+
+/// `out[x] = sum(ext[x..=x + 2 r])` per channel, as a running sum whose dependency chain is
+/// one addition per pixel (the entering-minus-leaving difference is independent of it).
+#[inline]
+fn running_window_sums<const C: usize>(ext: &[[f64; C]], r: usize, out: &mut [[f64; C]]) {
+    let mut acc = [0.0f64; C];
+    for e in &ext[..=2 * r] {
+        for (a, v) in acc.iter_mut().zip(e) {
+            *a += v;
+        }
+    }
+    let Some((first, rest)) = out.split_first_mut() else {
+        return;
+    };
+    *first = acc;
+    for ((o, add), sub) in rest.iter_mut().zip(&ext[2 * r + 1..]).zip(ext) {
+        for k in 0..C {
+            acc[k] += add[k] - sub[k];
+        }
+        *o = acc;
+    }
+}
+
+#[inline]
+fn accumulate<const C: usize>(sum: &mut [[f64; C]], row: Option<&[[f32; C]]>, c: f64, sign: f64) {
+    match row {
+        Some(row) => {
+            for (s, p) in sum.iter_mut().zip(row) {
+                for k in 0..C {
+                    s[k] += sign * f64::from(p[k]);
+                }
+            }
+        }
+        None => {
+            for s in sum.iter_mut() {
+                for v in s.iter_mut() {
+                    *v += sign * c;
+                }
+            }
+        }
+    }
 }
 
 /// OpenCV's `getGaussianKernel(ksize, sigma, CV_32F)`: for `sigma <= 0` and `ksize` 1, 3, 5 or 7
@@ -553,12 +723,62 @@ mod tests {
     #[test]
     fn box_sum_matches_ones_kernel() {
         let src = test_plane(10, 6);
-        for border in [Border::Replicate, Border::Reflect101, Border::Constant(0.0)] {
+        for border in [Border::Replicate, Border::Reflect101, Border::Wrap] {
             let ones = [1.0f32; 7];
             let a = box_sum(&src, 3, border);
             let b = separable(&src, &ones, &ones, border).unwrap();
             for (x, y) in a.data().iter().zip(b.data()) {
                 assert!((x - y).abs() < 1e-3);
+            }
+        }
+    }
+
+    #[test]
+    fn streaming_box_matches_box_sum() {
+        let a = test_plane(11, 7);
+        let b = a.scaled(-0.5);
+        let inter: Vec<[f32; 2]> = a.data().iter().zip(b.data()).map(|(&x, &y)| [x, y]).collect();
+        for border in [Border::Replicate, Border::Reflect, Border::Constant(2.0)] {
+            for r in [0usize, 1, 3, 6] {
+                let (ea, eb) = (box_sum(&a, r, border), box_sum(&b, r, border));
+                box_sums_streaming(&inter, 11, 7, r, border, |y, sums| {
+                    for (x, s) in sums.iter().enumerate() {
+                        assert!((s[0] as f32 - ea.get(x, y).unwrap()).abs() < 1e-3);
+                        assert!((s[1] as f32 - eb.get(x, y).unwrap()).abs() < 1e-3);
+                    }
+                })
+                .unwrap();
+            }
+        }
+        assert!(box_sums_streaming(&inter, 10, 7, 1, Border::Replicate, |_, _| {}).is_err());
+    }
+
+    #[test]
+    fn lazy_box_matches_box_sum() {
+        for (w, h) in [(11usize, 7usize), (1, 1), (3, 20)] {
+            let a = test_plane(w, h);
+            for r in [0usize, 1, 3, 6] {
+                let expect = box_sum(&a, r, Border::Replicate);
+                let mut next = 0;
+                box_sums_lazy::<1>(
+                    w,
+                    h,
+                    r,
+                    |j, row| {
+                        assert_eq!(j, next);
+                        next += 1;
+                        for (o, &v) in row.iter_mut().zip(a.row(j)) {
+                            *o = [v];
+                        }
+                    },
+                    |y, sums| {
+                        for (x, s) in sums.iter().enumerate() {
+                            assert!((s[0] as f32 - expect.get(x, y).unwrap()).abs() < 1e-3);
+                        }
+                    },
+                )
+                .unwrap();
+                assert_eq!(next, h);
             }
         }
     }

@@ -27,8 +27,8 @@
 //! for every candidate frame (the expansion is about half of the cost of a flow).
 
 use crate::conv::{
-    Border, box_sum, filter_cols, filter_cols_at, filter_rows, filter_rows_at, gaussian_kernel_opencv, linear_taps,
-    resize_area, resize_bilinear,
+    Border, box_sums_lazy, filter_cols, filter_cols_at, filter_rows, filter_rows_at, gaussian_kernel_opencv,
+    linear_taps, resize_area, resize_bilinear,
 };
 use crate::error::{Result, VisionError, invalid};
 use crate::flow::FlowField;
@@ -449,38 +449,84 @@ impl Farneback {
         let (w, h) = (r0.width, r0.height);
         let col_w = border_weights(w);
         let row_w = border_weights(h);
-        let mut m: [Plane; 5] = std::array::from_fn(|_| Plane::zeros_unchecked(w, h));
-        update_matrices(r0, r1, u, v, &col_w, &row_w, &mut m);
         let half = self.params.winsize / 2;
-        let gauss = if self.params.gaussian_window { Some(window_kernel(half)) } else { None };
-        let box_scale = 1.0 / (self.params.winsize * self.params.winsize) as f32;
-        for it in 0..self.params.iterations {
-            let blurred: [Plane; 5] = match &gauss {
-                Some(k) => {
-                    let mut out: [Plane; 5] = std::array::from_fn(|_| Plane::zeros_unchecked(1, 1));
-                    for (o, src) in out.iter_mut().zip(&m) {
-                        let t = filter_rows(src, k, Border::Replicate)?;
-                        *o = filter_cols(&t, k, Border::Replicate)?;
-                    }
-                    out
+        let box_scale = 1.0 / (self.params.winsize * self.params.winsize) as f64;
+        if self.params.gaussian_window {
+            let k = window_kernel(half);
+            let mut m = vec![[0.0f32; 5]; w * h];
+            for _ in 0..self.params.iterations {
+                for y in 0..h {
+                    update_matrices_row(r0, r1, u, v, &col_w, row_w[y], y, &mut m[y * w..(y + 1) * w]);
                 }
-                None => {
-                    let mut out: [Plane; 5] = std::array::from_fn(|_| Plane::zeros_unchecked(1, 1));
-                    for (o, src) in out.iter_mut().zip(&m) {
-                        let mut b = box_sum(src, half, Border::Replicate);
-                        scale_in_place(&mut b, box_scale);
-                        *o = b;
-                    }
-                    out
+                // Deinterleave, smooth each product with the shared separable filter.
+                let mut blurred = Vec::with_capacity(5);
+                for c in 0..5 {
+                    let plane = Plane::from_vec(w, h, m.iter().map(|p| p[c]).collect())?;
+                    let t = filter_rows(&plane, &k, Border::Replicate)?;
+                    blurred.push(filter_cols(&t, &k, Border::Replicate)?);
                 }
-            };
-            solve_flow(&blurred, u, v);
-            if it + 1 < self.params.iterations {
-                update_matrices(r0, r1, u, v, &col_w, &row_w, &mut m);
+                let (ud, vd) = (u.data_mut(), v.data_mut());
+                for i in 0..w * h {
+                    let g = [0, 1, 2, 3, 4].map(|c| f64::from(blurred[c].data()[i]));
+                    let (a, b) = solve(g);
+                    ud[i] = a;
+                    vd[i] = b;
+                }
             }
+            return Ok(());
+        }
+        // Box window: each iteration is one streaming pass; the products are computed from the
+        // previous flow row by row into a small ring and the new flow goes to a second buffer.
+        let mut nu = Plane::zeros_unchecked(w, h);
+        let mut nv = Plane::zeros_unchecked(w, h);
+        for _ in 0..self.params.iterations {
+            {
+                let (ou, ov) = (&*u, &*v);
+                let (ud, vd) = (nu.data_mut(), nv.data_mut());
+                box_sums_lazy::<5>(
+                    w,
+                    h,
+                    half,
+                    |j, row| update_matrices_row(r0, r1, ou, ov, &col_w, row_w[j], j, row),
+                    |y, sums| {
+                        let (ur, vr) = (&mut ud[y * w..(y + 1) * w], &mut vd[y * w..(y + 1) * w]);
+                        for ((uo, vo), s) in ur.iter_mut().zip(vr.iter_mut()).zip(sums) {
+                            let (a, b) = solve([
+                                s[0] * box_scale,
+                                s[1] * box_scale,
+                                s[2] * box_scale,
+                                s[3] * box_scale,
+                                s[4] * box_scale,
+                            ]);
+                            *uo = a;
+                            *vo = b;
+                        }
+                    },
+                )?;
+            }
+            std::mem::swap(u, &mut nu);
+            std::mem::swap(v, &mut nv);
         }
         Ok(())
     }
+}
+
+#[inline]
+fn flush_tiny(v: f64) -> f32 {
+    if v.abs() < 1e-20 { 0.0 } else { v as f32 }
+}
+
+/// Solves the window-averaged system `[Gxx, Gxy, Gyy, hx, hy]` for the displacement.
+#[inline]
+fn solve(g: [f64; 5]) -> (f32, f32) {
+    let [gxx, gxy, gyy, hx, hy] = g;
+    let idet = 1.0 / (gxx * gyy - gxy * gxy + DET_EPSILON);
+    let du = (gyy * hx - gxy * hy) * idet;
+    let dv = (gxx * hy - gxy * hx) * idet;
+    // In textureless areas the flow decays towards 0 by orders of magnitude per iteration and
+    // would reach subnormal floats, which are two orders of magnitude slower to compute with;
+    // below 1e-20 px it is 0.
+    (flush_tiny(du), flush_tiny(dv))
 }
 
 /// OpenCV's Gaussian window: `2 m + 1` taps, `sigma = 0.3 m`, normalised.
@@ -519,46 +565,57 @@ fn border_weights(n: usize) -> Vec<f32> {
         .collect()
 }
 
-/// Builds the five per-pixel products `[Gxx, Gxy, Gyy, hx, hy]` of `A^T A` and `A^T db`.
-fn update_matrices(
+/// `floor` to `i32` without a libm call (baseline x86-64 has no rounding instruction);
+/// saturates far outside any image, NaN gives 0 (then treated like any other position).
+#[inline]
+fn floor_i32(v: f32) -> i32 {
+    let t = v as i32;
+    if (t as f32) > v { t - 1 } else { t }
+}
+
+/// Builds row `y` of the five per-pixel products `[Gxx, Gxy, Gyy, hx, hy]` of `A^T A` and
+/// `A^T db` for the current flow.
+#[allow(clippy::too_many_arguments)]
+fn update_matrices_row(
     r0: &PolyLevel,
     r1: &PolyLevel,
     u: &Plane,
     v: &Plane,
     col_w: &[f32],
-    row_w: &[f32],
-    m: &mut [Plane; 5],
+    wy: f32,
+    y: usize,
+    out: &mut [[f32; 5]],
 ) {
     let (w, h) = (r0.width, r0.height);
-    let [m0, m1, m2, m3, m4] = m;
-    for (y, &wy) in row_w.iter().enumerate().take(h) {
+    {
         let c0 = &r0.coeffs[y * w..(y + 1) * w];
         let (ur, vr) = (u.row(y), v.row(y));
-        let (o0, o1, o2, o3, o4) = (m0.row_mut(y), m1.row_mut(y), m2.row_mut(y), m3.row_mut(y), m4.row_mut(y));
         for x in 0..w {
             let (dx, dy) = (ur[x], vr[x]);
             let p0 = c0[x];
             let fx = x as f32 + dx;
             let fy = y as f32 + dy;
-            let x1 = fx.floor();
-            let y1 = fy.floor();
+            let ix = floor_i32(fx);
+            let iy = floor_i32(fy);
             let (mut bx, mut by, mut axx, mut ayy, mut axy);
-            // `x1 >= 0 && x1 < w - 1` (and for y): the 2x2 neighbourhood is inside.
-            if x1 >= 0.0 && y1 >= 0.0 && x1 < (w - 1) as f32 && y1 < (h - 1) as f32 {
-                let (ix, iy) = (x1 as usize, y1 as usize);
-                let (ax, ay) = (fx - x1, fy - y1);
-                let a00 = (1.0 - ax) * (1.0 - ay);
-                let a01 = ax * (1.0 - ay);
-                let a10 = (1.0 - ax) * ay;
-                let a11 = ax * ay;
-                let i = iy * w + ix;
-                let (q00, q01, q10, q11) = (&r1.coeffs[i], &r1.coeffs[i + 1], &r1.coeffs[i + w], &r1.coeffs[i + w + 1]);
-                let s = |c: usize| a00 * q00[c] + a01 * q01[c] + a10 * q10[c] + a11 * q11[c];
-                bx = (p0[0] - s(0)) * 0.5;
-                by = (p0[1] - s(1)) * 0.5;
-                axx = (p0[2] + s(2)) * 0.5;
-                ayy = (p0[3] + s(3)) * 0.5;
-                axy = (p0[4] + s(4)) * 0.25;
+            // `0 <= ix < w - 1` and `0 <= iy < h - 1`: the 2x2 neighbourhood is inside.
+            if (ix as u32) < (w - 1) as u32 && (iy as u32) < (h - 1) as u32 {
+                let (ax, ay) = (fx - ix as f32, fy - iy as f32);
+                let i = iy as usize * w + ix as usize;
+                let top = &r1.coeffs[i..i + 2];
+                let bottom = &r1.coeffs[i + w..i + w + 2];
+                // Written out per channel: `array::from_fn` is not inlined here.
+                let mut s = [0.0f32; 5];
+                for (c, sc) in s.iter_mut().enumerate() {
+                    let t = top[0][c] + ax * (top[1][c] - top[0][c]);
+                    let b = bottom[0][c] + ax * (bottom[1][c] - bottom[0][c]);
+                    *sc = t + ay * (b - t);
+                }
+                bx = (p0[0] - s[0]) * 0.5;
+                by = (p0[1] - s[1]) * 0.5;
+                axx = (p0[2] + s[2]) * 0.5;
+                ayy = (p0[3] + s[3]) * 0.5;
+                axy = (p0[4] + s[4]) * 0.25;
             } else {
                 bx = p0[0] * 0.5;
                 by = p0[1] * 0.5;
@@ -576,31 +633,14 @@ fn update_matrices(
                 ayy *= sc;
                 axy *= sc;
             }
-            o0[x] = axx * axx + axy * axy;
-            o1[x] = (axx + ayy) * axy;
-            o2[x] = ayy * ayy + axy * axy;
-            o3[x] = axx * bx + axy * by;
-            o4[x] = axy * bx + ayy * by;
+            out[x] = [
+                axx * axx + axy * axy,
+                (axx + ayy) * axy,
+                ayy * ayy + axy * axy,
+                axx * bx + axy * by,
+                axy * bx + ayy * by,
+            ];
         }
-    }
-}
-
-/// Solves the window-averaged 2x2 systems for the new displacement.
-fn solve_flow(m: &[Plane; 5], u: &mut Plane, v: &mut Plane) {
-    let [gxx, gxy, gyy, hx, hy] = m;
-    for (((((u, v), &gxx), &gxy), &gyy), (&hx, &hy)) in u
-        .data_mut()
-        .iter_mut()
-        .zip(v.data_mut().iter_mut())
-        .zip(gxx.data())
-        .zip(gxy.data())
-        .zip(gyy.data())
-        .zip(hx.data().iter().zip(hy.data()))
-    {
-        let (gxx, gxy, gyy, hx, hy) = (f64::from(gxx), f64::from(gxy), f64::from(gyy), f64::from(hx), f64::from(hy));
-        let idet = 1.0 / (gxx * gyy - gxy * gxy + DET_EPSILON);
-        *u = ((gyy * hx - gxy * hy) * idet) as f32;
-        *v = ((gxx * hy - gxy * hx) * idet) as f32;
     }
 }
 

@@ -10,8 +10,8 @@
 //!   border mode applies at every pass (scipy `gaussian_filter`). No `sigma^2` normalisation
 //!   (scikit-image's Frangi has none; its `sato` filter does).
 //! - scipy's kernel radius is `int(truncate * sigma / sqrt 2 + 0.5)` with `truncate = 100` when
-//!   `sigma <= 1`, else 8; taps below `1e-10` of the kernel's peak are dropped here (a deliberate
-//!   departure, changing results by less than 1e-9 relative, that saves up to 13x on `sigma = 1`).
+//!   `sigma <= 1`, else 8; taps below about `1e-8` of the kernel's peak are dropped here (a deliberate
+//!   departure, below f32 resolution, that saves up to 15x on `sigma = 1`).
 //! - **Eigenvalues** `(H_rr + H_cc) / 2 +- sqrt(H_rc^2 + ((H_rr - H_cc) / 2)^2)` ordered by
 //!   magnitude, `|l1| <= |l2|`; `l2` clipped to at least `1e-10` (so a wrong-polarity `l2` gives
 //!   zero response); `R_b = |l1| / l2`, `S = sqrt(l1^2 + l2^2)`.
@@ -87,9 +87,9 @@ fn half_sigma_kernel(sigma: f64, order: u32) -> Result<Vec<f32>> {
     let s = sigma / std::f64::consts::SQRT_2;
     let truncate = if sigma > 1.0 { 8.0 } else { 100.0 };
     let radius = (truncate * s + 0.5) as usize;
-    // Beyond x = s * sqrt(2 ln 1e10) the Gaussian is below 1e-10 of its peak (the derivative
-    // adds a factor x / s^2, covered by the extra 2 taps).
-    let keep = ((s * (2.0 * 1e10f64.ln()).sqrt()).ceil() as usize + 2).min(radius);
+    // Beyond x = s * sqrt(2 ln 1e8) the Gaussian is below 1e-8 of its peak, under f32's
+    // resolution of the sums (the derivative's extra factor x / s^2 is covered by one more tap).
+    let keep = ((s * (2.0 * 1e8f64.ln()).sqrt()).ceil() as usize + 1).min(radius);
     let full = gaussian_kernel_scipy(s, order, radius)?;
     Ok(full[radius - keep..=radius + keep].to_vec())
 }
@@ -154,8 +154,8 @@ pub fn frangi(image: &Plane, params: &FrangiParams) -> Result<Plane> {
             let l2c = l2.max(1e-10);
             let rb = l1.abs() / l2c;
             let s2 = l1 * l1 + l2 * l2;
-            let blob = (-rb * rb * inv_2beta2).exp();
-            let structure = 1.0 - (-s2 * inv_2gamma2).exp();
+            let blob = exp_neg(rb * rb * inv_2beta2);
+            let structure = 1.0 - exp_neg(s2 * inv_2gamma2);
             let v = blob * structure;
             // `v` is NaN only if the input had NaN: keep the maximum well defined.
             if v > *o {
@@ -164,6 +164,37 @@ pub fn frangi(image: &Plane, params: &FrangiParams) -> Result<Plane> {
         }
     }
     Ok(out)
+}
+
+/// `exp(-t)` for `t >= 0` (NaN and negative `t` are treated as 0), branch-free so that the
+/// response loop vectorises: `2^(-t log2 e)` split into an integer power of two built from the
+/// exponent bits and a degree-6 polynomial of the remainder. Relative error below 1e-6
+/// (checked against `f32::exp` in the tests); underflows to 0 beyond `t = 87`.
+#[inline]
+fn exp_neg(t: f32) -> f32 {
+    let t = t.clamp(0.0, 87.0); // NaN becomes 0 too (clamp keeps NaN; max below does not)
+    let t = if t.is_nan() { 0.0 } else { t };
+    let z = -t * std::f32::consts::LOG2_E;
+    let n = z.round_ties_even_fast();
+    // x = -t - n ln 2 in [-ln2 / 2, ln2 / 2], with ln 2 split (Cody-Waite) so that the
+    // reduction stays exact in f32; then e^x by its Taylor series to degree 6.
+    let x = (-t - n * 0.693_359_4) - n * -2.121_944_4e-4;
+    let p = 1.0 + x * (1.0 + x * (0.5 + x * (1.0 / 6.0 + x * (1.0 / 24.0 + x * (1.0 / 120.0 + x * (1.0 / 720.0))))));
+    let scale = f32::from_bits(((n as i32 + 127).max(0) as u32) << 23);
+    if t >= 87.0 { 0.0 } else { p * scale }
+}
+
+trait RoundFast {
+    fn round_ties_even_fast(self) -> Self;
+}
+
+impl RoundFast for f32 {
+    /// Rounds to an integer for |v| < 2^22 with the 1.5 * 2^23 trick (no libm call).
+    #[inline]
+    fn round_ties_even_fast(self) -> f32 {
+        const MAGIC: f32 = 12_582_912.0;
+        (self + MAGIC) - MAGIC
+    }
 }
 
 /// Vessel enhancement (the paper's Fig. 2): vessels are darkened in proportion to their
@@ -207,6 +238,7 @@ pub fn enhance_vessels(gray: &Plane, params: &EnhanceParams) -> Result<(Plane, P
 mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
+    use std::ops::Neg;
 
     fn dark_line(w: usize, h: usize) -> Plane {
         let data = (0..w * h)
@@ -248,6 +280,23 @@ mod tests {
         assert!(frangi(&flat, &bad).is_err());
         let bad = FrangiParams { sigmas: vec![f64::NAN], ..FrangiParams::default() };
         assert!(frangi(&flat, &bad).is_err());
+    }
+
+    #[test]
+    fn fast_exp_is_accurate() {
+        let mut worst = 0.0f64;
+        for i in 0..200_000 {
+            let t = i as f32 * 90.0 / 200_000.0;
+            let e = f64::from(t).neg().exp();
+            let got = f64::from(exp_neg(t));
+            if e > 1e-37 {
+                worst = worst.max((got - e).abs() / e);
+            }
+        }
+        assert!(worst < 1e-6, "{worst}");
+        assert_eq!(exp_neg(f32::NAN), 1.0);
+        assert_eq!(exp_neg(f32::INFINITY), 0.0);
+        assert_eq!(exp_neg(0.0), 1.0);
     }
 
     #[test]

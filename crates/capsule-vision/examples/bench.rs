@@ -1,0 +1,58 @@
+//! Timing of the vision kernels at 640x480 (one thread). Run with
+//! `cargo run --release -p capsule-vision --example bench [-- RUNS]`.
+//! Inputs: Middlebury RubberWhale frame10/frame11 resized bilinearly to 640x480 (the same inputs
+//! `bench/compare_opencv.py` gives OpenCV and scikit-image).
+#![allow(clippy::print_stdout, clippy::unwrap_used)]
+
+use std::time::Instant;
+
+use capsule_vision::conv::resize_bilinear;
+use capsule_vision::{EnhanceParams, Farneback, FarnebackParams, FrangiParams, Plane, decode, enhance_vessels, frangi};
+
+const DATA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/data");
+
+fn load(name: &str) -> Plane {
+    let bytes = std::fs::read(format!("{DATA}/middlebury/RubberWhale/{name}")).unwrap();
+    resize_bilinear(&decode(&bytes).unwrap(), 640, 480).unwrap()
+}
+
+fn time<T>(runs: usize, mut f: impl FnMut() -> T) -> (f64, f64, f64) {
+    let _warm = f();
+    let mut ms: Vec<f64> = (0..runs)
+        .map(|_| {
+            let t = Instant::now();
+            std::hint::black_box(f());
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    ms.sort_by(f64::total_cmp);
+    let pct = |p: f64| ms[((ms.len() - 1) as f64 * p).round() as usize];
+    (pct(0.5), pct(0.99), ms[0])
+}
+
+fn main() {
+    let runs: usize = std::env::args().nth(1).and_then(|s| s.parse().ok()).unwrap_or(20);
+    let a = load("frame10.png");
+    let b = load("frame11.png");
+    println!("capsule-vision bench, 640x480, {runs} runs, one thread (median / p99 / min, ms)");
+
+    let report = |name: &str, (p50, p99, min): (f64, f64, f64)| {
+        println!("{name:58} {p50:8.2} {p99:8.2} {min:8.2}");
+    };
+    for (label, params) in [
+        ("farneback class defaults (levels 5, win 13, it 10)", FarnebackParams::OPENCV_DEFAULTS),
+        ("farneback tutorial (levels 3, win 15, it 3)", FarnebackParams::TUTORIAL),
+    ] {
+        let fb = Farneback::new(params).unwrap();
+        report(label, time(runs, || fb.flow(&a, &b, None).unwrap()));
+        let pa = fb.prepare(&a).unwrap();
+        let pb = fb.prepare(&b).unwrap();
+        report("  of which: prepare one frame (pyramid + expansion)", time(runs, || fb.prepare(&b).unwrap()));
+        report("  of which: flow from prepared frames", time(runs, || fb.flow_prepared(&pa, &pb, None).unwrap()));
+    }
+    let scaled = a.scaled(1.0 / 255.0);
+    let fp = FrangiParams::default();
+    report("frangi sigmas 1-4 (reflect, gamma None)", time(runs, || frangi(&scaled, &fp).unwrap()));
+    let ep = EnhanceParams::default();
+    report("vessel enhancement (frangi 1-4 + blend)", time(runs, || enhance_vessels(&a, &ep).unwrap()));
+}
