@@ -7,7 +7,9 @@
 use std::time::Instant;
 
 use capsule_vision::conv::resize_bilinear;
-use capsule_vision::{EnhanceParams, Farneback, FarnebackParams, FrangiParams, Plane, decode, enhance_vessels, frangi};
+use capsule_vision::{
+    EnhanceParams, Farneback, FarnebackParams, FrangiParams, Plane, decode, enhance_vessels, frangi, frangi_parallel,
+};
 
 const DATA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/data");
 
@@ -53,6 +55,7 @@ fn main() {
     let scaled = a.scaled(1.0 / 255.0);
     let fp = FrangiParams::default();
     report("frangi sigmas 1-4 (reflect, gamma None)", time(runs, || frangi(&scaled, &fp).unwrap()));
+    report("frangi sigmas 1-4, 2 threads (frangi_parallel)", time(runs, || frangi_parallel(&scaled, &fp, 2).unwrap()));
     let ep = EnhanceParams::default();
     report("vessel enhancement (frangi 1-4 + blend)", time(runs, || enhance_vessels(&a, &ep).unwrap()));
 }

@@ -590,9 +590,8 @@ fn update_matrices_row(
     {
         let c0 = &r0.coeffs[y * w..(y + 1) * w];
         let (ur, vr) = (u.row(y), v.row(y));
-        for x in 0..w {
-            let (dx, dy) = (ur[x], vr[x]);
-            let p0 = c0[x];
+        let items = out.iter_mut().zip(c0).zip(ur.iter().zip(vr)).zip(col_w).enumerate();
+        for (x, (((out_px, &p0), (&dx, &dy)), &wx)) in items {
             let fx = x as f32 + dx;
             let fy = y as f32 + dy;
             let ix = floor_i32(fx);
@@ -625,7 +624,7 @@ fn update_matrices_row(
             }
             bx += axx * dx + axy * dy;
             by += axy * dx + ayy * dy;
-            let sc = col_w[x] * wy;
+            let sc = wx * wy;
             if sc != 1.0 {
                 bx *= sc;
                 by *= sc;
@@ -633,7 +632,7 @@ fn update_matrices_row(
                 ayy *= sc;
                 axy *= sc;
             }
-            out[x] = [
+            *out_px = [
                 axx * axx + axy * axy,
                 (axx + ayy) * axy,
                 ayy * ayy + axy * axy,

@@ -114,8 +114,55 @@ pub fn hessian(image: &Plane, sigma: f64, border: Border) -> Result<[Plane; 3]> 
 }
 
 /// Frangi vesselness of `image` (any scale; scikit-image is usually given `uint8 / 255`).
-/// Output values are in [0, 1].
+/// Output values are in [0, 1]. One thread; see [`frangi_parallel`].
 pub fn frangi(image: &Plane, params: &FrangiParams) -> Result<Plane> {
+    frangi_parallel(image, params, 1)
+}
+
+/// Ordered eigenvalues `(l1, l2)` (`|l1| <= |l2|`) of the Hessian at one scale, and the
+/// maximum of `l1^2 + l2^2`.
+fn eigen_planes(img: &Plane, sigma: f64, border: Border) -> Result<(Vec<f32>, Vec<f32>, f32)> {
+    let [hrr, hrc, hcc] = hessian(img, sigma, border)?;
+    let n = img.data().len();
+    let (mut l1s, mut l2s) = (vec![0.0f32; n], vec![0.0f32; n]);
+    for ((((l1o, l2o), &a), &b), &c) in
+        l1s.iter_mut().zip(l2s.iter_mut()).zip(hrr.data()).zip(hrc.data()).zip(hcc.data())
+    {
+        let mean = 0.5 * (a + c);
+        let half_diff = 0.5 * (a - c);
+        let root = (b * b + half_diff * half_diff).sqrt();
+        let (e0, e1) = (mean + root, mean - root);
+        let swap = e0.abs() > e1.abs();
+        *l1o = if swap { e1 } else { e0 };
+        *l2o = if swap { e0 } else { e1 };
+    }
+    let s2_max = l1s.iter().zip(&l2s).map(|(a, b)| a * a + b * b).fold(0.0f32, f32::max);
+    Ok((l1s, l2s, s2_max))
+}
+
+/// `out = max(out, response(l1, l2))` elementwise.
+fn max_response(out: &mut [f32], l1s: &[f32], l2s: &[f32], inv_2beta2: f32, inv_2gamma2: f32) {
+    for ((o, &l1), &l2) in out.iter_mut().zip(l1s).zip(l2s) {
+        let l2c = l2.max(1e-10);
+        let rb = l1.abs() / l2c;
+        let s2 = l1 * l1 + l2 * l2;
+        let blob = exp_neg(rb * rb * inv_2beta2);
+        let structure = 1.0 - exp_neg(s2 * inv_2gamma2);
+        // `f32::max` ignores a NaN (only possible from NaN input), keeping the maximum defined.
+        *o = o.max(blob * structure);
+    }
+}
+
+fn resolve_gamma(gamma: Option<f64>, first_s2_max: f32) -> f64 {
+    gamma.unwrap_or_else(|| {
+        let g = f64::from(first_s2_max.sqrt()) / 2.0;
+        if g == 0.0 { 1.0 } else { g }
+    })
+}
+
+/// [`frangi`] on up to `threads` threads (scales are shared out, largest first, then the
+/// response is computed by bands of rows). Same result as one thread, bit for bit.
+pub fn frangi_parallel(image: &Plane, params: &FrangiParams, threads: usize) -> Result<Plane> {
     params.validate()?;
     let negated;
     let img = if params.black_ridges {
@@ -126,43 +173,67 @@ pub fn frangi(image: &Plane, params: &FrangiParams) -> Result<Plane> {
     };
     let (w, h) = (img.width(), img.height());
     let mut out = Plane::zeros_unchecked(w, h);
-    let mut gamma = params.gamma;
     let inv_2beta2 = (1.0 / (2.0 * params.beta * params.beta)) as f32;
-    let mut l1s = vec![0.0f32; w * h];
-    let mut l2s = vec![0.0f32; w * h];
-    for &sigma in &params.sigmas {
-        let [hrr, hrc, hcc] = hessian(img, sigma, params.border)?;
-        let mut s2_max = 0.0f32;
-        for ((((l1o, l2o), &a), &b), &c) in
-            l1s.iter_mut().zip(l2s.iter_mut()).zip(hrr.data()).zip(hrc.data()).zip(hcc.data())
-        {
-            let mean = 0.5 * (a + c);
-            let half_diff = 0.5 * (a - c);
-            let root = (b * b + half_diff * half_diff).sqrt();
-            let (e0, e1) = (mean + root, mean - root);
-            let (l1, l2) = if e0.abs() <= e1.abs() { (e0, e1) } else { (e1, e0) };
-            *l1o = l1;
-            *l2o = l2;
-            s2_max = s2_max.max(l1 * l1 + l2 * l2);
+    let threads = threads.clamp(1, params.sigmas.len());
+    if threads == 1 {
+        // One scale's eigenvalues in memory at a time.
+        let mut gamma = params.gamma;
+        for &sigma in &params.sigmas {
+            let (l1s, l2s, s2_max) = eigen_planes(img, sigma, params.border)?;
+            let g = *gamma.get_or_insert_with(|| resolve_gamma(None, s2_max));
+            let inv_2gamma2 = (1.0 / (2.0 * g * g)) as f32;
+            max_response(out.data_mut(), &l1s, &l2s, inv_2beta2, inv_2gamma2);
         }
-        let g = *gamma.get_or_insert_with(|| {
-            let gm = f64::from(s2_max.sqrt()) / 2.0;
-            if gm == 0.0 { 1.0 } else { gm }
-        });
-        let inv_2gamma2 = (1.0 / (2.0 * g * g)) as f32;
-        for ((o, &l1), &l2) in out.data_mut().iter_mut().zip(&l1s).zip(&l2s) {
-            let l2c = l2.max(1e-10);
-            let rb = l1.abs() / l2c;
-            let s2 = l1 * l1 + l2 * l2;
-            let blob = exp_neg(rb * rb * inv_2beta2);
-            let structure = 1.0 - exp_neg(s2 * inv_2gamma2);
-            let v = blob * structure;
-            // `v` is NaN only if the input had NaN: keep the maximum well defined.
-            if v > *o {
-                *o = v;
-            }
+        return Ok(out);
+    }
+    // Phase 1: eigenvalues of every scale, the costliest (largest sigma) first.
+    let mut order: Vec<usize> = (0..params.sigmas.len()).collect();
+    order.sort_by(|&a, &b| params.sigmas[b].total_cmp(&params.sigmas[a]));
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    type Eigen = (Vec<f32>, Vec<f32>, f32);
+    let mut planes: Vec<Option<Eigen>> = (0..params.sigmas.len()).map(|_| None).collect();
+    type Done = Vec<(usize, Result<Eigen>)>;
+    let joined: Vec<std::thread::Result<Done>> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..threads)
+            .map(|_| {
+                s.spawn(|| {
+                    let mut done = Vec::new();
+                    loop {
+                        let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        let Some(&i) = order.get(k) else { break };
+                        done.push((i, eigen_planes(img, params.sigmas[i], params.border)));
+                    }
+                    done
+                })
+            })
+            .collect();
+        handles.into_iter().map(|t| t.join()).collect()
+    });
+    for part in joined {
+        let part = part.map_err(|_| invalid("frangi", "a worker thread panicked"))?;
+        for (i, r) in part {
+            planes[i] = Some(r?);
         }
     }
+    let planes: Vec<Eigen> = planes
+        .into_iter()
+        .map(|p| p.ok_or_else(|| invalid("frangi", "a scale was not computed")))
+        .collect::<Result<_>>()?;
+    let g = resolve_gamma(params.gamma, planes[0].2);
+    let inv_2gamma2 = (1.0 / (2.0 * g * g)) as f32;
+    // Phase 2: responses by bands of rows, scales in the given order within a band.
+    let band = h.div_ceil(threads) * w;
+    std::thread::scope(|s| {
+        for (b, chunk) in out.data_mut().chunks_mut(band).enumerate() {
+            let planes = &planes;
+            s.spawn(move || {
+                let range = b * band..b * band + chunk.len();
+                for (l1s, l2s, _) in planes {
+                    max_response(chunk, &l1s[range.clone()], &l2s[range.clone()], inv_2beta2, inv_2gamma2);
+                }
+            });
+        }
+    });
     Ok(out)
 }
 
@@ -205,11 +276,13 @@ pub struct EnhanceParams {
     pub frangi: FrangiParams,
     /// `k` in the formula of [`enhance_vessels`]; 0 leaves the frame unchanged.
     pub strength: f32,
+    /// Threads for the Frangi filter ([`frangi_parallel`]); 1 = the calling thread only.
+    pub threads: usize,
 }
 
 impl Default for EnhanceParams {
     fn default() -> Self {
-        Self { frangi: FrangiParams::default(), strength: 0.5 }
+        Self { frangi: FrangiParams::default(), strength: 0.5, threads: 1 }
     }
 }
 
@@ -221,7 +294,7 @@ pub fn enhance_vessels(gray: &Plane, params: &EnhanceParams) -> Result<(Plane, P
     if !(params.strength >= 0.0 && params.strength.is_finite()) {
         return Err(invalid("strength", format!("{} must be >= 0", params.strength)));
     }
-    let v = frangi(&gray.scaled(1.0 / 255.0), &params.frangi)?;
+    let v = frangi_parallel(&gray.scaled(1.0 / 255.0), &params.frangi, params.threads)?;
     let vmax = v.data().iter().copied().fold(0.0f32, f32::max);
     let mut out = gray.clone();
     if vmax > 0.0 {
@@ -280,6 +353,18 @@ mod tests {
         assert!(frangi(&flat, &bad).is_err());
         let bad = FrangiParams { sigmas: vec![f64::NAN], ..FrangiParams::default() };
         assert!(frangi(&flat, &bad).is_err());
+    }
+
+    #[test]
+    fn parallel_equals_sequential() {
+        let img = dark_line(37, 23);
+        for gamma in [None, Some(0.05)] {
+            let p = FrangiParams { sigmas: vec![2.0, 1.0, 3.0], gamma, ..FrangiParams::default() };
+            let one = frangi(&img, &p).unwrap();
+            for t in [2, 3, 8] {
+                assert_eq!(frangi_parallel(&img, &p, t).unwrap(), one);
+            }
+        }
     }
 
     #[test]

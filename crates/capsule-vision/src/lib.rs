@@ -16,7 +16,7 @@ pub use farneback::{Farneback, FarnebackParams, PreparedFrame, calc_optical_flow
 pub use flow::{FlowField, mean_endpoint_error};
 pub use image::{FrameBytes, Plane, RawFormat, decode, decode_frame, from_raw};
 pub mod frangi;
-pub use frangi::{EnhanceParams, FrangiParams, enhance_vessels, frangi};
+pub use frangi::{EnhanceParams, FrangiParams, enhance_vessels, frangi, frangi_parallel};
 pub mod keyframe;
 pub mod quantize;
 pub use keyframe::{DEFAULT_TAU, KeyframeDecision, KeyframeSelector};
