@@ -56,6 +56,12 @@ fn main() {
     let fp = FrangiParams::default();
     report("frangi sigmas 1-4 (reflect, gamma None)", time(runs, || frangi(&scaled, &fp).unwrap()));
     report("frangi sigmas 1-4, 2 threads (frangi_parallel)", time(runs, || frangi_parallel(&scaled, &fp, 2).unwrap()));
+    let fast = FrangiParams { downsample_from: Some(2.0), ..FrangiParams::default() };
+    report("frangi sigmas 1-4, scales >= 2 at half resolution", time(runs, || frangi(&scaled, &fast).unwrap()));
+    report(
+        "frangi sigmas 1-4, half resolution >= 2, 2 threads",
+        time(runs, || frangi_parallel(&scaled, &fast, 2).unwrap()),
+    );
     let ep = EnhanceParams::default();
     report("vessel enhancement (frangi 1-4 + blend)", time(runs, || enhance_vessels(&a, &ep).unwrap()));
 }

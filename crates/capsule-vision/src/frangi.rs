@@ -24,7 +24,7 @@
 //! Arithmetic is `f32` (scikit-image uses `float64` for `uint8 / 255` input); the tests bound the
 //! difference to the golden maps.
 
-use crate::conv::{Border, filter_cols, filter_rows, gaussian_kernel_scipy};
+use crate::conv::{Border, filter_cols, filter_rows, gaussian_kernel_scipy, resize_bilinear};
 use crate::error::{Result, invalid};
 use crate::image::Plane;
 
@@ -44,6 +44,11 @@ pub struct FrangiParams {
     pub black_ridges: bool,
     /// Border handling; scikit-image's default `mode='reflect'` is [`Border::Reflect`].
     pub border: Border,
+    /// Speed-up beyond scikit-image: scales `sigma >= this` are computed on the image halved by
+    /// 2x2 averaging (Hessian at `sqrt(sigma^2 - 1/4) / 2` there, divided by 4, interpolated
+    /// back bilinearly). An approximation, bounded against the goldens in the tests; `None`
+    /// (the default) reproduces scikit-image.
+    pub downsample_from: Option<f64>,
 }
 
 impl Default for FrangiParams {
@@ -55,6 +60,7 @@ impl Default for FrangiParams {
             gamma: None,
             black_ridges: true,
             border: Border::Reflect,
+            downsample_from: None,
         }
     }
 }
@@ -121,8 +127,24 @@ pub fn frangi(image: &Plane, params: &FrangiParams) -> Result<Plane> {
 
 /// Ordered eigenvalues `(l1, l2)` (`|l1| <= |l2|`) of the Hessian at one scale, and the
 /// maximum of `l1^2 + l2^2`.
-fn eigen_planes(img: &Plane, sigma: f64, border: Border) -> Result<(Vec<f32>, Vec<f32>, f32)> {
-    let [hrr, hrc, hcc] = hessian(img, sigma, border)?;
+fn eigen_planes(img: &Plane, half: Option<&Plane>, sigma: f64, border: Border) -> Result<(Vec<f32>, Vec<f32>, f32)> {
+    let [hrr, hrc, hcc] = match half {
+        Some(small) => {
+            // Box averaging of 2x2 has variance 1/4 px^2 per axis; the rest of the Gaussian is
+            // applied at half resolution, where second derivatives are 4x larger.
+            let s = (sigma * sigma - 0.25).max(1e-6).sqrt() / 2.0;
+            let (w, h) = (img.width(), img.height());
+            let hs = hessian(small, s, border)?;
+            let mut up = Vec::with_capacity(3);
+            for p in hs {
+                up.push(resize_bilinear(&p.scaled(0.25), w, h)?);
+            }
+            let [a, b, c]: [Plane; 3] =
+                up.try_into().map_err(|_| invalid("frangi", "three Hessian planes expected"))?;
+            [a, b, c]
+        }
+        None => hessian(img, sigma, border)?,
+    };
     let n = img.data().len();
     let (mut l1s, mut l2s) = (vec![0.0f32; n], vec![0.0f32; n]);
     for ((((l1o, l2o), &a), &b), &c) in
@@ -138,6 +160,20 @@ fn eigen_planes(img: &Plane, sigma: f64, border: Border) -> Result<(Vec<f32>, Ve
     }
     let s2_max = l1s.iter().zip(&l2s).map(|(a, b)| a * a + b * b).fold(0.0f32, f32::max);
     Ok((l1s, l2s, s2_max))
+}
+
+/// 2x2 block averages (`floor(w / 2) x floor(h / 2)`; an odd last row or column is dropped,
+/// which shifts nothing: block `i` is centred on full-resolution `2 i + 0.5`).
+fn halve(img: &Plane) -> Plane {
+    let (w, h) = (img.width() / 2, img.height() / 2);
+    let mut out = Plane::zeros_unchecked(w, h);
+    for y in 0..h {
+        let (r0, r1) = (img.row(2 * y), img.row(2 * y + 1));
+        for (x, o) in out.row_mut(y).iter_mut().enumerate() {
+            *o = 0.25 * (r0[2 * x] + r0[2 * x + 1] + r1[2 * x] + r1[2 * x + 1]);
+        }
+    }
+    out
 }
 
 /// `out = max(out, response(l1, l2))` elementwise.
@@ -175,11 +211,17 @@ pub fn frangi_parallel(image: &Plane, params: &FrangiParams, threads: usize) -> 
     let mut out = Plane::zeros_unchecked(w, h);
     let inv_2beta2 = (1.0 / (2.0 * params.beta * params.beta)) as f32;
     let threads = threads.clamp(1, params.sigmas.len());
+    let half = match params.downsample_from {
+        Some(from) if params.sigmas.iter().any(|&s| s >= from) && w >= 2 && h >= 2 => Some(halve(img)),
+        _ => None,
+    };
+    let half_for =
+        |sigma: f64| -> Option<&Plane> { half.as_ref().filter(|_| params.downsample_from.is_some_and(|f| sigma >= f)) };
     if threads == 1 {
         // One scale's eigenvalues in memory at a time.
         let mut gamma = params.gamma;
         for &sigma in &params.sigmas {
-            let (l1s, l2s, s2_max) = eigen_planes(img, sigma, params.border)?;
+            let (l1s, l2s, s2_max) = eigen_planes(img, half_for(sigma), sigma, params.border)?;
             let g = *gamma.get_or_insert_with(|| resolve_gamma(None, s2_max));
             let inv_2gamma2 = (1.0 / (2.0 * g * g)) as f32;
             max_response(out.data_mut(), &l1s, &l2s, inv_2beta2, inv_2gamma2);
@@ -201,7 +243,8 @@ pub fn frangi_parallel(image: &Plane, params: &FrangiParams, threads: usize) -> 
                     loop {
                         let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                         let Some(&i) = order.get(k) else { break };
-                        done.push((i, eigen_planes(img, params.sigmas[i], params.border)));
+                        let sigma = params.sigmas[i];
+                        done.push((i, eigen_planes(img, half_for(sigma), sigma, params.border)));
                     }
                     done
                 })
@@ -269,7 +312,8 @@ impl RoundFast for f32 {
 }
 
 /// Vessel enhancement (the paper's Fig. 2): vessels are darkened in proportion to their
-/// vesselness, so that the flow sees their texture on otherwise homogeneous tissue.
+/// vesselness, so that the flow sees their texture on otherwise homogeneous tissue. The default
+/// is sigmas 1-4, dark ridges, `strength` 0.5, scales >= 2 at half resolution.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EnhanceParams {
     /// Frangi parameters (dark ridges by default: blood vessels are darker than the mucosa).
@@ -282,7 +326,13 @@ pub struct EnhanceParams {
 
 impl Default for EnhanceParams {
     fn default() -> Self {
-        Self { frangi: FrangiParams::default(), strength: 0.5, threads: 1 }
+        // Scales 2-4 at half resolution: 2x faster, and the approximation (mean |diff| < 2e-4
+        // against scikit-image, see the tests) is far below what blending can show.
+        Self {
+            frangi: FrangiParams { downsample_from: Some(2.0), ..FrangiParams::default() },
+            strength: 0.5,
+            threads: 1,
+        }
     }
 }
 

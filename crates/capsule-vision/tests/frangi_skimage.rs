@@ -14,10 +14,22 @@ const MIN_PEARSON: f64 = 0.99;
 /// float64); the bound leaves headroom for other compilers' rounding and FMA contraction.
 const MAX_ABS_DIFF: f64 = 1e-5;
 
+/// Bound for the approximate mode `downsample_from = Some(2.0)` (scales 2-4 at half
+/// resolution). Measured on the four goldens: Pearson >= 0.99988, max |diff| <= 0.058 (on a few
+/// pixels of thin structures), mean |diff| <= 1.7e-4.
+const FAST_MAX_ABS_DIFF: f64 = 0.08;
+
 fn load(path: &str) -> Plane {
     let full = format!("{DATA}/{path}");
     let bytes = std::fs::read(&full).unwrap_or_else(|e| panic!("test data {full} missing: {e}"));
     decode(&bytes).unwrap().scaled(1.0 / 255.0)
+}
+
+fn compare(a: &[f32], b: &[f32]) -> (f64, f64, f64) {
+    let diffs = a.iter().zip(b).map(|(&x, &y)| f64::from((x - y).abs()));
+    let max = diffs.clone().fold(0.0, f64::max);
+    let mean = diffs.sum::<f64>() / a.len() as f64;
+    (pearson(a, b), max, mean)
 }
 
 fn pearson(a: &[f32], b: &[f32]) -> f64 {
@@ -57,6 +69,7 @@ fn matches_skimage_goldens() {
             gamma,
             black_ridges: true,
             border: Border::Reflect,
+            downsample_from: None,
         };
         let ours = frangi(&img, &params).unwrap();
         let expect = read_npy(format!("{DATA}/golden/frangi/{golden}")).unwrap();
@@ -67,6 +80,14 @@ fn matches_skimage_goldens() {
         println!("{golden:38} pearson {r:.6} max|diff| {max:.2e} (golden max {peak:.4})");
         if r < MIN_PEARSON || max > MAX_ABS_DIFF {
             failures.push(format!("{golden}: r {r}, max diff {max}"));
+        }
+        // The approximate mode (scales >= 2 at half resolution).
+        let fast = FrangiParams { downsample_from: Some(2.0), ..params };
+        let approx = frangi(&img, &fast).unwrap();
+        let (r, max, mean) = compare(approx.data(), expect.data());
+        println!("  downsample_from 2: pearson {r:.6} max|diff| {max:.2e} mean|diff| {mean:.2e}");
+        if r < MIN_PEARSON || max > FAST_MAX_ABS_DIFF {
+            failures.push(format!("fast {golden}: r {r}, max diff {max}"));
         }
     }
     assert!(failures.is_empty(), "{failures:?}");
