@@ -417,10 +417,10 @@ pub fn box_sums_lazy<const C: usize>(
             // The row leaving the window was filled at most 2r + 1 rows ago: still in the ring.
             let sub = clamp(yi - r as isize - 1) % slots;
             let (a, b) = (add * width, sub * width);
-            for ((sm, pa), pb) in vsum.iter_mut().zip(&ring[a..a + width]).zip(&ring[b..b + width]) {
-                for k in 0..C {
-                    sm[k] += f64::from(pa[k]) - f64::from(pb[k]);
-                }
+            // Entering minus leaving row in f32 (as OpenCV does), accumulated in f64.
+            let (pa, pb) = (ring[a..a + width].as_flattened(), ring[b..b + width].as_flattened());
+            for ((sm, &p), &q) in vsum.as_flattened_mut().iter_mut().zip(pa).zip(pb) {
+                *sm += f64::from(p - q);
             }
         }
         ext[r..r + width].copy_from_slice(&vsum);

@@ -123,13 +123,15 @@ fn cv_round(v: f64) -> usize {
     v.round_ties_even().max(0.0) as usize
 }
 
-/// One pyramid level of a prepared frame: the polynomial coefficients per pixel, interleaved as
-/// `[b_x, b_y, a_xx, a_yy, a_xy]` where `f ~ a_xx x^2 + a_yy y^2 + a_xy x y + b_x x + b_y y + c`.
+/// One pyramid level of a prepared frame: the polynomial coefficients per pixel,
+/// `[b_x, b_y, a_xx, a_yy]` interleaved and `a_xy` apart (four lanes interpolate as one SIMD
+/// vector), where `f ~ a_xx x^2 + a_yy y^2 + a_xy x y + b_x x + b_y y + c`.
 #[derive(Clone)]
 struct PolyLevel {
     width: usize,
     height: usize,
-    coeffs: Vec<[f32; 5]>,
+    coeffs: Vec<[f32; 4]>,
+    cross: Vec<f32>,
 }
 
 /// A frame's pyramid of polynomial expansions, reusable for several flows.
@@ -264,12 +266,10 @@ fn poly_expand(img: &Plane, basis: &PolyBasis) -> Result<PolyLevel> {
         .zip(b3.data())
         .zip(b4.data())
         .zip(b5.data())
-        .zip(b6.data())
-        .map(|(((((&c1, &cx), &cy), &cxx), &cyy), &cxy)| {
-            [cx * ig11, cy * ig11, c1 * ig03 + cxx * ig33, c1 * ig03 + cyy * ig33, cxy * ig55]
-        })
+        .map(|((((&c1, &cx), &cy), &cxx), &cyy)| [cx * ig11, cy * ig11, c1 * ig03 + cxx * ig33, c1 * ig03 + cyy * ig33])
         .collect();
-    Ok(PolyLevel { width: img.width(), height: img.height(), coeffs })
+    let cross = b6.data().iter().map(|&cxy| cxy * ig55).collect();
+    Ok(PolyLevel { width: img.width(), height: img.height(), coeffs, cross })
 }
 
 /// Gaussian smoothing of the full-resolution image followed by a bilinear resize, evaluating
@@ -589,9 +589,10 @@ fn update_matrices_row(
     let (w, h) = (r0.width, r0.height);
     {
         let c0 = &r0.coeffs[y * w..(y + 1) * w];
+        let x0 = &r0.cross[y * w..(y + 1) * w];
         let (ur, vr) = (u.row(y), v.row(y));
-        let items = out.iter_mut().zip(c0).zip(ur.iter().zip(vr)).zip(col_w).enumerate();
-        for (x, (((out_px, &p0), (&dx, &dy)), &wx)) in items {
+        let items = out.iter_mut().zip(c0.iter().zip(x0)).zip(ur.iter().zip(vr)).zip(col_w).enumerate();
+        for (x, (((out_px, (&p0, &q0)), (&dx, &dy)), &wx)) in items {
             let fx = x as f32 + dx;
             let fy = y as f32 + dy;
             let ix = floor_i32(fx);
@@ -601,26 +602,29 @@ fn update_matrices_row(
             if (ix as u32) < (w - 1) as u32 && (iy as u32) < (h - 1) as u32 {
                 let (ax, ay) = (fx - ix as f32, fy - iy as f32);
                 let i = iy as usize * w + ix as usize;
-                let top = &r1.coeffs[i..i + 2];
-                let bottom = &r1.coeffs[i + w..i + w + 2];
-                // Written out per channel: `array::from_fn` is not inlined here.
-                let mut s = [0.0f32; 5];
-                for (c, sc) in s.iter_mut().enumerate() {
-                    let t = top[0][c] + ax * (top[1][c] - top[0][c]);
-                    let b = bottom[0][c] + ax * (bottom[1][c] - bottom[0][c]);
-                    *sc = t + ay * (b - t);
+                let (t0, t1) = (r1.coeffs[i], r1.coeffs[i + 1]);
+                let (b0, b1) = (r1.coeffs[i + w], r1.coeffs[i + w + 1]);
+                let mut s = [0.0f32; 4];
+                for c in 0..4 {
+                    let t = t0[c] + ax * (t1[c] - t0[c]);
+                    let b = b0[c] + ax * (b1[c] - b0[c]);
+                    s[c] = t + ay * (b - t);
                 }
+                let cr = &r1.cross;
+                let t = cr[i] + ax * (cr[i + 1] - cr[i]);
+                let b = cr[i + w] + ax * (cr[i + w + 1] - cr[i + w]);
+                let sxy = t + ay * (b - t);
                 bx = (p0[0] - s[0]) * 0.5;
                 by = (p0[1] - s[1]) * 0.5;
                 axx = (p0[2] + s[2]) * 0.5;
                 ayy = (p0[3] + s[3]) * 0.5;
-                axy = (p0[4] + s[4]) * 0.25;
+                axy = (q0 + sxy) * 0.25;
             } else {
                 bx = p0[0] * 0.5;
                 by = p0[1] * 0.5;
                 axx = p0[2];
                 ayy = p0[3];
-                axy = p0[4] * 0.5;
+                axy = q0 * 0.5;
             }
             bx += axx * dx + axy * dy;
             by += axy * dx + ayy * dy;
@@ -710,7 +714,8 @@ mod tests {
             .collect();
         let img = Plane::from_vec(w, h, data).unwrap();
         let lvl = poly_expand(&img, &basis).unwrap();
-        let c = lvl.coeffs[20 * w + 20];
+        let q = lvl.coeffs[20 * w + 20];
+        let c = [q[0], q[1], q[2], q[3], lvl.cross[20 * w + 20]];
         let expect = [2.0, -3.0, 0.5, 0.25, 0.1];
         for (a, b) in c.iter().zip(expect) {
             // The dropped x^2-y^2 coupling biases the quadratic terms slightly, as in OpenCV.
