@@ -5,10 +5,16 @@ Frangi on the same 640x480 inputs as `cargo run --release -p capsule-vision --ex
 
     python3 -m venv /tmp/vision-venv
     /tmp/vision-venv/bin/pip install opencv-python-headless scikit-image
-    /tmp/vision-venv/bin/python crates/capsule-vision/bench/compare_opencv.py [RUNS]
+    cargo build --release -p capsule-vision --example bench
+    /tmp/vision-venv/bin/python crates/capsule-vision/bench/compare_opencv.py [RUNS] [RUST_BENCH]
+
+RUST_BENCH (default: target/release/examples/bench under $CARGO_TARGET_DIR or the workspace)
+is run right after the Python timings, and again before them, so that both sides are measured
+in the same run on a machine whose load may vary.
 """
 
 import os
+import subprocess
 import sys
 import time
 
@@ -38,8 +44,21 @@ def timed(runs, fn):
     return pick(0.5), pick(0.99), ms[0]
 
 
+def rust_bench(path, runs):
+    if path and os.path.exists(path):
+        print(f"--- {path} {runs}")
+        sys.stdout.flush()
+        subprocess.run([path, str(runs)], check=True)
+    else:
+        print(f"--- Rust bench binary not found at {path!r}: build it first")
+
+
 def main():
     runs = int(sys.argv[1]) if len(sys.argv) > 1 else 20
+    target = os.environ.get("CARGO_TARGET_DIR", os.path.join(HERE, "..", "..", "..", "target"))
+    rust = sys.argv[2] if len(sys.argv) > 2 else os.path.join(target, "release", "examples", "bench")
+    rust_bench(rust, runs)
+    print("---")
     cv2.setNumThreads(1)
     a, b = load("frame10.png"), load("frame11.png")
     print(f"OpenCV {cv2.__version__}, scikit-image {skimage.__version__}, 640x480, "
@@ -57,6 +76,7 @@ def main():
                                  black_ridges=True, mode="reflect"))
     print(f"{'skimage frangi sigmas 1-4 (reflect, gamma None), ' + str(fr) + ' runs':58} "
           f"{r[0]:8.2f} {r[1]:8.2f} {r[2]:8.2f}")
+    rust_bench(rust, runs)
 
 
 if __name__ == "__main__":

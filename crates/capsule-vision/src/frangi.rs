@@ -45,9 +45,9 @@ pub struct FrangiParams {
     /// Border handling; scikit-image's default `mode='reflect'` is [`Border::Reflect`].
     pub border: Border,
     /// Speed-up beyond scikit-image: scales `sigma >= this` are computed on the image halved by
-    /// 2x2 averaging (Hessian at `sqrt(sigma^2 - 1/4) / 2` there, divided by 4, interpolated
-    /// back bilinearly). An approximation, bounded against the goldens in the tests; `None`
-    /// (the default) reproduces scikit-image.
+    /// 2x2 averaging (Hessian at `sqrt(sigma^2 - 1/4) / 2` there, divided by 4; their maximum
+    /// response interpolated back bilinearly). An approximation, bounded against the goldens in
+    /// the tests; `None` (the default) reproduces scikit-image.
     pub downsample_from: Option<f64>,
 }
 
@@ -125,31 +125,30 @@ pub fn frangi(image: &Plane, params: &FrangiParams) -> Result<Plane> {
     frangi_parallel(image, params, 1)
 }
 
-/// Ordered eigenvalues `(l1, l2)` (`|l1| <= |l2|`) of the Hessian at one scale, and the
+/// Ordered eigenvalues of one scale (`|l1| <= |l2|`), at full or half resolution, and the
 /// maximum of `l1^2 + l2^2`.
-fn eigen_planes(img: &Plane, half: Option<&Plane>, sigma: f64, border: Border) -> Result<(Vec<f32>, Vec<f32>, f32)> {
-    let [hrr, hrc, hcc] = match half {
-        Some(small) => {
-            // Box averaging of 2x2 has variance 1/4 px^2 per axis; the rest of the Gaussian is
-            // applied at half resolution, where second derivatives are 4x larger.
-            let s = (sigma * sigma - 0.25).max(1e-6).sqrt() / 2.0;
-            let (w, h) = (img.width(), img.height());
-            let hs = hessian(small, s, border)?;
-            let mut up = Vec::with_capacity(3);
-            for p in hs {
-                up.push(resize_bilinear(&p.scaled(0.25), w, h)?);
-            }
-            let [a, b, c]: [Plane; 3] =
-                up.try_into().map_err(|_| invalid("frangi", "three Hessian planes expected"))?;
-            [a, b, c]
-        }
-        None => hessian(img, sigma, border)?,
+struct Eigen {
+    l1: Vec<f32>,
+    l2: Vec<f32>,
+    s2_max: f32,
+    half: bool,
+}
+
+/// Eigenvalues of the Hessian of `img` at `sigma`; on the half-resolution image `small` (if
+/// given) the Hessian is taken at `sqrt(sigma^2 - 1/4) / 2` (2x2 averaging already has variance
+/// 1/4 px^2 per axis) and divided by 4 (second derivatives at half the sampling rate).
+fn eigen_planes(img: &Plane, small: Option<&Plane>, sigma: f64, border: Border) -> Result<Eigen> {
+    let (src, s, scale) = match small {
+        Some(p) => (p, (sigma * sigma - 0.25).max(1e-6).sqrt() / 2.0, 0.25f32),
+        None => (img, sigma, 1.0f32),
     };
-    let n = img.data().len();
+    let [hrr, hrc, hcc] = hessian(src, s, border)?;
+    let n = src.data().len();
     let (mut l1s, mut l2s) = (vec![0.0f32; n], vec![0.0f32; n]);
     for ((((l1o, l2o), &a), &b), &c) in
         l1s.iter_mut().zip(l2s.iter_mut()).zip(hrr.data()).zip(hrc.data()).zip(hcc.data())
     {
+        let (a, b, c) = (a * scale, b * scale, c * scale);
         let mean = 0.5 * (a + c);
         let half_diff = 0.5 * (a - c);
         let root = (b * b + half_diff * half_diff).sqrt();
@@ -159,7 +158,7 @@ fn eigen_planes(img: &Plane, half: Option<&Plane>, sigma: f64, border: Border) -
         *l2o = if swap { e0 } else { e1 };
     }
     let s2_max = l1s.iter().zip(&l2s).map(|(a, b)| a * a + b * b).fold(0.0f32, f32::max);
-    Ok((l1s, l2s, s2_max))
+    Ok(Eigen { l1: l1s, l2: l2s, s2_max, half: small.is_some() })
 }
 
 /// 2x2 block averages (`floor(w / 2) x floor(h / 2)`; an odd last row or column is dropped,
@@ -198,6 +197,10 @@ fn resolve_gamma(gamma: Option<f64>, first_s2_max: f32) -> f64 {
 
 /// [`frangi`] on up to `threads` threads (scales are shared out, largest first, then the
 /// response is computed by bands of rows). Same result as one thread, bit for bit.
+///
+/// With [`FrangiParams::downsample_from`], the scales at or above it are computed on the image
+/// halved by 2x2 averaging, their responses maximised there and the maximum interpolated
+/// bilinearly to full resolution before the maximum with the full-resolution scales.
 pub fn frangi_parallel(image: &Plane, params: &FrangiParams, threads: usize) -> Result<Plane> {
     params.validate()?;
     let negated;
@@ -208,75 +211,88 @@ pub fn frangi_parallel(image: &Plane, params: &FrangiParams, threads: usize) -> 
         &negated
     };
     let (w, h) = (img.width(), img.height());
-    let mut out = Plane::zeros_unchecked(w, h);
     let inv_2beta2 = (1.0 / (2.0 * params.beta * params.beta)) as f32;
     let threads = threads.clamp(1, params.sigmas.len());
-    let half = match params.downsample_from {
-        Some(from) if params.sigmas.iter().any(|&s| s >= from) && w >= 2 && h >= 2 => Some(halve(img)),
-        _ => None,
+    let is_half = |sigma: f64| params.downsample_from.is_some_and(|f| sigma >= f) && w >= 4 && h >= 4;
+    let small = params.sigmas.iter().any(|&s| is_half(s)).then(|| halve(img));
+    let task = |i: usize| -> Result<Eigen> {
+        let sigma = params.sigmas[i];
+        eigen_planes(img, small.as_ref().filter(|_| is_half(sigma)), sigma, params.border)
     };
-    let half_for =
-        |sigma: f64| -> Option<&Plane> { half.as_ref().filter(|_| params.downsample_from.is_some_and(|f| sigma >= f)) };
-    if threads == 1 {
-        // One scale's eigenvalues in memory at a time.
-        let mut gamma = params.gamma;
-        for &sigma in &params.sigmas {
-            let (l1s, l2s, s2_max) = eigen_planes(img, half_for(sigma), sigma, params.border)?;
-            let g = *gamma.get_or_insert_with(|| resolve_gamma(None, s2_max));
-            let inv_2gamma2 = (1.0 / (2.0 * g * g)) as f32;
-            max_response(out.data_mut(), &l1s, &l2s, inv_2beta2, inv_2gamma2);
-        }
-        return Ok(out);
-    }
-    // Phase 1: eigenvalues of every scale, the costliest (largest sigma) first.
-    let mut order: Vec<usize> = (0..params.sigmas.len()).collect();
-    order.sort_by(|&a, &b| params.sigmas[b].total_cmp(&params.sigmas[a]));
-    let next = std::sync::atomic::AtomicUsize::new(0);
-    type Eigen = (Vec<f32>, Vec<f32>, f32);
-    let mut planes: Vec<Option<Eigen>> = (0..params.sigmas.len()).map(|_| None).collect();
-    type Done = Vec<(usize, Result<Eigen>)>;
-    let joined: Vec<std::thread::Result<Done>> = std::thread::scope(|s| {
-        let handles: Vec<_> = (0..threads)
-            .map(|_| {
-                s.spawn(|| {
-                    let mut done = Vec::new();
-                    loop {
-                        let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                        let Some(&i) = order.get(k) else { break };
-                        let sigma = params.sigmas[i];
-                        done.push((i, eigen_planes(img, half_for(sigma), sigma, params.border)));
-                    }
-                    done
+    // Phase 1: eigenvalues of every scale, the costliest first when threads share them out.
+    let eigen: Vec<Eigen> = if threads == 1 {
+        (0..params.sigmas.len()).map(task).collect::<Result<_>>()?
+    } else {
+        let mut order: Vec<usize> = (0..params.sigmas.len()).collect();
+        order.sort_by(|&a, &b| {
+            let cost = |i: usize| params.sigmas[i] / if is_half(params.sigmas[i]) { 8.0 } else { 1.0 };
+            cost(b).total_cmp(&cost(a))
+        });
+        let next = std::sync::atomic::AtomicUsize::new(0);
+        type Done = Vec<(usize, Result<Eigen>)>;
+        let joined: Vec<std::thread::Result<Done>> = std::thread::scope(|s| {
+            let handles: Vec<_> = (0..threads)
+                .map(|_| {
+                    s.spawn(|| {
+                        let mut done = Vec::new();
+                        loop {
+                            let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                            let Some(&i) = order.get(k) else { break };
+                            done.push((i, task(i)));
+                        }
+                        done
+                    })
                 })
-            })
-            .collect();
-        handles.into_iter().map(|t| t.join()).collect()
-    });
-    for part in joined {
-        let part = part.map_err(|_| invalid("frangi", "a worker thread panicked"))?;
-        for (i, r) in part {
-            planes[i] = Some(r?);
+                .collect();
+            handles.into_iter().map(|t| t.join()).collect()
+        });
+        let mut slots: Vec<Option<Eigen>> = (0..params.sigmas.len()).map(|_| None).collect();
+        for part in joined {
+            for (i, r) in part.map_err(|_| invalid("frangi", "a worker thread panicked"))? {
+                slots[i] = Some(r?);
+            }
         }
-    }
-    let planes: Vec<Eigen> = planes
-        .into_iter()
-        .map(|p| p.ok_or_else(|| invalid("frangi", "a scale was not computed")))
-        .collect::<Result<_>>()?;
-    let g = resolve_gamma(params.gamma, planes[0].2);
+        slots
+            .into_iter()
+            .map(|e| e.ok_or_else(|| invalid("frangi", "a scale was not computed")))
+            .collect::<Result<_>>()?
+    };
+    // gamma = None: half the largest Hessian norm of the first scale in the given order.
+    let g = resolve_gamma(params.gamma, eigen[0].s2_max);
     let inv_2gamma2 = (1.0 / (2.0 * g * g)) as f32;
-    // Phase 2: responses by bands of rows, scales in the given order within a band.
+    // Phase 2: responses, maximised over the full-resolution scales by bands of rows.
+    let mut out = Plane::zeros_unchecked(w, h);
     let band = h.div_ceil(threads) * w;
+    let full: Vec<&Eigen> = eigen.iter().filter(|e| !e.half).collect();
     std::thread::scope(|s| {
-        for (b, chunk) in out.data_mut().chunks_mut(band).enumerate() {
-            let planes = &planes;
+        let mut chunks = out.data_mut().chunks_mut(band).enumerate();
+        let first = chunks.next();
+        for (b, chunk) in chunks {
+            let full = &full;
             s.spawn(move || {
                 let range = b * band..b * band + chunk.len();
-                for (l1s, l2s, _) in planes {
-                    max_response(chunk, &l1s[range.clone()], &l2s[range.clone()], inv_2beta2, inv_2gamma2);
+                for e in full {
+                    max_response(chunk, &e.l1[range.clone()], &e.l2[range.clone()], inv_2beta2, inv_2gamma2);
                 }
             });
         }
+        // The calling thread takes the first band.
+        if let Some((_, chunk)) = first {
+            for e in &full {
+                max_response(chunk, &e.l1[..chunk.len()], &e.l2[..chunk.len()], inv_2beta2, inv_2gamma2);
+            }
+        }
     });
+    if let Some(small) = &small {
+        let mut coarse = Plane::zeros_unchecked(small.width(), small.height());
+        for e in eigen.iter().filter(|e| e.half) {
+            max_response(coarse.data_mut(), &e.l1, &e.l2, inv_2beta2, inv_2gamma2);
+        }
+        let up = resize_bilinear(&coarse, w, h)?;
+        for (o, &v) in out.data_mut().iter_mut().zip(up.data()) {
+            *o = o.max(v);
+        }
+    }
     Ok(out)
 }
 
@@ -326,8 +342,8 @@ pub struct EnhanceParams {
 
 impl Default for EnhanceParams {
     fn default() -> Self {
-        // Scales 2-4 at half resolution: 2x faster, and the approximation (mean |diff| < 2e-4
-        // against scikit-image, see the tests) is far below what blending can show.
+        // Scales 2-4 at half resolution: about 2.5x faster; the approximation (mean |diff|
+        // < 1.5e-3 against scikit-image, see the tests) is far below what blending can show.
         Self {
             frangi: FrangiParams { downsample_from: Some(2.0), ..FrangiParams::default() },
             strength: 0.5,

@@ -15,9 +15,10 @@ const MIN_PEARSON: f64 = 0.99;
 const MAX_ABS_DIFF: f64 = 1e-5;
 
 /// Bound for the approximate mode `downsample_from = Some(2.0)` (scales 2-4 at half
-/// resolution). Measured on the four goldens: Pearson >= 0.99988, max |diff| <= 0.058 (on a few
-/// pixels of thin structures), mean |diff| <= 1.7e-4.
-const FAST_MAX_ABS_DIFF: f64 = 0.08;
+/// resolution, their maximum response interpolated). Measured on the four goldens:
+/// Pearson >= 0.9992, max |diff| <= 0.085 (a few pixels at the edges of thin structures),
+/// mean |diff| <= 1.5e-3.
+const FAST_MAX_ABS_DIFF: f64 = 0.1;
 
 fn load(path: &str) -> Plane {
     let full = format!("{DATA}/{path}");
