@@ -8,7 +8,8 @@ use std::time::Instant;
 
 use capsule_vision::conv::resize_bilinear;
 use capsule_vision::{
-    EnhanceParams, Farneback, FarnebackParams, FrangiParams, Plane, decode, enhance_vessels, frangi, frangi_parallel,
+    EnhanceParams, Farneback, FarnebackParams, FrameBytes, FrameOutcome, FrangiParams, Pipeline, PipelineConfig, Plane,
+    decode, enhance_vessels, frangi, frangi_parallel,
 };
 
 const DATA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/data");
@@ -63,5 +64,54 @@ fn main() {
         time(runs, || frangi_parallel(&scaled, &fast, 2).unwrap()),
     );
     let ep = EnhanceParams::default();
-    report("vessel enhancement (frangi 1-4 + blend)", time(runs, || enhance_vessels(&a, &ep).unwrap()));
+    report(
+        "vessel enhancement (defaults: frangi 1-4, >= 2 at half res)",
+        time(runs, || enhance_vessels(&a, &ep).unwrap()),
+    );
+
+    // The whole per-frame path on a synthetic 640x480 PNG sequence: windows of the upscaled
+    // RubberWhale frame moving 2 px right and 1 px down per frame (a keyframe every ~9 frames).
+    let big = resize_bilinear(&load("frame10.png"), 900, 700).unwrap();
+    let frames: Vec<Vec<u8>> = (0..(3 * runs).max(60))
+        .map(|i| {
+            let (ox, oy) = ((2 * i) % 250, i % 200);
+            let px: Vec<u8> = (0..480)
+                .flat_map(|y| (0..640).map(move |x| (x, y)))
+                .map(|(x, y)| big.get(x + ox, y + oy).unwrap().round().clamp(0.0, 255.0) as u8)
+                .collect();
+            let img = image::GrayImage::from_raw(640, 480, px).unwrap();
+            let mut png = Vec::new();
+            img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
+            png
+        })
+        .collect();
+    for (label, threads) in
+        [("per-frame path, defaults, 1 thread", 1), ("per-frame path, defaults, 2 threads (Frangi)", 2)]
+    {
+        let mut config = PipelineConfig::default();
+        if let Some(e) = config.enhance.as_mut() {
+            e.threads = threads;
+        }
+        let mut pipe = Pipeline::new(config).unwrap();
+        let mut ms = Vec::new();
+        let mut keyframes = 0;
+        let mut stages = [0.0f64; 5];
+        for f in &frames {
+            let t = Instant::now();
+            let r = pipe.process(FrameBytes::Encoded(f)).unwrap();
+            ms.push(t.elapsed().as_secs_f64() * 1e3);
+            keyframes += usize::from(matches!(r.outcome, FrameOutcome::Keyframe { .. }));
+            let tm = r.timings;
+            for (s, d) in stages.iter_mut().zip([tm.decode, tm.enhance, tm.decide, tm.flow, tm.quantize]) {
+                *s += d.as_secs_f64() * 1e3 / frames.len() as f64;
+            }
+        }
+        ms.sort_by(f64::total_cmp);
+        let pct = |p: f64| ms[((ms.len() - 1) as f64 * p).round() as usize];
+        report(&format!("{label} ({} frames, {keyframes} keyframes)", frames.len()), (pct(0.5), pct(0.99), ms[0]));
+        println!(
+            "  mean per stage: decode {:.2}, enhance {:.2}, decide {:.2}, flow {:.2}, quantize {:.2} ms",
+            stages[0], stages[1], stages[2], stages[3], stages[4]
+        );
+    }
 }

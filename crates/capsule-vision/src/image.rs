@@ -171,6 +171,15 @@ pub fn decode(bytes: &[u8]) -> Result<Plane> {
     }
 }
 
+/// Width and height of a PNG or JPEG from its header, without decoding the pixels.
+pub fn encoded_dimensions(bytes: &[u8]) -> Result<(usize, usize)> {
+    let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| VisionError::Decode(e.to_string()))?;
+    let (w, h) = reader.into_dimensions().map_err(|e| VisionError::Decode(e.to_string()))?;
+    Ok((w as usize, h as usize))
+}
+
 /// An encoded or raw frame as it arrives from outside.
 #[derive(Debug, Clone, Copy)]
 pub enum FrameBytes<'a> {
@@ -238,6 +247,8 @@ mod tests {
         img.write_to(&mut std::io::Cursor::new(&mut buf), image::ImageFormat::Png).unwrap();
         let p = decode(&buf).unwrap();
         assert_eq!((p.width(), p.height()), (3, 2));
+        assert_eq!(encoded_dimensions(&buf).unwrap(), (3, 2));
+        assert!(encoded_dimensions(b"nope").is_err());
         assert_eq!(p.data(), &[0.0, 50.0, 100.0, 150.0, 200.0, 250.0]);
     }
 

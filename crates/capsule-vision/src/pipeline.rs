@@ -1,0 +1,315 @@
+//! The whole per-frame path of the preprocessing front end, for one stream: decode, vessel
+//! enhancement, keyframe decision, flow between keyframes and quantisation.
+//!
+//! Keyframes follow the paper's five steps ([`crate::keyframe`]) with one speed-up: the
+//! decision flow may be computed on frames reduced by [`PipelineConfig::decision_reduction`]
+//! (area averaging), its mean magnitude multiplied back to full-resolution pixels; the
+//! full-resolution flow is then computed only for keyframes, from the reference keyframe's
+//! kept polynomial expansion. With a reduction of 1 the decision uses the full-resolution flow
+//! itself, exactly as in the paper.
+
+use std::time::{Duration, Instant};
+
+use crate::conv::resize_area;
+use crate::error::{Result, VisionError, invalid};
+use crate::farneback::{Farneback, FarnebackParams, PreparedFrame};
+use crate::flow::FlowField;
+use crate::frangi::{EnhanceParams, enhance_vessels};
+use crate::image::{FrameBytes, Plane, decode_frame};
+use crate::keyframe::DEFAULT_TAU;
+use crate::quantize::{QuantizeParams, QuantizedFlow, quantize_flow};
+
+/// Configuration of a [`Pipeline`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct PipelineConfig {
+    /// Vessel enhancement before the flow; `None` feeds the grey frame as is.
+    pub enhance: Option<EnhanceParams>,
+    /// Farneback parameters of the full-resolution flow between keyframes.
+    pub flow: FarnebackParams,
+    /// Farneback parameters of the keyframe-decision flow.
+    pub decision_flow: FarnebackParams,
+    /// Integer factor by which frames are reduced for the keyframe decision (1 = none).
+    pub decision_reduction: usize,
+    /// Keyframe threshold on the mean flow magnitude, full-resolution pixels.
+    pub tau: f64,
+    /// Quantisation of the keyframe flow for the network.
+    pub quantize: QuantizeParams,
+    /// Largest accepted frame, in pixels (width x height).
+    pub max_pixels: usize,
+}
+
+impl Default for PipelineConfig {
+    /// Enhancement with its defaults, OpenCV's class-default Farneback for the keyframe flow,
+    /// the decision on frames reduced 4x with the same parameters, the paper's `tau` = 20 px and
+    /// 1024 bins over the frame diagonal, frames up to 1920x1080.
+    fn default() -> Self {
+        Self {
+            enhance: Some(EnhanceParams::default()),
+            flow: FarnebackParams::OPENCV_DEFAULTS,
+            decision_flow: FarnebackParams::OPENCV_DEFAULTS,
+            decision_reduction: 4,
+            tau: DEFAULT_TAU,
+            quantize: QuantizeParams::default(),
+            max_pixels: 1920 * 1080,
+        }
+    }
+}
+
+/// Wall time of each stage for one frame.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StageTimings {
+    /// Decoding to a grey plane.
+    pub decode: Duration,
+    /// Vessel enhancement.
+    pub enhance: Duration,
+    /// Keyframe decision (reduction, expansion and decision flow).
+    pub decide: Duration,
+    /// Full-resolution flow (keyframes only).
+    pub flow: Duration,
+    /// Quantisation (keyframes only).
+    pub quantize: Duration,
+}
+
+/// What the pipeline produced for one frame.
+#[derive(Debug, Clone)]
+pub enum FrameOutcome {
+    /// The first frame of the stream: the first reference keyframe.
+    First,
+    /// Not a keyframe.
+    Skip {
+        /// Mean flow magnitude to the reference keyframe (full-resolution pixels).
+        mean_magnitude: f64,
+    },
+    /// A keyframe: the flow from the previous keyframe, and its quantisation.
+    Keyframe {
+        /// Mean flow magnitude of the decision flow (full-resolution pixels).
+        mean_magnitude: f64,
+        /// Full-resolution flow from the previous keyframe.
+        flow: FlowField,
+        /// The network's input.
+        quantized: QuantizedFlow,
+    },
+}
+
+/// Result of [`Pipeline::process`].
+#[derive(Debug, Clone)]
+pub struct FrameResult {
+    /// The decision and, for keyframes, the flow.
+    pub outcome: FrameOutcome,
+    /// Per-stage wall time.
+    pub timings: StageTimings,
+}
+
+struct Reference {
+    full: PreparedFrame,
+    decision: PreparedFrame,
+}
+
+/// One stream's state: the reference keyframe's expansions.
+pub struct Pipeline {
+    config: PipelineConfig,
+    flow: Farneback,
+    decision: Farneback,
+    reference: Option<Reference>,
+    size: Option<(usize, usize)>,
+}
+
+impl std::fmt::Debug for Pipeline {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Pipeline")
+            .field("config", &self.config)
+            .field("has_reference", &self.reference.is_some())
+            .field("size", &self.size)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Pipeline {
+    /// Validates the configuration.
+    pub fn new(config: PipelineConfig) -> Result<Self> {
+        if !(config.tau >= 0.0 && config.tau.is_finite()) {
+            return Err(invalid("tau", format!("{} must be >= 0 and finite", config.tau)));
+        }
+        if !(1..=64).contains(&config.decision_reduction) {
+            return Err(invalid("decision_reduction", "must be in 1..=64"));
+        }
+        if config.max_pixels == 0 {
+            return Err(invalid("max_pixels", "must be positive"));
+        }
+        let flow = Farneback::new(config.flow)?;
+        let decision = Farneback::new(config.decision_flow)?;
+        Ok(Self { config, flow, decision, reference: None, size: None })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &PipelineConfig {
+        &self.config
+    }
+
+    /// Forgets the reference keyframe (and the frame size): the next frame starts over.
+    pub fn reset(&mut self) {
+        self.reference = None;
+        self.size = None;
+    }
+
+    /// Decodes and processes one frame. A bad frame (undecodable, wrong size, zero size, too
+    /// large, or not the stream's size) is an error and leaves the state unchanged.
+    pub fn process(&mut self, frame: FrameBytes<'_>) -> Result<FrameResult> {
+        let t = Instant::now();
+        // Refuse oversized frames before decoding them.
+        let (width, height) = match frame {
+            FrameBytes::Raw { width, height, .. } => (width, height),
+            FrameBytes::Encoded(bytes) => crate::image::encoded_dimensions(bytes)?,
+        };
+        self.check_size(width, height)?;
+        let gray = decode_frame(frame)?;
+        self.check_size(gray.width(), gray.height())?;
+        let decode = t.elapsed();
+        let mut result = self.process_gray(&gray)?;
+        result.timings.decode = decode;
+        Ok(result)
+    }
+
+    fn check_size(&self, width: usize, height: usize) -> Result<()> {
+        if width.saturating_mul(height) > self.config.max_pixels {
+            return Err(invalid(
+                "frame",
+                format!("{width}x{height} exceeds the maximum of {} pixels", self.config.max_pixels),
+            ));
+        }
+        if let Some((w, h)) = self.size
+            && (w, h) != (width, height)
+        {
+            return Err(VisionError::DimensionMismatch {
+                what: "frame",
+                a_width: width,
+                a_height: height,
+                b_width: w,
+                b_height: h,
+            });
+        }
+        Ok(())
+    }
+
+    /// Processes an already decoded grey frame (0..255 scale).
+    pub fn process_gray(&mut self, gray: &Plane) -> Result<FrameResult> {
+        self.check_size(gray.width(), gray.height())?;
+        let mut timings = StageTimings::default();
+        let t = Instant::now();
+        let enhanced = match &self.config.enhance {
+            Some(p) => enhance_vessels(gray, p)?.0,
+            None => gray.clone(),
+        };
+        timings.enhance = t.elapsed();
+
+        let t = Instant::now();
+        let k = self.config.decision_reduction;
+        let small = if k == 1 {
+            None
+        } else {
+            let (w, h) = ((gray.width() / k).max(1), (gray.height() / k).max(1));
+            Some(resize_area(&enhanced, w, h)?)
+        };
+        let decision_frame = self.decision.prepare(small.as_ref().unwrap_or(&enhanced))?;
+        let Some(reference) = &self.reference else {
+            let full = self.flow.prepare(&enhanced)?;
+            self.reference = Some(Reference { full, decision: decision_frame });
+            self.size = Some((gray.width(), gray.height()));
+            timings.decide = t.elapsed();
+            return Ok(FrameResult { outcome: FrameOutcome::First, timings });
+        };
+        let decision_flow = self.decision.flow_prepared(&reference.decision, &decision_frame, None)?;
+        let mean_magnitude = if k == 1 {
+            decision_flow.mean_magnitude()
+        } else {
+            // Reduced frames: displacements are `1 / scale` times smaller.
+            let scale = decision_frame.width() as f64 / gray.width() as f64;
+            decision_flow.mean_magnitude() / scale
+        };
+        timings.decide = t.elapsed();
+        if mean_magnitude < self.config.tau {
+            return Ok(FrameResult { outcome: FrameOutcome::Skip { mean_magnitude }, timings });
+        }
+        let t = Instant::now();
+        let (full, flow) = if k == 1 && self.config.flow == self.config.decision_flow {
+            // The decision flow is the full-resolution flow (the paper's procedure as is).
+            (decision_frame.clone(), decision_flow)
+        } else {
+            let full = self.flow.prepare(&enhanced)?;
+            let flow = self.flow.flow_prepared(&reference.full, &full, None)?;
+            (full, flow)
+        };
+        timings.flow = t.elapsed();
+        let t = Instant::now();
+        let quantized = quantize_flow(&flow, &self.config.quantize)?;
+        timings.quantize = t.elapsed();
+        self.reference = Some(Reference { full, decision: decision_frame });
+        Ok(FrameResult { outcome: FrameOutcome::Keyframe { mean_magnitude, flow, quantized }, timings })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use crate::image::RawFormat;
+
+    fn texture(w: usize, h: usize, dx: f32) -> Vec<u8> {
+        (0..w * h)
+            .map(|i| {
+                let (x, y) = ((i % w) as f32 - dx, (i / w) as f32);
+                (128.0 + 60.0 * (x * 0.21).sin() * (y * 0.17).cos() + 30.0 * (x * 0.07 + y * 0.05).sin()) as u8
+            })
+            .collect()
+    }
+
+    fn raw(bytes: &[u8], w: usize, h: usize) -> FrameBytes<'_> {
+        FrameBytes::Raw { bytes, width: w, height: h, format: RawFormat::Gray8 }
+    }
+
+    #[test]
+    fn keyframes_and_bad_frames() {
+        let (w, h) = (160, 120);
+        for reduction in [1, 2] {
+            let config = PipelineConfig {
+                enhance: None,
+                tau: 2.5,
+                decision_reduction: reduction,
+                quantize: QuantizeParams { output_size: Some((40, 30)), ..QuantizeParams::default() },
+                ..PipelineConfig::default()
+            };
+            let mut p = Pipeline::new(config).unwrap();
+            let f0 = texture(w, h, 0.0);
+            assert!(matches!(p.process(raw(&f0, w, h)).unwrap().outcome, FrameOutcome::First));
+            let f1 = texture(w, h, 1.0);
+            match p.process(raw(&f1, w, h)).unwrap().outcome {
+                FrameOutcome::Skip { mean_magnitude } => assert!((mean_magnitude - 1.0).abs() < 0.3),
+                o => panic!("{o:?}"),
+            }
+            // Bad frames in between do not disturb the stream.
+            assert!(p.process(raw(&f1[..10], w, h)).is_err());
+            assert!(p.process(raw(&f1[..w * (h / 2)], w, h / 2)).is_err());
+            assert!(p.process(FrameBytes::Encoded(b"garbage")).is_err());
+            assert!(p.process(raw(&[], 0, 0)).is_err());
+            let f3 = texture(w, h, 3.0);
+            match p.process(raw(&f3, w, h)).unwrap().outcome {
+                FrameOutcome::Keyframe { mean_magnitude, flow, quantized } => {
+                    assert!(mean_magnitude >= 2.5);
+                    assert!((flow.get(80, 60).unwrap().0 - 3.0).abs() < 0.1);
+                    assert_eq!((quantized.width(), quantized.height()), (40, 30));
+                }
+                o => panic!("{o:?}"),
+            }
+        }
+    }
+
+    #[test]
+    fn limits_are_enforced() {
+        let config = PipelineConfig { max_pixels: 100, ..PipelineConfig::default() };
+        let mut p = Pipeline::new(config).unwrap();
+        let f = vec![0u8; 200];
+        assert!(p.process(raw(&f, 20, 10)).is_err());
+        assert!(Pipeline::new(PipelineConfig { tau: f64::NAN, ..PipelineConfig::default() }).is_err());
+        assert!(Pipeline::new(PipelineConfig { decision_reduction: 0, ..PipelineConfig::default() }).is_err());
+    }
+}
