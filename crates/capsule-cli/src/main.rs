@@ -4,6 +4,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod sim;
 mod traj;
 
 /// Capsule endoscope localization: tools for trajectories, sessions and the service cluster.
@@ -19,12 +20,23 @@ enum Command {
     /// Trajectory metrics on TUM files (absolute and relative pose error, as evo computes them).
     #[command(subcommand)]
     Traj(traj::TrajCommand),
+    /// Simulate one capsule session (camera frames, Hall-array readings, exact ground truth)
+    /// into an MCAP file that Foxglove and the MCAP CLI open.
+    Simulate(sim::SimulateArgs),
+    /// Simulate a paper-shaped data set (stomachs x cameras, trajectories of every level) with
+    /// a manifest splitting train/validation/test by stomach and camera.
+    Dataset(sim::DatasetArgs),
+    /// Render one frame of every stomach x camera into a PNG, to see what the data looks like.
+    ContactSheet(sim::ContactSheetArgs),
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Traj(cmd) => traj::run(cmd),
+        Command::Simulate(args) => sim::simulate(args),
+        Command::Dataset(args) => sim::dataset(args),
+        Command::ContactSheet(args) => sim::contact_sheet(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

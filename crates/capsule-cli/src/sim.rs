@@ -1,0 +1,361 @@
+//! `capsule simulate`, `capsule dataset`, `capsule contact-sheet`: synthetic capsule sessions.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context as _, bail};
+use capsule_magnetics::SensorAxes;
+use capsule_proto::v1;
+use capsule_record::{SessionHeader, SessionWriter, pose_to_proto};
+use capsule_sim::{CAMERAS, STOMACHS, Session, SessionSpec, SimEvent};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Serialize;
+
+#[derive(Debug, Args)]
+pub struct SimulateArgs {
+    /// Stomach model, 0-4 (see `capsule contact-sheet` for what each looks like).
+    #[arg(long, default_value_t = 0)]
+    stomach: u32,
+    /// Camera model, 0-3: 0 wide-110, 1 standard-95, 2 fisheye-noisy, 3 narrow-clean.
+    #[arg(long, default_value_t = 0)]
+    camera: u32,
+    /// Trajectory complexity, 1 (slow, straight) to 6 (fast combined rotation and translation).
+    #[arg(long, default_value_t = 1)]
+    trajectory: u32,
+    /// Session length, seconds.
+    #[arg(long, default_value_t = 10.0)]
+    seconds: f64,
+    /// Seed for every random choice; the same seed gives a byte-identical file.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Camera frame rate, frames per second (default: the camera's own, 30).
+    #[arg(long)]
+    fps: Option<f64>,
+    /// Hall-array sample rate, hertz.
+    #[arg(long, default_value_t = 100.0)]
+    hall_rate: f64,
+    /// Rendering threads (default: every core).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Output session file (MCAP).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Debug, Args)]
+pub struct DatasetArgs {
+    /// Output directory (created); holds one MCAP per session and manifest.json.
+    #[arg(long)]
+    out: PathBuf,
+    /// Seconds per session (the paper: 3000 frames = 100 s at 30 fps). Use e.g. 2 for a small set.
+    #[arg(long, default_value_t = 100.0)]
+    seconds: f64,
+    /// How many stomachs (from 0) and cameras (from 0) to use.
+    #[arg(long, default_value_t = 5)]
+    stomachs: u32,
+    #[arg(long, default_value_t = 4)]
+    cameras: u32,
+    /// Sessions whose stomach or camera is in these lists are the test split.
+    #[arg(long, value_delimiter = ',', default_value = "4")]
+    test_stomachs: Vec<u32>,
+    #[arg(long, value_delimiter = ',', default_value = "3")]
+    test_cameras: Vec<u32>,
+    /// Of the rest, sessions of these stomachs are the validation split (early stopping).
+    #[arg(long, value_delimiter = ',', default_value = "3")]
+    validation_stomachs: Vec<u32>,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, default_value_t = 100.0)]
+    hall_rate: f64,
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+#[derive(Debug, Args)]
+pub struct ContactSheetArgs {
+    /// Output PNG: one frame of every stomach (rows) x camera (columns).
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 3)]
+    trajectory: u32,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Which frame of each session to show.
+    #[arg(long, default_value_t = 15)]
+    frame: u64,
+}
+
+fn threads(requested: Option<usize>) -> usize {
+    requested.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)).max(1)
+}
+
+fn progress(len: u64, what: &str) -> ProgressBar {
+    let bar = ProgressBar::new(len);
+    if let Ok(style) = ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} frames, {per_sec}, eta {eta}") {
+        bar.set_style(style.progress_chars("=> "));
+    }
+    bar.set_message(what.to_string());
+    bar
+}
+
+/// The session file's header for a simulated session.
+pub fn session_header(session: &Session, session_id: &str) -> anyhow::Result<SessionHeader> {
+    let c = session.camera();
+    let rig = session.rig();
+    let mut sensors = Vec::new();
+    for (i, s) in rig.array.sensors().iter().enumerate() {
+        let axes = match s.axes {
+            SensorAxes::Triaxial => vec![v1::SensorAxis::X as i32, v1::SensorAxis::Y as i32, v1::SensorAxis::Z as i32],
+            SensorAxes::Single(v) => {
+                let v = v.normalize();
+                let axis = if (v - nalgebra::Vector3::z()).norm() < 1e-9 {
+                    v1::SensorAxis::Z
+                } else if (v - nalgebra::Vector3::x()).norm() < 1e-9 {
+                    v1::SensorAxis::X
+                } else if (v - nalgebra::Vector3::y()).norm() < 1e-9 {
+                    v1::SensorAxis::Y
+                } else {
+                    bail!("sensor {i} measures along {v:?}, which the session format cannot describe");
+                };
+                vec![axis as i32]
+            }
+        };
+        let n = s.axes.count();
+        let q = s.orientation;
+        sensors.push(v1::Sensor {
+            id: format!("s{i}"),
+            position_m: Some(v1::Vector3 { x: s.position.x, y: s.position.y, z: s.position.z }),
+            orientation: Some(v1::Quaternion { w: q.w, x: q.i, y: q.j, z: q.k }),
+            axes,
+            gain: s.gain[..n].to_vec(),
+            offset_t: s.offset[..n].to_vec(),
+        });
+    }
+    let saturation_t = rig.array.sensors().iter().filter_map(|s| s.full_scale).fold(0.0, f64::max);
+    let coils = rig
+        .coils
+        .iter()
+        .enumerate()
+        .map(|(i, coil)| {
+            let moment_per_ampere = match coil.field {
+                capsule_magnetics::CoilField::Dipole { moment_per_ampere } => moment_per_ampere,
+                capsule_magnetics::CoilField::Table(_) => 0.0,
+            };
+            let a = coil.axis.normalize();
+            v1::Coil {
+                id: format!("coil{i}"),
+                position_m: Some(v1::Vector3 { x: coil.position.x, y: coil.position.y, z: coil.position.z }),
+                axis: Some(v1::Vector3 { x: a.x, y: a.y, z: a.z }),
+                moment_per_ampere,
+                field_per_ampere_t: Vec::new(),
+            }
+        })
+        .collect();
+    let spec = session.spec();
+    let metadata: BTreeMap<String, String> = [
+        ("session_id", session_id.to_string()),
+        ("generator", format!("capsule-sim {}", env!("CARGO_PKG_VERSION"))),
+        ("stomach", format!("{} ({})", spec.stomach, session.stomach().spec().name)),
+        ("camera", format!("{} ({})", spec.camera, c.name)),
+        ("trajectory", spec.trajectory.to_string()),
+        ("seconds", spec.seconds.to_string()),
+        ("seed", spec.seed.to_string()),
+        ("frame_rate_hz", session.frame_rate_hz().to_string()),
+        ("hall_rate_hz", spec.hall_rate_hz.to_string()),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect();
+    Ok(SessionHeader {
+        camera: v1::CameraDescription {
+            name: c.name.into(),
+            width: c.width,
+            height: c.height,
+            fx_px: c.fx,
+            fy_px: c.fy,
+            cx_px: c.cx,
+            cy_px: c.cy,
+            k1: c.k1,
+            k2: c.k2,
+            p1: c.p1,
+            p2: c.p2,
+            k3: c.k3,
+            frame_rate_hz: session.frame_rate_hz(),
+            camera_from_magnet: Some(pose_to_proto(0, &rig.camera_from_magnet)),
+        },
+        sensor_layout: v1::SensorLayout {
+            name: "hall-8x8".into(),
+            sensors,
+            background_field_t: Some(v1::Vector3 {
+                x: rig.background_t.x,
+                y: rig.background_t.y,
+                z: rig.background_t.z,
+            }),
+            background_per_value_t: Vec::new(),
+            saturation_t,
+        },
+        coil_layout: v1::CoilLayout { coils },
+        magnet: v1::MagnetDescription { moment_am2: rig.magnet.moment_am2(), fit_moment: false },
+        metadata,
+    })
+}
+
+/// Simulates `spec` into `out`; returns the number of frames written.
+fn write_session(spec: SessionSpec, out: &Path, threads: usize, bar: &ProgressBar) -> anyhow::Result<u64> {
+    let session = Session::new(spec)?;
+    let id = out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "session".into());
+    let header = session_header(&session, &id)?;
+    let mut writer = SessionWriter::create(out, &header).with_context(|| format!("cannot create {}", out.display()))?;
+    let rig = session.rig();
+    let mut frames = 0;
+    for event in session.events(threads) {
+        match event? {
+            SimEvent::Frame(f) => {
+                writer.write_frame(&v1::Frame {
+                    sequence: f.index,
+                    timestamp_ns: f.timestamp_ns,
+                    encoding: v1::FrameEncoding::Jpeg as i32,
+                    width: session.camera().width,
+                    height: session.camera().height,
+                    data: f.jpeg,
+                })?;
+                writer.write_camera_truth(f.timestamp_ns, &f.camera_pose)?;
+                frames += 1;
+                bar.inc(1);
+            }
+            SimEvent::Hall(h) => {
+                writer.write_hall(&v1::HallSample {
+                    sequence: h.index,
+                    timestamp_ns: h.timestamp_ns,
+                    values_t: h.reading.values,
+                    coil_currents_a: h.reading.currents_a,
+                    layout: None,
+                })?;
+                writer.write_camera_truth(h.timestamp_ns, &h.camera_pose)?;
+                writer.write_magnet_truth(h.timestamp_ns, &rig.magnet_pose(&h.camera_pose))?;
+            }
+        }
+    }
+    writer.finish()?;
+    Ok(frames)
+}
+
+pub fn simulate(args: SimulateArgs) -> anyhow::Result<()> {
+    let spec = SessionSpec {
+        stomach: args.stomach,
+        camera: args.camera,
+        trajectory: args.trajectory,
+        seconds: args.seconds,
+        seed: args.seed,
+        frame_rate_hz: args.fps,
+        hall_rate_hz: args.hall_rate,
+    };
+    // Validate before creating the file, so a bad option leaves nothing behind.
+    let frames_expected = Session::new(spec.clone())?.frame_count();
+    let bar = progress(frames_expected, "simulating");
+    let started = std::time::Instant::now();
+    let frames = write_session(spec, &args.out, threads(args.threads), &bar)?;
+    bar.finish_and_clear();
+    eprintln!(
+        "wrote {} ({frames} frames, {:.1} frames/s)",
+        args.out.display(),
+        frames as f64 / started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+#[derive(Debug, Serialize)]
+struct ManifestSession {
+    file: String,
+    split: &'static str,
+    stomach: u32,
+    camera: u32,
+    trajectory: u32,
+    seconds: f64,
+    seed: u64,
+    frames: u64,
+}
+
+#[derive(Debug, Serialize)]
+struct Manifest {
+    generator: String,
+    split_rule: String,
+    sessions: Vec<ManifestSession>,
+}
+
+pub fn dataset(args: DatasetArgs) -> anyhow::Result<()> {
+    if args.stomachs == 0 || args.stomachs as usize > STOMACHS.len() {
+        bail!("--stomachs must be 1-{}, got {}", STOMACHS.len(), args.stomachs);
+    }
+    if args.cameras == 0 || args.cameras as usize > CAMERAS.len() {
+        bail!("--cameras must be 1-{}, got {}", CAMERAS.len(), args.cameras);
+    }
+    std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
+    let mut plan = Vec::new();
+    for stomach in 0..args.stomachs {
+        for camera in 0..args.cameras {
+            // Every level appears across the set; neighbours differ.
+            let trajectory = 1 + (stomach * args.cameras + camera) % 6;
+            let split = if args.test_stomachs.contains(&stomach) || args.test_cameras.contains(&camera) {
+                "test"
+            } else if args.validation_stomachs.contains(&stomach) {
+                "validation"
+            } else {
+                "train"
+            };
+            let seed = args.seed.wrapping_mul(1000).wrapping_add(u64::from(stomach * 10 + camera));
+            let spec = SessionSpec {
+                stomach,
+                camera,
+                trajectory,
+                seconds: args.seconds,
+                seed,
+                frame_rate_hz: None,
+                hall_rate_hz: args.hall_rate,
+            };
+            let frames = Session::new(spec.clone())?.frame_count();
+            plan.push((spec, split, frames));
+        }
+    }
+    let total: u64 = plan.iter().map(|p| p.2).sum();
+    let bar = progress(total, "dataset");
+    let threads = threads(args.threads);
+    let mut sessions = Vec::new();
+    for (spec, split, _) in plan {
+        let file = format!("s{}_c{}_t{}.mcap", spec.stomach, spec.camera, spec.trajectory);
+        let frames = write_session(spec.clone(), &args.out.join(&file), threads, &bar)?;
+        sessions.push(ManifestSession {
+            file,
+            split,
+            stomach: spec.stomach,
+            camera: spec.camera,
+            trajectory: spec.trajectory,
+            seconds: spec.seconds,
+            seed: spec.seed,
+            frames,
+        });
+    }
+    bar.finish_and_clear();
+    let manifest = Manifest {
+        generator: format!("capsule dataset {}", env!("CARGO_PKG_VERSION")),
+        split_rule: format!(
+            "test: stomach in {:?} or camera in {:?}; validation: other sessions with stomach in {:?}; train: the rest (never split by frame)",
+            args.test_stomachs, args.test_cameras, args.validation_stomachs
+        ),
+        sessions,
+    };
+    let path = args.out.join("manifest.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&manifest)?)
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    let frames: u64 = manifest.sessions.iter().map(|s| s.frames).sum();
+    eprintln!("wrote {} sessions ({frames} frames) and {}", manifest.sessions.len(), path.display());
+    Ok(())
+}
+
+pub fn contact_sheet(args: ContactSheetArgs) -> anyhow::Result<()> {
+    let sheet = capsule_sim::contact_sheet(args.trajectory, args.seed, args.frame)?;
+    sheet.save(&args.out).with_context(|| format!("cannot write {}", args.out.display()))?;
+    eprintln!("wrote {}", args.out.display());
+    Ok(())
+}

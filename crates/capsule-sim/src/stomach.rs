@@ -1,0 +1,498 @@
+//! Synthetic stomachs: a closed cavity (an ellipsoid deformed by gastric folds and bumps) with a
+//! mucosa texture (albedo with colour variation, branching vessel networks, wet specular sheen).
+//!
+//! The cavity is star-shaped about its centre: in the stomach frame (world axes, origin at the
+//! centre) the wall in unit direction `u` lies at distance `R(u) = r_e(u) * (1 + h(u))`, where
+//! `r_e` is the ellipsoid's radius along `u` and `h` the fold/bump displacement. Surface maps
+//! (displacement, albedo, specular) are stored over spherical coordinates about the long (x)
+//! axis: polar angle `theta = acos(u_x)`, azimuth `phi = atan2(u_z, u_y)`.
+
+use nalgebra::Vector3;
+
+use crate::SimError;
+use crate::noise::{Rng, fbm};
+
+/// Map resolution along the azimuth (the polar resolution is half of it).
+const MAP_WIDTH: usize = 1024;
+const _: () = assert!(MAP_WIDTH.is_power_of_two());
+const MAP_HEIGHT: usize = MAP_WIDTH / 2;
+
+/// Parameters of a stomach model.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StomachSpec {
+    pub id: u32,
+    pub name: &'static str,
+    /// Centre of the cavity in the world (sensor-array) frame, metres.
+    pub centre_m: [f64; 3],
+    /// Ellipsoid semi-axes along world x (long axis), y, z, metres.
+    pub semi_axes_m: [f64; 3],
+    /// Number of gastric folds (rugae) around the long axis, and their depth as a fraction of
+    /// the radius.
+    pub fold_count: u32,
+    pub fold_depth: f64,
+    /// Depth of irregular bumps, fraction of the radius.
+    pub bump_depth: f64,
+    /// Linear-light albedo of the mucosa, and the amplitude of its colour variation.
+    pub mucosa_rgb: [f64; 3],
+    pub mucosa_variation: f64,
+    /// Vessel trees, their starting width (radians of arc on the unit sphere), contrast (0..1)
+    /// and colour.
+    pub vessel_trees: u32,
+    pub vessel_width_rad: f64,
+    pub vessel_contrast: f64,
+    pub vessel_rgb: [f64; 3],
+    /// Strength of the specular (wet) reflection relative to the diffuse.
+    pub specular: f64,
+}
+
+/// The five built-in stomachs (ids 0-4), differing in size, shape, folds, colour and vessels.
+pub const STOMACHS: [StomachSpec; 5] = [
+    StomachSpec {
+        id: 0,
+        name: "pink-rugose",
+        centre_m: [0.0, 0.0, 0.07],
+        semi_axes_m: [0.065, 0.045, 0.038],
+        fold_count: 9,
+        fold_depth: 0.05,
+        bump_depth: 0.02,
+        mucosa_rgb: [0.72, 0.30, 0.26],
+        mucosa_variation: 0.25,
+        vessel_trees: 90,
+        vessel_width_rad: 0.010,
+        vessel_contrast: 0.65,
+        vessel_rgb: [0.40, 0.05, 0.06],
+        specular: 0.35,
+    },
+    StomachSpec {
+        id: 1,
+        name: "pale-smooth",
+        centre_m: [0.004, -0.003, 0.068],
+        semi_axes_m: [0.070, 0.042, 0.036],
+        fold_count: 5,
+        fold_depth: 0.025,
+        bump_depth: 0.015,
+        mucosa_rgb: [0.80, 0.45, 0.38],
+        mucosa_variation: 0.18,
+        vessel_trees: 110,
+        vessel_width_rad: 0.008,
+        vessel_contrast: 0.55,
+        vessel_rgb: [0.50, 0.10, 0.12],
+        specular: 0.45,
+    },
+    StomachSpec {
+        id: 2,
+        name: "red-inflamed",
+        centre_m: [-0.003, 0.002, 0.072],
+        semi_axes_m: [0.060, 0.046, 0.040],
+        fold_count: 12,
+        fold_depth: 0.06,
+        bump_depth: 0.03,
+        mucosa_rgb: [0.68, 0.20, 0.16],
+        mucosa_variation: 0.30,
+        vessel_trees: 80,
+        vessel_width_rad: 0.013,
+        vessel_contrast: 0.75,
+        vessel_rgb: [0.30, 0.03, 0.04],
+        specular: 0.30,
+    },
+    StomachSpec {
+        id: 3,
+        name: "orange-bile",
+        centre_m: [0.002, 0.004, 0.069],
+        semi_axes_m: [0.067, 0.040, 0.037],
+        fold_count: 7,
+        fold_depth: 0.04,
+        bump_depth: 0.025,
+        mucosa_rgb: [0.75, 0.38, 0.18],
+        mucosa_variation: 0.28,
+        vessel_trees: 100,
+        vessel_width_rad: 0.009,
+        vessel_contrast: 0.50,
+        vessel_rgb: [0.42, 0.10, 0.05],
+        specular: 0.40,
+    },
+    StomachSpec {
+        id: 4,
+        name: "dark-vascular",
+        centre_m: [-0.002, -0.004, 0.071],
+        semi_axes_m: [0.062, 0.044, 0.039],
+        fold_count: 10,
+        fold_depth: 0.045,
+        bump_depth: 0.02,
+        mucosa_rgb: [0.60, 0.26, 0.24],
+        mucosa_variation: 0.22,
+        vessel_trees: 150,
+        vessel_width_rad: 0.011,
+        vessel_contrast: 0.80,
+        vessel_rgb: [0.28, 0.04, 0.07],
+        specular: 0.30,
+    },
+];
+
+impl StomachSpec {
+    pub fn preset(id: u32) -> Result<&'static StomachSpec, SimError> {
+        STOMACHS.get(id as usize).ok_or(SimError::UnknownStomach { id, count: STOMACHS.len() })
+    }
+}
+
+/// A built stomach: its spec and precomputed surface maps.
+#[derive(Debug, Clone)]
+pub struct Stomach {
+    spec: StomachSpec,
+    centre: Vector3<f64>,
+    inv_axes2: Vector3<f64>,
+    /// `1 + h` per texel.
+    radius_factor: Vec<f32>,
+    /// Linear RGB albedo per texel.
+    albedo: Vec<[f32; 3]>,
+    /// Specular weight per texel.
+    specular: Vec<f32>,
+}
+
+/// A surface point seen along a ray.
+#[derive(Debug, Clone, Copy)]
+pub struct Hit {
+    /// Distance along the (unit) ray, metres.
+    pub distance: f32,
+    /// The point in the stomach frame, metres.
+    pub point: [f32; 3],
+    pub albedo: [f32; 3],
+    pub specular: f32,
+}
+
+fn texel_direction(i: usize, j: usize) -> Vector3<f64> {
+    let phi = std::f64::consts::TAU * (i as f64 + 0.5) / MAP_WIDTH as f64 - std::f64::consts::PI;
+    let theta = std::f64::consts::PI * (j as f64 + 0.5) / MAP_HEIGHT as f64;
+    Vector3::new(theta.cos(), theta.sin() * phi.cos(), theta.sin() * phi.sin())
+}
+
+impl Stomach {
+    /// Builds the surface maps of `spec`, randomized by `seed` (vessel layout, noise phases).
+    pub fn build(spec: &StomachSpec, seed: u64) -> Self {
+        let mut rng = Rng::new(seed ^ (u64::from(spec.id) << 32));
+        let noise_seed = rng.next_u64();
+        let fold_phase = rng.range(0.0, std::f64::consts::TAU);
+        let n = MAP_WIDTH * MAP_HEIGHT;
+        let mut radius_factor = vec![0f32; n];
+        let mut albedo = vec![[0f32; 3]; n];
+        let mut specular = vec![0f32; n];
+        for j in 0..MAP_HEIGHT {
+            for i in 0..MAP_WIDTH {
+                let u = texel_direction(i, j);
+                let p = [u.x, u.y, u.z];
+                let phi = u.z.atan2(u.y);
+                // Folds: ridges along the long axis, meandering with low-frequency noise, fading
+                // towards the poles where rugae converge.
+                let warp = 0.8 * fbm(noise_seed ^ 1, p, 1.5, 2);
+                let ridge = 0.5 + 0.5 * (f64::from(spec.fold_count) * phi + fold_phase + warp).sin();
+                let pole_fade = (1.0 - u.x * u.x).sqrt();
+                let h = spec.fold_depth * (ridge * ridge - 0.33) * pole_fade
+                    + spec.bump_depth * fbm(noise_seed ^ 2, p, 4.0, 3);
+                radius_factor[j * MAP_WIDTH + i] = (1.0 + h) as f32;
+                // Mucosa: large blotches plus fine mottling (the texture optical flow tracks).
+                let blotch = fbm(noise_seed ^ 3, p, 3.0, 3);
+                let mottle = fbm(noise_seed ^ 4, p, 40.0, 3);
+                let hue = fbm(noise_seed ^ 5, p, 2.0, 2);
+                let grain = fbm(noise_seed ^ 7, p, 150.0, 2);
+                let shade = 1.0
+                    + spec.mucosa_variation * (0.5 * blotch + 0.35 * mottle + 0.25 * grain)
+                    + 0.15 * ridge * pole_fade;
+                let rgb = [
+                    spec.mucosa_rgb[0] * shade * (1.0 + 0.08 * hue),
+                    spec.mucosa_rgb[1] * shade * (1.0 - 0.10 * hue),
+                    spec.mucosa_rgb[2] * shade,
+                ];
+                albedo[j * MAP_WIDTH + i] = rgb.map(|c| c.clamp(0.0, 1.0) as f32);
+                specular[j * MAP_WIDTH + i] = (spec.specular * (0.6 + 0.4 * fbm(noise_seed ^ 6, p, 8.0, 2))) as f32;
+            }
+        }
+        let coverage = vessel_coverage(spec, &mut rng);
+        for (k, c) in coverage.iter().enumerate() {
+            let w = (spec.vessel_contrast as f32 * c).min(1.0);
+            for (a, v) in albedo[k].iter_mut().zip(spec.vessel_rgb) {
+                *a = *a * (1.0 - w) + v as f32 * w;
+            }
+        }
+        let a = Vector3::from(spec.semi_axes_m);
+        Self {
+            spec: spec.clone(),
+            centre: Vector3::from(spec.centre_m),
+            inv_axes2: a.map(|x| 1.0 / (x * x)),
+            radius_factor,
+            albedo,
+            specular,
+        }
+    }
+
+    pub fn spec(&self) -> &StomachSpec {
+        &self.spec
+    }
+
+    /// Centre of the cavity, world frame, metres.
+    pub fn centre(&self) -> Vector3<f64> {
+        self.centre
+    }
+
+    /// Map coordinates (fractional texel indices) of unit direction `u` (stomach frame).
+    #[inline]
+    fn map_coords(u: [f32; 3]) -> (f32, f32) {
+        let theta = fast_atan2((u[1] * u[1] + u[2] * u[2]).sqrt(), u[0]);
+        let phi = fast_atan2(u[2], u[1]);
+        let x = (phi + std::f32::consts::PI) * (MAP_WIDTH as f32 / std::f32::consts::TAU) - 0.5;
+        let y = theta * (MAP_HEIGHT as f32 / std::f32::consts::PI) - 0.5;
+        (x, y)
+    }
+
+    /// Bilinear weights and the four texel indices around map coordinates (wrapping in azimuth,
+    /// clamping at the poles).
+    #[inline]
+    fn taps(x: f32, y: f32) -> ([usize; 4], [f32; 4]) {
+        // floor without a libm call: truncate, then step down for negative fractions.
+        let floor = |v: f32| {
+            let t = v as i32;
+            t - i32::from((t as f32) > v)
+        };
+        let (x0, y0) = (floor(x), floor(y));
+        let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+        // MAP_WIDTH is a power of two: wrapping is a mask.
+        let xi0 = (x0 & (MAP_WIDTH as i32 - 1)) as usize;
+        let xi1 = (xi0 + 1) & (MAP_WIDTH - 1);
+        let yi0 = y0.clamp(0, MAP_HEIGHT as i32 - 1) as usize;
+        let yi1 = (y0 + 1).clamp(0, MAP_HEIGHT as i32 - 1) as usize;
+        (
+            [yi0 * MAP_WIDTH + xi0, yi0 * MAP_WIDTH + xi1, yi1 * MAP_WIDTH + xi0, yi1 * MAP_WIDTH + xi1],
+            [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy],
+        )
+    }
+
+    /// Wall distance from the centre along unit direction `u`, with the map coordinates used.
+    #[inline]
+    fn wall_radius(&self, u: [f32; 3]) -> (f32, ([usize; 4], [f32; 4])) {
+        let q = u[0] * u[0] * self.inv_axes2.x as f32
+            + u[1] * u[1] * self.inv_axes2.y as f32
+            + u[2] * u[2] * self.inv_axes2.z as f32;
+        let (x, y) = Self::map_coords(u);
+        let taps = Self::taps(x, y);
+        let f: f32 = (0..4).map(|k| self.radius_factor[taps.0[k]] * taps.1[k]).sum();
+        (f / q.sqrt(), taps)
+    }
+
+    /// Whether a point (stomach frame, metres) lies inside the cavity.
+    pub fn contains(&self, p: &Vector3<f64>) -> bool {
+        let r = p.norm();
+        if r < 1e-12 {
+            return true;
+        }
+        let u = p / r;
+        r < f64::from(self.wall_radius([u.x as f32, u.y as f32, u.z as f32]).0)
+    }
+
+    /// Distance from `p` (stomach frame) to the wall along the direction away from the centre,
+    /// metres (negative outside): a clearance measure for trajectories.
+    pub fn clearance(&self, p: &Vector3<f64>) -> f64 {
+        let r = p.norm().max(1e-12);
+        let u = p / r;
+        f64::from(self.wall_radius([u.x as f32, u.y as f32, u.z as f32]).0) - r
+    }
+
+    /// The first wall point along the ray `origin + t dir` (stomach frame, `dir` unit), for an
+    /// origin inside the cavity. `None` if the origin is outside.
+    #[inline]
+    pub fn intersect(&self, origin: [f32; 3], dir: [f32; 3]) -> Option<Hit> {
+        self.intersect_from(origin, dir, None)
+    }
+
+    /// As [`Self::intersect`], starting the search at distance `guess` (for example the
+    /// neighbouring pixel's hit), which saves iterations where the wall is smooth.
+    #[inline]
+    pub fn intersect_from(&self, origin: [f32; 3], dir: [f32; 3], guess: Option<f32>) -> Option<Hit> {
+        let ia = [self.inv_axes2.x as f32, self.inv_axes2.y as f32, self.inv_axes2.z as f32];
+        // The base ellipsoid first: a t^2 + b t + c = 0, c < 0 inside.
+        let a = dir[0] * dir[0] * ia[0] + dir[1] * dir[1] * ia[1] + dir[2] * dir[2] * ia[2];
+        let b = 2.0 * (origin[0] * dir[0] * ia[0] + origin[1] * dir[1] * ia[1] + origin[2] * dir[2] * ia[2]);
+        let c = origin[0] * origin[0] * ia[0] + origin[1] * origin[1] * ia[1] + origin[2] * origin[2] * ia[2] - 1.0;
+        if c >= 0.0 {
+            return None;
+        }
+        let mut t = match guess {
+            Some(g) if g > 0.0 => g,
+            _ => (-b + (b * b - 4.0 * a * c).max(0.0).sqrt()) / (2.0 * a),
+        };
+        // Then the displaced wall, by a radial fixed point: with R the wall radius in the
+        // direction of the current point, the next t puts the point at distance R from the
+        // centre along the ray, t = -(o.d) + sqrt((o.d)^2 - |o|^2 + R^2). It converges fast
+        // because the displacement varies slowly across the wall.
+        let od = origin[0] * dir[0] + origin[1] * dir[1] + origin[2] * dir[2];
+        let oo = origin[0] * origin[0] + origin[1] * origin[1] + origin[2] * origin[2];
+        let mut p = [0f32; 3];
+        let mut taps = ([0usize; 4], [0f32; 4]);
+        for _ in 0..6 {
+            p = [origin[0] + t * dir[0], origin[1] + t * dir[1], origin[2] + t * dir[2]];
+            let r = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt().max(1e-9);
+            let (wall, tp) = self.wall_radius([p[0] / r, p[1] / r, p[2] / r]);
+            taps = tp;
+            if (r - wall).abs() < 5e-6 {
+                break;
+            }
+            t = -od + (od * od - oo + wall * wall).max(0.0).sqrt();
+        }
+        let (idx, w) = taps;
+        let mut albedo = [0f32; 3];
+        let mut specular = 0f32;
+        for k in 0..4 {
+            let texel = self.albedo[idx[k]];
+            albedo[0] += texel[0] * w[k];
+            albedo[1] += texel[1] * w[k];
+            albedo[2] += texel[2] * w[k];
+            specular += self.specular[idx[k]] * w[k];
+        }
+        Some(Hit { distance: t, point: p, albedo, specular })
+    }
+}
+
+/// `atan2` to about 2e-4 rad (a polynomial on [0, 1] and octant folding): a map texel spans
+/// 6e-3 rad, and the libm call costs several times more in the renderer's inner loop.
+#[inline]
+fn fast_atan2(y: f32, x: f32) -> f32 {
+    let (ax, ay) = (x.abs(), y.abs());
+    let (lo, hi) = if ax < ay { (ax, ay) } else { (ay, ax) };
+    if hi == 0.0 {
+        return 0.0;
+    }
+    let a = lo / hi;
+    let s = a * a;
+    let mut r = ((-0.046_496_474 * s + 0.159_314_22) * s - 0.327_622_76) * s * a + a;
+    if ay > ax {
+        r = std::f32::consts::FRAC_PI_2 - r;
+    }
+    if x < 0.0 {
+        r = std::f32::consts::PI - r;
+    }
+    if y < 0.0 { -r } else { r }
+}
+
+/// Rasterizes branching vessel trees into a coverage map in `[0, 1]`.
+///
+/// Each tree is a random walk on the unit sphere from a random root, turning smoothly, tapering,
+/// and forking in two thinner branches now and then; each step splats a Gaussian profile of the
+/// current width into the map (wider in azimuth near the poles, as the map stretches there).
+fn vessel_coverage(spec: &StomachSpec, rng: &mut Rng) -> Vec<f32> {
+    let mut coverage = vec![0f32; MAP_WIDTH * MAP_HEIGHT];
+    let texel_rad = std::f64::consts::PI / MAP_HEIGHT as f64;
+    let step = 0.6 * texel_rad * 2.0;
+    struct Branch {
+        pos: Vector3<f64>,
+        heading: Vector3<f64>,
+        width: f64,
+        steps_left: u32,
+    }
+    let mut stack: Vec<Branch> = Vec::new();
+    for _ in 0..spec.vessel_trees {
+        let pos = Vector3::new(rng.normal(), rng.normal(), rng.normal()).normalize();
+        let any = Vector3::new(rng.normal(), rng.normal(), rng.normal());
+        let heading = (any - pos * any.dot(&pos)).normalize();
+        let width = spec.vessel_width_rad * rng.range(0.6, 1.2);
+        stack.push(Branch { pos, heading, width, steps_left: (rng.range(0.5, 1.2) / step) as u32 });
+    }
+    let min_width = 1.2 * texel_rad;
+    let mut budget = 400_000u32;
+    while let Some(mut b) = stack.pop() {
+        let mut turn = 0.0f64;
+        while b.steps_left > 0 && b.width >= min_width && budget > 0 {
+            budget -= 1;
+            b.steps_left -= 1;
+            splat(&mut coverage, &b.pos, b.width, texel_rad);
+            turn = 0.85 * turn + 0.15 * rng.normal() * 0.6;
+            let side = b.pos.cross(&b.heading);
+            b.heading = (b.heading + side * (turn * 0.08)).normalize();
+            b.pos = (b.pos + b.heading * step).normalize();
+            b.heading = (b.heading - b.pos * b.heading.dot(&b.pos)).normalize();
+            b.width *= 0.9993;
+            if rng.uniform() < 0.02 {
+                let angle = rng.range(0.4, 0.9) * if rng.uniform() < 0.5 { 1.0 } else { -1.0 };
+                let side = b.pos.cross(&b.heading);
+                let heading = (b.heading * angle.cos() + side * angle.sin()).normalize();
+                let width = b.width * rng.range(0.55, 0.8);
+                stack.push(Branch { pos: b.pos, heading, width, steps_left: b.steps_left / 2 + 20 });
+                b.width *= 0.85;
+            }
+        }
+    }
+    coverage
+}
+
+fn splat(coverage: &mut [f32], u: &Vector3<f64>, width: f64, texel_rad: f64) {
+    let theta = u.x.clamp(-1.0, 1.0).acos();
+    let phi = u.z.atan2(u.y);
+    let cx = (phi + std::f64::consts::PI) / std::f64::consts::TAU * MAP_WIDTH as f64 - 0.5;
+    let cy = theta / std::f64::consts::PI * MAP_HEIGHT as f64 - 0.5;
+    let ry = (width / texel_rad).max(0.5);
+    let stretch = 1.0 / theta.sin().max(0.05);
+    let rx = (ry * stretch).min(64.0);
+    let (x0, x1) = ((cx - 2.0 * rx).floor() as i64, (cx + 2.0 * rx).ceil() as i64);
+    let (y0, y1) = ((cy - 2.0 * ry).floor() as i64, (cy + 2.0 * ry).ceil() as i64);
+    for y in y0.max(0)..=y1.min(MAP_HEIGHT as i64 - 1) {
+        let dy = (y as f64 - cy) / ry;
+        for x in x0..=x1 {
+            let dx = (x as f64 - cx) / rx;
+            let d2 = dx * dx + dy * dy;
+            if d2 > 4.0 {
+                continue;
+            }
+            // A vessel's cross-section: flat core, soft edge.
+            let v = (-(d2 * d2)).exp() as f32;
+            let k = y as usize * MAP_WIDTH + x.rem_euclid(MAP_WIDTH as i64) as usize;
+            if v > coverage[k] {
+                coverage[k] = v;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    #[test]
+    fn rays_from_inside_hit_the_wall() {
+        let s = Stomach::build(StomachSpec::preset(0).unwrap(), 1);
+        let o = [0.01f32, -0.005, 0.004];
+        for k in 0..200 {
+            let a = k as f32 * 0.7;
+            let b = k as f32 * 0.31;
+            let d = [a.cos() * b.sin(), a.sin() * b.sin(), b.cos()];
+            let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+            let d = [d[0] / n, d[1] / n, d[2] / n];
+            let hit = s.intersect(o, d).unwrap();
+            // The hit lies on the wall: |p| equals the wall radius there.
+            let p = Vector3::new(hit.point[0] as f64, hit.point[1] as f64, hit.point[2] as f64);
+            assert!(s.clearance(&p).abs() < 2e-5, "ray {k}: clearance {}", s.clearance(&p));
+            assert!(hit.distance > 0.0 && hit.distance < 0.1);
+        }
+        assert!(s.intersect([0.5, 0.0, 0.0], [1.0, 0.0, 0.0]).is_none());
+    }
+
+    #[test]
+    fn fast_atan2_is_accurate() {
+        let mut worst = 0f32;
+        for i in 0..2000 {
+            let a = i as f32 * 0.0031 - 3.1;
+            let (y, x) = (a.sin() * 0.7, a.cos() * 0.7);
+            worst = worst.max((fast_atan2(y, x) - y.atan2(x)).abs());
+        }
+        assert!(worst < 3e-4, "{worst}");
+    }
+
+    #[test]
+    fn stomachs_differ() {
+        let a = Stomach::build(StomachSpec::preset(0).unwrap(), 1);
+        let b = Stomach::build(StomachSpec::preset(1).unwrap(), 1);
+        let c = Stomach::build(StomachSpec::preset(0).unwrap(), 2);
+        assert_ne!(a.albedo, b.albedo);
+        assert_ne!(a.albedo, c.albedo);
+        let vessels = a.albedo.iter().filter(|t| t[1] < 0.16).count();
+        assert!(vessels > 1000, "too few vessel texels: {vessels}");
+        assert!(StomachSpec::preset(5).is_err());
+    }
+}
