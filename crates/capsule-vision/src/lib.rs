@@ -3,23 +3,34 @@
 //! dense optical flow, keyframe selection and flow quantisation for the network.
 //!
 //! No I/O framework and no gRPC here: the `preprocess` service and the CLI call these functions.
+//!
+//! | module | what |
+//! | --- | --- |
+//! | [`image`] | [`Plane`] (grey `f32`, 0..255 scale), PNG/JPEG/raw decoding, BT.601 grey |
+//! | [`conv`] | the shared separable-filter engine: borders, Gaussian kernels, box sums, resizes |
+//! | [`farneback`] | OpenCV-compatible Farneback flow, with reusable per-frame expansions |
+//! | [`mod@frangi`] | scikit-image-compatible Frangi vesselness and the vessel enhancement |
+//! | [`keyframe`] | the paper's five-step keyframe selection |
+//! | [`quantize`] | 1024-bin flow quantisation and reduction to the network's size |
+//! | [`pipeline`] | the whole per-frame path for one stream, with per-stage timings |
+//! | [`flow`], [`npy`] | `.flo` and `.npy` files, end-point error |
 
 pub mod conv;
 pub mod error;
 pub mod farneback;
 pub mod flow;
+pub mod frangi;
 pub mod image;
+pub mod keyframe;
 pub mod npy;
+pub mod pipeline;
+pub mod quantize;
 
 pub use error::{Result, VisionError};
 pub use farneback::{Farneback, FarnebackParams, PreparedFrame, calc_optical_flow_farneback};
 pub use flow::{FlowField, mean_endpoint_error};
-pub use image::{FrameBytes, Plane, RawFormat, decode, decode_frame, encoded_dimensions, from_raw};
-pub mod frangi;
 pub use frangi::{EnhanceParams, FrangiParams, enhance_vessels, frangi, frangi_parallel};
-pub mod keyframe;
-pub mod quantize;
+pub use image::{FrameBytes, Plane, RawFormat, decode, decode_frame, encoded_dimensions, from_raw};
 pub use keyframe::{DEFAULT_TAU, KeyframeDecision, KeyframeSelector};
-pub use quantize::{QuantizeParams, QuantizedFlow, quantize_flow, reduce_flow};
-pub mod pipeline;
 pub use pipeline::{FrameOutcome, FrameResult, Pipeline, PipelineConfig, StageTimings};
+pub use quantize::{QuantizeParams, QuantizedFlow, quantize_flow, reduce_flow};
