@@ -302,29 +302,23 @@ pub fn frangi_parallel(image: &Plane, params: &FrangiParams, threads: usize) -> 
 /// (checked against `f32::exp` in the tests); underflows to 0 beyond `t = 87`.
 #[inline]
 fn exp_neg(t: f32) -> f32 {
-    let t = t.clamp(0.0, 87.0); // NaN becomes 0 too (clamp keeps NaN; max below does not)
-    let t = if t.is_nan() { 0.0 } else { t };
-    let z = -t * std::f32::consts::LOG2_E;
-    let n = z.round_ties_even_fast();
+    // The 1.5 * 2^23 trick rounds to an integer and leaves it in the low mantissa bits, so
+    // the power of two is built with integer lane operations (no float-to-int conversion,
+    // which would not vectorise with Rust's saturating semantics).
+    const MAGIC: f32 = 12_582_912.0;
+    let t = t.clamp(0.0, 87.0);
+    let t = if t.is_nan() { 0.0 } else { t }; // clamp keeps NaN
+    let z = -t * std::f32::consts::LOG2_E; // in [-125.6, 0]
+    let r = z + MAGIC;
+    let n = r - MAGIC; // z rounded to an integer (as f32)
+    let n_int = (r.to_bits() as i32).wrapping_sub(MAGIC.to_bits() as i32); // same, as i32
     // x = -t - n ln 2 in [-ln2 / 2, ln2 / 2], with ln 2 split (Cody-Waite) so that the
     // reduction stays exact in f32; then e^x by its Taylor series to degree 6.
     let x = (-t - n * 0.693_359_4) - n * -2.121_944_4e-4;
     let p = 1.0 + x * (1.0 + x * (0.5 + x * (1.0 / 6.0 + x * (1.0 / 24.0 + x * (1.0 / 120.0 + x * (1.0 / 720.0))))));
-    let scale = f32::from_bits(((n as i32 + 127).max(0) as u32) << 23);
+    // n >= -126 here, so the biased exponent n + 127 is a normal one.
+    let scale = f32::from_bits(((n_int + 127) as u32) << 23);
     if t >= 87.0 { 0.0 } else { p * scale }
-}
-
-trait RoundFast {
-    fn round_ties_even_fast(self) -> Self;
-}
-
-impl RoundFast for f32 {
-    /// Rounds to an integer for |v| < 2^22 with the 1.5 * 2^23 trick (no libm call).
-    #[inline]
-    fn round_ties_even_fast(self) -> f32 {
-        const MAGIC: f32 = 12_582_912.0;
-        (self + MAGIC) - MAGIC
-    }
 }
 
 /// Vessel enhancement (the paper's Fig. 2): vessels are darkened in proportion to their
