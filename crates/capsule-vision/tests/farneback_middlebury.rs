@@ -151,3 +151,39 @@ fn square_is_exact_where_observable() {
         assert!(worst_corner <= SYNTHETIC_TOLERANCE, "{set}: {worst_corner}");
     }
 }
+
+#[test]
+fn gaussian_window_and_initial_flow() {
+    let a = load("middlebury/RubberWhale/frame10.png");
+    let b = load("middlebury/RubberWhale/frame11.png");
+    let gt = truth("middlebury/RubberWhale/flow10.flo");
+    // OPTFLOW_FARNEBACK_GAUSSIAN: OpenCV's docs recommend a larger window with it.
+    let gauss = FarnebackParams { gaussian_window: true, winsize: 17, ..FarnebackParams::OPENCV_DEFAULTS };
+    let fb = Farneback::new(gauss).unwrap();
+    let flow = fb.flow(&a, &b, None).unwrap();
+    let (epe_gauss, _) = mean_endpoint_error(&flow, &gt).unwrap();
+    println!("RubberWhale Gaussian window 17: EPE {epe_gauss:.4}");
+    assert!(epe_gauss < 0.36, "{epe_gauss}");
+    // OPTFLOW_USE_INITIAL_FLOW: starting from the box-window result and refining it again can
+    // only stay as good (within a few percent) as the result itself.
+    let fb = Farneback::new(FarnebackParams::OPENCV_DEFAULTS).unwrap();
+    let first = fb.flow(&a, &b, None).unwrap();
+    let (epe_first, _) = mean_endpoint_error(&first, &gt).unwrap();
+    let again = fb.flow(&a, &b, Some(&first)).unwrap();
+    let (epe_again, _) = mean_endpoint_error(&again, &gt).unwrap();
+    println!("RubberWhale initial flow: EPE {epe_first:.4} -> {epe_again:.4}");
+    assert!(epe_again < epe_first * 1.05, "{epe_again} vs {epe_first}");
+    // The initial flow is really used: one level, one iteration, from the ground truth (unknown
+    // pixels set to 0) beats the same from zero.
+    let one = FarnebackParams { levels: 0, iterations: 1, ..FarnebackParams::OPENCV_DEFAULTS };
+    let fb1 = Farneback::new(one).unwrap();
+    let known: Vec<f32> = gt.as_interleaved().iter().map(|&v| if v.abs() < 1e9 { v } else { 0.0 }).collect();
+    let init = FlowField::from_interleaved(gt.width(), gt.height(), known).unwrap();
+    let (from_zero, _) = mean_endpoint_error(&fb1.flow(&a, &b, None).unwrap(), &gt).unwrap();
+    let (from_truth, _) = mean_endpoint_error(&fb1.flow(&a, &b, Some(&init)).unwrap(), &gt).unwrap();
+    println!("one level, one iteration: EPE from zero {from_zero:.4}, from ground truth {from_truth:.4}");
+    assert!(from_truth < from_zero * 0.8, "{from_truth} vs {from_zero}");
+    // A wrong-size initial flow is an error, not a panic.
+    let small = FlowField::zeros(10, 10).unwrap();
+    assert!(fb.flow(&a, &b, Some(&small)).is_err());
+}
