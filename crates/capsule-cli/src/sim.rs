@@ -84,6 +84,9 @@ pub struct ContactSheetArgs {
     /// Which frame of each session to show.
     #[arg(long, default_value_t = 15)]
     frame: u64,
+    /// Scale the sheet to this width in pixels (default: full size, 320 per camera).
+    #[arg(long)]
+    width: Option<u32>,
 }
 
 fn threads(requested: Option<usize>) -> usize {
@@ -354,7 +357,14 @@ pub fn dataset(args: DatasetArgs) -> anyhow::Result<()> {
 }
 
 pub fn contact_sheet(args: ContactSheetArgs) -> anyhow::Result<()> {
-    let sheet = capsule_sim::contact_sheet(args.trajectory, args.seed, args.frame)?;
+    let mut sheet = capsule_sim::contact_sheet(args.trajectory, args.seed, args.frame)?;
+    if let Some(width) = args.width {
+        if width == 0 || width > sheet.width() {
+            bail!("--width must be 1-{}, got {width}", sheet.width());
+        }
+        let height = (u64::from(sheet.height()) * u64::from(width) / u64::from(sheet.width())).max(1) as u32;
+        sheet = image::imageops::resize(&sheet, width, height, image::imageops::FilterType::Triangle);
+    }
     sheet.save(&args.out).with_context(|| format!("cannot write {}", args.out.display()))?;
     eprintln!("wrote {}", args.out.display());
     Ok(())

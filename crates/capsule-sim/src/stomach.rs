@@ -4,8 +4,10 @@
 //! The cavity is star-shaped about its centre: in the stomach frame (world axes, origin at the
 //! centre) the wall in unit direction `u` lies at distance `R(u) = r_e(u) * (1 + h(u))`, where
 //! `r_e` is the ellipsoid's radius along `u` and `h` the fold/bump displacement. Surface maps
-//! (displacement, albedo, specular) are stored over spherical coordinates about the long (x)
-//! axis: polar angle `theta = acos(u_x)`, azimuth `phi = atan2(u_z, u_y)`.
+//! (displacement, albedo, specular) are stored as a cube map over directions from the centre:
+//! six faces of `FACE x FACE` texels, the face chosen by the direction's largest component, so a
+//! lookup needs one division and no trigonometry (the renderer does several per pixel). Lookups
+//! are bilinear within a face and clamp at its edges.
 
 use nalgebra::Vector3;
 
@@ -13,9 +15,10 @@ use crate::SimError;
 use crate::noise::{Rng, fbm};
 
 /// Map resolution along the azimuth (the polar resolution is half of it).
-const MAP_WIDTH: usize = 1024;
-const _: () = assert!(MAP_WIDTH.is_power_of_two());
-const MAP_HEIGHT: usize = MAP_WIDTH / 2;
+/// Texels along a cube-map face edge: 0.3 degrees per texel at a face centre, finer than a
+/// pixel of the widest camera at the wall.
+const FACE: usize = 384;
+const MAP_TEXELS: usize = 6 * FACE * FACE;
 
 /// Parameters of a stomach model.
 #[derive(Debug, Clone, PartialEq)]
@@ -160,10 +163,42 @@ pub struct Hit {
     pub specular: f32,
 }
 
-fn texel_direction(i: usize, j: usize) -> Vector3<f64> {
-    let phi = std::f64::consts::TAU * (i as f64 + 0.5) / MAP_WIDTH as f64 - std::f64::consts::PI;
-    let theta = std::f64::consts::PI * (j as f64 + 0.5) / MAP_HEIGHT as f64;
-    Vector3::new(theta.cos(), theta.sin() * phi.cos(), theta.sin() * phi.sin())
+/// Face `f` (0..6: +x, -x, +y, -y, +z, -z) and face coordinates `(a, b)` in [-1, 1] to the
+/// (unnormalized) direction they stand for.
+fn face_direction(f: usize, a: f64, b: f64) -> Vector3<f64> {
+    match f {
+        0 => Vector3::new(1.0, a, b),
+        1 => Vector3::new(-1.0, a, b),
+        2 => Vector3::new(a, 1.0, b),
+        3 => Vector3::new(a, -1.0, b),
+        4 => Vector3::new(a, b, 1.0),
+        _ => Vector3::new(a, b, -1.0),
+    }
+}
+
+/// Unit direction of texel `k` of the cube map.
+fn texel_direction(k: usize) -> Vector3<f64> {
+    let f = k / (FACE * FACE);
+    let (j, i) = ((k / FACE) % FACE, k % FACE);
+    let a = 2.0 * (i as f64 + 0.5) / FACE as f64 - 1.0;
+    let b = 2.0 * (j as f64 + 0.5) / FACE as f64 - 1.0;
+    face_direction(f, a, b).normalize()
+}
+
+/// Cube-map face and fractional texel coordinates (x along the face's first free axis, y along
+/// its second) of a non-zero direction `p`, normalized or not.
+#[inline]
+fn cube_coords(p: [f32; 3]) -> (usize, f32, f32) {
+    let (ax, ay, az) = (p[0].abs(), p[1].abs(), p[2].abs());
+    let (f, major, a, b) = if ax >= ay && ax >= az {
+        (usize::from(p[0] < 0.0), ax, p[1], p[2])
+    } else if ay >= az {
+        (2 + usize::from(p[1] < 0.0), ay, p[0], p[2])
+    } else {
+        (4 + usize::from(p[2] < 0.0), az, p[0], p[1])
+    };
+    let scale = 0.5 * FACE as f32 / major;
+    (f, a * scale + (0.5 * FACE as f32 - 0.5), b * scale + (0.5 * FACE as f32 - 0.5))
 }
 
 impl Stomach {
@@ -172,23 +207,22 @@ impl Stomach {
         let mut rng = Rng::new(seed ^ (u64::from(spec.id) << 32));
         let noise_seed = rng.next_u64();
         let fold_phase = rng.range(0.0, std::f64::consts::TAU);
-        let n = MAP_WIDTH * MAP_HEIGHT;
-        let mut radius_factor = vec![0f32; n];
-        let mut albedo = vec![[0f32; 3]; n];
-        let mut specular = vec![0f32; n];
-        for j in 0..MAP_HEIGHT {
-            for i in 0..MAP_WIDTH {
-                let u = texel_direction(i, j);
+        let mut radius_factor = vec![0f32; MAP_TEXELS];
+        let mut albedo = vec![[0f32; 3]; MAP_TEXELS];
+        let mut specular = vec![0f32; MAP_TEXELS];
+        {
+            for k in 0..MAP_TEXELS {
+                let u = texel_direction(k);
                 let p = [u.x, u.y, u.z];
                 let phi = u.z.atan2(u.y);
                 // Folds: ridges along the long axis, meandering with low-frequency noise, fading
                 // towards the poles where rugae converge.
                 let warp = 0.8 * fbm(noise_seed ^ 1, p, 1.5, 2);
                 let ridge = 0.5 + 0.5 * (f64::from(spec.fold_count) * phi + fold_phase + warp).sin();
-                let pole_fade = (1.0 - u.x * u.x).sqrt();
+                let pole_fade = 1.0 - u.x * u.x;
                 let h = spec.fold_depth * (ridge * ridge - 0.33) * pole_fade
                     + spec.bump_depth * fbm(noise_seed ^ 2, p, 4.0, 3);
-                radius_factor[j * MAP_WIDTH + i] = (1.0 + h) as f32;
+                radius_factor[k] = (1.0 + h) as f32;
                 // Mucosa: large blotches plus fine mottling (the texture optical flow tracks).
                 let blotch = fbm(noise_seed ^ 3, p, 3.0, 3);
                 let mottle = fbm(noise_seed ^ 4, p, 40.0, 3);
@@ -202,8 +236,8 @@ impl Stomach {
                     spec.mucosa_rgb[1] * shade * (1.0 - 0.10 * hue),
                     spec.mucosa_rgb[2] * shade,
                 ];
-                albedo[j * MAP_WIDTH + i] = rgb.map(|c| c.clamp(0.0, 1.0) as f32);
-                specular[j * MAP_WIDTH + i] = (spec.specular * (0.6 + 0.4 * fbm(noise_seed ^ 6, p, 8.0, 2))) as f32;
+                albedo[k] = rgb.map(|c| c.clamp(0.0, 1.0) as f32);
+                specular[k] = (spec.specular * (0.6 + 0.4 * fbm(noise_seed ^ 6, p, 8.0, 2))) as f32;
             }
         }
         let coverage = vessel_coverage(spec, &mut rng);
@@ -233,48 +267,41 @@ impl Stomach {
         self.centre
     }
 
-    /// Map coordinates (fractional texel indices) of unit direction `u` (stomach frame).
+    /// Bilinear weights and the four texel indices around a point of face `f` (clamped to the
+    /// face).
     #[inline]
-    fn map_coords(u: [f32; 3]) -> (f32, f32) {
-        let theta = fast_atan2((u[1] * u[1] + u[2] * u[2]).sqrt(), u[0]);
-        let phi = fast_atan2(u[2], u[1]);
-        let x = (phi + std::f32::consts::PI) * (MAP_WIDTH as f32 / std::f32::consts::TAU) - 0.5;
-        let y = theta * (MAP_HEIGHT as f32 / std::f32::consts::PI) - 0.5;
-        (x, y)
-    }
-
-    /// Bilinear weights and the four texel indices around map coordinates (wrapping in azimuth,
-    /// clamping at the poles).
-    #[inline]
-    fn taps(x: f32, y: f32) -> ([usize; 4], [f32; 4]) {
-        // floor without a libm call: truncate, then step down for negative fractions.
-        let floor = |v: f32| {
-            let t = v as i32;
-            t - i32::from((t as f32) > v)
-        };
-        let (x0, y0) = (floor(x), floor(y));
+    fn taps(f: usize, x: f32, y: f32) -> ([usize; 4], [f32; 4]) {
+        let last = (FACE - 1) as f32;
+        let (x, y) = (x.clamp(0.0, last), y.clamp(0.0, last));
+        // Non-negative now, so truncation is floor.
+        let (x0, y0) = (x as usize, y as usize);
         let (fx, fy) = (x - x0 as f32, y - y0 as f32);
-        // MAP_WIDTH is a power of two: wrapping is a mask.
-        let xi0 = (x0 & (MAP_WIDTH as i32 - 1)) as usize;
-        let xi1 = (xi0 + 1) & (MAP_WIDTH - 1);
-        let yi0 = y0.clamp(0, MAP_HEIGHT as i32 - 1) as usize;
-        let yi1 = (y0 + 1).clamp(0, MAP_HEIGHT as i32 - 1) as usize;
+        let (x1, y1) = ((x0 + 1).min(FACE - 1), (y0 + 1).min(FACE - 1));
+        let base = f * FACE * FACE;
         (
-            [yi0 * MAP_WIDTH + xi0, yi0 * MAP_WIDTH + xi1, yi1 * MAP_WIDTH + xi0, yi1 * MAP_WIDTH + xi1],
+            [base + y0 * FACE + x0, base + y0 * FACE + x1, base + y1 * FACE + x0, base + y1 * FACE + x1],
             [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy],
         )
     }
 
-    /// Wall distance from the centre along unit direction `u`, with the map coordinates used.
+    /// Squared wall distance from the centre along the direction of `p` (any non-zero point,
+    /// stomach frame), with the map taps used: `R^2 = |p|^2 (1 + h)^2 / (p^T A p)`, where
+    /// `A = diag(1/a^2)`.
     #[inline]
-    fn wall_radius(&self, u: [f32; 3]) -> (f32, ([usize; 4], [f32; 4])) {
-        let q = u[0] * u[0] * self.inv_axes2.x as f32
-            + u[1] * u[1] * self.inv_axes2.y as f32
-            + u[2] * u[2] * self.inv_axes2.z as f32;
-        let (x, y) = Self::map_coords(u);
-        let taps = Self::taps(x, y);
-        let f: f32 = (0..4).map(|k| self.radius_factor[taps.0[k]] * taps.1[k]).sum();
-        (f / q.sqrt(), taps)
+    fn wall_radius2(&self, p: [f32; 3]) -> (f32, ([usize; 4], [f32; 4])) {
+        let pp = p[0] * p[0] + p[1] * p[1] + p[2] * p[2];
+        let pap = p[0] * p[0] * self.inv_axes2.x as f32
+            + p[1] * p[1] * self.inv_axes2.y as f32
+            + p[2] * p[2] * self.inv_axes2.z as f32;
+        let (f, x, y) = cube_coords(p);
+        let taps = Self::taps(f, x, y);
+        let g: f32 = (0..4).map(|k| self.radius_factor[taps.0[k]] * taps.1[k]).sum();
+        (pp * g * g / pap, taps)
+    }
+
+    /// Wall distance from the centre along the direction of `p`.
+    fn wall_radius(&self, p: [f32; 3]) -> f32 {
+        self.wall_radius2(p).0.sqrt()
     }
 
     /// Whether a point (stomach frame, metres) lies inside the cavity.
@@ -283,16 +310,17 @@ impl Stomach {
         if r < 1e-12 {
             return true;
         }
-        let u = p / r;
-        r < f64::from(self.wall_radius([u.x as f32, u.y as f32, u.z as f32]).0)
+        r < f64::from(self.wall_radius([p.x as f32, p.y as f32, p.z as f32]))
     }
 
     /// Distance from `p` (stomach frame) to the wall along the direction away from the centre,
     /// metres (negative outside): a clearance measure for trajectories.
     pub fn clearance(&self, p: &Vector3<f64>) -> f64 {
-        let r = p.norm().max(1e-12);
-        let u = p / r;
-        f64::from(self.wall_radius([u.x as f32, u.y as f32, u.z as f32]).0) - r
+        let r = p.norm();
+        if r < 1e-12 {
+            return f64::from(self.wall_radius([1.0, 0.0, 0.0]));
+        }
+        f64::from(self.wall_radius([p.x as f32, p.y as f32, p.z as f32])) - r
     }
 
     /// The first wall point along the ray `origin + t dir` (stomach frame, `dir` unit), for an
@@ -328,13 +356,17 @@ impl Stomach {
         let mut taps = ([0usize; 4], [0f32; 4]);
         for _ in 0..6 {
             p = [origin[0] + t * dir[0], origin[1] + t * dir[1], origin[2] + t * dir[2]];
-            let r = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt().max(1e-9);
-            let (wall, tp) = self.wall_radius([p[0] / r, p[1] / r, p[2] / r]);
-            taps = tp;
-            if (r - wall).abs() < 5e-6 {
+            let r2 = p[0] * p[0] + p[1] * p[1] + p[2] * p[2];
+            if r2 < 1e-18 {
                 break;
             }
-            t = -od + (od * od - oo + wall * wall).max(0.0).sqrt();
+            let (wall2, tp) = self.wall_radius2(p);
+            taps = tp;
+            // |r - R| < 5 um, from the squares: |r^2 - R^2| = |r - R| (r + R) ~ 2 R |r - R|.
+            if (r2 - wall2).abs() < 1e-5 * wall2.sqrt() {
+                break;
+            }
+            t = -od + (od * od - oo + wall2).max(0.0).sqrt();
         }
         let (idx, w) = taps;
         let mut albedo = [0f32; 3];
@@ -350,35 +382,15 @@ impl Stomach {
     }
 }
 
-/// `atan2` to about 2e-4 rad (a polynomial on [0, 1] and octant folding): a map texel spans
-/// 6e-3 rad, and the libm call costs several times more in the renderer's inner loop.
-#[inline]
-fn fast_atan2(y: f32, x: f32) -> f32 {
-    let (ax, ay) = (x.abs(), y.abs());
-    let (lo, hi) = if ax < ay { (ax, ay) } else { (ay, ax) };
-    if hi == 0.0 {
-        return 0.0;
-    }
-    let a = lo / hi;
-    let s = a * a;
-    let mut r = ((-0.046_496_474 * s + 0.159_314_22) * s - 0.327_622_76) * s * a + a;
-    if ay > ax {
-        r = std::f32::consts::FRAC_PI_2 - r;
-    }
-    if x < 0.0 {
-        r = std::f32::consts::PI - r;
-    }
-    if y < 0.0 { -r } else { r }
-}
-
 /// Rasterizes branching vessel trees into a coverage map in `[0, 1]`.
 ///
 /// Each tree is a random walk on the unit sphere from a random root, turning smoothly, tapering,
 /// and forking in two thinner branches now and then; each step splats a Gaussian profile of the
 /// current width into the map (wider in azimuth near the poles, as the map stretches there).
 fn vessel_coverage(spec: &StomachSpec, rng: &mut Rng) -> Vec<f32> {
-    let mut coverage = vec![0f32; MAP_WIDTH * MAP_HEIGHT];
-    let texel_rad = std::f64::consts::PI / MAP_HEIGHT as f64;
+    let mut coverage = vec![0f32; MAP_TEXELS];
+    // Angular size of a texel at a face centre.
+    let texel_rad = 2.0 / FACE as f64;
     let step = 0.6 * texel_rad * 2.0;
     struct Branch {
         pos: Vector3<f64>,
@@ -404,7 +416,7 @@ fn vessel_coverage(spec: &StomachSpec, rng: &mut Rng) -> Vec<f32> {
             splat(&mut coverage, &b.pos, b.width, texel_rad);
             turn = 0.85 * turn + 0.15 * rng.normal() * 0.6;
             let side = b.pos.cross(&b.heading);
-            b.heading = (b.heading + side * (turn * 0.08)).normalize();
+            b.heading = (b.heading + side * (turn * 0.18)).normalize();
             b.pos = (b.pos + b.heading * step).normalize();
             b.heading = (b.heading - b.pos * b.heading.dot(&b.pos)).normalize();
             b.width *= 0.9993;
@@ -422,26 +434,26 @@ fn vessel_coverage(spec: &StomachSpec, rng: &mut Rng) -> Vec<f32> {
 }
 
 fn splat(coverage: &mut [f32], u: &Vector3<f64>, width: f64, texel_rad: f64) {
-    let theta = u.x.clamp(-1.0, 1.0).acos();
-    let phi = u.z.atan2(u.y);
-    let cx = (phi + std::f64::consts::PI) / std::f64::consts::TAU * MAP_WIDTH as f64 - 0.5;
-    let cy = theta / std::f64::consts::PI * MAP_HEIGHT as f64 - 0.5;
-    let ry = (width / texel_rad).max(0.5);
-    let stretch = 1.0 / theta.sin().max(0.05);
-    let rx = (ry * stretch).min(64.0);
-    let (x0, x1) = ((cx - 2.0 * rx).floor() as i64, (cx + 2.0 * rx).ceil() as i64);
-    let (y0, y1) = ((cy - 2.0 * ry).floor() as i64, (cy + 2.0 * ry).ceil() as i64);
-    for y in y0.max(0)..=y1.min(MAP_HEIGHT as i64 - 1) {
-        let dy = (y as f64 - cy) / ry;
+    let (f, cx, cy) = cube_coords([u.x as f32, u.y as f32, u.z as f32]);
+    let (cx, cy) = (f64::from(cx), f64::from(cy));
+    // Texels shrink in angle away from the face centre by about (1 + a^2 + b^2)^(-3/4).
+    let (a, b) = ((cx + 0.5) / (0.5 * FACE as f64) - 1.0, (cy + 0.5) / (0.5 * FACE as f64) - 1.0);
+    let local = texel_rad * (1.0 + a * a + b * b).powf(-0.75);
+    let r = (width / local).clamp(0.5, 24.0);
+    let (x0, x1) = ((cx - 2.0 * r).floor().max(0.0) as usize, ((cx + 2.0 * r).ceil() as usize).min(FACE - 1));
+    let (y0, y1) = ((cy - 2.0 * r).floor().max(0.0) as usize, ((cy + 2.0 * r).ceil() as usize).min(FACE - 1));
+    let base = f * FACE * FACE;
+    for y in y0..=y1 {
+        let dy = (y as f64 - cy) / r;
         for x in x0..=x1 {
-            let dx = (x as f64 - cx) / rx;
+            let dx = (x as f64 - cx) / r;
             let d2 = dx * dx + dy * dy;
             if d2 > 4.0 {
                 continue;
             }
             // A vessel's cross-section: flat core, soft edge.
             let v = (-(d2 * d2)).exp() as f32;
-            let k = y as usize * MAP_WIDTH + x.rem_euclid(MAP_WIDTH as i64) as usize;
+            let k = base + y * FACE + x;
             if v > coverage[k] {
                 coverage[k] = v;
             }
@@ -471,17 +483,6 @@ mod tests {
             assert!(hit.distance > 0.0 && hit.distance < 0.1);
         }
         assert!(s.intersect([0.5, 0.0, 0.0], [1.0, 0.0, 0.0]).is_none());
-    }
-
-    #[test]
-    fn fast_atan2_is_accurate() {
-        let mut worst = 0f32;
-        for i in 0..2000 {
-            let a = i as f32 * 0.0031 - 3.1;
-            let (y, x) = (a.sin() * 0.7, a.cos() * 0.7);
-            worst = worst.max((fast_atan2(y, x) - y.atan2(x)).abs());
-        }
-        assert!(worst < 3e-4, "{worst}");
     }
 
     #[test]
