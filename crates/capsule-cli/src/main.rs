@@ -6,6 +6,7 @@ use clap::{Parser, Subcommand};
 
 mod sim;
 mod traj;
+mod vision;
 
 /// Capsule endoscope localization: tools for trajectories, sessions and the service cluster.
 #[derive(Debug, Parser)]
@@ -28,6 +29,12 @@ enum Command {
     Dataset(sim::DatasetArgs),
     /// Render one frame of every stomach x camera into a PNG, to see what the data looks like.
     ContactSheet(sim::ContactSheetArgs),
+    /// Farneback dense optical flow between two images (OpenCV's parameters), written as a
+    /// Middlebury .flo, and/or its end-point error against a ground truth.
+    Flow(vision::FlowArgs),
+    /// Multi-scale Frangi vesselness of an image, written as a float32 .npy, called like
+    /// scikit-image's `filters.frangi`.
+    Vessels(vision::VesselsArgs),
 }
 
 fn main() -> ExitCode {
@@ -37,6 +44,8 @@ fn main() -> ExitCode {
         Command::Simulate(args) => sim::simulate(args),
         Command::Dataset(args) => sim::dataset(args),
         Command::ContactSheet(args) => sim::contact_sheet(args),
+        Command::Flow(args) => vision::flow(args),
+        Command::Vessels(args) => vision::vessels(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
