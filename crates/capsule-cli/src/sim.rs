@@ -87,6 +87,9 @@ pub struct ContactSheetArgs {
     /// Scale the sheet to this width in pixels (default: full size, 320 per camera).
     #[arg(long)]
     width: Option<u32>,
+    /// Rendering threads (default: every core).
+    #[arg(long)]
+    threads: Option<usize>,
 }
 
 fn threads(requested: Option<usize>) -> usize {
@@ -357,7 +360,13 @@ pub fn dataset(args: DatasetArgs) -> anyhow::Result<()> {
 }
 
 pub fn contact_sheet(args: ContactSheetArgs) -> anyhow::Result<()> {
-    let mut sheet = capsule_sim::contact_sheet(args.trajectory, args.seed, args.frame)?;
+    let bar = ProgressBar::new((STOMACHS.len() * CAMERAS.len()) as u64);
+    if let Ok(style) = ProgressStyle::with_template("contact sheet [{bar:30}] {pos}/{len} tiles, eta {eta}") {
+        bar.set_style(style.progress_chars("=> "));
+    }
+    let mut sheet =
+        capsule_sim::contact_sheet(args.trajectory, args.seed, args.frame, threads(args.threads), &|| bar.inc(1))?;
+    bar.finish_and_clear();
     if let Some(width) = args.width {
         if width == 0 || width > sheet.width() {
             bail!("--width must be 1-{}, got {width}", sheet.width());
