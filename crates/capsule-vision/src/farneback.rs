@@ -112,6 +112,43 @@ impl FarnebackParams {
     }
 }
 
+/// OpenCV's `OPTFLOW_USE_INITIAL_FLOW` flag bit.
+pub const OPTFLOW_USE_INITIAL_FLOW: i32 = 4;
+/// OpenCV's `OPTFLOW_FARNEBACK_GAUSSIAN` flag bit.
+pub const OPTFLOW_FARNEBACK_GAUSSIAN: i32 = 256;
+
+impl FarnebackParams {
+    /// Parameters from OpenCV's positional arguments (`levels` as OpenCV counts them, the number
+    /// of levels above full resolution; `flags` may hold [`OPTFLOW_FARNEBACK_GAUSSIAN`];
+    /// [`OPTFLOW_USE_INITIAL_FLOW`] is expressed by passing an initial flow instead). Validated.
+    pub fn from_opencv(
+        pyr_scale: f64,
+        levels: i32,
+        winsize: i32,
+        iterations: i32,
+        poly_n: i32,
+        poly_sigma: f64,
+        flags: i32,
+    ) -> Result<Self> {
+        let count =
+            |name: &'static str, v: i32| usize::try_from(v).map_err(|_| invalid(name, format!("{v} is negative")));
+        if flags & !(OPTFLOW_USE_INITIAL_FLOW | OPTFLOW_FARNEBACK_GAUSSIAN) != 0 {
+            return Err(invalid("flags", format!("{flags:#x} has unknown bits")));
+        }
+        let p = FarnebackParams {
+            pyr_scale,
+            levels: count("levels", levels)?,
+            winsize: count("winsize", winsize)?,
+            iterations: count("iterations", iterations)?,
+            poly_n: count("poly_n", poly_n)?,
+            poly_sigma,
+            gaussian_window: flags & OPTFLOW_FARNEBACK_GAUSSIAN != 0,
+        };
+        p.validate()?;
+        Ok(p)
+    }
+}
+
 impl Default for FarnebackParams {
     fn default() -> Self {
         Self::OPENCV_DEFAULTS
@@ -675,6 +712,17 @@ mod tests {
         assert!(Farneback::new(p).is_err());
         p.pyr_scale = f64::NAN;
         assert!(Farneback::new(p).is_err());
+    }
+
+    #[test]
+    fn opencv_positional_arguments() {
+        let p = FarnebackParams::from_opencv(0.5, 5, 13, 10, 5, 1.1, 0).unwrap();
+        assert_eq!(p, FarnebackParams::OPENCV_DEFAULTS);
+        let g = FarnebackParams::from_opencv(0.5, 3, 15, 3, 5, 1.2, OPTFLOW_FARNEBACK_GAUSSIAN).unwrap();
+        assert!(g.gaussian_window);
+        assert!(FarnebackParams::from_opencv(0.5, -1, 13, 10, 5, 1.1, 0).is_err());
+        assert!(FarnebackParams::from_opencv(0.5, 5, 13, 10, 5, 1.1, 1).is_err());
+        assert!(FarnebackParams::from_opencv(0.5, 5, 13, 10, 6, 1.1, 0).is_err());
     }
 
     #[test]

@@ -27,7 +27,10 @@ pub mod pipeline;
 pub mod quantize;
 
 pub use error::{Result, VisionError};
-pub use farneback::{Farneback, FarnebackParams, PreparedFrame, calc_optical_flow_farneback};
+pub use farneback::{
+    Farneback, FarnebackParams, OPTFLOW_FARNEBACK_GAUSSIAN, OPTFLOW_USE_INITIAL_FLOW, PreparedFrame,
+    calc_optical_flow_farneback,
+};
 pub use flow::{FlowField, mean_endpoint_error};
 pub use frangi::{EnhanceParams, FrangiParams, enhance_vessels, frangi, frangi_parallel};
 pub use image::{FrameBytes, Plane, RawFormat, decode, decode_frame, encoded_dimensions, from_raw};
