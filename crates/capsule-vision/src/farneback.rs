@@ -624,63 +624,51 @@ fn update_matrices_row(
     out: &mut [[f32; 5]],
 ) {
     let (w, h) = (r0.width, r0.height);
-    {
-        let c0 = &r0.coeffs[y * w..(y + 1) * w];
-        let x0 = &r0.cross[y * w..(y + 1) * w];
-        let (ur, vr) = (u.row(y), v.row(y));
-        let items = out.iter_mut().zip(c0.iter().zip(x0)).zip(ur.iter().zip(vr)).zip(col_w).enumerate();
-        for (x, (((out_px, (&p0, &q0)), (&dx, &dy)), &wx)) in items {
-            let fx = x as f32 + dx;
-            let fy = y as f32 + dy;
-            let ix = floor_i32(fx);
-            let iy = floor_i32(fy);
-            let (mut bx, mut by, mut axx, mut ayy, mut axy);
-            // `0 <= ix < w - 1` and `0 <= iy < h - 1`: the 2x2 neighbourhood is inside.
-            if (ix as u32) < (w - 1) as u32 && (iy as u32) < (h - 1) as u32 {
-                let (ax, ay) = (fx - ix as f32, fy - iy as f32);
-                let i = iy as usize * w + ix as usize;
-                let (t0, t1) = (r1.coeffs[i], r1.coeffs[i + 1]);
-                let (b0, b1) = (r1.coeffs[i + w], r1.coeffs[i + w + 1]);
-                let mut s = [0.0f32; 4];
-                for c in 0..4 {
-                    let t = t0[c] + ax * (t1[c] - t0[c]);
-                    let b = b0[c] + ax * (b1[c] - b0[c]);
-                    s[c] = t + ay * (b - t);
-                }
-                let cr = &r1.cross;
-                let t = cr[i] + ax * (cr[i + 1] - cr[i]);
-                let b = cr[i + w] + ax * (cr[i + w + 1] - cr[i + w]);
-                let sxy = t + ay * (b - t);
-                bx = (p0[0] - s[0]) * 0.5;
-                by = (p0[1] - s[1]) * 0.5;
-                axx = (p0[2] + s[2]) * 0.5;
-                ayy = (p0[3] + s[3]) * 0.5;
-                axy = (q0 + sxy) * 0.25;
-            } else {
-                bx = p0[0] * 0.5;
-                by = p0[1] * 0.5;
-                axx = p0[2];
-                ayy = p0[3];
-                axy = q0 * 0.5;
+    let c0 = &r0.coeffs[y * w..(y + 1) * w];
+    let x0 = &r0.cross[y * w..(y + 1) * w];
+    let (ur, vr) = (u.row(y), v.row(y));
+    // Pass 1 (gathers): the second image's coefficients at the displaced positions, stored in
+    // `out` for now. Outside, OpenCV uses only the first image's terms: that is b = 0 and
+    // A = A1 for the second image's contribution, so pass 2 needs no branch.
+    let items = out.iter_mut().zip(c0.iter().zip(x0)).zip(ur.iter().zip(vr)).enumerate();
+    for (x, ((sample, (&p0, &q0)), (&dx, &dy))) in items {
+        let fx = x as f32 + dx;
+        let fy = y as f32 + dy;
+        let ix = floor_i32(fx);
+        let iy = floor_i32(fy);
+        // `0 <= ix < w - 1` and `0 <= iy < h - 1`: the 2x2 neighbourhood is inside.
+        *sample = if (ix as u32) < (w - 1) as u32 && (iy as u32) < (h - 1) as u32 {
+            let (ax, ay) = (fx - ix as f32, fy - iy as f32);
+            let i = iy as usize * w + ix as usize;
+            let (t0, t1) = (r1.coeffs[i], r1.coeffs[i + 1]);
+            let (b0, b1) = (r1.coeffs[i + w], r1.coeffs[i + w + 1]);
+            let mut s = [0.0f32; 4];
+            for c in 0..4 {
+                let t = t0[c] + ax * (t1[c] - t0[c]);
+                let b = b0[c] + ax * (b1[c] - b0[c]);
+                s[c] = t + ay * (b - t);
             }
-            bx += axx * dx + axy * dy;
-            by += axy * dx + ayy * dy;
-            let sc = wx * wy;
-            if sc != 1.0 {
-                bx *= sc;
-                by *= sc;
-                axx *= sc;
-                ayy *= sc;
-                axy *= sc;
-            }
-            *out_px = [
-                axx * axx + axy * axy,
-                (axx + ayy) * axy,
-                ayy * ayy + axy * axy,
-                axx * bx + axy * by,
-                axy * bx + ayy * by,
-            ];
-        }
+            let cr = &r1.cross;
+            let t = cr[i] + ax * (cr[i + 1] - cr[i]);
+            let b = cr[i + w] + ax * (cr[i + w + 1] - cr[i + w]);
+            [s[0], s[1], s[2], s[3], t + ay * (b - t)]
+        } else {
+            [0.0, 0.0, p0[2], p0[3], q0]
+        };
+    }
+    // Pass 2 (branch-free arithmetic): the five products.
+    let items = out.iter_mut().zip(c0.iter().zip(x0)).zip(ur.iter().zip(vr)).zip(col_w);
+    for (((px, (&p0, &q0)), (&dx, &dy)), &wx) in items {
+        let s = *px;
+        let sc = wx * wy;
+        let axx = (p0[2] + s[2]) * 0.5 * sc;
+        let ayy = (p0[3] + s[3]) * 0.5 * sc;
+        let axy = (q0 + s[4]) * 0.25 * sc;
+        // db = (b1 - b2) / 2 + A d, with A and db both attenuated near the border.
+        let bx = (p0[0] - s[0]) * 0.5 * sc + axx * dx + axy * dy;
+        let by = (p0[1] - s[1]) * 0.5 * sc + axy * dx + ayy * dy;
+        *px =
+            [axx * axx + axy * axy, (axx + ayy) * axy, ayy * ayy + axy * axy, axx * bx + axy * by, axy * bx + ayy * by];
     }
 }
 
