@@ -1,0 +1,87 @@
+//! Typed server configuration shared by every service.
+//!
+//! Services `#[command(flatten)]` [`ServerArgs`] into their own clap `Args`, so every binary has
+//! the same flags and environment variables. Environment variable names are generic
+//! (`CAPSULE_GRPC_ADDR`, ...): each service runs in its own deployment with its own
+//! environment; an all-in-one process builds the configs in code instead.
+
+use std::net::SocketAddr;
+use std::time::Duration;
+
+/// Default gRPC listen address.
+pub const DEFAULT_GRPC_ADDR: &str = "127.0.0.1:50051";
+/// Default HTTP/2 `SETTINGS_MAX_CONCURRENT_STREAMS` per connection.
+pub const DEFAULT_MAX_CONCURRENT_STREAMS: u32 = 64;
+/// Default largest decoded (and encoded) message, bytes (tonic's own default is 4 MiB).
+pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 16 << 20;
+/// Default time given to open streams to finish after shutdown is asked for, milliseconds.
+pub const DEFAULT_SHUTDOWN_GRACE_MS: u64 = 5_000;
+
+/// Where and how a service listens.
+#[derive(Debug, Clone, PartialEq, Eq, clap::Args)]
+pub struct ServerArgs {
+    /// gRPC listen address (port 0: any free port; the bound address is logged).
+    #[arg(long = "grpc-addr", env = "CAPSULE_GRPC_ADDR", default_value = DEFAULT_GRPC_ADDR)]
+    pub grpc_addr: SocketAddr,
+    /// Prometheus metrics address (HTTP, `GET /metrics`); off when absent.
+    #[arg(long = "metrics-addr", env = "CAPSULE_METRICS_ADDR")]
+    pub metrics_addr: Option<SocketAddr>,
+    /// HTTP/2 concurrent streams allowed per connection.
+    #[arg(long, env = "CAPSULE_MAX_CONCURRENT_STREAMS", default_value_t = DEFAULT_MAX_CONCURRENT_STREAMS)]
+    pub max_concurrent_streams: u32,
+    /// Largest gRPC message accepted or sent, bytes.
+    #[arg(long, env = "CAPSULE_MAX_MESSAGE_BYTES", default_value_t = DEFAULT_MAX_MESSAGE_BYTES)]
+    pub max_message_bytes: usize,
+    /// After shutdown is asked for, how long open streams may take to finish, milliseconds.
+    #[arg(long, env = "CAPSULE_SHUTDOWN_GRACE_MS", default_value_t = DEFAULT_SHUTDOWN_GRACE_MS)]
+    pub shutdown_grace_ms: u64,
+}
+
+impl ServerArgs {
+    /// Loopback, port 0 for gRPC (and for metrics when `with_metrics`): what tests use.
+    pub fn loopback_any_port(with_metrics: bool) -> Self {
+        let any = SocketAddr::from(([127, 0, 0, 1], 0));
+        Self { grpc_addr: any, metrics_addr: with_metrics.then_some(any), ..Self::default() }
+    }
+
+    /// The shutdown grace period.
+    pub fn shutdown_grace(&self) -> Duration {
+        Duration::from_millis(self.shutdown_grace_ms)
+    }
+}
+
+impl Default for ServerArgs {
+    fn default() -> Self {
+        Self {
+            grpc_addr: SocketAddr::from(([127, 0, 0, 1], 50051)),
+            metrics_addr: None,
+            max_concurrent_streams: DEFAULT_MAX_CONCURRENT_STREAMS,
+            max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
+            shutdown_grace_ms: DEFAULT_SHUTDOWN_GRACE_MS,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use clap::Parser;
+
+    use super::*;
+
+    #[derive(Debug, Parser)]
+    struct Cli {
+        #[command(flatten)]
+        server: ServerArgs,
+    }
+
+    #[test]
+    fn defaults_match_the_constants() {
+        let cli = Cli::try_parse_from(["x"]).unwrap();
+        assert_eq!(cli.server.grpc_addr, DEFAULT_GRPC_ADDR.parse().unwrap());
+        assert_eq!(cli.server, ServerArgs { grpc_addr: cli.server.grpc_addr, ..ServerArgs::default() });
+        let cli = Cli::try_parse_from(["x", "--grpc-addr", "0.0.0.0:0", "--metrics-addr", "127.0.0.1:9100"]).unwrap();
+        assert_eq!(cli.server.grpc_addr.port(), 0);
+        assert_eq!(cli.server.metrics_addr.unwrap().port(), 9100);
+    }
+}

@@ -1,0 +1,39 @@
+//! What every gRPC service of the capsule cluster shares (preprocess, magloc, fusion, trainer).
+//!
+//! | need | here |
+//! | --- | --- |
+//! | serve tonic services with `grpc.health.v1.Health` (SERVING) and server reflection (v1, every `capsule.v1` file), port 0 allowed, graceful shutdown | [`GrpcServer`] -> [`ServerHandle`] |
+//! | typed config: clap derive, `env` fallbacks, named default constants, `Default` for tests | [`ServerArgs`] (flatten it into a service's own `Args`) |
+//! | CPU-heavy work off the async reactor, bounded | [`CpuPool`] ([`CpuPool::run`]) |
+//! | counters, gauges (in-flight streams), latency histograms (p50/p99), Prometheus text over HTTP | [`metrics`] |
+//! | a shutdown signal services can watch to end long streams | [`Shutdown`] |
+//!
+//! A service crate builds its tonic service, then:
+//!
+//! ```no_run
+//! # async fn example(svc: capsule_proto::v1::magnetic_localizer_server::MagneticLocalizerServer<impl capsule_proto::v1::magnetic_localizer_server::MagneticLocalizer>) -> Result<(), capsule_service::ServiceError> {
+//! use capsule_service::{GrpcServer, ServerArgs, metrics::Registry};
+//! let registry = Registry::new("magloc");
+//! let handle = GrpcServer::new(ServerArgs::default(), registry)
+//!     .add_service(svc)
+//!     .start(async { let _ = tokio::signal::ctrl_c().await; })
+//!     .await?;
+//! println!("listening on {}", handle.local_addr());
+//! handle.wait().await
+//! # }
+//! ```
+
+mod config;
+mod cpu;
+mod error;
+pub mod metrics;
+mod server;
+mod shutdown;
+
+pub use config::{
+    DEFAULT_GRPC_ADDR, DEFAULT_MAX_CONCURRENT_STREAMS, DEFAULT_MAX_MESSAGE_BYTES, DEFAULT_SHUTDOWN_GRACE_MS, ServerArgs,
+};
+pub use cpu::{CpuError, CpuPool, CpuTiming};
+pub use error::ServiceError;
+pub use server::{GrpcServer, ServerHandle, ShutdownTrigger};
+pub use shutdown::Shutdown;

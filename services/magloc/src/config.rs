@@ -1,0 +1,100 @@
+//! The service's typed configuration: clap derive with `env` fallbacks, defaults as constants.
+
+use capsule_service::ServerArgs;
+
+/// Default cap on concurrent `Track` streams (the whole service); beyond it `RESOURCE_EXHAUSTED`.
+pub const DEFAULT_MAX_STREAMS: usize = 64;
+/// Default capacity of each stream's response queue (poses computed but not yet sent). When it
+/// is full the stream stops reading samples, so HTTP/2 flow control slows a fast client.
+pub const DEFAULT_RESPONSE_BUFFER: usize = 16;
+/// Default number of fits running at once (0: one per core).
+pub const DEFAULT_CPU_JOBS: usize = 0;
+/// Default time a `Track` stream may take to send its `start` message, milliseconds.
+pub const DEFAULT_START_TIMEOUT_MS: u64 = 10_000;
+/// Default workspace box (m), for clients that send none: the box over the default 8x8 array
+/// (`capsule_magnetics::Workspace::default_above_grid`).
+pub const DEFAULT_WORKSPACE_MIN_M: [f64; 3] = [-0.05, -0.05, 0.03];
+/// Upper corner of the default workspace (m).
+pub const DEFAULT_WORKSPACE_MAX_M: [f64; 3] = [0.05, 0.05, 0.09];
+/// Default LM iteration cap.
+pub const DEFAULT_MAX_ITERATIONS: u32 = 300;
+
+/// Solver defaults, used where a client's `SolverOptions` leaves a field out.
+#[derive(Debug, Clone, PartialEq, clap::Args)]
+pub struct SolverDefaults {
+    /// Use second-order directional differentiation (whitened; planar grids only) by default.
+    #[arg(long, env = "MAGLOC_DIFFERENTIATE", default_value_t = false)]
+    pub differentiate: bool,
+    /// Residual RMS above which a fit is HIGH_RESIDUAL, tesla; absent: a 10 % relative residual.
+    #[arg(long, env = "MAGLOC_MAX_RESIDUAL_RMS_T")]
+    pub max_residual_rms_t: Option<f64>,
+    /// Lower corner of the default workspace, metres, `x,y,z`.
+    #[arg(long, env = "MAGLOC_WORKSPACE_MIN_M", value_delimiter = ',', num_args = 3,
+          default_values_t = DEFAULT_WORKSPACE_MIN_M)]
+    pub workspace_min_m: Vec<f64>,
+    /// Upper corner of the default workspace, metres, `x,y,z`.
+    #[arg(long, env = "MAGLOC_WORKSPACE_MAX_M", value_delimiter = ',', num_args = 3,
+          default_values_t = DEFAULT_WORKSPACE_MAX_M)]
+    pub workspace_max_m: Vec<f64>,
+    /// LM iteration cap (evaluations, rounded up to a multiple of parameters + 1).
+    #[arg(long, env = "MAGLOC_MAX_ITERATIONS", default_value_t = DEFAULT_MAX_ITERATIONS)]
+    pub max_iterations: u32,
+}
+
+impl Default for SolverDefaults {
+    fn default() -> Self {
+        Self {
+            differentiate: false,
+            max_residual_rms_t: None,
+            workspace_min_m: DEFAULT_WORKSPACE_MIN_M.to_vec(),
+            workspace_max_m: DEFAULT_WORKSPACE_MAX_M.to_vec(),
+            max_iterations: DEFAULT_MAX_ITERATIONS,
+        }
+    }
+}
+
+/// Everything `capsule-magloc` is configured with.
+#[derive(Debug, Clone, PartialEq, clap::Parser)]
+#[command(
+    name = "capsule-magloc",
+    version,
+    about = "Magnetic localization gRPC service (capsule.v1.MagneticLocalizer)"
+)]
+pub struct Config {
+    #[command(flatten)]
+    pub server: ServerArgs,
+    /// Concurrent `Track` streams allowed; more get RESOURCE_EXHAUSTED.
+    #[arg(long, env = "MAGLOC_MAX_STREAMS", default_value_t = DEFAULT_MAX_STREAMS)]
+    pub max_streams: usize,
+    /// Poses buffered per stream before the stream stops reading samples.
+    #[arg(long, env = "MAGLOC_RESPONSE_BUFFER", default_value_t = DEFAULT_RESPONSE_BUFFER)]
+    pub response_buffer: usize,
+    /// Fits running at once over all streams (0: one per core).
+    #[arg(long, env = "MAGLOC_CPU_JOBS", default_value_t = DEFAULT_CPU_JOBS)]
+    pub cpu_jobs: usize,
+    /// Time a `Track` stream may take to send `start`, milliseconds.
+    #[arg(long, env = "MAGLOC_START_TIMEOUT_MS", default_value_t = DEFAULT_START_TIMEOUT_MS)]
+    pub start_timeout_ms: u64,
+    #[command(flatten)]
+    pub solver: SolverDefaults,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            server: ServerArgs::default(),
+            max_streams: DEFAULT_MAX_STREAMS,
+            response_buffer: DEFAULT_RESPONSE_BUFFER,
+            cpu_jobs: DEFAULT_CPU_JOBS,
+            start_timeout_ms: DEFAULT_START_TIMEOUT_MS,
+            solver: SolverDefaults::default(),
+        }
+    }
+}
+
+impl Config {
+    /// Loopback, any free port, metrics on: what tests use.
+    pub fn for_tests() -> Self {
+        Self { server: ServerArgs::loopback_any_port(true), ..Self::default() }
+    }
+}

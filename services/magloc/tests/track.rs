@@ -1,0 +1,384 @@
+//! The service end to end on loopback: started in-process on port 0, health-checked before use.
+#![allow(clippy::unwrap_used)]
+
+use std::time::Duration;
+
+use capsule_geometry::Pose;
+use capsule_magloc_service::{Config, convert};
+use capsule_proto::v1;
+use capsule_proto::v1::magnetic_localizer_client::MagneticLocalizerClient;
+use capsule_service::ServerHandle;
+use capsule_sim::MagneticRig;
+use nalgebra::{Translation3, UnitQuaternion, Vector3};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tonic::Code;
+use tonic::transport::Channel;
+use tonic_health::pb::HealthCheckRequest;
+use tonic_health::pb::health_check_response::ServingStatus;
+use tonic_health::pb::health_client::HealthClient;
+
+struct Server {
+    handle: ServerHandle,
+    client: MagneticLocalizerClient<Channel>,
+}
+
+async fn start(config: Config) -> Server {
+    let handle = capsule_magloc_service::serve(config, std::future::pending()).await.unwrap();
+    let channel = Channel::from_shared(format!("http://{}", handle.local_addr())).unwrap().connect().await.unwrap();
+    // The listener is bound before `serve` returns, so the first check is answered: no sleeping.
+    let mut health = HealthClient::new(channel.clone());
+    let service = "capsule.v1.MagneticLocalizer".to_string();
+    let status = health.check(HealthCheckRequest { service }).await.unwrap().into_inner().status;
+    assert_eq!(status, ServingStatus::Serving as i32);
+    Server { handle, client: MagneticLocalizerClient::new(channel) }
+}
+
+fn rig() -> MagneticRig {
+    MagneticRig::default_with_seed(7)
+}
+
+fn start_message(rig: &MagneticRig) -> v1::TrackInput {
+    v1::TrackInput {
+        input: Some(v1::track_input::Input::Start(v1::TrackStart {
+            layout: Some(convert::layout_to_proto(&rig.array, "hall-8x8", Some(rig.background_t))),
+            coils: Some(convert::coils_to_proto(&rig.coils)),
+            magnet: Some(v1::MagnetDescription { moment_am2: rig.magnet.moment_am2(), fit_moment: false }),
+            options: None,
+        })),
+    }
+}
+
+/// A simulated reading at step `k` of a slow loop over the array, with its true position/axis.
+fn simulated(rig: &MagneticRig, k: u64) -> (v1::HallSample, Vector3<f64>, Vector3<f64>) {
+    let t = k as f64 / rig.rate_hz;
+    let position = Vector3::new(0.025 * (0.7 * t).cos(), 0.02 * (0.5 * t).sin(), 0.06 + 0.01 * (0.3 * t).sin());
+    let rotation = UnitQuaternion::from_euler_angles(0.6 * (0.4 * t).sin(), 0.5 + 0.3 * t.cos(), 0.8 * t);
+    let magnet = Pose::from_parts(Translation3::from(position), rotation);
+    let camera = magnet * rig.camera_from_magnet.inverse();
+    let reading = rig.sample(t, &camera, k);
+    let sample = v1::HallSample {
+        sequence: k,
+        timestamp_ns: (t * 1e9) as u64,
+        values_t: reading.values,
+        coil_currents_a: reading.currents_a,
+        layout: None,
+    };
+    (sample, reading.magnet_position_m, reading.magnet_axis)
+}
+
+fn sample_message(s: v1::HallSample) -> v1::TrackInput {
+    v1::TrackInput { input: Some(v1::track_input::Input::Sample(s)) }
+}
+
+fn v(p: &Option<v1::Vector3>) -> Vector3<f64> {
+    let p = p.as_ref().unwrap();
+    Vector3::new(p.x, p.y, p.z)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn simulated_track_is_accurate() {
+    let mut server = start(Config::for_tests()).await;
+    let rig = rig();
+    const N: u64 = 200;
+    let mut messages = vec![start_message(&rig)];
+    let mut truth = Vec::new();
+    for k in 0..N {
+        let (s, p, a) = simulated(&rig, k);
+        messages.push(sample_message(s));
+        truth.push((p, a));
+    }
+    let mut responses = server.client.track(tokio_stream::iter(messages)).await.unwrap().into_inner();
+    let mut worst_mm: f64 = 0.0;
+    let mut worst_deg: f64 = 0.0;
+    let mut k = 0;
+    while let Some(pose) = responses.message().await.unwrap() {
+        assert_eq!(pose.sequence, k, "poses come in order, one per sample");
+        assert_eq!(pose.status, v1::FitStatus::Ok as i32, "{pose:?}");
+        let (p, a) = truth[k as usize];
+        let err_mm = (v(&pose.position_m) - p).norm() * 1e3;
+        let axis = v(&pose.axis);
+        let err_deg = axis.dot(&a).clamp(-1.0, 1.0).acos().to_degrees();
+        worst_mm = worst_mm.max(err_mm);
+        worst_deg = worst_deg.max(err_deg);
+        // The orientation's +z is the axis (roll rule: shortest rotation from +z).
+        let q = pose.orientation.unwrap();
+        let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z));
+        assert!((q * Vector3::z() - axis).norm() < 1e-9);
+        assert_eq!(pose.covariance.len(), 25);
+        assert!(pose.covariance.iter().all(|c| c.is_finite()));
+        assert!(pose.iterations > 0 && pose.fit_latency_ns > 0 && pose.residual_rms_t > 0.0);
+        k += 1;
+    }
+    assert_eq!(k, N);
+    println!("simulated track: worst position error {worst_mm:.3} mm, worst axis error {worst_deg:.3} deg");
+    assert!(worst_mm < 2.0, "worst position error {worst_mm} mm");
+    assert!(worst_deg < 5.0, "worst axis error {worst_deg} deg");
+
+    // Metrics over HTTP.
+    let addr = server.handle.metrics_addr().unwrap();
+    let mut tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
+    tcp.write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n").await.unwrap();
+    let mut text = String::new();
+    tcp.read_to_string(&mut text).await.unwrap();
+    assert!(text.contains(&format!("magloc_samples_total {N}")), "{text}");
+    assert!(text.contains(&format!("magloc_fits_total{{status=\"ok\"}} {N}")), "{text}");
+    assert!(text.contains("magloc_fit_latency_seconds{quantile=\"0.99\"}"), "{text}");
+    server.handle.shutdown_and_wait().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_samples_are_answered_in_band_and_the_stream_goes_on() {
+    let mut server = start(Config::for_tests()).await;
+    let rig = rig();
+    let good = |k: u64| simulated(&rig, k).0;
+    let mut bad: Vec<(v1::HallSample, &str)> = Vec::new();
+    let mut s = good(3);
+    s.values_t[5] = f64::NAN;
+    bad.push((s, "value 5 (s5 axis z) is not finite"));
+    let mut s = good(4);
+    s.values_t[9] = f64::INFINITY;
+    bad.push((s, "not finite"));
+    let mut s = good(5);
+    s.values_t.pop();
+    bad.push((s, "has 63 values but its layout has 64"));
+    let mut s = good(6);
+    s.coil_currents_a.pop();
+    bad.push((s, "has 3 coil currents but the stream has 4 coils"));
+    let mut s = good(7);
+    s.values_t[12] = 0.02;
+    bad.push((s, "saturated"));
+    let mut s = good(8);
+    s.timestamp_ns = 0;
+    bad.push((s, "goes backwards"));
+    let mut s = good(9);
+    s.layout = Some(v1::SensorLayout::default());
+    bad.push((s, "its layout is invalid: layout has no sensors"));
+    let mut messages = vec![start_message(&rig)];
+    for k in 0..3 {
+        messages.push(sample_message(good(k)));
+    }
+    for (s, _) in &bad {
+        messages.push(sample_message(s.clone()));
+    }
+    // A repeated sequence number, then good samples again: the stream goes on.
+    messages.push(sample_message(good(10)));
+    let mut dup = good(10);
+    dup.timestamp_ns += 1;
+    messages.push(sample_message(dup));
+    // A flexible-array sample carrying its own (here: the same) layout is fitted.
+    let mut own = good(11);
+    own.layout = Some(convert::layout_to_proto(&rig.array, "hall-8x8", Some(rig.background_t)));
+    messages.push(sample_message(own));
+    messages.push(sample_message(good(12)));
+
+    let mut responses = server.client.track(tokio_stream::iter(messages)).await.unwrap().into_inner();
+    let mut poses = Vec::new();
+    while let Some(pose) = responses.message().await.unwrap() {
+        poses.push(pose);
+    }
+    assert_eq!(poses.len(), 3 + bad.len() + 4);
+    for pose in &poses[..3] {
+        assert_eq!(pose.status, v1::FitStatus::Ok as i32);
+    }
+    for (pose, (sample, wanted)) in poses[3..].iter().zip(&bad) {
+        assert_eq!(pose.sequence, sample.sequence);
+        assert_eq!(pose.status, v1::FitStatus::Rejected as i32, "{pose:?}");
+        let err = pose.error.as_ref().unwrap();
+        assert_eq!(err.sequence, sample.sequence);
+        assert!(err.message.starts_with(&format!("sample {}: ", sample.sequence)), "{}", err.message);
+        assert!(err.message.contains(wanted), "{:?} lacks {wanted:?}", err.message);
+        println!("{}", err.message);
+    }
+    let tail = &poses[3 + bad.len()..];
+    assert_eq!(tail[0].status, v1::FitStatus::Ok as i32, "{:?}", tail[0]);
+    assert_eq!(tail[1].status, v1::FitStatus::Rejected as i32);
+    assert!(tail[1].error.as_ref().unwrap().message.contains("sequence number does not increase"));
+    assert_eq!(tail[2].status, v1::FitStatus::Ok as i32, "{:?}", tail[2]);
+    assert_eq!(tail[3].status, v1::FitStatus::Ok as i32);
+    server.handle.shutdown_and_wait().await.unwrap();
+}
+
+async fn track_error(client: &mut MagneticLocalizerClient<Channel>, messages: Vec<v1::TrackInput>) -> tonic::Status {
+    match client.track(tokio_stream::iter(messages)).await {
+        Err(status) => status,
+        Ok(response) => {
+            let mut stream = response.into_inner();
+            loop {
+                match stream.message().await {
+                    Err(status) => break status,
+                    Ok(Some(_)) => continue,
+                    Ok(None) => panic!("the stream ended without an error"),
+                }
+            }
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn missing_or_invalid_start_ends_the_stream() {
+    let mut server = start(Config::for_tests()).await;
+    let rig = rig();
+    let cases: Vec<(Vec<v1::TrackInput>, &str)> = vec![
+        (vec![], "ended before its start"),
+        (vec![sample_message(simulated(&rig, 0).0)], "must be `start` (with the sensor layout); got sample 0"),
+        (vec![v1::TrackInput { input: None }], "empty"),
+        (
+            vec![v1::TrackInput { input: Some(v1::track_input::Input::Start(v1::TrackStart::default())) }],
+            "no sensor layout",
+        ),
+        (
+            {
+                let mut start = start_message(&rig);
+                if let Some(v1::track_input::Input::Start(s)) = &mut start.input {
+                    s.layout.as_mut().unwrap().sensors[3].position_m = None;
+                }
+                vec![start]
+            },
+            "sensor 3 (s3): position_m is missing",
+        ),
+        (
+            {
+                let mut start = start_message(&rig);
+                if let Some(v1::track_input::Input::Start(s)) = &mut start.input {
+                    s.layout.as_mut().unwrap().sensors[0].axes.clear();
+                }
+                vec![start]
+            },
+            "lists no measured axes",
+        ),
+        (
+            {
+                let mut start = start_message(&rig);
+                if let Some(v1::track_input::Input::Start(s)) = &mut start.input {
+                    s.magnet = Some(v1::MagnetDescription { moment_am2: 0.0, fit_moment: false });
+                }
+                vec![start]
+            },
+            "moment_am2 must be a positive",
+        ),
+        (
+            {
+                let mut start = start_message(&rig);
+                if let Some(v1::track_input::Input::Start(s)) = &mut start.input {
+                    s.options = Some(v1::SolverOptions {
+                        workspace_min_m: Some(v1::Vector3 { x: 0.0, y: 0.0, z: 0.0 }),
+                        ..Default::default()
+                    });
+                }
+                vec![start]
+            },
+            "workspace_min_m and workspace_max_m",
+        ),
+    ];
+    for (messages, wanted) in cases {
+        let status = track_error(&mut server.client, messages).await;
+        assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+        assert!(status.message().contains(wanted), "{:?} lacks {wanted:?}", status.message());
+    }
+    // A second start later in the stream is a protocol violation.
+    let messages = vec![start_message(&rig), sample_message(simulated(&rig, 0).0), start_message(&rig)];
+    let status = track_error(&mut server.client, messages).await;
+    assert_eq!(status.code(), Code::FailedPrecondition, "{status:?}");
+    server.handle.shutdown_and_wait().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn streams_beyond_the_cap_are_refused() {
+    let mut server = start(Config { max_streams: 1, ..Config::for_tests() }).await;
+    let rig = rig();
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    tx.send(start_message(&rig)).await.unwrap();
+    tx.send(sample_message(simulated(&rig, 0).0)).await.unwrap();
+    let mut first = server.client.track(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
+    // The first pose proves the first stream holds its permit.
+    assert_eq!(first.message().await.unwrap().unwrap().sequence, 0);
+    let status = track_error(&mut server.client, vec![start_message(&rig)]).await;
+    assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
+    // Ending the first stream frees its permit.
+    drop(tx);
+    assert!(first.message().await.unwrap().is_none());
+    drop(first);
+    let mut ok = false;
+    for _ in 0..1000 {
+        match server.client.track(tokio_stream::iter(vec![start_message(&rig)])).await {
+            Ok(_) => {
+                ok = true;
+                break;
+            }
+            Err(s) if s.code() == Code::ResourceExhausted => tokio::task::yield_now().await,
+            Err(s) => panic!("{s:?}"),
+        }
+    }
+    assert!(ok, "the permit was not released");
+    server.handle.shutdown_and_wait().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn locate_answers_and_rejects_bad_requests() {
+    let mut server = start(Config::for_tests()).await;
+    let rig = rig();
+    let (sample, truth, _) = simulated(&rig, 42);
+    let request = v1::LocateRequest {
+        layout: Some(convert::layout_to_proto(&rig.array, "hall-8x8", Some(rig.background_t))),
+        coils: Some(convert::coils_to_proto(&rig.coils)),
+        magnet: Some(v1::MagnetDescription { moment_am2: rig.magnet.moment_am2(), fit_moment: false }),
+        options: None,
+        sample: Some(sample.clone()),
+        initial_guess: None,
+    };
+    let pose = server.client.locate(request.clone()).await.unwrap().into_inner();
+    assert_eq!(pose.status, v1::FitStatus::Ok as i32, "{pose:?}");
+    assert!((v(&pose.position_m) - truth).norm() < 2e-3);
+    // From an initial guess.
+    let guess = v1::MagneticPose {
+        position_m: Some(v1::Vector3 { x: truth.x + 0.005, y: truth.y, z: truth.z }),
+        axis: Some(v1::Vector3 { x: 0.0, y: 0.0, z: 1.0 }),
+        ..Default::default()
+    };
+    let pose = server.client.locate(v1::LocateRequest { initial_guess: Some(guess), ..request.clone() }).await.unwrap();
+    assert!((v(&pose.get_ref().position_m) - truth).norm() < 2e-3);
+
+    let mut bad: Vec<(v1::LocateRequest, &str)> = Vec::new();
+    bad.push((v1::LocateRequest { sample: None, ..request.clone() }, "no sample"));
+    bad.push((v1::LocateRequest { layout: None, ..request.clone() }, "no sensor layout"));
+    let mut r = request.clone();
+    r.sample.as_mut().unwrap().values_t[0] = f64::NAN;
+    bad.push((r, "sample 42: value 0 (s0 axis z) is not finite"));
+    let mut r = request.clone();
+    r.sample.as_mut().unwrap().values_t.truncate(10);
+    bad.push((r, "has 10 values"));
+    let mut r = request.clone();
+    r.initial_guess = Some(v1::MagneticPose::default());
+    bad.push((r, "initial_guess.position_m is missing"));
+    let mut r = request.clone();
+    r.options = Some(v1::SolverOptions { differentiate: Some(true), max_iterations: Some(0), ..Default::default() });
+    bad.push((r, "max_iterations"));
+    for (r, wanted) in bad {
+        let status = server.client.locate(r).await.unwrap_err();
+        assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+        assert!(status.message().contains(wanted), "{:?} lacks {wanted:?}", status.message());
+    }
+    // Differentiation on the planar grid is accepted (detected from the sensor list).
+    let r = v1::LocateRequest {
+        options: Some(v1::SolverOptions { differentiate: Some(true), ..Default::default() }),
+        ..request.clone()
+    };
+    let pose = server.client.locate(r).await.unwrap().into_inner();
+    assert_eq!(pose.status, v1::FitStatus::Ok as i32, "{pose:?}");
+    assert!((v(&pose.position_m) - truth).norm() < 3e-3);
+    server.handle.shutdown_and_wait().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_ends_open_streams() {
+    let mut server = start(Config::for_tests()).await;
+    let rig = rig();
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    tx.send(start_message(&rig)).await.unwrap();
+    let mut stream = server.client.track(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
+    let done = tokio::time::timeout(Duration::from_secs(10), server.handle.shutdown_and_wait()).await;
+    assert!(done.is_ok(), "shutdown waited for the open stream");
+    let status = stream.message().await.unwrap_err();
+    assert!(matches!(status.code(), Code::Unavailable | Code::Cancelled | Code::Unknown), "{status:?}");
+    drop(tx);
+}
