@@ -630,8 +630,12 @@ fn update_matrices_row(
     // Pass 1 (gathers): the second image's coefficients at the displaced positions, stored in
     // `out` for now. Outside, OpenCV uses only the first image's terms: that is b = 0 and
     // A = A1 for the second image's contribution, so pass 2 needs no branch.
-    let items = out.iter_mut().zip(c0.iter().zip(x0)).zip(ur.iter().zip(vr)).enumerate();
-    for (x, ((sample, (&p0, &q0)), (&dx, &dy))) in items {
+    // Every slice re-cut to exactly `w` so that indexing by `x < w` needs no bounds checks
+    // (long iterator zips compiled to slower code here).
+    let (c0, x0, ur, vr, col_w, out) = (&c0[..w], &x0[..w], &ur[..w], &vr[..w], &col_w[..w], &mut out[..w]);
+    for x in 0..w {
+        let (p0, q0, dx, dy) = (c0[x], x0[x], ur[x], vr[x]);
+        let sample = &mut out[x];
         let fx = x as f32 + dx;
         let fy = y as f32 + dy;
         let ix = floor_i32(fx);
@@ -657,8 +661,9 @@ fn update_matrices_row(
         };
     }
     // Pass 2 (branch-free arithmetic): the five products.
-    let items = out.iter_mut().zip(c0.iter().zip(x0)).zip(ur.iter().zip(vr)).zip(col_w);
-    for (((px, (&p0, &q0)), (&dx, &dy)), &wx) in items {
+    for x in 0..w {
+        let (p0, q0, dx, dy, wx) = (c0[x], x0[x], ur[x], vr[x], col_w[x]);
+        let px = &mut out[x];
         let s = *px;
         let sc = wx * wy;
         let axx = (p0[2] + s[2]) * 0.5 * sc;
