@@ -24,7 +24,7 @@
 //!
 //! For keyframe selection, [`Farneback::prepare`] computes a frame's pyramid of polynomial
 //! expansions once; [`Farneback::flow_prepared`] then reuses the reference keyframe's expansion
-//! for every candidate frame (the expansion is about half of the cost of a flow).
+//! for every candidate frame (about 6 ms per 640x480 frame saved; the iterations dominate).
 
 use crate::conv::{
     Border, box_sums_lazy, filter_cols, filter_cols_at, filter_rows, filter_rows_at, gaussian_kernel_opencv,
