@@ -252,6 +252,19 @@ mod tests {
         assert_eq!(p.data(), &[0.0, 50.0, 100.0, 150.0, 200.0, 250.0]);
     }
 
+    #[test]
+    fn jpeg_colour_round_trip() {
+        // A flat colour survives JPEG almost exactly; its grey value follows the BT.601 weights.
+        let img = image::RgbImage::from_pixel(16, 8, image::Rgb([200, 100, 50]));
+        let mut buf = Vec::new();
+        img.write_to(&mut std::io::Cursor::new(&mut buf), image::ImageFormat::Jpeg).unwrap();
+        assert_eq!(encoded_dimensions(&buf).unwrap(), (16, 8));
+        let p = decode(&buf).unwrap();
+        assert_eq!((p.width(), p.height()), (16, 8));
+        let expect = 0.299 * 200.0 + 0.587 * 100.0 + 0.114 * 50.0;
+        assert!(p.data().iter().all(|&v| (v - expect).abs() < 3.0), "{:?}", &p.data()[..4]);
+    }
+
     proptest::proptest! {
         #[test]
         fn decode_never_panics(bytes in proptest::collection::vec(proptest::num::u8::ANY, 0..256)) {
