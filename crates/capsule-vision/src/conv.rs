@@ -183,22 +183,57 @@ fn correlate_line(ext: &[f32], k: &[f32], sym: Symmetry, out: &mut [f32]) {
 
 /// Filters every row of `src` with `kernel` (horizontal pass).
 pub fn filter_rows(src: &Plane, kernel: &[f32], border: Border) -> Result<Plane> {
+    let mut dst = Plane::zeros_unchecked(src.width(), src.height());
+    filter_rows_into(src, kernel, border, &mut dst)?;
+    Ok(dst)
+}
+
+/// [`filter_rows`] into an existing plane (reshaped if its size differs), so that repeated
+/// passes reuse memory.
+pub fn filter_rows_into(src: &Plane, kernel: &[f32], border: Border, dst: &mut Plane) -> Result<()> {
     check_kernel(kernel)?;
     let (w, h) = (src.width(), src.height());
+    if (dst.width(), dst.height()) != (w, h) {
+        *dst = Plane::zeros_unchecked(w, h);
+    }
     let r = kernel.len() / 2;
     let sym = symmetry(kernel);
-    let mut dst = Plane::zeros_unchecked(w, h);
     let mut ext = vec![0.0f32; w + 2 * r];
     for y in 0..h {
         extend_into(src.row(y), r, border, &mut ext);
         correlate_line(&ext, kernel, sym, dst.row_mut(y));
     }
-    Ok(dst)
+    Ok(())
+}
+
+/// [`filter_cols`] into an existing plane (reshaped if its size differs).
+pub fn filter_cols_into(src: &Plane, kernel: &[f32], border: Border, dst: &mut Plane) -> Result<()> {
+    if (dst.width(), dst.height()) != (src.width(), src.height()) {
+        *dst = Plane::zeros_unchecked(src.width(), src.height());
+    }
+    filter_cols_impl(src, kernel, border, None, dst)
 }
 
 /// Filters every column of `src` with `kernel` (vertical pass), computing only the output rows
 /// listed in `rows` (all rows when `None`). The result has `rows.len()` rows.
 pub fn filter_cols_at(src: &Plane, kernel: &[f32], border: Border, rows: Option<&[usize]>) -> Result<Plane> {
+    let n = rows.map_or(src.height(), <[usize]>::len);
+    if n == 0 {
+        return Err(invalid("rows", "empty or outside the image"));
+    }
+    let mut dst = Plane::zeros_unchecked(src.width(), n);
+    filter_cols_impl(src, kernel, border, rows, &mut dst)?;
+    Ok(dst)
+}
+
+/// The vertical pass; `dst` has `src.width()` columns and one row per output row.
+fn filter_cols_impl(
+    src: &Plane,
+    kernel: &[f32],
+    border: Border,
+    rows: Option<&[usize]>,
+    dst: &mut Plane,
+) -> Result<()> {
     check_kernel(kernel)?;
     let (w, h) = (src.width(), src.height());
     let all: Vec<usize>;
@@ -215,7 +250,9 @@ pub fn filter_cols_at(src: &Plane, kernel: &[f32], border: Border, rows: Option<
     let r = kernel.len() / 2;
     let sym = symmetry(kernel);
     let const_row = vec![constant(border); w];
-    let mut dst = Plane::zeros_unchecked(w, rows.len());
+    if (dst.width(), dst.height()) != (w, rows.len()) {
+        return Err(invalid("dst", "does not match the output size"));
+    }
     let src_row = |i: isize| -> &[f32] {
         match border_index(i, h, border) {
             Some(j) => src.row(j),
@@ -252,7 +289,7 @@ pub fn filter_cols_at(src: &Plane, kernel: &[f32], border: Border, rows: Option<
             }
         }
     }
-    Ok(dst)
+    Ok(())
 }
 
 /// Filters every column of `src` with `kernel` (vertical pass).

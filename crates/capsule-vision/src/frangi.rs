@@ -24,7 +24,7 @@
 //! Arithmetic is `f32` (scikit-image uses `float64` for `uint8 / 255` input); the tests bound the
 //! difference to the golden maps.
 
-use crate::conv::{Border, filter_cols, filter_rows, gaussian_kernel_scipy, resize_bilinear};
+use crate::conv::{Border, filter_cols_into, filter_rows_into, gaussian_kernel_scipy, resize_bilinear};
 use crate::error::{Result, invalid};
 use crate::image::Plane;
 
@@ -104,19 +104,25 @@ fn half_sigma_kernel(sigma: f64, order: u32) -> Result<Vec<f32>> {
 pub fn hessian(image: &Plane, sigma: f64, border: Border) -> Result<[Plane; 3]> {
     let g = half_sigma_kernel(sigma, 0)?;
     let d = half_sigma_kernel(sigma, 1)?;
+    let (w, h) = (image.width(), image.height());
+    let plane = || Plane::zeros_unchecked(w, h);
     // scipy order: axis 0 (rows, y: a column pass here) then axis 1 (x: a row pass). Passes
-    // along different axes commute, so the x pass runs first where that shares work.
-    let gx = filter_rows(image, &g, border)?;
-    let grad_r = filter_cols(&gx, &d, border)?;
-    drop(gx);
-    let dx = filter_rows(image, &d, border)?;
-    let grad_c = filter_cols(&dx, &g, border)?;
-    drop(dx);
-    let h_rr = filter_cols(&filter_rows(&grad_r, &g, border)?, &d, border)?;
-    let h_rc = filter_cols(&filter_rows(&grad_r, &d, border)?, &g, border)?;
-    drop(grad_r);
-    let h_cc = filter_cols(&filter_rows(&grad_c, &d, border)?, &g, border)?;
-    Ok([h_rr, h_rc, h_cc])
+    // along different axes commute, so the x pass runs first where that shares work. Two
+    // scratch planes are reused for every intermediate.
+    let (mut t, mut grad_r, mut grad_c) = (plane(), plane(), plane());
+    filter_rows_into(image, &g, border, &mut t)?;
+    filter_cols_into(&t, &d, border, &mut grad_r)?;
+    filter_rows_into(image, &d, border, &mut t)?;
+    filter_cols_into(&t, &g, border, &mut grad_c)?;
+    let (mut h_rr, mut h_rc) = (plane(), plane());
+    filter_rows_into(&grad_r, &g, border, &mut t)?;
+    filter_cols_into(&t, &d, border, &mut h_rr)?;
+    filter_rows_into(&grad_r, &d, border, &mut t)?;
+    filter_cols_into(&t, &g, border, &mut h_rc)?;
+    filter_rows_into(&grad_c, &d, border, &mut t)?;
+    // `grad_r` is no longer needed: it receives H_cc.
+    filter_cols_into(&t, &g, border, &mut grad_r)?;
+    Ok([h_rr, h_rc, grad_r])
 }
 
 /// Frangi vesselness of `image` (any scale; scikit-image is usually given `uint8 / 255`).
