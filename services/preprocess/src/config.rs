@@ -1,0 +1,153 @@
+//! The service's typed configuration: clap derive with `env` fallbacks, defaults as constants.
+//!
+//! [`PipelineDefaults`] are what a stream gets for every field its `PreprocessConfig` leaves out
+//! (or for all of them when the stream sends no config).
+
+use capsule_service::ServerArgs;
+use capsule_vision::FarnebackParams;
+
+/// Default keyframe threshold on the mean flow magnitude, pixels (the paper's 20 px).
+pub const DEFAULT_KEYFRAME_THRESHOLD_PX: f64 = capsule_vision::DEFAULT_TAU;
+/// Default network input width after reduction, pixels (640x480 frames reduced 4x).
+pub const DEFAULT_OUTPUT_WIDTH: u32 = 160;
+/// Default network input height after reduction, pixels.
+pub const DEFAULT_OUTPUT_HEIGHT: u32 = 120;
+/// Default number of quantization bins (the paper's 1024).
+pub const DEFAULT_BINS: u32 = capsule_vision::quantize::DEFAULT_BINS;
+/// Default Frangi scales of the vessel enhancement, pixels (scikit-image's `range(1, 5)`).
+pub const DEFAULT_VESSEL_SIGMAS_PX: [f64; 4] = [1.0, 2.0, 3.0, 4.0];
+/// Default strength of the vessel enhancement (`k` of `capsule_vision::enhance_vessels`).
+pub const DEFAULT_VESSEL_GAIN: f64 = 0.5;
+/// Default reduction of frames for the keyframe decision (see `capsule_vision::pipeline`).
+pub const DEFAULT_DECISION_REDUCTION: usize = 4;
+/// Default Farneback parameters: OpenCV's class defaults.
+pub const DEFAULT_FARNEBACK: FarnebackParams = FarnebackParams::OPENCV_DEFAULTS;
+/// Default largest frame accepted, pixels (width x height): 1920x1080.
+pub const DEFAULT_MAX_FRAME_PIXELS: u64 = 1920 * 1080;
+/// Default cap on concurrent `Process` streams (the whole service); beyond it
+/// `RESOURCE_EXHAUSTED`. Each stream keeps its reference keyframe's pyramids (about 10 MB at
+/// 640x480).
+pub const DEFAULT_MAX_STREAMS: usize = 16;
+/// Default capacity of each stream's response queue (results computed but not yet sent). When
+/// it is full the stream stops reading frames, so HTTP/2 flow control slows a fast client.
+pub const DEFAULT_QUEUE_DEPTH: usize = 4;
+/// Default number of frames processed at once over all streams (0: one per core).
+pub const DEFAULT_CPU_JOBS: usize = 0;
+
+/// Largest accepted network input side, pixels.
+pub const MAX_OUTPUT_SIDE: u32 = 4096;
+
+/// Per-stream pipeline defaults.
+#[derive(Debug, Clone, PartialEq, clap::Args)]
+pub struct PipelineDefaults {
+    /// Keyframe threshold on the mean flow magnitude to the reference keyframe, pixels.
+    #[arg(long, env = "PREPROCESS_KEYFRAME_THRESHOLD_PX", default_value_t = DEFAULT_KEYFRAME_THRESHOLD_PX)]
+    pub keyframe_threshold_px: f64,
+    /// Network input width after reduction, pixels.
+    #[arg(long, env = "PREPROCESS_OUTPUT_WIDTH", default_value_t = DEFAULT_OUTPUT_WIDTH)]
+    pub output_width: u32,
+    /// Network input height after reduction, pixels.
+    #[arg(long, env = "PREPROCESS_OUTPUT_HEIGHT", default_value_t = DEFAULT_OUTPUT_HEIGHT)]
+    pub output_height: u32,
+    /// Quantization bins over [-diagonal, +diagonal].
+    #[arg(long, env = "PREPROCESS_BINS", default_value_t = DEFAULT_BINS)]
+    pub bins: u32,
+    /// Frangi scales of the vessel enhancement, pixels, comma-separated.
+    #[arg(long, env = "PREPROCESS_VESSEL_SIGMAS_PX", value_delimiter = ',', num_args = 1..,
+          default_values_t = DEFAULT_VESSEL_SIGMAS_PX)]
+    pub vessel_sigmas_px: Vec<f64>,
+    /// Strength of the vessel enhancement; 0 disables it.
+    #[arg(long, env = "PREPROCESS_VESSEL_GAIN", default_value_t = DEFAULT_VESSEL_GAIN)]
+    pub vessel_gain: f64,
+    /// Integer reduction of frames for the keyframe decision (1: the paper's full-resolution
+    /// decision).
+    #[arg(long, env = "PREPROCESS_DECISION_REDUCTION", default_value_t = DEFAULT_DECISION_REDUCTION)]
+    pub decision_reduction: usize,
+    /// Largest accepted frame, pixels (width x height); larger frames are rejected in-band.
+    #[arg(long, env = "PREPROCESS_MAX_FRAME_PIXELS", default_value_t = DEFAULT_MAX_FRAME_PIXELS)]
+    pub max_frame_pixels: u64,
+    /// Farneback parameters (not flags: OpenCV's class defaults unless built in code).
+    #[arg(skip = DEFAULT_FARNEBACK)]
+    pub farneback: FarnebackParams,
+}
+
+impl Default for PipelineDefaults {
+    fn default() -> Self {
+        Self {
+            keyframe_threshold_px: DEFAULT_KEYFRAME_THRESHOLD_PX,
+            output_width: DEFAULT_OUTPUT_WIDTH,
+            output_height: DEFAULT_OUTPUT_HEIGHT,
+            bins: DEFAULT_BINS,
+            vessel_sigmas_px: DEFAULT_VESSEL_SIGMAS_PX.to_vec(),
+            vessel_gain: DEFAULT_VESSEL_GAIN,
+            decision_reduction: DEFAULT_DECISION_REDUCTION,
+            max_frame_pixels: DEFAULT_MAX_FRAME_PIXELS,
+            farneback: DEFAULT_FARNEBACK,
+        }
+    }
+}
+
+/// Everything `capsule-preprocess` is configured with.
+#[derive(Debug, Clone, PartialEq, clap::Parser)]
+#[command(name = "capsule-preprocess", version, about = "Preprocessing gRPC service (capsule.v1.Preprocess)")]
+pub struct Config {
+    #[command(flatten)]
+    pub server: ServerArgs,
+    /// Concurrent `Process` streams allowed; more get RESOURCE_EXHAUSTED.
+    #[arg(long, env = "PREPROCESS_MAX_STREAMS", default_value_t = DEFAULT_MAX_STREAMS)]
+    pub max_streams: usize,
+    /// Results queued per stream before the stream stops reading frames.
+    #[arg(long, env = "PREPROCESS_QUEUE_DEPTH", default_value_t = DEFAULT_QUEUE_DEPTH)]
+    pub queue_depth: usize,
+    /// Frames processed at once over all streams (0: one per core).
+    #[arg(long, env = "PREPROCESS_CPU_JOBS", default_value_t = DEFAULT_CPU_JOBS)]
+    pub cpu_jobs: usize,
+    #[command(flatten)]
+    pub pipeline: PipelineDefaults,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            server: ServerArgs::default(),
+            max_streams: DEFAULT_MAX_STREAMS,
+            queue_depth: DEFAULT_QUEUE_DEPTH,
+            cpu_jobs: DEFAULT_CPU_JOBS,
+            pipeline: PipelineDefaults::default(),
+        }
+    }
+}
+
+impl Config {
+    /// Loopback, any free port, metrics on: what tests use.
+    pub fn for_tests() -> Self {
+        Self { server: ServerArgs::loopback_any_port(true), ..Self::default() }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use clap::Parser as _;
+
+    use super::*;
+
+    #[test]
+    fn defaults_match_the_constants() {
+        let parsed = Config::try_parse_from(["capsule-preprocess"]).unwrap();
+        assert_eq!(parsed, Config::default());
+        let parsed = Config::try_parse_from([
+            "capsule-preprocess",
+            "--keyframe-threshold-px",
+            "12.5",
+            "--vessel-sigmas-px",
+            "1,2",
+            "--max-streams",
+            "3",
+        ])
+        .unwrap();
+        assert_eq!(parsed.pipeline.keyframe_threshold_px, 12.5);
+        assert_eq!(parsed.pipeline.vessel_sigmas_px, vec![1.0, 2.0]);
+        assert_eq!(parsed.max_streams, 3);
+    }
+}
