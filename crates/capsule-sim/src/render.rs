@@ -10,12 +10,10 @@
 //! independent of threading.
 
 use capsule_geometry::Pose;
-use image::ExtendedColorType;
-use image::codecs::jpeg::JpegEncoder;
 
 use crate::SimError;
 use crate::camera::{CameraSpec, CameraTables};
-use crate::noise::{gaussian, hash};
+use crate::noise::{gaussian, mix64};
 use crate::stomach::Stomach;
 
 /// Distance at which the LED gain is specified, metres.
@@ -103,11 +101,11 @@ impl Renderer {
                 };
                 let highlight = specular * cos.powi(SPECULAR_EXPONENT);
                 let vignette = self.tables.vignetting[k];
-                let noise = hash(noise_key, k as u64, 0, 0);
+                let noise = mix64(noise_key ^ (k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
                 for c in 0..3 {
                     let linear = (falloff * (albedo[c] * cos + highlight) + AMBIENT * albedo[c]) * gains[c] * vignette;
                     let sigma = read + shot * linear.max(0.0).sqrt();
-                    let g = gaussian(noise.rotate_left(c as u32 * 21) ^ (c as u64));
+                    let g = gaussian(if c == 0 { noise } else { mix64(noise ^ c as u64) });
                     let v = (linear + sigma * g).clamp(0.0, 1.0);
                     out[k * 3 + c] = gamma[(v * GAMMA_STEPS as f32) as usize];
                 }
@@ -116,12 +114,17 @@ impl Renderer {
         out
     }
 
-    /// JPEG-encodes an RGB8 frame at the camera's quality.
+    /// JPEG-encodes an RGB8 frame at the camera's quality (baseline, 4:2:0 chroma subsampling,
+    /// as capsule cameras' firmware encoders do).
     pub fn encode_jpeg(&self, rgb: &[u8]) -> Result<Vec<u8>, SimError> {
+        let (w, h) = (
+            u16::try_from(self.camera.width).map_err(|_| SimError::Encode("width above 65535".into()))?,
+            u16::try_from(self.camera.height).map_err(|_| SimError::Encode("height above 65535".into()))?,
+        );
         let mut buf = Vec::with_capacity(rgb.len() / 8);
-        JpegEncoder::new_with_quality(&mut buf, self.camera.jpeg_quality)
-            .encode(rgb, self.camera.width, self.camera.height, ExtendedColorType::Rgb8)
-            .map_err(|e| SimError::Encode(e.to_string()))?;
+        let mut encoder = jpeg_encoder::Encoder::new(&mut buf, self.camera.jpeg_quality);
+        encoder.set_sampling_factor(jpeg_encoder::SamplingFactor::F_2_2);
+        encoder.encode(rgb, w, h, jpeg_encoder::ColorType::Rgb).map_err(|e| SimError::Encode(e.to_string()))?;
         Ok(buf)
     }
 }

@@ -362,8 +362,10 @@ impl Stomach {
             }
             let (wall2, tp) = self.wall_radius2(p);
             taps = tp;
-            // |r - R| < 5 um, from the squares: |r^2 - R^2| = |r - R| (r + R) ~ 2 R |r - R|.
-            if (r2 - wall2).abs() < 1e-5 * wall2.sqrt() {
+            // |r - R| < 20 um (a tenth of a texel at the wall), from the squares without a root:
+            // |r^2 - R^2| = |r - R| (r + R) ~ 2 R |r - R|, so (r^2 - R^2)^2 < (4e-5)^2 R^2.
+            let gap = r2 - wall2;
+            if gap * gap < 1.6e-9 * wall2 {
                 break;
             }
             t = -od + (od * od - oo + wall2).max(0.0).sqrt();
@@ -479,7 +481,7 @@ mod tests {
             let hit = s.intersect(o, d).unwrap();
             // The hit lies on the wall: |p| equals the wall radius there.
             let p = Vector3::new(hit.point[0] as f64, hit.point[1] as f64, hit.point[2] as f64);
-            assert!(s.clearance(&p).abs() < 2e-5, "ray {k}: clearance {}", s.clearance(&p));
+            assert!(s.clearance(&p).abs() < 3e-5, "ray {k}: clearance {}", s.clearance(&p));
             assert!(hit.distance > 0.0 && hit.distance < 0.1);
         }
         assert!(s.intersect([0.5, 0.0, 0.0], [1.0, 0.0, 0.0]).is_none());
