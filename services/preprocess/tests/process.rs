@@ -227,6 +227,29 @@ async fn simulated_jpeg_frames_get_one_answer_each() {
     assert!(text.contains("preprocess_decode_seconds_count 6"), "{text}");
     assert!(text.contains("preprocess_enhance_seconds_count 6"), "{text}");
     assert!(text.contains("preprocess_frame_seconds{quantile=\"0.99\"}"), "{text}");
+
+    // Reflection lists the service, so grpcurl and other clients can discover it.
+    use tonic_reflection::pb::v1::ServerReflectionRequest;
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
+    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+    let channel =
+        Channel::from_shared(format!("http://{}", server.handle.local_addr())).unwrap().connect().await.unwrap();
+    let request = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::ListServices(String::new())),
+    };
+    let mut replies = ServerReflectionClient::new(channel)
+        .server_reflection_info(tokio_stream::iter([request]))
+        .await
+        .unwrap()
+        .into_inner();
+    let Some(MessageResponse::ListServicesResponse(list)) = replies.message().await.unwrap().unwrap().message_response
+    else {
+        panic!("no service list");
+    };
+    let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+    assert!(names.iter().any(|n| n == "capsule.v1.Preprocess"), "{names:?}");
     server.handle.shutdown_and_wait().await.unwrap();
 }
 
