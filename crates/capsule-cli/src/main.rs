@@ -4,6 +4,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod locate;
 mod sim;
 mod traj;
 mod vision;
@@ -35,6 +36,9 @@ enum Command {
     /// Multi-scale Frangi vesselness of an image, written as a float32 .npy, called like
     /// scikit-image's `filters.frangi`.
     Vessels(vision::VesselsArgs),
+    /// Run the magnetic localizer over a recording (a session file or a magnetic-real CSV
+    /// table): the magnet's trajectory as TUM and a CSV of fit diagnostics.
+    Locate(locate::LocateArgs),
 }
 
 fn main() -> ExitCode {
@@ -46,6 +50,7 @@ fn main() -> ExitCode {
         Command::ContactSheet(args) => sim::contact_sheet(args),
         Command::Flow(args) => vision::flow(args),
         Command::Vessels(args) => vision::vessels(args),
+        Command::Locate(args) => locate::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

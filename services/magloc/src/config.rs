@@ -29,16 +29,38 @@ pub struct SolverDefaults {
     #[arg(long, env = "MAGLOC_MAX_RESIDUAL_RMS_T")]
     pub max_residual_rms_t: Option<f64>,
     /// Lower corner of the default workspace, metres, `x,y,z`.
-    #[arg(long, env = "MAGLOC_WORKSPACE_MIN_M", value_delimiter = ',', num_args = 3,
+    #[arg(long, env = "MAGLOC_WORKSPACE_MIN_M", value_delimiter = ',', allow_hyphen_values = true,
           default_values_t = DEFAULT_WORKSPACE_MIN_M)]
     pub workspace_min_m: Vec<f64>,
     /// Upper corner of the default workspace, metres, `x,y,z`.
-    #[arg(long, env = "MAGLOC_WORKSPACE_MAX_M", value_delimiter = ',', num_args = 3,
+    #[arg(long, env = "MAGLOC_WORKSPACE_MAX_M", value_delimiter = ',', allow_hyphen_values = true,
           default_values_t = DEFAULT_WORKSPACE_MAX_M)]
     pub workspace_max_m: Vec<f64>,
     /// LM iteration cap (evaluations, rounded up to a multiple of parameters + 1).
     #[arg(long, env = "MAGLOC_MAX_ITERATIONS", default_value_t = DEFAULT_MAX_ITERATIONS)]
     pub max_iterations: u32,
+}
+
+impl SolverDefaults {
+    /// Checks what clap cannot: three workspace coordinates each, a valid box, positive limits.
+    pub fn validate(&self) -> Result<(), String> {
+        let (lo, hi) = (&self.workspace_min_m, &self.workspace_max_m);
+        if lo.len() != 3 || hi.len() != 3 {
+            return Err("workspace corners take three numbers each, x,y,z in metres".into());
+        }
+        if (0..3).any(|i| !(lo[i].is_finite() && hi[i].is_finite() && lo[i] < hi[i])) {
+            return Err(format!("workspace must be finite with min < max on every axis, got {lo:?} .. {hi:?}"));
+        }
+        if let Some(r) = self.max_residual_rms_t
+            && !(r.is_finite() && r > 0.0)
+        {
+            return Err(format!("max_residual_rms_t must be positive, got {r}"));
+        }
+        if self.max_iterations == 0 {
+            return Err("max_iterations must be at least 1".into());
+        }
+        Ok(())
+    }
 }
 
 impl Default for SolverDefaults {
@@ -96,5 +118,25 @@ impl Config {
     /// Loopback, any free port, metrics on: what tests use.
     pub fn for_tests() -> Self {
         Self { server: ServerArgs::loopback_any_port(true), ..Self::default() }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use clap::Parser;
+
+    use super::*;
+
+    #[test]
+    fn flags_parse_and_defaults_validate() {
+        let c = Config::try_parse_from(["x"]).unwrap();
+        assert_eq!(c, Config::default());
+        assert!(c.solver.validate().is_ok());
+        let c = Config::try_parse_from(["x", "--workspace-min-m", "-0.1,-0.1,0.02", "--max-streams", "3"]).unwrap();
+        assert_eq!(c.solver.workspace_min_m, vec![-0.1, -0.1, 0.02]);
+        assert_eq!(c.max_streams, 3);
+        let c = Config::try_parse_from(["x", "--workspace-min-m", "0,0"]).unwrap();
+        assert!(c.solver.validate().is_err());
     }
 }

@@ -51,6 +51,7 @@ pub async fn serve(
     if config.max_streams == 0 {
         return Err(ServiceError::Config("max_streams must be at least 1".into()));
     }
+    config.solver.validate().map_err(ServiceError::Config)?;
     let registry = Registry::new("magloc");
     let metrics = metrics::MaglocMetrics::new(&registry);
     let signal = GrpcServer::shutdown_signal();
