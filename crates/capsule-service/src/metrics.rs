@@ -265,10 +265,10 @@ fn render_series(out: &mut String, s: &Series) {
         Kind::Histogram(h) => {
             let h = h.lock();
             for q in QUANTILES {
-                let v = if h.is_empty() { 0.0 } else { h.value_at_quantile(q) as f64 * 1e-9 };
+                let v = if h.is_empty() { 0.0 } else { h.value_at_quantile(q) as f64 / 1e9 };
                 let _ = writeln!(out, "{}{} {v}", s.name, label_text(&s.labels, Some(("quantile", q.to_string()))));
             }
-            let sum = h.mean() * h.len() as f64 * 1e-9;
+            let sum = h.mean() * h.len() as f64 / 1e9;
             let _ = writeln!(out, "{}_sum{} {sum}", s.name, label_text(&s.labels, None));
             let _ = writeln!(out, "{}_count{} {}", s.name, label_text(&s.labels, None), h.len());
         }
