@@ -382,3 +382,50 @@ async fn shutdown_ends_open_streams() {
     assert!(matches!(status.code(), Code::Unavailable | Code::Cancelled | Code::Unknown), "{status:?}");
     drop(tx);
 }
+
+async fn metric(handle: &ServerHandle, name: &str) -> u64 {
+    let mut tcp = tokio::net::TcpStream::connect(handle.metrics_addr().unwrap()).await.unwrap();
+    tcp.write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n").await.unwrap();
+    let mut text = String::new();
+    tcp.read_to_string(&mut text).await.unwrap();
+    let line = text.lines().find(|l| l.split(' ').next() == Some(name)).unwrap();
+    line.rsplit(' ').next().unwrap().parse().unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_client_that_does_not_read_is_slowed_down() {
+    let mut server = start(Config { response_buffer: 2, ..Config::for_tests() }).await;
+    let rig = rig();
+    let (tx, rx) = tokio::sync::mpsc::channel(1);
+    tx.send(start_message(&rig)).await.unwrap();
+    let mut responses =
+        server.client.track(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
+    // Send without reading: once the response queue and the HTTP/2 windows of both directions
+    // are full (here about 8,000 samples, a few MB with tonic's default windows), the server
+    // stops reading and a send stops completing. The timeout only detects that it blocks.
+    const N: u64 = 20_000;
+    let mut sent = 0;
+    for k in 0..N {
+        let message = sample_message(simulated(&rig, k).0);
+        match tokio::time::timeout(Duration::from_millis(500), tx.send(message)).await {
+            Ok(r) => {
+                r.unwrap();
+                sent += 1;
+            }
+            Err(_) => break,
+        }
+    }
+    assert!(sent < N, "all {N} samples were accepted without a single pose read");
+    let processed = metric(&server.handle, "magloc_samples_total").await;
+    println!("blocked after {sent} samples; server read {processed}");
+    assert!(processed <= sent);
+    // Reading resumes the stream: every accepted sample gets its pose, in order.
+    drop(tx);
+    let mut k = 0;
+    while let Some(pose) = responses.message().await.unwrap() {
+        assert_eq!(pose.sequence, k);
+        k += 1;
+    }
+    assert!(k >= sent, "{k} poses for {sent} samples");
+    server.handle.shutdown_and_wait().await.unwrap();
+}
