@@ -1,5 +1,7 @@
 //! The service's metrics (prefix `magloc_`).
 
+use std::collections::HashMap;
+
 use capsule_proto::v1;
 use capsule_service::metrics::{Counter, Gauge, Histogram, Registry};
 
@@ -9,6 +11,10 @@ use crate::session::Outcome;
 #[derive(Debug, Clone)]
 pub struct MaglocMetrics {
     registry: Registry,
+    /// Per-reason and per-status counters, created up front so the per-sample path takes no
+    /// registry lock.
+    rejected: HashMap<&'static str, Counter>,
+    fits: HashMap<&'static str, Counter>,
     /// Samples received on Track streams.
     pub samples: Counter,
     /// Track streams opened (accepted).
@@ -28,8 +34,20 @@ pub struct MaglocMetrics {
 impl MaglocMetrics {
     /// Registers the metrics.
     pub fn new(registry: &Registry) -> Self {
+        let rejected = REJECT_REASONS
+            .iter()
+            .map(|r| (*r, registry.counter_with_labels(REJECTED_NAME, REJECTED_HELP, &[("reason", r)])))
+            .collect();
+        let fits = FIT_STATUSES
+            .iter()
+            .map(|s| {
+                (status_label(*s), registry.counter_with_labels(FITS_NAME, FITS_HELP, &[("status", status_label(*s))]))
+            })
+            .collect();
         Self {
             registry: registry.clone(),
+            rejected,
+            fits,
             samples: registry.counter("samples_total", "Hall samples received on Track streams."),
             streams_opened: registry.counter("track_streams_total", "Track streams accepted."),
             streams_refused: registry
@@ -43,22 +61,32 @@ impl MaglocMetrics {
 
     /// Counts one processed sample by outcome.
     pub fn outcome(&self, outcome: Outcome) {
-        match outcome {
-            Outcome::Rejected(reason) => self
-                .registry
-                .counter_with_labels(
-                    "samples_rejected_total",
-                    "Samples rejected before fitting, by reason.",
-                    &[("reason", reason)],
-                )
-                .inc(),
-            Outcome::Fitted(status) => self
-                .registry
-                .counter_with_labels("fits_total", "Fits by status.", &[("status", status_label(status))])
-                .inc(),
+        let (map, key, name, help, label) = match outcome {
+            Outcome::Rejected(reason) => (&self.rejected, reason, REJECTED_NAME, REJECTED_HELP, "reason"),
+            Outcome::Fitted(status) => (&self.fits, status_label(status), FITS_NAME, FITS_HELP, "status"),
+        };
+        match map.get(key) {
+            Some(counter) => counter.inc(),
+            // A label not listed up front: registered on first use.
+            None => self.registry.counter_with_labels(name, help, &[(label, key)]).inc(),
         }
     }
 }
+
+const REJECTED_NAME: &str = "samples_rejected_total";
+const REJECTED_HELP: &str = "Samples rejected before fitting, by reason.";
+const FITS_NAME: &str = "fits_total";
+const FITS_HELP: &str = "Fits by status.";
+/// Every rejection label `session` and `convert` produce.
+const REJECT_REASONS: [&str; 8] =
+    ["sequence", "timestamp", "layout", "non_finite", "saturated", "value_count", "current_count", "other"];
+const FIT_STATUSES: [v1::FitStatus; 5] = [
+    v1::FitStatus::Ok,
+    v1::FitStatus::HighResidual,
+    v1::FitStatus::Diverged,
+    v1::FitStatus::OutOfWorkspace,
+    v1::FitStatus::Ambiguous,
+];
 
 fn status_label(s: v1::FitStatus) -> &'static str {
     match s {

@@ -177,11 +177,12 @@ impl MagneticLocalizer for MaglocService {
             }
         };
         let active = self.metrics.streams_active.track();
+        let peer = request.remote_addr().map(|a| a.to_string()).unwrap_or_default();
         let mut inbound = request.into_inner();
         let session = read_start(&mut inbound, self.start_timeout, &self.defaults, &self.pool).await?;
         self.metrics.streams_opened.inc();
         let (tx, rx) = mpsc::channel(self.response_buffer);
-        let span = tracing::info_span!("track");
+        let span = tracing::info_span!("track", %peer);
         let me = self.clone();
         tokio::spawn(
             async move {
