@@ -298,8 +298,10 @@ async fn streams_beyond_the_cap_are_refused() {
     drop(tx);
     assert!(first.message().await.unwrap().is_none());
     drop(first);
+    // The permit is dropped just after the stream's last pose; retry (no sleeping) for a while.
     let mut ok = false;
-    for _ in 0..1000 {
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    while std::time::Instant::now() < deadline {
         match server.client.track(tokio_stream::iter(vec![start_message(&rig)])).await {
             Ok(_) => {
                 ok = true;
