@@ -17,7 +17,7 @@ pub struct SimulateArgs {
     /// Stomach model, 0-4 (see `capsule contact-sheet` for what each looks like).
     #[arg(long, default_value_t = 0)]
     stomach: u32,
-    /// Camera model, 0-3: 0 wide-110, 1 standard-95, 2 fisheye-noisy, 3 narrow-clean.
+    /// Camera model, 0-3: 0 wide-barrel, 1 standard, 2 fisheye-noisy, 3 narrow-clean.
     #[arg(long, default_value_t = 0)]
     camera: u32,
     /// Trajectory complexity, 1 (slow, straight) to 6 (fast combined rotation and translation).
@@ -51,23 +51,28 @@ pub struct DatasetArgs {
     /// Seconds per session (the paper: 3000 frames = 100 s at 30 fps). Use e.g. 2 for a small set.
     #[arg(long, default_value_t = 100.0)]
     seconds: f64,
-    /// How many stomachs (from 0) and cameras (from 0) to use.
+    /// How many stomachs to use (ids 0 to N-1, at most 5).
     #[arg(long, default_value_t = 5)]
     stomachs: u32,
+    /// How many cameras to use (ids 0 to N-1, at most 4).
     #[arg(long, default_value_t = 4)]
     cameras: u32,
-    /// Sessions whose stomach or camera is in these lists are the test split.
+    /// Sessions of these stomachs are the test split (comma-separated ids).
     #[arg(long, value_delimiter = ',', default_value = "4")]
     test_stomachs: Vec<u32>,
+    /// Sessions of these cameras are the test split too (comma-separated ids).
     #[arg(long, value_delimiter = ',', default_value = "3")]
     test_cameras: Vec<u32>,
     /// Of the rest, sessions of these stomachs are the validation split (early stopping).
     #[arg(long, value_delimiter = ',', default_value = "3")]
     validation_stomachs: Vec<u32>,
+    /// Base seed; each session's seed derives from it and its stomach and camera.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Hall-array sample rate, hertz.
     #[arg(long, default_value_t = 100.0)]
     hall_rate: f64,
+    /// Rendering threads (default: every core).
     #[arg(long)]
     threads: Option<usize>,
 }
@@ -77,8 +82,10 @@ pub struct ContactSheetArgs {
     /// Output PNG: one frame of every stomach (rows) x camera (columns).
     #[arg(long)]
     out: PathBuf,
+    /// Trajectory level of the sessions shown, 1-6.
     #[arg(long, default_value_t = 3)]
     trajectory: u32,
+    /// Seed of the sessions shown.
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Which frame of each session to show.
@@ -144,9 +151,9 @@ pub fn session_header(session: &Session, session_id: &str) -> anyhow::Result<Ses
         .iter()
         .enumerate()
         .map(|(i, coil)| {
-            let moment_per_ampere = match coil.field {
-                capsule_magnetics::CoilField::Dipole { moment_per_ampere } => moment_per_ampere,
-                capsule_magnetics::CoilField::Table(_) => 0.0,
+            let (moment_per_ampere, field_per_ampere_t) = match &coil.field {
+                capsule_magnetics::CoilField::Dipole { moment_per_ampere } => (*moment_per_ampere, Vec::new()),
+                capsule_magnetics::CoilField::Table(t) => (0.0, t.clone()),
             };
             let a = coil.axis.normalize();
             v1::Coil {
@@ -154,7 +161,7 @@ pub fn session_header(session: &Session, session_id: &str) -> anyhow::Result<Ses
                 position_m: Some(v1::Vector3 { x: coil.position.x, y: coil.position.y, z: coil.position.z }),
                 axis: Some(v1::Vector3 { x: a.x, y: a.y, z: a.z }),
                 moment_per_ampere,
-                field_per_ampere_t: Vec::new(),
+                field_per_ampere_t,
             }
         })
         .collect();
@@ -296,6 +303,15 @@ pub fn dataset(args: DatasetArgs) -> anyhow::Result<()> {
     }
     if args.cameras == 0 || args.cameras as usize > CAMERAS.len() {
         bail!("--cameras must be 1-{}, got {}", CAMERAS.len(), args.cameras);
+    }
+    for (option, ids, limit) in [
+        ("--test-stomachs", &args.test_stomachs, args.stomachs),
+        ("--validation-stomachs", &args.validation_stomachs, args.stomachs),
+        ("--test-cameras", &args.test_cameras, args.cameras),
+    ] {
+        if let Some(bad) = ids.iter().find(|&&id| id >= limit) {
+            bail!("{option}: {bad} is not among the {limit} used (ids 0-{})", limit - 1);
+        }
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
     let mut plan = Vec::new();

@@ -4,7 +4,9 @@
 use std::path::PathBuf;
 
 use anyhow::{Context as _, bail};
-use capsule_vision::{Farneback, FarnebackParams, FlowField, FrangiParams, Plane, decode, frangi, mean_endpoint_error};
+use capsule_vision::{
+    Farneback, FarnebackParams, FlowField, FrangiParams, Plane, decode, encoded_dimensions, frangi, mean_endpoint_error,
+};
 use clap::{Args, ValueEnum};
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -78,8 +80,24 @@ pub struct VesselsArgs {
     bright_ridges: bool,
 }
 
+/// Largest image the commands decode, pixels (64 MP): bounds memory (Farneback keeps several
+/// f32 planes and pyramids per image) whatever the file claims.
+const MAX_PIXELS: usize = 64 << 20;
+/// Largest image file read, bytes.
+const MAX_FILE_BYTES: u64 = 512 << 20;
+
 fn load(path: &PathBuf) -> anyhow::Result<Plane> {
-    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut bytes = Vec::new();
+    std::fs::File::open(path)
+        .and_then(|f| std::io::Read::read_to_end(&mut std::io::Read::take(f, MAX_FILE_BYTES + 1), &mut bytes))
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    if bytes.len() as u64 > MAX_FILE_BYTES {
+        bail!("{}: larger than {MAX_FILE_BYTES} bytes", path.display());
+    }
+    let (w, h) = encoded_dimensions(&bytes).with_context(|| format!("cannot decode {}", path.display()))?;
+    if w.saturating_mul(h) > MAX_PIXELS {
+        bail!("{}: {w}x{h} is larger than the {MAX_PIXELS} pixels these commands accept", path.display());
+    }
     decode(&bytes).with_context(|| format!("cannot decode {}", path.display()))
 }
 

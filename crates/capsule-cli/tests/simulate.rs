@@ -88,7 +88,9 @@ fn bad_options_name_the_option_and_leave_no_file() {
         .arg(&out)
         .output()
         .unwrap();
-    assert!(String::from_utf8(o.stderr).unwrap().contains("unknown stomach 5: choose 0-4"));
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8(o.stderr).unwrap().contains("--stomach 5: unknown stomach, choose 0-4"));
+    assert!(!out.exists());
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -30,7 +30,9 @@ pub enum Alignment {
 pub enum AlignError {
     #[error("alignment needs at least {needed} matched poses, got {got}")]
     TooFewPoints { needed: usize, got: usize },
-    #[error("alignment is degenerate: the estimate's positions do not span space (all {0} positions coincide)")]
+    #[error(
+        "alignment is degenerate: the {0} matched positions are (nearly) all on one line or one point, so the rotation is undetermined"
+    )]
     Degenerate(usize),
     #[error("the reference and the estimate have different lengths ({0} and {1})")]
     LengthMismatch(usize, usize),
@@ -80,6 +82,14 @@ pub fn align_umeyama(source: &[Vector3<f64>], target: &[Vector3<f64>], with_scal
         return Err(AlignError::Degenerate(n));
     }
     let svd = cov.svd(true, true);
+    // As evo: the rotation is determined only if the cross-covariance has rank >= 2 (points on a
+    // line, or a reference that does not move, leave a free rotation about that line).
+    let largest = svd.singular_values.max();
+    let significant =
+        svd.singular_values.iter().filter(|&&s| s > f64::EPSILON * largest.max(f64::MIN_POSITIVE) * 8.0).count();
+    if largest.is_nan() || largest <= 0.0 || significant < 2 {
+        return Err(AlignError::Degenerate(n));
+    }
     let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else {
         return Err(AlignError::Degenerate(n));
     };
@@ -238,6 +248,33 @@ mod tests {
     fn umeyama_rejects_coincident_points() {
         let p = vec![Vector3::new(1.0, 1.0, 1.0); 5];
         assert!(matches!(align_umeyama(&p, &p, false), Err(AlignError::Degenerate(5))));
+    }
+
+    #[test]
+    fn umeyama_rejects_collinear_and_stationary_points() {
+        let line: Vec<Vector3<f64>> = (0..10).map(|i| Vector3::new(i as f64, 2.0 * i as f64, -(i as f64))).collect();
+        let moved: Vec<Vector3<f64>> = line.iter().map(|p| p + Vector3::new(1.0, 0.0, 0.0)).collect();
+        assert!(matches!(align_umeyama(&line, &moved, false), Err(AlignError::Degenerate(10))));
+        let still = vec![Vector3::new(0.5, 0.5, 0.5); 10];
+        let spread: Vec<Vector3<f64>> =
+            (0..10).map(|i| Vector3::new((i as f64).sin(), (i as f64).cos(), 0.1 * i as f64)).collect();
+        assert!(matches!(align_umeyama(&spread, &still, true), Err(AlignError::Degenerate(10))));
+        // A planar, non-collinear set is enough (rank 2).
+        let plane: Vec<Vector3<f64>> = (0..10).map(|i| Vector3::new((i as f64).sin(), (i as f64).cos(), 0.0)).collect();
+        assert!(align_umeyama(&plane, &plane, false).is_ok());
+    }
+
+    #[test]
+    fn relative_error_of_a_known_drift() {
+        // The estimate moves 10% too far per step along x: each relative error is 0.1 m.
+        let reference: Vec<Pose> = (0..5).map(|i| Pose::translation(i as f64, 0.0, 0.0)).collect();
+        let estimate: Vec<Pose> = (0..5).map(|i| Pose::translation(1.1 * i as f64, 0.0, 0.0)).collect();
+        let e = relative_errors(&reference, &estimate, 1, PoseRelation::TranslationPart).unwrap();
+        assert_eq!(e.len(), 4);
+        assert!(e.iter().all(|x| (x - 0.1).abs() < 1e-12), "{e:?}");
+        let a = absolute_errors(&reference, &estimate, PoseRelation::TranslationPart, Alignment::None).unwrap();
+        assert!((a[4] - 0.4).abs() < 1e-12);
+        assert!(absolute_errors(&reference, &estimate[..4], PoseRelation::TranslationPart, Alignment::None).is_err());
     }
 
     #[test]

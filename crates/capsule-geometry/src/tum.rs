@@ -13,6 +13,10 @@ use crate::trajectory::{StampedPose, Trajectory, TrajectoryError};
 /// (values written with 6+ decimals stay far inside this).
 const QUATERNION_NORM_TOLERANCE: f64 = 1e-2;
 
+/// Largest position coordinate accepted, metres: far beyond any trajectory, small enough that
+/// squares and sums of squares never overflow.
+const MAX_COORDINATE_M: f64 = 1e12;
+
 /// An error reading a TUM file; its message names the file and, where it applies, the line.
 #[derive(Debug, thiserror::Error)]
 pub enum TumError {
@@ -22,11 +26,24 @@ pub enum TumError {
     Malformed { path: PathBuf, line: usize, reason: String },
     #[error("{path}: no poses (a TUM file has one `timestamp x y z qx qy qz qw` line per pose)")]
     Empty { path: PathBuf },
+    #[error("{path}: larger than {limit} bytes, the most a TUM file may hold")]
+    TooLarge { path: PathBuf, limit: u64 },
 }
+
+/// Largest TUM file read, bytes: about 25 million poses, a day at 300 Hz. Bounds memory for any
+/// input, including devices and pipes that never end.
+pub const MAX_TUM_BYTES: u64 = 2 << 30;
 
 /// Reads and validates a TUM trajectory file.
 pub fn read_tum(path: &Path) -> Result<Trajectory, TumError> {
-    let text = std::fs::read_to_string(path).map_err(|source| TumError::Io { path: path.to_owned(), source })?;
+    use std::io::Read as _;
+    let io = |source| TumError::Io { path: path.to_owned(), source };
+    let file = std::fs::File::open(path).map_err(io)?;
+    let mut text = String::new();
+    let read = file.take(MAX_TUM_BYTES + 1).read_to_string(&mut text).map_err(io)?;
+    if read as u64 > MAX_TUM_BYTES {
+        return Err(TumError::TooLarge { path: path.to_owned(), limit: MAX_TUM_BYTES });
+    }
     read_tum_str(&text, path)
 }
 
@@ -59,6 +76,9 @@ pub fn read_tum_str(text: &str, path: &Path) -> Result<Trajectory, TumError> {
         if let Some(bad) = values.iter().find(|v| !v.is_finite()) {
             return Err(malformed(line_no, format!("value {bad} is not finite")));
         }
+        if let Some(bad) = values[1..4].iter().find(|v| v.abs() > MAX_COORDINATE_M) {
+            return Err(malformed(line_no, format!("position {bad} m is beyond {MAX_COORDINATE_M:e} m")));
+        }
         let [t, x, y, z, qx, qy, qz, qw] = values;
         let norm = (qx * qx + qy * qy + qz * qz + qw * qw).sqrt();
         if (norm - 1.0).abs() > QUATERNION_NORM_TOLERANCE {
@@ -88,7 +108,8 @@ pub fn read_tum_str(text: &str, path: &Path) -> Result<Trajectory, TumError> {
     })
 }
 
-/// Writes a trajectory in TUM format (9 decimals, enough for nanometres and nanoseconds).
+/// Writes a trajectory in TUM format with 9 decimals: nanometres, and nanoseconds for session
+/// clocks (Unix-epoch seconds keep only about a microsecond in an `f64`).
 pub fn write_tum(trajectory: &Trajectory, path: &Path) -> std::io::Result<()> {
     let mut out = String::with_capacity(trajectory.len() * 96);
     for p in trajectory.poses() {

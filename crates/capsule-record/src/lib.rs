@@ -3,7 +3,8 @@
 //!
 //! | topic | schema (protobuf) | what |
 //! | --- | --- | --- |
-//! | `/camera/image` | `foxglove.CompressedImage` (JPEG/PNG) or `foxglove.RawImage` (rgb8/mono8) | camera frames; `frame_id` `camera` |
+//! | `/camera/image` | `foxglove.CompressedImage` (JPEG/PNG) | camera frames; `frame_id` `camera`; the MCAP message sequence is the frame's sequence number |
+//! | `/camera/image_raw` | `foxglove.RawImage` (rgb8/mono8) | uncompressed camera frames, likewise |
 //! | `/camera/groundtruth` | `foxglove.PoseInFrame` | exact camera pose, camera -> world; `frame_id` `world` |
 //! | `/magnet/groundtruth` | `foxglove.PoseInFrame` | exact magnet pose, magnet -> world (moment along its +z) |
 //! | `/hall` | `capsule.v1.HallSample` | Hall-array readings and coil currents |
@@ -18,11 +19,15 @@
 //!
 //! Messages are written in non-decreasing `log_time` (nanoseconds on the session clock; the
 //! writer refuses to go back in time), so a linear read streams the session in timestamp
-//! order. Each message's own `timestamp` field is its time of validity. Chunks (about 1 MiB) are
-//! left uncompressed: JPEG frames, nearly all of a session's bytes, do not compress, and an
-//! uncompressed chunk lets the [`SessionReader`] yield every complete message before a cut,
-//! then report the truncation. A chunk is closed at least at every [`SessionWriter::flush`],
-//! so a recorder that flushes every second loses at most the last second on a crash.
+//! order (the reader checks it). Each message's own `timestamp` field is its time of validity.
+//!
+//! Chunks (about 1 MiB) are left uncompressed: JPEG frames, nearly all of a session's bytes, do
+//! not compress, and an uncompressed chunk lets the [`SessionReader`] yield every complete
+//! message of a damaged copy of a file up to the damage, then report the truncation. A
+//! recorder that crashes leaves its open chunk without its length (the writer fills that in
+//! when it closes the chunk), so what is lost on a crash is what came after the last
+//! [`SessionWriter::flush`], which closes the chunk: a recorder that flushes every second loses
+//! at most the last second.
 
 mod reader;
 mod writer;
@@ -35,6 +40,7 @@ use std::collections::BTreeMap;
 use capsule_proto::v1;
 
 pub const TOPIC_IMAGE: &str = "/camera/image";
+pub const TOPIC_IMAGE_RAW: &str = "/camera/image_raw";
 pub const TOPIC_CAMERA_TRUTH: &str = "/camera/groundtruth";
 pub const TOPIC_MAGNET_TRUTH: &str = "/magnet/groundtruth";
 pub const TOPIC_HALL: &str = "/hall";
@@ -63,6 +69,10 @@ pub struct SessionHeader {
 pub enum RecordError {
     #[error("{path}: {source}")]
     Io { path: String, source: std::io::Error },
+    #[error(
+        "file is corrupt after {messages} complete messages: message at {log_time} ns comes after one at {previous} ns (session files are in time order)"
+    )]
+    OutOfOrder { messages: u64, log_time: u64, previous: u64 },
     #[error("{0}")]
     Mcap(String),
     #[error("file is truncated after {messages} complete messages ({detail})")]

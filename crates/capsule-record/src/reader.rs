@@ -22,7 +22,7 @@ const RECORD_LIMIT: usize = 64 << 20;
 /// One message of a session, in file (= timestamp) order.
 #[derive(Debug, Clone, PartialEq)]
 pub enum SessionEvent {
-    /// A camera frame, numbered in file order from 0.
+    /// A camera frame, with the sequence number it was recorded with.
     Frame(v1::Frame),
     Hall(v1::HallSample),
     CameraTruth {
@@ -56,9 +56,11 @@ pub struct SessionReader<R: Read> {
     channels: HashMap<u16, Kind>,
     header: SessionHeader,
     pending: Option<SessionEvent>,
+    pending_error: Option<RecordError>,
     messages: u64,
-    frames: u64,
+    last_log_time: u64,
     done: bool,
+    path: String,
 }
 
 impl<R: Read> std::fmt::Debug for SessionReader<R> {
@@ -70,7 +72,7 @@ impl<R: Read> std::fmt::Debug for SessionReader<R> {
 impl SessionReader<File> {
     pub fn open(path: &Path) -> Result<Self, RecordError> {
         let file = File::open(path).map_err(|source| RecordError::Io { path: path.display().to_string(), source })?;
-        Self::new(file)
+        Self::with_name(file, path.display().to_string())
     }
 }
 
@@ -78,10 +80,13 @@ fn decode_err(topic: &str, sequence: u32, e: impl std::fmt::Display) -> RecordEr
     RecordError::Decode { topic: topic.into(), sequence, detail: e.to_string() }
 }
 
-fn pose_of(msg: &PoseInFrame, topic: &str, sequence: u32) -> Result<(u64, Pose), RecordError> {
-    let ts = msg.timestamp.map(|t| t.total_nanos()).unwrap_or(0);
+fn pose_of(msg: &PoseInFrame, topic: &str, sequence: u32, log_time: u64) -> Result<(u64, Pose), RecordError> {
+    let ts = msg.timestamp.map(|t| t.total_nanos()).unwrap_or(log_time);
     let p = msg.pose.as_ref().ok_or_else(|| decode_err(topic, sequence, "pose missing"))?;
     let (t, q) = (p.position.unwrap_or_default(), p.orientation.unwrap_or_default());
+    if ![t.x, t.y, t.z].iter().all(|v| v.is_finite()) {
+        return Err(decode_err(topic, sequence, "position is not finite"));
+    }
     let q = Quaternion::new(q.w, q.x, q.y, q.z);
     let n = q.norm();
     if !(n.is_finite() && n > 1e-9) {
@@ -93,6 +98,11 @@ fn pose_of(msg: &PoseInFrame, topic: &str, sequence: u32) -> Result<(u64, Pose),
 impl<R: Read> SessionReader<R> {
     /// Starts reading from `source` and reads the session header, which precedes every message.
     pub fn new(source: R) -> Result<Self, RecordError> {
+        Self::with_name(source, "session".into())
+    }
+
+    /// As [`Self::new`]; `name` (a path) names the source in I/O errors.
+    pub fn with_name(source: R, name: String) -> Result<Self, RecordError> {
         let options =
             LinearReaderOptions::default().with_validate_chunk_crcs(true).with_record_length_limit(RECORD_LIMIT);
         let mut me = Self {
@@ -102,17 +112,25 @@ impl<R: Read> SessionReader<R> {
             channels: HashMap::new(),
             header: SessionHeader::default(),
             pending: None,
+            pending_error: None,
             messages: 0,
-            frames: 0,
+            last_log_time: 0,
             done: false,
+            path: name,
         };
         let mut seen = 0u8;
-        // Read records until the first message: the header parts come before it.
+        // Read records until the first message: the header parts come before it. A file damaged
+        // after its header still opens; the iterator then reports the damage.
         while me.pending.is_none() {
-            match me.next_raw()? {
-                Some(Step::Header(part)) => seen |= part,
-                Some(Step::Event(e)) => me.pending = Some(e),
-                None => break,
+            match me.next_raw() {
+                Ok(Some(Step::Header(part))) => seen |= part,
+                Ok(Some(Step::Event(e))) => me.pending = Some(e),
+                Ok(None) => break,
+                Err(e) if seen & 0b1 != 0 => {
+                    me.pending_error = Some(e);
+                    break;
+                }
+                Err(e) => return Err(e),
             }
         }
         if seen & 0b1 == 0 {
@@ -135,7 +153,7 @@ impl<R: Read> SessionReader<R> {
         let schema = self.schemas.get(&schema_id).map(String::as_str).unwrap_or("");
         match (topic, schema) {
             (TOPIC_IMAGE, "foxglove.CompressedImage") => Kind::Compressed,
-            (TOPIC_IMAGE, "foxglove.RawImage") => Kind::Raw,
+            (TOPIC_IMAGE_RAW, "foxglove.RawImage") => Kind::Raw,
             (TOPIC_CAMERA_TRUTH, "foxglove.PoseInFrame") => Kind::CameraTruth,
             (TOPIC_MAGNET_TRUTH, "foxglove.PoseInFrame") => Kind::MagnetTruth,
             (TOPIC_HALL, "capsule.v1.HallSample") => Kind::Hall,
@@ -165,7 +183,7 @@ impl<R: Read> SessionReader<R> {
                 LinearReadEvent::ReadRequest(need) => {
                     let buf = self.reader.insert(need.clamp(4096, RECORD_LIMIT));
                     let n =
-                        self.source.read(buf).map_err(|source| RecordError::Io { path: "session".into(), source })?;
+                        self.source.read(buf).map_err(|source| RecordError::Io { path: self.path.clone(), source })?;
                     self.reader.notify_read(n);
                 }
                 LinearReadEvent::Record { opcode, data } => {
@@ -222,6 +240,14 @@ impl<R: Read> SessionReader<R> {
                     detail: format!("message {} on unknown channel {}", header.sequence, header.channel_id),
                 })?;
                 let seq = header.sequence;
+                if header.log_time < self.last_log_time {
+                    return Err(RecordError::OutOfOrder {
+                        messages: self.messages,
+                        log_time: header.log_time,
+                        previous: self.last_log_time,
+                    });
+                }
+                self.last_log_time = header.log_time;
                 let event = match kind {
                     Kind::Compressed => {
                         let m = CompressedImage::decode(&data[..]).map_err(|e| decode_err(TOPIC_IMAGE, seq, e))?;
@@ -231,7 +257,7 @@ impl<R: Read> SessionReader<R> {
                             other => return Err(decode_err(TOPIC_IMAGE, seq, format!("unsupported format `{other}`"))),
                         };
                         Some(SessionEvent::Frame(v1::Frame {
-                            sequence: self.frames,
+                            sequence: u64::from(seq),
                             timestamp_ns: m.timestamp.map(|t| t.total_nanos()).unwrap_or(header.log_time),
                             encoding: encoding as i32,
                             width: self.header.camera.width,
@@ -240,7 +266,7 @@ impl<R: Read> SessionReader<R> {
                         }))
                     }
                     Kind::Raw => {
-                        let m = RawImage::decode(&data[..]).map_err(|e| decode_err(TOPIC_IMAGE, seq, e))?;
+                        let m = RawImage::decode(&data[..]).map_err(|e| decode_err(TOPIC_IMAGE_RAW, seq, e))?;
                         let encoding = match m.encoding.as_str() {
                             "rgb8" => v1::FrameEncoding::RawRgb8,
                             "mono8" => v1::FrameEncoding::RawGray8,
@@ -249,7 +275,7 @@ impl<R: Read> SessionReader<R> {
                             }
                         };
                         Some(SessionEvent::Frame(v1::Frame {
-                            sequence: self.frames,
+                            sequence: u64::from(seq),
                             timestamp_ns: m.timestamp.map(|t| t.total_nanos()).unwrap_or(header.log_time),
                             encoding: encoding as i32,
                             width: m.width,
@@ -260,7 +286,7 @@ impl<R: Read> SessionReader<R> {
                     Kind::CameraTruth | Kind::MagnetTruth => {
                         let topic = if kind == Kind::CameraTruth { TOPIC_CAMERA_TRUTH } else { TOPIC_MAGNET_TRUTH };
                         let m = PoseInFrame::decode(&data[..]).map_err(|e| decode_err(topic, seq, e))?;
-                        let (timestamp_ns, pose) = pose_of(&m, topic, seq)?;
+                        let (timestamp_ns, pose) = pose_of(&m, topic, seq, header.log_time)?;
                         Some(if kind == Kind::CameraTruth {
                             SessionEvent::CameraTruth { timestamp_ns, pose }
                         } else {
@@ -277,9 +303,6 @@ impl<R: Read> SessionReader<R> {
                 };
                 if event.is_some() {
                     self.messages += 1;
-                }
-                if let Some(SessionEvent::Frame(_)) = event {
-                    self.frames += 1;
                 }
                 return Ok(event.map(Step::Event));
             }
@@ -300,6 +323,10 @@ impl<R: Read> Iterator for SessionReader<R> {
     fn next(&mut self) -> Option<Self::Item> {
         if let Some(e) = self.pending.take() {
             return Some(Ok(e));
+        }
+        if let Some(e) = self.pending_error.take() {
+            self.done = true;
+            return Some(Err(e));
         }
         if self.done {
             return None;

@@ -83,7 +83,7 @@ impl<W: Write + Seek> SessionWriter<W> {
         let estimate_schema = writer.add_schema("capsule.v1.PoseEstimate", "protobuf", FILE_DESCRIPTOR_SET)?;
         let mut me = Self {
             image_compressed: writer.add_channel(compressed, TOPIC_IMAGE, "protobuf", &no_meta)?,
-            image_raw: writer.add_channel(raw, TOPIC_IMAGE, "protobuf", &no_meta)?,
+            image_raw: writer.add_channel(raw, TOPIC_IMAGE_RAW, "protobuf", &no_meta)?,
             camera_truth: writer.add_channel(pose, TOPIC_CAMERA_TRUTH, "protobuf", &no_meta)?,
             magnet_truth: writer.add_channel(pose, TOPIC_MAGNET_TRUTH, "protobuf", &no_meta)?,
             hall: writer.add_channel(hall_schema, TOPIC_HALL, "protobuf", &no_meta)?,
@@ -115,6 +115,17 @@ impl<W: Write + Seek> SessionWriter<W> {
     }
 
     fn write(&mut self, channel_id: u16, log_time: u64, data: &[u8]) -> Result<(), RecordError> {
+        self.sequence = self.sequence.wrapping_add(1);
+        self.write_with_sequence(channel_id, log_time, self.sequence, data)
+    }
+
+    fn write_with_sequence(
+        &mut self,
+        channel_id: u16,
+        log_time: u64,
+        sequence: u32,
+        data: &[u8],
+    ) -> Result<(), RecordError> {
         if log_time < self.last_log_time {
             return Err(RecordError::Invalid(format!(
                 "messages must be written in time order: {log_time} ns after {} ns",
@@ -122,8 +133,7 @@ impl<W: Write + Seek> SessionWriter<W> {
             )));
         }
         self.last_log_time = log_time;
-        self.sequence = self.sequence.wrapping_add(1);
-        let header = MessageHeader { channel_id, sequence: self.sequence, log_time, publish_time: log_time };
+        let header = MessageHeader { channel_id, sequence, log_time, publish_time: log_time };
         Ok(self.writer.write_to_known_channel(&header, data)?)
     }
 
@@ -134,9 +144,11 @@ impl<W: Write + Seek> SessionWriter<W> {
     }
 
     /// A camera frame: JPEG and PNG as `foxglove.CompressedImage`, raw RGB8/gray8 as
-    /// `foxglove.RawImage` (the frame's sequence number is not stored; the reader renumbers
-    /// frames in order).
+    /// `foxglove.RawImage`; the frame's sequence number (below 2^32) is the MCAP message's.
     pub fn write_frame(&mut self, frame: &v1::Frame) -> Result<(), RecordError> {
+        let sequence = u32::try_from(frame.sequence).map_err(|_| {
+            RecordError::Invalid(format!("frame {}: sequence numbers above 2^32 cannot be recorded", frame.sequence))
+        })?;
         let ts = Some(timestamp(frame.timestamp_ns));
         let encoding = v1::FrameEncoding::try_from(frame.encoding).unwrap_or(v1::FrameEncoding::Unspecified);
         let (channel, data) = match encoding {
@@ -151,14 +163,25 @@ impl<W: Write + Seek> SessionWriter<W> {
                 (self.image_compressed, msg.encode_to_vec())
             }
             v1::FrameEncoding::RawRgb8 | v1::FrameEncoding::RawGray8 => {
-                let (enc, bpp) = if encoding == v1::FrameEncoding::RawRgb8 { ("rgb8", 3) } else { ("mono8", 1) };
+                let (enc, bpp) = if encoding == v1::FrameEncoding::RawRgb8 { ("rgb8", 3u32) } else { ("mono8", 1) };
+                let step = frame.width.checked_mul(bpp);
+                let expected = step.and_then(|s| (s as usize).checked_mul(frame.height as usize));
+                if expected != Some(frame.data.len()) || frame.width == 0 || frame.height == 0 {
+                    return Err(RecordError::Invalid(format!(
+                        "frame {}: {}x{} {enc} does not match its {} bytes",
+                        frame.sequence,
+                        frame.width,
+                        frame.height,
+                        frame.data.len()
+                    )));
+                }
                 let msg = RawImage {
                     timestamp: ts,
                     frame_id: "camera".into(),
                     width: frame.width,
                     height: frame.height,
                     encoding: enc.into(),
-                    step: frame.width * bpp,
+                    step: step.unwrap_or(0),
                     data: frame.data.clone().into(),
                 };
                 (self.image_raw, msg.encode_to_vec())
@@ -167,7 +190,7 @@ impl<W: Write + Seek> SessionWriter<W> {
                 return Err(RecordError::Invalid(format!("frame {}: encoding unspecified", frame.sequence)));
             }
         };
-        self.write(channel, frame.timestamp_ns, &data)
+        self.write_with_sequence(channel, frame.timestamp_ns, sequence, &data)
     }
 
     pub fn write_hall(&mut self, sample: &v1::HallSample) -> Result<(), RecordError> {

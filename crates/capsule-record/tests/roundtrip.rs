@@ -96,43 +96,102 @@ fn round_trip_keeps_header_and_every_event_in_order() {
     }
 }
 
+/// Hall samples only, each with a unique payload, so the test can find where each message's
+/// record ends in the file and know exactly which messages a cut leaves complete.
+fn hall_session() -> (Vec<u8>, Vec<Vec<u8>>) {
+    use prost::Message as _;
+    let mut w = SessionWriter::new(Cursor::new(Vec::new()), &header()).unwrap();
+    let mut payloads = Vec::new();
+    for k in 0..300u64 {
+        let sample = v1::HallSample {
+            sequence: k,
+            timestamp_ns: k * 10_000_000,
+            values_t: (0..16).map(|c| (k * 16 + c) as f64 * 1e-9).collect(),
+            coil_currents_a: vec![k as f64],
+            layout: None,
+        };
+        w.write_hall(&sample).unwrap();
+        payloads.push(sample.encode_to_vec());
+    }
+    (w.finish().unwrap().into_inner(), payloads)
+}
+
 #[test]
-fn a_cut_anywhere_yields_a_prefix_then_names_the_truncation() {
-    let (bytes, want) = session(0);
-    let mut last = 0usize;
+fn a_cut_anywhere_yields_exactly_the_complete_messages_then_names_the_truncation() {
+    let (bytes, payloads) = hall_session();
+    // A message record ends with its payload: find each payload's end in the file.
+    let mut ends = Vec::new();
+    let mut from = 0;
+    for p in &payloads {
+        let at = bytes[from..].windows(p.len()).position(|w| w == &p[..]).unwrap() + from;
+        ends.push(at + p.len());
+        from = at + p.len();
+    }
     let mut cuts = 0;
-    // Every cut position past the header, in steps small enough to land inside every record.
-    let start = bytes.len() / 20;
-    for cut in (start..bytes.len() - 1).step_by(53) {
-        let Ok(reader) = SessionReader::new(Cursor::new(bytes[..cut].to_vec())) else { continue };
-        let mut got = Vec::new();
+    for cut in (ends[0] - 40..*ends.last().unwrap()).step_by(29) {
+        let reader = SessionReader::new(Cursor::new(bytes[..cut].to_vec())).unwrap();
+        let mut got = 0usize;
         let mut error = None;
         for e in reader {
             match e {
-                Ok(ev) => got.push(ev),
+                Ok(SessionEvent::Hall(h)) => {
+                    assert_eq!(h.sequence as usize, got);
+                    got += 1;
+                }
+                Ok(other) => panic!("unexpected {other:?}"),
                 Err(err) => error = Some(err),
             }
         }
-        assert!(got.iter().zip(&want).all(|(g, w)| same(g, w)), "cut {cut}: not a prefix");
-        assert!(got.len() >= last, "cut {cut}: fewer messages ({}) than a shorter cut ({last})", got.len());
-        // Messages are at most ~3.1 kB, so a cut loses at most the message it lands in.
-        let lost = want.len() - got.len();
-        if cut + 3200 < bytes.len() / 2 {
-            assert!(lost > 0);
-        }
-        match error {
-            Some(RecordError::Truncated { messages, .. }) => assert_eq!(messages as usize, got.len()),
-            other => panic!("cut {cut}: expected a truncation error, got {other:?}"),
-        }
-        last = got.len();
+        let complete = ends.iter().filter(|&&e| e <= cut).count();
+        assert_eq!(got, complete, "cut at byte {cut}");
+        assert!(
+            matches!(error, Some(RecordError::Truncated { messages, .. }) if messages as usize == got),
+            "cut {cut}: {error:?}"
+        );
         cuts += 1;
     }
-    assert!(cuts > 100);
-    // Even without a single flush (one open chunk when the cut comes), most messages survive
-    // a cut at 90%: the reader recovers them from the partial chunk.
-    let reader = SessionReader::new(Cursor::new(bytes[..bytes.len() * 9 / 10].to_vec())).unwrap();
-    let recovered = reader.filter(|e| e.is_ok()).count();
-    assert!(recovered * 10 > want.len() * 8, "{recovered} of {}", want.len());
+    assert!(cuts > 300);
+}
+
+/// A file stand-in whose bytes the test can copy while the writer still holds it.
+#[derive(Clone, Default)]
+struct SharedFile(std::sync::Arc<std::sync::Mutex<Cursor<Vec<u8>>>>);
+
+impl std::io::Write for SharedFile {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.0.lock().unwrap().write(buf)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+impl std::io::Seek for SharedFile {
+    fn seek(&mut self, pos: std::io::SeekFrom) -> std::io::Result<u64> {
+        self.0.lock().unwrap().seek(pos)
+    }
+}
+
+#[test]
+fn a_crashed_recorder_loses_only_what_followed_its_last_flush() {
+    let file = SharedFile::default();
+    let mut w = SessionWriter::new(file.clone(), &header()).unwrap();
+    for k in 0..50u64 {
+        let sample = v1::HallSample { sequence: k, timestamp_ns: k, values_t: vec![1e-6; 8], ..Default::default() };
+        w.write_hall(&sample).unwrap();
+        if k == 29 {
+            w.flush().unwrap();
+        }
+    }
+    // The process dies here: no finish(), the open chunk never gets its length. The test copies
+    // the file as it is, then forgets the writer so that nothing more reaches it.
+    let bytes = file.0.lock().unwrap().get_ref().clone();
+    std::mem::forget(w);
+    let reader = SessionReader::new(Cursor::new(bytes)).unwrap();
+    let results: Vec<_> = reader.collect();
+    let ok = results.iter().filter(|r| r.is_ok()).count();
+    assert_eq!(ok, 30, "everything up to the flush survives");
+    assert!(matches!(results.last(), Some(Err(RecordError::Truncated { messages: 30, .. }))), "{:?}", results.last());
 }
 
 #[test]

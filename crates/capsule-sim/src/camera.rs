@@ -44,11 +44,13 @@ pub struct CameraSpec {
     pub frame_rate_hz: f64,
 }
 
-/// The four built-in cameras (ids 0-4 exclusive), all 640x480 RGB at 30 fps.
+/// The four built-in cameras (ids 0-3), all 640x480 RGB at 30 fps. Horizontal fields of view
+/// (from the intrinsics): wide-barrel about 117 degrees, standard about 114 (less barrel
+/// distortion), fisheye-noisy the widest, narrow-clean about 90.
 pub const CAMERAS: [CameraSpec; 4] = [
     CameraSpec {
         id: 0,
-        name: "wide-110",
+        name: "wide-barrel",
         width: 640,
         height: 480,
         fx: 260.0,
@@ -70,7 +72,7 @@ pub const CAMERAS: [CameraSpec; 4] = [
     },
     CameraSpec {
         id: 1,
-        name: "standard-95",
+        name: "standard",
         width: 640,
         height: 480,
         fx: 300.0,

@@ -34,14 +34,16 @@ pub use trajectory::{LEVELS, Trajectory};
 /// Why a simulation could not be set up or run. Messages name the option at fault.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum SimError {
-    #[error("unknown stomach {id}: choose 0-{}", count - 1)]
+    #[error("--stomach {id}: unknown stomach, choose 0-{}", count - 1)]
     UnknownStomach { id: u32, count: usize },
-    #[error("unknown camera {id}: choose 0-{}", count - 1)]
+    #[error("--camera {id}: unknown camera, choose 0-{}", count - 1)]
     UnknownCamera { id: u32, count: usize },
-    #[error("unknown trajectory level {level}: choose 1-6")]
+    #[error("--trajectory {level}: unknown trajectory level, choose 1-6")]
     UnknownTrajectory { level: u32 },
     #[error("--{option} {reason}")]
     InvalidOption { option: &'static str, reason: String },
+    #[error("invalid magnetic rig: {0}")]
+    InvalidRig(String),
     #[error("cannot encode a frame: {0}")]
     Encode(String),
 }

@@ -125,18 +125,29 @@ impl MagneticRig {
 
     /// Checks the rig's parameters, naming the one that is wrong.
     pub fn validate(&self) -> Result<(), SimError> {
-        let bad = |option: &'static str, reason: String| Err(SimError::InvalidOption { option, reason });
         if !(self.rate_hz.is_finite() && self.rate_hz > 0.0) {
-            return bad("hall-rate", format!("must be a positive number of hertz, got {}", self.rate_hz));
+            return Err(SimError::InvalidOption {
+                option: "hall-rate",
+                reason: format!("must be a positive number of hertz, got {}", self.rate_hz),
+            });
         }
+        let bad = |reason: String| Err(SimError::InvalidRig(reason));
         if self.array.channel_count() == 0 {
-            return bad("sensor layout", "has no sensors".into());
+            return bad("the sensor layout has no sensors".into());
         }
         if self.coils.len() != self.currents.len() {
-            return bad("coils", format!("{} coils but {} current waveforms", self.coils.len(), self.currents.len()));
+            return bad(format!("{} coils but {} current waveforms", self.coils.len(), self.currents.len()));
+        }
+        let channels = self.array.channel_count();
+        for (k, coil) in self.coils.iter().enumerate() {
+            if let CoilField::Table(t) = &coil.field
+                && t.len() != channels
+            {
+                return bad(format!("coil {k}: calibration table has {} values for {channels} channels", t.len()));
+            }
         }
         if !(self.noise_t >= 0.0 && self.lsb_t >= 0.0) {
-            return bad("noise", "noise and ADC step must be non-negative".into());
+            return bad(format!("noise ({} T) and ADC step ({} T) must be non-negative", self.noise_t, self.lsb_t));
         }
         Ok(())
     }
@@ -154,16 +165,26 @@ impl MagneticRig {
         let axis = magnet.rotation * Vector3::z();
         let moment = axis * self.magnet.moment_am2();
         let currents_a: Vec<f64> = self.currents.iter().map(|c| c.at(t)).collect();
+        // Dipole coils by their field; calibration-table coils add their tabulated field per
+        // channel below.
         let coil_moments: Vec<(Vector3<f64>, Vector3<f64>)> = self
             .coils
             .iter()
             .zip(&currents_a)
-            .map(|(coil, i)| {
-                let per_ampere = match coil.field {
-                    CoilField::Dipole { moment_per_ampere } => moment_per_ampere,
-                    CoilField::Table(_) => 0.0,
-                };
-                (coil.position, coil.axis.normalize() * per_ampere * *i)
+            .filter_map(|(coil, i)| match coil.field {
+                CoilField::Dipole { moment_per_ampere } => {
+                    Some((coil.position, coil.axis.normalize() * moment_per_ampere * *i))
+                }
+                CoilField::Table(_) => None,
+            })
+            .collect();
+        let tables: Vec<(&[f64], f64)> = self
+            .coils
+            .iter()
+            .zip(&currents_a)
+            .filter_map(|(coil, i)| match &coil.field {
+                CoilField::Table(t) => Some((t.as_slice(), *i)),
+                CoilField::Dipole { .. } => None,
             })
             .collect();
         let mut saturated = false;
@@ -177,8 +198,9 @@ impl MagneticRig {
                 for (p, m) in &coil_moments {
                     b += dipole_field(p, m, &ch.position);
                 }
+                let tabulated: f64 = tables.iter().map(|(t, i)| t.get(c).copied().unwrap_or(0.0) * i).sum();
                 let noise = self.noise_t * f64::from(gaussian(hash(noise_key, c as u64, 7, 0)));
-                let mut raw = ch.gain * (ch.direction.dot(&b) + noise) + ch.offset;
+                let mut raw = ch.gain * (ch.direction.dot(&b) + tabulated + noise) + ch.offset;
                 if self.lsb_t > 0.0 {
                     let step = self.lsb_t * ch.gain.abs();
                     raw = (raw / step).round() * step;

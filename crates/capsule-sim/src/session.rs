@@ -135,12 +135,15 @@ impl Session {
         self.frame_rate_hz
     }
 
+    /// Frames in the session: `floor(seconds * fps)`, with a tolerance so that decimal inputs
+    /// such as 2.3 s at 100 Hz give 230, not 229.
     pub fn frame_count(&self) -> u64 {
-        (self.spec.seconds * self.frame_rate_hz).floor() as u64
+        (self.spec.seconds * self.frame_rate_hz + 1e-6).floor() as u64
     }
 
+    /// Hall samples in the session, counted as [`Self::frame_count`].
     pub fn hall_count(&self) -> u64 {
-        (self.spec.seconds * self.rig.rate_hz).floor() as u64
+        (self.spec.seconds * self.rig.rate_hz + 1e-6).floor() as u64
     }
 
     /// Frame `k`'s timestamp: `k / fps` seconds, in nanoseconds.

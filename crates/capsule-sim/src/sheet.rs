@@ -15,6 +15,12 @@ pub fn contact_sheet(
     threads: usize,
     on_tile: &(dyn Fn() + Sync),
 ) -> Result<RgbImage, SimError> {
+    if frame > 30 * 3600 {
+        return Err(SimError::InvalidOption {
+            option: "frame",
+            reason: format!("must be at most {}, got {frame}", 30 * 3600),
+        });
+    }
     let (tw, th) = (320u32, 240u32);
     let tiles: Vec<(usize, usize)> =
         (0..STOMACHS.len()).flat_map(|row| (0..CAMERAS.len()).map(move |col| (row, col))).collect();

@@ -14,7 +14,6 @@ use nalgebra::Vector3;
 use crate::SimError;
 use crate::noise::{Rng, fbm};
 
-/// Map resolution along the azimuth (the polar resolution is half of it).
 /// Texels along a cube-map face edge: 0.3 degrees per texel at a face centre, finer than a
 /// pixel of the widest camera at the wall.
 const FACE: usize = 384;
@@ -388,7 +387,8 @@ impl Stomach {
 ///
 /// Each tree is a random walk on the unit sphere from a random root, turning smoothly, tapering,
 /// and forking in two thinner branches now and then; each step splats a Gaussian profile of the
-/// current width into the map (wider in azimuth near the poles, as the map stretches there).
+/// current width into the cube map (in texels of the local face, whose texels shrink in angle
+/// away from the face centre).
 fn vessel_coverage(spec: &StomachSpec, rng: &mut Rng) -> Vec<f32> {
     let mut coverage = vec![0f32; MAP_TEXELS];
     // Angular size of a texel at a face centre.

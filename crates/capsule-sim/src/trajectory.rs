@@ -5,7 +5,8 @@
 //! and `q(t) = q_base * exp(sum_i b_i sin(2 pi g_i t + psi_i))` for orientation (the camera's
 //! body-to-world rotation, camera +z = capsule forward). Amplitudes and frequencies grow with the
 //! level; speeds stay within what magnetically actuated capsules do (up to ~25 mm/s and ~70 deg/s
-//! at level 6), and positions within half the cavity's semi-axes of its centre.
+//! at level 6), and positions within 0.6 of the cavity's semi-axes of its centre (a test checks
+//! at least 1 cm of clearance from the wall for every stomach and level).
 
 use capsule_geometry::{Pose, exp_so3};
 use nalgebra::{Translation3, UnitQuaternion, Vector3};

@@ -76,14 +76,47 @@ fn every_trajectory_stays_inside_every_stomach() {
 }
 
 #[test]
+fn calibration_table_coils_add_their_field() {
+    use capsule_magnetics::{Coil, CoilField};
+    let mut rig = MagneticRig::default_with_seed(3);
+    rig.noise_t = 0.0;
+    rig.lsb_t = 0.0;
+    let camera = Pose::from_parts(Translation3::new(0.0, 0.0, 0.06), UnitQuaternion::identity());
+    let before = rig.sample(0.0, &camera, 0).values;
+    let n = rig.array.channel_count();
+    let table: Vec<f64> = (0..n).map(|c| c as f64 * 1e-7).collect();
+    rig.coils.push(Coil { position: Vector3::zeros(), axis: Vector3::z(), field: CoilField::Table(table.clone()) });
+    rig.currents.push(capsule_sim::magnetic::CurrentWave {
+        amplitude_a: 0.0,
+        frequency_hz: 1.0,
+        phase: 0.0,
+        bias_a: 2.0,
+    });
+    rig.validate().unwrap();
+    let after = rig.sample(0.0, &camera, 0).values;
+    for c in 0..n {
+        assert!((after[c] - before[c] - 2.0 * table[c]).abs() < 1e-15);
+    }
+    rig.coils.last_mut().unwrap().field = CoilField::Table(vec![0.0; 3]);
+    assert!(rig.validate().unwrap_err().to_string().contains("calibration table has 3 values for 64 channels"));
+    rig.array = SensorArray::new(vec![Sensor::triaxial(Vector3::zeros(), UnitQuaternion::identity())]).unwrap();
+    rig.coils.clear();
+    rig.currents.clear();
+    assert!(rig.validate().is_ok());
+}
+
+#[test]
 fn bad_options_are_refused_by_name() {
     let err = |s: SessionSpec| Session::new(s).unwrap_err().to_string();
-    assert_eq!(err(SessionSpec { stomach: 9, ..spec(1.0) }), "unknown stomach 9: choose 0-4");
-    assert_eq!(err(SessionSpec { camera: 4, ..spec(1.0) }), "unknown camera 4: choose 0-3");
-    assert_eq!(err(SessionSpec { trajectory: 0, ..spec(1.0) }), "unknown trajectory level 0: choose 1-6");
+    assert_eq!(err(SessionSpec { stomach: 9, ..spec(1.0) }), "--stomach 9: unknown stomach, choose 0-4");
+    assert_eq!(err(SessionSpec { camera: 4, ..spec(1.0) }), "--camera 4: unknown camera, choose 0-3");
+    assert_eq!(err(SessionSpec { trajectory: 0, ..spec(1.0) }), "--trajectory 0: unknown trajectory level, choose 1-6");
     assert!(err(spec(0.0)).starts_with("--seconds "));
     assert!(err(SessionSpec { hall_rate_hz: -5.0, ..spec(1.0) }).starts_with("--hall-rate "));
     assert!(err(SessionSpec { frame_rate_hz: Some(f64::NAN), ..spec(1.0) }).starts_with("--fps "));
+    // Decimal durations count every sample: 2.3 s at 100 Hz is 230 samples, 69 frames at 30 fps.
+    let s = Session::new(SessionSpec { seconds: 2.3, ..spec(1.0) }).unwrap();
+    assert_eq!((s.hall_count(), s.frame_count()), (230, 69));
 }
 
 /// The simulator's magnet field (through the whole rig: hand-eye, moment from the magnet's size,
@@ -115,6 +148,7 @@ fn rig_field_matches_magpylib() {
         rig.magnet = MagnetSpec { remanence_t: moment.norm() / shape.moment_am2(), ..shape };
         let rotation = UnitQuaternion::rotation_between(&Vector3::z(), &moment).unwrap();
         let camera = Pose::from_parts(Translation3::from(v3(&case["dipole_position_m"])), rotation);
+        rig.validate().unwrap();
         let reading = rig.sample(0.0, &camera, 0);
         for (k, b) in case["B_tesla"].as_array().unwrap().iter().enumerate() {
             let want = v3(b);
