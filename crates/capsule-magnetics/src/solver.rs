@@ -364,7 +364,23 @@ struct DipoleFit<'a, 'b> {
     jacobian_calls: Cell<usize>,
 }
 
-impl DipoleFit<'_, '_> {
+impl<'a, 'b> DipoleFit<'a, 'b> {
+    /// The problem parametrized around `pose`: the axis chart is centred on its axis, so the
+    /// angles start at the chart's centre `(pi/2, 0)`.
+    fn at(data: &'b Prepared<'a>, pose: &MagnetPose, known_strength: Option<f64>) -> Self {
+        let mut params = vec![pose.position.x, pose.position.y, pose.position.z, FRAC_PI_2, 0.0];
+        if known_strength.is_none() {
+            params.push(pose.strength);
+        }
+        Self {
+            data,
+            chart: chart_centred_on(&pose.axis),
+            known_strength,
+            params: DVector::from_vec(params),
+            jacobian_calls: Cell::new(0),
+        }
+    }
+
     fn n_params(&self) -> usize {
         if self.known_strength.is_some() { 5 } else { 6 }
     }
@@ -756,18 +772,8 @@ impl Localizer {
         let mut cost = f64::INFINITY;
         let mut converged = false;
         for _ in 0..4 {
-            let chart = chart_centred_on(&pose.axis);
-            let mut params = vec![pose.position.x, pose.position.y, pose.position.z, FRAC_PI_2, 0.0];
-            if known.is_none() {
-                params.push(pose.strength);
-            }
-            let problem = DipoleFit {
-                data,
-                chart,
-                known_strength: known,
-                params: DVector::from_vec(params),
-                jacobian_calls: Cell::new(0),
-            };
+            let problem = DipoleFit::at(data, &pose, known);
+            let chart = problem.chart;
             let (problem, report) = self.lm().minimize(problem);
             iterations += problem.jacobian_calls.get();
             evaluations += report.number_of_evaluations;
@@ -804,18 +810,8 @@ impl Localizer {
             MomentModel::Free => None,
         };
         let pose = refined.pose;
-        let chart = chart_centred_on(&pose.axis);
-        let mut params = vec![pose.position.x, pose.position.y, pose.position.z, FRAC_PI_2, 0.0];
-        if known.is_none() {
-            params.push(pose.strength);
-        }
-        let problem = DipoleFit {
-            data,
-            chart,
-            known_strength: known,
-            params: DVector::from_vec(params),
-            jacobian_calls: Cell::new(0),
-        };
+        let problem = DipoleFit::at(data, &pose, known);
+        let chart = problem.chart;
         let (_, t_theta, t_phi) = axis_from_angles(&chart, FRAC_PI_2, 0.0);
         let n = problem.n_params();
         let m = data.features();
