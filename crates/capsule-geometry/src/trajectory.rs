@@ -61,10 +61,6 @@ impl Trajectory {
         self.poses.is_empty()
     }
 
-    pub fn timestamps(&self) -> impl Iterator<Item = f64> + '_ {
-        self.poses.iter().map(|p| p.timestamp_s)
-    }
-
     /// Index of the pose nearest in time to `t` (the earlier one on a tie), if any.
     pub fn nearest_index(&self, t: f64) -> Option<usize> {
         if self.poses.is_empty() {

@@ -23,8 +23,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     println!("jpeg: {:?}/frame", t.elapsed() / n as u32);
     let t = Instant::now();
-    let events = s.events(2).take(3000).count();
-    println!("events (2 threads): {events} in {:?}, {:.1} frames/s", t.elapsed(), 1000.0 / t.elapsed().as_secs_f64());
+    let events = s.events(2).count();
+    println!(
+        "events (2 threads): {events} ({} frames) in {:?}, {:.1} frames/s",
+        s.frame_count(),
+        t.elapsed(),
+        s.frame_count() as f64 / t.elapsed().as_secs_f64()
+    );
     let t = Instant::now();
     for j in 0..1000 {
         std::hint::black_box(s.hall(j));

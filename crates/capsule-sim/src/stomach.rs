@@ -303,15 +303,6 @@ impl Stomach {
         self.wall_radius2(p).0.sqrt()
     }
 
-    /// Whether a point (stomach frame, metres) lies inside the cavity.
-    pub fn contains(&self, p: &Vector3<f64>) -> bool {
-        let r = p.norm();
-        if r < 1e-12 {
-            return true;
-        }
-        r < f64::from(self.wall_radius([p.x as f32, p.y as f32, p.z as f32]))
-    }
-
     /// Distance from `p` (stomach frame) to the wall along the direction away from the centre,
     /// metres (negative outside): a clearance measure for trajectories.
     pub fn clearance(&self, p: &Vector3<f64>) -> f64 {
