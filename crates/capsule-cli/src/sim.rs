@@ -265,7 +265,7 @@ pub fn simulate(args: SimulateArgs) -> anyhow::Result<()> {
         hall_rate_hz: args.hall_rate,
     };
     // Validate before creating the file, so a bad option leaves nothing behind.
-    let frames_expected = Session::new(spec.clone())?.frame_count();
+    let frames_expected = spec.frame_count()?;
     let bar = progress(frames_expected, "simulating");
     let started = std::time::Instant::now();
     let frames = write_session(spec, &args.out, threads(args.threads), &bar)?;
@@ -336,7 +336,7 @@ pub fn dataset(args: DatasetArgs) -> anyhow::Result<()> {
                 frame_rate_hz: None,
                 hall_rate_hz: args.hall_rate,
             };
-            let frames = Session::new(spec.clone())?.frame_count();
+            let frames = spec.frame_count()?;
             plan.push((spec, split, frames));
         }
     }

@@ -30,6 +30,40 @@ pub struct SessionSpec {
     pub hall_rate_hz: f64,
 }
 
+impl SessionSpec {
+    /// Checks every option, naming the one at fault, without building anything; returns the
+    /// frame rate the session will use.
+    pub fn validate(&self) -> Result<f64, SimError> {
+        let bad = |option: &'static str, reason: String| SimError::InvalidOption { option, reason };
+        if !(self.seconds.is_finite() && self.seconds > 0.0 && self.seconds <= MAX_SECONDS) {
+            return Err(bad("seconds", format!("must be in (0, {MAX_SECONDS}], got {}", self.seconds)));
+        }
+        StomachSpec::preset(self.stomach)?;
+        let camera = CameraSpec::preset(self.camera)?;
+        if !(1..=6).contains(&self.trajectory) {
+            return Err(SimError::UnknownTrajectory { level: self.trajectory });
+        }
+        let frame_rate_hz = self.frame_rate_hz.unwrap_or(camera.frame_rate_hz);
+        if !(frame_rate_hz.is_finite() && frame_rate_hz > 0.0 && frame_rate_hz <= 1000.0) {
+            return Err(bad("fps", format!("must be in (0, 1000] frames per second, got {frame_rate_hz}")));
+        }
+        if !(self.hall_rate_hz.is_finite() && self.hall_rate_hz > 0.0 && self.hall_rate_hz <= 10_000.0) {
+            return Err(bad("hall-rate", format!("must be in (0, 10000] hertz, got {}", self.hall_rate_hz)));
+        }
+        Ok(frame_rate_hz)
+    }
+
+    /// Frames the session will have (validating it first): `floor(seconds * fps)`, with a
+    /// tolerance so that decimal inputs such as 2.3 s at 30 fps give 69, not 68.
+    pub fn frame_count(&self) -> Result<u64, SimError> {
+        Ok(count(self.seconds, self.validate()?))
+    }
+}
+
+fn count(seconds: f64, rate_hz: f64) -> u64 {
+    (seconds * rate_hz + 1e-6).floor() as u64
+}
+
 impl Default for SessionSpec {
     fn default() -> Self {
         Self { stomach: 0, camera: 0, trajectory: 1, seconds: 10.0, seed: 0, frame_rate_hz: None, hall_rate_hz: 100.0 }
@@ -85,19 +119,9 @@ pub struct Session {
 impl Session {
     /// Validates `spec` (naming the offending option) and builds the scene.
     pub fn new(spec: SessionSpec) -> Result<Self, SimError> {
-        let bad = |option: &'static str, reason: String| SimError::InvalidOption { option, reason };
-        if !(spec.seconds.is_finite() && spec.seconds > 0.0 && spec.seconds <= MAX_SECONDS) {
-            return Err(bad("seconds", format!("must be in (0, {MAX_SECONDS}], got {}", spec.seconds)));
-        }
+        let frame_rate_hz = spec.validate()?;
         let stomach_spec = StomachSpec::preset(spec.stomach)?;
         let camera = CameraSpec::preset(spec.camera)?;
-        let frame_rate_hz = spec.frame_rate_hz.unwrap_or(camera.frame_rate_hz);
-        if !(frame_rate_hz.is_finite() && frame_rate_hz > 0.0 && frame_rate_hz <= 1000.0) {
-            return Err(bad("fps", format!("must be in (0, 1000] frames per second, got {frame_rate_hz}")));
-        }
-        if !(spec.hall_rate_hz.is_finite() && spec.hall_rate_hz > 0.0 && spec.hall_rate_hz <= 10_000.0) {
-            return Err(bad("hall-rate", format!("must be in (0, 10000] hertz, got {}", spec.hall_rate_hz)));
-        }
         let stomach = Stomach::build(stomach_spec, spec.seed);
         let trajectory = Trajectory::new(
             spec.trajectory,
@@ -135,15 +159,14 @@ impl Session {
         self.frame_rate_hz
     }
 
-    /// Frames in the session: `floor(seconds * fps)`, with a tolerance so that decimal inputs
-    /// such as 2.3 s at 100 Hz give 230, not 229.
+    /// Frames in the session, as [`SessionSpec::frame_count`].
     pub fn frame_count(&self) -> u64 {
-        (self.spec.seconds * self.frame_rate_hz + 1e-6).floor() as u64
+        count(self.spec.seconds, self.frame_rate_hz)
     }
 
-    /// Hall samples in the session, counted as [`Self::frame_count`].
+    /// Hall samples in the session, counted the same way.
     pub fn hall_count(&self) -> u64 {
-        (self.spec.seconds * self.rig.rate_hz + 1e-6).floor() as u64
+        count(self.spec.seconds, self.rig.rate_hz)
     }
 
     /// Frame `k`'s timestamp: `k / fps` seconds, in nanoseconds.
