@@ -1,0 +1,291 @@
+//! End-to-end latency of the fusion chain: preprocess, magloc and fusion in this process on
+//! loopback, fed by simulated 30 fps 640x480 sessions streamed at real-time pace (frames and
+//! Hall samples sent at their timestamps) as a remote client would.
+//!
+//! ```sh
+//! cargo run --release -p capsule-fusion-service --example latency_bench -- [--seconds 20] [--sessions 1] [--max-batch 8] [--models DIR]
+//! ```
+//!
+//! Latency is client send to estimate received: per keyframe (the frame that completes a
+//! keyframe estimate) and per frame (the service runs with `estimate_every_frame`, so every
+//! frame gets an estimate). Service defaults otherwise (keyframe threshold 20 px, vessel
+//! enhancement, class-default Farneback). Without `--models`, a random-weights bundle of the
+//! default sizes is written to a scratch directory (the network's cost does not depend on its
+//! weights). Frames are rendered before streaming starts, so the simulator does not compete for
+//! the cores.
+#![allow(clippy::unwrap_used)]
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use capsule_model::{BundleMeta, NetConfig, Normalization, Variant, Weights};
+use capsule_proto::v1;
+use capsule_proto::v1::fusion_client::FusionClient;
+use capsule_sim::{Session, SessionSpec, SimEvent};
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::transport::Channel;
+
+struct Args {
+    seconds: f64,
+    sessions: usize,
+    max_batch: usize,
+    models: Option<PathBuf>,
+}
+
+fn args() -> Args {
+    let mut a =
+        Args { seconds: 20.0, sessions: 1, max_batch: capsule_fusion_service::config::DEFAULT_MAX_BATCH, models: None };
+    let mut it = std::env::args().skip(1);
+    while let Some(flag) = it.next() {
+        let value = it.next().unwrap_or_else(|| panic!("{flag} needs a value"));
+        match flag.as_str() {
+            "--seconds" => a.seconds = value.parse().unwrap(),
+            "--sessions" => a.sessions = value.parse().unwrap(),
+            "--max-batch" => a.max_batch = value.parse().unwrap(),
+            "--models" => a.models = Some(PathBuf::from(value)),
+            other => panic!("unknown flag {other}"),
+        }
+    }
+    a
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let i = ((sorted.len() as f64 - 1.0) * q).round() as usize;
+    sorted[i.min(sorted.len() - 1)]
+}
+
+fn summary(name: &str, mut ms: Vec<f64>) {
+    ms.sort_by(|a, b| a.total_cmp(b));
+    println!(
+        "{name:<34} n={:<6} p50 {:>7.2} ms  p99 {:>7.2} ms  max {:>7.2} ms",
+        ms.len(),
+        percentile(&ms, 0.5),
+        percentile(&ms, 0.99),
+        ms.last().copied().unwrap_or(f64::NAN)
+    );
+}
+
+fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_default()
+}
+
+async fn healthy(addr: std::net::SocketAddr, service: &str) -> Channel {
+    let channel = Channel::from_shared(format!("http://{addr}")).unwrap().connect().await.unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
+    let request = tonic_health::pb::HealthCheckRequest { service: service.into() };
+    let status = health.check(request).await.unwrap().into_inner().status;
+    assert_eq!(status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
+    channel
+}
+
+/// One result: send-to-receive latency and the service's stage latencies.
+struct Sample {
+    keyframe: bool,
+    ms: f64,
+    stages: v1::StageLatency,
+}
+
+#[tokio::main(flavor = "multi_thread", worker_threads = 2)]
+async fn main() {
+    let a = args();
+    let models = match &a.models {
+        Some(dir) => dir.clone(),
+        None => {
+            let dir = std::env::temp_dir().join(format!("fusion-bench-models-{}", std::process::id()));
+            let weights =
+                Weights::random(NetConfig::default_for(Variant::Fusion), Normalization::default(), 1).unwrap();
+            capsule_model::write_bundle(&dir, &weights, BundleMeta::default()).unwrap();
+            dir
+        }
+    };
+    // Render the session first.
+    let spec = SessionSpec { stomach: 2, camera: 1, trajectory: 3, seconds: a.seconds, seed: 9, ..Default::default() };
+    let session = Session::new(spec).unwrap();
+    let c = session.camera().clone();
+    let rig = session.rig().clone();
+    let started = Instant::now();
+    let mut inputs: Vec<(u64, v1::SessionInput)> = Vec::new();
+    let mut frame_count = 0;
+    for event in session.events(2) {
+        match event.unwrap() {
+            SimEvent::Frame(f) => {
+                frame_count += 1;
+                let frame = v1::Frame {
+                    sequence: f.index,
+                    timestamp_ns: f.timestamp_ns,
+                    encoding: v1::FrameEncoding::Jpeg as i32,
+                    width: c.width,
+                    height: c.height,
+                    data: f.jpeg,
+                };
+                inputs.push((f.timestamp_ns, v1::SessionInput { input: Some(v1::session_input::Input::Frame(frame)) }));
+            }
+            SimEvent::Hall(h) => {
+                let sample = v1::HallSample {
+                    sequence: h.index,
+                    timestamp_ns: h.timestamp_ns,
+                    values_t: h.reading.values,
+                    coil_currents_a: h.reading.currents_a,
+                    layout: None,
+                };
+                inputs.push((
+                    h.timestamp_ns,
+                    v1::SessionInput { input: Some(v1::session_input::Input::HallSample(sample)) },
+                ));
+            }
+        }
+    }
+    println!("rendered {frame_count} frames of 640x480 in {:.1} s", started.elapsed().as_secs_f64());
+    let start = |id: String| v1::SessionStart {
+        session_id: id,
+        camera: Some(v1::CameraDescription {
+            name: c.name.into(),
+            width: c.width,
+            height: c.height,
+            fx_px: c.fx,
+            fy_px: c.fy,
+            cx_px: c.cx,
+            cy_px: c.cy,
+            k1: c.k1,
+            k2: c.k2,
+            p1: c.p1,
+            p2: c.p2,
+            k3: c.k3,
+            frame_rate_hz: session.frame_rate_hz(),
+            camera_from_magnet: Some(capsule_record::pose_to_proto(0, &rig.camera_from_magnet)),
+        }),
+        sensor_layout: Some(capsule_magloc_service::convert::layout_to_proto(
+            &rig.array,
+            "hall-8x8",
+            Some(rig.background_t),
+        )),
+        coil_layout: Some(capsule_magloc_service::convert::coils_to_proto(&rig.coils)),
+        magnet: Some(v1::MagnetDescription { moment_am2: rig.magnet.moment_am2(), fit_moment: false }),
+        ..Default::default()
+    };
+
+    // The chain, service defaults.
+    let pre =
+        capsule_preprocess_service::serve(capsule_preprocess_service::Config::for_tests(), std::future::pending())
+            .await
+            .unwrap();
+    let mag = capsule_magloc_service::serve(capsule_magloc_service::Config::for_tests(), std::future::pending())
+        .await
+        .unwrap();
+    healthy(pre.local_addr(), "capsule.v1.Preprocess").await;
+    healthy(mag.local_addr(), "capsule.v1.MagneticLocalizer").await;
+    let mut config = capsule_fusion_service::Config::for_tests(
+        format!("http://{}", pre.local_addr()),
+        format!("http://{}", mag.local_addr()),
+        models,
+    );
+    config.estimate_every_frame = true;
+    config.max_batch = a.max_batch;
+    config.max_sessions = a.sessions.max(1);
+    let fusion = capsule_fusion_service::serve(config, std::future::pending()).await.unwrap();
+    let channel = healthy(fusion.local_addr(), "capsule.v1.Fusion").await;
+    let client = FusionClient::new(channel).max_encoding_message_size(64 << 20);
+
+    let inputs = Arc::new(inputs);
+    let load_before = load_average();
+    let mut tasks = Vec::new();
+    for s in 0..a.sessions {
+        let mut client = client.clone();
+        let inputs = inputs.clone();
+        let first = start(format!("bench-{s}"));
+        tasks.push(tokio::spawn(async move {
+            let sent: Arc<Mutex<HashMap<u64, Instant>>> = Arc::default();
+            let (tx, rx) = mpsc::channel(16);
+            tx.send(v1::SessionInput { input: Some(v1::session_input::Input::Start(first)) }).await.unwrap();
+            let mut stream = client.localize(ReceiverStream::new(rx)).await.unwrap().into_inner();
+            let sender = {
+                let sent = sent.clone();
+                tokio::spawn(async move {
+                    let t0 = tokio::time::Instant::now();
+                    for (ts, input) in inputs.iter() {
+                        tokio::time::sleep_until(t0 + Duration::from_nanos(*ts)).await;
+                        if let Some(v1::session_input::Input::Frame(f)) = &input.input {
+                            sent.lock().unwrap().insert(f.sequence, Instant::now());
+                        }
+                        tx.send(input.clone()).await.unwrap();
+                    }
+                    tx.send(v1::SessionInput { input: Some(v1::session_input::Input::End(v1::SessionEnd {})) })
+                        .await
+                        .unwrap();
+                })
+            };
+            let mut samples = Vec::new();
+            let mut sources: HashMap<i32, usize> = HashMap::new();
+            while let Some(e) = stream.message().await.unwrap() {
+                let now = Instant::now();
+                if e.error.is_some() {
+                    println!("in-band error: {:?}", e.error);
+                    continue;
+                }
+                let Some(t) = sent.lock().unwrap().remove(&e.sequence) else { continue };
+                if e.keyframe {
+                    *sources.entry(e.source).or_default() += 1;
+                }
+                samples.push(Sample {
+                    keyframe: e.keyframe,
+                    ms: (now - t).as_secs_f64() * 1e3,
+                    stages: e.latency.unwrap_or_default(),
+                });
+            }
+            sender.await.unwrap();
+            (samples, sources)
+        }));
+    }
+    let mut all = Vec::new();
+    let mut sources: HashMap<i32, usize> = HashMap::new();
+    for t in tasks {
+        let (s, src) = t.await.unwrap();
+        all.extend(s);
+        for (k, v) in src {
+            *sources.entry(k).or_default() += v;
+        }
+    }
+    let load_after = load_average();
+    println!(
+        "{} session(s) x {frame_count} frames at {:.0} fps, max_batch {}; load average before {load_before}, after {load_after}",
+        a.sessions,
+        session.frame_rate_hz(),
+        a.max_batch
+    );
+    println!("keyframe estimates by source: {:?}", {
+        let mut v: Vec<_> = sources
+            .iter()
+            .map(|(k, n)| (v1::PoseSource::try_from(*k).map(|s| s.as_str_name()).unwrap_or("?"), *n))
+            .collect();
+        v.sort();
+        v
+    });
+    let ms = |ns: u64| ns as f64 / 1e6;
+    summary("end to end, per frame", all.iter().map(|s| s.ms).collect());
+    summary("end to end, per keyframe", all.iter().filter(|s| s.keyframe).map(|s| s.ms).collect());
+    summary("end to end, frames between keyframes", all.iter().filter(|s| !s.keyframe).map(|s| s.ms).collect());
+    let key: Vec<&Sample> = all.iter().filter(|s| s.keyframe).collect();
+    summary("keyframe: decode (server)", key.iter().map(|s| ms(s.stages.decode_ns)).collect());
+    summary("keyframe: preprocess (server)", key.iter().map(|s| ms(s.stages.preprocess_ns)).collect());
+    summary(
+        "keyframe: magnetic fit (server)",
+        key.iter().map(|s| ms(s.stages.magnetic_ns)).filter(|v| *v > 0.0).collect(),
+    );
+    summary(
+        "keyframe: inference (server)",
+        key.iter().map(|s| ms(s.stages.inference_ns)).filter(|v| *v > 0.0).collect(),
+    );
+    summary("keyframe: total in fusion (server)", key.iter().map(|s| ms(s.stages.total_ns)).collect());
+    summary("frame: total in fusion (server)", all.iter().map(|s| ms(s.stages.total_ns)).collect());
+    fusion.shutdown_and_wait().await.unwrap();
+    pre.shutdown_and_wait().await.unwrap();
+    mag.shutdown_and_wait().await.unwrap();
+}

@@ -1,0 +1,230 @@
+//! The service's typed configuration: clap derive with `env` fallbacks, defaults as constants.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use capsule_service::ServerArgs;
+
+/// Default address of the preprocessing service (`capsule-preprocess --grpc-addr 127.0.0.1:50052`).
+pub const DEFAULT_PREPROCESS_ADDR: &str = "http://127.0.0.1:50052";
+/// Default address of the magnetic localization service (`capsule-magloc --grpc-addr 127.0.0.1:50053`).
+pub const DEFAULT_MAGLOC_ADDR: &str = "http://127.0.0.1:50053";
+/// Default model registry directory (bundles named by version, see `docs/model.md`).
+pub const DEFAULT_MODELS_DIR: &str = "models";
+/// Default directory recordings are written to (`<session_id>.mcap`).
+pub const DEFAULT_DATA_DIR: &str = "recordings";
+/// Default cap on concurrent `Localize` sessions; beyond it `RESOURCE_EXHAUSTED`.
+pub const DEFAULT_MAX_SESSIONS: usize = 8;
+/// Default capacity of a session's queue of frames forwarded to the preprocessing service.
+pub const DEFAULT_FRAME_QUEUE: usize = 4;
+/// Default capacity of a session's queue of Hall samples forwarded to the magnetic localizer.
+pub const DEFAULT_SAMPLE_QUEUE: usize = 32;
+/// Default capacity of a session's queue of estimates not yet sent to the client.
+pub const DEFAULT_RESPONSE_QUEUE: usize = 16;
+/// Default capacity of a session's queue of messages waiting to be written to its recording.
+pub const DEFAULT_RECORD_QUEUE: usize = 64;
+/// Default largest number of sessions' steps run in one batched model call.
+pub const DEFAULT_MAX_BATCH: usize = 8;
+/// Default number of model calls running at once (each on the blocking pool).
+pub const DEFAULT_INFERENCE_JOBS: usize = 1;
+/// Default time a `Localize` stream may take to send its `start` message, milliseconds.
+pub const DEFAULT_START_TIMEOUT_MS: u64 = 10_000;
+/// Default time allowed to connect to a downstream service, milliseconds.
+pub const DEFAULT_CONNECT_TIMEOUT_MS: u64 = 2_000;
+/// Default HTTP/2 keep-alive interval (and timeout) towards downstream services, milliseconds:
+/// a peer that stops answering is declared gone after about twice this.
+pub const DEFAULT_KEEPALIVE_MS: u64 = 1_000;
+/// Default age beyond which the latest valid magnetic fit no longer counts as recent at a
+/// keyframe (the estimate is then `VISION_ONLY`), milliseconds.
+pub const DEFAULT_MAGNETIC_TIMEOUT_MS: u64 = 500;
+/// Default number of magnetic poses that may wait for the next keyframe before the oldest are
+/// applied without waiting (bounds memory when the camera stream stalls): 10 s at 100 Hz.
+pub const DEFAULT_MAX_PENDING_MAGNETIC: usize = 1024;
+/// Default interval between flushes of a recording, milliseconds: an abrupt stop loses at most
+/// this much of it.
+pub const DEFAULT_RECORD_FLUSH_MS: u64 = 1_000;
+
+/// Everything `capsule-fusion` is configured with.
+#[derive(Debug, Clone, PartialEq, clap::Parser)]
+#[command(
+    name = "capsule-fusion",
+    version,
+    about = "Fusion gRPC service (capsule.v1.Fusion): the cluster's client entry point"
+)]
+pub struct Config {
+    #[command(flatten)]
+    pub server: ServerArgs,
+    /// URL of the preprocessing service (`capsule.v1.Preprocess`).
+    #[arg(long, env = "FUSION_PREPROCESS_ADDR", default_value = DEFAULT_PREPROCESS_ADDR)]
+    pub preprocess_addr: String,
+    /// URL of the magnetic localization service (`capsule.v1.MagneticLocalizer`).
+    #[arg(long, env = "FUSION_MAGLOC_ADDR", default_value = DEFAULT_MAGLOC_ADDR)]
+    pub magloc_addr: String,
+    /// Model registry directory: one bundle directory per version; the newest fusion bundle is
+    /// the default.
+    #[arg(long, env = "FUSION_MODELS_DIR", default_value = DEFAULT_MODELS_DIR)]
+    pub models_dir: PathBuf,
+    /// Directory recorded sessions are written to, as `<session_id>.mcap`.
+    #[arg(long, env = "FUSION_DATA_DIR", default_value = DEFAULT_DATA_DIR)]
+    pub data_dir: PathBuf,
+    /// Concurrent `Localize` sessions allowed; more get RESOURCE_EXHAUSTED.
+    #[arg(long, env = "FUSION_MAX_SESSIONS", default_value_t = DEFAULT_MAX_SESSIONS)]
+    pub max_sessions: usize,
+    /// Frames queued per session towards the preprocessing service before the session stops
+    /// reading its client.
+    #[arg(long, env = "FUSION_FRAME_QUEUE", default_value_t = DEFAULT_FRAME_QUEUE)]
+    pub frame_queue: usize,
+    /// Hall samples queued per session towards the magnetic localizer before the session stops
+    /// reading its client.
+    #[arg(long, env = "FUSION_SAMPLE_QUEUE", default_value_t = DEFAULT_SAMPLE_QUEUE)]
+    pub sample_queue: usize,
+    /// Estimates queued per session before the session stops reading its downstream results.
+    #[arg(long, env = "FUSION_RESPONSE_QUEUE", default_value_t = DEFAULT_RESPONSE_QUEUE)]
+    pub response_queue: usize,
+    /// Messages queued per recorded session before the session waits for the disk.
+    #[arg(long, env = "FUSION_RECORD_QUEUE", default_value_t = DEFAULT_RECORD_QUEUE)]
+    pub record_queue: usize,
+    /// Largest number of sessions whose steps run in one model call (1: no batching). Batches
+    /// form only from steps already waiting; no step waits for a batch to fill.
+    #[arg(long, env = "FUSION_MAX_BATCH", default_value_t = DEFAULT_MAX_BATCH)]
+    pub max_batch: usize,
+    /// Model calls running at once, on the blocking pool.
+    #[arg(long, env = "FUSION_INFERENCE_JOBS", default_value_t = DEFAULT_INFERENCE_JOBS)]
+    pub inference_jobs: usize,
+    /// Time a `Localize` stream may take to send `start`, milliseconds.
+    #[arg(long, env = "FUSION_START_TIMEOUT_MS", default_value_t = DEFAULT_START_TIMEOUT_MS)]
+    pub start_timeout_ms: u64,
+    /// Time allowed to connect to a downstream service, milliseconds.
+    #[arg(long, env = "FUSION_CONNECT_TIMEOUT_MS", default_value_t = DEFAULT_CONNECT_TIMEOUT_MS)]
+    pub connect_timeout_ms: u64,
+    /// HTTP/2 keep-alive interval and timeout towards downstream services, milliseconds.
+    #[arg(long, env = "FUSION_KEEPALIVE_MS", default_value_t = DEFAULT_KEEPALIVE_MS)]
+    pub keepalive_ms: u64,
+    /// Age beyond which the latest valid magnetic fit is not recent at a keyframe (the estimate
+    /// is VISION_ONLY), milliseconds.
+    #[arg(long, env = "FUSION_MAGNETIC_TIMEOUT_MS", default_value_t = DEFAULT_MAGNETIC_TIMEOUT_MS)]
+    pub magnetic_timeout_ms: u64,
+    /// Magnetic poses that may wait for the next keyframe before the oldest are applied anyway.
+    #[arg(long, env = "FUSION_MAX_PENDING_MAGNETIC", default_value_t = DEFAULT_MAX_PENDING_MAGNETIC)]
+    pub max_pending_magnetic: usize,
+    /// Interval between flushes of a recording, milliseconds (at most 1000).
+    #[arg(long, env = "FUSION_RECORD_FLUSH_MS", default_value_t = DEFAULT_RECORD_FLUSH_MS)]
+    pub record_flush_ms: u64,
+    /// Also answer every frame that is not a keyframe, with the latest pose (`keyframe` false in
+    /// the estimate), so a client gets a pose at the camera's rate.
+    #[arg(long, env = "FUSION_ESTIMATE_EVERY_FRAME", default_value_t = false)]
+    pub estimate_every_frame: bool,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            server: ServerArgs::default(),
+            preprocess_addr: DEFAULT_PREPROCESS_ADDR.into(),
+            magloc_addr: DEFAULT_MAGLOC_ADDR.into(),
+            models_dir: PathBuf::from(DEFAULT_MODELS_DIR),
+            data_dir: PathBuf::from(DEFAULT_DATA_DIR),
+            max_sessions: DEFAULT_MAX_SESSIONS,
+            frame_queue: DEFAULT_FRAME_QUEUE,
+            sample_queue: DEFAULT_SAMPLE_QUEUE,
+            response_queue: DEFAULT_RESPONSE_QUEUE,
+            record_queue: DEFAULT_RECORD_QUEUE,
+            max_batch: DEFAULT_MAX_BATCH,
+            inference_jobs: DEFAULT_INFERENCE_JOBS,
+            start_timeout_ms: DEFAULT_START_TIMEOUT_MS,
+            connect_timeout_ms: DEFAULT_CONNECT_TIMEOUT_MS,
+            keepalive_ms: DEFAULT_KEEPALIVE_MS,
+            magnetic_timeout_ms: DEFAULT_MAGNETIC_TIMEOUT_MS,
+            max_pending_magnetic: DEFAULT_MAX_PENDING_MAGNETIC,
+            record_flush_ms: DEFAULT_RECORD_FLUSH_MS,
+            estimate_every_frame: false,
+        }
+    }
+}
+
+impl Config {
+    /// Loopback, any free port, metrics on, with the given downstream URLs (`http://host:port`)
+    /// and model registry directory: what tests and the all-in-one `capsule` binary use.
+    /// Recordings go to `<models_dir>/../recordings` unless `data_dir` is changed.
+    pub fn for_tests(preprocess_addr: impl Into<String>, magloc_addr: impl Into<String>, models_dir: PathBuf) -> Self {
+        let data_dir = models_dir.parent().map(|p| p.join(DEFAULT_DATA_DIR)).unwrap_or_else(|| DEFAULT_DATA_DIR.into());
+        Self {
+            server: ServerArgs::loopback_any_port(true),
+            preprocess_addr: preprocess_addr.into(),
+            magloc_addr: magloc_addr.into(),
+            models_dir,
+            data_dir,
+            ..Self::default()
+        }
+    }
+
+    /// Checks what clap cannot; the message names the option.
+    pub fn validate(&self) -> Result<(), String> {
+        let positive = [
+            ("max_sessions", self.max_sessions),
+            ("frame_queue", self.frame_queue),
+            ("sample_queue", self.sample_queue),
+            ("response_queue", self.response_queue),
+            ("record_queue", self.record_queue),
+            ("max_batch", self.max_batch),
+            ("inference_jobs", self.inference_jobs),
+            ("max_pending_magnetic", self.max_pending_magnetic),
+        ];
+        for (name, value) in positive {
+            if value == 0 {
+                return Err(format!("{name} must be at least 1"));
+            }
+        }
+        if !(1..=1000).contains(&self.record_flush_ms) {
+            return Err(format!(
+                "record_flush_ms must be in 1..=1000 (an abrupt stop may lose at most a second), got {}",
+                self.record_flush_ms
+            ));
+        }
+        for (name, url) in [("preprocess_addr", &self.preprocess_addr), ("magloc_addr", &self.magloc_addr)] {
+            if tonic::transport::Endpoint::from_shared(url.clone()).is_err() || !url.contains("://") {
+                return Err(format!("{name} must be a URL such as http://127.0.0.1:50052, got {url:?}"));
+            }
+        }
+        Ok(())
+    }
+
+    /// The start timeout.
+    pub fn start_timeout(&self) -> Duration {
+        Duration::from_millis(self.start_timeout_ms)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use clap::Parser as _;
+
+    use super::*;
+
+    #[test]
+    fn defaults_match_the_constants_and_validate() {
+        let parsed = Config::try_parse_from(["capsule-fusion"]).unwrap();
+        assert_eq!(parsed, Config::default());
+        assert!(parsed.validate().is_ok());
+        let parsed = Config::try_parse_from([
+            "capsule-fusion",
+            "--max-sessions",
+            "3",
+            "--magloc-addr",
+            "http://10.0.0.1:9000",
+            "--models-dir",
+            "/tmp/m",
+        ])
+        .unwrap();
+        assert_eq!(parsed.max_sessions, 3);
+        assert_eq!(parsed.magloc_addr, "http://10.0.0.1:9000");
+        assert_eq!(parsed.models_dir, PathBuf::from("/tmp/m"));
+        let bad = Config { record_flush_ms: 5000, ..Config::default() };
+        assert!(bad.validate().unwrap_err().contains("record_flush_ms"));
+        let bad = Config { frame_queue: 0, ..Config::default() };
+        assert!(bad.validate().unwrap_err().contains("frame_queue"));
+        let bad = Config { magloc_addr: "localhost".into(), ..Config::default() };
+        assert!(bad.validate().unwrap_err().contains("magloc_addr"));
+    }
+}

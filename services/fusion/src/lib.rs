@@ -1,0 +1,107 @@
+//! `capsule.v1.Fusion`: the cluster's client entry point. One bidirectional `Localize` stream
+//! per capsule session: the client sends `start`, then camera frames and Hall-array samples;
+//! the service streams them to the preprocessing and magnetic localization services, joins
+//! their results by timestamp, runs the fusion network (tract, off the async reactor, steps of
+//! concurrent sessions batched) with the session's recurrent state, records the session, and
+//! returns a `PoseEstimate` per keyframe.
+//!
+//! | module | owns |
+//! | --- | --- |
+//! | [`config`] | clap/env configuration, defaults as constants, [`Config::for_tests`] |
+//! | [`convert`] | wire <-> validated domain types: the `start`, poses, magnetic poses through the hand-eye calibration, flows into the network's input |
+//! | [`error`] | [`FusionError`] and its one `tonic::Status` mapping; in-band [`error::InBand`] |
+//! | [`session`] | the synchronous core of a session: magnetic poses and keyframes in, model [`session::Step`]s and estimates out; the pose-source rules |
+//! | [`engine`] | the model bundles served ([`engine::Models`]) and the batcher running steps on the CPU pool ([`engine::Engine`]) |
+//! | [`recorder`] | the session's MCAP recording, flushed at least every second |
+//! | [`service`] | the tonic service: session cap, downstream streams, reader and joiner, backpressure |
+//! | [`metrics`] | `fusion_*` counters, gauges and per-stage latency histograms |
+//!
+//! Behaviour of `Localize`:
+//! - The first message must be a valid `start`: `session_id` of 1-128 characters from
+//!   `[A-Za-z0-9._-]`, a camera (positive size and focal lengths, finite intrinsics), and either
+//!   a sensor layout with a magnet and the camera's `camera_from_magnet` hand-eye calibration,
+//!   or (a vision-only session) an `initial_pose`. The layout, coils and magnet are validated by
+//!   the magnetic localizer when the session opens its `Track` stream. An invalid start or an
+//!   unknown `model_version` ends the stream with `INVALID_ARGUMENT`; a frame, sample or `end`
+//!   before `start`, or a second `start`, with `FAILED_PRECONDITION`; an empty message with
+//!   `INVALID_ARGUMENT`; beyond `max_sessions` sessions, `RESOURCE_EXHAUSTED`.
+//! - The service opens one `Preprocess.Process` stream (configured with the model's input size
+//!   and bins) and, with a sensor layout, one `MagneticLocalizer.Track` stream. A downstream
+//!   service that cannot be reached, or fails or goes away mid-session, ends the stream with
+//!   `UNAVAILABLE` naming the service (as soon as its stream reports it; HTTP/2 keep-alives
+//!   detect a silent peer within about two `keepalive_ms`).
+//! - Each keyframe gets one `PoseEstimate` (`keyframe` true), in frame order: source `INITIAL`
+//!   for the first, then `FUSED`, `VISION_ONLY` (no valid magnetic fit within
+//!   `magnetic_timeout_ms`, or a DVO model) or `MAGNETIC_ONLY` (no usable flow); see
+//!   [`session`]. With `estimate_every_frame`, the other frames get the latest pose too
+//!   (`keyframe` false). Latencies: `decode_ns` and `preprocess_ns` from the preprocessing
+//!   service, `magnetic_ns` the fit time of the magnetic pose used, `inference_ns` the model
+//!   call, `total_ns` from receipt of the frame to the estimate being sent.
+//! - Bad input inside a session is answered in-band by a `PoseEstimate` carrying only `error`
+//!   (and `sequence`/`timestamp_ns` of the input), and the session goes on: a frame the
+//!   preprocessing service rejects (undecodable, wrong size, timestamp going backwards, ...) or
+//!   whose size is not the camera's; a sample the magnetic localizer rejects (NaN, wrong count,
+//!   saturated, timestamp going backwards, ...; its message names the sample); a sample in a
+//!   session without a sensor layout; a keyframe with no initial pose yet or no estimate
+//!   possible. After `end` (or the client closing its side) the remaining estimates are sent
+//!   and the stream closes with OK.
+//! - With `record`, the session's inputs and estimates go to `<data_dir>/<session_id>.mcap`
+//!   (see [`recorder`]).
+//!
+//! Backpressure: every queue is bounded (`frame_queue`, `sample_queue`, `response_queue`,
+//! `record_queue`, and the batcher's); when a stage is slow, the one before it waits, down to
+//! HTTP/2 flow control on the client's stream.
+
+pub mod config;
+pub mod convert;
+pub mod engine;
+pub mod error;
+pub mod metrics;
+pub mod recorder;
+pub mod service;
+pub mod session;
+
+use std::future::Future;
+
+use capsule_proto::v1::fusion_server::FusionServer;
+use capsule_service::metrics::Registry;
+use capsule_service::{GrpcServer, ServerHandle, ServiceError};
+
+pub use config::Config;
+pub use engine::Models;
+pub use error::FusionError;
+pub use service::FusionService;
+
+/// Loads the model registry, starts the service (with health, reflection and metrics) and
+/// returns once it listens; the server stops when `shutdown` completes (or
+/// [`ServerHandle::shutdown`] is called). Downstream services are connected on first use, so
+/// they may start after this one.
+pub async fn serve(
+    config: Config,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<ServerHandle, ServiceError> {
+    config.validate().map_err(ServiceError::Config)?;
+    let (dir, max_batch) = (config.models_dir.clone(), config.max_batch);
+    let models = tokio::task::spawn_blocking(move || Models::load(&dir, max_batch))
+        .await
+        .map_err(|e| ServiceError::Config(format!("loading the models failed: {e}")))?
+        .map_err(ServiceError::Config)?;
+    serve_with_models(config, models, shutdown).await
+}
+
+/// As [`serve`], with models already loaded.
+pub async fn serve_with_models(
+    config: Config,
+    models: Models,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<ServerHandle, ServiceError> {
+    config.validate().map_err(ServiceError::Config)?;
+    let downstream = service::Downstream::new(&config).map_err(ServiceError::Config)?;
+    let registry = Registry::new("fusion");
+    let metrics = metrics::FusionMetrics::new(&registry);
+    let signal = GrpcServer::shutdown_signal();
+    let service = FusionService::new(&config, models, downstream, metrics, signal.1.clone());
+    let max = config.server.max_message_bytes;
+    let server = FusionServer::new(service).max_decoding_message_size(max).max_encoding_message_size(max);
+    GrpcServer::new(config.server.clone(), registry).add_service(server).start_with(shutdown, signal).await
+}

@@ -1,0 +1,631 @@
+//! The synchronous core of one session: magnetic poses and keyframe features in, estimates out.
+//! It decides what the model must compute (a [`Step`], run elsewhere, batched with other
+//! sessions) and turns the result into a `PoseEstimate`. No gRPC, no async: unit-testable.
+//!
+//! Rules (see `docs/model.md` and `fusion.proto`):
+//! - Every fitted magnetic pose (status other than REJECTED) steps the magnetic LSTM once, in
+//!   order, with `valid` 1 for an OK fit and 0 otherwise; all those at or before a keyframe's
+//!   timestamp are applied before that keyframe's core step. A REJECTED pose is answered in-band.
+//! - The first keyframe starts the session (`INITIAL`) at `initial_pose`, else at the first
+//!   valid fit received through the hand-eye calibration (roll 0; the service waits up to
+//!   `magnetic_timeout` for it, see [`SessionCore::waiting_for_first_fit`]); with neither, it
+//!   gets an in-band error and the next keyframe tries again.
+//! - A later keyframe with a usable flow runs the core step: `FUSED` when a valid fit at most
+//!   `magnetic_timeout` old was applied (fusion models), else `VISION_ONLY`.
+//! - A keyframe without a usable flow (missing, or of the wrong size, bins or values) takes the
+//!   latest recent valid fit through the hand-eye calibration with the previous estimate's roll
+//!   (`MAGNETIC_ONLY`); that pose becomes the current pose. With no recent valid fit either, it
+//!   gets an in-band error (`ABORTED`) and the pose is kept.
+
+use std::collections::VecDeque;
+use std::sync::Arc;
+use std::time::Duration;
+
+use capsule_geometry::Pose;
+use capsule_model::{Flow, MagneticInput, Model, State, Variant};
+use capsule_proto::v1;
+use nalgebra::{Quaternion, Translation3, UnitQuaternion};
+
+use crate::convert::{self, SessionSetup};
+use crate::error::InBand;
+
+/// Model work for one session: magnetic steps in order, then (optionally) one core step.
+#[derive(Debug)]
+pub struct Step {
+    /// The session's model.
+    pub model: Model,
+    /// The session's state (moved in, given back with the result).
+    pub state: State,
+    /// Magnetic inputs, applied in order before the core step.
+    pub magnetic: Vec<MagneticInput>,
+    /// The core step's flow (planar bins as f32), if any.
+    pub flow: Option<Vec<f32>>,
+}
+
+impl Step {
+    /// Runs the step alone (the batcher runs several at once; this is the reference).
+    pub fn run(&mut self) -> Result<(), String> {
+        for input in &self.magnetic {
+            self.model.step_magnetic(&mut [(&mut self.state, *input)]).map_err(|e| e.to_string())?;
+        }
+        if let Some(flow) = &self.flow {
+            self.model.step_core(&mut [(&mut self.state, Flow::PlanarF32(flow))]).map_err(|e| e.to_string())?;
+        }
+        Ok(())
+    }
+}
+
+/// A finished step.
+#[derive(Debug)]
+pub struct StepDone {
+    /// The state after the step (unchanged if it failed).
+    pub state: State,
+    /// Why it failed, if it did.
+    pub error: Option<String>,
+    /// Time the model ran (the whole batch the step was part of).
+    pub ran: Duration,
+}
+
+/// What a keyframe turns into once its step (if any) is done.
+#[derive(Debug, Clone)]
+enum Then {
+    /// The session starts here at this pose.
+    Initial { pose: Pose, magnetic: Option<v1::MagneticPose> },
+    /// The core step ran; the pose is the state's.
+    Core,
+    /// No usable flow: the magnetic pose through the hand-eye calibration.
+    MagneticOnly { pose: Pose, magnetic: v1::MagneticPose },
+    /// No estimate: an in-band error.
+    Error(InBand),
+}
+
+/// A keyframe in progress: the step to run, then how to finish.
+#[derive(Debug)]
+pub struct KeyframeWork {
+    /// The model work, if any (take it, run it, pass the result to [`SessionCore::end_keyframe`]).
+    pub step: Option<Step>,
+    then: Then,
+    sequence: u64,
+    timestamp_ns: u64,
+    latency: v1::StageLatency,
+}
+
+/// One session's fusion state.
+#[derive(Debug)]
+pub struct SessionCore {
+    model: Model,
+    setup: Arc<SessionSetup>,
+    magnetic_timeout_ns: u64,
+    max_pending: usize,
+    /// `None` before the first keyframe with an initial pose, and while a step runs.
+    state: Option<State>,
+    initialized: bool,
+    /// The latest estimate's pose and source.
+    pose: Option<Pose>,
+    source: v1::PoseSource,
+    /// Fitted magnetic poses not yet stepped, in order.
+    pending: VecDeque<v1::MagneticPose>,
+    /// Timestamp of the previous stepped magnetic pose.
+    last_stepped_ns: Option<u64>,
+    /// The latest valid fit applied.
+    latest_valid: Option<v1::MagneticPose>,
+    /// The first valid fit received (for the initial pose).
+    first_valid: Option<v1::MagneticPose>,
+}
+
+fn pose_values(p: &Pose) -> [f32; 7] {
+    let t = p.translation.vector;
+    let q = p.rotation;
+    [t.x as f32, t.y as f32, t.z as f32, q.w as f32, q.i as f32, q.j as f32, q.k as f32]
+}
+
+fn pose_from_values(v: &[f32; 7]) -> Option<Pose> {
+    if !v.iter().all(|x| x.is_finite()) {
+        return None;
+    }
+    let q = Quaternion::new(f64::from(v[3]), f64::from(v[4]), f64::from(v[5]), f64::from(v[6]));
+    if q.norm() < 1e-6 {
+        return None;
+    }
+    Some(Pose::from_parts(
+        Translation3::new(f64::from(v[0]), f64::from(v[1]), f64::from(v[2])),
+        UnitQuaternion::new_normalize(q),
+    ))
+}
+
+fn is_ok(m: &v1::MagneticPose) -> bool {
+    m.status == v1::FitStatus::Ok as i32 && convert::magnet_position_axis(m).is_some()
+}
+
+impl SessionCore {
+    /// A session using `model`, set up by `setup`.
+    pub fn new(model: Model, setup: Arc<SessionSetup>, magnetic_timeout: Duration, max_pending: usize) -> Self {
+        Self {
+            model,
+            setup,
+            magnetic_timeout_ns: u64::try_from(magnetic_timeout.as_nanos()).unwrap_or(u64::MAX),
+            max_pending: max_pending.max(2),
+            state: None,
+            initialized: false,
+            pose: None,
+            source: v1::PoseSource::Unspecified,
+            pending: VecDeque::new(),
+            last_stepped_ns: None,
+            latest_valid: None,
+            first_valid: None,
+        }
+    }
+
+    /// The model's version.
+    pub fn model_version(&self) -> &str {
+        self.model.version()
+    }
+
+    /// Whether the session has started (its first estimate was made).
+    pub fn initialized(&self) -> bool {
+        self.initialized
+    }
+
+    /// Whether the session cannot start yet for want of its first valid magnetic fit (no
+    /// `initial_pose`, a magnetic stream, no valid fit so far).
+    pub fn waiting_for_first_fit(&self) -> bool {
+        !self.initialized
+            && self.setup.initial_pose.is_none()
+            && self.setup.camera_from_magnet.is_some()
+            && self.first_valid.is_none()
+    }
+
+    /// Takes one magnetic pose from the localizer. A rejected sample gives its in-band error.
+    pub fn on_magnetic(&mut self, m: v1::MagneticPose) -> Option<InBand> {
+        if m.status == v1::FitStatus::Rejected as i32 {
+            let message = m
+                .error
+                .as_ref()
+                .map(|e| e.message.clone())
+                .unwrap_or_else(|| format!("sample {}: rejected by the magnetic localizer", m.sequence));
+            let code = m
+                .error
+                .as_ref()
+                .and_then(|e| v1::ErrorCode::try_from(e.code).ok())
+                .unwrap_or(v1::ErrorCode::InvalidArgument);
+            return Some(InBand {
+                code,
+                reason: "sample",
+                message,
+                sequence: m.sequence,
+                timestamp_ns: m.timestamp_ns,
+            });
+        }
+        if self.first_valid.is_none() && is_ok(&m) {
+            self.first_valid = Some(m.clone());
+        }
+        self.pending.push_back(m);
+        if !self.initialized && self.pending.len() > self.max_pending {
+            // Nothing to step yet; keep the newest.
+            self.pending.pop_front();
+        }
+        None
+    }
+
+    /// Whether so many magnetic poses wait that the oldest should be applied now
+    /// ([`SessionCore::begin_flush`]).
+    pub fn needs_flush(&self) -> bool {
+        self.initialized && self.state.is_some() && self.pending.len() > self.max_pending
+    }
+
+    /// Magnetic inputs for the pending poses at or before `until_ns` (all of them for `None`,
+    /// at most `limit`), in order; updates the latest valid fit.
+    fn take_magnetic(&mut self, until_ns: Option<u64>, limit: usize) -> Vec<MagneticInput> {
+        let mut inputs = Vec::new();
+        while let Some(front) = self.pending.front() {
+            if inputs.len() >= limit || until_ns.is_some_and(|t| front.timestamp_ns > t) {
+                break;
+            }
+            let Some(m) = self.pending.pop_front() else { break };
+            let dt_s = match self.last_stepped_ns {
+                Some(prev) => (m.timestamp_ns.saturating_sub(prev) as f64 * 1e-9).clamp(0.0, 1.0) as f32,
+                None => 0.0,
+            };
+            self.last_stepped_ns = Some(m.timestamp_ns);
+            let input = match convert::magnet_position_axis(&m).filter(|_| is_ok(&m)) {
+                Some((p, a)) => MagneticInput {
+                    position_m: [p.x as f32, p.y as f32, p.z as f32],
+                    axis: [a.x as f32, a.y as f32, a.z as f32],
+                    valid: true,
+                    dt_s,
+                },
+                None => MagneticInput::invalid(dt_s),
+            };
+            if input.valid {
+                self.latest_valid = Some(m);
+            }
+            inputs.push(input);
+        }
+        if self.model.variant() == Variant::Dvo {
+            // The DVO network has no magnetic path; the fits still serve the fallbacks.
+            inputs.clear();
+        }
+        inputs
+    }
+
+    /// The latest valid fit applied, if recent at `t_ns`.
+    fn recent_valid(&self, t_ns: u64) -> Option<&v1::MagneticPose> {
+        self.latest_valid.as_ref().filter(|m| t_ns.saturating_sub(m.timestamp_ns) <= self.magnetic_timeout_ns)
+    }
+
+    /// Applies the oldest pending magnetic poses now (half the cap), without waiting for a
+    /// keyframe; `None` when there is nothing to do.
+    pub fn begin_flush(&mut self) -> Option<Step> {
+        if !self.needs_flush() {
+            return None;
+        }
+        let n = self.pending.len() - self.max_pending / 2;
+        let magnetic = self.take_magnetic(None, n);
+        let state = self.state.take()?;
+        Some(Step { model: self.model.clone(), state, magnetic, flow: None })
+    }
+
+    /// Takes back the state after a flush.
+    pub fn end_flush(&mut self, done: StepDone) -> Option<String> {
+        self.state = Some(done.state);
+        done.error
+    }
+
+    /// Starts a keyframe: what to compute and how to finish. `features` is a keyframe without
+    /// an in-band error.
+    pub fn begin_keyframe(&mut self, features: &v1::FrameFeatures) -> KeyframeWork {
+        let (seq, t) = (features.sequence, features.timestamp_ns);
+        let mut latency = features.latency.unwrap_or_default();
+        latency.total_ns = 0;
+        let work = |step: Option<Step>, then: Then, latency: v1::StageLatency| KeyframeWork {
+            step,
+            then,
+            sequence: seq,
+            timestamp_ns: t,
+            latency,
+        };
+        if !self.initialized {
+            let from_magnetic = match (&self.setup.initial_pose, &self.setup.camera_from_magnet, &self.first_valid) {
+                (Some(p), _, _) => Some((*p, None)),
+                (None, Some(hand_eye), Some(m)) => {
+                    convert::camera_from_magnetic(m, hand_eye, None).map(|p| (p, Some(m.clone())))
+                }
+                _ => None,
+            };
+            let Some((pose, magnetic)) = from_magnetic else {
+                let e = InBand {
+                    code: v1::ErrorCode::FailedPrecondition,
+                    reason: "no_initial_pose",
+                    message: format!(
+                        "frame {seq}: no initial pose yet (the start has no initial_pose and no valid magnetic fit \
+                         has arrived); the session starts at the next keyframe that has one"
+                    ),
+                    sequence: seq,
+                    timestamp_ns: t,
+                };
+                return work(None, Then::Error(e), latency);
+            };
+            let state = match self.model.new_state(pose_values(&pose)) {
+                Ok(s) => s,
+                Err(e) => {
+                    let e = InBand {
+                        code: v1::ErrorCode::InvalidArgument,
+                        reason: "no_initial_pose",
+                        message: format!("frame {seq}: the initial pose is unusable: {e}"),
+                        sequence: seq,
+                        timestamp_ns: t,
+                    };
+                    return work(None, Then::Error(e), latency);
+                }
+            };
+            self.initialized = true;
+            // The magnetic stream up to the first keyframe steps the fresh state.
+            let magnetic_inputs = self.take_magnetic(Some(t), usize::MAX);
+            let step = if magnetic_inputs.is_empty() {
+                self.state = Some(state);
+                None
+            } else {
+                Some(Step { model: self.model.clone(), state, magnetic: magnetic_inputs, flow: None })
+            };
+            return work(step, Then::Initial { pose, magnetic }, latency);
+        }
+        let magnetic_inputs = self.take_magnetic(Some(t), usize::MAX);
+        if let Some(m) = self.recent_valid(t) {
+            latency.magnetic_ns = m.fit_latency_ns;
+        }
+        let config = self.model.config();
+        let flow = match &features.flow {
+            None => Err("the keyframe has no flow".to_string()),
+            Some(f) => convert::flow_to_planar(f, config.flow_width, config.flow_height, config.bins, config.range_px),
+        };
+        let then = match &flow {
+            Ok(_) => Then::Core,
+            Err(why) => match (self.recent_valid(t).cloned(), &self.setup.camera_from_magnet) {
+                (Some(m), Some(hand_eye)) => match convert::camera_from_magnetic(&m, hand_eye, self.pose.as_ref()) {
+                    Some(pose) => Then::MagneticOnly { pose, magnetic: m },
+                    None => Then::Error(self.no_estimate(seq, t, why)),
+                },
+                _ => Then::Error(self.no_estimate(seq, t, why)),
+            },
+        };
+        let flow = flow.ok();
+        let Some(state) = self.state.take() else {
+            let e = InBand {
+                code: v1::ErrorCode::Internal,
+                reason: "other",
+                message: format!("frame {seq}: the session's state is missing (a previous step failed)"),
+                sequence: seq,
+                timestamp_ns: t,
+            };
+            return work(None, Then::Error(e), latency);
+        };
+        if magnetic_inputs.is_empty() && flow.is_none() {
+            self.state = Some(state);
+            return work(None, then, latency);
+        }
+        work(Some(Step { model: self.model.clone(), state, magnetic: magnetic_inputs, flow }), then, latency)
+    }
+
+    fn no_estimate(&self, seq: u64, t: u64, why: &str) -> InBand {
+        InBand {
+            code: v1::ErrorCode::Aborted,
+            reason: "no_estimate",
+            message: format!(
+                "frame {seq}: no estimate: no usable flow ({why}) and no valid magnetic fit in the last {} ms",
+                self.magnetic_timeout_ns / 1_000_000
+            ),
+            sequence: seq,
+            timestamp_ns: t,
+        }
+    }
+
+    /// Finishes a keyframe with its step's result: the estimate (without `total_ns`), or the
+    /// in-band error.
+    pub fn end_keyframe(&mut self, mut work: KeyframeWork, done: Option<StepDone>) -> Result<v1::PoseEstimate, InBand> {
+        let (seq, t) = (work.sequence, work.timestamp_ns);
+        if let Some(done) = done {
+            work.latency.inference_ns = u64::try_from(done.ran.as_nanos()).unwrap_or(u64::MAX);
+            let failed = done.error.clone();
+            self.state = Some(done.state);
+            if let Some(why) = failed {
+                return Err(InBand {
+                    code: v1::ErrorCode::Internal,
+                    reason: "other",
+                    message: format!("frame {seq}: the model step failed: {why}"),
+                    sequence: seq,
+                    timestamp_ns: t,
+                });
+            }
+        }
+        let (pose, source, magnetic) = match work.then {
+            Then::Error(e) => return Err(e),
+            Then::Initial { pose, magnetic } => (pose, v1::PoseSource::Initial, magnetic),
+            Then::MagneticOnly { pose, magnetic } => {
+                if let Some(state) = self.state.as_mut() {
+                    state.pose = pose_values(&pose);
+                }
+                work.latency.magnetic_ns = magnetic.fit_latency_ns;
+                (pose, v1::PoseSource::MagneticOnly, Some(magnetic))
+            }
+            Then::Core => {
+                let pose = self.state.as_ref().and_then(|s| pose_from_values(&s.pose));
+                let Some(pose) = pose else {
+                    return Err(InBand {
+                        code: v1::ErrorCode::Internal,
+                        reason: "other",
+                        message: format!("frame {seq}: the model produced a non-finite pose"),
+                        sequence: seq,
+                        timestamp_ns: t,
+                    });
+                };
+                let used = self.recent_valid(t).cloned();
+                match (&used, self.model.variant()) {
+                    (Some(_), Variant::Fusion) => (pose, v1::PoseSource::Fused, used),
+                    _ => {
+                        work.latency.magnetic_ns = 0;
+                        (pose, v1::PoseSource::VisionOnly, None)
+                    }
+                }
+            }
+        };
+        self.pose = Some(pose);
+        self.source = source;
+        Ok(v1::PoseEstimate {
+            sequence: seq,
+            timestamp_ns: t,
+            pose: Some(convert::pose_to_proto(t, &pose)),
+            source: source as i32,
+            latency: Some(work.latency),
+            model_version: self.model.version().to_string(),
+            magnetic,
+            error: None,
+            keyframe: true,
+        })
+    }
+
+    /// The estimate for a frame that is not a keyframe: the latest pose, if the session has one.
+    pub fn held(&self, features: &v1::FrameFeatures) -> Option<v1::PoseEstimate> {
+        let pose = self.pose?;
+        let mut latency = features.latency.unwrap_or_default();
+        latency.total_ns = 0;
+        Some(v1::PoseEstimate {
+            sequence: features.sequence,
+            timestamp_ns: features.timestamp_ns,
+            pose: Some(convert::pose_to_proto(features.timestamp_ns, &pose)),
+            source: self.source as i32,
+            latency: Some(latency),
+            model_version: self.model.version().to_string(),
+            magnetic: None,
+            error: None,
+            keyframe: false,
+        })
+    }
+}
+
+/// The wire answer for an in-band error.
+pub fn error_estimate(e: &InBand, model_version: &str) -> v1::PoseEstimate {
+    v1::PoseEstimate {
+        sequence: e.sequence,
+        timestamp_ns: e.timestamp_ns,
+        model_version: model_version.to_string(),
+        error: Some(e.to_proto()),
+        ..Default::default()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use capsule_model::{NetConfig, Normalization, RuntimeOptions, Weights};
+    use nalgebra::Vector3;
+
+    use super::*;
+
+    fn model(variant: Variant) -> Model {
+        let w = Weights::random(NetConfig::default_for(variant), Normalization::default(), 3).unwrap();
+        Model::from_weights(&w, &RuntimeOptions { batch_sizes: vec![1] }).unwrap()
+    }
+
+    fn hand_eye() -> Pose {
+        Pose::from_parts(Translation3::new(0.0, 0.0, -0.012), UnitQuaternion::identity())
+    }
+
+    fn setup(initial_pose: Option<Pose>) -> Arc<SessionSetup> {
+        Arc::new(SessionSetup {
+            session_id: "t".into(),
+            camera: v1::CameraDescription::default(),
+            camera_from_magnet: Some(hand_eye()),
+            track_start: None,
+            model_version: String::new(),
+            initial_pose,
+            record: false,
+        })
+    }
+
+    fn fit(seq: u64, ts_ms: u64, status: v1::FitStatus) -> v1::MagneticPose {
+        v1::MagneticPose {
+            sequence: seq,
+            timestamp_ns: ts_ms * 1_000_000,
+            status: status as i32,
+            position_m: Some(v1::Vector3 { x: 0.01, y: 0.0, z: 0.06 + seq as f64 * 1e-4 }),
+            axis: Some(v1::Vector3 { x: 0.0, y: 0.0, z: 1.0 }),
+            fit_latency_ns: 50_000,
+            ..Default::default()
+        }
+    }
+
+    fn keyframe(seq: u64, ts_ms: u64, bins: u32) -> v1::FrameFeatures {
+        v1::FrameFeatures {
+            sequence: seq,
+            timestamp_ns: ts_ms * 1_000_000,
+            is_keyframe: true,
+            flow: (seq > 0).then(|| v1::QuantizedFlow {
+                width: 80,
+                height: 60,
+                bins,
+                values: vec![bins / 2 + 3; 2 * 80 * 60],
+                range_px: 800.0,
+            }),
+            latency: Some(v1::StageLatency { decode_ns: 1_000, preprocess_ns: 2_000, ..Default::default() }),
+            ..Default::default()
+        }
+    }
+
+    fn step(core: &mut SessionCore, features: &v1::FrameFeatures) -> Result<v1::PoseEstimate, InBand> {
+        let mut work = core.begin_keyframe(features);
+        let done = work.step.take().map(|mut s| {
+            let error = s.run().err();
+            StepDone { state: s.state, error, ran: Duration::from_micros(5) }
+        });
+        core.end_keyframe(work, done)
+    }
+
+    #[test]
+    fn sources_follow_the_rules() {
+        let mut core = SessionCore::new(model(Variant::Fusion), setup(None), Duration::from_millis(100), 64);
+        // No fit yet: the first keyframe cannot start the session.
+        let e = step(&mut core, &keyframe(0, 0, 1024)).unwrap_err();
+        assert_eq!(e.reason, "no_initial_pose");
+        assert!(!core.initialized());
+        // A rejected sample is answered in-band; a diverged fit is stepped as invalid.
+        let mut rejected = fit(0, 1, v1::FitStatus::Rejected);
+        rejected.error = Some(v1::InBandError { code: 3, message: "sample 0: bad".into(), sequence: 0 });
+        assert_eq!(core.on_magnetic(rejected).unwrap().message, "sample 0: bad");
+        assert!(core.on_magnetic(fit(1, 5, v1::FitStatus::Diverged)).is_none());
+        assert!(core.on_magnetic(fit(2, 15, v1::FitStatus::Ok)).is_none());
+        // The session starts at the first valid fit through the hand-eye calibration.
+        let e = step(&mut core, &keyframe(1, 10, 1024)).unwrap();
+        assert_eq!(e.source, v1::PoseSource::Initial as i32);
+        assert_eq!(e.magnetic.as_ref().unwrap().sequence, 2);
+        let p = e.pose.unwrap().position_m.unwrap();
+        assert!((p.z - (0.0602 + 0.012)).abs() < 1e-12, "{p:?}");
+        // The fit at 15 ms is after the keyframe at 10 ms: still waiting.
+        assert_eq!(core.pending.len(), 1);
+        // Fused at 20 ms: both poses applied first, the latest valid one reported.
+        assert!(core.on_magnetic(fit(3, 25, v1::FitStatus::Ok)).is_none());
+        let e = step(&mut core, &keyframe(2, 20, 1024)).unwrap();
+        assert_eq!(e.source, v1::PoseSource::Fused as i32, "{e:?}");
+        assert_eq!(e.magnetic.as_ref().unwrap().sequence, 2);
+        let l = e.latency.unwrap();
+        assert_eq!((l.decode_ns, l.preprocess_ns, l.magnetic_ns, l.inference_ns), (1_000, 2_000, 50_000, 5_000));
+        assert_eq!(core.pending.len(), 1);
+        // 200 ms later without a new fit: vision only.
+        let e = step(&mut core, &keyframe(3, 225, 1024)).unwrap();
+        assert_eq!(e.source, v1::PoseSource::VisionOnly as i32);
+        assert!(e.magnetic.is_none());
+        // A flow with the wrong bins: the recent fit through the hand-eye calibration.
+        assert!(core.on_magnetic(fit(4, 240, v1::FitStatus::Ok)).is_none());
+        let prev = core.pose.unwrap();
+        let e = step(&mut core, &keyframe(4, 250, 512)).unwrap();
+        assert_eq!(e.source, v1::PoseSource::MagneticOnly as i32);
+        let expected =
+            convert::camera_from_magnetic(&fit(4, 240, v1::FitStatus::Ok), &hand_eye(), Some(&prev)).unwrap();
+        let got = capsule_record::pose_from_proto(e.pose.as_ref().unwrap()).unwrap();
+        assert!((got.translation.vector - expected.translation.vector).norm() < 1e-6);
+        assert!(got.rotation.angle_to(&expected.rotation) < 1e-6);
+        // ... which becomes the current pose the next step starts from.
+        let s = core.state.as_ref().unwrap();
+        assert!((f64::from(s.pose[2]) - expected.translation.z).abs() < 1e-6);
+        // No usable flow and no recent fit: no estimate.
+        let e = step(&mut core, &keyframe(5, 900, 7)).unwrap_err();
+        assert_eq!(e.reason, "no_estimate");
+        assert!(e.message.contains("frame 5: no estimate: no usable flow (flow has 7 bins"), "{}", e.message);
+        // The session goes on.
+        assert!(step(&mut core, &keyframe(6, 950, 1024)).is_ok());
+    }
+
+    #[test]
+    fn an_initial_pose_and_a_dvo_model_give_vision_only() {
+        let start = Pose::from_parts(Translation3::new(0.0, 0.01, 0.07), UnitQuaternion::identity());
+        let mut core = SessionCore::new(model(Variant::Dvo), setup(Some(start)), Duration::from_millis(100), 64);
+        assert!(core.on_magnetic(fit(0, 1, v1::FitStatus::Ok)).is_none());
+        let e = step(&mut core, &keyframe(0, 2, 1024)).unwrap();
+        assert_eq!(e.source, v1::PoseSource::Initial as i32);
+        let p = e.pose.unwrap().position_m.unwrap();
+        assert_eq!((p.x, p.y, p.z), (0.0, 0.01, 0.07));
+        assert!(core.on_magnetic(fit(1, 3, v1::FitStatus::Ok)).is_none());
+        let e = step(&mut core, &keyframe(1, 4, 1024)).unwrap();
+        assert_eq!(e.source, v1::PoseSource::VisionOnly as i32);
+        let moved = capsule_record::pose_from_proto(e.pose.as_ref().unwrap()).unwrap();
+        assert!((moved.translation.vector - Vector3::new(0.0, 0.01, 0.07)).norm() < 0.05);
+    }
+
+    #[test]
+    fn waiting_magnetic_poses_are_bounded() {
+        let mut core = SessionCore::new(model(Variant::Fusion), setup(None), Duration::from_millis(100), 8);
+        for j in 0..20 {
+            assert!(core.on_magnetic(fit(j, j, v1::FitStatus::Ok)).is_none());
+        }
+        assert!(core.pending.len() <= 8, "before the session starts, the newest are kept");
+        step(&mut core, &keyframe(0, 0, 1024)).unwrap();
+        for j in 20..40 {
+            assert!(core.on_magnetic(fit(j, j, v1::FitStatus::Ok)).is_none());
+            if let Some(mut s) = core.begin_flush() {
+                assert!(s.flow.is_none() && !s.magnetic.is_empty());
+                let error = s.run().err();
+                assert!(core.end_flush(StepDone { state: s.state, error, ran: Duration::ZERO }).is_none());
+            }
+            assert!(core.pending.len() <= 8);
+        }
+    }
+}
