@@ -301,28 +301,26 @@ impl Manifest {
         if !self.beta.is_finite() {
             return fail(format!("beta = {} is not finite", self.beta));
         }
-        let mut expected = vec![(FUSION_FILE, Some(onnx::fusion_io(&self.config)))];
+        let mut expected = vec![(FUSION_FILE, onnx::fusion_io(&self.config))];
         if let Some(io) = onnx::magnetic_io(&self.config) {
-            expected.push((MAGNETIC_FILE, Some(io)));
+            expected.push((MAGNETIC_FILE, io));
         }
+        expected.sort_by_key(|(name, _)| *name);
         let names: Vec<&str> = expected.iter().map(|(n, _)| *n).collect();
         let listed: Vec<&str> = self.files.keys().map(|s| s.as_str()).collect();
-        let mut sorted_names = names.clone();
-        sorted_names.sort_unstable();
-        if listed != sorted_names {
-            return fail(format!("files lists {listed:?}, the {} variant has {sorted_names:?}", self.variant));
+        if listed != names {
+            return fail(format!("files lists {listed:?}, the {} variant has {names:?}", self.variant));
         }
-        for (name, io) in expected {
-            let Some(io) = io else { continue };
-            let Some(declared) = self.graphs.get(name) else {
-                return fail(format!("graphs has no entry for {name}"));
-            };
-            if let Some(diff) = onnx::io_difference(declared, &io) {
+        let declared: Vec<&str> = self.graphs.keys().map(|s| s.as_str()).collect();
+        if declared != names {
+            return fail(format!("graphs lists {declared:?}, the {} variant has {names:?}", self.variant));
+        }
+        for (name, io) in &expected {
+            if let Some(graph) = self.graphs.get(*name)
+                && let Some(diff) = onnx::io_difference(graph, io)
+            {
                 return fail(format!("graphs[{name}]: {diff} (from config)"));
             }
-        }
-        if self.graphs.len() != names.len() {
-            return fail(format!("graphs has {} entries, expected {names:?}", self.graphs.len()));
         }
         let sha = self.files.get(FUSION_FILE).map(|f| f.sha256.as_str()).unwrap_or("");
         let expected_version = version_string(self.variant, self.created_unix_ns, sha);

@@ -6,7 +6,7 @@
 //! largest first (e.g. 11 = 8 + 2 + 1).
 
 use std::path::Path;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 use prost::Message;
 use tract_onnx::prelude::*;
@@ -37,9 +37,37 @@ impl Default for RuntimeOptions {
 
 type Plan = Arc<TypedRunnableModel>;
 
+/// Execution states kept per plan for reuse (spawning one per call costs about as much as the
+/// magnetic graph's arithmetic). At most this many are kept; more concurrent calls spawn.
+const POOLED_STATES: usize = 8;
+
+/// One plan and its idle execution states.
+struct Planned {
+    plan: Plan,
+    idle: Mutex<Vec<TypedSimpleState>>,
+}
+
+impl Planned {
+    fn run(&self, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let pooled = self.idle.lock().ok().and_then(|mut idle| idle.pop());
+        let mut state = match pooled {
+            Some(state) => state,
+            None => self.plan.spawn()?,
+        };
+        // On an error the state is dropped rather than reused.
+        let outputs = state.run(inputs)?;
+        if let Ok(mut idle) = self.idle.lock()
+            && idle.len() < POOLED_STATES
+        {
+            idle.push(state);
+        }
+        Ok(outputs)
+    }
+}
+
 /// Plans of one graph, by batch size (descending).
 struct Plans {
-    by_size: Vec<(usize, Plan)>,
+    by_size: Vec<(usize, Planned)>,
 }
 
 impl Plans {
@@ -83,14 +111,14 @@ impl Plans {
                     format!("tract plans a different number of outputs than {}", io.outputs.len()),
                 ));
             }
-            by_size.push((n, plan));
+            by_size.push((n, Planned { plan, idle: Mutex::new(Vec::new()) }));
         }
         by_size.sort_by_key(|(n, _)| std::cmp::Reverse(*n));
         Ok(Plans { by_size })
     }
 
     /// The largest planned size not above `remaining` (size 1 is always planned).
-    fn pick(&self, remaining: usize) -> Option<&(usize, Plan)> {
+    fn pick(&self, remaining: usize) -> Option<&(usize, Planned)> {
         self.by_size.iter().find(|(n, _)| *n <= remaining)
     }
 }
@@ -386,6 +414,7 @@ impl Model {
         let mut start = 0;
         while start < batch.len() {
             let (n, plan) = plans.pick(batch.len() - start).ok_or_else(no_plan)?;
+            let n = *n;
             let chunk = &mut batch[start..start + n];
             let mut magnetic = Vec::with_capacity(n * MAGNETIC_LEN);
             let mut pose = Vec::with_capacity(n * POSE_LEN);
@@ -398,10 +427,10 @@ impl Model {
                 c.extend_from_slice(&state.mag_c);
             }
             let inputs = tvec![
-                tensor(&[*n, MAGNETIC_LEN], &magnetic)?,
-                tensor(&[*n, POSE_LEN], &pose)?,
-                tensor(&[*n, hm], &h)?,
-                tensor(&[*n, hm], &c)?,
+                tensor(&[n, MAGNETIC_LEN], &magnetic)?,
+                tensor(&[n, POSE_LEN], &pose)?,
+                tensor(&[n, hm], &h)?,
+                tensor(&[n, hm], &c)?,
             ];
             let outputs = plan.run(inputs).map_err(|e| ModelError::tract("running magnetic.onnx", e))?;
             let h_out = output(&outputs, 0, n * hm)?;
