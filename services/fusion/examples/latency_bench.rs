@@ -93,6 +93,61 @@ struct Sample {
     stages: v1::StageLatency,
 }
 
+/// One keyframe's model work (one magnetic step, one core step) for `n` sessions: as one
+/// batched call and as `n` calls, median of 50 rounds each.
+fn batching(models: &std::path::Path) {
+    use capsule_fusion_service::engine::{Models, run_batch};
+    use capsule_fusion_service::session::Step;
+    let models = Models::load(models, 8).unwrap();
+    let model = models.get("").unwrap().clone();
+    let c = model.config().clone();
+    let steps = |n: usize| -> Vec<Step> {
+        (0..n)
+            .map(|i| Step {
+                model: model.clone(),
+                state: model.new_state([0.0, 0.0, 0.08, 1.0, 0.0, 0.0, 0.0]).unwrap(),
+                magnetic: vec![capsule_model::MagneticInput {
+                    position_m: [0.01, 0.0, 0.06],
+                    axis: [0.0, 0.0, 1.0],
+                    valid: true,
+                    dt_s: 0.01,
+                }],
+                flow: Some(vec![(500 + i % 20) as f32; c.flow_len()]),
+            })
+            .collect()
+    };
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(|a, b| a.total_cmp(b));
+        v[v.len() / 2]
+    };
+    println!("model work per keyframe (1 magnetic + 1 core step), {} model, median of 50:", model.version());
+    for n in [1usize, 2, 4, 8] {
+        let batched = median(
+            (0..50)
+                .map(|_| {
+                    let s = steps(n);
+                    let t = Instant::now();
+                    run_batch(s);
+                    t.elapsed().as_secs_f64() * 1e3
+                })
+                .collect(),
+        );
+        let singles = median(
+            (0..50)
+                .map(|_| {
+                    let s = steps(n);
+                    let t = Instant::now();
+                    for step in s {
+                        run_batch(vec![step]);
+                    }
+                    t.elapsed().as_secs_f64() * 1e3
+                })
+                .collect(),
+        );
+        println!("  {n} sessions: one batched call {batched:.3} ms, {n} calls {singles:.3} ms");
+    }
+}
+
 #[tokio::main(flavor = "multi_thread", worker_threads = 2)]
 async fn main() {
     let a = args();
@@ -106,6 +161,10 @@ async fn main() {
             dir
         }
     };
+    batching(&models);
+    if std::env::var_os("FUSION_BENCH_BATCH_ONLY").is_some() {
+        return;
+    }
     // Render the session first.
     let spec = SessionSpec { stomach: 2, camera: 1, trajectory: 3, seconds: a.seconds, seed: 9, ..Default::default() };
     let session = Session::new(spec).unwrap();

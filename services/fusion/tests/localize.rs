@@ -531,3 +531,57 @@ async fn a_client_sending_faster_than_the_chain_is_slowed_down() {
     assert_eq!(metric(&text, "fusion_frames_in_flight"), 0.0);
     chain.stop().await;
 }
+
+/// Frames and estimates in a (possibly unfinished) recording, and whether it ended cleanly.
+fn read_recording(path: &std::path::Path) -> (usize, usize, bool) {
+    let Ok(reader) = SessionReader::open(path) else { return (0, 0, false) };
+    let (mut frames, mut estimates) = (0, 0);
+    for event in reader {
+        match event {
+            Ok(SessionEvent::Frame(_)) => frames += 1,
+            Ok(SessionEvent::Estimate(_)) => estimates += 1,
+            Ok(_) => {}
+            Err(_) => return (frames, estimates, false),
+        }
+    }
+    (frames, estimates, true)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_recording_is_readable_while_its_session_runs() {
+    let mut chain = start_chain(|c| c.fusion.record_flush_ms = 100).await;
+    let s = Synthetic::default();
+    let mut start = s.start("live-rec");
+    start.record = true;
+    let mut live = open_live(&mut chain, start, 8).await.unwrap();
+    live.send_until_estimate(&s, 0, 15).await;
+    // The session is still open: its file has no summary yet, but what was written more than a
+    // flush interval ago is readable (what an abrupt stop would leave). Re-read until it holds
+    // the 15 frames sent and the first estimate.
+    let path = chain.data_dir.join("live-rec.mcap");
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let (frames, estimates, finished) = read_recording(&path);
+        if frames >= 15 && estimates >= 1 {
+            assert!(!finished, "an open session's recording has no footer yet");
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "after 10 s the open recording holds {frames} frames, {estimates} estimates"
+        );
+        tokio::task::yield_now().await;
+    }
+    // A second session with the same id records to another file.
+    let mut start = s.start("live-rec");
+    start.record = true;
+    let mut other = open_live(&mut chain, start, 8).await.unwrap();
+    other.send_until_estimate(&s, 0, 5).await;
+    drop(other);
+    live.tx.send(end_input()).await.unwrap();
+    collect(&mut live.stream).await.unwrap();
+    let (frames, _, finished) = read_recording(&path);
+    assert!(finished && frames == 15);
+    assert!(chain.data_dir.join("live-rec-1.mcap").exists());
+    chain.stop().await;
+}
