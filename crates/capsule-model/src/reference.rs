@@ -59,10 +59,31 @@ pub fn magnetic_features(weights: &Weights, magnetic: &[f64; MAGNETIC_LEN], pose
     f
 }
 
+/// Checks the weights ([`Weights::validate`]) and that the state has their sizes, so that the
+/// loops below cannot index out of range.
+fn check(weights: &Weights, state: &ReferenceState) -> Result<()> {
+    weights.validate()?;
+    let c = &weights.config;
+    let hm = c.magnetic_state_len();
+    let sizes = [
+        ("mag_h", state.mag_h.len(), hm),
+        ("mag_c", state.mag_c.len(), hm),
+        ("core_h", state.core_h.len(), c.core_hidden),
+        ("core_c", state.core_c.len(), c.core_hidden),
+    ];
+    for (what, got, expected) in sizes {
+        if got != expected {
+            return Err(InputError::StateSize { session: 0, what, got, expected }.into());
+        }
+    }
+    Ok(())
+}
+
 /// One magnetic step: updates `state.mag_h`, `state.mag_c` from the raw input (`docs/model.md`:
-/// position 3, axis 3, valid, dt). The pose is unchanged.
+/// position 3, axis 3, valid, dt). The pose is unchanged. The weights are validated first.
 pub fn magnetic_step(weights: &Weights, magnetic: &[f64; MAGNETIC_LEN], state: &mut ReferenceState) -> Result<()> {
     let lstm = weights.magnetic.as_ref().ok_or(InputError::NoMagneticGraph { variant: weights.config.variant })?;
+    check(weights, state)?;
     let x = magnetic_features(weights, magnetic, &state.pose);
     let (h, c) = lstm_cell(lstm, &x, &state.mag_h, &state.mag_c);
     state.mag_h = h;
@@ -71,8 +92,9 @@ pub fn magnetic_step(weights: &Weights, magnetic: &[f64; MAGNETIC_LEN], state: &
 }
 
 /// One core step on planar flow bin indices (`2 * H * W`, x plane then y plane): updates
-/// `state.pose`, `state.core_h`, `state.core_c`.
+/// `state.pose`, `state.core_h`, `state.core_c`. The weights are validated first.
 pub fn core_step(weights: &Weights, flow_bins: &[f64], state: &mut ReferenceState) -> Result<()> {
+    check(weights, state)?;
     let c = &weights.config;
     let n = &weights.normalization;
     if flow_bins.len() != c.flow_len() {

@@ -327,3 +327,18 @@ fn flow_encodings_give_the_same_step() {
         assert_eq!(s, &states[0]);
     }
 }
+
+#[test]
+fn reference_refuses_mismatched_inputs() {
+    let w = Weights::random(small_config(Variant::Fusion), Normalization::default(), 1).unwrap();
+    let mut s = ReferenceState::new(&w, [0.0, 0.0, 0.08, 1.0, 0.0, 0.0, 0.0]);
+    let flow = vec![512.0; w.config.flow_len()];
+    reference::core_step(&w, &flow, &mut s).unwrap();
+    assert!(reference::core_step(&w, &flow[1..], &mut s).is_err());
+    s.core_c.pop();
+    assert!(reference::core_step(&w, &flow, &mut s).is_err());
+    assert!(reference::magnetic_step(&w, &[0.0; 8], &mut s).is_err());
+    let dvo = Weights::random(small_config(Variant::Dvo), Normalization::default(), 1).unwrap();
+    let mut d = ReferenceState::new(&dvo, [0.0, 0.0, 0.08, 1.0, 0.0, 0.0, 0.0]);
+    assert!(reference::magnetic_step(&dvo, &[0.0; 8], &mut d).is_err());
+}
