@@ -1,0 +1,753 @@
+//! What the network sees of a session, computed with the services' own code, and its on-disk
+//! cache.
+//!
+//! - Frames go through `capsule_preprocess_service::PreprocessSession` with the preprocessing
+//!   service's default configuration (`PipelineDefaults::default()`, no per-stream config)
+//!   except the output size, which is the network's flow input size.
+//! - Hall samples go through `capsule_magloc_service::TrackSession` with the magloc service's
+//!   defaults (`SolverDefaults::default()`, no `SolverOptions`), from the session header's sensor
+//!   layout, coils and magnet, exactly as a `Track` stream started with that header.
+//!
+//! The cache holds one file per session (`<cache dir>/<session file stem>.features`): a
+//! versioned little-endian binary format (see [`encode`]) that starts with a magic number and
+//! the key it was computed for (a hash of the preprocessing and localizer configuration and the
+//! session file's size and modification time) and ends with the SHA-256 of everything before
+//! it. A file that does not parse, fails its checksum or has another key is recomputed, never
+//! trusted.
+
+use std::collections::HashMap;
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Instant;
+
+use capsule_geometry::Pose;
+use capsule_magloc_service::TrackSession;
+use capsule_magloc_service::config::SolverDefaults;
+use capsule_preprocess_service::PreprocessSession;
+use capsule_preprocess_service::config::PipelineDefaults;
+use capsule_proto::v1;
+use capsule_record::{SessionEvent, SessionReader, pose_from_proto};
+use nalgebra::{Translation3, Unit, UnitQuaternion, Vector3};
+use sha2::{Digest, Sha256};
+
+use crate::TrainError;
+use crate::dataset::{Dataset, SessionEntry};
+
+/// Format version of the cache files; bump when the layout or the extraction changes.
+pub const CACHE_FORMAT_VERSION: u32 = 1;
+const CACHE_MAGIC: &[u8; 8] = b"CAPSFEAT";
+/// Largest cache file read, bytes (a 100 s session at 80x60 is about 30 MB).
+const CACHE_LIMIT: u64 = 1 << 30;
+/// Largest number of keyframes or magnetic samples per session accepted from a cache file.
+const MAX_ITEMS: usize = 10_000_000;
+
+/// One keyframe: its time, the ground-truth camera pose then, and the quantised flow from the
+/// previous keyframe (empty for the session's first keyframe, which has none).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Keyframe {
+    pub timestamp_ns: u64,
+    /// Camera -> world, from `/camera/groundtruth` at the keyframe's timestamp.
+    pub truth: Pose,
+    /// Bin indices, channel-planar: `width * height` x values, then as many y values.
+    pub flow: Vec<u16>,
+}
+
+/// One magnetic pose, as the localizer gave it for one Hall sample.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MagneticFix {
+    pub timestamp_ns: u64,
+    /// Magnet position, metres, world.
+    pub position: [f64; 3],
+    /// Unit moment axis, world.
+    pub axis: [f64; 3],
+    /// Whether the fit's status is OK (else the position and axis are not to be used).
+    pub valid: bool,
+}
+
+/// Everything training needs of one session.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SessionFeatures {
+    /// The session file's name.
+    pub name: String,
+    pub flow_width: usize,
+    pub flow_height: usize,
+    pub bins: u32,
+    /// Half-range of the quantisation, pixels (the camera image's diagonal).
+    pub range_px: f64,
+    /// The hand-eye calibration: the magnet's pose in the camera frame.
+    pub camera_from_magnet: Pose,
+    pub keyframes: Vec<Keyframe>,
+    /// One per Hall sample, in time order.
+    pub magnetic: Vec<MagneticFix>,
+    /// Frames the preprocessing rejected (answered in-band by the service).
+    pub rejected_frames: u64,
+}
+
+impl SessionFeatures {
+    /// The camera pose a magnetic fit implies through the hand-eye calibration, with the
+    /// localizer's roll convention (the shortest rotation taking +z to the axis).
+    pub fn camera_pose_of(&self, fix: &MagneticFix) -> Option<Pose> {
+        if !fix.valid {
+            return None;
+        }
+        let axis = Vector3::from(fix.axis);
+        if !(axis.norm() > 1e-9) {
+            return None;
+        }
+        let rotation = capsule_magnetics::quaternion_from_axis(&Unit::new_normalize(axis));
+        let magnet = Pose::from_parts(Translation3::from(Vector3::from(fix.position)), rotation);
+        Some(magnet * self.camera_from_magnet.inverse())
+    }
+
+    /// The latest valid magnetic fit at or before `timestamp_ns`, through the hand-eye.
+    pub fn magnetic_pose_at(&self, timestamp_ns: u64) -> Option<Pose> {
+        let end = self.magnetic.partition_point(|m| m.timestamp_ns <= timestamp_ns);
+        self.magnetic[..end].iter().rev().find_map(|m| self.camera_pose_of(m))
+    }
+
+    /// The first valid magnetic fit of the session, through the hand-eye (the service's
+    /// initial pose when the client gives none).
+    pub fn first_magnetic_pose(&self) -> Option<Pose> {
+        self.magnetic.iter().find_map(|m| self.camera_pose_of(m))
+    }
+
+    /// Number of values of one keyframe's flow.
+    pub fn flow_len(&self) -> usize {
+        2 * self.flow_width * self.flow_height
+    }
+}
+
+/// How features are computed and where they are cached.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FeatureConfig {
+    /// Network flow input width, pixels (the preprocessing's output size).
+    pub flow_width: usize,
+    pub flow_height: usize,
+    /// Cache directory (default: `<dataset>/.feature-cache`); `None` with `use_cache` false
+    /// disables the cache.
+    pub cache_dir: Option<PathBuf>,
+    pub use_cache: bool,
+    /// Sessions processed at once (a thread each).
+    pub threads: usize,
+}
+
+impl FeatureConfig {
+    /// The network's default input size, the default cache, two threads.
+    pub fn new(flow_width: usize, flow_height: usize) -> Self {
+        Self { flow_width, flow_height, cache_dir: None, use_cache: true, threads: 2 }
+    }
+
+    fn pipeline_defaults(&self) -> Result<PipelineDefaults, TrainError> {
+        let side = |v: usize, name: &str| {
+            u32::try_from(v).ok().filter(|&v| v > 0).ok_or_else(|| TrainError::Config {
+                field: name.to_owned(),
+                reason: format!("{v} is not a valid flow input size"),
+            })
+        };
+        Ok(PipelineDefaults {
+            output_width: side(self.flow_width, "flow_width")?,
+            output_height: side(self.flow_height, "flow_height")?,
+            ..PipelineDefaults::default()
+        })
+    }
+
+    /// SHA-256 over everything that shapes the features: the cache format, the preprocessing
+    /// configuration and the localizer defaults.
+    pub fn config_hash(&self) -> Result<[u8; 32], TrainError> {
+        let pipeline = capsule_preprocess_service::convert::pipeline_config(&self.pipeline_defaults()?, None)
+            .map_err(|e| TrainError::Config { field: "flow_width".into(), reason: e })?;
+        let mut h = Sha256::new();
+        h.update(format!(
+            "capsule-train features v{CACHE_FORMAT_VERSION}\npipeline {pipeline:?}\nsolver {:?}\noptions none\n",
+            SolverDefaults::default()
+        ));
+        Ok(h.finalize().into())
+    }
+
+    fn cache_dir_for(&self, dataset_root: &Path) -> Option<PathBuf> {
+        if !self.use_cache {
+            return None;
+        }
+        Some(self.cache_dir.clone().unwrap_or_else(|| dataset_root.join(".feature-cache")))
+    }
+}
+
+/// Runs one session file through the preprocessing and the magnetic localizer.
+pub fn extract_session(path: &Path, config: &FeatureConfig) -> Result<SessionFeatures, TrainError> {
+    let session_err = |m: String| TrainError::Session { path: path.display().to_string(), reason: m };
+    let reader = SessionReader::open(path).map_err(|e| session_err(e.to_string()))?;
+    let header = reader.header().clone();
+    let camera_from_magnet = header
+        .camera
+        .camera_from_magnet
+        .as_ref()
+        .and_then(pose_from_proto)
+        .ok_or_else(|| session_err("the camera description has no valid camera_from_magnet (hand-eye)".into()))?;
+    let pipeline = capsule_preprocess_service::convert::pipeline_config(&config.pipeline_defaults()?, None)
+        .map_err(|e| session_err(format!("preprocessing configuration: {e}")))?;
+    let mut preprocess = PreprocessSession::new(pipeline).map_err(|e| session_err(e.to_string()))?;
+    let start = v1::TrackStart {
+        layout: Some(header.sensor_layout.clone()),
+        coils: Some(header.coil_layout.clone()),
+        magnet: Some(header.magnet),
+        options: None,
+    };
+    let mut tracker = TrackSession::from_start(&start, &SolverDefaults::default())
+        .map_err(|e| session_err(format!("the magnetic localizer refuses the session header: {e}")))?;
+
+    let (w, h) = (config.flow_width, config.flow_height);
+    let mut keyframes: Vec<Keyframe> = Vec::new();
+    let mut pending: HashMap<u64, usize> = HashMap::new();
+    let mut magnetic = Vec::new();
+    let mut rejected_frames = 0;
+    let mut bins = 0u32;
+    let mut range_px = 0f64;
+    let mut last_truth: Option<(u64, Pose)> = None;
+    for event in reader {
+        match event.map_err(|e| session_err(e.to_string()))? {
+            SessionEvent::Frame(frame) => {
+                let (features, _) = preprocess.process(&frame, Instant::now());
+                if features.error.is_some() {
+                    rejected_frames += 1;
+                    continue;
+                }
+                if !features.is_keyframe {
+                    continue;
+                }
+                let flow = match &features.flow {
+                    None => Vec::new(),
+                    Some(q) => {
+                        if (q.width as usize, q.height as usize) != (w, h) || q.values.len() != 2 * w * h {
+                            return Err(session_err(format!(
+                                "frame {}: flow is {}x{} with {} values, expected {w}x{h}",
+                                frame.sequence,
+                                q.width,
+                                q.height,
+                                q.values.len()
+                            )));
+                        }
+                        bins = q.bins;
+                        range_px = q.range_px;
+                        let mut planar = vec![0u16; 2 * w * h];
+                        for (i, pair) in q.values.chunks_exact(2).enumerate() {
+                            planar[i] = u16::try_from(pair[0]).unwrap_or(u16::MAX);
+                            planar[w * h + i] = u16::try_from(pair[1]).unwrap_or(u16::MAX);
+                        }
+                        planar
+                    }
+                };
+                if keyframes.is_empty() && !flow.is_empty() {
+                    return Err(session_err("the first keyframe carries flow".into()));
+                }
+                // The ground truth of a frame is recorded right after it, at its timestamp.
+                let truth = match last_truth {
+                    Some((t, p)) if t == frame.timestamp_ns => Some(p),
+                    _ => None,
+                };
+                if truth.is_none() {
+                    pending.insert(frame.timestamp_ns, keyframes.len());
+                }
+                keyframes.push(Keyframe { timestamp_ns: frame.timestamp_ns, truth: truth.unwrap_or_default(), flow });
+            }
+            SessionEvent::Hall(sample) => {
+                let (pose, _) = tracker.process(&sample);
+                let valid = pose.status == v1::FitStatus::Ok as i32;
+                let p = pose.position_m.unwrap_or_default();
+                let a = pose.axis.unwrap_or_default();
+                let finite = [p.x, p.y, p.z, a.x, a.y, a.z].iter().all(|v| v.is_finite());
+                magnetic.push(MagneticFix {
+                    timestamp_ns: sample.timestamp_ns,
+                    position: [p.x, p.y, p.z],
+                    axis: [a.x, a.y, a.z],
+                    valid: valid && finite,
+                });
+            }
+            SessionEvent::CameraTruth { timestamp_ns, pose } => {
+                if let Some(i) = pending.remove(&timestamp_ns) {
+                    keyframes[i].truth = pose;
+                }
+                last_truth = Some((timestamp_ns, pose));
+            }
+            _ => {}
+        }
+    }
+    if let Some((&ts, _)) = pending.iter().next() {
+        return Err(session_err(format!("keyframe at {ts} ns has no ground truth on /camera/groundtruth")));
+    }
+    if keyframes.is_empty() {
+        return Err(session_err("no frame was accepted by the preprocessing (no keyframe at all)".into()));
+    }
+    magnetic.sort_by_key(|m: &MagneticFix| m.timestamp_ns);
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    Ok(SessionFeatures {
+        name,
+        flow_width: w,
+        flow_height: h,
+        bins,
+        range_px,
+        camera_from_magnet,
+        keyframes,
+        magnetic,
+        rejected_frames,
+    })
+}
+
+/// What a cache file is valid for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CacheKey {
+    pub config_hash: [u8; 32],
+    pub source_len: u64,
+    /// Modification time of the session file, nanoseconds since the Unix epoch (0 if unknown).
+    pub source_mtime_ns: u64,
+}
+
+impl CacheKey {
+    /// The key of `path` under `config`.
+    pub fn of(path: &Path, config: &FeatureConfig) -> Result<Self, TrainError> {
+        let meta = std::fs::metadata(path)
+            .map_err(|e| TrainError::Session { path: path.display().to_string(), reason: e.to_string() })?;
+        let source_mtime_ns = meta
+            .modified()
+            .ok()
+            .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+            .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX));
+        Ok(Self { config_hash: config.config_hash()?, source_len: meta.len(), source_mtime_ns })
+    }
+}
+
+fn put_pose(out: &mut Vec<u8>, p: &Pose) {
+    let t = p.translation.vector;
+    let q = p.rotation;
+    for v in [t.x, t.y, t.z, q.w, q.i, q.j, q.k] {
+        out.extend_from_slice(&v.to_le_bytes());
+    }
+}
+
+/// The cache file's bytes:
+///
+/// ```text
+/// magic "CAPSFEAT" | version u32 | config_hash [32] | source_len u64 | source_mtime_ns u64
+/// name_len u32 | name utf-8 | flow_width u32 | flow_height u32 | bins u32 | range_px f64
+/// rejected_frames u64 | camera_from_magnet 7 x f64 (x y z qw qx qy qz)
+/// keyframes u32 | per keyframe: timestamp_ns u64, truth 7 x f64, has_flow u8, [2*W*H x u16]
+/// magnetic u32 | per fix: timestamp_ns u64, position 3 x f64, axis 3 x f64, valid u8
+/// sha256 [32] of everything before
+/// ```
+pub fn encode(features: &SessionFeatures, key: &CacheKey) -> Vec<u8> {
+    let mut out = Vec::with_capacity(features.keyframes.len() * (features.flow_len() * 2 + 72) + 1024);
+    out.extend_from_slice(CACHE_MAGIC);
+    out.extend_from_slice(&CACHE_FORMAT_VERSION.to_le_bytes());
+    out.extend_from_slice(&key.config_hash);
+    out.extend_from_slice(&key.source_len.to_le_bytes());
+    out.extend_from_slice(&key.source_mtime_ns.to_le_bytes());
+    let name = features.name.as_bytes();
+    out.extend_from_slice(&(name.len() as u32).to_le_bytes());
+    out.extend_from_slice(name);
+    for v in [features.flow_width as u32, features.flow_height as u32, features.bins] {
+        out.extend_from_slice(&v.to_le_bytes());
+    }
+    out.extend_from_slice(&features.range_px.to_le_bytes());
+    out.extend_from_slice(&features.rejected_frames.to_le_bytes());
+    put_pose(&mut out, &features.camera_from_magnet);
+    out.extend_from_slice(&(features.keyframes.len() as u32).to_le_bytes());
+    for k in &features.keyframes {
+        out.extend_from_slice(&k.timestamp_ns.to_le_bytes());
+        put_pose(&mut out, &k.truth);
+        out.push(u8::from(!k.flow.is_empty()));
+        for v in &k.flow {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    out.extend_from_slice(&(features.magnetic.len() as u32).to_le_bytes());
+    for m in &features.magnetic {
+        out.extend_from_slice(&m.timestamp_ns.to_le_bytes());
+        for v in m.position.iter().chain(&m.axis) {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        out.push(u8::from(m.valid));
+    }
+    let digest: [u8; 32] = Sha256::digest(&out).into();
+    out.extend_from_slice(&digest);
+    out
+}
+
+struct Cursor<'a> {
+    data: &'a [u8],
+    at: usize,
+}
+
+impl<'a> Cursor<'a> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8], String> {
+        let end = self.at.checked_add(n).filter(|&e| e <= self.data.len()).ok_or("truncated")?;
+        let s = &self.data[self.at..end];
+        self.at = end;
+        Ok(s)
+    }
+    fn array<const N: usize>(&mut self) -> Result<[u8; N], String> {
+        let mut a = [0u8; N];
+        a.copy_from_slice(self.take(N)?);
+        Ok(a)
+    }
+    fn u8(&mut self) -> Result<u8, String> {
+        Ok(self.take(1)?[0])
+    }
+    fn u32(&mut self) -> Result<u32, String> {
+        Ok(u32::from_le_bytes(self.array()?))
+    }
+    fn u64(&mut self) -> Result<u64, String> {
+        Ok(u64::from_le_bytes(self.array()?))
+    }
+    fn f64(&mut self) -> Result<f64, String> {
+        let v = f64::from_le_bytes(self.array()?);
+        if v.is_finite() { Ok(v) } else { Err("a value is not finite".into()) }
+    }
+    fn count(&mut self) -> Result<usize, String> {
+        let n = self.u32()? as usize;
+        if n > MAX_ITEMS {
+            return Err(format!("count {n} is implausible"));
+        }
+        Ok(n)
+    }
+    fn pose(&mut self) -> Result<Pose, String> {
+        let v: Vec<f64> = (0..7).map(|_| self.f64()).collect::<Result<_, _>>()?;
+        // Stored unit quaternions are taken as they are (renormalising would change the last bit).
+        let q = nalgebra::Quaternion::new(v[3], v[4], v[5], v[6]);
+        if (q.norm() - 1.0).abs() > 1e-6 {
+            return Err("a quaternion is not unit".into());
+        }
+        Ok(Pose::from_parts(Translation3::new(v[0], v[1], v[2]), UnitQuaternion::new_unchecked(q)))
+    }
+}
+
+/// Parses a cache file written by [`encode`] for `key`; any defect is an error (the caller
+/// recomputes).
+pub fn decode(data: &[u8], key: &CacheKey) -> Result<SessionFeatures, String> {
+    if data.len() < CACHE_MAGIC.len() + 4 + 32 {
+        return Err("too short".into());
+    }
+    let (body, digest) = data.split_at(data.len() - 32);
+    let actual: [u8; 32] = Sha256::digest(body).into();
+    if actual.as_slice() != digest {
+        return Err("checksum mismatch (the file is corrupt)".into());
+    }
+    let mut c = Cursor { data: body, at: 0 };
+    if c.take(CACHE_MAGIC.len())? != CACHE_MAGIC {
+        return Err("not a feature cache file (bad magic)".into());
+    }
+    let version = c.u32()?;
+    if version != CACHE_FORMAT_VERSION {
+        return Err(format!("format version {version}, expected {CACHE_FORMAT_VERSION}"));
+    }
+    let stored = CacheKey { config_hash: c.array()?, source_len: c.u64()?, source_mtime_ns: c.u64()? };
+    if stored != *key {
+        return Err("stale (computed for another session file or configuration)".into());
+    }
+    let name_len = c.count()?;
+    let name = String::from_utf8(c.take(name_len)?.to_vec()).map_err(|_| "name is not UTF-8")?;
+    let flow_width = c.u32()? as usize;
+    let flow_height = c.u32()? as usize;
+    let bins = c.u32()?;
+    let range_px = c.f64()?;
+    let rejected_frames = c.u64()?;
+    let camera_from_magnet = c.pose()?;
+    let flow_len = 2usize.checked_mul(flow_width).and_then(|v| v.checked_mul(flow_height)).ok_or("flow size")?;
+    let n = c.count()?;
+    if n == 0 {
+        return Err("no keyframes".into());
+    }
+    let mut keyframes = Vec::with_capacity(n.min(100_000));
+    for i in 0..n {
+        let timestamp_ns = c.u64()?;
+        let truth = c.pose()?;
+        let flow = match c.u8()? {
+            0 => Vec::new(),
+            1 => {
+                let bytes = c.take(flow_len.checked_mul(2).ok_or("flow size")?)?;
+                bytes.chunks_exact(2).map(|b| u16::from_le_bytes([b[0], b[1]])).collect()
+            }
+            other => return Err(format!("keyframe {i}: flag {other}")),
+        };
+        if n == 0 || (i == 0) != flow.is_empty() {
+            return Err(format!("keyframe {i}: flow presence is wrong"));
+        }
+        keyframes.push(Keyframe { timestamp_ns, truth, flow });
+    }
+    let n = c.count()?;
+    let mut magnetic = Vec::with_capacity(n.min(1_000_000));
+    for _ in 0..n {
+        let timestamp_ns = c.u64()?;
+        let position = [c.f64()?, c.f64()?, c.f64()?];
+        let axis = [c.f64()?, c.f64()?, c.f64()?];
+        let valid = c.u8()? != 0;
+        magnetic.push(MagneticFix { timestamp_ns, position, axis, valid });
+    }
+    if c.at != body.len() {
+        return Err("trailing bytes".into());
+    }
+    Ok(SessionFeatures {
+        name,
+        flow_width,
+        flow_height,
+        bins,
+        range_px,
+        camera_from_magnet,
+        keyframes,
+        magnetic,
+        rejected_frames,
+    })
+}
+
+/// Where a session's cache file lives.
+pub fn cache_path(cache_dir: &Path, session_file: &str) -> PathBuf {
+    let stem = Path::new(session_file).file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    cache_dir.join(format!("{stem}.features"))
+}
+
+/// How a session's features were obtained.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum CacheOutcome {
+    /// Read from a valid cache file.
+    Hit,
+    /// Computed (no cache file, or the cache is off).
+    Computed,
+    /// Computed because the cache file was unusable (the reason).
+    Recomputed(String),
+}
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    let tmp = path.with_extension(format!("tmp{}", std::process::id()));
+    {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+    }
+    std::fs::rename(&tmp, path)
+}
+
+/// The features of one session file: from the cache when it is valid, else computed (and the
+/// cache file rewritten; a cache that cannot be written is not an error, the features are).
+pub fn load_session(
+    path: &Path,
+    cache_dir: Option<&Path>,
+    config: &FeatureConfig,
+) -> Result<(SessionFeatures, CacheOutcome), TrainError> {
+    let Some(dir) = cache_dir else { return Ok((extract_session(path, config)?, CacheOutcome::Computed)) };
+    let key = CacheKey::of(path, config)?;
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let file = cache_path(dir, &name);
+    let outcome = match std::fs::metadata(&file) {
+        Err(_) => CacheOutcome::Computed,
+        Ok(m) if m.len() > CACHE_LIMIT => CacheOutcome::Recomputed(format!("{} bytes is too large", m.len())),
+        Ok(_) => match std::fs::read(&file) {
+            Err(e) => CacheOutcome::Recomputed(e.to_string()),
+            Ok(bytes) => match decode(&bytes, &key) {
+                Ok(f) => return Ok((f, CacheOutcome::Hit)),
+                Err(reason) => CacheOutcome::Recomputed(reason),
+            },
+        },
+    };
+    let features = extract_session(path, config)?;
+    // Best effort: a read-only dataset still trains, only without the cache.
+    let _ = write_atomic(&file, &encode(&features, &key));
+    Ok((features, outcome))
+}
+
+/// The features of `entries`, in their order, computed on up to `config.threads` threads (a
+/// session each). `on_done` is called as each session finishes (name, outcome).
+pub fn load_sessions(
+    dataset: &Dataset,
+    entries: &[&SessionEntry],
+    config: &FeatureConfig,
+    on_done: &(dyn Fn(&str, &CacheOutcome) + Sync),
+) -> Result<Vec<SessionFeatures>, TrainError> {
+    let cache_dir = config.cache_dir_for(dataset.root());
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<Result<SessionFeatures, TrainError>>>> =
+        Mutex::new((0..entries.len()).map(|_| None).collect());
+    let threads = config.threads.clamp(1, entries.len().max(1));
+    std::thread::scope(|scope| {
+        for _ in 0..threads {
+            scope.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, Ordering::SeqCst);
+                    let Some(entry) = entries.get(i) else { break };
+                    let r = load_session(&dataset.path_of(entry), cache_dir.as_deref(), config);
+                    if let Ok((_, outcome)) = &r {
+                        on_done(&entry.file, outcome);
+                    }
+                    if let Ok(mut all) = results.lock() {
+                        all[i] = Some(r.map(|(f, _)| f));
+                    }
+                }
+            });
+        }
+    });
+    let all = results.into_inner().map_err(|_| TrainError::Internal("a feature thread panicked".into()))?;
+    all.into_iter().map(|r| r.unwrap_or_else(|| Err(TrainError::Internal("a feature thread stopped".into())))).collect()
+}
+
+/// The ground-truth rotation as a quaternion `[w, x, y, z]` and position of a pose, for tensors.
+pub fn pose_to_array(p: &Pose) -> [f64; 7] {
+    let t = p.translation.vector;
+    let q: &UnitQuaternion<f64> = &p.rotation;
+    [t.x, t.y, t.z, q.w, q.i, q.j, q.k]
+}
+
+/// The pose of a 7-vector `[x, y, z, w, qx, qy, qz]` (quaternion normalised); `None` if it is
+/// not finite or the quaternion is zero.
+pub fn pose_from_array(v: &[f64]) -> Option<Pose> {
+    if v.len() < 7 || !v.iter().all(|x| x.is_finite()) {
+        return None;
+    }
+    let q = capsule_geometry::quat_from_wxyz(v[3], v[4], v[5], v[6])?;
+    Some(Pose::from_parts(Translation3::new(v[0], v[1], v[2]), q))
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    #![allow(clippy::unwrap_used)]
+    use std::collections::BTreeMap;
+
+    use capsule_record::{SessionHeader, SessionWriter, pose_to_proto};
+
+    use super::*;
+
+    fn texture(w: u32, h: u32, dx: f64) -> Vec<u8> {
+        (0..w * h)
+            .map(|i| {
+                let (x, y) = ((i % w) as f64 - dx, (i / w) as f64);
+                (128.0 + 60.0 * (x * 0.21).sin() * (y * 0.17).cos() + 30.0 * (x * 0.07 + y * 0.05).sin()) as u8
+            })
+            .collect()
+    }
+
+    /// A small session file: a texture sliding 6 px per frame (a keyframe every few frames),
+    /// ground truth per frame, and Hall samples of a 4x4 grid (all zero: the fits fail).
+    pub(crate) fn write_session(path: &Path, frames: u64) {
+        let sensors = (0..16)
+            .map(|i| v1::Sensor {
+                id: format!("s{i}"),
+                position_m: Some(v1::Vector3 {
+                    x: (i % 4) as f64 * 0.02 - 0.03,
+                    y: (i / 4) as f64 * 0.02 - 0.03,
+                    z: 0.0,
+                }),
+                orientation: None,
+                axes: vec![v1::SensorAxis::Z as i32],
+                gain: vec![],
+                offset_t: vec![],
+            })
+            .collect();
+        let hand_eye = Pose::from_parts(Translation3::new(0.0, 0.0, -0.012), UnitQuaternion::identity());
+        let header = SessionHeader {
+            camera: v1::CameraDescription {
+                name: "test".into(),
+                width: 160,
+                height: 120,
+                frame_rate_hz: 30.0,
+                camera_from_magnet: Some(pose_to_proto(0, &hand_eye)),
+                ..Default::default()
+            },
+            sensor_layout: v1::SensorLayout { name: "grid".into(), sensors, ..Default::default() },
+            coil_layout: v1::CoilLayout::default(),
+            magnet: v1::MagnetDescription { moment_am2: 0.1, fit_moment: false },
+            metadata: BTreeMap::new(),
+        };
+        let mut w = SessionWriter::create(path, &header).unwrap();
+        for i in 0..frames {
+            let ts = i * 33_333_333;
+            for k in 0..3 {
+                let hs = ts + k * 11_111_111;
+                w.write_hall(&v1::HallSample {
+                    sequence: i * 3 + k,
+                    timestamp_ns: hs,
+                    values_t: vec![0.0; 16],
+                    coil_currents_a: vec![],
+                    layout: None,
+                })
+                .unwrap();
+                if k == 0 {
+                    w.write_frame(&v1::Frame {
+                        sequence: i,
+                        timestamp_ns: ts,
+                        encoding: v1::FrameEncoding::RawGray8 as i32,
+                        width: 160,
+                        height: 120,
+                        data: texture(160, 120, 6.0 * i as f64),
+                    })
+                    .unwrap();
+                }
+                let pose = Pose::from_parts(
+                    Translation3::new(0.001 * hs as f64 * 1e-9, 0.0, 0.05),
+                    UnitQuaternion::identity(),
+                );
+                w.write_camera_truth(hs, &pose).unwrap();
+            }
+        }
+        w.finish().unwrap();
+    }
+
+    #[test]
+    fn corrupt_or_stale_cache_files_are_recomputed() {
+        let dir = std::env::temp_dir().join(format!("capsule-train-cache-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let session = dir.join("s.mcap");
+        write_session(&session, 16);
+        let config = FeatureConfig::new(16, 12);
+        let cache = dir.join("cache");
+        let (first, outcome) = load_session(&session, Some(&cache), &config).unwrap();
+        assert_eq!(outcome, CacheOutcome::Computed);
+        assert!(first.keyframes.len() >= 3, "{} keyframes", first.keyframes.len());
+        assert!(first.keyframes[1..].iter().all(|k| k.flow.len() == 2 * 16 * 12));
+        assert_eq!(first.magnetic.len(), 48);
+        assert!(
+            (first.keyframes[1].truth.translation.x - 0.001 * first.keyframes[1].timestamp_ns as f64 * 1e-9).abs()
+                < 1e-12
+        );
+        let (again, outcome) = load_session(&session, Some(&cache), &config).unwrap();
+        assert_eq!((outcome, &again), (CacheOutcome::Hit, &first));
+
+        // Flip one byte in the middle of the file: the checksum catches it.
+        let file = cache_path(&cache, "s.mcap");
+        let mut bytes = std::fs::read(&file).unwrap();
+        let mid = bytes.len() / 2;
+        bytes[mid] ^= 0x40;
+        std::fs::write(&file, &bytes).unwrap();
+        let (recomputed, outcome) = load_session(&session, Some(&cache), &config).unwrap();
+        assert!(matches!(&outcome, CacheOutcome::Recomputed(r) if r.contains("checksum")), "{outcome:?}");
+        assert_eq!(recomputed, first);
+        // Truncated and garbage files too.
+        std::fs::write(&file, &bytes[..100]).unwrap();
+        assert!(matches!(load_session(&session, Some(&cache), &config).unwrap().1, CacheOutcome::Recomputed(_)));
+        std::fs::write(&file, b"not a cache").unwrap();
+        assert!(matches!(load_session(&session, Some(&cache), &config).unwrap().1, CacheOutcome::Recomputed(_)));
+        assert_eq!(load_session(&session, Some(&cache), &config).unwrap().1, CacheOutcome::Hit);
+
+        // A session file with a new modification time makes the entry stale.
+        let f = std::fs::File::options().write(true).open(&session).unwrap();
+        f.set_modified(std::time::SystemTime::now() + std::time::Duration::from_secs(5)).unwrap();
+        drop(f);
+        let (_, outcome) = load_session(&session, Some(&cache), &config).unwrap();
+        assert!(matches!(&outcome, CacheOutcome::Recomputed(r) if r.contains("stale")), "{outcome:?}");
+        // Another network input size is another configuration.
+        let other = FeatureConfig::new(8, 6);
+        assert_ne!(other.config_hash().unwrap(), config.config_hash().unwrap());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn encode_decode_round_trip() {
+        let s = crate::synthetic::session("x.mcap", 5, 4, 3, 7);
+        let key = CacheKey { config_hash: [7; 32], source_len: 10, source_mtime_ns: 11 };
+        let bytes = encode(&s, &key);
+        assert_eq!(decode(&bytes, &key).unwrap(), s);
+        let other = CacheKey { source_len: 12, ..key };
+        assert!(decode(&bytes, &other).unwrap_err().contains("stale"));
+    }
+}
