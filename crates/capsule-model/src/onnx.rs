@@ -130,7 +130,10 @@ pub fn magnetic_io(config: &NetConfig) -> Option<GraphIo> {
 /// Writes both graphs for `weights` (validated first).
 pub fn write_graphs(weights: &Weights) -> Result<Graphs> {
     weights.validate()?;
-    let magnetic = weights.magnetic.as_ref().map(|lstm| magnetic_model(weights, lstm).encode_to_vec());
+    let magnetic = match (&weights.magnetic, magnetic_io(&weights.config)) {
+        (Some(lstm), Some(io)) => Some(magnetic_model(weights, lstm, &io).encode_to_vec()),
+        _ => None,
+    };
     let magnetic_sha = magnetic.as_ref().map(|bytes| sha256_hex(bytes));
     let fusion = fusion_model(weights, magnetic_sha.as_deref()).encode_to_vec();
     Ok(Graphs { fusion, magnetic })
@@ -230,7 +233,7 @@ fn fusion_model(w: &Weights, magnetic_sha: Option<&str>) -> pb::ModelProto {
     g.finish("capsule_fusion_core_step", &fusion_io(c), &meta)
 }
 
-fn magnetic_model(w: &Weights, lstm: &LstmWeights) -> pb::ModelProto {
+fn magnetic_model(w: &Weights, lstm: &LstmWeights, io: &GraphIo) -> pb::ModelProto {
     let c = &w.config;
     let n = &w.normalization;
     let mut g = Builder::default();
@@ -257,9 +260,7 @@ fn magnetic_model(w: &Weights, lstm: &LstmWeights) -> pb::ModelProto {
     g.lstm("magnetic", &x, "mag_h", "mag_c", lstm, c.magnetic_hidden, "mag_h_out", "mag_c_out");
 
     let meta = vec![(META_VARIANT, c.variant.as_str().to_string())];
-    #[allow(clippy::unwrap_used)] // `magnetic_model` is only called for the fusion variant
-    let io = magnetic_io(c).unwrap();
-    g.finish("capsule_fusion_magnetic_step", &io, &meta)
+    g.finish("capsule_fusion_magnetic_step", io, &meta)
 }
 
 #[derive(Default)]
