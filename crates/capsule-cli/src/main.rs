@@ -4,8 +4,12 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod demo;
 mod locate;
+mod plot;
+mod serve;
 mod sim;
+mod stream;
 mod traj;
 mod vision;
 
@@ -39,6 +43,19 @@ enum Command {
     /// Run the magnetic localizer over a recording (a session file or a magnetic-real CSV
     /// table): the magnet's trajectory as TUM and a CSV of fit diagnostics.
     Locate(locate::LocateArgs),
+    /// The whole system in one command: simulates a held-out session, starts every service in
+    /// this process, streams the session through Fusion as a remote client would, and prints
+    /// the trajectory error of the fused, magnetic-only and DVO estimates and the latency.
+    Demo(demo::DemoArgs),
+    /// Run the cluster's services: all of them in this process (default), or one.
+    Serve(serve::ServeArgs),
+    /// Stream a session file to a running Fusion service and write the returned trajectory.
+    Stream(stream::StreamArgs),
+}
+
+/// The async runtime of the commands that talk gRPC (one worker per core).
+fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    Ok(tokio::runtime::Builder::new_multi_thread().enable_all().build()?)
 }
 
 fn main() -> ExitCode {
@@ -51,6 +68,9 @@ fn main() -> ExitCode {
         Command::Flow(args) => vision::flow(args),
         Command::Vessels(args) => vision::vessels(args),
         Command::Locate(args) => locate::run(args),
+        Command::Demo(args) => runtime().and_then(|rt| demo::run(args, &rt)),
+        Command::Serve(args) => runtime().and_then(|rt| serve::run(args, &rt)),
+        Command::Stream(args) => runtime().and_then(|rt| stream::run(args, &rt)),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,12 +1,10 @@
 //! `capsule simulate`, `capsule dataset`, `capsule contact-sheet`: synthetic capsule sessions.
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context as _, bail};
-use capsule_magnetics::SensorAxes;
 use capsule_proto::v1;
-use capsule_record::{SessionHeader, SessionWriter, pose_to_proto};
+use capsule_record::SessionWriter;
 use capsule_sim::{CAMERAS, STOMACHS, Session, SessionSpec, SimEvent};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -112,113 +110,11 @@ fn progress(len: u64, what: &str) -> ProgressBar {
     bar
 }
 
-/// The session file's header for a simulated session.
-pub fn session_header(session: &Session, session_id: &str) -> anyhow::Result<SessionHeader> {
-    let c = session.camera();
-    let rig = session.rig();
-    let mut sensors = Vec::new();
-    for (i, s) in rig.array.sensors().iter().enumerate() {
-        let axes = match s.axes {
-            SensorAxes::Triaxial => vec![v1::SensorAxis::X as i32, v1::SensorAxis::Y as i32, v1::SensorAxis::Z as i32],
-            SensorAxes::Single(v) => {
-                let v = v.normalize();
-                let axis = if (v - nalgebra::Vector3::z()).norm() < 1e-9 {
-                    v1::SensorAxis::Z
-                } else if (v - nalgebra::Vector3::x()).norm() < 1e-9 {
-                    v1::SensorAxis::X
-                } else if (v - nalgebra::Vector3::y()).norm() < 1e-9 {
-                    v1::SensorAxis::Y
-                } else {
-                    bail!("sensor {i} measures along {v:?}, which the session format cannot describe");
-                };
-                vec![axis as i32]
-            }
-        };
-        let n = s.axes.count();
-        let q = s.orientation;
-        sensors.push(v1::Sensor {
-            id: format!("s{i}"),
-            position_m: Some(v1::Vector3 { x: s.position.x, y: s.position.y, z: s.position.z }),
-            orientation: Some(v1::Quaternion { w: q.w, x: q.i, y: q.j, z: q.k }),
-            axes,
-            gain: s.gain[..n].to_vec(),
-            offset_t: s.offset[..n].to_vec(),
-        });
-    }
-    let saturation_t = rig.array.sensors().iter().filter_map(|s| s.full_scale).fold(0.0, f64::max);
-    let coils = rig
-        .coils
-        .iter()
-        .enumerate()
-        .map(|(i, coil)| {
-            let (moment_per_ampere, field_per_ampere_t) = match &coil.field {
-                capsule_magnetics::CoilField::Dipole { moment_per_ampere } => (*moment_per_ampere, Vec::new()),
-                capsule_magnetics::CoilField::Table(t) => (0.0, t.clone()),
-            };
-            let a = coil.axis.normalize();
-            v1::Coil {
-                id: format!("coil{i}"),
-                position_m: Some(v1::Vector3 { x: coil.position.x, y: coil.position.y, z: coil.position.z }),
-                axis: Some(v1::Vector3 { x: a.x, y: a.y, z: a.z }),
-                moment_per_ampere,
-                field_per_ampere_t,
-            }
-        })
-        .collect();
-    let spec = session.spec();
-    let metadata: BTreeMap<String, String> = [
-        ("session_id", session_id.to_string()),
-        ("generator", format!("capsule-sim {}", env!("CARGO_PKG_VERSION"))),
-        ("stomach", format!("{} ({})", spec.stomach, session.stomach().spec().name)),
-        ("camera", format!("{} ({})", spec.camera, c.name)),
-        ("trajectory", spec.trajectory.to_string()),
-        ("seconds", spec.seconds.to_string()),
-        ("seed", spec.seed.to_string()),
-        ("frame_rate_hz", session.frame_rate_hz().to_string()),
-        ("hall_rate_hz", spec.hall_rate_hz.to_string()),
-    ]
-    .into_iter()
-    .map(|(k, v)| (k.to_string(), v))
-    .collect();
-    Ok(SessionHeader {
-        camera: v1::CameraDescription {
-            name: c.name.into(),
-            width: c.width,
-            height: c.height,
-            fx_px: c.fx,
-            fy_px: c.fy,
-            cx_px: c.cx,
-            cy_px: c.cy,
-            k1: c.k1,
-            k2: c.k2,
-            p1: c.p1,
-            p2: c.p2,
-            k3: c.k3,
-            frame_rate_hz: session.frame_rate_hz(),
-            camera_from_magnet: Some(pose_to_proto(0, &rig.camera_from_magnet)),
-        },
-        sensor_layout: v1::SensorLayout {
-            name: "hall-8x8".into(),
-            sensors,
-            background_field_t: Some(v1::Vector3 {
-                x: rig.background_t.x,
-                y: rig.background_t.y,
-                z: rig.background_t.z,
-            }),
-            background_per_value_t: Vec::new(),
-            saturation_t,
-        },
-        coil_layout: v1::CoilLayout { coils },
-        magnet: v1::MagnetDescription { moment_am2: rig.magnet.moment_am2(), fit_moment: false },
-        metadata,
-    })
-}
-
 /// Simulates `spec` into `out`; returns the number of frames written.
 fn write_session(spec: SessionSpec, out: &Path, threads: usize, bar: &ProgressBar) -> anyhow::Result<u64> {
     let session = Session::new(spec)?;
     let id = out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "session".into());
-    let header = session_header(&session, &id)?;
+    let header = capsule_cluster::session::session_header(&session, &id)?;
     let mut writer = SessionWriter::create(out, &header).with_context(|| format!("cannot create {}", out.display()))?;
     let rig = session.rig();
     let mut frames = 0;

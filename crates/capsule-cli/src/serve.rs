@@ -1,0 +1,153 @@
+//! `capsule serve [all|preprocess|magloc|fusion|trainer]`: runs the cluster's services.
+//!
+//! `all` (the default) runs every service in this process, each on its own port, fusion
+//! pointed at the others; a single service takes every option of its own binary (same flags,
+//! same environment variables). Ctrl-C or SIGTERM stops them gracefully: health turns NOT_SERVING, open
+//! streams get the grace period to finish.
+
+use std::net::{IpAddr, SocketAddr};
+use std::path::PathBuf;
+
+use anyhow::Context as _;
+use capsule_cluster::{Cluster, ClusterConfig, url_of};
+use capsule_service::ServerHandle;
+use clap::{Args, Parser, Subcommand};
+
+#[derive(Debug, Args)]
+#[command(args_conflicts_with_subcommands = true)]
+pub struct ServeArgs {
+    #[command(subcommand)]
+    service: Option<ServeCommand>,
+}
+
+#[derive(Debug, Subcommand)]
+enum ServeCommand {
+    /// Every service in this process, on consecutive ports (the default).
+    All(AllArgs),
+    /// The preprocessing service alone (`capsule.v1.Preprocess`), as `capsule-preprocess`.
+    Preprocess(capsule_preprocess_service::Config),
+    /// The magnetic localization service alone (`capsule.v1.MagneticLocalizer`), as `capsule-magloc`.
+    Magloc(capsule_magloc_service::Config),
+    /// The fusion service alone (`capsule.v1.Fusion`), as `capsule-fusion`.
+    Fusion(capsule_fusion_service::Config),
+}
+
+/// Options of `capsule serve all`.
+#[derive(Debug, Clone, Parser)]
+#[command(name = "capsule serve all")]
+pub struct AllArgs {
+    /// Address every service binds to (0.0.0.0 to accept other machines).
+    #[arg(long, env = "CAPSULE_HOST", default_value = "127.0.0.1")]
+    host: IpAddr,
+    /// Port of the Fusion service, the one clients connect to.
+    #[arg(long, env = "CAPSULE_FUSION_PORT", default_value_t = 50051)]
+    fusion_port: u16,
+    /// Port of the preprocessing service.
+    #[arg(long, env = "CAPSULE_PREPROCESS_PORT", default_value_t = 50052)]
+    preprocess_port: u16,
+    /// Port of the magnetic localization service.
+    #[arg(long, env = "CAPSULE_MAGLOC_PORT", default_value_t = 50053)]
+    magloc_port: u16,
+    /// Model registry directory (one bundle directory per version).
+    #[arg(long, env = "CAPSULE_MODELS_DIR", default_value = "models")]
+    models_dir: PathBuf,
+    /// Where fusion writes the sessions clients ask to record.
+    #[arg(long, env = "CAPSULE_DATA_DIR", default_value = "recordings")]
+    data_dir: PathBuf,
+    /// Concurrent fusion sessions; more get RESOURCE_EXHAUSTED.
+    #[arg(long, env = "CAPSULE_MAX_SESSIONS", default_value_t = capsule_fusion_service::config::DEFAULT_MAX_SESSIONS)]
+    max_sessions: usize,
+    /// Fusion answers every frame (non-keyframes with the latest pose), not only keyframes.
+    #[arg(long, env = "CAPSULE_ESTIMATE_EVERY_FRAME")]
+    estimate_every_frame: bool,
+    /// Serve Prometheus metrics for every service, each on a free port (printed).
+    #[arg(long)]
+    metrics: bool,
+}
+
+fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
+}
+
+/// Completes on Ctrl-C (SIGINT) or SIGTERM (what `docker stop` and Kubernetes send).
+async fn ctrl_c() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        if let Ok(mut term) = signal(SignalKind::terminate()) {
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+            return;
+        }
+    }
+    // If the signal cannot be installed, the service runs until killed.
+    if tokio::signal::ctrl_c().await.is_err() {
+        std::future::pending::<()>().await;
+    }
+}
+
+async fn serve_one(name: &str, handle: ServerHandle) -> anyhow::Result<()> {
+    println!("{name} listening on {}", url_of(handle.local_addr()));
+    if let Some(m) = handle.metrics_addr() {
+        println!("metrics on http://{m}/metrics");
+    }
+    handle.wait().await.with_context(|| format!("the {name} service failed"))
+}
+
+pub fn run(args: ServeArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Result<()> {
+    init_tracing();
+    let command = match args.service {
+        Some(c) => c,
+        None => ServeCommand::All(AllArgs::try_parse_from(["capsule serve all"])?),
+    };
+    runtime.block_on(async move {
+        match command {
+            ServeCommand::All(all) => serve_all(all).await,
+            ServeCommand::Preprocess(config) => {
+                serve_one("preprocess", capsule_preprocess_service::serve(config, ctrl_c()).await?).await
+            }
+            ServeCommand::Magloc(config) => {
+                serve_one("magloc", capsule_magloc_service::serve(config, ctrl_c()).await?).await
+            }
+            ServeCommand::Fusion(config) => {
+                serve_one("fusion", capsule_fusion_service::serve(config, ctrl_c()).await?).await
+            }
+        }
+    })
+}
+
+async fn serve_all(args: AllArgs) -> anyhow::Result<()> {
+    let config = ClusterConfig {
+        host: args.host,
+        preprocess_port: args.preprocess_port,
+        magloc_port: args.magloc_port,
+        fusion_port: args.fusion_port,
+        models_dir: args.models_dir.clone(),
+        data_dir: args.data_dir.clone(),
+        max_sessions: args.max_sessions,
+        metrics: args.metrics,
+        shutdown_grace_ms: capsule_service::DEFAULT_SHUTDOWN_GRACE_MS,
+        estimate_every_frame: args.estimate_every_frame,
+    };
+    let cluster = Cluster::start(&config).await?;
+    println!("capsule cluster serving (models from {}):", args.models_dir.display());
+    let rows: Vec<(&str, &ServerHandle, &str)> = vec![
+        ("fusion", &cluster.fusion, "clients connect here (capsule stream --server ...)"),
+        ("preprocess", &cluster.preprocess, ""),
+        ("magloc", &cluster.magloc, ""),
+    ];
+    for (name, handle, note) in rows {
+        let metrics =
+            handle.metrics_addr().map(|m: SocketAddr| format!("  metrics http://{m}/metrics")).unwrap_or_default();
+        println!("  {name:<11} {:<24}{metrics}  {note}", url_of(handle.local_addr()));
+    }
+    println!("Ctrl-C to stop.");
+    ctrl_c().await;
+    eprintln!("stopping (open sessions get {} ms to finish)", capsule_service::DEFAULT_SHUTDOWN_GRACE_MS);
+    cluster.shutdown_and_wait().await?;
+    Ok(())
+}

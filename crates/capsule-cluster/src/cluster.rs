@@ -1,0 +1,158 @@
+//! The cluster in one process: every service started on loopback (or the given host), each on
+//! its own port, fusion configured to reach preprocess and magloc, each health-checked before
+//! [`Cluster::start`] returns.
+
+use std::net::{IpAddr, Ipv4Addr, SocketAddr};
+use std::path::PathBuf;
+use std::time::Duration;
+
+use capsule_service::{ServerArgs, ServerHandle};
+
+use crate::ClusterError;
+use crate::client::connect;
+use crate::health::wait_serving;
+
+/// How long a freshly started service may take to report SERVING.
+pub const HEALTH_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// Where the services listen and what they serve. Port 0 picks a free port.
+#[derive(Debug, Clone)]
+pub struct ClusterConfig {
+    pub host: IpAddr,
+    pub preprocess_port: u16,
+    pub magloc_port: u16,
+    pub fusion_port: u16,
+    /// Model registry directory (bundles by version) fusion loads.
+    pub models_dir: PathBuf,
+    /// Where fusion records sessions.
+    pub data_dir: PathBuf,
+    /// Concurrent fusion sessions; beyond, RESOURCE_EXHAUSTED.
+    pub max_sessions: usize,
+    /// Serve Prometheus metrics on a port of its own for each service (port 0).
+    pub metrics: bool,
+    /// Time open streams get after shutdown is asked for, ms.
+    pub shutdown_grace_ms: u64,
+    /// Fusion answers every frame (non-keyframes with the latest pose), not only keyframes.
+    pub estimate_every_frame: bool,
+}
+
+impl ClusterConfig {
+    /// Loopback, free ports: what the demo and the tests use.
+    pub fn loopback(models_dir: PathBuf, data_dir: PathBuf) -> Self {
+        Self {
+            host: IpAddr::V4(Ipv4Addr::LOCALHOST),
+            preprocess_port: 0,
+            magloc_port: 0,
+            fusion_port: 0,
+            models_dir,
+            data_dir,
+            max_sessions: 16,
+            metrics: false,
+            shutdown_grace_ms: 1_000,
+            estimate_every_frame: false,
+        }
+    }
+
+    fn server_args(&self, port: u16) -> ServerArgs {
+        let metrics = self.metrics.then_some(SocketAddr::new(self.host, 0));
+        ServerArgs {
+            grpc_addr: SocketAddr::new(self.host, port),
+            metrics_addr: metrics,
+            shutdown_grace_ms: self.shutdown_grace_ms,
+            ..ServerArgs::default()
+        }
+    }
+}
+
+/// The running services. Dropping it does not stop them: call [`Cluster::shutdown_and_wait`].
+#[derive(Debug)]
+pub struct Cluster {
+    pub preprocess: ServerHandle,
+    pub magloc: ServerHandle,
+    pub fusion: ServerHandle,
+}
+
+/// `http://addr`, the URL a client connects to.
+pub fn url_of(addr: SocketAddr) -> String {
+    format!("http://{addr}")
+}
+
+impl Cluster {
+    /// Starts preprocess and magloc, then fusion pointed at them, and waits until each reports
+    /// SERVING.
+    pub async fn start(config: &ClusterConfig) -> Result<Self, ClusterError> {
+        let preprocess = capsule_preprocess_service::serve(
+            capsule_preprocess_service::Config {
+                server: config.server_args(config.preprocess_port),
+                ..capsule_preprocess_service::Config::default()
+            },
+            std::future::pending(),
+        )
+        .await
+        .map_err(|source| ClusterError::Start { service: "preprocess", source })?;
+        let magloc = capsule_magloc_service::serve(
+            capsule_magloc_service::Config {
+                server: config.server_args(config.magloc_port),
+                ..capsule_magloc_service::Config::default()
+            },
+            std::future::pending(),
+        )
+        .await
+        .map_err(|source| ClusterError::Start { service: "magloc", source })?;
+        let fusion_config = crate::fusion_glue::config(
+            config.server_args(config.fusion_port),
+            &url_of(preprocess.local_addr()),
+            &url_of(magloc.local_addr()),
+            config,
+        );
+        let fusion = crate::fusion_glue::serve(fusion_config)
+            .await
+            .map_err(|source| ClusterError::Start { service: "fusion", source })?;
+        let me = Self { preprocess, magloc, fusion };
+        for (name, handle) in me.services() {
+            let url = url_of(handle.local_addr());
+            wait_serving(connect(&url).await?, &url, name, HEALTH_TIMEOUT).await?;
+        }
+        Ok(me)
+    }
+
+    /// Each service's full gRPC name and handle.
+    pub fn services(&self) -> [(&'static str, &ServerHandle); 3] {
+        [
+            ("capsule.v1.Preprocess", &self.preprocess),
+            ("capsule.v1.MagneticLocalizer", &self.magloc),
+            ("capsule.v1.Fusion", &self.fusion),
+        ]
+    }
+
+    pub fn fusion_url(&self) -> String {
+        url_of(self.fusion.local_addr())
+    }
+
+    pub fn magloc_url(&self) -> String {
+        url_of(self.magloc.local_addr())
+    }
+
+    pub fn preprocess_url(&self) -> String {
+        url_of(self.preprocess.local_addr())
+    }
+
+    /// Asks every service to stop, fusion first (its sessions end before their downstreams).
+    pub fn shutdown(&self) {
+        self.fusion.shutdown();
+        self.preprocess.shutdown();
+        self.magloc.shutdown();
+    }
+
+    /// Stops every service and waits for each; the first error is returned.
+    pub async fn shutdown_and_wait(self) -> Result<(), ClusterError> {
+        self.shutdown();
+        let mut first = None;
+        for (name, handle) in [("fusion", self.fusion), ("preprocess", self.preprocess), ("magloc", self.magloc)] {
+            if let Err(source) = handle.wait().await {
+                first.get_or_insert(ClusterError::Failed { service: name, source });
+            }
+        }
+        first.map_or(Ok(()), Err)
+    }
+}

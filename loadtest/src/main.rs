@@ -1,0 +1,329 @@
+//! `capsule-loadtest`: opens K concurrent capsule sessions against a Fusion service, each
+//! streaming 30 fps frames and 100 Hz Hall samples at real time, and reports end-to-end
+//! latency (client send -> pose received) and throughput for each K of a sweep, and the largest
+//! K the service sustains.
+//!
+//! The sessions replay one pre-rendered simulated clip (forwards, then backwards, and so on, so
+//! the motion stays continuous), with fresh sequence numbers and timestamps: the generator
+//! itself costs next to nothing. A session counts as sustained when its p99 latency measured
+//! from each frame's *scheduled* send time (so time the client spent held back by backpressure
+//! counts too) is under the limit and it never fell more than the limit behind its schedule.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context as _, bail};
+use capsule_cluster::client::{self, Pacing, ReceivedEstimate, StreamOptions, StreamReport};
+use capsule_cluster::eval::{LatencyStats, ms};
+use capsule_cluster::session::Replay;
+use capsule_cluster::{Cluster, ClusterConfig, Input, RecordedSession, models};
+use capsule_proto::v1::fusion_client::FusionClient;
+use capsule_sim::SessionSpec;
+use clap::Parser;
+use serde::Serialize;
+
+#[derive(Debug, Parser)]
+#[command(name = "capsule-loadtest", version, about = "Concurrent 30 fps sessions against a Fusion service")]
+struct Args {
+    /// URL of a running Fusion service.
+    #[arg(long, required_unless_present = "in_process", conflicts_with = "in_process")]
+    server: Option<String>,
+    /// Start preprocess, magloc and fusion in this process on loopback and load them.
+    #[arg(long)]
+    in_process: bool,
+    /// Model registry for --in-process (default: models/).
+    #[arg(long, requires = "in_process", conflicts_with = "random_weights")]
+    models: Option<PathBuf>,
+    /// Random-weights bundles for --in-process (the same compute as trained ones).
+    #[arg(long, requires = "in_process")]
+    random_weights: bool,
+    /// Fusion answers every frame (--in-process), so latency is measured per frame.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    every_frame: bool,
+    /// Numbers of concurrent sessions to run, one step each.
+    #[arg(long, value_delimiter = ',', default_value = "1,2,3,4,6,8")]
+    sessions: Vec<usize>,
+    /// Measured seconds per step.
+    #[arg(long, default_value_t = 20.0)]
+    seconds: f64,
+    /// Seconds at the start of each session not measured.
+    #[arg(long, default_value_t = 3.0)]
+    warmup: f64,
+    /// Length of the pre-rendered clip the sessions replay, seconds.
+    #[arg(long, default_value_t = 4.0)]
+    clip_seconds: f64,
+    /// Stomach, camera, trajectory level and seed of the clip.
+    #[arg(long, default_value_t = 4)]
+    stomach: u32,
+    #[arg(long, default_value_t = 1)]
+    camera: u32,
+    #[arg(long, default_value_t = 4)]
+    trajectory: u32,
+    #[arg(long, default_value_t = 7)]
+    seed: u64,
+    /// Model version the sessions ask for (default: the service's default).
+    #[arg(long, default_value = "")]
+    model_version: String,
+    /// The latency limit of a sustained step, milliseconds.
+    #[arg(long, default_value_t = 100.0)]
+    p99_limit_ms: f64,
+    /// Keep going after two consecutive steps that were not sustained.
+    #[arg(long)]
+    full_sweep: bool,
+    /// Write the results as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+#[derive(Debug, Serialize)]
+struct Step {
+    sessions: usize,
+    seconds: f64,
+    frames_sent: u64,
+    frames_per_second: f64,
+    poses: usize,
+    poses_per_second: f64,
+    p50_ms: Option<f64>,
+    p99_ms: Option<f64>,
+    max_ms: Option<f64>,
+    keyframe_p50_ms: Option<f64>,
+    keyframe_p99_ms: Option<f64>,
+    p99_from_schedule_ms: Option<f64>,
+    max_send_lag_ms: f64,
+    in_band_errors: usize,
+    failed_sessions: Vec<String>,
+    cpu_cores_busy: Option<f64>,
+    load_average: Option<String>,
+    sustained: bool,
+}
+
+/// CPU seconds this process has used (user + system), from /proc (Linux; 100 ticks a second).
+fn process_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the command name (which is in parentheses and may hold spaces).
+    let rest = stat.rsplit_once(')')?.1;
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let utime: f64 = fields.get(11)?.parse().ok()?;
+    let stime: f64 = fields.get(12)?.parse().ok()?;
+    Some((utime + stime) / 100.0)
+}
+
+fn load_average() -> Option<String> {
+    let s = std::fs::read_to_string("/proc/loadavg").ok()?;
+    Some(s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+}
+
+fn opt_ms(l: Option<LatencyStats>, f: impl Fn(&LatencyStats) -> Duration) -> Option<f64> {
+    l.map(|l| ms(f(&l)))
+}
+
+#[allow(clippy::too_many_arguments)]
+async fn run_step(
+    url: &str,
+    k: usize,
+    clip: &Arc<Vec<Input>>,
+    template: &RecordedSession,
+    frame_interval_ns: u64,
+    args: &Args,
+) -> anyhow::Result<Step> {
+    let total_ns = ((args.warmup + args.seconds) * 1e9) as u64;
+    let warmup = Duration::from_secs_f64(args.warmup);
+    let mut clients = Vec::with_capacity(k);
+    for _ in 0..k {
+        // One connection per session, as separate clients would have.
+        let channel = client::connect(url).await?;
+        clients.push(
+            FusionClient::new(channel)
+                .max_decoding_message_size(capsule_service::DEFAULT_MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(capsule_service::DEFAULT_MAX_MESSAGE_BYTES),
+        );
+    }
+    let cpu_before = process_cpu_seconds();
+    let began = Instant::now();
+    let mut tasks = Vec::with_capacity(k);
+    for (i, mut fusion) in clients.into_iter().enumerate() {
+        let start = template.start_message(&format!("load-{k}-{i}"), &args.model_version, None, false);
+        let inputs = Replay::new(clip.clone(), frame_interval_ns, total_ns);
+        // Sessions start spread over one frame interval, as independent cameras would.
+        let stagger = Duration::from_nanos(frame_interval_ns * i as u64 / k as u64);
+        tasks.push(tokio::spawn(async move {
+            tokio::time::sleep(stagger).await;
+            let options = StreamOptions { pacing: Pacing::RealTime { speed: 1.0 }, ..StreamOptions::default() };
+            client::stream_session(&mut fusion, start, inputs, &options, &mut |_: &ReceivedEstimate| {}).await
+        }));
+    }
+    let mut reports: Vec<StreamReport> = Vec::with_capacity(k);
+    for t in tasks {
+        reports.push(t.await.context("a session task failed")?);
+    }
+    let elapsed = began.elapsed().as_secs_f64();
+    let cpu = cpu_before.zip(process_cpu_seconds()).map(|(a, b)| (b - a) / elapsed);
+
+    let measured = |r: &StreamReport| -> Vec<ReceivedEstimate> {
+        r.poses().filter(|e| e.received_after >= warmup).cloned().collect()
+    };
+    let mut all = Vec::new();
+    let mut keyframes = Vec::new();
+    let mut scheduled = Vec::new();
+    let mut failed = Vec::new();
+    let mut errors = 0;
+    let mut lag = Duration::ZERO;
+    let mut frames_sent = 0;
+    let mut poses = 0;
+    for (i, r) in reports.iter().enumerate() {
+        if let Err(s) = &r.status {
+            failed.push(format!("session {i}: {:?}: {}", s.code(), s.message()));
+        }
+        errors += r.errors().count();
+        lag = lag.max(r.max_send_lag);
+        frames_sent += r.frames_sent;
+        let m = measured(r);
+        poses += m.len();
+        all.extend(m.iter().filter_map(|e| e.latency));
+        keyframes.extend(m.iter().filter(|e| e.estimate.keyframe).filter_map(|e| e.latency));
+        scheduled.extend(m.iter().filter_map(|e| e.latency_from_schedule));
+    }
+    let (l_all, l_key, l_sched) = (LatencyStats::of(&all), LatencyStats::of(&keyframes), LatencyStats::of(&scheduled));
+    let limit = args.p99_limit_ms;
+    let sustained = failed.is_empty() && l_sched.is_some_and(|l| ms(l.p99) < limit) && ms(lag) < limit;
+    Ok(Step {
+        sessions: k,
+        seconds: elapsed,
+        frames_sent,
+        frames_per_second: frames_sent as f64 / elapsed,
+        poses,
+        poses_per_second: poses as f64 / args.seconds.max(1e-9),
+        p50_ms: opt_ms(l_all, |l| l.p50),
+        p99_ms: opt_ms(l_all, |l| l.p99),
+        max_ms: opt_ms(l_all, |l| l.max),
+        keyframe_p50_ms: opt_ms(l_key, |l| l.p50),
+        keyframe_p99_ms: opt_ms(l_key, |l| l.p99),
+        p99_from_schedule_ms: opt_ms(l_sched, |l| l.p99),
+        max_send_lag_ms: ms(lag),
+        in_band_errors: errors,
+        failed_sessions: failed,
+        cpu_cores_busy: cpu,
+        load_average: load_average(),
+        sustained,
+    })
+}
+
+fn fmt(v: Option<f64>) -> String {
+    v.map_or_else(|| "-".into(), |v| format!("{v:.1}"))
+}
+
+fn print_row(s: &Step) {
+    println!(
+        "| {} | {:.1} | {:.1} | {} | {} | {} | {} | {} | {} | {:.0} | {} | {} | {} | {} |",
+        s.sessions,
+        s.frames_per_second,
+        s.poses_per_second,
+        fmt(s.p50_ms),
+        fmt(s.p99_ms),
+        fmt(s.max_ms),
+        fmt(s.keyframe_p50_ms),
+        fmt(s.keyframe_p99_ms),
+        fmt(s.p99_from_schedule_ms),
+        s.max_send_lag_ms,
+        s.in_band_errors + s.failed_sessions.len(),
+        s.cpu_cores_busy.map_or_else(|| "-".into(), |c| format!("{c:.2}")),
+        s.load_average.as_deref().unwrap_or("-"),
+        if s.sustained { "yes" } else { "no" },
+    );
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    if args.sessions.is_empty() || args.sessions.contains(&0) {
+        bail!("--sessions takes positive numbers, e.g. 1,2,4");
+    }
+    for (name, v) in [("--seconds", args.seconds), ("--warmup", args.warmup), ("--clip-seconds", args.clip_seconds)] {
+        if !(v.is_finite() && v >= 0.0) {
+            bail!("{name} must be a non-negative number of seconds, got {v}");
+        }
+    }
+    let spec = SessionSpec {
+        stomach: args.stomach,
+        camera: args.camera,
+        trajectory: args.trajectory,
+        seconds: args.clip_seconds.max(0.2),
+        seed: args.seed,
+        frame_rate_hz: None,
+        hall_rate_hz: 100.0,
+    };
+    eprintln!("rendering a {} s clip to replay ...", spec.seconds);
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let clip = tokio::task::spawn_blocking(move || RecordedSession::simulate(spec, "loadtest", threads, &mut || {}))
+        .await
+        .context("the renderer failed")??;
+    let frame_interval_ns = (1e9 / clip.header.camera.frame_rate_hz.max(1.0)) as u64;
+    let inputs = Arc::new(clip.inputs.clone());
+    let max_k = args.sessions.iter().copied().max().unwrap_or(1);
+
+    let tmp_models = std::env::temp_dir().join(format!("capsule-loadtest-models-{}", std::process::id()));
+    let (cluster, url) = if args.in_process {
+        let models_dir = if args.random_weights {
+            models::write_random(&tmp_models, 1)?;
+            tmp_models.clone()
+        } else {
+            let dir = args.models.clone().unwrap_or_else(|| PathBuf::from("models"));
+            if models::find(&dir)?.0.is_none() {
+                bail!("{} has no fusion and DVO bundles; pass --models DIR or --random-weights", dir.display());
+            }
+            dir
+        };
+        let config = ClusterConfig {
+            max_sessions: max_k,
+            estimate_every_frame: args.every_frame,
+            ..ClusterConfig::loopback(models_dir, std::env::temp_dir().join("capsule-loadtest-recordings"))
+        };
+        let cluster = Cluster::start(&config).await?;
+        let url = cluster.fusion_url();
+        eprintln!("in-process cluster: fusion {url}");
+        (Some(cluster), url)
+    } else {
+        (None, args.server.clone().unwrap_or_default())
+    };
+
+    println!(
+        "load test against {url}: {} s measured per step after {} s warm-up, 30 fps sessions replaying a {} s clip (stomach {}, camera {}, trajectory {}); latency = client send -> pose received, ms",
+        args.seconds, args.warmup, args.clip_seconds, args.stomach, args.camera, args.trajectory
+    );
+    println!();
+    println!(
+        "| sessions | frames/s sent | poses/s | p50 | p99 | max | keyframe p50 | keyframe p99 | p99 from schedule | max send lag | errors | CPU cores busy | load avg | sustained |"
+    );
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+    let mut steps = Vec::new();
+    let mut misses = 0;
+    for &k in &args.sessions {
+        let step = run_step(&url, k, &inputs, &clip, frame_interval_ns, &args).await?;
+        print_row(&step);
+        for f in &step.failed_sessions {
+            eprintln!("  {f}");
+        }
+        misses = if step.sustained { 0 } else { misses + 1 };
+        steps.push(step);
+        if misses >= 2 && !args.full_sweep {
+            eprintln!("two steps in a row not sustained: stopping the sweep (--full-sweep to go on)");
+            break;
+        }
+    }
+    let best = steps.iter().filter(|s| s.sustained).map(|s| s.sessions).max();
+    println!();
+    match best {
+        Some(k) => println!("sessions sustained with p99 < {} ms (from schedule): {k}", args.p99_limit_ms),
+        None => println!("no step was sustained with p99 < {} ms", args.p99_limit_ms),
+    }
+    if let Some(path) = &args.json {
+        std::fs::write(path, serde_json::to_string_pretty(&steps)?)
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    if let Some(cluster) = cluster {
+        cluster.shutdown_and_wait().await?;
+    }
+    let _ = std::fs::remove_dir_all(&tmp_models);
+    Ok(())
+}

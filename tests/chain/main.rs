@@ -1,0 +1,396 @@
+//! The whole chain over real gRPC on loopback, in one process: preprocess, magloc and fusion
+//! started in-process on free ports (health-checked before use, never slept on), clients that
+//! talk to Fusion as a remote client would. Every test runs on a tokio runtime of 2 workers, as
+//! the 2-core machines this project targets.
+//!
+//! The models are the trained defaults in `models/` when present (then the fused estimate must
+//! beat the magnetic-only one), else random-weights bundles of the same sizes (the plumbing is
+//! checked; the errors are meaningless).
+#![allow(clippy::unwrap_used)]
+
+mod fixtures;
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use capsule_cluster::client::{self, Pacing, ReceivedEstimate, StreamOptions};
+use capsule_cluster::session::Replay;
+use capsule_cluster::{Input, eval, magnetic};
+use capsule_proto::v1;
+use capsule_proto::v1::magnetic_localizer_client::MagneticLocalizerClient;
+use capsule_record::pose_from_proto;
+use fixtures::*;
+use tokio::sync::{mpsc, oneshot};
+use tokio_stream::StreamExt as _;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::Code;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_simulated_session_gets_a_pose_for_every_keyframe() {
+    let clip = clip_async().await;
+    let m = models();
+    let cluster = cluster(|_| {}).await;
+    let expected = preprocess_keyframes(&cluster, clip.frames().cloned().collect()).await;
+    assert!(expected.len() >= 4, "the clip should have several keyframes, got {expected:?}");
+
+    let mut fusion = fusion_client(&cluster).await;
+    let report = client::stream_session(
+        &mut fusion,
+        start(clip, "it-keyframes", &m.bundles.fusion),
+        clip.inputs.clone(),
+        &StreamOptions::default(),
+        &mut |_: &ReceivedEstimate| {},
+    )
+    .await;
+    report.status.as_ref().unwrap();
+    assert_eq!(
+        report.errors().count(),
+        0,
+        "in-band errors on a clean session: {:?}",
+        report.errors().collect::<Vec<_>>()
+    );
+    let keyframes: Vec<&v1::PoseEstimate> = report.poses().map(|e| &e.estimate).filter(|e| e.keyframe).collect();
+    assert_eq!(keyframes.iter().map(|e| e.sequence).collect::<Vec<_>>(), expected, "one pose per keyframe, in order");
+    for e in &keyframes {
+        assert_eq!(e.model_version, m.bundles.fusion);
+        assert!(e.pose.as_ref().and_then(pose_from_proto).is_some(), "keyframe {} has no finite pose", e.sequence);
+        let latency = e.latency.unwrap();
+        assert!(latency.total_ns > 0, "keyframe {} reports no total latency", e.sequence);
+    }
+    assert_eq!(keyframes[0].source, v1::PoseSource::Initial as i32, "the first keyframe starts the session");
+    let fused = keyframes.iter().filter(|e| e.source == v1::PoseSource::Fused as i32).count();
+    assert!(
+        fused * 10 >= (keyframes.len() - 1) * 8,
+        "with the magnetic stream healthy, keyframes after the first are fused: {fused} of {}",
+        keyframes.len() - 1
+    );
+
+    // The magnetic-only baseline at the same keyframes, from MagneticLocalizer.Track directly.
+    let mut magloc = MagneticLocalizerClient::new(client::connect(&cluster.magloc_url()).await.unwrap());
+    let fits =
+        client::track_magnetic(&mut magloc, clip.track_start(), clip.hall_samples().cloned().collect()).await.unwrap();
+    let camera_from_magnet = clip.header.camera.camera_from_magnet.as_ref().and_then(pose_from_proto).unwrap();
+    let initial = clip.truth_at(clip.frames().next().unwrap().timestamp_ns).unwrap();
+    let fused_poses = eval::poses_of(keyframes.iter().copied());
+    let times: Vec<u64> = fused_poses.iter().map(|p| p.0).collect();
+    let magnetic_poses =
+        magnetic::latest_at(&magnetic::camera_track(&fits, &camera_from_magnet, Some(&initial)), &times);
+    let fused_ate = eval::ate(&fused_poses, |t| clip.truth_at(t)).unwrap();
+    let magnetic_ate = eval::ate(&magnetic_poses, |t| clip.truth_at(t)).unwrap();
+    eprintln!(
+        "ATE over {} keyframes: fused {:.2} mm / {:.2} deg, magnetic-only {:.2} mm / {:.2} deg ({} models)",
+        fused_ate.count,
+        fused_ate.translation_rmse_m * 1e3,
+        fused_ate.rotation_rmse_deg,
+        magnetic_ate.translation_rmse_m * 1e3,
+        magnetic_ate.rotation_rmse_deg,
+        if m.trained { "trained" } else { "random-weights" }
+    );
+    assert!(magnetic_ate.translation_rmse_m < 0.01, "the magnetic baseline itself works: {magnetic_ate:?}");
+    if m.trained {
+        assert!(
+            fused_ate.translation_rmse_m < magnetic_ate.translation_rmse_m,
+            "the trained fusion model beats magnetic-only: {fused_ate:?} vs {magnetic_ate:?}"
+        );
+    }
+    cluster.shutdown_and_wait().await.unwrap();
+}
+
+/// The clip with its sequence numbers doubled (odd numbers free for injected messages).
+fn spaced_inputs(clip: &capsule_cluster::RecordedSession) -> Vec<Input> {
+    clip.inputs
+        .iter()
+        .map(|i| match i {
+            Input::Frame(f) => Input::Frame(v1::Frame { sequence: f.sequence * 2, ..f.clone() }),
+            Input::Hall(h) => Input::Hall(v1::HallSample { sequence: h.sequence * 2, ..h.clone() }),
+        })
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn malformed_inputs_are_answered_in_band_and_the_session_goes_on() {
+    let clip = clip_async().await;
+    let m = models();
+    let cluster = cluster(|_| {}).await;
+    let clean_keyframes: Vec<u64> =
+        preprocess_keyframes(&cluster, clip.frames().cloned().collect()).await.iter().map(|s| s * 2).collect();
+
+    // Each bad message goes right after a good one, with the next (odd) sequence number.
+    let mut expected: Vec<(u64, v1::ErrorCode)> = Vec::new();
+    let mut messages = vec![msg_start(start(clip, "it-malformed", &m.bundles.fusion))];
+    for input in spaced_inputs(clip) {
+        let bad = match &input {
+            Input::Frame(f) if f.sequence == 20 => Some(msg_frame(v1::Frame {
+                sequence: 21,
+                data: b"these bytes are not a JPEG".to_vec(),
+                timestamp_ns: f.timestamp_ns + 1,
+                ..f.clone()
+            })),
+            Input::Frame(f) if f.sequence == 40 => Some(msg_frame(v1::Frame {
+                sequence: 41,
+                encoding: v1::FrameEncoding::RawRgb8 as i32,
+                data: vec![0; 1024],
+                timestamp_ns: f.timestamp_ns + 1,
+                ..f.clone()
+            })),
+            Input::Frame(f) if f.sequence == 60 => Some(msg_frame(v1::Frame {
+                sequence: 61,
+                timestamp_ns: f.timestamp_ns.saturating_sub(50_000_000),
+                ..f.clone()
+            })),
+            Input::Hall(h) if h.sequence == 100 => {
+                let mut values_t = h.values_t.clone();
+                values_t[3] = f64::NAN;
+                Some(msg_hall(v1::HallSample { sequence: 101, values_t, ..h.clone() }))
+            }
+            Input::Hall(h) if h.sequence == 200 => {
+                Some(msg_hall(v1::HallSample { sequence: 201, values_t: h.values_t[..5].to_vec(), ..h.clone() }))
+            }
+            _ => None,
+        };
+        messages.push(input.to_message());
+        if let Some(bad) = bad {
+            messages.push(bad);
+        }
+    }
+    expected.extend([
+        (21, v1::ErrorCode::InvalidArgument),
+        (41, v1::ErrorCode::InvalidArgument),
+        (61, v1::ErrorCode::FailedPrecondition),
+        (101, v1::ErrorCode::InvalidArgument),
+        (201, v1::ErrorCode::InvalidArgument),
+    ]);
+    messages.push(msg_end());
+
+    let mut fusion = fusion_client(&cluster).await;
+    let (estimates, status) = exchange(&mut fusion, messages).await;
+    status.unwrap();
+    let mut errors: Vec<(u64, i32, String)> =
+        estimates.iter().filter_map(|e| e.error.as_ref()).map(|e| (e.sequence, e.code, e.message.clone())).collect();
+    errors.sort();
+    assert_eq!(
+        errors.iter().map(|e| (e.0, e.1)).collect::<Vec<_>>(),
+        expected.iter().map(|(s, c)| (*s, *c as i32)).collect::<Vec<_>>(),
+        "one in-band error per bad message, with its code: {errors:#?}"
+    );
+    for (sequence, _, message) in &errors {
+        assert!(message.contains(&sequence.to_string()), "the message names the sequence number: {message:?}");
+    }
+    // The session went on as if the bad messages had not been sent: the same keyframes.
+    let keyframes: Vec<u64> =
+        estimates.iter().filter(|e| e.error.is_none() && e.keyframe).map(|e| e.sequence).collect();
+    assert_eq!(keyframes, clean_keyframes);
+    cluster.shutdown_and_wait().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn protocol_violations_end_the_stream_with_their_status() {
+    let clip = clip_async().await;
+    let m = models();
+    let cluster = cluster(|_| {}).await;
+    let first_frame = clip.frames().next().unwrap().clone();
+    let first_sample = clip.hall_samples().next().unwrap().clone();
+    let good = || start(clip, "it-protocol", &m.bundles.fusion);
+
+    // A session that is fine runs meanwhile: one failing session never disturbs another.
+    let mut bystander = fusion_client(&cluster).await;
+    let bystander = tokio::spawn(async move {
+        client::stream_session(
+            &mut bystander,
+            start(clip, "it-bystander", &models().bundles.fusion),
+            clip.inputs.clone(),
+            &StreamOptions { pacing: Pacing::RealTime { speed: 2.0 }, ..StreamOptions::default() },
+            &mut |_: &ReceivedEstimate| {},
+        )
+        .await
+    });
+
+    let cases: Vec<(&str, Vec<v1::SessionInput>, Code)> = vec![
+        ("a frame before start", vec![msg_frame(first_frame.clone()), msg_start(good())], Code::FailedPrecondition),
+        ("a sample before start", vec![msg_hall(first_sample.clone())], Code::FailedPrecondition),
+        (
+            "a second start",
+            vec![msg_start(good()), msg_frame(first_frame.clone()), msg_start(good())],
+            Code::FailedPrecondition,
+        ),
+        (
+            "an unknown model version",
+            vec![msg_start(v1::SessionStart { model_version: "fusion-19700101-deadbeef".into(), ..good() })],
+            Code::InvalidArgument,
+        ),
+        (
+            "an invalid session id",
+            vec![msg_start(v1::SessionStart { session_id: "no spaces/slashes".into(), ..good() })],
+            Code::InvalidArgument,
+        ),
+        (
+            "a start without a camera",
+            vec![msg_start(v1::SessionStart { camera: None, ..good() })],
+            Code::InvalidArgument,
+        ),
+    ];
+    for (what, messages, code) in cases {
+        let mut fusion = fusion_client(&cluster).await;
+        let (_, status) = exchange(&mut fusion, messages).await;
+        let status = status.expect_err(what);
+        assert_eq!(status.code(), code, "{what}: {status:?}");
+        assert!(!status.message().is_empty(), "{what}: the status says what is wrong");
+    }
+    let report = bystander.await.unwrap();
+    report.status.as_ref().unwrap();
+    assert!(report.poses().count() >= 4, "the bystander session got its poses");
+    cluster.shutdown_and_wait().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sessions_beyond_the_cap_get_resource_exhausted() {
+    let clip = clip_async().await;
+    let m = models();
+    let cluster = cluster(|c| c.max_sessions = 1).await;
+    // Session A holds the only slot: it is open once its first estimate has come back.
+    let mut fusion = fusion_client(&cluster).await;
+    let (tx, rx) = mpsc::channel(4);
+    tx.send(msg_start(start(clip, "it-cap-a", &m.bundles.fusion))).await.unwrap();
+    tx.send(msg_frame(clip.frames().next().unwrap().clone())).await.unwrap();
+    let mut a = fusion.localize(ReceiverStream::new(rx)).await.unwrap().into_inner();
+    let first = a.message().await.unwrap().unwrap();
+    assert!(first.error.is_none(), "{first:?}");
+
+    let mut other = fusion_client(&cluster).await;
+    let (_, status) = exchange(&mut other, vec![msg_start(start(clip, "it-cap-b", &m.bundles.fusion))]).await;
+    assert_eq!(status.unwrap_err().code(), Code::ResourceExhausted);
+
+    // A ends; its slot is free again (GetInfo says so before a new session tries).
+    tx.send(msg_end()).await.unwrap();
+    drop(tx);
+    while a.message().await.unwrap().is_some() {}
+    loop {
+        let info = other.get_info(v1::GetInfoRequest {}).await.unwrap().into_inner();
+        assert_eq!(info.max_sessions, 1);
+        if info.active_sessions == 0 {
+            break;
+        }
+        tokio::task::yield_now().await;
+    }
+    let (estimates, status) = exchange(
+        &mut other,
+        vec![
+            msg_start(start(clip, "it-cap-c", &m.bundles.fusion)),
+            msg_frame(clip.frames().next().unwrap().clone()),
+            msg_end(),
+        ],
+    )
+    .await;
+    status.unwrap();
+    assert_eq!(estimates.len(), 1);
+    cluster.shutdown_and_wait().await.unwrap();
+}
+
+/// The clip's frame interval (30 fps).
+const FRAME_INTERVAL_NS: u64 = 33_333_333;
+
+/// Streams the clip at real time, stops one downstream service after the third pose, and
+/// returns the status the client got and how long after the stop it came.
+async fn stop_downstream_mid_stream(stop_preprocess: bool) -> (tonic::Status, Duration) {
+    let clip = clip_async().await;
+    let cluster = cluster(|c| c.estimate_every_frame = true).await;
+    let mut fusion = fusion_client(&cluster).await;
+    let (third_tx, third_rx) = oneshot::channel::<()>();
+    let session = tokio::spawn(async move {
+        let mut third = Some(third_tx);
+        let mut poses = 0;
+        let mut on_estimate = move |e: &ReceivedEstimate| {
+            if !e.is_error() {
+                poses += 1;
+                if poses == 3
+                    && let Some(t) = third.take()
+                {
+                    let _ = t.send(());
+                }
+            }
+        };
+        // Long enough that the session is still running when its downstream goes.
+        let inputs = Replay::new(Arc::new(clip.inputs.clone()), FRAME_INTERVAL_NS, 30_000_000_000);
+        let report = client::stream_session(
+            &mut fusion,
+            start(clip, "it-downstream", &models().bundles.fusion),
+            inputs,
+            &StreamOptions { pacing: Pacing::RealTime { speed: 1.0 }, ..StreamOptions::default() },
+            &mut on_estimate,
+        )
+        .await;
+        (report, Instant::now())
+    });
+    third_rx.await.expect("three poses arrive before the session ends");
+    let stopped = Instant::now();
+    if stop_preprocess {
+        cluster.preprocess.shutdown();
+    } else {
+        cluster.magloc.shutdown();
+    }
+    let (report, ended) = session.await.unwrap();
+    let status = report.status.expect_err("the session cannot go on without its downstream service");
+    cluster.shutdown_and_wait().await.unwrap();
+    (status, ended.saturating_duration_since(stopped))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stopping_magloc_mid_stream_gives_unavailable_within_a_second() {
+    let (status, after) = stop_downstream_mid_stream(false).await;
+    assert_eq!(status.code(), Code::Unavailable, "{status:?}");
+    assert!(!status.message().is_empty());
+    // A liveness bound from the contract (promptly, never a hang), not a performance figure.
+    assert!(after < Duration::from_secs(1), "UNAVAILABLE came {after:?} after the stop");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stopping_preprocess_mid_stream_gives_unavailable_within_a_second() {
+    let (status, after) = stop_downstream_mid_stream(true).await;
+    assert_eq!(status.code(), Code::Unavailable, "{status:?}");
+    assert!(!status.message().is_empty());
+    assert!(after < Duration::from_secs(1), "UNAVAILABLE came {after:?} after the stop");
+}
+
+/// Frames a fast client may have handed to the transport beyond those answered: every queue of
+/// the chain (client, HTTP/2 windows, fusion, preprocess) is bounded, and together they hold
+/// far fewer frames than this. Without backpressure an unpaced client gets thousands ahead.
+const MAX_FRAMES_IN_FLIGHT: u64 = 300;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_client_faster_than_the_chain_is_slowed_and_memory_stays_bounded() {
+    let clip = clip_async().await;
+    let cluster = cluster(|c| c.estimate_every_frame = true).await;
+    let mut fusion = fusion_client(&cluster).await;
+    // An endless session (the clip forwards and backwards), generated as fast as it is taken.
+    let (tx, rx) = mpsc::channel::<v1::SessionInput>(1);
+    tokio::spawn(async move {
+        let _ = tx.send(msg_start(start(clip, "it-backpressure", &models().bundles.fusion))).await;
+        for input in Replay::new(Arc::new(clip.inputs.clone()), FRAME_INTERVAL_NS, u64::MAX / 2) {
+            if tx.send(input.to_message()).await.is_err() {
+                return;
+            }
+        }
+    });
+    let taken = Arc::new(AtomicU64::new(0));
+    let counter = taken.clone();
+    let request = ReceiverStream::new(rx).map(move |m| {
+        if matches!(m.input, Some(v1::session_input::Input::Frame(_))) {
+            counter.fetch_add(1, Ordering::SeqCst);
+        }
+        m
+    });
+    let mut stream = fusion.localize(request).await.unwrap().into_inner();
+    let mut max_in_flight = 0;
+    let mut answered = 0;
+    while answered < 150 {
+        let e = stream.message().await.unwrap().expect("the session runs until the client stops");
+        assert!(e.error.is_none(), "{e:?}");
+        answered = e.sequence + 1;
+        max_in_flight = max_in_flight.max(taken.load(Ordering::SeqCst).saturating_sub(answered));
+    }
+    eprintln!("a client with endless input stayed at most {max_in_flight} frames ahead of the answers");
+    assert!(max_in_flight <= MAX_FRAMES_IN_FLIGHT, "{max_in_flight} frames in flight: nothing slowed the client");
+    drop(stream);
+    cluster.shutdown_and_wait().await.unwrap();
+}
