@@ -334,3 +334,42 @@ fn model_is_shared_across_threads() {
         assert_eq!(h.join().unwrap(), expected);
     }
 }
+
+#[test]
+fn graphs_use_only_the_documented_operators_at_opset_17() {
+    use prost::Message;
+    // docs/model.md, "Opset 17; operators".
+    let allowed = [
+        "Conv",
+        "Relu",
+        "Flatten",
+        "MatMul",
+        "Add",
+        "Sub",
+        "Mul",
+        "Div",
+        "Sigmoid",
+        "Tanh",
+        "Sqrt",
+        "Sin",
+        "Cos",
+        "Less",
+        "Where",
+        "Slice",
+        "Concat",
+        "ReduceSum",
+    ];
+    let graphs = capsule_model::write_graphs(&weights(Variant::Fusion, 11)).unwrap();
+    for bytes in [graphs.fusion, graphs.magnetic.unwrap()] {
+        let model = tract_onnx::pb::ModelProto::decode(bytes.as_slice()).unwrap();
+        assert_eq!(model.opset_import.len(), 1);
+        assert_eq!(model.opset_import[0].version, 17);
+        assert!(model.opset_import[0].domain.is_empty());
+        let graph = model.graph.unwrap();
+        assert!(!graph.node.is_empty());
+        for node in &graph.node {
+            assert!(allowed.contains(&node.op_type.as_str()), "operator {} is not in the documented set", node.op_type);
+            assert!(node.domain.is_empty());
+        }
+    }
+}
