@@ -506,6 +506,8 @@ struct Joiner {
     queue_cap: usize,
     /// Longest wait for the first valid fit.
     magnetic_timeout: Duration,
+    /// Whether the preprocessing service closed its stream after answering every frame.
+    pre_done: bool,
 }
 
 impl Joiner {
@@ -523,6 +525,13 @@ impl Joiner {
             }
         }
         self.out.send(Ok(estimate)).await.map_err(|_| FusionError::ClientGone)
+    }
+
+    /// Whether the client's input is over and the preprocessing service answered every frame.
+    fn all_frames_answered(&self) -> bool {
+        self.counts.input_closed.load(Ordering::Relaxed)
+            && self.counts.frames_answered.load(Ordering::Relaxed)
+                >= self.counts.frames_forwarded.load(Ordering::Relaxed)
     }
 
     async fn emit_error(&mut self, e: InBand) -> Result<(), FusionError> {
@@ -634,10 +643,16 @@ impl Joiner {
                     Some(e) => queue.push_back(e),
                     None => events_closed = true,
                 },
-                f = self.pre.message() => {
+                f = self.pre.message(), if !self.pre_done => {
                     let features = match f {
                         Ok(Some(f)) => f,
                         Ok(None) => {
+                            if self.all_frames_answered() {
+                                // The input is over and every frame answered; reader events
+                                // (in-band errors) may still be queued.
+                                self.pre_done = true;
+                                continue;
+                            }
                             return Err(FusionError::Unavailable(format!(
                                 "{} ended the session's Process stream unexpectedly", self.names.0
                             )));
@@ -664,6 +679,7 @@ impl Joiner {
                     };
                     self.on_features(meta, features).await?;
                 }
+                else => return Err(FusionError::Internal("the session's joiner has nothing left to wait for".into())),
             }
         }
     }
@@ -674,6 +690,9 @@ impl Joiner {
         while self.mag.is_some() {
             let m = next_magnetic(&mut self.mag).await;
             self.on_magnetic(m).await?;
+        }
+        if self.pre_done {
+            return Ok(());
         }
         match self.pre.message().await {
             Ok(None) => Ok(()),
@@ -730,6 +749,7 @@ impl Inner {
             names: (self.downstream.preprocess_name.clone(), self.downstream.magloc_name.clone()),
             queue_cap,
             magnetic_timeout: Duration::from_millis(self.config.magnetic_timeout_ms),
+            pre_done: false,
         };
         let mut reader = Box::pin(reader.run(inbound));
         let mut joiner = Box::pin(joiner.run(events_rx));
