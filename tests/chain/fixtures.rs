@@ -42,15 +42,15 @@ pub fn models() -> &'static Models {
 /// Seconds of the shared simulated session.
 pub const CLIP_SECONDS: f64 = 3.0;
 
-/// A held-out session (stomach 4 is in the data set's test split), short, with enough motion
-/// for several keyframes. Rendered once per test process; call it off the async workers.
+/// A held-out session (stomach 4 is in the data set's test split), short, with the fastest
+/// motion (level 6) so that it has several keyframes. Rendered once per test process; call it off the async workers.
 pub fn clip() -> &'static RecordedSession {
     static CLIP: OnceLock<RecordedSession> = OnceLock::new();
     CLIP.get_or_init(|| {
         let spec = SessionSpec {
             stomach: 4,
             camera: 1,
-            trajectory: 4,
+            trajectory: 6,
             seconds: CLIP_SECONDS,
             seed: 4242,
             frame_rate_hz: None,

@@ -79,7 +79,9 @@ async fn a_simulated_session_gets_a_pose_for_every_keyframe() {
     let fused_ate = eval::ate(&fused_poses, |t| clip.truth_at(t)).unwrap();
     let magnetic_ate = eval::ate(&magnetic_poses, |t| clip.truth_at(t)).unwrap();
     eprintln!(
-        "ATE over {} keyframes: fused {:.2} mm / {:.2} deg, magnetic-only {:.2} mm / {:.2} deg ({} models)",
+        "{} frames, {} keyframes; ATE over {} keyframes: fused {:.2} mm / {:.2} deg, magnetic-only {:.2} mm / {:.2} deg ({} models)",
+        clip.frames().count(),
+        expected.len(),
         fused_ate.count,
         fused_ate.translation_rmse_m * 1e3,
         fused_ate.rotation_rmse_deg,

@@ -33,8 +33,10 @@ use crate::stream::{source_name, write_poses_tum};
 
 /// What to run when `models/` has no bundles.
 const TRAIN_HINT: &str = "the trained default bundles are committed under models/ in the repository; if your copy \
-lacks them, train them (see README, \"Training\"), or run `capsule demo --random-weights` to see the whole chain \
-work with untrained networks (its errors are then meaningless)";
+lacks them, train them: `capsule dataset --out data/sim && capsule train --data data/sim --out models --variant fusion \
+&& capsule train --data data/sim --out models --variant dvo` (the README has the exact command of the defaults), or \
+run `capsule demo --random-weights` to see the whole chain work with untrained networks (its errors are then \
+meaningless)";
 
 #[derive(Debug, Args)]
 pub struct DemoArgs {

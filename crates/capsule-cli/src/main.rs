@@ -51,6 +51,15 @@ enum Command {
     Serve(serve::ServeArgs),
     /// Stream a session file to a running Fusion service and write the returned trajectory.
     Stream(stream::StreamArgs),
+    /// Train the fusion network (or its DVO ablation) on a data set from `capsule dataset`, on
+    /// CPU, and publish a verified model bundle (ONNX + manifest) into a registry directory.
+    Train(capsule_train::cli::TrainArgs),
+    /// Evaluate model bundles on a data set split: ATE per session and overall, against
+    /// magnetic-only, and the error against path length.
+    Eval(capsule_train::cli::EvalArgs),
+    /// Fill the feature cache (preprocessing and magnetic fits) of session files, as training
+    /// does first.
+    Features(capsule_train::cli::FeaturesArgs),
 }
 
 /// The async runtime of the commands that talk gRPC (one worker per core).
@@ -71,6 +80,9 @@ fn main() -> ExitCode {
         Command::Demo(args) => runtime().and_then(|rt| demo::run(args, &rt)),
         Command::Serve(args) => runtime().and_then(|rt| serve::run(args, &rt)),
         Command::Stream(args) => runtime().and_then(|rt| stream::run(args, &rt)),
+        Command::Train(args) => capsule_train::cli::run(&args),
+        Command::Eval(args) => capsule_train::cli::run_eval(&args),
+        Command::Features(args) => capsule_train::cli::run_features(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -10,7 +10,7 @@ use std::path::PathBuf;
 
 use anyhow::Context as _;
 use capsule_cluster::{Cluster, ClusterConfig, url_of};
-use capsule_service::ServerHandle;
+use capsule_service::{ServerArgs, ServerHandle};
 use clap::{Args, Parser, Subcommand};
 
 #[derive(Debug, Args)]
@@ -30,6 +30,8 @@ enum ServeCommand {
     Magloc(capsule_magloc_service::Config),
     /// The fusion service alone (`capsule.v1.Fusion`), as `capsule-fusion`.
     Fusion(capsule_fusion_service::Config),
+    /// The trainer service alone (`capsule.v1.Trainer`), as `capsule-trainer`.
+    Trainer(capsule_trainer_service::Config),
 }
 
 /// Options of `capsule serve all`.
@@ -48,6 +50,16 @@ pub struct AllArgs {
     /// Port of the magnetic localization service.
     #[arg(long, env = "CAPSULE_MAGLOC_PORT", default_value_t = 50053)]
     magloc_port: u16,
+    /// Port of the trainer service.
+    #[arg(long, env = "CAPSULE_TRAINER_PORT", default_value_t = 50054)]
+    trainer_port: u16,
+    /// Registry the trainer publishes into (default: the models directory; fusion sees new
+    /// bundles when it restarts).
+    #[arg(long, env = "CAPSULE_TRAINER_REGISTRY")]
+    trainer_registry: Option<PathBuf>,
+    /// Directory the trainer's data sets must lie under.
+    #[arg(long, env = "CAPSULE_TRAINER_DATA_ROOT", default_value = ".")]
+    trainer_data_root: PathBuf,
     /// Model registry directory (one bundle directory per version).
     #[arg(long, env = "CAPSULE_MODELS_DIR", default_value = "models")]
     models_dir: PathBuf,
@@ -116,6 +128,9 @@ pub fn run(args: ServeArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Result
             ServeCommand::Fusion(config) => {
                 serve_one("fusion", capsule_fusion_service::serve(config, ctrl_c()).await?).await
             }
+            ServeCommand::Trainer(config) => {
+                serve_one("trainer", capsule_trainer_service::serve(config, ctrl_c()).await?).await
+            }
         }
     })
 }
@@ -134,11 +149,38 @@ async fn serve_all(args: AllArgs) -> anyhow::Result<()> {
         estimate_every_frame: args.estimate_every_frame,
     };
     let cluster = Cluster::start(&config).await?;
+    let trainer_config = capsule_trainer_service::Config {
+        server: ServerArgs {
+            grpc_addr: SocketAddr::new(args.host, args.trainer_port),
+            metrics_addr: args.metrics.then_some(SocketAddr::new(args.host, 0)),
+            ..ServerArgs::default()
+        },
+        registry: args.trainer_registry.clone().unwrap_or_else(|| args.models_dir.clone()),
+        data_root: args.trainer_data_root.clone(),
+        chunk_bytes: capsule_trainer_service::config::DEFAULT_CHUNK_BYTES,
+        progress_buffer: capsule_trainer_service::config::DEFAULT_PROGRESS_BUFFER,
+    };
+    let trainer = match capsule_trainer_service::serve(trainer_config, std::future::pending()).await {
+        Ok(t) => t,
+        Err(e) => {
+            cluster.shutdown_and_wait().await?;
+            return Err(anyhow::Error::new(e).context("the trainer service did not start"));
+        }
+    };
+    let trainer_url = url_of(trainer.local_addr());
+    capsule_cluster::health::wait_serving(
+        capsule_cluster::client::connect(&trainer_url).await?,
+        &trainer_url,
+        "capsule.v1.Trainer",
+        capsule_cluster::cluster::HEALTH_TIMEOUT,
+    )
+    .await?;
     println!("capsule cluster serving (models from {}):", args.models_dir.display());
     let rows: Vec<(&str, &ServerHandle, &str)> = vec![
         ("fusion", &cluster.fusion, "clients connect here (capsule stream --server ...)"),
         ("preprocess", &cluster.preprocess, ""),
         ("magloc", &cluster.magloc, ""),
+        ("trainer", &trainer, ""),
     ];
     for (name, handle, note) in rows {
         let metrics =
@@ -148,6 +190,9 @@ async fn serve_all(args: AllArgs) -> anyhow::Result<()> {
     println!("Ctrl-C to stop.");
     ctrl_c().await;
     eprintln!("stopping (open sessions get {} ms to finish)", capsule_service::DEFAULT_SHUTDOWN_GRACE_MS);
-    cluster.shutdown_and_wait().await?;
+    trainer.shutdown();
+    let stopped = cluster.shutdown_and_wait().await;
+    trainer.wait().await.context("the trainer service failed")?;
+    stopped?;
     Ok(())
 }
