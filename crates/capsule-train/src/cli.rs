@@ -95,6 +95,13 @@ pub struct TrainArgs {
     /// Hidden units of the core LSTM (paper: 200).
     #[arg(long, default_value_t = train::DEFAULT_CORE_HIDDEN)]
     pub core_hidden: u32,
+    /// Keyframe threshold of the preprocessing, pixels (the service's default is 20; the fusion
+    /// service must preprocess with the value the model was trained with).
+    #[arg(long, default_value_t = capsule_preprocess_service::config::DEFAULT_KEYFRAME_THRESHOLD_PX)]
+    pub keyframe_threshold_px: f64,
+    /// Use only the first SECONDS of each session (default: all).
+    #[arg(long)]
+    pub session_seconds: Option<f64>,
     /// Wall-time budget of the epochs, minutes: no epoch starts after it (default: none).
     #[arg(long)]
     pub max_minutes: Option<f64>,
@@ -129,11 +136,22 @@ impl TrainArgs {
         c.core_hidden = self.core_hidden;
         c.initial_pose = self.initial_pose.map(Into::into);
         c.max_seconds = self.max_minutes.map(|m| m * 60.0);
+        c.keyframe_threshold_px = self.keyframe_threshold_px;
+        c.session_seconds = self.session_seconds;
         c.cache_dir = self.cache_dir.clone();
         c.use_cache = !self.no_cache;
         c.feature_threads = self.feature_threads;
         c.command_line = std::env::args().collect::<Vec<_>>().join(" ");
         c
+    }
+}
+
+/// A line above the bar, or on stderr when the bar is hidden (not a terminal: a log file).
+fn say(bar: &ProgressBar, line: String) {
+    if bar.is_hidden() {
+        eprintln!("{line}");
+    } else {
+        bar.println(line);
     }
 }
 
@@ -157,14 +175,17 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         Progress::Features { done, total, session, cached } => {
             bar.set_length(total as u64);
             bar.set_position(done as u64);
-            bar.println(format!("features {done}/{total}: {session}{}", if cached { " (cached)" } else { "" }));
+            say(&bar, format!("features {done}/{total}: {session}{}", if cached { " (cached)" } else { "" }));
         }
         Progress::Started { train_sessions, validation_sessions, train_keyframes, beta } => {
-            bar.println(format!(
-                "training {} on {train_sessions} sessions ({train_keyframes} keyframes), validating on \
+            say(
+                &bar,
+                format!(
+                    "training {} on {train_sessions} sessions ({train_keyframes} keyframes), validating on \
                  {validation_sessions}; beta {beta:.5}",
-                config.variant
-            ));
+                    config.variant
+                ),
+            );
         }
         Progress::Step { epoch, step: _, steps_in_epoch, loss } => {
             if epoch != current_epoch {
@@ -177,22 +198,25 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
             bar.set_message(format!("epoch {epoch} loss {loss:.5}"));
         }
         Progress::Epoch(e) => {
-            bar.println(format!(
-                "epoch {:>3}  train loss {:.6}  validation loss {:.6}  validation ATE {:.3} mm  rotation {:.3} deg  \
+            say(
+                &bar,
+                format!(
+                    "epoch {:>3}  train loss {:.6}  validation loss {:.6}  validation ATE {:.3} mm  rotation {:.3} deg  \
                  lr {:.2e}  {:.0} s{}",
-                e.epoch,
-                e.train_loss,
-                e.validation_loss,
-                e.validation_ate_m * 1e3,
-                e.validation_rotation_rmse_deg,
-                e.learning_rate,
-                e.elapsed.as_secs_f64(),
-                if e.improved { "  *" } else { "" }
-            ));
+                    e.epoch,
+                    e.train_loss,
+                    e.validation_loss,
+                    e.validation_ate_m * 1e3,
+                    e.validation_rotation_rmse_deg,
+                    e.learning_rate,
+                    e.elapsed.as_secs_f64(),
+                    if e.improved { "  *" } else { "" }
+                ),
+            );
         }
-        Progress::Skipped { session, reason } => bar.println(format!("skipping {session}: {reason}")),
+        Progress::Skipped { session, reason } => say(&bar, format!("skipping {session}: {reason}")),
         Progress::Exporting { best_epoch } => {
-            bar.println(format!("exporting epoch {best_epoch}: writing ONNX, checking tract against burn"));
+            say(&bar, format!("exporting epoch {best_epoch}: writing ONNX, checking tract against burn"));
         }
     };
     let info = train::train(&config, &args.data, &args.out, &mut progress, &cancel)
@@ -234,6 +258,12 @@ pub struct EvalArgs {
     /// Path lengths of the error-against-length table, millimetres, comma-separated.
     #[arg(long, value_delimiter = ',', default_values_t = DEFAULT_PATH_LENGTHS_M.map(|m| m * 1e3))]
     pub path_lengths_mm: Vec<f64>,
+    /// Keyframe threshold of the preprocessing, pixels (as the bundles were trained with).
+    #[arg(long, default_value_t = capsule_preprocess_service::config::DEFAULT_KEYFRAME_THRESHOLD_PX)]
+    pub keyframe_threshold_px: f64,
+    /// Use only the first SECONDS of each session (as in training).
+    #[arg(long)]
+    pub session_seconds: Option<f64>,
     /// Also write the report as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -260,6 +290,8 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
         feature_threads: args.feature_threads,
         cache_dir: args.cache_dir.clone(),
         use_cache: !args.no_cache,
+        keyframe_threshold_px: args.keyframe_threshold_px,
+        session_seconds: args.session_seconds,
     };
     let report = evaluate(&config, &|name| eprintln!("features: {name}"))?;
     print!("{}", format_report(&report));
@@ -284,12 +316,20 @@ pub struct FeaturesArgs {
     /// Network flow input height, pixels.
     #[arg(long, default_value_t = 60)]
     pub flow_height: usize,
+    /// Keyframe threshold of the preprocessing, pixels.
+    #[arg(long, default_value_t = capsule_preprocess_service::config::DEFAULT_KEYFRAME_THRESHOLD_PX)]
+    pub keyframe_threshold_px: f64,
+    /// Use only the first SECONDS of each session.
+    #[arg(long)]
+    pub session_seconds: Option<f64>,
 }
 
 /// Fills the feature cache for session files (what training does first), printing each
 /// session's keyframes, valid magnetic fits and time.
 pub fn run_features(args: &FeaturesArgs) -> anyhow::Result<()> {
-    let config = crate::features::FeatureConfig::new(args.flow_width, args.flow_height);
+    let mut config = crate::features::FeatureConfig::new(args.flow_width, args.flow_height);
+    config.keyframe_threshold_px = args.keyframe_threshold_px;
+    config.session_seconds = args.session_seconds;
     for path in &args.sessions {
         let dir = match &args.cache_dir {
             Some(d) => d.clone(),

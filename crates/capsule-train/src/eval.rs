@@ -39,6 +39,9 @@ pub struct EvalConfig {
     pub feature_threads: usize,
     pub cache_dir: Option<PathBuf>,
     pub use_cache: bool,
+    /// Preprocessing keyframe threshold and session length, as the bundles were trained with.
+    pub keyframe_threshold_px: f64,
+    pub session_seconds: Option<f64>,
 }
 
 /// Errors of one method on one session.
@@ -189,6 +192,8 @@ pub fn evaluate(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Resu
         cache_dir: config.cache_dir.clone(),
         use_cache: config.use_cache,
         threads: config.feature_threads,
+        keyframe_threshold_px: config.keyframe_threshold_px,
+        session_seconds: config.session_seconds,
     };
     let sessions: Vec<Prepared> = load_sessions(&dataset, &entries, &features, &|name, _| on_session(name))?
         .into_iter()

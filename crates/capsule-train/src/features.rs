@@ -131,12 +131,24 @@ pub struct FeatureConfig {
     pub use_cache: bool,
     /// Sessions processed at once (a thread each).
     pub threads: usize,
+    /// Keyframe threshold of the preprocessing, pixels (the service's default: 20).
+    pub keyframe_threshold_px: f64,
+    /// Only the first this many seconds of each session (`None`: all of it).
+    pub session_seconds: Option<f64>,
 }
 
 impl FeatureConfig {
     /// The network's default input size, the default cache, two threads.
     pub fn new(flow_width: usize, flow_height: usize) -> Self {
-        Self { flow_width, flow_height, cache_dir: None, use_cache: true, threads: 2 }
+        Self {
+            flow_width,
+            flow_height,
+            cache_dir: None,
+            use_cache: true,
+            threads: 2,
+            keyframe_threshold_px: capsule_preprocess_service::config::DEFAULT_KEYFRAME_THRESHOLD_PX,
+            session_seconds: None,
+        }
     }
 
     fn pipeline_defaults(&self) -> Result<PipelineDefaults, TrainError> {
@@ -149,6 +161,7 @@ impl FeatureConfig {
         Ok(PipelineDefaults {
             output_width: side(self.flow_width, "flow_width")?,
             output_height: side(self.flow_height, "flow_height")?,
+            keyframe_threshold_px: self.keyframe_threshold_px,
             ..PipelineDefaults::default()
         })
     }
@@ -160,8 +173,9 @@ impl FeatureConfig {
             .map_err(|e| TrainError::Config { field: "flow_width".into(), reason: e })?;
         let mut h = Sha256::new();
         h.update(format!(
-            "capsule-train features v{CACHE_FORMAT_VERSION}\npipeline {pipeline:?}\nsolver {:?}\noptions none\n",
-            SolverDefaults::default()
+            "capsule-train features v{CACHE_FORMAT_VERSION}\npipeline {pipeline:?}\nsolver {:?}\noptions none\nseconds {:?}\n",
+            SolverDefaults::default(),
+            self.session_seconds
         ));
         Ok(h.finalize().into())
     }
@@ -205,8 +219,23 @@ pub fn extract_session(path: &Path, config: &FeatureConfig) -> Result<SessionFea
     let mut bins = 0u32;
     let mut range_px = 0f64;
     let mut last_truth: Option<(u64, Pose)> = None;
+    let limit_ns = config.session_seconds.map(|s| (s * 1e9) as u64);
+    let mut first_ns: Option<u64> = None;
     for event in reader {
-        match event.map_err(|e| session_err(e.to_string()))? {
+        let event = event.map_err(|e| session_err(e.to_string()))?;
+        let ts = match &event {
+            SessionEvent::Frame(f) => Some(f.timestamp_ns),
+            SessionEvent::Hall(h) => Some(h.timestamp_ns),
+            SessionEvent::CameraTruth { timestamp_ns, .. } => Some(*timestamp_ns),
+            _ => None,
+        };
+        if let (Some(limit), Some(ts)) = (limit_ns, ts) {
+            let start = *first_ns.get_or_insert(ts);
+            if ts.saturating_sub(start) > limit {
+                break;
+            }
+        }
+        match event {
             SessionEvent::Frame(frame) => {
                 let (features, _) = preprocess.process(&frame, Instant::now());
                 if features.error.is_some() {

@@ -128,6 +128,11 @@ pub struct TrainConfig {
     pub net: Option<NetConfig>,
     /// Wall-time budget of the epochs, seconds: no epoch starts after it (`None`: no limit).
     pub max_seconds: Option<f64>,
+    /// Keyframe threshold of the preprocessing, pixels (the service's default 20); the fusion
+    /// service must preprocess with the same value.
+    pub keyframe_threshold_px: f64,
+    /// Only the first this many seconds of each session (`None`: all).
+    pub session_seconds: Option<f64>,
     /// Sessions whose features are computed at once.
     pub feature_threads: usize,
     /// Feature cache directory (default `<dataset>/.feature-cache`).
@@ -156,6 +161,8 @@ impl TrainConfig {
             initial_pose: None,
             net: None,
             max_seconds: None,
+            keyframe_threshold_px: capsule_preprocess_service::config::DEFAULT_KEYFRAME_THRESHOLD_PX,
+            session_seconds: None,
             feature_threads: 2,
             cache_dir: None,
             use_cache: true,
@@ -253,6 +260,14 @@ impl TrainConfig {
         {
             return bad("max_seconds", format!("{s} must be positive"));
         }
+        if !(self.keyframe_threshold_px.is_finite() && self.keyframe_threshold_px >= 0.0) {
+            return bad("keyframe_threshold_px", format!("{} must be finite and >= 0", self.keyframe_threshold_px));
+        }
+        if let Some(s) = self.session_seconds
+            && !(s.is_finite() && s > 0.0)
+        {
+            return bad("session_seconds", format!("{s} must be positive"));
+        }
         if !(1..=64).contains(&self.feature_threads) {
             return bad("feature_threads", format!("{} is not in 1..=64", self.feature_threads));
         }
@@ -284,6 +299,8 @@ impl TrainConfig {
             cache_dir: self.cache_dir.clone(),
             use_cache: self.use_cache,
             threads: self.feature_threads,
+            keyframe_threshold_px: self.keyframe_threshold_px,
+            session_seconds: self.session_seconds,
         }
     }
 }
