@@ -193,7 +193,8 @@ async fn run_step(
         frames_sent,
         frames_per_second: frames_sent as f64 / elapsed,
         poses,
-        poses_per_second: poses as f64 / args.seconds.max(1e-9),
+        // Over the measured part: the whole step but its warm-up.
+        poses_per_second: poses as f64 / (elapsed - args.warmup).max(1e-9),
         p50_ms: opt_ms(l_all, |l| l.p50),
         p99_ms: opt_ms(l_all, |l| l.p99),
         max_ms: opt_ms(l_all, |l| l.max),
