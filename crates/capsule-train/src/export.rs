@@ -33,6 +33,9 @@ const REAL_STEPS: usize = 40;
 /// Real sessions compared.
 const REAL_SESSIONS: usize = 2;
 
+/// Chained steps of a check: per step, each session's magnetic inputs and its planar flow.
+type Steps = Vec<(Vec<Vec<[f32; MAGNETIC_LEN]>>, Vec<Vec<f32>>)>;
+
 /// Result of the export check.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CheckReport {
@@ -82,7 +85,7 @@ fn chained(
     net: &FusionNet,
     tract: &Model,
     initial: &[[f32; POSE_LEN]],
-    steps: &[(Vec<Vec<[f32; MAGNETIC_LEN]>>, Vec<Vec<f32>>)],
+    steps: &Steps,
     tracker: &mut Tracker,
     device: &Device,
 ) -> Result<(), TrainError> {
@@ -150,10 +153,7 @@ fn chained(
 
 /// Random inputs: poses near the training volume, magnetic fits around them (some invalid),
 /// flow bins spread around zero motion with a few extreme bins.
-fn random_inputs(
-    net: &FusionNet,
-    seed: u64,
-) -> (Vec<[f32; POSE_LEN]>, Vec<(Vec<Vec<[f32; MAGNETIC_LEN]>>, Vec<Vec<f32>>)>) {
+fn random_inputs(net: &FusionNet, seed: u64) -> (Vec<[f32; POSE_LEN]>, Steps) {
     let mut rng = Rng::new(seed ^ 0xE4_0000);
     let cfg = &net.config;
     let nrm = &net.normalization;
@@ -163,8 +163,8 @@ fn random_inputs(
         let q: Vec<f64> = (0..4).map(|_| rng.unit() * 2.0 - 1.0).collect();
         let qn = q.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-3);
         let mut p = [0f32; POSE_LEN];
-        for i in 0..3 {
-            p[i] = (nrm.pos_center_m[i] + (rng.unit() * 2.0 - 1.0) * 2.0 * nrm.pos_scale_m) as f32;
+        for (v, c) in p.iter_mut().zip(nrm.pos_center_m) {
+            *v = (c + (rng.unit() * 2.0 - 1.0) * 2.0 * nrm.pos_scale_m) as f32;
         }
         for i in 0..4 {
             p[3 + i] = (q[i] / qn) as f32;
@@ -219,10 +219,7 @@ fn random_inputs(
 
 /// The first keyframes of a real session, with the magnetic poses the trainer applies before
 /// each.
-fn real_inputs(
-    s: &Prepared,
-    policy: InitialPose,
-) -> ([f32; POSE_LEN], Vec<(Vec<Vec<[f32; MAGNETIC_LEN]>>, Vec<Vec<f32>>)>) {
+fn real_inputs(s: &Prepared, policy: InitialPose) -> ([f32; POSE_LEN], Steps) {
     let init = pose_to_array(&policy.pose(&s.features, 0)).map(|v| v as f32);
     let last = (s.keyframes() - 1).min(REAL_STEPS);
     let steps = (1..=last)
@@ -268,7 +265,7 @@ pub fn verify_export(
     seed: u64,
 ) -> Result<CheckReport, TrainError> {
     let report = check_export(net, exported, real, policy, seed)?;
-    if !(report.max_abs_diff <= EXPORT_TOLERANCE) {
+    if report.max_abs_diff.is_nan() || report.max_abs_diff > EXPORT_TOLERANCE {
         return Err(TrainError::ExportMismatch {
             max_abs_diff: report.max_abs_diff,
             tolerance: EXPORT_TOLERANCE,

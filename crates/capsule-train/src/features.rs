@@ -93,7 +93,7 @@ impl SessionFeatures {
             return None;
         }
         let axis = Vector3::from(fix.axis);
-        if !(axis.norm() > 1e-9) {
+        if axis.norm().is_nan() || axis.norm() <= 1e-9 {
             return None;
         }
         let rotation = capsule_magnetics::quaternion_from_axis(&Unit::new_normalize(axis));

@@ -1074,8 +1074,8 @@ mod tests {
             let sessions: Vec<Prepared> = counts.iter().map(|&k| fake(k)).collect();
             for l in make_lanes(&sessions, len, &mut rng) {
                 assert!(l.steps() >= 1 && l.steps() <= len, "{l:?}");
-                for k in l.start + 1..=l.last {
-                    covered[l.session][k] += 1;
+                for c in &mut covered[l.session][l.start + 1..=l.last] {
+                    *c += 1;
                 }
             }
             for (c, &k) in covered.iter().zip(&counts) {
