@@ -48,17 +48,23 @@ pub fn write_plot(path: &Path, title: &str, series: &[Series]) -> anyhow::Result
     img.save(path).with_context(|| format!("cannot write {}", path.display()))
 }
 
+/// Largest coordinate drawn, metres: anything farther is a diverged estimate, left out so that
+/// it does not squash the axes of the others.
+const MAX_PLOTTED_M: f64 = 100.0;
+
+fn plottable(p: &[f64; 3], axes: [usize; 2]) -> bool {
+    axes.iter().all(|&a| p[a].is_finite() && p[a].abs() <= MAX_PLOTTED_M)
+}
+
 fn draw_panel(img: &mut RgbImage, left: i64, name: &str, axes: [usize; 2], series: &[Series]) {
     let (top, w, h) = (PANEL_TOP, PANEL_WIDTH, PANEL_HEIGHT);
     draw_text(img, left, top - 34, name, INK);
     let mut lo = [f64::INFINITY; 2];
     let mut hi = [f64::NEG_INFINITY; 2];
-    for p in series.iter().flat_map(|s| &s.points) {
+    for p in series.iter().flat_map(|s| &s.points).filter(|p| plottable(p, axes)) {
         for (k, &a) in axes.iter().enumerate() {
-            if p[a].is_finite() {
-                lo[k] = lo[k].min(p[a] * 1e3);
-                hi[k] = hi[k].max(p[a] * 1e3);
-            }
+            lo[k] = lo[k].min(p[a] * 1e3);
+            hi[k] = hi[k].max(p[a] * 1e3);
         }
     }
     if !(lo[0].is_finite() && lo[1].is_finite()) {
@@ -101,12 +107,8 @@ fn draw_panel(img: &mut RgbImage, left: i64, name: &str, axes: [usize; 2], serie
     // Trajectories, then the frame on top.
     for s in series {
         let c = Rgb(s.color);
-        let pts: Vec<(i64, i64)> = s
-            .points
-            .iter()
-            .filter(|p| p[axes[0]].is_finite() && p[axes[1]].is_finite())
-            .map(|p| to_px(p[axes[0]] * 1e3, p[axes[1]] * 1e3))
-            .collect();
+        let pts: Vec<(i64, i64)> =
+            s.points.iter().filter(|p| plottable(p, axes)).map(|p| to_px(p[axes[0]] * 1e3, p[axes[1]] * 1e3)).collect();
         for pair in pts.windows(2) {
             line(img, pair[0], pair[1], c, true);
         }

@@ -286,6 +286,9 @@ impl Inner {
             output_width: u32::try_from(c.flow_width).ok(),
             output_height: u32::try_from(c.flow_height).ok(),
             bins: Some(c.bins),
+            // Keyframes as the model was trained on them: the trainer records its threshold in
+            // the manifest; absent, the preprocessing service's default applies.
+            keyframe_threshold_px: training_keyframe_threshold(model.manifest()),
             ..Default::default()
         };
         let d = &self.downstream;
@@ -870,4 +873,15 @@ impl Fusion for FusionService {
             active_sessions: u32::try_from(active).unwrap_or(u32::MAX),
         }))
     }
+}
+
+/// The keyframe threshold (pixels) the model was trained with, from its manifest's
+/// `training.hyperparameters.keyframe_threshold_px`, if present and valid.
+fn training_keyframe_threshold(manifest: &capsule_model::Manifest) -> Option<f64> {
+    manifest
+        .training
+        .hyperparameters
+        .get("keyframe_threshold_px")
+        .and_then(serde_json::Value::as_f64)
+        .filter(|t| t.is_finite() && *t >= 0.0)
 }
