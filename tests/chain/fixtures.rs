@@ -135,8 +135,16 @@ pub async fn exchange(
     (estimates, status)
 }
 
+/// The keyframe threshold the fusion bundle was trained with (its manifest's
+/// `training.hyperparameters.keyframe_threshold_px`), which fusion passes to preprocess.
+fn trained_keyframe_threshold() -> Option<f64> {
+    let m = models();
+    let manifest = capsule_model::Manifest::read(&m.dir.join(&m.bundles.fusion)).expect("the fusion bundle's manifest");
+    manifest.training.hyperparameters.get("keyframe_threshold_px").and_then(|v| v.as_f64())
+}
+
 /// The keyframes the preprocessing service picks among `frames`, with the settings fusion
-/// gives it for the default network (80 x 60 flow, 1024 bins).
+/// gives it for the default network (80 x 60 flow, 1024 bins, the model's keyframe threshold).
 pub async fn preprocess_keyframes(cluster: &Cluster, frames: Vec<v1::Frame>) -> Vec<u64> {
     use capsule_proto::v1::preprocess_client::PreprocessClient;
     let channel = client::connect(&cluster.preprocess_url()).await.expect("preprocess accepts connections");
@@ -146,6 +154,7 @@ pub async fn preprocess_keyframes(cluster: &Cluster, frames: Vec<v1::Frame>) -> 
         output_width: Some(80),
         output_height: Some(60),
         bins: Some(1024),
+        keyframe_threshold_px: trained_keyframe_threshold(),
         ..Default::default()
     };
     tokio::spawn(async move {
