@@ -81,52 +81,10 @@ impl Drop for SlotGuard {
     }
 }
 
-/// `TrainRequest` -> validated `TrainConfig`; errors name the request field.
+/// `TrainRequest` -> validated `TrainConfig` (capsule-train's own conversion); errors name the
+/// request field. The dataset path is resolved separately, under the data root.
 pub fn train_config(req: &v1::TrainRequest) -> Result<TrainConfig, Status> {
-    let variant = match v1::ModelVariant::try_from(req.variant) {
-        Ok(v1::ModelVariant::Fusion) | Ok(v1::ModelVariant::Unspecified) => Variant::Fusion,
-        Ok(v1::ModelVariant::Dvo) => Variant::Dvo,
-        Err(_) => {
-            return Err(Status::invalid_argument(format!(
-                "variant: unknown value {}; use MODEL_VARIANT_FUSION (1) or MODEL_VARIANT_DVO (2)",
-                req.variant
-            )));
-        }
-    };
-    let mut c = TrainConfig::new(variant);
-    if let Some(v) = req.max_epochs {
-        c.max_epochs = v;
-    }
-    if let Some(v) = req.batch_size {
-        c.batch_size = v;
-    }
-    if let Some(v) = req.learning_rate {
-        c.learning_rate = v;
-    }
-    if let Some(v) = req.lr_decay {
-        c.lr_decay = v;
-    }
-    if let Some(v) = req.window {
-        c.window = v;
-    }
-    if let Some(v) = req.dropout {
-        c.dropout = v;
-    }
-    if let Some(v) = req.patience {
-        c.patience = v;
-    }
-    if let Some(v) = req.seed {
-        c.seed = v;
-    }
-    if let Some(v) = req.beta {
-        c.beta = Some(v);
-    }
-    if let Some(v) = req.core_hidden {
-        c.core_hidden = v;
-    }
-    c.command_line = format!("Trainer.Train {req:?}");
-    c.validate().map_err(|e| Status::invalid_argument(e.to_string()))?;
-    Ok(c)
+    TrainConfig::from_request(req).map(|(_, config)| config).map_err(|e| Status::invalid_argument(e.to_string()))
 }
 
 /// Resolves `dataset_dir` under `root`: relative names are taken from `root`; `..` components
@@ -250,8 +208,8 @@ impl Trainer for TrainerService {
             return Err(Status::unavailable("the trainer is shutting down; retry on another replica"));
         }
         let req = request.into_inner();
-        let config = train_config(&req)?;
         let dataset = resolve_dataset(&self.data_root, &req.dataset_dir)?;
+        let config = train_config(&req)?;
         std::fs::create_dir_all(&self.registry).map_err(|e| {
             Status::failed_precondition(format!(
                 "the model registry {} cannot be created: {e}",
