@@ -13,24 +13,42 @@ use capsule_geometry::Pose;
 
 use crate::SimError;
 use crate::camera::{CameraSpec, CameraTables};
-use crate::noise::{gaussian, mix64};
-use crate::stomach::Stomach;
+use crate::stomach::{RowHits, Stomach};
 
 /// Distance at which the LED gain is specified, metres.
 const LED_REFERENCE_DISTANCE_M: f32 = 0.03;
-const SPECULAR_EXPONENT: i32 = 40;
 const AMBIENT: f32 = 0.03;
 
 /// Renders frames of one camera.
 #[derive(Debug, Clone)]
 pub struct Renderer {
     camera: CameraSpec,
-    tables: CameraTables,
+    /// Unit viewing rays (camera frame) as structure of arrays, and vignetting, per pixel.
+    ray_x: Vec<f32>,
+    ray_y: Vec<f32>,
+    ray_z: Vec<f32>,
+    vignetting: Vec<f32>,
+}
+
+/// One row's shading inputs and outputs, reused from row to row.
+#[derive(Debug, Default)]
+struct RowScratch {
+    /// Linear values per channel, before noise.
+    linear: [Vec<f32>; 3],
+    /// Gamma-table indices per channel, after noise.
+    codes: [Vec<u16>; 3],
 }
 
 impl Renderer {
     pub fn new(camera: &CameraSpec) -> Self {
-        Self { camera: camera.clone(), tables: CameraTables::new(camera) }
+        let tables = CameraTables::new(camera);
+        Self {
+            camera: camera.clone(),
+            ray_x: tables.rays.iter().map(|r| r[0]).collect(),
+            ray_y: tables.rays.iter().map(|r| r[1]).collect(),
+            ray_z: tables.rays.iter().map(|r| r[2]).collect(),
+            vignetting: tables.vignetting,
+        }
     }
 
     pub fn camera(&self) -> &CameraSpec {
@@ -50,68 +68,132 @@ impl Renderer {
         ];
         let o = camera_pose.translation.vector - stomach.centre();
         let origin = [o.x as f32, o.y as f32, o.z as f32];
+        let inside = stomach.encloses(origin);
 
-        // Pass 1: wall points.
-        let mut points = vec![[0f32; 3]; w * h];
-        let mut surface = vec![([0f32; 3], 0f32, 0f32); w * h];
-        let mut guess = None;
-        for (k, ray) in self.tables.rays.iter().enumerate() {
-            if k % w == 0 {
-                guess = None;
+        // Rows are intersected one ahead of shading: shading row y needs the wall points of
+        // rows y - 1, y and y + 1 (for normals), kept in a ring of three.
+        let mut rows: [RowHits; 3] = Default::default();
+        let mut dirs: [[Vec<f32>; 3]; 3] = Default::default();
+        let mut scratch = RowScratch::default();
+        let mut out = vec![0u8; w * h * 3];
+        let intersect = |y: usize, rows: &mut [RowHits; 3], dirs: &mut [[Vec<f32>; 3]; 3]| {
+            let d = &mut dirs[y % 3];
+            self.rotate_row(y, &rm, d);
+            let [r0, r1, r2] = &mut *rows;
+            let (row, above, above2) = match y % 3 {
+                0 => (r0, &*r2, &*r1),
+                1 => (r1, &*r0, &*r2),
+                _ => (r2, &*r1, &*r0),
+            };
+            if inside {
+                let above = (y > 0).then_some(above.t.as_slice());
+                let above2 = (y > 1).then_some(above2.t.as_slice());
+                stomach.intersect_row(origin, [&d[0], &d[1], &d[2]], above, above2, row);
+            } else {
+                row.resize(w);
+                for v in [&mut row.t, &mut row.x, &mut row.y, &mut row.z] {
+                    v.fill(0.0);
+                }
+                row.surface.fill([0.0; 4]);
             }
-            let d = [
-                rm[0][0] * ray[0] + rm[0][1] * ray[1] + rm[0][2] * ray[2],
-                rm[1][0] * ray[0] + rm[1][1] * ray[1] + rm[1][2] * ray[2],
-                rm[2][0] * ray[0] + rm[2][1] * ray[1] + rm[2][2] * ray[2],
-            ];
-            guess = stomach.intersect_from(origin, d, guess).map(|hit| {
-                points[k] = hit.point;
-                surface[k] = (hit.albedo, hit.specular, hit.distance);
-                hit.distance
-            });
+        };
+        intersect(0, &mut rows, &mut dirs);
+        for y in 0..h {
+            if y + 1 < h {
+                intersect(y + 1, &mut rows, &mut dirs);
+            }
+            let (ya, yb) = (y.saturating_sub(1), (y + 1).min(h - 1));
+            self.shade_row(
+                y,
+                [&rows[ya % 3], &rows[y % 3], &rows[yb % 3]],
+                &dirs[y % 3],
+                noise_key,
+                &mut scratch,
+                &mut out[y * w * 3..(y + 1) * w * 3],
+            );
         }
+        out
+    }
 
-        // Pass 2: normals from neighbours, shading, camera response.
+    /// Camera rays of row `y` rotated into the world (stomach) frame.
+    fn rotate_row(&self, y: usize, rm: &[[f32; 3]; 3], d: &mut [Vec<f32>; 3]) {
+        let w = self.camera.width as usize;
+        let range = y * w..(y + 1) * w;
+        let (rx, ry, rz) = (&self.ray_x[range.clone()], &self.ray_y[range.clone()], &self.ray_z[range]);
+        for (c, dc) in d.iter_mut().enumerate() {
+            dc.resize(w, 0.0);
+            for (i, v) in dc.iter_mut().enumerate() {
+                *v = rm[c][0] * rx[i] + rm[c][1] * ry[i] + rm[c][2] * rz[i];
+            }
+        }
+    }
+
+    /// Normals from neighbours, shading, camera response, noise and gamma for row `y`;
+    /// `rows` are the wall points of rows y - 1, y, y + 1 (clamped at the image's edges).
+    fn shade_row(
+        &self,
+        y: usize,
+        rows: [&RowHits; 3],
+        dir: &[Vec<f32>; 3],
+        noise_key: u64,
+        scratch: &mut RowScratch,
+        out: &mut [u8],
+    ) {
+        let w = self.camera.width as usize;
         let gains = self.camera.colour_gains.map(|g| g as f32);
         let led = self.camera.led_gain as f32;
         let (read, shot) = (self.camera.read_noise as f32, self.camera.shot_noise as f32);
-        let gamma = gamma_table();
-        let mut out = vec![0u8; w * h * 3];
-        for y in 0..h {
-            let (ya, yb) = (y.saturating_sub(1), (y + 1).min(h - 1));
-            for x in 0..w {
-                let k = y * w + x;
-                let (albedo, specular, distance) = surface[k];
-                let (xa, xb) = (x.saturating_sub(1), (x + 1).min(w - 1));
-                let dx = sub(points[y * w + xb], points[y * w + xa]);
-                let dy = sub(points[yb * w + x], points[ya * w + x]);
-                let n = cross(dx, dy);
-                let n_len = dot(n, n).sqrt();
-                let cos = if n_len > 0.0 && distance > 0.0 {
-                    let ray = sub(points[k], origin);
-                    (dot(n, ray).abs() / (n_len * distance)).min(1.0)
-                } else {
-                    0.0
-                };
-                let falloff = if distance > 0.0 {
-                    let q = LED_REFERENCE_DISTANCE_M / distance;
-                    led * q * q
-                } else {
-                    0.0
-                };
-                let highlight = specular * cos.powi(SPECULAR_EXPONENT);
-                let vignette = self.tables.vignetting[k];
-                let noise = mix64(noise_key ^ (k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
-                for c in 0..3 {
-                    let linear = (falloff * (albedo[c] * cos + highlight) + AMBIENT * albedo[c]) * gains[c] * vignette;
-                    let sigma = read + shot * linear.max(0.0).sqrt();
-                    let g = gaussian(if c == 0 { noise } else { mix64(noise ^ c as u64) });
-                    let v = (linear + sigma * g).clamp(0.0, 1.0);
-                    out[k * 3 + c] = gamma[(v * GAMMA_STEPS as f32) as usize];
-                }
+        let [above, row, below] = rows;
+        let vignetting = &self.vignetting[y * w..(y + 1) * w];
+        for l in scratch.linear.iter_mut() {
+            l.resize(w, 0.0);
+        }
+        let [lr, lg, lb] = &mut scratch.linear;
+        for x in 0..w {
+            let (xa, xb) = (x.saturating_sub(1), (x + 1).min(w - 1));
+            let dx = [row.x[xb] - row.x[xa], row.y[xb] - row.y[xa], row.z[xb] - row.z[xa]];
+            let dy = [below.x[x] - above.x[x], below.y[x] - above.y[x], below.z[x] - above.z[x]];
+            let n = cross(dx, dy);
+            let nn = dot(n, n);
+            let distance = row.t[x];
+            let hit = nn > 0.0 && distance > 0.0;
+            // The ray from the lens to the wall point is the viewing ray itself.
+            let nd = dot(n, [dir[0][x], dir[1][x], dir[2][x]]).abs();
+            let cos = if hit { (nd / nn.sqrt()).min(1.0) } else { 0.0 };
+            let q = LED_REFERENCE_DISTANCE_M / distance.max(1e-6);
+            let falloff = if distance > 0.0 { led * q * q } else { 0.0 };
+            let [ar, ag, ab, specular] = row.surface[x];
+            // cos^40 by squaring.
+            let c2 = cos * cos;
+            let c8 = c2 * c2 * c2 * c2;
+            let c32 = c8 * c8 * c8 * c8;
+            let highlight = specular * c32 * c8;
+            let vignette = vignetting[x];
+            lr[x] = (falloff * (ar * cos + highlight) + AMBIENT * ar) * (gains[0] * vignette);
+            lg[x] = (falloff * (ag * cos + highlight) + AMBIENT * ag) * (gains[1] * vignette);
+            lb[x] = (falloff * (ab * cos + highlight) + AMBIENT * ab) * (gains[2] * vignette);
+        }
+        // Noise and quantization, one channel at a time so the loop vectorizes (the sample
+        // counter of channel c at pixel x is 3 (row start + x) + c), then the gamma lookups.
+        let key = noise_key_32(noise_key);
+        let base = (y * w * 3) as u32;
+        for (c, (l, codes)) in scratch.linear.iter().zip(scratch.codes.iter_mut()).enumerate() {
+            codes.resize(w, 0);
+            let counter0 = base + c as u32;
+            for (x, (code, &linear)) in codes.iter_mut().zip(l.iter()).enumerate() {
+                let sigma = read + shot * linear.max(0.0).sqrt();
+                let g = pixel_noise(key, counter0 + 3 * x as u32);
+                let v = (linear + sigma * g).clamp(0.0, 1.0);
+                *code = ((v * GAMMA_STEPS as f32) as u32).min(GAMMA_STEPS as u32) as u16;
             }
         }
-        out
+        let gamma = gamma_table();
+        let [r, g, b] = &scratch.codes;
+        for (((px, &r), &g), &b) in out.chunks_exact_mut(3).zip(r.iter()).zip(g.iter()).zip(b.iter()) {
+            px[0] = gamma[usize::from(r)];
+            px[1] = gamma[usize::from(g)];
+            px[2] = gamma[usize::from(b)];
+        }
     }
 
     /// JPEG-encodes an RGB8 frame at the camera's quality (baseline, 4:2:0 chroma subsampling,
@@ -147,11 +229,6 @@ fn gamma_table() -> &'static [u8; GAMMA_STEPS + 1] {
 }
 
 #[inline]
-fn sub(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-
-#[inline]
 fn dot(a: [f32; 3], b: [f32; 3]) -> f32 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
@@ -159,4 +236,27 @@ fn dot(a: [f32; 3], b: [f32; 3]) -> f32 {
 #[inline]
 fn cross(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
     [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+}
+
+/// The frame's noise key folded to 32 bits.
+fn noise_key_32(key: u64) -> u32 {
+    let k = crate::noise::mix64(key);
+    (k ^ (k >> 32)) as u32
+}
+
+/// Approximately standard normal sensor noise for sample `counter` (pixel * 3 + channel) of the
+/// frame with 32-bit key `key`: a keyed 32-bit integer hash (lowbias32's constants), its four
+/// bytes summed (Irwin-Hall of four uniforms) and rescaled. Tails stop at about 3.5 sigma.
+#[inline(always)]
+fn pixel_noise(key: u32, counter: u32) -> f32 {
+    let mut x = counter.wrapping_mul(0x9E37_79B9) ^ key;
+    x ^= x >> 16;
+    x = x.wrapping_mul(0x7FEB_352D);
+    x ^= x >> 15;
+    x = x.wrapping_mul(0x846C_A68B);
+    x ^= x >> 16;
+    let pairs = (x & 0x00FF_00FF) + ((x >> 8) & 0x00FF_00FF);
+    let s = (pairs & 0xFFFF) + (pairs >> 16);
+    // mean 4 * 127.5, variance 4 * (256^2 - 1) / 12
+    (s as i32 - 510) as f32 * (1.0 / 147.800_54)
 }

@@ -145,10 +145,9 @@ pub struct Stomach {
     inv_axes2: Vector3<f64>,
     /// `1 + h` per texel.
     radius_factor: Vec<f32>,
-    /// Linear RGB albedo per texel.
-    albedo: Vec<[f32; 3]>,
-    /// Specular weight per texel.
-    specular: Vec<f32>,
+    /// Linear RGB albedo and specular weight per texel, packed so that a bilinear tap reads
+    /// one 16-byte texel.
+    texels: Vec<[f32; 4]>,
 }
 
 /// A surface point seen along a ray.
@@ -200,6 +199,115 @@ fn cube_coords(p: [f32; 3]) -> (usize, f32, f32) {
     (f, a * scale + (0.5 * FACE as f32 - 0.5), b * scale + (0.5 * FACE as f32 - 0.5))
 }
 
+/// A bilinear cube-map tap: the top-left texel's index, the offsets of its right and lower
+/// neighbours (0 at the face's last column or row: lookups clamp at face edges) and the
+/// fractional position between them.
+#[derive(Debug, Clone, Copy, Default)]
+struct Tap {
+    index: u32,
+    right: u32,
+    down: u32,
+    fx: f32,
+    fy: f32,
+}
+
+impl Tap {
+    /// The tap at a non-zero direction `p` (normalized or not). Branch-free: the face is chosen
+    /// with selects, so the compiler can keep neighbouring pixels' lookups in flight together.
+    #[inline(always)]
+    fn at(p: [f32; 3]) -> Self {
+        let (ax, ay, az) = (p[0].abs(), p[1].abs(), p[2].abs());
+        let x_major = ax >= ay && ax >= az;
+        let y_major = !x_major && ay >= az;
+        let major = if x_major {
+            ax
+        } else if y_major {
+            ay
+        } else {
+            az
+        };
+        let a = if x_major { p[1] } else { p[0] };
+        let b = if x_major || y_major { p[2] } else { p[1] };
+        let negative = if x_major {
+            p[0]
+        } else if y_major {
+            p[1]
+        } else {
+            p[2]
+        } < 0.0;
+        let face = if x_major {
+            0
+        } else if y_major {
+            2
+        } else {
+            4
+        } + u32::from(negative);
+        let scale = 0.5 * FACE as f32 / major;
+        let last = (FACE - 1) as f32;
+        let x = (a * scale + (0.5 * FACE as f32 - 0.5)).clamp(0.0, last);
+        let y = (b * scale + (0.5 * FACE as f32 - 0.5)).clamp(0.0, last);
+        // Non-negative now, so truncation is floor.
+        let (x0, y0) = (x as u32, y as u32);
+        let last = (FACE - 1) as u32;
+        Tap {
+            index: face * (FACE * FACE) as u32 + y0 * FACE as u32 + x0,
+            right: u32::from(x0 < last),
+            down: if y0 < last { FACE as u32 } else { 0 },
+            fx: x - x0 as f32,
+            fy: y - y0 as f32,
+        }
+    }
+
+    /// Bilinear interpolation of a scalar map.
+    #[inline(always)]
+    fn sample(&self, map: &[f32]) -> f32 {
+        let i = self.index as usize;
+        let (r, d) = (self.right as usize, self.down as usize);
+        let top = map[i] + (map[i + r] - map[i]) * self.fx;
+        let bottom = map[i + d] + (map[i + d + r] - map[i + d]) * self.fx;
+        top + (bottom - top) * self.fy
+    }
+
+    /// Bilinear interpolation of the packed texels.
+    #[inline(always)]
+    fn sample4(&self, map: &[[f32; 4]]) -> [f32; 4] {
+        let i = self.index as usize;
+        let (r, d) = (self.right as usize, self.down as usize);
+        let (a, b, c, e) = (map[i], map[i + r], map[i + d], map[i + d + r]);
+        let mut out = [0f32; 4];
+        for k in 0..4 {
+            let top = a[k] + (b[k] - a[k]) * self.fx;
+            let bottom = c[k] + (e[k] - c[k]) * self.fx;
+            out[k] = top + (bottom - top) * self.fy;
+        }
+        out
+    }
+}
+
+/// One image row's wall points, structure of arrays; see [`Stomach::intersect_row`].
+#[derive(Debug, Clone, Default)]
+pub(crate) struct RowHits {
+    /// Distance along the ray (0 where there is no hit).
+    pub t: Vec<f32>,
+    pub x: Vec<f32>,
+    pub y: Vec<f32>,
+    pub z: Vec<f32>,
+    /// Albedo and specular weight, interpolated.
+    pub surface: Vec<[f32; 4]>,
+    /// Map taps of the wall points, and the pixels still searching (scratch).
+    taps: Vec<Tap>,
+    todo: Vec<u32>,
+}
+
+impl RowHits {
+    pub fn resize(&mut self, n: usize) {
+        for v in [&mut self.t, &mut self.x, &mut self.y, &mut self.z] {
+            v.resize(n, 0.0);
+        }
+        self.surface.resize(n, [0.0; 4]);
+    }
+}
+
 impl Stomach {
     /// Builds the surface maps of `spec`, randomized by `seed` (vessel layout, noise phases).
     pub fn build(spec: &StomachSpec, seed: u64) -> Self {
@@ -246,14 +354,14 @@ impl Stomach {
                 *a = *a * (1.0 - w) + v as f32 * w;
             }
         }
+        let texels = albedo.iter().zip(&specular).map(|(a, &s)| [a[0], a[1], a[2], s]).collect();
         let a = Vector3::from(spec.semi_axes_m);
         Self {
             spec: spec.clone(),
             centre: Vector3::from(spec.centre_m),
             inv_axes2: a.map(|x| 1.0 / (x * x)),
             radius_factor,
-            albedo,
-            specular,
+            texels,
         }
     }
 
@@ -266,36 +374,18 @@ impl Stomach {
         self.centre
     }
 
-    /// Bilinear weights and the four texel indices around a point of face `f` (clamped to the
-    /// face).
-    #[inline]
-    fn taps(f: usize, x: f32, y: f32) -> ([usize; 4], [f32; 4]) {
-        let last = (FACE - 1) as f32;
-        let (x, y) = (x.clamp(0.0, last), y.clamp(0.0, last));
-        // Non-negative now, so truncation is floor.
-        let (x0, y0) = (x as usize, y as usize);
-        let (fx, fy) = (x - x0 as f32, y - y0 as f32);
-        let (x1, y1) = ((x0 + 1).min(FACE - 1), (y0 + 1).min(FACE - 1));
-        let base = f * FACE * FACE;
-        (
-            [base + y0 * FACE + x0, base + y0 * FACE + x1, base + y1 * FACE + x0, base + y1 * FACE + x1],
-            [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy],
-        )
-    }
-
     /// Squared wall distance from the centre along the direction of `p` (any non-zero point,
-    /// stomach frame), with the map taps used: `R^2 = |p|^2 (1 + h)^2 / (p^T A p)`, where
+    /// stomach frame), with the map tap used: `R^2 = |p|^2 (1 + h)^2 / (p^T A p)`, where
     /// `A = diag(1/a^2)`.
-    #[inline]
-    fn wall_radius2(&self, p: [f32; 3]) -> (f32, ([usize; 4], [f32; 4])) {
+    #[inline(always)]
+    fn wall_radius2(&self, p: [f32; 3]) -> (f32, Tap) {
         let pp = p[0] * p[0] + p[1] * p[1] + p[2] * p[2];
         let pap = p[0] * p[0] * self.inv_axes2.x as f32
             + p[1] * p[1] * self.inv_axes2.y as f32
             + p[2] * p[2] * self.inv_axes2.z as f32;
-        let (f, x, y) = cube_coords(p);
-        let taps = Self::taps(f, x, y);
-        let g: f32 = (0..4).map(|k| self.radius_factor[taps.0[k]] * taps.1[k]).sum();
-        (pp * g * g / pap, taps)
+        let tap = Tap::at(p);
+        let g = tap.sample(&self.radius_factor);
+        (pp * g * g / pap, tap)
     }
 
     /// Wall distance from the centre along the direction of `p`.
@@ -324,54 +414,165 @@ impl Stomach {
     /// neighbouring pixel's hit), which saves iterations where the wall is smooth.
     #[inline]
     pub fn intersect_from(&self, origin: [f32; 3], dir: [f32; 3], guess: Option<f32>) -> Option<Hit> {
-        let ia = [self.inv_axes2.x as f32, self.inv_axes2.y as f32, self.inv_axes2.z as f32];
-        // The base ellipsoid first: a t^2 + b t + c = 0, c < 0 inside.
-        let a = dir[0] * dir[0] * ia[0] + dir[1] * dir[1] * ia[1] + dir[2] * dir[2] * ia[2];
-        let b = 2.0 * (origin[0] * dir[0] * ia[0] + origin[1] * dir[1] * ia[1] + origin[2] * dir[2] * ia[2]);
+        let ia = self.inv_axes2_f32();
         let c = origin[0] * origin[0] * ia[0] + origin[1] * origin[1] * ia[1] + origin[2] * origin[2] * ia[2] - 1.0;
         if c >= 0.0 {
             return None;
         }
-        let mut t = match guess {
+        let t = match guess {
             Some(g) if g > 0.0 => g,
-            _ => (-b + (b * b - 4.0 * a * c).max(0.0).sqrt()) / (2.0 * a),
+            _ => ellipsoid_distance(ia, origin, dir),
         };
-        // Then the displaced wall, by a radial fixed point: with R the wall radius in the
-        // direction of the current point, the next t puts the point at distance R from the
-        // centre along the ray, t = -(o.d) + sqrt((o.d)^2 - |o|^2 + R^2). It converges fast
-        // because the displacement varies slowly across the wall.
+        let (t, p, tap) = self.solve(origin, dir, t);
+        let s = tap.sample4(&self.texels);
+        Some(Hit { distance: t, point: p, albedo: [s[0], s[1], s[2]], specular: s[3] })
+    }
+
+    fn inv_axes2_f32(&self) -> [f32; 3] {
+        [self.inv_axes2.x as f32, self.inv_axes2.y as f32, self.inv_axes2.z as f32]
+    }
+
+    /// Whether `origin` (stomach frame) lies inside the base ellipsoid, where rays hit the wall.
+    pub(crate) fn encloses(&self, origin: [f32; 3]) -> bool {
+        let ia = self.inv_axes2_f32();
+        origin[0] * origin[0] * ia[0] + origin[1] * origin[1] * ia[1] + origin[2] * origin[2] * ia[2] < 1.0
+    }
+
+    /// The displaced wall along `origin + t dir` from the start `t`, by a radial fixed point:
+    /// with R the wall radius in the direction of the current point, the next t puts the point
+    /// at distance R from the centre along the ray, t = -(o.d) + sqrt((o.d)^2 - |o|^2 + R^2).
+    /// It converges fast because the displacement varies slowly across the wall. Returns the
+    /// distance, the point and the map tap there.
+    #[inline]
+    fn solve(&self, origin: [f32; 3], dir: [f32; 3], mut t: f32) -> (f32, [f32; 3], Tap) {
         let od = origin[0] * dir[0] + origin[1] * dir[1] + origin[2] * dir[2];
         let oo = origin[0] * origin[0] + origin[1] * origin[1] + origin[2] * origin[2];
-        let mut p = [0f32; 3];
-        let mut taps = ([0usize; 4], [0f32; 4]);
-        for _ in 0..6 {
-            p = [origin[0] + t * dir[0], origin[1] + t * dir[1], origin[2] + t * dir[2]];
-            let r2 = p[0] * p[0] + p[1] * p[1] + p[2] * p[2];
-            if r2 < 1e-18 {
+        let mut step = self.step(origin, dir, od, oo, t);
+        for _ in 1..MAX_STEPS {
+            if step.converged {
                 break;
             }
-            let (wall2, tp) = self.wall_radius2(p);
-            taps = tp;
-            // |r - R| < 20 um (a tenth of a texel at the wall), from the squares without a root:
-            // |r^2 - R^2| = |r - R| (r + R) ~ 2 R |r - R|, so (r^2 - R^2)^2 < (4e-5)^2 R^2.
-            let gap = r2 - wall2;
-            if gap * gap < 1.6e-9 * wall2 {
-                break;
-            }
-            t = -od + (od * od - oo + wall2).max(0.0).sqrt();
+            t = step.next;
+            step = self.step(origin, dir, od, oo, t);
         }
-        let (idx, w) = taps;
-        let mut albedo = [0f32; 3];
-        let mut specular = 0f32;
-        for k in 0..4 {
-            let texel = self.albedo[idx[k]];
-            albedo[0] += texel[0] * w[k];
-            albedo[1] += texel[1] * w[k];
-            albedo[2] += texel[2] * w[k];
-            specular += self.specular[idx[k]] * w[k];
-        }
-        Some(Hit { distance: t, point: p, albedo, specular })
+        (if step.converged { t } else { step.next }, step.point, step.tap)
     }
+
+    /// One step of the fixed point at distance `t` (`od` = o.d, `oo` = |o|^2): the point, its
+    /// map tap, whether the point lies on the wall, and the next distance. Branch-free.
+    #[inline(always)]
+    fn step(&self, origin: [f32; 3], dir: [f32; 3], od: f32, oo: f32, t: f32) -> Step {
+        let p = [origin[0] + t * dir[0], origin[1] + t * dir[1], origin[2] + t * dir[2]];
+        let r2 = p[0] * p[0] + p[1] * p[1] + p[2] * p[2];
+        let (wall2, tap) = self.wall_radius2(p);
+        // |r - R| < 20 um (a tenth of a texel at the wall), from the squares without a root:
+        // |r^2 - R^2| = |r - R| (r + R) ~ 2 R |r - R|, so (r^2 - R^2)^2 < (4e-5)^2 R^2. (A point
+        // at the centre, which has no direction, stops the iteration too.)
+        let gap = r2 - wall2;
+        let converged = gap * gap < 1.6e-9 * wall2 || r2 < 1e-18;
+        let next = -od + (od * od - oo + wall2).max(0.0).sqrt();
+        Step { point: p, tap, converged, next }
+    }
+
+    /// Intersects one row of rays (unit directions `dir`, stomach frame) from `origin`, which
+    /// must be inside (see [`Self::encloses`]). The search starts from the row above's
+    /// distances, extrapolated linearly from the two rows above when there are two (`above`,
+    /// `above2`; without them, from the base ellipsoid), so the pixels of a row are independent
+    /// of each other and their lookups overlap in the pipeline. Every pixel takes one step
+    /// first (most converge there, 1.37 lookups per pixel on average); the others go on from a
+    /// list, so the first pass has no data-dependent branch.
+    pub(crate) fn intersect_row(
+        &self,
+        origin: [f32; 3],
+        dir: [&[f32]; 3],
+        above: Option<&[f32]>,
+        above2: Option<&[f32]>,
+        out: &mut RowHits,
+    ) {
+        let n = dir[0].len();
+        out.resize(n);
+        out.taps.resize(n, Tap::default());
+        out.todo.resize(n, 0);
+        let ia = self.inv_axes2_f32();
+        let oo = origin[0] * origin[0] + origin[1] * origin[1] + origin[2] * origin[2];
+        let [dx, dy, dz] = dir;
+        let (dx, dy, dz) = (&dx[..n], &dy[..n], &dz[..n]);
+        match (above, above2) {
+            (Some(a), Some(b)) => {
+                let (a, b) = (&a[..n], &b[..n]);
+                for i in 0..n {
+                    out.t[i] = 2.0 * a[i] - b[i];
+                }
+            }
+            (Some(a), None) => out.t.copy_from_slice(&a[..n]),
+            _ => out.t.fill(0.0),
+        }
+        let mut todo = 0;
+        {
+            let (t, x, y, z, taps) =
+                (&mut out.t[..n], &mut out.x[..n], &mut out.y[..n], &mut out.z[..n], &mut out.taps[..n]);
+            let list = &mut out.todo[..n];
+            for i in 0..n {
+                let d = [dx[i], dy[i], dz[i]];
+                let start = if t[i] > 0.0 { t[i] } else { ellipsoid_distance(ia, origin, d) };
+                let od = origin[0] * d[0] + origin[1] * d[1] + origin[2] * d[2];
+                let step = self.step(origin, d, od, oo, start);
+                t[i] = if step.converged { start } else { step.next };
+                [x[i], y[i], z[i]] = step.point;
+                taps[i] = step.tap;
+                list[todo] = i as u32;
+                todo += usize::from(!step.converged);
+            }
+        }
+        for &i in &out.todo[..todo] {
+            let i = i as usize;
+            let (t, p, tap) = self.solve_more(origin, [dx[i], dy[i], dz[i]], out.t[i]);
+            out.t[i] = t;
+            [out.x[i], out.y[i], out.z[i]] = p;
+            out.taps[i] = tap;
+        }
+        for (s, tap) in out.surface.iter_mut().zip(&out.taps) {
+            *s = tap.sample4(&self.texels);
+        }
+    }
+
+    /// [`Self::solve`] for a ray whose first step did not converge, from its next distance.
+    fn solve_more(&self, origin: [f32; 3], dir: [f32; 3], t: f32) -> (f32, [f32; 3], Tap) {
+        let od = origin[0] * dir[0] + origin[1] * dir[1] + origin[2] * dir[2];
+        let oo = origin[0] * origin[0] + origin[1] * origin[1] + origin[2] * origin[2];
+        let mut t = t;
+        let mut step = self.step(origin, dir, od, oo, t);
+        for _ in 2..MAX_STEPS {
+            if step.converged {
+                break;
+            }
+            t = step.next;
+            step = self.step(origin, dir, od, oo, t);
+        }
+        (if step.converged { t } else { step.next }, step.point, step.tap)
+    }
+}
+
+/// Most fixed-point steps per ray.
+const MAX_STEPS: usize = 6;
+
+/// One fixed-point step; see [`Stomach::step`].
+#[derive(Debug, Clone, Copy)]
+struct Step {
+    point: [f32; 3],
+    tap: Tap,
+    converged: bool,
+    next: f32,
+}
+
+/// Distance from `origin` (inside) along the unit `dir` to the ellipsoid `x^T diag(ia) x = 1`.
+#[inline]
+fn ellipsoid_distance(ia: [f32; 3], origin: [f32; 3], dir: [f32; 3]) -> f32 {
+    // a t^2 + b t + c = 0, c < 0 inside.
+    let a = dir[0] * dir[0] * ia[0] + dir[1] * dir[1] * ia[1] + dir[2] * dir[2] * ia[2];
+    let b = 2.0 * (origin[0] * dir[0] * ia[0] + origin[1] * dir[1] * ia[1] + origin[2] * dir[2] * ia[2]);
+    let c = origin[0] * origin[0] * ia[0] + origin[1] * origin[1] * ia[1] + origin[2] * origin[2] * ia[2] - 1.0;
+    (-b + (b * b - 4.0 * a * c).max(0.0).sqrt()) / (2.0 * a)
 }
 
 /// Rasterizes branching vessel trees into a coverage map in `[0, 1]`.
@@ -483,9 +684,9 @@ mod tests {
         let a = Stomach::build(StomachSpec::preset(0).unwrap(), 1);
         let b = Stomach::build(StomachSpec::preset(1).unwrap(), 1);
         let c = Stomach::build(StomachSpec::preset(0).unwrap(), 2);
-        assert_ne!(a.albedo, b.albedo);
-        assert_ne!(a.albedo, c.albedo);
-        let vessels = a.albedo.iter().filter(|t| t[1] < 0.16).count();
+        assert_ne!(a.texels, b.texels);
+        assert_ne!(a.texels, c.texels);
+        let vessels = a.texels.iter().filter(|t| t[1] < 0.16).count();
         assert!(vessels > 1000, "too few vessel texels: {vessels}");
         assert!(StomachSpec::preset(5).is_err());
     }
