@@ -1,8 +1,7 @@
 //! The renderer: what a capsule camera sees from a pose inside a stomach.
 //!
 //! Per pixel: the camera's viewing ray is cast into the cavity; the wall point's albedo and
-//! specular weight come from the stomach's maps; the surface normal comes from the neighbouring
-//! pixels' wall points. Light comes from an LED at the lens, so irradiance falls with the square
+//! specular weight and the surface normal come from the stomach's maps. Light comes from an LED at the lens, so irradiance falls with the square
 //! of the distance and the specular highlight sits where the wall faces the camera:
 //! `L = led * (30 mm / d)^2 * (albedo * cos + specular * cos^40) + 0.03 * albedo` (ambient
 //! inter-reflection), then colour gains, vignetting, read and shot noise, gamma 2.2 and 8-bit
@@ -70,16 +69,15 @@ impl Renderer {
         let origin = [o.x as f32, o.y as f32, o.z as f32];
         let inside = stomach.encloses(origin);
 
-        // Rows are intersected one ahead of shading: shading row y needs the wall points of
-        // rows y - 1, y and y + 1 (for normals), kept in a ring of three.
+        // Row by row: intersect, then shade. The search of a row starts from the two rows
+        // above (a ring of three).
         let mut rows: [RowHits; 3] = Default::default();
-        let mut dirs: [[Vec<f32>; 3]; 3] = Default::default();
+        let mut dir: [Vec<f32>; 3] = Default::default();
         let mut scratch = RowScratch::default();
         let mut out = vec![0u8; w * h * 3];
-        let intersect = |y: usize, rows: &mut [RowHits; 3], dirs: &mut [[Vec<f32>; 3]; 3]| {
-            let d = &mut dirs[y % 3];
-            self.rotate_row(y, &rm, d);
-            let [r0, r1, r2] = &mut *rows;
+        for (y, out_row) in out.chunks_exact_mut(w * 3).enumerate() {
+            self.rotate_row(y, &rm, &mut dir);
+            let [r0, r1, r2] = &mut rows;
             let (row, above, above2) = match y % 3 {
                 0 => (r0, &*r2, &*r1),
                 1 => (r1, &*r0, &*r2),
@@ -88,29 +86,13 @@ impl Renderer {
             if inside {
                 let above = (y > 0).then_some(above.t.as_slice());
                 let above2 = (y > 1).then_some(above2.t.as_slice());
-                stomach.intersect_row(origin, [&d[0], &d[1], &d[2]], above, above2, row);
+                stomach.intersect_row(origin, [&dir[0], &dir[1], &dir[2]], above, above2, row);
             } else {
                 row.resize(w);
-                for v in [&mut row.t, &mut row.x, &mut row.y, &mut row.z] {
-                    v.fill(0.0);
-                }
-                row.surface.fill([0.0; 4]);
+                row.t.fill(0.0);
+                row.surface.fill([0.0; 8]);
             }
-        };
-        intersect(0, &mut rows, &mut dirs);
-        for y in 0..h {
-            if y + 1 < h {
-                intersect(y + 1, &mut rows, &mut dirs);
-            }
-            let (ya, yb) = (y.saturating_sub(1), (y + 1).min(h - 1));
-            self.shade_row(
-                y,
-                [&rows[ya % 3], &rows[y % 3], &rows[yb % 3]],
-                &dirs[y % 3],
-                noise_key,
-                &mut scratch,
-                &mut out[y * w * 3..(y + 1) * w * 3],
-            );
+            self.shade_row(y, row, &dir, noise_key, &mut scratch, out_row);
         }
         out
     }
@@ -128,12 +110,12 @@ impl Renderer {
         }
     }
 
-    /// Normals from neighbours, shading, camera response, noise and gamma for row `y`;
-    /// `rows` are the wall points of rows y - 1, y, y + 1 (clamped at the image's edges).
+    /// Shading, camera response, noise and gamma for row `y` with wall points `row` seen along
+    /// the (stomach-frame) rays `dir`.
     fn shade_row(
         &self,
         y: usize,
-        rows: [&RowHits; 3],
+        row: &RowHits,
         dir: &[Vec<f32>; 3],
         noise_key: u64,
         scratch: &mut RowScratch,
@@ -143,26 +125,24 @@ impl Renderer {
         let gains = self.camera.colour_gains.map(|g| g as f32);
         let led = self.camera.led_gain as f32;
         let (read, shot) = (self.camera.read_noise as f32, self.camera.shot_noise as f32);
-        let [above, row, below] = rows;
         let vignetting = &self.vignetting[y * w..(y + 1) * w];
         for l in scratch.linear.iter_mut() {
             l.resize(w, 0.0);
         }
         let [lr, lg, lb] = &mut scratch.linear;
+        let (lr, lg, lb) = (&mut lr[..w], &mut lg[..w], &mut lb[..w]);
+        let (t, surface) = (&row.t[..w], &row.surface[..w]);
+        let (dx, dy, dz) = (&dir[0][..w], &dir[1][..w], &dir[2][..w]);
         for x in 0..w {
-            let (xa, xb) = (x.saturating_sub(1), (x + 1).min(w - 1));
-            let dx = [row.x[xb] - row.x[xa], row.y[xb] - row.y[xa], row.z[xb] - row.z[xa]];
-            let dy = [below.x[x] - above.x[x], below.y[x] - above.y[x], below.z[x] - above.z[x]];
-            let n = cross(dx, dy);
-            let nn = dot(n, n);
-            let distance = row.t[x];
+            let [ar, ag, ab, specular, nx, ny, nz, _] = surface[x];
+            let nn = nx * nx + ny * ny + nz * nz;
+            let distance = t[x];
             let hit = nn > 0.0 && distance > 0.0;
             // The ray from the lens to the wall point is the viewing ray itself.
-            let nd = dot(n, [dir[0][x], dir[1][x], dir[2][x]]).abs();
+            let nd = (nx * dx[x] + ny * dy[x] + nz * dz[x]).abs();
             let cos = if hit { (nd / nn.sqrt()).min(1.0) } else { 0.0 };
             let q = LED_REFERENCE_DISTANCE_M / distance.max(1e-6);
             let falloff = if distance > 0.0 { led * q * q } else { 0.0 };
-            let [ar, ag, ab, specular] = row.surface[x];
             // cos^40 by squaring.
             let c2 = cos * cos;
             let c8 = c2 * c2 * c2 * c2;
@@ -226,16 +206,6 @@ fn gamma_table() -> &'static [u8; GAMMA_STEPS + 1] {
         }
         t
     })
-}
-
-#[inline]
-fn dot(a: [f32; 3], b: [f32; 3]) -> f32 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-
-#[inline]
-fn cross(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 }
 
 /// The frame's noise key folded to 32 bits.

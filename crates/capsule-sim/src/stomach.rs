@@ -145,10 +145,15 @@ pub struct Stomach {
     inv_axes2: Vector3<f64>,
     /// `1 + h` per texel.
     radius_factor: Vec<f32>,
-    /// Linear RGB albedo and specular weight per texel, packed so that a bilinear tap reads
-    /// one 16-byte texel.
-    texels: Vec<[f32; 4]>,
+    /// Per texel: linear RGB albedo, specular weight and the wall's unit normal, packed so
+    /// that a bilinear tap reads one 32-byte-aligned texel per corner.
+    texels: Vec<Texel>,
 }
+
+/// One texel of the packed surface map: albedo (3), specular (1), normal (3), padding.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[repr(C, align(32))]
+struct Texel([f32; 8]);
 
 /// A surface point seen along a ray.
 #[derive(Debug, Clone, Copy)]
@@ -268,14 +273,14 @@ impl Tap {
         top + (bottom - top) * self.fy
     }
 
-    /// Bilinear interpolation of the packed texels.
+    /// Bilinear interpolation of the packed texels (the normal comes out unnormalized).
     #[inline(always)]
-    fn sample4(&self, map: &[[f32; 4]]) -> [f32; 4] {
+    fn sample_texel(&self, map: &[Texel]) -> [f32; 8] {
         let i = self.index as usize;
         let (r, d) = (self.right as usize, self.down as usize);
-        let (a, b, c, e) = (map[i], map[i + r], map[i + d], map[i + d + r]);
-        let mut out = [0f32; 4];
-        for k in 0..4 {
+        let (a, b, c, e) = (map[i].0, map[i + r].0, map[i + d].0, map[i + d + r].0);
+        let mut out = [0f32; 8];
+        for k in 0..8 {
             let top = a[k] + (b[k] - a[k]) * self.fx;
             let bottom = c[k] + (e[k] - c[k]) * self.fx;
             out[k] = top + (bottom - top) * self.fy;
@@ -289,11 +294,8 @@ impl Tap {
 pub(crate) struct RowHits {
     /// Distance along the ray (0 where there is no hit).
     pub t: Vec<f32>,
-    pub x: Vec<f32>,
-    pub y: Vec<f32>,
-    pub z: Vec<f32>,
-    /// Albedo and specular weight, interpolated.
-    pub surface: Vec<[f32; 4]>,
+    /// Albedo (3), specular weight (1) and wall normal (3, unnormalized), interpolated.
+    pub surface: Vec<[f32; 8]>,
     /// Map taps of the wall points, and the pixels still searching (scratch).
     taps: Vec<Tap>,
     todo: Vec<u32>,
@@ -301,10 +303,8 @@ pub(crate) struct RowHits {
 
 impl RowHits {
     pub fn resize(&mut self, n: usize) {
-        for v in [&mut self.t, &mut self.x, &mut self.y, &mut self.z] {
-            v.resize(n, 0.0);
-        }
-        self.surface.resize(n, [0.0; 4]);
+        self.t.resize(n, 0.0);
+        self.surface.resize(n, [0.0; 8]);
     }
 }
 
@@ -354,15 +354,16 @@ impl Stomach {
                 *a = *a * (1.0 - w) + v as f32 * w;
             }
         }
-        let texels = albedo.iter().zip(&specular).map(|(a, &s)| [a[0], a[1], a[2], s]).collect();
         let a = Vector3::from(spec.semi_axes_m);
-        Self {
-            spec: spec.clone(),
-            centre: Vector3::from(spec.centre_m),
-            inv_axes2: a.map(|x| 1.0 / (x * x)),
-            radius_factor,
-            texels,
-        }
+        let inv_axes2 = a.map(|x| 1.0 / (x * x));
+        let normals = wall_normals(&radius_factor, &inv_axes2);
+        let texels = (0..MAP_TEXELS)
+            .map(|k| {
+                let (a, n) = (albedo[k], normals[k]);
+                Texel([a[0], a[1], a[2], specular[k], n[0], n[1], n[2], 0.0])
+            })
+            .collect();
+        Self { spec: spec.clone(), centre: Vector3::from(spec.centre_m), inv_axes2, radius_factor, texels }
     }
 
     pub fn spec(&self) -> &StomachSpec {
@@ -424,7 +425,7 @@ impl Stomach {
             _ => ellipsoid_distance(ia, origin, dir),
         };
         let (t, p, tap) = self.solve(origin, dir, t);
-        let s = tap.sample4(&self.texels);
+        let s = tap.sample_texel(&self.texels);
         Some(Hit { distance: t, point: p, albedo: [s[0], s[1], s[2]], specular: s[3] })
     }
 
@@ -509,16 +510,13 @@ impl Stomach {
         }
         let mut todo = 0;
         {
-            let (t, x, y, z, taps) =
-                (&mut out.t[..n], &mut out.x[..n], &mut out.y[..n], &mut out.z[..n], &mut out.taps[..n]);
-            let list = &mut out.todo[..n];
+            let (t, taps, list) = (&mut out.t[..n], &mut out.taps[..n], &mut out.todo[..n]);
             for i in 0..n {
                 let d = [dx[i], dy[i], dz[i]];
                 let start = if t[i] > 0.0 { t[i] } else { ellipsoid_distance(ia, origin, d) };
                 let od = origin[0] * d[0] + origin[1] * d[1] + origin[2] * d[2];
                 let step = self.step(origin, d, od, oo, start);
                 t[i] = if step.converged { start } else { step.next };
-                [x[i], y[i], z[i]] = step.point;
                 taps[i] = step.tap;
                 list[todo] = i as u32;
                 todo += usize::from(!step.converged);
@@ -526,13 +524,12 @@ impl Stomach {
         }
         for &i in &out.todo[..todo] {
             let i = i as usize;
-            let (t, p, tap) = self.solve_more(origin, [dx[i], dy[i], dz[i]], out.t[i]);
+            let (t, _, tap) = self.solve_more(origin, [dx[i], dy[i], dz[i]], out.t[i]);
             out.t[i] = t;
-            [out.x[i], out.y[i], out.z[i]] = p;
             out.taps[i] = tap;
         }
         for (s, tap) in out.surface.iter_mut().zip(&out.taps) {
-            *s = tap.sample4(&self.texels);
+            *s = tap.sample_texel(&self.texels);
         }
     }
 
@@ -573,6 +570,30 @@ fn ellipsoid_distance(ia: [f32; 3], origin: [f32; 3], dir: [f32; 3]) -> f32 {
     let b = 2.0 * (origin[0] * dir[0] * ia[0] + origin[1] * dir[1] * ia[1] + origin[2] * dir[2] * ia[2]);
     let c = origin[0] * origin[0] * ia[0] + origin[1] * origin[1] * ia[1] + origin[2] * origin[2] * ia[2] - 1.0;
     (-b + (b * b - 4.0 * a * c).max(0.0).sqrt()) / (2.0 * a)
+}
+
+/// Unit normals of the wall at every texel (any orientation, the same over a face), from
+/// central differences of the wall points `u R(u)` of the neighbouring texels of the same face
+/// (one-sided at face edges), with `R` as [`Stomach::wall_radius2`] computes it.
+fn wall_normals(radius_factor: &[f32], inv_axes2: &Vector3<f64>) -> Vec<[f32; 3]> {
+    let wall: Vec<Vector3<f64>> = (0..MAP_TEXELS)
+        .map(|k| {
+            let u = texel_direction(k);
+            let uau = u.x * u.x * inv_axes2.x + u.y * u.y * inv_axes2.y + u.z * u.z * inv_axes2.z;
+            u * (f64::from(radius_factor[k]) / uau.sqrt())
+        })
+        .collect();
+    let mut normals = vec![[0f32; 3]; MAP_TEXELS];
+    for (k, n) in normals.iter_mut().enumerate() {
+        let base = k - k % (FACE * FACE);
+        let (j, i) = ((k / FACE) % FACE, k % FACE);
+        let at = |j: usize, i: usize| wall[base + j * FACE + i];
+        let along = at(j, (i + 1).min(FACE - 1)) - at(j, i.saturating_sub(1));
+        let across = at((j + 1).min(FACE - 1), i) - at(j.saturating_sub(1), i);
+        let v = along.cross(&across).normalize();
+        *n = [v.x as f32, v.y as f32, v.z as f32];
+    }
+    normals
 }
 
 /// Rasterizes branching vessel trees into a coverage map in `[0, 1]`.
@@ -686,7 +707,7 @@ mod tests {
         let c = Stomach::build(StomachSpec::preset(0).unwrap(), 2);
         assert_ne!(a.texels, b.texels);
         assert_ne!(a.texels, c.texels);
-        let vessels = a.texels.iter().filter(|t| t[1] < 0.16).count();
+        let vessels = a.texels.iter().filter(|t| t.0[1] < 0.16).count();
         assert!(vessels > 1000, "too few vessel texels: {vessels}");
         assert!(StomachSpec::preset(5).is_err());
     }
