@@ -66,19 +66,32 @@ impl Rng {
 
 /// Smooth 3-D value noise in `[-1, 1]`: hashed lattice values, trilinear with a smoothstep fade.
 pub fn value_noise(seed: u64, x: f64, y: f64, z: f64) -> f64 {
-    let (xi, yi, zi) = (x.floor(), y.floor(), z.floor());
-    let (fx, fy, fz) = (x - xi, y - yi, z - zi);
+    let (xi, yi, zi) = (floor(x), floor(y), floor(z));
+    let (fx, fy, fz) = (x - xi as f64, y - yi as f64, z - zi as f64);
     let fade = |t: f64| t * t * (3.0 - 2.0 * t);
     let (u, v, w) = (fade(fx), fade(fy), fade(fz));
-    let (xi, yi, zi) = (xi as i64, yi as i64, zi as i64);
-    let lattice =
-        |dx: i64, dy: i64, dz: i64| 2.0 * unit(hash(seed, (xi + dx) as u64, (yi + dy) as u64, (zi + dz) as u64)) - 1.0;
+    // The eight corners' `hash(seed, x, y, z)`, sharing the inner stages of the nested hash
+    // between corners (22 mixes instead of 32; the same values).
+    let mz = [zi, zi + 1].map(|z| mix64((z as u64).wrapping_mul(0x2545_F491_4F6C_DD1D)));
+    let myz = [yi, yi + 1].map(|y| mz.map(|m| mix64(y as u64 ^ m)));
+    let lattice = |dx: usize, dy: usize, dz: usize| {
+        let a = (xi + dx as i64) as u64;
+        2.0 * unit(mix64(seed ^ mix64(a.wrapping_add(0x9E37_79B9_7F4A_7C15) ^ myz[dy][dz]))) - 1.0
+    };
     let lerp = |a: f64, b: f64, t: f64| a + (b - a) * t;
     let x00 = lerp(lattice(0, 0, 0), lattice(1, 0, 0), u);
     let x10 = lerp(lattice(0, 1, 0), lattice(1, 1, 0), u);
     let x01 = lerp(lattice(0, 0, 1), lattice(1, 0, 1), u);
     let x11 = lerp(lattice(0, 1, 1), lattice(1, 1, 1), u);
     lerp(lerp(x00, x10, v), lerp(x01, x11, v), w)
+}
+
+/// `x.floor()` as an integer, exact for |x| < 2^63, without a libm call (baseline x86-64 has no
+/// rounding instruction).
+#[inline]
+fn floor(x: f64) -> i64 {
+    let i = x as i64;
+    if (i as f64) > x { i - 1 } else { i }
 }
 
 /// Fractal sum of `octaves` value-noise layers (each twice the frequency, half the amplitude),
@@ -111,6 +124,36 @@ mod tests {
         let var = s2 / n as f64 - mean * mean;
         assert!(mean.abs() < 0.01, "{mean}");
         assert!((var - 1.0).abs() < 0.02, "{var}");
+    }
+
+    /// The shared-stage lattice hashing gives exactly the plain formulation's values.
+    #[test]
+    fn value_noise_matches_the_plain_formulation() {
+        let plain = |seed: u64, x: f64, y: f64, z: f64| {
+            let (xi, yi, zi) = (x.floor(), y.floor(), z.floor());
+            let (fx, fy, fz) = (x - xi, y - yi, z - zi);
+            let fade = |t: f64| t * t * (3.0 - 2.0 * t);
+            let (u, v, w) = (fade(fx), fade(fy), fade(fz));
+            let (xi, yi, zi) = (xi as i64, yi as i64, zi as i64);
+            let lattice = |dx: i64, dy: i64, dz: i64| {
+                2.0 * unit(hash(seed, (xi + dx) as u64, (yi + dy) as u64, (zi + dz) as u64)) - 1.0
+            };
+            let lerp = |a: f64, b: f64, t: f64| a + (b - a) * t;
+            let x00 = lerp(lattice(0, 0, 0), lattice(1, 0, 0), u);
+            let x10 = lerp(lattice(0, 1, 0), lattice(1, 1, 0), u);
+            let x01 = lerp(lattice(0, 0, 1), lattice(1, 0, 1), u);
+            let x11 = lerp(lattice(0, 1, 1), lattice(1, 1, 1), u);
+            lerp(lerp(x00, x10, v), lerp(x01, x11, v), w)
+        };
+        let mut rng = Rng::new(5);
+        for _ in 0..20_000 {
+            let p = [rng.range(-300.0, 300.0), rng.range(-300.0, 300.0), rng.range(-3.0, 3.0)];
+            let seed = rng.next_u64();
+            assert_eq!(value_noise(seed, p[0], p[1], p[2]).to_bits(), plain(seed, p[0], p[1], p[2]).to_bits());
+        }
+        for x in [-2.0, -1.0, -0.0, 0.0, 1.0, 2.5, -2.5] {
+            assert_eq!(value_noise(9, x, x, x).to_bits(), plain(9, x, x, x).to_bits());
+        }
     }
 
     #[test]

@@ -1,6 +1,8 @@
 //! A whole simulated session: frames and Hall samples in timestamp order, with ground truth.
 
-use std::collections::VecDeque;
+use std::collections::BTreeMap;
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::thread::JoinHandle;
 
 use capsule_geometry::Pose;
 use nalgebra::Vector3;
@@ -105,12 +107,12 @@ impl SimEvent {
     }
 }
 
-/// A ready-to-run session.
+/// A ready-to-run session. Cloning is cheap: the surface maps and camera tables are shared.
 #[derive(Debug, Clone)]
 pub struct Session {
     spec: SessionSpec,
-    stomach: Stomach,
-    renderer: Renderer,
+    stomach: Arc<Stomach>,
+    renderer: Arc<Renderer>,
     trajectory: Trajectory,
     rig: MagneticRig,
     frame_rate_hz: f64,
@@ -132,7 +134,14 @@ impl Session {
         let mut rig = MagneticRig::default_with_seed(spec.seed);
         rig.rate_hz = spec.hall_rate_hz;
         rig.validate()?;
-        Ok(Self { renderer: Renderer::new(camera), spec, stomach, trajectory, rig, frame_rate_hz })
+        Ok(Self {
+            renderer: Arc::new(Renderer::new(camera)),
+            spec,
+            stomach: Arc::new(stomach),
+            trajectory,
+            rig,
+            frame_rate_hz,
+        })
     }
 
     pub fn spec(&self) -> &SessionSpec {
@@ -210,9 +219,10 @@ impl Session {
     }
 
     /// Every event of the session in timestamp order (a frame before a sample on a tie),
-    /// rendering frames on `threads` threads in small batches so memory stays bounded.
+    /// rendering frames on `threads` threads (1: on the caller's) at most `2 * threads` frames
+    /// ahead of the consumer, so memory stays bounded. Frames are the same whatever `threads`.
     pub fn events(&self, threads: usize) -> Events<'_> {
-        Events { session: self, threads: threads.max(1), next_frame: 0, next_hall: 0, frames: VecDeque::new() }
+        Events { session: self, threads: threads.max(1), next_frame: 0, next_hall: 0, pipeline: None }
     }
 }
 
@@ -223,33 +233,134 @@ pub struct Events<'a> {
     threads: usize,
     next_frame: u64,
     next_hall: u64,
-    frames: VecDeque<Result<SimFrame, SimError>>,
+    /// The render workers, started at the first frame (with more than one thread).
+    pipeline: Option<Pipeline>,
+}
+
+/// Render workers that take the next frame index from a shared counter and leave the result
+/// for the consumer, which takes frames in order; workers stay at most `window` frames ahead.
+#[derive(Debug)]
+struct Pipeline {
+    shared: Arc<Shared>,
+    workers: Vec<JoinHandle<()>>,
+}
+
+#[derive(Debug)]
+struct Shared {
+    state: Mutex<PipelineState>,
+    /// Signalled when work may be claimed (the consumer moved on, or stop).
+    work: Condvar,
+    /// Signalled when a frame is done.
+    done: Condvar,
+}
+
+#[derive(Debug)]
+struct PipelineState {
+    /// Next frame to claim, and the first frame the consumer has not taken yet.
+    claim: u64,
+    consumed: u64,
+    end: u64,
+    window: u64,
+    stop: bool,
+    finished: BTreeMap<u64, Result<SimFrame, SimError>>,
+}
+
+impl Shared {
+    fn lock(&self) -> MutexGuard<'_, PipelineState> {
+        // Frames are rendered outside the lock, so a poisoned lock still holds consistent state.
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+impl Pipeline {
+    fn start(session: &Session, threads: usize, first: u64) -> Self {
+        let shared = Arc::new(Shared {
+            state: Mutex::new(PipelineState {
+                claim: first,
+                consumed: first,
+                end: session.frame_count(),
+                window: 2 * threads as u64,
+                stop: false,
+                finished: BTreeMap::new(),
+            }),
+            work: Condvar::new(),
+            done: Condvar::new(),
+        });
+        let workers = (0..threads)
+            .map(|_| {
+                let (shared, session) = (Arc::clone(&shared), session.clone());
+                std::thread::spawn(move || worker(&shared, &session))
+            })
+            .collect();
+        Self { shared, workers }
+    }
+
+    /// Frame `k`, the next one in order, waiting for it.
+    fn take(&self, k: u64) -> Result<SimFrame, SimError> {
+        let mut state = self.shared.lock();
+        loop {
+            if let Some(frame) = state.finished.remove(&k) {
+                state.consumed = k + 1;
+                self.shared.work.notify_all();
+                return frame;
+            }
+            if self.workers.iter().all(|w| w.is_finished()) {
+                return Err(SimError::Encode("the render threads stopped".into()));
+            }
+            // A timeout as well as the signal: a worker that died outside its frame (it cannot
+            // panic there short of a bug) is then noticed above instead of waited for.
+            state = match self.shared.done.wait_timeout(state, std::time::Duration::from_millis(200)) {
+                Ok((state, _)) => state,
+                Err(e) => e.into_inner().0,
+            };
+        }
+    }
+}
+
+fn worker(shared: &Shared, session: &Session) {
+    loop {
+        let k = {
+            let mut state = shared.lock();
+            loop {
+                if state.stop || state.claim >= state.end {
+                    // Wake the consumer in case it waits for a frame nobody will render.
+                    shared.done.notify_all();
+                    return;
+                }
+                if state.claim < state.consumed + state.window {
+                    break;
+                }
+                state = shared.work.wait(state).unwrap_or_else(|e| e.into_inner());
+            }
+            state.claim += 1;
+            state.claim - 1
+        };
+        let frame = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| session.frame(k)))
+            .unwrap_or_else(|_| Err(SimError::Encode("a render thread panicked".into())));
+        shared.lock().finished.insert(k, frame);
+        shared.done.notify_all();
+    }
+}
+
+impl Drop for Pipeline {
+    fn drop(&mut self) {
+        self.shared.lock().stop = true;
+        self.shared.work.notify_all();
+        for w in self.workers.drain(..) {
+            // A worker's panic was already turned into an error frame.
+            let _ = w.join();
+        }
+    }
 }
 
 impl Events<'_> {
-    fn refill(&mut self) {
-        let start = self.next_frame + self.frames.len() as u64;
-        let end = (start + 2 * self.threads as u64).min(self.session.frame_count());
-        if start >= end {
-            return;
+    fn next_frame_result(&mut self) -> Result<SimFrame, SimError> {
+        let k = self.next_frame;
+        if self.threads == 1 {
+            return self.session.frame(k);
         }
-        let session = self.session;
-        let indices: Vec<u64> = (start..end).collect();
-        let per_thread = indices.len().div_ceil(self.threads);
-        let mut rendered: Vec<Result<SimFrame, SimError>> = std::thread::scope(|scope| {
-            let handles: Vec<_> = indices
-                .chunks(per_thread)
-                .map(|chunk| scope.spawn(move || chunk.iter().map(|&k| session.frame(k)).collect::<Vec<_>>()))
-                .collect();
-            handles
-                .into_iter()
-                .flat_map(|h| match h.join() {
-                    Ok(frames) => frames,
-                    Err(_) => vec![Err(SimError::Encode("a render thread panicked".into()))],
-                })
-                .collect()
-        });
-        self.frames.extend(rendered.drain(..));
+        let (session, threads) = (self.session, self.threads);
+        self.pipeline.get_or_insert_with(|| Pipeline::start(session, threads, k)).take(k)
     }
 }
 
@@ -266,11 +377,9 @@ impl Iterator for Events<'_> {
             (true, true) => self.session.frame_time_ns(self.next_frame) <= self.session.hall_time_ns(self.next_hall),
         };
         if frame_first {
-            if self.frames.is_empty() {
-                self.refill();
-            }
+            let frame = self.next_frame_result();
             self.next_frame += 1;
-            Some(self.frames.pop_front()?.map(SimEvent::Frame))
+            Some(frame.map(SimEvent::Frame))
         } else {
             let h = self.session.hall(self.next_hall);
             self.next_hall += 1;

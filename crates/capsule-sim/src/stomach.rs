@@ -317,36 +317,26 @@ impl Stomach {
         let mut radius_factor = vec![0f32; MAP_TEXELS];
         let mut albedo = vec![[0f32; 3]; MAP_TEXELS];
         let mut specular = vec![0f32; MAP_TEXELS];
-        {
-            for k in 0..MAP_TEXELS {
-                let u = texel_direction(k);
-                let p = [u.x, u.y, u.z];
-                let phi = u.z.atan2(u.y);
-                // Folds: ridges along the long axis, meandering with low-frequency noise, fading
-                // towards the poles where rugae converge.
-                let warp = 0.8 * fbm(noise_seed ^ 1, p, 1.5, 2);
-                let ridge = 0.5 + 0.5 * (f64::from(spec.fold_count) * phi + fold_phase + warp).sin();
-                let pole_fade = 1.0 - u.x * u.x;
-                let h = spec.fold_depth * (ridge * ridge - 0.33) * pole_fade
-                    + spec.bump_depth * fbm(noise_seed ^ 2, p, 4.0, 3);
-                radius_factor[k] = (1.0 + h) as f32;
-                // Mucosa: large blotches plus fine mottling (the texture optical flow tracks).
-                let blotch = fbm(noise_seed ^ 3, p, 3.0, 3);
-                let mottle = fbm(noise_seed ^ 4, p, 40.0, 3);
-                let hue = fbm(noise_seed ^ 5, p, 2.0, 2);
-                let grain = fbm(noise_seed ^ 7, p, 150.0, 2);
-                let shade = 1.0
-                    + spec.mucosa_variation * (0.5 * blotch + 0.35 * mottle + 0.25 * grain)
-                    + 0.15 * ridge * pole_fade;
-                let rgb = [
-                    spec.mucosa_rgb[0] * shade * (1.0 + 0.08 * hue),
-                    spec.mucosa_rgb[1] * shade * (1.0 - 0.10 * hue),
-                    spec.mucosa_rgb[2] * shade,
-                ];
-                albedo[k] = rgb.map(|c| c.clamp(0.0, 1.0) as f32);
-                specular[k] = (spec.specular * (0.6 + 0.4 * fbm(noise_seed ^ 6, p, 8.0, 2))) as f32;
+        // Texels are independent: the maps are filled in parallel chunks (the same values
+        // whatever the number of threads). The vessels come after, from the sequential rng.
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).clamp(1, 8);
+        let chunk = MAP_TEXELS.div_ceil(threads);
+        std::thread::scope(|scope| {
+            for (c, ((radius, albedo), specular)) in radius_factor
+                .chunks_mut(chunk)
+                .zip(albedo.chunks_mut(chunk))
+                .zip(specular.chunks_mut(chunk))
+                .enumerate()
+            {
+                scope.spawn(move || {
+                    for (i, ((radius, albedo), specular)) in
+                        radius.iter_mut().zip(albedo.iter_mut()).zip(specular.iter_mut()).enumerate()
+                    {
+                        (*radius, *albedo, *specular) = surface_texel(spec, noise_seed, fold_phase, c * chunk + i);
+                    }
+                });
             }
-        }
+        });
         let coverage = vessel_coverage(spec, &mut rng);
         for (k, c) in coverage.iter().enumerate() {
             let w = (spec.vessel_contrast as f32 * c).min(1.0);
@@ -570,6 +560,34 @@ fn ellipsoid_distance(ia: [f32; 3], origin: [f32; 3], dir: [f32; 3]) -> f32 {
     let b = 2.0 * (origin[0] * dir[0] * ia[0] + origin[1] * dir[1] * ia[1] + origin[2] * dir[2] * ia[2]);
     let c = origin[0] * origin[0] * ia[0] + origin[1] * origin[1] * ia[1] + origin[2] * origin[2] * ia[2] - 1.0;
     (-b + (b * b - 4.0 * a * c).max(0.0).sqrt()) / (2.0 * a)
+}
+
+/// Wall radius factor `1 + h`, albedo (before vessels) and specular weight of texel `k`.
+fn surface_texel(spec: &StomachSpec, noise_seed: u64, fold_phase: f64, k: usize) -> (f32, [f32; 3], f32) {
+    let u = texel_direction(k);
+    let p = [u.x, u.y, u.z];
+    let phi = u.z.atan2(u.y);
+    // Folds: ridges along the long axis, meandering with low-frequency noise, fading
+    // towards the poles where rugae converge.
+    let warp = 0.8 * fbm(noise_seed ^ 1, p, 1.5, 2);
+    let ridge = 0.5 + 0.5 * (f64::from(spec.fold_count) * phi + fold_phase + warp).sin();
+    let pole_fade = 1.0 - u.x * u.x;
+    let h = spec.fold_depth * (ridge * ridge - 0.33) * pole_fade + spec.bump_depth * fbm(noise_seed ^ 2, p, 4.0, 3);
+    let radius = (1.0 + h) as f32;
+    // Mucosa: large blotches plus fine mottling (the texture optical flow tracks).
+    let blotch = fbm(noise_seed ^ 3, p, 3.0, 3);
+    let mottle = fbm(noise_seed ^ 4, p, 40.0, 3);
+    let hue = fbm(noise_seed ^ 5, p, 2.0, 2);
+    let grain = fbm(noise_seed ^ 7, p, 150.0, 2);
+    let shade = 1.0 + spec.mucosa_variation * (0.5 * blotch + 0.35 * mottle + 0.25 * grain) + 0.15 * ridge * pole_fade;
+    let rgb = [
+        spec.mucosa_rgb[0] * shade * (1.0 + 0.08 * hue),
+        spec.mucosa_rgb[1] * shade * (1.0 - 0.10 * hue),
+        spec.mucosa_rgb[2] * shade,
+    ];
+    let albedo = rgb.map(|c| c.clamp(0.0, 1.0) as f32);
+    let specular = (spec.specular * (0.6 + 0.4 * fbm(noise_seed ^ 6, p, 8.0, 2))) as f32;
+    (radius, albedo, specular)
 }
 
 /// Unit normals of the wall at every texel (any orientation, the same over a face), from

@@ -36,6 +36,27 @@ fn same_seed_same_bytes_and_events_in_order() {
 }
 
 #[test]
+fn frames_do_not_depend_on_the_thread_count() {
+    let s = Session::new(spec(0.3)).unwrap();
+    let frames = |threads: usize| {
+        s.events(threads)
+            .map(|e| e.unwrap())
+            .filter_map(|e| match e {
+                SimEvent::Frame(f) => Some((f.index, f.jpeg)),
+                SimEvent::Hall(_) => None,
+            })
+            .collect::<Vec<_>>()
+    };
+    let one = frames(1);
+    assert_eq!(one.len(), 9);
+    assert!(one.iter().enumerate().all(|(k, (index, _))| *index == k as u64));
+    assert_eq!(one, frames(2));
+    assert_eq!(one, frames(3));
+    // Stopping early leaves no render thread behind waiting.
+    assert_eq!(s.events(2).take(5).count(), 5);
+}
+
+#[test]
 fn frames_are_lit_textured_and_decodable() {
     for (stomach, camera) in [(0, 0), (2, 1), (4, 3)] {
         let s = Session::new(SessionSpec { stomach, camera, seconds: 1.0, ..SessionSpec::default() }).unwrap();
