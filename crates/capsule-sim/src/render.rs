@@ -164,7 +164,7 @@ impl Renderer {
                 let sigma = read + shot * linear.max(0.0).sqrt();
                 let g = pixel_noise(key, counter0 + 3 * x as u32);
                 let v = (linear + sigma * g).clamp(0.0, 1.0);
-                *code = ((v * GAMMA_STEPS as f32) as u32).min(GAMMA_STEPS as u32) as u16;
+                *code = ((v * GAMMA_STEPS as f32) as i32).min(GAMMA_STEPS as i32) as u16;
             }
         }
         let gamma = gamma_table();

@@ -251,8 +251,9 @@ impl Tap {
         let last = (FACE - 1) as f32;
         let x = (a * scale + (0.5 * FACE as f32 - 0.5)).clamp(0.0, last);
         let y = (b * scale + (0.5 * FACE as f32 - 0.5)).clamp(0.0, last);
-        // Non-negative now, so truncation is floor.
-        let (x0, y0) = (x as u32, y as u32);
+        // Non-negative now, so truncation is floor (through i32, which converts in one
+        // instruction).
+        let (x0, y0) = (x as i32 as u32, y as i32 as u32);
         let last = (FACE - 1) as u32;
         Tap {
             index: face * (FACE * FACE) as u32 + y0 * FACE as u32 + x0,
@@ -296,8 +297,23 @@ pub(crate) struct RowHits {
     pub t: Vec<f32>,
     /// Albedo (3), specular weight (1) and wall normal (3, unnormalized), interpolated.
     pub surface: Vec<[f32; 8]>,
-    /// Map taps of the wall points, and the pixels still searching (scratch).
-    taps: Vec<Tap>,
+    scratch: RowScratch,
+}
+
+/// Per-pixel working arrays of [`Stomach::intersect_row`]: the map taps (structure of arrays),
+/// the first step's values, and the pixels still searching after it.
+#[derive(Debug, Clone, Default)]
+struct RowScratch {
+    index: Vec<u32>,
+    right: Vec<u32>,
+    down: Vec<u32>,
+    fx: Vec<f32>,
+    fy: Vec<f32>,
+    /// |p|^2, |p|^2 / (p^T A p) and the radius factor at p.
+    r2: Vec<f32>,
+    q: Vec<f32>,
+    g: Vec<f32>,
+    searching: Vec<u32>,
     todo: Vec<u32>,
 }
 
@@ -305,6 +321,13 @@ impl RowHits {
     pub fn resize(&mut self, n: usize) {
         self.t.resize(n, 0.0);
         self.surface.resize(n, [0.0; 8]);
+        let s = &mut self.scratch;
+        for v in [&mut s.index, &mut s.right, &mut s.down, &mut s.searching, &mut s.todo] {
+            v.resize(n, 0);
+        }
+        for v in [&mut s.fx, &mut s.fy, &mut s.r2, &mut s.q, &mut s.g] {
+            v.resize(n, 0.0);
+        }
     }
 }
 
@@ -482,44 +505,68 @@ impl Stomach {
     ) {
         let n = dir[0].len();
         out.resize(n);
-        out.taps.resize(n, Tap::default());
-        out.todo.resize(n, 0);
         let ia = self.inv_axes2_f32();
         let oo = origin[0] * origin[0] + origin[1] * origin[1] + origin[2] * origin[2];
         let [dx, dy, dz] = dir;
         let (dx, dy, dz) = (&dx[..n], &dy[..n], &dz[..n]);
+        let s = &mut out.scratch;
+        let t = &mut out.t[..n];
         match (above, above2) {
             (Some(a), Some(b)) => {
-                let (a, b) = (&a[..n], &b[..n]);
-                for i in 0..n {
-                    out.t[i] = 2.0 * a[i] - b[i];
+                for ((t, &a), &b) in t.iter_mut().zip(&a[..n]).zip(&b[..n]) {
+                    *t = 2.0 * a - b;
                 }
             }
-            (Some(a), None) => out.t.copy_from_slice(&a[..n]),
-            _ => out.t.fill(0.0),
+            (Some(a), None) => t.copy_from_slice(&a[..n]),
+            _ => t.fill(0.0),
         }
-        let mut todo = 0;
-        {
-            let (t, taps, list) = (&mut out.t[..n], &mut out.taps[..n], &mut out.todo[..n]);
-            for i in 0..n {
-                let d = [dx[i], dy[i], dz[i]];
-                let start = if t[i] > 0.0 { t[i] } else { ellipsoid_distance(ia, origin, d) };
-                let od = origin[0] * d[0] + origin[1] * d[1] + origin[2] * d[2];
-                let step = self.step(origin, d, od, oo, start);
-                t[i] = if step.converged { start } else { step.next };
-                taps[i] = step.tap;
-                list[todo] = i as u32;
-                todo += usize::from(!step.converged);
+        for (i, t) in t.iter_mut().enumerate() {
+            if *t <= 0.0 {
+                *t = ellipsoid_distance(ia, origin, [dx[i], dy[i], dz[i]]);
             }
         }
-        for &i in &out.todo[..todo] {
-            let i = i as usize;
-            let (t, _, tap) = self.solve_more(origin, [dx[i], dy[i], dz[i]], out.t[i]);
-            out.t[i] = t;
-            out.taps[i] = tap;
+        // The first step of every pixel in passes the compiler can vectorize (no branches, no
+        // lookups), with the map lookups in a scalar pass between them.
+        let (index, right, down) = (&mut s.index[..n], &mut s.right[..n], &mut s.down[..n]);
+        let (fx, fy, r2, q, g) = (&mut s.fx[..n], &mut s.fy[..n], &mut s.r2[..n], &mut s.q[..n], &mut s.g[..n]);
+        for i in 0..n {
+            let p = [origin[0] + t[i] * dx[i], origin[1] + t[i] * dy[i], origin[2] + t[i] * dz[i]];
+            let pp = p[0] * p[0] + p[1] * p[1] + p[2] * p[2];
+            let pap = p[0] * p[0] * ia[0] + p[1] * p[1] * ia[1] + p[2] * p[2] * ia[2];
+            let tap = Tap::at(p);
+            (index[i], right[i], down[i], fx[i], fy[i]) = (tap.index, tap.right, tap.down, tap.fx, tap.fy);
+            r2[i] = pp;
+            q[i] = pp / pap;
         }
-        for (s, tap) in out.surface.iter_mut().zip(&out.taps) {
-            *s = tap.sample_texel(&self.texels);
+        for i in 0..n {
+            let tap = Tap { index: index[i], right: right[i], down: down[i], fx: fx[i], fy: fy[i] };
+            g[i] = tap.sample(&self.radius_factor);
+        }
+        let searching = &mut s.searching[..n];
+        for i in 0..n {
+            let wall2 = q[i] * g[i] * g[i];
+            let gap = r2[i] - wall2;
+            let converged = gap * gap < 1.6e-9 * wall2 || r2[i] < 1e-18;
+            let od = origin[0] * dx[i] + origin[1] * dy[i] + origin[2] * dz[i];
+            let next = -od + (od * od - oo + wall2).max(0.0).sqrt();
+            t[i] = if converged { t[i] } else { next };
+            searching[i] = u32::from(!converged);
+        }
+        let list = &mut s.todo[..n];
+        let mut todo = 0;
+        for (i, &more) in searching.iter().enumerate() {
+            list[todo] = i as u32;
+            todo += more as usize;
+        }
+        for &i in &list[..todo] {
+            let i = i as usize;
+            let (ti, _, tap) = self.solve_more(origin, [dx[i], dy[i], dz[i]], t[i]);
+            t[i] = ti;
+            (index[i], right[i], down[i], fx[i], fy[i]) = (tap.index, tap.right, tap.down, tap.fx, tap.fy);
+        }
+        for (i, surface) in out.surface[..n].iter_mut().enumerate() {
+            let tap = Tap { index: index[i], right: right[i], down: down[i], fx: fx[i], fy: fy[i] };
+            *surface = tap.sample_texel(&self.texels);
         }
     }
 
