@@ -164,7 +164,10 @@ impl Renderer {
                 let sigma = read + shot * linear.max(0.0).sqrt();
                 let g = pixel_noise(key, counter0 + 3 * x as u32);
                 let v = (linear + sigma * g).clamp(0.0, 1.0);
-                *code = ((v * GAMMA_STEPS as f32) as i32).min(GAMMA_STEPS as i32) as u16;
+                // Rounded to the nearest table entry through the float format (2^23 + v, for
+                // 0 <= v <= 1): a saturating `as` conversion would not vectorize.
+                let code_bits = (v * GAMMA_STEPS as f32 + 8_388_608.0).to_bits().wrapping_sub(0x4B00_0000);
+                *code = code_bits.min(GAMMA_STEPS as u32) as u16;
             }
         }
         let gamma = gamma_table();

@@ -251,9 +251,7 @@ impl Tap {
         let last = (FACE - 1) as f32;
         let x = (a * scale + (0.5 * FACE as f32 - 0.5)).clamp(0.0, last);
         let y = (b * scale + (0.5 * FACE as f32 - 0.5)).clamp(0.0, last);
-        // Non-negative now, so truncation is floor (through i32, which converts in one
-        // instruction).
-        let (x0, y0) = (x as i32 as u32, y as i32 as u32);
+        let (x0, y0) = (floor_small(x), floor_small(y));
         let last = (FACE - 1) as u32;
         Tap {
             index: face * (FACE * FACE) as u32 + y0 * FACE as u32 + x0,
@@ -288,6 +286,15 @@ impl Tap {
         }
         out
     }
+}
+
+/// For `0 <= x < 2^22`: `floor(x)`, or `x - 1` when `x` is an integer (the bilinear weights
+/// then put all of the weight on the right-hand texel, the same sample). Through the float
+/// format's rounding rather than a conversion instruction: Rust's saturating `as` conversions do
+/// not vectorize on baseline x86-64.
+#[inline(always)]
+pub(crate) fn floor_small(x: f32) -> u32 {
+    ((x - 0.5).max(0.0) + 8_388_608.0).to_bits().wrapping_sub(0x4B00_0000)
 }
 
 /// One image row's wall points, structure of arrays; see [`Stomach::intersect_row`].
