@@ -54,6 +54,7 @@ fn main() -> anyhow::Result<()> {
                         axis: [0.6, 0.0, 0.8],
                         valid: rng.next_f64() > 0.2,
                         dt_s: 0.01,
+                        camera_position_m: Some([0, 1, 2].map(|i| s.pose[i] + ((rng.next_f64() - 0.5) * 0.004) as f32)),
                     })
                     .collect();
                 let feeds = json!({
@@ -66,6 +67,9 @@ fn main() -> anyhow::Result<()> {
                 model.step_magnetic(&mut batch)?;
                 for (r, m) in refs.iter_mut().zip(&inputs) {
                     reference::magnetic_step(&weights, &m.to_values().map(f64::from), r)?;
+                    if let (true, Some(p)) = (m.valid, m.camera_position_m) {
+                        r.anchor = [f64::from(p[0]), f64::from(p[1]), f64::from(p[2]), 1.0];
+                    }
                 }
                 cases.push(json!({
                     "graph": "magnetic.onnx",
@@ -91,6 +95,7 @@ fn main() -> anyhow::Result<()> {
             feeds.insert("pose".into(), tensor(&[SESSIONS, 7], states.iter().flat_map(|s| f32s(&s.pose))));
             if variant == Variant::Fusion {
                 feeds.insert("mag_h".into(), tensor(&[SESSIONS, hm], states.iter().flat_map(|s| f32s(&s.mag_h))));
+                feeds.insert("anchor".into(), tensor(&[SESSIONS, 4], states.iter().flat_map(|s| f32s(&s.anchor))));
             }
             feeds.insert("core_h".into(), tensor(&[SESSIONS, hc], states.iter().flat_map(|s| f32s(&s.core_h))));
             feeds.insert("core_c".into(), tensor(&[SESSIONS, hc], states.iter().flat_map(|s| f32s(&s.core_c))));
@@ -99,6 +104,7 @@ fn main() -> anyhow::Result<()> {
             for (r, f) in refs.iter_mut().zip(&flows) {
                 let bins: Vec<f64> = f.iter().map(|&b| f64::from(b)).collect();
                 reference::core_step(&weights, &bins, r)?;
+                r.anchor[3] = 0.0;
             }
             cases.push(json!({
                 "graph": "fusion.onnx",

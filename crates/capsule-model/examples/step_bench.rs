@@ -92,6 +92,7 @@ fn main() -> anyhow::Result<()> {
                                 axis: [0.0, 0.6, 0.8],
                                 valid: i % 7 != 0,
                                 dt_s: 0.01,
+                                camera_position_m: Some([0.001, -0.0092, 0.0714]),
                             };
                             (s, m)
                         })

@@ -14,7 +14,7 @@ use crate::weights::{NetConfig, Normalization, Variant, Weights};
 use crate::{ModelError, Result};
 
 /// Manifest format written and accepted.
-pub const MANIFEST_FORMAT: u32 = 1;
+pub const MANIFEST_FORMAT: u32 = 2;
 /// File name of the manifest inside a bundle.
 pub const MANIFEST_FILE: &str = "manifest.json";
 /// Largest manifest read, bytes.

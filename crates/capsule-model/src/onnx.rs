@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use tract_onnx::pb;
 
-use crate::weights::{LstmWeights, MAGNETIC_LEN, NetConfig, POSE_LEN, Variant, Weights};
+use crate::weights::{ANCHOR_LEN, LstmWeights, MAGNETIC_LEN, NetConfig, POSE_LEN, Variant, Weights};
 use crate::{ModelError, Result};
 
 /// ONNX operator set the graphs use.
@@ -90,7 +90,7 @@ pub struct GraphIo {
 }
 
 /// Inputs and outputs of `fusion.onnx` for `config` (`docs/model.md`), in graph order:
-/// `flow, pose, [mag_h,] core_h, core_c` -> `pose_out, core_h_out, core_c_out`.
+/// `flow, pose, [mag_h, anchor,] core_h, core_c` -> `pose_out, core_h_out, core_c_out`.
 pub fn fusion_io(config: &NetConfig) -> GraphIo {
     let mut inputs = vec![
         TensorSpec::batched("flow", &[2, config.flow_height, config.flow_width]),
@@ -98,6 +98,7 @@ pub fn fusion_io(config: &NetConfig) -> GraphIo {
     ];
     if config.variant == Variant::Fusion {
         inputs.push(TensorSpec::batched("mag_h", &[config.magnetic_hidden]));
+        inputs.push(TensorSpec::batched("anchor", &[ANCHOR_LEN]));
     }
     inputs.push(TensorSpec::batched("core_h", &[config.core_hidden]));
     inputs.push(TensorSpec::batched("core_c", &[config.core_hidden]));
@@ -217,7 +218,18 @@ fn fusion_model(w: &Weights, magnetic_sha: Option<&str>) -> pb::ModelProto {
     let qw = g.slice(&q, 0, 1);
     let qv = g.slice(&q, 1, 4);
     let rt = g.rotate(&qw, &qv, &t, false);
-    let p_out = g.op("Add", &[&p, &rt]);
+    let mut p_out = g.op("Add", &[&p, &rt]);
+    // 9. Magnetic anchor (fusion): p' += sigmoid(gain(h')) * fresh * (anchor - p').
+    if let (Variant::Fusion, Some(gain)) = (c.variant, &w.gain) {
+        let logit = g.linear("gain", &h, &gain.weight.data, &gain.bias.data, 1);
+        let k = g.op("Sigmoid", &[&logit]);
+        let fresh = g.slice("anchor", 3, 4);
+        let k = g.op("Mul", &[&k, &fresh]);
+        let a = g.slice("anchor", 0, 3);
+        let d = g.op("Sub", &[&a, &p_out]);
+        let kd = g.op("Mul", &[&k, &d]);
+        p_out = g.op("Add", &[&p_out, &kd]);
+    }
     let (ow, ov) = g.quat_mul(&qw, &qv, &q_inc_w, &q_inc_v);
     let q_out = g.op_attrs("Concat", &[&ow, &ov], vec![attr_int("axis", 1)]);
     let sq = g.op("Mul", &[&q_out, &q_out]);

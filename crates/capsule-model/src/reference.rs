@@ -3,7 +3,7 @@
 //! tract. Tests compare the graphs against it; the trainer can compare burn against it.
 
 use crate::error::InputError;
-use crate::weights::{LstmWeights, MAGNETIC_LEN, POSE_LEN, Tensor, Variant, Weights};
+use crate::weights::{ANCHOR_LEN, LstmWeights, MAGNETIC_LEN, POSE_LEN, Tensor, Variant, Weights};
 use crate::{ModelError, Result};
 
 /// A session's state for the reference forward.
@@ -15,6 +15,9 @@ pub struct ReferenceState {
     pub mag_c: Vec<f64>,
     pub core_h: Vec<f64>,
     pub core_c: Vec<f64>,
+    /// The core step's `anchor` input (fusion variant): camera position from a magnetic fit
+    /// (3) and whether it is fresh (1 or 0). The caller sets it; the steps do not change it.
+    pub anchor: [f64; ANCHOR_LEN],
 }
 
 impl ReferenceState {
@@ -29,7 +32,14 @@ impl ReferenceState {
                 *v /= n;
             }
         }
-        Self { pose, mag_h: vec![0.0; hm], mag_c: vec![0.0; hm], core_h: vec![0.0; hc], core_c: vec![0.0; hc] }
+        Self {
+            pose,
+            mag_h: vec![0.0; hm],
+            mag_c: vec![0.0; hm],
+            core_h: vec![0.0; hc],
+            core_c: vec![0.0; hc],
+            anchor: [0.0; ANCHOR_LEN],
+        }
     }
 }
 
@@ -92,7 +102,8 @@ pub fn magnetic_step(weights: &Weights, magnetic: &[f64; MAGNETIC_LEN], state: &
 }
 
 /// One core step on planar flow bin indices (`2 * H * W`, x plane then y plane): updates
-/// `state.pose`, `state.core_h`, `state.core_c`. The weights are validated first.
+/// `state.pose`, `state.core_h`, `state.core_c` (reading `state.anchor` for the fusion
+/// variant). The weights are validated first.
 pub fn core_step(weights: &Weights, flow_bins: &[f64], state: &mut ReferenceState) -> Result<()> {
     check(weights, state)?;
     let c = &weights.config;
@@ -136,7 +147,15 @@ pub fn core_step(weights: &Weights, flow_bins: &[f64], state: &mut ReferenceStat
 
     // 7-8. Exponential and composition.
     let (t, q_inc) = exp_se3(&rho, &omega);
-    state.pose = compose(&state.pose, &t, &q_inc);
+    let mut pose = compose(&state.pose, &t, &q_inc);
+    // 9. Magnetic anchor (fusion variant).
+    if let (Variant::Fusion, Some(gain)) = (c.variant, &weights.gain) {
+        let k = sigmoid(linear(&gain.weight, &gain.bias, &hn)[0]) * state.anchor[3];
+        for i in 0..3 {
+            pose[i] += k * (state.anchor[i] - pose[i]);
+        }
+    }
+    state.pose = pose;
     state.core_h = hn;
     state.core_c = cn;
     Ok(())

@@ -14,7 +14,7 @@ use tract_onnx::prelude::*;
 use crate::bundle::{Bundle, BundleMeta, Manifest, build_manifest};
 use crate::error::InputError;
 use crate::onnx::{self, Dim, FUSION_FILE, GraphIo, MAGNETIC_FILE};
-use crate::weights::{MAGNETIC_LEN, NetConfig, POSE_LEN, Variant, Weights};
+use crate::weights::{ANCHOR_LEN, MAGNETIC_LEN, NetConfig, POSE_LEN, Variant, Weights};
 use crate::{ModelError, Result};
 
 /// Batch sizes planned by default.
@@ -158,6 +158,11 @@ pub struct State {
     /// Core LSTM state.
     pub core_h: Vec<f32>,
     pub core_c: Vec<f32>,
+    /// The magnetic anchor the next core step uses (fusion variant, `docs/model.md` step 9):
+    /// the camera position of the latest valid fit (3, metres, world), then 1 if a valid fit
+    /// with a camera position arrived since the previous core step, else 0. Set by
+    /// [`Model::step_magnetic`]; the fresh flag is cleared by [`Model::step_core`].
+    pub anchor: [f32; ANCHOR_LEN],
 }
 
 /// One magnetic sample for [`Model::step_magnetic`] (`docs/model.md`, `magnetic.onnx`).
@@ -171,12 +176,15 @@ pub struct MagneticInput {
     pub valid: bool,
     /// Seconds since the previous magnetic sample (0 for the first); clamped to [0, 1].
     pub dt_s: f32,
+    /// The camera position this fit implies through the hand-eye calibration (metres, world),
+    /// for the magnetic anchor; `None` leaves the anchor as it is.
+    pub camera_position_m: Option<[f32; 3]>,
 }
 
 impl MagneticInput {
     /// A sample whose fit failed.
     pub fn invalid(dt_s: f32) -> Self {
-        Self { position_m: [0.0; 3], axis: [0.0; 3], valid: false, dt_s }
+        Self { position_m: [0.0; 3], axis: [0.0; 3], valid: false, dt_s, camera_position_m: None }
     }
 
     /// The graph's 8 input values: position, axis (zeros if invalid), valid, clamped dt.
@@ -201,7 +209,12 @@ impl MagneticInput {
             });
         }
         if self.valid {
-            for (what, values) in [("magnetic.position_m", &self.position_m), ("magnetic.axis", &self.axis)] {
+            let camera = self.camera_position_m.unwrap_or_default();
+            for (what, values) in [
+                ("magnetic.position_m", &self.position_m),
+                ("magnetic.axis", &self.axis),
+                ("magnetic.camera_position_m", &camera),
+            ] {
                 if let Some(i) = values.iter().position(|v| !v.is_finite()) {
                     return Err(InputError::NonFinite { session, what, index: i, value: f64::from(values[i]) });
                 }
@@ -387,6 +400,7 @@ impl Model {
             mag_c: vec![0.0; hm],
             core_h: vec![0.0; c.core_hidden],
             core_c: vec![0.0; c.core_hidden],
+            anchor: [0.0; ANCHOR_LEN],
         })
     }
 
@@ -402,7 +416,8 @@ impl Model {
     }
 
     /// One magnetic step for every session of the batch: updates `mag_h` and `mag_c` from the
-    /// sample and the session's current pose. Everything is checked before anything runs: on
+    /// sample and the session's current pose, and the anchor from a valid sample's camera
+    /// position. Everything is checked before anything runs: on
     /// an error (naming the batch index) no state has changed.
     pub fn step_magnetic(&self, batch: &mut [(&mut State, MagneticInput)]) -> Result<()> {
         let plans = self.inner.magnetic.as_ref().ok_or(InputError::NoMagneticGraph { variant: self.variant() })?;
@@ -435,9 +450,12 @@ impl Model {
             let outputs = plan.run(inputs).map_err(|e| ModelError::tract("running magnetic.onnx", e))?;
             let h_out = output(&outputs, 0, n * hm)?;
             let c_out = output(&outputs, 1, n * hm)?;
-            for (k, (state, _)) in chunk.iter_mut().enumerate() {
+            for (k, (state, input)) in chunk.iter_mut().enumerate() {
                 state.mag_h.copy_from_slice(&h_out[k * hm..(k + 1) * hm]);
                 state.mag_c.copy_from_slice(&c_out[k * hm..(k + 1) * hm]);
+                if let (true, Some(p)) = (input.valid, input.camera_position_m) {
+                    state.anchor = [p[0], p[1], p[2], 1.0];
+                }
             }
             start += n;
         }
@@ -445,7 +463,7 @@ impl Model {
     }
 
     /// One core step for every session of the batch: the new pose goes to `state.pose` (and
-    /// the core state is updated). Everything is checked before anything runs: on an error
+    /// the core state is updated; the anchor's fresh flag is cleared). Everything is checked before anything runs: on an error
     /// (naming the batch index) no state has changed.
     pub fn step_core(&self, batch: &mut [(&mut State, Flow<'_>)]) -> Result<()> {
         let c = self.config().clone();
@@ -463,12 +481,14 @@ impl Model {
             let mut flow = Vec::with_capacity(n * c.flow_len());
             let mut pose = Vec::with_capacity(n * POSE_LEN);
             let mut mag_h = Vec::with_capacity(n * hm);
+            let mut anchor = Vec::with_capacity(n * ANCHOR_LEN);
             let mut h = Vec::with_capacity(n * hc);
             let mut cc = Vec::with_capacity(n * hc);
             for (state, f) in chunk.iter() {
                 f.write_planar(&mut flow);
                 pose.extend_from_slice(&state.pose);
                 mag_h.extend_from_slice(&state.mag_h);
+                anchor.extend_from_slice(&state.anchor);
                 h.extend_from_slice(&state.core_h);
                 cc.extend_from_slice(&state.core_c);
             }
@@ -476,6 +496,7 @@ impl Model {
                 tvec![tensor(&[n, 2, c.flow_height, c.flow_width], &flow)?, tensor(&[n, POSE_LEN], &pose)?,];
             if fusion {
                 inputs.push(tensor(&[n, hm], &mag_h)?);
+                inputs.push(tensor(&[n, ANCHOR_LEN], &anchor)?);
             }
             inputs.push(tensor(&[n, hc], &h)?);
             inputs.push(tensor(&[n, hc], &cc)?);
@@ -487,6 +508,7 @@ impl Model {
                 state.pose.copy_from_slice(&pose_out[k * POSE_LEN..(k + 1) * POSE_LEN]);
                 state.core_h.copy_from_slice(&h_out[k * hc..(k + 1) * hc]);
                 state.core_c.copy_from_slice(&c_out[k * hc..(k + 1) * hc]);
+                state.anchor[3] = 0.0;
             }
             start += n;
         }
@@ -510,8 +532,13 @@ impl Model {
         if let Some(i) = state.pose.iter().position(|v| !v.is_finite()) {
             return Err(InputError::NonFinite { session, what: "pose", index: i, value: f64::from(state.pose[i]) });
         }
-        let parts: [(&'static str, &[f32]); 4] =
-            [("mag_h", &state.mag_h), ("mag_c", &state.mag_c), ("core_h", &state.core_h), ("core_c", &state.core_c)];
+        let parts: [(&'static str, &[f32]); 5] = [
+            ("mag_h", &state.mag_h),
+            ("mag_c", &state.mag_c),
+            ("core_h", &state.core_h),
+            ("core_c", &state.core_c),
+            ("anchor", &state.anchor),
+        ];
         for (what, values) in parts {
             if let Some(i) = values.iter().position(|v| !v.is_finite()) {
                 return Err(InputError::NonFinite { session, what, index: i, value: f64::from(values[i]) });

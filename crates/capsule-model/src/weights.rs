@@ -102,6 +102,10 @@ pub const POSE_FEATURES: usize = 7;
 pub const MAGNETIC_FEATURES: usize = 8;
 /// Values of a pose: position (x, y, z), metres, then quaternion (w, x, y, z).
 pub const POSE_LEN: usize = 7;
+/// Values of the magnetic anchor input of `fusion.onnx` (fusion variant): the camera position a
+/// magnetic fit implies (3, metres, world) and whether a valid fit arrived since the previous
+/// core step (1 or 0).
+pub const ANCHOR_LEN: usize = 4;
 /// Values of a raw magnetic input: magnet position (3, metres, world), axis (3, unit, world),
 /// valid (0 or 1), seconds since the previous magnetic sample.
 pub const MAGNETIC_LEN: usize = 8;
@@ -197,6 +201,10 @@ pub struct Weights {
     pub core: LstmWeights,
     /// Core hidden state to the 6-D increment (translation 3, rotation 3).
     pub head: Linear,
+    /// Core hidden state to the magnetic anchor's gain logit (`[1, core_hidden]`, `[1]`);
+    /// `None` for the DVO variant (`docs/model.md`, step 9).
+    #[serde(default)]
+    pub gain: Option<Linear>,
 }
 
 /// Largest accepted flow input side, pixels (bounds the memory a manifest can ask for).
@@ -351,14 +359,27 @@ impl Weights {
         self.core.check("core", c.core_input(), c.core_hidden)?;
         self.head.weight.check("head.weight", &[6, c.core_hidden])?;
         self.head.bias.check("head.bias", &[6])?;
+        match (c.variant, &self.gain) {
+            (Variant::Fusion, Some(g)) => {
+                g.weight.check("gain.weight", &[1, c.core_hidden])?;
+                g.bias.check("gain.bias", &[1])?;
+            }
+            (Variant::Fusion, None) => {
+                return Err(crate::ModelError::weights("gain", "missing: the fusion variant needs the anchor gain"));
+            }
+            (Variant::Dvo, Some(_)) => {
+                return Err(crate::ModelError::weights("gain", "present, but the DVO variant has no magnetic anchor"));
+            }
+            (Variant::Dvo, None) => {}
+        }
         Ok(())
     }
 
     /// Deterministic random weights for `config` (same seed, same weights, on every machine):
     /// convolutions and the feature layer He-uniform (`±sqrt(6 / fan_in)`, they feed ReLUs),
     /// LSTMs uniform `±1/sqrt(H)` with the forget-gate bias at 1, the head uniform
-    /// `±0.1/sqrt(H)` with zero bias (small first increments). Biases of the other layers are
-    /// uniform `±1/sqrt(fan_in)`.
+    /// `±0.1/sqrt(H)` with zero bias (small first increments), the anchor gain likewise (a gain
+    /// near 0.5). Biases of the other layers are uniform `±1/sqrt(fan_in)`.
     pub fn random(config: NetConfig, normalization: Normalization, seed: u64) -> Result<Weights, crate::ModelError> {
         config.validate()?;
         normalization.validate()?;
@@ -400,7 +421,14 @@ impl Weights {
             weight: uniform(&[6, config.core_hidden], 0.1 / (config.core_hidden as f64).sqrt()),
             bias: Tensor::zeros(&[6]),
         };
-        let weights = Weights { config, normalization, convs, feature, magnetic, core, head };
+        let gain = match config.variant {
+            Variant::Fusion => Some(Linear {
+                weight: uniform(&[1, config.core_hidden], 0.1 / (config.core_hidden as f64).sqrt()),
+                bias: Tensor::zeros(&[1]),
+            }),
+            Variant::Dvo => None,
+        };
+        let weights = Weights { config, normalization, convs, feature, magnetic, core, head, gain };
         weights.validate()?;
         Ok(weights)
     }

@@ -53,7 +53,13 @@ fn step_once(model: &Model) -> State7 {
     let c = model.config().clone();
     let mut s = model.new_state([0.01, 0.02, 0.08, 1.0, 0.0, 0.0, 0.0]).unwrap();
     if model.variant() == Variant::Fusion {
-        let m = MagneticInput { position_m: [0.012, 0.02, 0.081], axis: [0.0, 0.0, 1.0], valid: true, dt_s: 0.01 };
+        let m = MagneticInput {
+            position_m: [0.012, 0.02, 0.081],
+            axis: [0.0, 0.0, 1.0],
+            valid: true,
+            dt_s: 0.01,
+            camera_position_m: Some([0.012, 0.02, 0.093]),
+        };
         model.step_magnetic(&mut [(&mut s, m)]).unwrap();
     }
     let flow: Vec<u16> = (0..c.flow_len()).map(|i| (500 + i % 30) as u16).collect();
@@ -288,7 +294,13 @@ fn bad_inputs_are_refused_and_leave_state_unchanged() {
     let wide = vec![2000u32; c.flow_len()];
     assert!(model.step_core(&mut [(&mut a, Flow::InterleavedU32(&wide))]).is_err());
 
-    let m = MagneticInput { position_m: [f32::NAN, 0.0, 0.0], axis: [0.0, 0.0, 1.0], valid: true, dt_s: 0.01 };
+    let m = MagneticInput {
+        position_m: [f32::NAN, 0.0, 0.0],
+        axis: [0.0, 0.0, 1.0],
+        valid: true,
+        dt_s: 0.01,
+        camera_position_m: None,
+    };
     let err = model.step_magnetic(&mut [(&mut a, m)]).unwrap_err();
     assert!(matches!(err, ModelError::Input(InputError::NonFinite { what: "magnetic.position_m", .. })), "{err}");
     // An invalid sample's values are ignored, so a NaN there is fine.

@@ -55,6 +55,7 @@ fn random_magnetic(rng: &mut SplitMix64, pose: &[f32; 7]) -> MagneticInput {
         axis: a.map(|v| (v / n) as f32),
         valid: true,
         dt_s: (0.005 + rng.next_f64() * 0.01) as f32,
+        camera_position_m: Some([0, 1, 2].map(|i| pose[i] + ((rng.next_f64() - 0.5) * 0.006) as f32)),
     }
 }
 
@@ -82,6 +83,7 @@ fn state_diff(s: &State, r: &ReferenceState) -> f64 {
         max_scaled_diff(&s.mag_c, &r.mag_c),
         max_diff(&s.core_h, &r.core_h),
         max_scaled_diff(&s.core_c, &r.core_c),
+        max_diff(&s.anchor, &r.anchor),
     ]
     .into_iter()
     .fold(0.0, f64::max)
@@ -113,6 +115,9 @@ fn chained(weights: &Weights, sessions: usize, steps: usize, seed: u64) -> f64 {
                 model.step_magnetic(&mut batch).unwrap();
                 for (r, m) in refs.iter_mut().zip(&inputs) {
                     reference::magnetic_step(weights, &magnetic_values(m), r).unwrap();
+                    if let (true, Some(p)) = (m.valid, m.camera_position_m) {
+                        r.anchor = [f64::from(p[0]), f64::from(p[1]), f64::from(p[2]), 1.0];
+                    }
                 }
                 for (s, r) in states.iter().zip(&refs) {
                     worst = worst.max(state_diff(s, r));
@@ -126,6 +131,7 @@ fn chained(weights: &Weights, sessions: usize, steps: usize, seed: u64) -> f64 {
         for (r, f) in refs.iter_mut().zip(&flows) {
             let bins: Vec<f64> = f.iter().map(|&b| f64::from(b)).collect();
             reference::core_step(weights, &bins, r).unwrap();
+            r.anchor[3] = 0.0;
         }
         for (s, r) in states.iter().zip(&refs) {
             worst = worst.max(state_diff(s, r));
@@ -341,4 +347,50 @@ fn reference_refuses_mismatched_inputs() {
     let dvo = Weights::random(small_config(Variant::Dvo), Normalization::default(), 1).unwrap();
     let mut d = ReferenceState::new(&dvo, [0.0, 0.0, 0.08, 1.0, 0.0, 0.0, 0.0]);
     assert!(reference::magnetic_step(&dvo, &[0.0; 8], &mut d).is_err());
+}
+
+/// The magnetic anchor: with the gain saturated open the core step lands on the fresh anchor's
+/// position, saturated shut (or with no fresh anchor) it ignores it; in between it moves the
+/// pose part of the way, as the reference does.
+#[test]
+fn the_anchor_gain_blends_the_pose_toward_the_fresh_magnetic_position() {
+    let base = Weights::random(small_config(Variant::Fusion), Normalization::default(), 5).unwrap();
+    let with_gain = |bias: f32| {
+        let mut w = base.clone();
+        let g = w.gain.as_mut().unwrap();
+        g.bias.data[0] = bias;
+        g.weight.data.iter_mut().for_each(|v| *v = 0.0);
+        Model::from_weights(&w, &RuntimeOptions::default()).unwrap()
+    };
+    let mut rng = SplitMix64(3);
+    let flow = random_flow(&mut rng, &base.config);
+    let pose = [0.01, -0.02, 0.09, 1.0, 0.0, 0.0, 0.0];
+    let target = [0.03f32, 0.01, 0.07];
+    let fit = MagneticInput {
+        position_m: [0.03, 0.01, 0.06],
+        axis: [0.0, 0.0, 1.0],
+        valid: true,
+        dt_s: 0.01,
+        camera_position_m: Some(target),
+    };
+    let run = |model: &Model, input: MagneticInput| {
+        let mut s = model.new_state(pose).unwrap();
+        model.step_magnetic(&mut [(&mut s, input)]).unwrap();
+        model.step_core(&mut [(&mut s, Flow::PlanarU16(&flow))]).unwrap();
+        assert_eq!(s.anchor[3], 0.0, "the core step consumes the fresh anchor");
+        s.pose
+    };
+    let open = run(&with_gain(30.0), fit);
+    for i in 0..3 {
+        assert!((open[i] - target[i]).abs() < 1e-6, "open gain: {open:?} vs {target:?}");
+    }
+    let shut = run(&with_gain(-30.0), fit);
+    let stale = run(&with_gain(30.0), MagneticInput { valid: false, ..fit });
+    let dist = |p: &[f32; 7]| (0..3).map(|i| (p[i] - target[i]).powi(2)).sum::<f32>().sqrt();
+    assert!(dist(&shut) > 0.01 && dist(&stale) > 0.01, "shut {shut:?}, stale {stale:?}");
+    let half = run(&with_gain(0.0), fit);
+    for i in 0..3 {
+        let mid = 0.5 * (shut[i] + target[i]);
+        assert!((half[i] - mid).abs() < 1e-5, "half gain: {} vs {mid}", half[i]);
+    }
 }

@@ -88,8 +88,15 @@ impl MagneticRig {
     /// The default rig: the 8x8 Hall grid of `capsule-magnetics` (20 mm pitch, plane z = 0,
     /// z-axis sensors, full scale 10 mT), four coils beside the patient at the stomach's height
     /// (2 A*m^2 per ampere, axes towards the centre, currents up to 1.5 A at 0.3-1.1 Hz), a
-    /// geomagnetic background of (20, 5, -43) uT, 0.3 uT noise, 0.1 uT ADC step, 100 Hz, and the
+    /// geomagnetic background of (20, 5, -43) uT, 2 uT noise, 0.1 uT ADC step, 100 Hz, and the
     /// default magnet 12 mm behind the lens along the capsule axis.
+    ///
+    /// The noise is chosen so that the magnetic-only error is of the order the fusion paper's
+    /// magnetic method reports for its Hall array (Son, Yim and Sitti 2016: 2.1 +- 0.8 mm,
+    /// 6.7 +- 4.3 deg within 5 cm): with 2 uT the magloc service's defaults give about 0.9 mm RMS
+    /// and flag about 13 % of the fits (weak field far from the array) on the simulated
+    /// trajectories (`cargo run --release -p capsule-magloc-service --example noise_sweep`).
+    /// The simulated error is white noise only (no model mismatch), hence below the paper's.
     pub fn default_with_seed(seed: u64) -> Self {
         let mut rng = Rng::new(seed ^ 0xC011);
         let coil_positions = [
@@ -117,7 +124,7 @@ impl MagneticRig {
             background_t: Vector3::new(20e-6, 5e-6, -43e-6),
             magnet: MagnetSpec::DEFAULT,
             camera_from_magnet: Pose::from_parts(Translation3::new(0.0, 0.0, -0.012), UnitQuaternion::identity()),
-            noise_t: 0.3e-6,
+            noise_t: 2.0e-6,
             lsb_t: 0.1e-6,
             rate_hz: 100.0,
         }

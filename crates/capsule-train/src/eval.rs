@@ -91,12 +91,13 @@ pub fn run_bundle(model: &Model, s: &Prepared, policy: InitialPose) -> Result<Ve
     for k in 1..s.keyframes() {
         if fusion {
             let (lo, hi) = s.mag_range[k];
-            for v in &s.magnetic[lo..hi] {
+            for (v, camera) in s.magnetic[lo..hi].iter().zip(&s.camera[lo..hi]) {
                 let input = MagneticInput {
                     position_m: [v[0], v[1], v[2]],
                     axis: [v[3], v[4], v[5]],
                     valid: v[6] > 0.5,
                     dt_s: v[7],
+                    camera_position_m: *camera,
                 };
                 model.step_magnetic(&mut [(&mut state, input)]).map_err(err)?;
             }

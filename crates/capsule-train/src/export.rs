@@ -12,7 +12,7 @@ use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 use capsule_model::bundle::{BundleMeta, ExportCheck, Metrics as ManifestMetrics, TrainingInfo, write_bundle};
 use capsule_model::runtime::{Flow, MagneticInput, Model, RuntimeOptions, State};
-use capsule_model::weights::{MAGNETIC_LEN, POSE_LEN};
+use capsule_model::weights::{ANCHOR_LEN, MAGNETIC_LEN, POSE_LEN};
 use capsule_model::{Variant, Weights};
 
 use crate::TrainError;
@@ -33,8 +33,11 @@ const REAL_STEPS: usize = 40;
 /// Real sessions compared.
 const REAL_SESSIONS: usize = 2;
 
+/// One magnetic input of a check: the graph's raw values and the camera position for the
+/// anchor (`None`: not given).
+type Sample = ([f32; MAGNETIC_LEN], Option<[f32; 3]>);
 /// Chained steps of a check: per step, each session's magnetic inputs and its planar flow.
-type Steps = Vec<(Vec<Vec<[f32; MAGNETIC_LEN]>>, Vec<Vec<f32>>)>;
+type Steps = Vec<(Vec<Vec<Sample>>, Vec<Vec<f32>>)>;
 
 /// Result of the export check.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -95,6 +98,8 @@ fn chained(
         initial.iter().map(|p| tract.new_state(*p)).collect::<Result<_, _>>().map_err(model_err)?;
     let pose0 = matrix(initial.iter().flatten().copied().collect(), n, POSE_LEN, device);
     let mut burn = NetState::zeros(net, pose0);
+    // The anchor as `capsule_model::State` keeps it, mirrored for burn.
+    let mut anchors = vec![[0f32; ANCHOR_LEN]; n];
     for (magnetic, flows) in steps {
         // Magnetic samples: the k-th sample of every session at once.
         let count = magnetic.iter().map(Vec::len).max().unwrap_or(0);
@@ -103,7 +108,13 @@ fn chained(
                 if magnetic.iter().any(|m| m.len() <= k) {
                     return Err(TrainError::Internal("the export check needs equal sample counts".into()));
                 }
-                let raw: Vec<f32> = magnetic.iter().flat_map(|m| m[k]).collect();
+                let raw: Vec<f32> = magnetic.iter().flat_map(|m| m[k].0).collect();
+                for (a, m) in anchors.iter_mut().zip(magnetic) {
+                    if let ((v, Some(p)), true) = (m[k], m[k].0[6] > 0.5) {
+                        let _ = v;
+                        *a = [p[0], p[1], p[2], 1.0];
+                    }
+                }
                 let (h, c) = net.magnetic_step(
                     matrix(raw, n, MAGNETIC_LEN, device),
                     &burn.pose,
@@ -114,12 +125,13 @@ fn chained(
                     .iter_mut()
                     .zip(magnetic)
                     .map(|(s, m)| {
-                        let v = m[k];
+                        let (v, camera) = m[k];
                         let input = MagneticInput {
                             position_m: [v[0], v[1], v[2]],
                             axis: [v[3], v[4], v[5]],
                             valid: v[6] > 0.5,
                             dt_s: v[7],
+                            camera_position_m: camera,
                         };
                         (s, input)
                     })
@@ -138,7 +150,12 @@ fn chained(
             burn::tensor::TensorData::new(flow_values, vec![n, 2, cfg.flow_height, cfg.flow_width]),
             device,
         );
-        let (pose, h, c) = net.core_step(flow, &burn.pose, burn.mag_h.as_ref(), burn.core_h, burn.core_c, None);
+        let anchor = matrix(anchors.iter().flatten().copied().collect(), n, ANCHOR_LEN, device);
+        let (pose, h, c) =
+            net.core_step(flow, &burn.pose, burn.mag_h.as_ref(), Some(&anchor), burn.core_h, burn.core_c, None);
+        for a in &mut anchors {
+            a[3] = 0.0;
+        }
         let mut batch: Vec<(&mut State, Flow<'_>)> =
             states.iter_mut().zip(flows).map(|(s, f)| (s, Flow::PlanarF32(f.as_slice()))).collect();
         tract.step_core(&mut batch).map_err(model_err)?;
@@ -192,7 +209,9 @@ fn random_inputs(net: &FusionNet, seed: u64) -> (Vec<[f32; POSE_LEN]>, Steps) {
                             v[6] = 1.0;
                         }
                         v[7] = (rng.unit() * 0.03) as f32;
-                        v
+                        // The camera 12 mm ahead of the magnet along its axis, as in the simulator.
+                        let camera = valid.then(|| [0, 1, 2].map(|i| v[i] + 0.012 * v[3 + i]));
+                        (v, camera)
                     })
                     .collect()
             })
@@ -226,7 +245,8 @@ fn real_inputs(s: &Prepared, policy: InitialPose) -> ([f32; POSE_LEN], Steps) {
         .map(|k| {
             let (lo, hi) = s.mag_range[k];
             let flow = s.features.keyframes[k].flow.iter().map(|&b| f32::from(b)).collect();
-            (vec![s.magnetic[lo..hi].to_vec()], vec![flow])
+            let samples = s.magnetic[lo..hi].iter().copied().zip(s.camera[lo..hi].iter().copied()).collect();
+            (vec![samples], vec![flow])
         })
         .collect();
     (init, steps)

@@ -87,6 +87,8 @@ pub struct FusionNet {
     pub magnetic: Option<LstmCell>,
     pub core: LstmCell,
     pub head: Dense,
+    /// Core hidden state to the magnetic anchor's gain logit (fusion variant only).
+    pub gain: Option<Dense>,
     #[module(skip)]
     pub config: NetConfig,
     #[module(skip)]
@@ -353,7 +355,23 @@ impl FusionNet {
             weight: param2(uniform(config.core_hidden * 6, 0.01), config.core_hidden, 6, device)?,
             bias: param1(vec![0.0; 6], device)?,
         };
-        Ok(Self { convs, feature, magnetic, core, head, config: config.clone(), normalization: normalization.clone() })
+        let gain = match config.variant {
+            Variant::Fusion => Some(Dense {
+                weight: param2(uniform(config.core_hidden, 0.01), config.core_hidden, 1, device)?,
+                bias: param1(vec![0.0], device)?,
+            }),
+            Variant::Dvo => None,
+        };
+        Ok(Self {
+            convs,
+            feature,
+            magnetic,
+            core,
+            head,
+            gain,
+            config: config.clone(),
+            normalization: normalization.clone(),
+        })
     }
 
     /// The network holding `weights` (shapes checked against its config).
@@ -390,12 +408,21 @@ impl FusionNet {
         };
         let core = lstm_from(&weights.core, c.core_input(), c.core_hidden, "core", device)?;
         let head = dense_from(&weights.head, c.core_hidden, 6, "head", device)?;
+        let gain = match (c.variant, &weights.gain) {
+            (Variant::Fusion, Some(g)) => Some(dense_from(g, c.core_hidden, 1, "gain", device)?),
+            (Variant::Fusion, None) => {
+                return Err(TrainError::Weights("a fusion network needs the anchor gain".into()));
+            }
+            (Variant::Dvo, None) => None,
+            (Variant::Dvo, Some(_)) => return Err(TrainError::Weights("a DVO network has no anchor gain".into())),
+        };
         Ok(Self {
             convs,
             feature,
             magnetic,
             core,
             head,
+            gain,
             config: c.clone(),
             normalization: weights.normalization.clone(),
         })
@@ -424,6 +451,7 @@ impl FusionNet {
             magnetic: self.magnetic.as_ref().map(lstm_to).transpose()?,
             core: lstm_to(&self.core)?,
             head: dense_to(&self.head)?,
+            gain: self.gain.as_ref().map(dense_to).transpose()?,
         })
     }
 
@@ -498,13 +526,15 @@ impl FusionNet {
     }
 
     /// One core step: flow bins `[N, 2, H, W]` (as f32), current pose `[N, 7]`, magnetic hidden
-    /// state (fusion only), core state; `dropout` is the mask (kept values scaled) on the
-    /// feature layer, training only. Returns the new pose and core state.
+    /// state and anchor `[N, 4]` (fusion only), core state; `dropout` is the mask (kept values
+    /// scaled) on the feature layer, training only. Returns the new pose and core state.
+    #[allow(clippy::too_many_arguments)]
     pub fn core_step(
         &self,
         flow: Tensor<4>,
         pose: &Tensor<2>,
         mag_h: Option<&Tensor<2>>,
+        anchor: Option<&Tensor<2>>,
         h: Tensor<2>,
         c: Tensor<2>,
         dropout: Option<Tensor<2>>,
@@ -544,7 +574,14 @@ impl FusionNet {
         let u = self.head.forward(h.clone());
         let rho = u.clone().narrow(1, 0, 3) * nrm.t_scale_m as f32;
         let omega = u.narrow(1, 3, 3) * nrm.r_scale_rad as f32;
-        let new_pose = compose_exp(pose, &rho, &omega);
+        let mut new_pose = compose_exp(pose, &rho, &omega);
+        // 9. Magnetic anchor: p' += sigmoid(gain(h')) * fresh * (anchor - p').
+        if let (Variant::Fusion, Some(gain), Some(anchor)) = (cfg.variant, &self.gain, anchor) {
+            let k = sigmoid(gain.forward(h.clone())) * anchor.clone().narrow(1, 3, 1);
+            let p = new_pose.clone().narrow(1, 0, 3);
+            let p = p.clone() + k * (anchor.clone().narrow(1, 0, 3) - p);
+            new_pose = Tensor::cat(vec![p, new_pose.narrow(1, 3, 4)], 1);
+        }
         (new_pose, h, c)
     }
 }

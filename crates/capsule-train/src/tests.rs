@@ -55,7 +55,7 @@ fn burn_forward_equals_the_reference_forward() {
         let pose_t = matrix(pose0.iter().map(|&v| v as f32).collect(), 1, POSE_LEN, &device);
         let mut state = NetState::zeros(&net, pose_t);
         let mut max: f64 = 0.0;
-        for _step in 0..5 {
+        for step in 0..5 {
             if variant == Variant::Fusion {
                 for _ in 0..3 {
                     let mut raw = [0f32; MAGNETIC_LEN];
@@ -87,7 +87,14 @@ fn burn_forward_equals_the_reference_forward() {
             let flow: Vec<f32> =
                 (0..2 * W * H).map(|_| (512.0 + rng.symmetric(40.0).round()).clamp(0.0, 1023.0)).collect();
             let t = Tensor::<4>::from_data(burn::tensor::TensorData::new(flow.clone(), vec![1, 2, H, W]), &device);
-            let (pose, h, c) = net.core_step(t, &state.pose, state.mag_h.as_ref(), state.core_h, state.core_c, None);
+            // A fresh anchor on odd steps, a stale one on even steps.
+            let p = read(state.pose.clone()).unwrap();
+            let fresh = if step % 2 == 1 { 1.0 } else { 0.0 };
+            let a = [p[0] + rng.symmetric(0.004), p[1] + rng.symmetric(0.004), p[2] + rng.symmetric(0.004), fresh];
+            reference.anchor = a.map(f64::from);
+            let anchor = matrix(a.to_vec(), 1, 4, &device);
+            let (pose, h, c) =
+                net.core_step(t, &state.pose, state.mag_h.as_ref(), Some(&anchor), state.core_h, state.core_c, None);
             core_step(&weights, &flow.iter().map(|&v| f64::from(v)).collect::<Vec<_>>(), &mut reference).unwrap();
             for (b, r) in read(pose.clone()).unwrap().iter().zip(&reference.pose) {
                 max = max.max((f64::from(*b) - r).abs());
@@ -108,11 +115,20 @@ fn sessions(n: usize, keyframes: usize, seed: u64) -> Vec<crate::SessionFeatures
     (0..n).map(|i| synthetic::session(&format!("s{i}"), keyframes, W, H, seed + i as u64)).collect()
 }
 
+/// Training lowers the validation loss. The DVO network starts far off and must gain 10 %; the
+/// fusion network starts near the magnetic fits (its anchor gain starts at about 0.5) and must
+/// still gain 5 %.
 #[test]
 fn a_few_epochs_lower_the_loss() {
+    for (variant, factor) in [(Variant::Dvo, 0.9), (Variant::Fusion, 0.95)] {
+        a_few_epochs_lower_the_loss_of(variant, factor);
+    }
+}
+
+fn a_few_epochs_lower_the_loss_of(variant: Variant, factor: f64) {
     let train = sessions(2, 24, 1);
-    let mut config = TrainConfig::new(Variant::Fusion);
-    config.net = Some(tiny(Variant::Fusion));
+    let mut config = TrainConfig::new(variant);
+    config.net = Some(tiny(variant));
     config.core_hidden = 9;
     config.batch_size = 8;
     config.window = 4;
@@ -134,7 +150,7 @@ fn a_few_epochs_lower_the_loss() {
     let initial =
         FusionNet::init(&net_config, &normalization, config.seed, &device.clone().autodiff()).unwrap().valid();
     let prepared: Vec<Prepared> = train.iter().cloned().map(Prepared::new).collect();
-    let policy = InitialPose::default_for(Variant::Fusion);
+    let policy = InitialPose::default_for(variant);
     let before = score(&prepared, &predict_sessions(&initial, &prepared, policy, &device).unwrap(), beta).unwrap();
     let mut steps = 0;
     let model = fit_features(
@@ -151,8 +167,8 @@ fn a_few_epochs_lower_the_loss() {
     .unwrap();
     assert!(steps >= 6, "{steps} steps");
     assert!(
-        model.metrics.validation_loss < 0.9 * before.validation_loss,
-        "loss {} -> {}",
+        model.metrics.validation_loss < factor * before.validation_loss,
+        "{variant}: loss {} -> {}",
         before.validation_loss,
         model.metrics.validation_loss
     );

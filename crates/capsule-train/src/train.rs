@@ -29,7 +29,7 @@ use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Tensor};
 use capsule_geometry::{Alignment, ErrorStats, Pose, PoseRelation, absolute_errors, log_se3};
-use capsule_model::weights::{MAGNETIC_LEN, POSE_LEN};
+use capsule_model::weights::{ANCHOR_LEN, MAGNETIC_LEN, POSE_LEN};
 use capsule_model::{NetConfig, Normalization, Variant, Weights};
 use capsule_proto::v1;
 use serde::Serialize;
@@ -399,6 +399,13 @@ pub struct Prepared {
     pub magnetic: Vec<[f32; MAGNETIC_LEN]>,
     /// Per keyframe `k >= 1`, the magnetic poses applied before its core step.
     pub mag_range: Vec<(usize, usize)>,
+    /// Per magnetic pose, the camera position it implies through the hand-eye calibration
+    /// (`None` for an invalid fit): what the fusion service puts in `MagneticInput`.
+    pub camera: Vec<Option<[f32; 3]>>,
+    /// Per keyframe, the core step's magnetic anchor (`docs/model.md` step 9): the camera
+    /// position of the latest valid fit among the poses applied before it, fresh flag 1, or
+    /// the previous anchor with fresh flag 0 when there is none (as `capsule_model::State`).
+    pub anchor: Vec<[f32; ANCHOR_LEN]>,
 }
 
 impl Prepared {
@@ -428,7 +435,21 @@ impl Prepared {
             let hi = upto(features.keyframes[k].timestamp_ns);
             mag_range.push((lo, hi.max(lo)));
         }
-        Self { features, truth, magnetic, mag_range }
+        let camera: Vec<Option<[f32; 3]>> = features
+            .magnetic
+            .iter()
+            .map(|m| features.camera_pose_of(m).map(|p| p.translation.vector.map(|v| v as f32).into()))
+            .collect();
+        let mut anchor = Vec::with_capacity(mag_range.len());
+        let mut current = [0f32; ANCHOR_LEN];
+        for &(lo, hi) in &mag_range {
+            current[3] = 0.0;
+            if let Some(p) = camera[lo..hi].iter().rev().find_map(|c| *c) {
+                current = [p[0], p[1], p[2], 1.0];
+            }
+            anchor.push(current);
+        }
+        Self { features, truth, magnetic, mag_range, camera, anchor }
     }
 
     pub fn keyframes(&self) -> usize {
@@ -476,6 +497,7 @@ struct StepBatch {
     mask: Vec<f32>,
     magnetic: Vec<f32>,
     mag_mask: Vec<f32>,
+    anchor: Vec<f32>,
     samples: usize,
 }
 
@@ -498,6 +520,7 @@ fn step_batch(sessions: &[Prepared], lanes: &[Lane], j: usize, flow_len: usize, 
         mask: Vec::with_capacity(n),
         magnetic: vec![0.0; n * samples * MAGNETIC_LEN],
         mag_mask: vec![0.0; n * samples],
+        anchor: Vec::with_capacity(n * ANCHOR_LEN),
         samples,
     };
     for (row, l) in lanes.iter().enumerate() {
@@ -507,6 +530,7 @@ fn step_batch(sessions: &[Prepared], lanes: &[Lane], j: usize, flow_len: usize, 
                 b.flow.extend(s.features.keyframes[k].flow.iter().map(|&v| f32::from(v)));
                 b.truth.extend_from_slice(&s.truth[k]);
                 b.mask.push(1.0);
+                b.anchor.extend_from_slice(&s.anchor[k]);
                 let (lo, hi) = s.mag_range[k];
                 for (i, raw) in s.magnetic[lo..hi].iter().enumerate() {
                     let at = (row * samples + i) * MAGNETIC_LEN;
@@ -518,6 +542,7 @@ fn step_batch(sessions: &[Prepared], lanes: &[Lane], j: usize, flow_len: usize, 
                 b.flow.extend(std::iter::repeat_n(neutral_bin, flow_len));
                 b.truth.extend_from_slice(&[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]);
                 b.mask.push(0.0);
+                b.anchor.extend_from_slice(&[0.0; ANCHOR_LEN]);
             }
         }
     }
@@ -608,8 +633,16 @@ pub(crate) fn run_steps(
             }
             _ => None,
         };
-        let (pose, h, c) =
-            net.core_step(flow, &state.pose, state.mag_h.as_ref(), state.core_h, state.core_c, mask_tensor);
+        let anchor = matrix(b.anchor, n, ANCHOR_LEN, &device);
+        let (pose, h, c) = net.core_step(
+            flow,
+            &state.pose,
+            state.mag_h.as_ref(),
+            Some(&anchor),
+            state.core_h,
+            state.core_c,
+            mask_tensor,
+        );
         if let Some(out) = poses.as_deref_mut() {
             out.push(read(pose.clone())?);
         }
@@ -1091,6 +1124,8 @@ mod tests {
             truth: vec![[0.0; 7]; keyframes],
             magnetic: vec![],
             mag_range: vec![(0, 0); keyframes],
+            camera: vec![],
+            anchor: vec![[0.0; 4]; keyframes],
         }
     }
 }

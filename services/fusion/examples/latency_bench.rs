@@ -111,6 +111,7 @@ fn batching(models: &std::path::Path) {
                     axis: [0.0, 0.0, 1.0],
                     valid: true,
                     dt_s: 0.01,
+                    camera_position_m: Some([0.01, 0.0, 0.072]),
                 }],
                 flow: Some(vec![(500 + i % 20) as f32; c.flow_len()]),
             })

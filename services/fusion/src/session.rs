@@ -233,6 +233,12 @@ impl SessionCore {
                     axis: [a.x as f32, a.y as f32, a.z as f32],
                     valid: true,
                     dt_s,
+                    // The anchor: the camera position through the hand-eye, with the fit's own
+                    // roll convention, as the trainer computes it.
+                    camera_position_m: self.setup.camera_from_magnet.as_ref().and_then(|hand_eye| {
+                        convert::camera_from_magnetic(&m, hand_eye, None)
+                            .map(|c| c.translation.vector.map(|v| v as f32).into())
+                    }),
                 },
                 None => MagneticInput::invalid(dt_s),
             };
