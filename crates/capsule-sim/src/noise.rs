@@ -65,24 +65,54 @@ impl Rng {
 }
 
 /// Smooth 3-D value noise in `[-1, 1]`: hashed lattice values, trilinear with a smoothstep fade.
+#[cfg(test)]
 pub fn value_noise(seed: u64, x: f64, y: f64, z: f64) -> f64 {
+    value_noise_cached(&mut LatticeCache::default(), seed, x, y, z)
+}
+
+/// The lattice values of the cell a value-noise layer was last evaluated in. Neighbouring
+/// points (texels of a map row) mostly fall in the same cell at low frequencies, so they reuse
+/// its eight hashes; the values are the same as without the cache.
+#[derive(Debug, Clone, Default)]
+pub struct LatticeCache {
+    cell: Option<(u64, i64, i64, i64)>,
+    values: [f64; 8],
+}
+
+/// [`value_noise`] reusing `cache`'s lattice values when `(x, y, z)` is in the same cell.
+pub fn value_noise_cached(cache: &mut LatticeCache, seed: u64, x: f64, y: f64, z: f64) -> f64 {
     let (xi, yi, zi) = (floor(x), floor(y), floor(z));
     let (fx, fy, fz) = (x - xi as f64, y - yi as f64, z - zi as f64);
     let fade = |t: f64| t * t * (3.0 - 2.0 * t);
     let (u, v, w) = (fade(fx), fade(fy), fade(fz));
-    // The eight corners' `hash(seed, x, y, z)`, sharing the inner stages of the nested hash
-    // between corners (22 mixes instead of 32; the same values).
-    let mz = [zi, zi + 1].map(|z| mix64((z as u64).wrapping_mul(0x2545_F491_4F6C_DD1D)));
-    let myz = [yi, yi + 1].map(|y| mz.map(|m| mix64(y as u64 ^ m)));
-    let lattice = |dx: usize, dy: usize, dz: usize| {
-        let a = (xi + dx as i64) as u64;
-        2.0 * unit(mix64(seed ^ mix64(a.wrapping_add(0x9E37_79B9_7F4A_7C15) ^ myz[dy][dz]))) - 1.0
-    };
+    if cache.cell != Some((seed, xi, yi, zi)) {
+        // The eight corners' `hash(seed, x, y, z)`, sharing the inner stages of the nested
+        // hash between corners (22 mixes instead of 32; the same values).
+        let mz = [zi, zi + 1].map(|z| mix64((z as u64).wrapping_mul(0x2545_F491_4F6C_DD1D)));
+        let myz = [yi, yi + 1].map(|y| mz.map(|m| mix64(y as u64 ^ m)));
+        let lattice = |dx: usize, dy: usize, dz: usize| {
+            let a = (xi + dx as i64) as u64;
+            2.0 * unit(mix64(seed ^ mix64(a.wrapping_add(0x9E37_79B9_7F4A_7C15) ^ myz[dy][dz]))) - 1.0
+        };
+        // Index dx + 2 dy + 4 dz.
+        cache.values = [
+            lattice(0, 0, 0),
+            lattice(1, 0, 0),
+            lattice(0, 1, 0),
+            lattice(1, 1, 0),
+            lattice(0, 0, 1),
+            lattice(1, 0, 1),
+            lattice(0, 1, 1),
+            lattice(1, 1, 1),
+        ];
+        cache.cell = Some((seed, xi, yi, zi));
+    }
+    let l = &cache.values;
     let lerp = |a: f64, b: f64, t: f64| a + (b - a) * t;
-    let x00 = lerp(lattice(0, 0, 0), lattice(1, 0, 0), u);
-    let x10 = lerp(lattice(0, 1, 0), lattice(1, 1, 0), u);
-    let x01 = lerp(lattice(0, 0, 1), lattice(1, 0, 1), u);
-    let x11 = lerp(lattice(0, 1, 1), lattice(1, 1, 1), u);
+    let x00 = lerp(l[0], l[1], u);
+    let x10 = lerp(l[2], l[3], u);
+    let x01 = lerp(l[4], l[5], u);
+    let x11 = lerp(l[6], l[7], u);
     lerp(lerp(x00, x10, v), lerp(x01, x11, v), w)
 }
 
@@ -96,10 +126,17 @@ fn floor(x: f64) -> i64 {
 
 /// Fractal sum of `octaves` value-noise layers (each twice the frequency, half the amplitude),
 /// normalized to about `[-1, 1]`.
+#[cfg(test)]
 pub fn fbm(seed: u64, p: [f64; 3], base_frequency: f64, octaves: u32) -> f64 {
+    let mut caches = vec![LatticeCache::default(); octaves as usize];
+    fbm_cached(&mut caches, seed, p, base_frequency, octaves)
+}
+
+/// [`fbm`] with one [`LatticeCache`] per octave (`caches` holds at least `octaves`).
+pub fn fbm_cached(caches: &mut [LatticeCache], seed: u64, p: [f64; 3], base_frequency: f64, octaves: u32) -> f64 {
     let (mut sum, mut amp, mut norm, mut f) = (0.0, 1.0, 0.0, base_frequency);
-    for o in 0..octaves {
-        sum += amp * value_noise(seed.wrapping_add(o as u64 * 7919), p[0] * f, p[1] * f, p[2] * f);
+    for (o, cache) in caches.iter_mut().enumerate().take(octaves as usize) {
+        sum += amp * value_noise_cached(cache, seed.wrapping_add(o as u64 * 7919), p[0] * f, p[1] * f, p[2] * f);
         norm += amp;
         amp *= 0.5;
         f *= 2.0;
@@ -153,6 +190,20 @@ mod tests {
         }
         for x in [-2.0, -1.0, -0.0, 0.0, 1.0, 2.5, -2.5] {
             assert_eq!(value_noise(9, x, x, x).to_bits(), plain(9, x, x, x).to_bits());
+        }
+    }
+
+    /// Reusing lattice values along a path gives exactly the values computed afresh.
+    #[test]
+    fn cached_fbm_matches_fbm() {
+        let mut caches = vec![LatticeCache::default(); 3];
+        for k in 0..5000 {
+            let a = k as f64 * 0.0007;
+            let p = [a.cos() * 0.8, a.sin() * 0.6, 0.1 + 0.3 * (3.0 * a).sin()];
+            for (seed, f) in [(3, 1.5), (9, 40.0), (3, 150.0)] {
+                let fresh = fbm(seed, p, f, 3);
+                assert_eq!(fbm_cached(&mut caches, seed, p, f, 3).to_bits(), fresh.to_bits());
+            }
         }
     }
 

@@ -12,7 +12,7 @@
 use nalgebra::Vector3;
 
 use crate::SimError;
-use crate::noise::{Rng, fbm};
+use crate::noise::{LatticeCache, Rng, fbm_cached};
 
 /// Texels along a cube-map face edge: 0.3 degrees per texel at a face centre, finer than a
 /// pixel of the widest camera at the wall.
@@ -359,10 +359,12 @@ impl Stomach {
                 .enumerate()
             {
                 scope.spawn(move || {
+                    let mut caches = NoiseCaches::default();
                     for (i, ((radius, albedo), specular)) in
                         radius.iter_mut().zip(albedo.iter_mut()).zip(specular.iter_mut()).enumerate()
                     {
-                        (*radius, *albedo, *specular) = surface_texel(spec, noise_seed, fold_phase, c * chunk + i);
+                        (*radius, *albedo, *specular) =
+                            surface_texel(&mut caches, spec, noise_seed, fold_phase, c * chunk + i);
                     }
                 });
             }
@@ -616,23 +618,36 @@ fn ellipsoid_distance(ia: [f32; 3], origin: [f32; 3], dir: [f32; 3]) -> f32 {
     (-b + (b * b - 4.0 * a * c).max(0.0).sqrt()) / (2.0 * a)
 }
 
-/// Wall radius factor `1 + h`, albedo (before vessels) and specular weight of texel `k`.
-fn surface_texel(spec: &StomachSpec, noise_seed: u64, fold_phase: f64, k: usize) -> (f32, [f32; 3], f32) {
+/// Lattice caches of the seven noise layers of [`surface_texel`], three octaves each.
+type NoiseCaches = [[LatticeCache; 3]; 7];
+
+/// Wall radius factor `1 + h`, albedo (before vessels) and specular weight of texel `k`
+/// (`caches`: the previous texel's lattice cells, for texels built in order).
+fn surface_texel(
+    caches: &mut NoiseCaches,
+    spec: &StomachSpec,
+    noise_seed: u64,
+    fold_phase: f64,
+    k: usize,
+) -> (f32, [f32; 3], f32) {
+    let mut fbm = |layer: usize, seed: u64, p: [f64; 3], f: f64, octaves: u32| {
+        fbm_cached(&mut caches[layer], seed, p, f, octaves)
+    };
     let u = texel_direction(k);
     let p = [u.x, u.y, u.z];
     let phi = u.z.atan2(u.y);
     // Folds: ridges along the long axis, meandering with low-frequency noise, fading
     // towards the poles where rugae converge.
-    let warp = 0.8 * fbm(noise_seed ^ 1, p, 1.5, 2);
+    let warp = 0.8 * fbm(0, noise_seed ^ 1, p, 1.5, 2);
     let ridge = 0.5 + 0.5 * (f64::from(spec.fold_count) * phi + fold_phase + warp).sin();
     let pole_fade = 1.0 - u.x * u.x;
-    let h = spec.fold_depth * (ridge * ridge - 0.33) * pole_fade + spec.bump_depth * fbm(noise_seed ^ 2, p, 4.0, 3);
+    let h = spec.fold_depth * (ridge * ridge - 0.33) * pole_fade + spec.bump_depth * fbm(1, noise_seed ^ 2, p, 4.0, 3);
     let radius = (1.0 + h) as f32;
     // Mucosa: large blotches plus fine mottling (the texture optical flow tracks).
-    let blotch = fbm(noise_seed ^ 3, p, 3.0, 3);
-    let mottle = fbm(noise_seed ^ 4, p, 40.0, 3);
-    let hue = fbm(noise_seed ^ 5, p, 2.0, 2);
-    let grain = fbm(noise_seed ^ 7, p, 150.0, 2);
+    let blotch = fbm(2, noise_seed ^ 3, p, 3.0, 3);
+    let mottle = fbm(3, noise_seed ^ 4, p, 40.0, 3);
+    let hue = fbm(4, noise_seed ^ 5, p, 2.0, 2);
+    let grain = fbm(5, noise_seed ^ 7, p, 150.0, 2);
     let shade = 1.0 + spec.mucosa_variation * (0.5 * blotch + 0.35 * mottle + 0.25 * grain) + 0.15 * ridge * pole_fade;
     let rgb = [
         spec.mucosa_rgb[0] * shade * (1.0 + 0.08 * hue),
@@ -640,7 +655,7 @@ fn surface_texel(spec: &StomachSpec, noise_seed: u64, fold_phase: f64, k: usize)
         spec.mucosa_rgb[2] * shade,
     ];
     let albedo = rgb.map(|c| c.clamp(0.0, 1.0) as f32);
-    let specular = (spec.specular * (0.6 + 0.4 * fbm(noise_seed ^ 6, p, 8.0, 2))) as f32;
+    let specular = (spec.specular * (0.6 + 0.4 * fbm(6, noise_seed ^ 6, p, 8.0, 2))) as f32;
     (radius, albedo, specular)
 }
 
