@@ -1,12 +1,17 @@
 //! The renderer: what a capsule camera sees from a pose inside a stomach.
 //!
-//! Per pixel: the camera's viewing ray is cast into the cavity; the wall point's albedo and
-//! specular weight and the surface normal come from the stomach's maps. Light comes from an LED at the lens, so irradiance falls with the square
-//! of the distance and the specular highlight sits where the wall faces the camera:
+//! Per pixel: the camera's viewing ray is cast into the cavity; the wall point's albedo,
+//! specular weight and surface normal come from the stomach's maps. Light comes from an LED at
+//! the lens, so irradiance falls with the square of the distance and the specular highlight sits
+//! where the wall faces the camera:
 //! `L = led * (30 mm / d)^2 * (albedo * cos + specular * cos^40) + 0.03 * albedo` (ambient
 //! inter-reflection), then colour gains, vignetting, read and shot noise, gamma 2.2 and 8-bit
 //! quantization. Noise is a hash of (seed, frame, pixel, channel): deterministic and
 //! independent of threading.
+//!
+//! The image is rendered row by row, in structure-of-arrays passes the compiler vectorizes:
+//! the rays of a row are independent (each starts its search from the two rows above), so
+//! their map lookups overlap instead of waiting for the left neighbour.
 
 use capsule_geometry::Pose;
 
@@ -232,4 +237,28 @@ fn pixel_noise(key: u32, counter: u32) -> f32 {
     let s = (pairs & 0xFFFF) + (pairs >> 16);
     // mean 4 * 127.5, variance 4 * (256^2 - 1) / 12
     (s as i32 - 510) as f32 * (1.0 / 147.800_54)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pixel_noise_is_standard_normal_and_uncorrelated() {
+        let key = noise_key_32(0xF7A3E);
+        let n = 300_000u32;
+        let g: Vec<f64> = (0..n).map(|k| f64::from(pixel_noise(key, k))).collect();
+        let mean = g.iter().sum::<f64>() / f64::from(n);
+        let var = g.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / f64::from(n);
+        assert!(mean.abs() < 0.01, "{mean}");
+        assert!((var - 1.0).abs() < 0.02, "{var}");
+        // Neighbouring channels (lag 1) and pixels (lag 3), and another frame's key.
+        let corr = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>() / a.len() as f64;
+        for lag in [1, 3, 640 * 3] {
+            let c = corr(&g[lag..], &g[..g.len() - lag]);
+            assert!(c.abs() < 0.01, "lag {lag}: {c}");
+        }
+        let other: Vec<f64> = (0..n).map(|k| f64::from(pixel_noise(noise_key_32(0xF7A3F), k))).collect();
+        assert!(corr(&g, &other).abs() < 0.01);
+    }
 }

@@ -4,10 +4,11 @@
 //! The cavity is star-shaped about its centre: in the stomach frame (world axes, origin at the
 //! centre) the wall in unit direction `u` lies at distance `R(u) = r_e(u) * (1 + h(u))`, where
 //! `r_e` is the ellipsoid's radius along `u` and `h` the fold/bump displacement. Surface maps
-//! (displacement, albedo, specular) are stored as a cube map over directions from the centre:
-//! six faces of `FACE x FACE` texels, the face chosen by the direction's largest component, so a
-//! lookup needs one division and no trigonometry (the renderer does several per pixel). Lookups
-//! are bilinear within a face and clamp at its edges.
+//! (displacement; albedo, specular and the wall's normal, derived from the displacement, packed
+//! together) are stored as a cube map over directions from the centre: six faces of
+//! `FACE x FACE` texels, the face chosen by the direction's largest component, so a lookup needs
+//! one division and no trigonometry (the renderer does 2.4 per pixel on average). Lookups are
+//! bilinear within a face and clamp at its edges.
 
 use nalgebra::Vector3;
 
@@ -785,6 +786,71 @@ mod tests {
             assert!(hit.distance > 0.0 && hit.distance < 0.1);
         }
         assert!(s.intersect([0.5, 0.0, 0.0], [1.0, 0.0, 0.0]).is_none());
+    }
+
+    /// Rows of rays intersected together (first steps in batches, starts extrapolated from the
+    /// rows above) land on the wall like single rays, with the same albedo and a unit normal.
+    #[test]
+    fn row_intersection_matches_single_rays() {
+        let s = Stomach::build(StomachSpec::preset(2).unwrap(), 3);
+        let o = [0.012f32, -0.004, 0.006];
+        assert!(s.encloses(o));
+        let (w, h) = (160, 24);
+        let mut rows: Vec<RowHits> = Vec::new();
+        for y in 0..h {
+            let dirs: Vec<[f32; 3]> = (0..w)
+                .map(|x| {
+                    let d = [(x as f32 - 80.0) / 70.0, (y as f32 - 12.0) / 70.0 + 0.3, 1.0];
+                    let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+                    [d[0] / n, d[1] / n, d[2] / n]
+                })
+                .collect();
+            let d: [Vec<f32>; 3] = std::array::from_fn(|c| dirs.iter().map(|d| d[c]).collect());
+            let mut row = RowHits::default();
+            let above = rows.last().map(|r| r.t.as_slice());
+            let above2 = rows.len().checked_sub(2).map(|k| rows[k].t.as_slice());
+            s.intersect_row(o, [&d[0], &d[1], &d[2]], above, above2, &mut row);
+            for (x, dir) in dirs.iter().enumerate() {
+                let t = row.t[x];
+                let p = Vector3::new(
+                    f64::from(o[0] + t * dir[0]),
+                    f64::from(o[1] + t * dir[1]),
+                    f64::from(o[2] + t * dir[2]),
+                );
+                assert!(s.clearance(&p).abs() < 3e-5, "row {y} pixel {x}: clearance {}", s.clearance(&p));
+                let single = s.intersect(o, *dir).unwrap();
+                assert!((single.distance - t).abs() < 2e-4, "row {y} pixel {x}: {} vs {t}", single.distance);
+                let surface = row.surface[x];
+                for c in 0..3 {
+                    assert!((surface[c] - single.albedo[c]).abs() < 0.05, "row {y} pixel {x}: albedo");
+                }
+                let n = (surface[4] * surface[4] + surface[5] * surface[5] + surface[6] * surface[6]).sqrt();
+                assert!((0.9..=1.0001).contains(&n), "row {y} pixel {x}: normal length {n}");
+            }
+            rows.push(row);
+        }
+    }
+
+    /// The normal map is perpendicular to the wall: along a short step on the wall from a
+    /// texel's point, the wall point moves at right angles to the normal.
+    #[test]
+    fn normals_are_perpendicular_to_the_wall() {
+        let s = Stomach::build(StomachSpec::preset(0).unwrap(), 1);
+        let wall = |u: Vector3<f64>| {
+            let p = [u.x as f32, u.y as f32, u.z as f32];
+            u * f64::from(s.wall_radius(p))
+        };
+        for k in (0..MAP_TEXELS).step_by(9973) {
+            let u = texel_direction(k);
+            let t = s.texels[k].0;
+            let n = Vector3::new(f64::from(t[4]), f64::from(t[5]), f64::from(t[6]));
+            let a = u.cross(&Vector3::new(0.3, 0.5, 0.8)).normalize();
+            let b = u.cross(&a);
+            for e in [a, b] {
+                let step = wall((u + e * 0.01).normalize()) - wall((u - e * 0.01).normalize());
+                assert!(step.normalize().dot(&n).abs() < 0.05, "texel {k}: {}", step.normalize().dot(&n));
+            }
+        }
     }
 
     #[test]
