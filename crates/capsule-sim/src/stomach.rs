@@ -821,8 +821,8 @@ mod tests {
                 let single = s.intersect(o, *dir).unwrap();
                 assert!((single.distance - t).abs() < 2e-4, "row {y} pixel {x}: {} vs {t}", single.distance);
                 let surface = row.surface[x];
-                for c in 0..3 {
-                    assert!((surface[c] - single.albedo[c]).abs() < 0.05, "row {y} pixel {x}: albedo");
+                for (a, b) in surface.iter().zip(single.albedo) {
+                    assert!((a - b).abs() < 0.05, "row {y} pixel {x}: albedo");
                 }
                 let n = (surface[4] * surface[4] + surface[5] * surface[5] + surface[6] * surface[6]).sqrt();
                 assert!((0.9..=1.0001).contains(&n), "row {y} pixel {x}: normal length {n}");
