@@ -1,7 +1,7 @@
 //! Rough timing of the simulator's stages: `cargo run --release -p capsule-sim --example timing`.
 use std::time::Instant;
 
-use capsule_sim::{Session, SessionSpec};
+use capsule_sim::{Session, SessionSpec, SimEvent};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let t = Instant::now();
@@ -29,6 +29,24 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         s.frame_count(),
         t.elapsed(),
         s.frame_count() as f64 / t.elapsed().as_secs_f64()
+    );
+    // The whole of `capsule simulate --stomach 0 --camera 0 --trajectory 4 --seconds 20 --seed 1`
+    // but the MCAP writing: building the scene, then every event on 2 threads.
+    let t = Instant::now();
+    let spec = SessionSpec { stomach: 0, camera: 0, trajectory: 4, seconds: 20.0, seed: 1, ..SessionSpec::default() };
+    let whole = Session::new(spec)?;
+    let (mut frames, mut bytes) = (0u64, 0usize);
+    for event in whole.events(2) {
+        if let SimEvent::Frame(f) = event? {
+            frames += 1;
+            bytes += f.jpeg.len();
+        }
+    }
+    println!(
+        "whole 20 s session (build + events, 2 threads): {frames} frames, {:.1} MB of JPEG in {:?}, {:.1} frames/s",
+        bytes as f64 / 1e6,
+        t.elapsed(),
+        frames as f64 / t.elapsed().as_secs_f64()
     );
     let t = Instant::now();
     for j in 0..1000 {
