@@ -147,14 +147,43 @@ pub struct Stomach {
     /// `1 + h` per texel.
     radius_factor: Vec<f32>,
     /// Per texel: linear RGB albedo, specular weight and the wall's unit normal, packed so
-    /// that a bilinear tap reads one 32-byte-aligned texel per corner.
+    /// that a bilinear tap reads one 16-byte-aligned texel per corner.
     texels: Vec<Texel>,
 }
 
-/// One texel of the packed surface map: albedo (3), specular (1), normal (3), padding.
+/// One texel of the packed surface map in 16-bit fixed point: albedo (3) and specular weight
+/// in units of 1/65535, the unit normal (3) in units of 1/32767, padding. (Half the memory of
+/// floats, 14 MB a stomach, at the same rendering speed.)
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
-#[repr(C, align(32))]
-struct Texel([f32; 8]);
+#[repr(C, align(16))]
+struct Texel([u16; 4], [i16; 4]);
+
+impl Texel {
+    fn new(albedo: [f32; 3], specular: f32, normal: [f32; 3]) -> Self {
+        let unit = |v: f32| (v.clamp(0.0, 1.0) * 65535.0).round() as u16;
+        let signed = |v: f32| (v.clamp(-1.0, 1.0) * 32767.0).round() as i16;
+        Texel(
+            [unit(albedo[0]), unit(albedo[1]), unit(albedo[2]), unit(specular)],
+            [signed(normal[0]), signed(normal[1]), signed(normal[2]), 0],
+        )
+    }
+
+    /// The eight values as floats, in the texel's units.
+    #[inline(always)]
+    fn raw(&self) -> [f32; 8] {
+        let (a, n) = (self.0, self.1);
+        [
+            f32::from(a[0]),
+            f32::from(a[1]),
+            f32::from(a[2]),
+            f32::from(a[3]),
+            f32::from(n[0]),
+            f32::from(n[1]),
+            f32::from(n[2]),
+            f32::from(n[3]),
+        ]
+    }
+}
 
 /// A surface point seen along a ray.
 #[derive(Debug, Clone, Copy)]
@@ -278,12 +307,13 @@ impl Tap {
     fn sample_texel(&self, map: &[Texel]) -> [f32; 8] {
         let i = self.index as usize;
         let (r, d) = (self.right as usize, self.down as usize);
-        let (a, b, c, e) = (map[i].0, map[i + r].0, map[i + d].0, map[i + d + r].0);
+        let (a, b, c, e) = (map[i].raw(), map[i + r].raw(), map[i + d].raw(), map[i + d + r].raw());
         let mut out = [0f32; 8];
         for k in 0..8 {
             let top = a[k] + (b[k] - a[k]) * self.fx;
             let bottom = c[k] + (e[k] - c[k]) * self.fx;
-            out[k] = top + (bottom - top) * self.fy;
+            let scale = if k < 4 { 1.0 / 65535.0 } else { 1.0 / 32767.0 };
+            out[k] = (top + (bottom - top) * self.fy) * scale;
         }
         out
     }
@@ -383,7 +413,7 @@ impl Stomach {
         let texels = (0..MAP_TEXELS)
             .map(|k| {
                 let (a, n) = (albedo[k], normals[k]);
-                Texel([a[0], a[1], a[2], specular[k], n[0], n[1], n[2], 0.0])
+                Texel::new(a, specular[k], n)
             })
             .collect();
         Self { spec: spec.clone(), centre: Vector3::from(spec.centre_m), inv_axes2, radius_factor, texels }
@@ -664,11 +694,13 @@ fn surface_texel(
 /// central differences of the wall points `u R(u)` of the neighbouring texels of the same face
 /// (one-sided at face edges), with `R` as [`Stomach::wall_radius2`] computes it.
 fn wall_normals(radius_factor: &[f32], inv_axes2: &Vector3<f64>) -> Vec<[f32; 3]> {
-    let wall: Vec<Vector3<f64>> = (0..MAP_TEXELS)
+    // Single precision is plenty for differences of neighbouring points (and halves this
+    // temporary, the largest of the build).
+    let wall: Vec<Vector3<f32>> = (0..MAP_TEXELS)
         .map(|k| {
             let u = texel_direction(k);
             let uau = u.x * u.x * inv_axes2.x + u.y * u.y * inv_axes2.y + u.z * u.z * inv_axes2.z;
-            u * (f64::from(radius_factor[k]) / uau.sqrt())
+            (u * (f64::from(radius_factor[k]) / uau.sqrt())).cast::<f32>()
         })
         .collect();
     let mut normals = vec![[0f32; 3]; MAP_TEXELS];
@@ -679,7 +711,7 @@ fn wall_normals(radius_factor: &[f32], inv_axes2: &Vector3<f64>) -> Vec<[f32; 3]
         let along = at(j, (i + 1).min(FACE - 1)) - at(j, i.saturating_sub(1));
         let across = at((j + 1).min(FACE - 1), i) - at(j.saturating_sub(1), i);
         let v = along.cross(&across).normalize();
-        *n = [v.x as f32, v.y as f32, v.z as f32];
+        *n = [v.x, v.y, v.z];
     }
     normals
 }
@@ -842,8 +874,8 @@ mod tests {
         };
         for k in (0..MAP_TEXELS).step_by(9973) {
             let u = texel_direction(k);
-            let t = s.texels[k].0;
-            let n = Vector3::new(f64::from(t[4]), f64::from(t[5]), f64::from(t[6]));
+            let t = s.texels[k].raw();
+            let n = Vector3::new(f64::from(t[4]), f64::from(t[5]), f64::from(t[6])).normalize();
             let a = u.cross(&Vector3::new(0.3, 0.5, 0.8)).normalize();
             let b = u.cross(&a);
             for e in [a, b] {
@@ -860,7 +892,7 @@ mod tests {
         let c = Stomach::build(StomachSpec::preset(0).unwrap(), 2);
         assert_ne!(a.texels, b.texels);
         assert_ne!(a.texels, c.texels);
-        let vessels = a.texels.iter().filter(|t| t.0[1] < 0.16).count();
+        let vessels = a.texels.iter().filter(|t| t.0[1] < (0.16 * 65535.0) as u16).count();
         assert!(vessels > 1000, "too few vessel texels: {vessels}");
         assert!(StomachSpec::preset(5).is_err());
     }
