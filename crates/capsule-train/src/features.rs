@@ -36,7 +36,7 @@ use crate::TrainError;
 use crate::dataset::{Dataset, SessionEntry};
 
 /// Format version of the cache files; bump when the layout or the extraction changes.
-pub const CACHE_FORMAT_VERSION: u32 = 1;
+pub const CACHE_FORMAT_VERSION: u32 = 2;
 const CACHE_MAGIC: &[u8; 8] = b"CAPSFEAT";
 /// Largest cache file read, bytes (a 100 s session at 80x60 is about 30 MB).
 const CACHE_LIMIT: u64 = 1 << 30;

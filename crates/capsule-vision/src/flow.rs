@@ -98,6 +98,14 @@ impl FlowField {
         })
     }
 
+    /// Multiplies every displacement by `s` (e.g. back to full-resolution pixels after a flow
+    /// computed on reduced frames).
+    pub fn scale_vectors(&mut self, s: f32) {
+        for v in &mut self.uv {
+            *v *= s;
+        }
+    }
+
     /// Mean of `sqrt(u^2 + v^2)` over all pixels (the paper's normalised cumulative magnitude).
     pub fn mean_magnitude(&self) -> f64 {
         let s: f64 = self.uv.chunks_exact(2).map(|p| f64::from(p[0]).hypot(f64::from(p[1]))).sum();

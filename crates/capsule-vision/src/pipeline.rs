@@ -7,6 +7,12 @@
 //! full-resolution flow is then computed only for keyframes, from the reference keyframe's
 //! kept polynomial expansion. With a reduction of 1 the decision uses the full-resolution flow
 //! itself, exactly as in the paper.
+//!
+//! The keyframe flow itself may be computed on reduced frames too
+//! ([`PipelineConfig::flow_reduction`]; displacements multiplied back to full-resolution
+//! pixels): the network sees the flow reduced to 80x60 anyway, and the full-resolution flow
+//! (about 80 ms) dominated a keyframe's latency. When both reductions and both parameter sets
+//! are equal, the decision flow of a keyframe is its keyframe flow (computed once).
 
 use std::time::{Duration, Instant};
 
@@ -30,6 +36,9 @@ pub struct PipelineConfig {
     pub decision_flow: FarnebackParams,
     /// Integer factor by which frames are reduced for the keyframe decision (1 = none).
     pub decision_reduction: usize,
+    /// Integer factor by which frames are reduced for the keyframe flow (1 = none); the
+    /// flow's displacements are in full-resolution pixels whatever the reduction.
+    pub flow_reduction: usize,
     /// Keyframe threshold on the mean flow magnitude, full-resolution pixels.
     pub tau: f64,
     /// Quantisation of the keyframe flow for the network.
@@ -40,14 +49,16 @@ pub struct PipelineConfig {
 
 impl Default for PipelineConfig {
     /// Enhancement with its defaults, OpenCV's class-default Farneback for the keyframe flow,
-    /// the decision on frames reduced 4x with the same parameters, the paper's `tau` = 20 px and
-    /// 1024 bins over the frame diagonal, frames up to 1920x1080.
+    /// the decision and the keyframe flow on frames reduced 4x with the same parameters (one
+    /// flow per keyframe), the paper's `tau` = 20 px and 1024 bins over the frame diagonal,
+    /// frames up to 1920x1080.
     fn default() -> Self {
         Self {
             enhance: Some(EnhanceParams::default()),
             flow: FarnebackParams::OPENCV_DEFAULTS,
             decision_flow: FarnebackParams::OPENCV_DEFAULTS,
             decision_reduction: 4,
+            flow_reduction: 4,
             tau: DEFAULT_TAU,
             quantize: QuantizeParams::default(),
             max_pixels: 1920 * 1080,
@@ -130,6 +141,9 @@ impl Pipeline {
         if !(config.tau >= 0.0 && config.tau.is_finite()) {
             return Err(invalid("tau", format!("{} must be >= 0 and finite", config.tau)));
         }
+        if !(1..=64).contains(&config.flow_reduction) {
+            return Err(invalid("flow_reduction", "must be in 1..=64"));
+        }
         if !(1..=64).contains(&config.decision_reduction) {
             return Err(invalid("decision_reduction", "must be in 1..=64"));
         }
@@ -211,8 +225,18 @@ impl Pipeline {
             Some(resize_area(&enhanced, w, h)?)
         };
         let decision_frame = self.decision.prepare(small.as_ref().unwrap_or(&enhanced))?;
+        let r = self.config.flow_reduction;
+        let shared = r == k && self.config.flow == self.config.decision_flow;
+        let prepare_flow_frame = |flow: &Farneback| -> Result<PreparedFrame> {
+            if r == 1 {
+                flow.prepare(&enhanced)
+            } else {
+                let (w, h) = ((gray.width() / r).max(1), (gray.height() / r).max(1));
+                flow.prepare(&resize_area(&enhanced, w, h)?)
+            }
+        };
         let Some(reference) = &self.reference else {
-            let full = self.flow.prepare(&enhanced)?;
+            let full = if shared { decision_frame.clone() } else { prepare_flow_frame(&self.flow)? };
             self.reference = Some(Reference { full, decision: decision_frame });
             self.size = Some((gray.width(), gray.height()));
             timings.decide = t.elapsed();
@@ -231,17 +255,25 @@ impl Pipeline {
             return Ok(FrameResult { outcome: FrameOutcome::Skip { mean_magnitude }, timings });
         }
         let t = Instant::now();
-        let (full, flow) = if k == 1 && self.config.flow == self.config.decision_flow {
-            // The decision flow is the full-resolution flow (the paper's procedure as is).
+        let (full, mut flow) = if shared {
+            // The decision flow is the keyframe flow (with no reduction: the paper's procedure
+            // as is).
             (decision_frame.clone(), decision_flow)
         } else {
-            let full = self.flow.prepare(&enhanced)?;
+            let full = prepare_flow_frame(&self.flow)?;
             let flow = self.flow.flow_prepared(&reference.full, &full, None)?;
             (full, flow)
         };
+        if flow.width() != gray.width() {
+            // Reduced frames: back to full-resolution pixels.
+            flow.scale_vectors(gray.width() as f32 / flow.width() as f32);
+        }
         timings.flow = t.elapsed();
         let t = Instant::now();
-        let quantized = quantize_flow(&flow, &self.config.quantize)?;
+        let mut quantize = self.config.quantize.clone();
+        // The range defaults to the frame's diagonal, not the reduced flow's.
+        quantize.range = quantize.range.or(Some((gray.width() as f64).hypot(gray.height() as f64)));
+        let quantized = quantize_flow(&flow, &quantize)?;
         timings.quantize = t.elapsed();
         self.reference = Some(Reference { full, decision: decision_frame });
         Ok(FrameResult { outcome: FrameOutcome::Keyframe { mean_magnitude, flow, quantized }, timings })
@@ -270,11 +302,12 @@ mod tests {
     #[test]
     fn keyframes_and_bad_frames() {
         let (w, h) = (160, 120);
-        for reduction in [1, 2] {
+        for (reduction, flow_reduction) in [(1, 1), (2, 1), (2, 2), (1, 4)] {
             let config = PipelineConfig {
                 enhance: None,
                 tau: 2.5,
                 decision_reduction: reduction,
+                flow_reduction,
                 quantize: QuantizeParams { output_size: Some((40, 30)), ..QuantizeParams::default() },
                 ..PipelineConfig::default()
             };
@@ -295,8 +328,13 @@ mod tests {
             match p.process(raw(&f3, w, h)).unwrap().outcome {
                 FrameOutcome::Keyframe { mean_magnitude, flow, quantized } => {
                     assert!(mean_magnitude >= 2.5);
-                    assert!((flow.get(80, 60).unwrap().0 - 3.0).abs() < 0.1);
+                    // The flow is on the reduced grid, its displacements in full-resolution
+                    // pixels; the quantisation range is the full frame's diagonal.
+                    assert_eq!(flow.width(), w / flow_reduction);
+                    let (u, _) = flow.get(80 / flow_reduction, 60 / flow_reduction).unwrap();
+                    assert!((u - 3.0).abs() < 0.15, "{reduction} {flow_reduction}: {u}");
                     assert_eq!((quantized.width(), quantized.height()), (40, 30));
+                    assert_eq!(quantized.range(), 200.0);
                 }
                 o => panic!("{o:?}"),
             }

@@ -20,6 +20,9 @@ pub const DEFAULT_VESSEL_SIGMAS_PX: [f64; 4] = [1.0, 2.0, 3.0, 4.0];
 pub const DEFAULT_VESSEL_GAIN: f64 = 0.5;
 /// Default reduction of frames for the keyframe decision (see `capsule_vision::pipeline`).
 pub const DEFAULT_DECISION_REDUCTION: usize = 4;
+/// Default reduction of frames for the keyframe flow (equal to the decision's: one flow per
+/// keyframe; the network input is 80x60).
+pub const DEFAULT_FLOW_REDUCTION: usize = 4;
 /// Default Farneback parameters: OpenCV's class defaults.
 pub const DEFAULT_FARNEBACK: FarnebackParams = FarnebackParams::OPENCV_DEFAULTS;
 /// Default largest frame accepted, pixels (width x height): 1920x1080.
@@ -63,6 +66,12 @@ pub struct PipelineDefaults {
     /// decision).
     #[arg(long, env = "PREPROCESS_DECISION_REDUCTION", default_value_t = DEFAULT_DECISION_REDUCTION)]
     pub decision_reduction: usize,
+    /// Integer reduction of frames for the keyframe flow the network sees (1: full
+    /// resolution; equal to the decision's: the decision flow is reused). Displacements are in
+    /// full-resolution pixels either way. A model must be served with the value it was trained
+    /// with.
+    #[arg(long, env = "PREPROCESS_FLOW_REDUCTION", default_value_t = DEFAULT_FLOW_REDUCTION)]
+    pub flow_reduction: usize,
     /// Largest accepted frame, pixels (width x height); larger frames are rejected in-band.
     #[arg(long, env = "PREPROCESS_MAX_FRAME_PIXELS", default_value_t = DEFAULT_MAX_FRAME_PIXELS)]
     pub max_frame_pixels: u64,
@@ -81,6 +90,7 @@ impl Default for PipelineDefaults {
             vessel_sigmas_px: DEFAULT_VESSEL_SIGMAS_PX.to_vec(),
             vessel_gain: DEFAULT_VESSEL_GAIN,
             decision_reduction: DEFAULT_DECISION_REDUCTION,
+            flow_reduction: DEFAULT_FLOW_REDUCTION,
             max_frame_pixels: DEFAULT_MAX_FRAME_PIXELS,
             farneback: DEFAULT_FARNEBACK,
         }

@@ -91,6 +91,9 @@ pub fn pipeline_config(
     if defaults.decision_reduction == 0 || defaults.decision_reduction > 64 {
         return Err(format!("decision_reduction {} is not in 1..=64", defaults.decision_reduction));
     }
+    if defaults.flow_reduction == 0 || defaults.flow_reduction > 64 {
+        return Err(format!("flow_reduction {} is not in 1..=64", defaults.flow_reduction));
+    }
     if defaults.max_frame_pixels == 0 {
         return Err("max_frame_pixels must be positive".into());
     }
@@ -99,6 +102,7 @@ pub fn pipeline_config(
         flow,
         decision_flow: flow,
         decision_reduction: defaults.decision_reduction,
+        flow_reduction: defaults.flow_reduction,
         tau,
         quantize: QuantizeParams { bins, range: None, output_size: Some((width, height)) },
         max_pixels: usize::try_from(defaults.max_frame_pixels).unwrap_or(usize::MAX),
