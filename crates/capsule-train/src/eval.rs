@@ -110,16 +110,46 @@ pub fn run_bundle(model: &Model, s: &Prepared, policy: InitialPose) -> Result<Ve
     Ok(out)
 }
 
-/// Magnetic-only poses at each keyframe after the first.
-pub fn magnetic_only(s: &Prepared) -> Vec<Pose> {
-    (1..s.keyframes())
-        .map(|k| {
-            let f = &s.features;
-            f.magnetic_pose_at(f.keyframes[k].timestamp_ns)
-                .or_else(|| f.first_magnetic_pose())
-                .unwrap_or(f.keyframes[0].truth)
-        })
-        .collect()
+/// Magnetic-only poses at each keyframe after the first: the latest valid fit through the
+/// hand-eye calibration. The roll about the magnet's axis is unobservable: without `initial`
+/// it is the fit's own convention; with it, it is tracked by continuity from `initial` (each
+/// fit turns the previous magnet orientation by the shortest rotation onto its axis), as the
+/// demo's and the integration tests' magnetic-only baseline does.
+pub fn magnetic_only(s: &Prepared, initial: Option<&Pose>) -> Vec<Pose> {
+    let f = &s.features;
+    let Some(initial) = initial else {
+        return (1..s.keyframes())
+            .map(|k| {
+                f.magnetic_pose_at(f.keyframes[k].timestamp_ns)
+                    .or_else(|| f.first_magnetic_pose())
+                    .unwrap_or(f.keyframes[0].truth)
+            })
+            .collect();
+    };
+    let hand_eye = f.camera_from_magnet;
+    let mut magnet = initial * hand_eye;
+    let mut next = 0;
+    let mut out = Vec::with_capacity(s.keyframes());
+    for k in 1..s.keyframes() {
+        let t = f.keyframes[k].timestamp_ns;
+        while next < f.magnetic.len() && f.magnetic[next].timestamp_ns <= t {
+            let m = &f.magnetic[next];
+            next += 1;
+            let axis = nalgebra::Vector3::from(m.axis);
+            if !m.valid || !(axis.norm() > 1e-9) {
+                continue;
+            }
+            let previous_axis = magnet.rotation * nalgebra::Vector3::z();
+            let turn = nalgebra::UnitQuaternion::rotation_between(&previous_axis, &axis.normalize())
+                .unwrap_or_else(nalgebra::UnitQuaternion::identity);
+            magnet = Pose::from_parts(
+                nalgebra::Translation3::from(nalgebra::Vector3::from(m.position)),
+                turn * magnet.rotation,
+            );
+        }
+        out.push(magnet * hand_eye.inverse());
+    }
+    out
 }
 
 /// Relative errors against path length over one session.
@@ -217,7 +247,11 @@ pub fn evaluate(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Resu
         for (mi, name) in names.iter().enumerate() {
             let estimate = match models.get(mi) {
                 Some(m) => run_bundle(m, s, config.initial_pose.unwrap_or(InitialPose::default_for(m.variant())))?,
-                None => magnetic_only(s),
+                None => {
+                    let initial =
+                        (config.initial_pose == Some(InitialPose::Truth)).then(|| s.features.keyframes[0].truth);
+                    magnetic_only(s, initial.as_ref())
+                }
             };
             let t = absolute_errors(&truth, &estimate, PoseRelation::TranslationPart, Alignment::None)
                 .map_err(|e| TrainError::Internal(e.to_string()))?;
