@@ -32,11 +32,13 @@ async fn a_simulated_session_gets_a_pose_for_every_keyframe() {
 }
 
 /// The accuracy target of issues 6 and 7: the trained fusion model beats magnetic-only on a
-/// held-out session. The committed default models do not meet it yet (models/README.md: fused
-/// 15 mm against magnetic-only 0.16 mm on the test split), so this test is ignored until a
-/// model that does is committed; run it with `cargo test -p capsule-integration-tests -- --ignored`.
+/// held-out session. The committed default model beats magnetic-only on the test split by a
+/// small margin (models/README.md: 0.983 against 0.991 mm) but not on this test's 3 s clip of
+/// the fastest trajectory (fused 1.65 mm against magnetic-only 1.05 mm), so this test is
+/// ignored until a model that does is committed; run it with
+/// `cargo test -p capsule-integration-tests -- --ignored`.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "the committed default fusion model does not beat magnetic-only yet (models/README.md)"]
+#[ignore = "the committed default fusion model does not beat magnetic-only on this clip yet (models/README.md)"]
 async fn the_trained_fusion_model_beats_magnetic_only() {
     assert!(models().trained, "needs the trained bundles in models/");
     session_through_the_chain(true).await;
