@@ -151,8 +151,8 @@ pub fn core_step(weights: &Weights, flow_bins: &[f64], state: &mut ReferenceStat
     // 9. Magnetic anchor (fusion variant).
     if let (Variant::Fusion, Some(gain)) = (c.variant, &weights.gain) {
         let k = sigmoid(linear(&gain.weight, &gain.bias, &hn)[0]) * state.anchor[3];
-        for i in 0..3 {
-            pose[i] += k * (state.anchor[i] - pose[i]);
+        for (p, a) in pose.iter_mut().zip(&state.anchor).take(3) {
+            *p += k * (a - *p);
         }
     }
     state.pose = pose;

@@ -136,7 +136,7 @@ pub fn magnetic_only(s: &Prepared, initial: Option<&Pose>) -> Vec<Pose> {
             let m = &f.magnetic[next];
             next += 1;
             let axis = nalgebra::Vector3::from(m.axis);
-            if !m.valid || !(axis.norm() > 1e-9) {
+            if !m.valid || axis.norm().is_nan() || axis.norm() <= 1e-9 {
                 continue;
             }
             let previous_axis = magnet.rotation * nalgebra::Vector3::z();

@@ -270,7 +270,7 @@ impl Pipeline {
         }
         timings.flow = t.elapsed();
         let t = Instant::now();
-        let mut quantize = self.config.quantize.clone();
+        let mut quantize = self.config.quantize;
         // The range defaults to the frame's diagonal, not the reduced flow's.
         quantize.range = quantize.range.or(Some((gray.width() as f64).hypot(gray.height() as f64)));
         let quantized = quantize_flow(&flow, &quantize)?;
