@@ -6,10 +6,10 @@
 //! one closest to its previous estimate (starting from the session's initial pose), which is
 //! what a tracker without vision can do.
 
-use capsule_geometry::Pose;
+use capsule_geometry::{Pose, closest_roll};
 use capsule_proto::v1;
 use capsule_record::pose_from_proto;
-use nalgebra::{Matrix3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
 /// The camera poses (camera -> world) of the fits with status OK, by timestamp, ns.
 ///
@@ -39,24 +39,13 @@ pub fn camera_track(fits: &[v1::MagneticPose], camera_from_magnet: &Pose, initia
                 UnitQuaternion::rotation_between(&Vector3::z(), &(axis / norm))
                     .unwrap_or_else(|| UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI))
             });
-        let rotation = best_roll(&shortest, &magnet_from_camera.rotation, &previous);
+        let rotation = closest_roll(&shortest, &magnet_from_camera.rotation, &previous);
         let magnet = Pose::from_parts(Translation3::from(position), rotation);
         let camera = magnet * magnet_from_camera;
         previous = camera.rotation;
         track.push((fit.timestamp_ns, camera));
     }
     track
-}
-
-/// The magnet orientation `A Rz(roll)` whose camera orientation `A Rz(roll) B` is closest to
-/// `previous` (`B`: magnet_from_camera). Maximises `trace(previous^T A Rz B)` =
-/// `trace(M Rz)` with `M = B previous^T A`: `roll = atan2(M01 - M10, M00 + M11)`.
-fn best_roll(a: &UnitQuaternion<f64>, b: &UnitQuaternion<f64>, previous: &UnitQuaternion<f64>) -> UnitQuaternion<f64> {
-    let m: Matrix3<f64> = b.to_rotation_matrix().matrix()
-        * previous.to_rotation_matrix().matrix().transpose()
-        * a.to_rotation_matrix().matrix();
-    let roll = (m[(0, 1)] - m[(1, 0)]).atan2(m[(0, 0)] + m[(1, 1)]);
-    a * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll)
 }
 
 /// For each timestamp of `at` (ns, increasing), the latest pose of `track` at or before it.

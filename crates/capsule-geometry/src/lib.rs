@@ -22,7 +22,8 @@ pub use metrics::{
     AlignError, Alignment, ErrorStats, PoseRelation, Sim3, StatsError, absolute_errors, align_umeyama, relative_errors,
 };
 pub use se3::{
-    Pose, exp_se3, exp_so3, log_se3, log_so3, quat_from_tum, quat_from_wxyz, quat_to_tum, quat_to_wxyz, rotation_angle,
+    Pose, closest_roll, exp_se3, exp_so3, log_se3, log_so3, quat_from_tum, quat_from_wxyz, quat_to_tum, quat_to_wxyz,
+    rotation_angle,
 };
 pub use trajectory::{AssociateError, StampedPose, Trajectory, TrajectoryError, associate};
 pub use tum::{TumError, read_tum, read_tum_str, write_tum};

@@ -129,6 +129,23 @@ pub fn log_se3(pose: &Pose) -> Vector6<f64> {
     xi
 }
 
+/// The orientation `a Rz(roll)` (turned about its own z axis) whose product `a Rz(roll) b` is
+/// closest to `previous`: how the unobservable roll of a 5-DoF fit (`a` with its z axis along
+/// the fitted axis, `b` the fixed rotation from the fitted frame to the tracked one) is resolved
+/// by continuity. Maximises `trace(previous^T a Rz b)` = `trace(M Rz)` with
+/// `M = b previous^T a`: `roll = atan2(M01 - M10, M00 + M11)`.
+pub fn closest_roll(
+    a: &UnitQuaternion<f64>,
+    b: &UnitQuaternion<f64>,
+    previous: &UnitQuaternion<f64>,
+) -> UnitQuaternion<f64> {
+    let m: Matrix3<f64> = b.to_rotation_matrix().matrix()
+        * previous.to_rotation_matrix().matrix().transpose()
+        * a.to_rotation_matrix().matrix();
+    let roll = (m[(0, 1)] - m[(1, 0)]).atan2(m[(0, 0)] + m[(1, 1)]);
+    a * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll)
+}
+
 #[cfg(test)]
 mod tests {
     #![allow(clippy::unwrap_used)]

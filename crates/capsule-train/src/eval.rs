@@ -14,7 +14,7 @@
 
 use std::path::{Path, PathBuf};
 
-use capsule_geometry::{Alignment, ErrorStats, Pose, PoseRelation, absolute_errors, rotation_angle};
+use capsule_geometry::{Alignment, ErrorStats, Pose, PoseRelation, absolute_errors, closest_roll, rotation_angle};
 use capsule_model::Variant;
 use capsule_model::runtime::{Flow, MagneticInput, Model};
 use serde::Serialize;
@@ -112,9 +112,10 @@ pub fn run_bundle(model: &Model, s: &Prepared, policy: InitialPose) -> Result<Ve
 
 /// Magnetic-only poses at each keyframe after the first: the latest valid fit through the
 /// hand-eye calibration. The roll about the magnet's axis is unobservable: without `initial`
-/// it is the fit's own convention; with it, it is tracked by continuity from `initial` (each
-/// fit turns the previous magnet orientation by the shortest rotation onto its axis), as the
-/// demo's and the integration tests' magnetic-only baseline does.
+/// it is the fit's own convention; with it, it is tracked by continuity from `initial` (of the
+/// orientations consistent with each fit, the one closest to the previous estimate,
+/// [`capsule_geometry::closest_roll`]), as the demo's and the integration tests' magnetic-only
+/// baseline (`capsule_cluster::magnetic::camera_track`) does.
 pub fn magnetic_only(s: &Prepared, initial: Option<&Pose>) -> Vec<Pose> {
     let f = &s.features;
     let Some(initial) = initial else {
@@ -126,8 +127,8 @@ pub fn magnetic_only(s: &Prepared, initial: Option<&Pose>) -> Vec<Pose> {
             })
             .collect();
     };
-    let hand_eye = f.camera_from_magnet;
-    let mut magnet = initial * hand_eye;
+    let magnet_from_camera = f.camera_from_magnet.inverse();
+    let mut camera = *initial;
     let mut next = 0;
     let mut out = Vec::with_capacity(s.keyframes());
     for k in 1..s.keyframes() {
@@ -135,19 +136,13 @@ pub fn magnetic_only(s: &Prepared, initial: Option<&Pose>) -> Vec<Pose> {
         while next < f.magnetic.len() && f.magnetic[next].timestamp_ns <= t {
             let m = &f.magnetic[next];
             next += 1;
-            let axis = nalgebra::Vector3::from(m.axis);
-            if !m.valid || axis.norm().is_nan() || axis.norm() <= 1e-9 {
-                continue;
+            if let Some(fit) = f.camera_pose_of(m) {
+                let magnet = fit * f.camera_from_magnet;
+                let rotation = closest_roll(&magnet.rotation, &magnet_from_camera.rotation, &camera.rotation);
+                camera = Pose::from_parts(magnet.translation, rotation) * magnet_from_camera;
             }
-            let previous_axis = magnet.rotation * nalgebra::Vector3::z();
-            let turn = nalgebra::UnitQuaternion::rotation_between(&previous_axis, &axis.normalize())
-                .unwrap_or_else(nalgebra::UnitQuaternion::identity);
-            magnet = Pose::from_parts(
-                nalgebra::Translation3::from(nalgebra::Vector3::from(m.position)),
-                turn * magnet.rotation,
-            );
         }
-        out.push(magnet * hand_eye.inverse());
+        out.push(camera);
     }
     out
 }

@@ -110,8 +110,9 @@ fn chained(
                 }
                 let raw: Vec<f32> = magnetic.iter().flat_map(|m| m[k].0).collect();
                 for (a, m) in anchors.iter_mut().zip(magnetic) {
-                    if let ((v, Some(p)), true) = (m[k], m[k].0[6] > 0.5) {
-                        let _ = v;
+                    if let (v, Some(p)) = m[k]
+                        && v[6] > 0.5
+                    {
                         *a = [p[0], p[1], p[2], 1.0];
                     }
                 }

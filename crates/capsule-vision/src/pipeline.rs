@@ -228,7 +228,10 @@ impl Pipeline {
         let r = self.config.flow_reduction;
         let shared = r == k && self.config.flow == self.config.decision_flow;
         let prepare_flow_frame = |flow: &Farneback| -> Result<PreparedFrame> {
-            if r == 1 {
+            if r == k {
+                // The decision's reduced frame (different parameters only).
+                flow.prepare(small.as_ref().unwrap_or(&enhanced))
+            } else if r == 1 {
                 flow.prepare(&enhanced)
             } else {
                 let (w, h) = ((gray.width() / r).max(1), (gray.height() / r).max(1));
