@@ -332,6 +332,7 @@ pub fn publish(
     extra.insert("best_epoch".to_owned(), serde_json::Value::from(model.best_epoch));
     extra.insert("initial_pose".to_owned(), serde_json::to_value(config.initial_pose()).unwrap_or_default());
     extra.insert("split_rule".to_owned(), serde_json::Value::from(dataset.split_rule()));
+    extra.insert("preprocessing".to_owned(), serde_json::Value::from(config.feature_config().pipeline_description()?));
     extra.insert("history".to_owned(), serde_json::to_value(&model.history).unwrap_or_default());
     let dataset_sha256 =
         std::fs::read(dataset.root().join("manifest.json")).ok().map(|b| capsule_model::onnx::sha256_hex(&b));

@@ -166,6 +166,14 @@ impl FeatureConfig {
         })
     }
 
+    /// The preprocessing configuration the features are computed with (the vision pipeline's
+    /// `Debug` form), as recorded in a bundle's manifest: a model must be served with it.
+    pub fn pipeline_description(&self) -> Result<String, TrainError> {
+        let pipeline = capsule_preprocess_service::convert::pipeline_config(&self.pipeline_defaults()?, None)
+            .map_err(|e| TrainError::Config { field: "flow_width".into(), reason: e })?;
+        Ok(format!("{pipeline:?}"))
+    }
+
     /// SHA-256 over everything that shapes the features: the cache format, the preprocessing
     /// configuration and the localizer defaults.
     pub fn config_hash(&self) -> Result<[u8; 32], TrainError> {

@@ -8,8 +8,8 @@ use std::time::Instant;
 
 use capsule_vision::conv::resize_bilinear;
 use capsule_vision::{
-    EnhanceParams, Farneback, FarnebackParams, FrameBytes, FrameOutcome, FrangiParams, Pipeline, PipelineConfig, Plane,
-    decode, enhance_vessels, frangi, frangi_parallel,
+    EnhanceAt, EnhanceParams, Farneback, FarnebackParams, FrameBytes, FrameOutcome, FrangiParams, Pipeline,
+    PipelineConfig, Plane, decode, enhance_vessels, frangi, frangi_parallel,
 };
 
 const DATA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/data");
@@ -85,10 +85,17 @@ fn main() {
             png
         })
         .collect();
-    for (label, threads) in
-        [("per-frame path, defaults, 1 thread", 1), ("per-frame path, defaults, 2 threads (Frangi)", 2)]
-    {
-        let mut config = PipelineConfig::default();
+    let paper_order = || PipelineConfig {
+        enhance: Some(EnhanceParams::default()),
+        enhance_at: EnhanceAt::FullResolution,
+        ..PipelineConfig::default()
+    };
+    let cases: [(&str, PipelineConfig, usize); 3] = [
+        ("per-frame path, defaults (enhancement at flow resolution)", PipelineConfig::default(), 1),
+        ("per-frame path, enhancement at full resolution (sigmas 1-4), 1 thread", paper_order(), 1),
+        ("per-frame path, enhancement at full resolution, 2 threads (Frangi)", paper_order(), 2),
+    ];
+    for (label, mut config, threads) in cases {
         if let Some(e) = config.enhance.as_mut() {
             e.threads = threads;
         }

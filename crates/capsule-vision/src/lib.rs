@@ -35,5 +35,7 @@ pub use flow::{FlowField, mean_endpoint_error};
 pub use frangi::{EnhanceParams, FrangiParams, enhance_vessels, frangi, frangi_parallel};
 pub use image::{FrameBytes, Plane, RawFormat, decode, decode_frame, encoded_dimensions, from_raw};
 pub use keyframe::{DEFAULT_TAU, KeyframeDecision, KeyframeSelector};
-pub use pipeline::{FrameOutcome, FrameResult, Pipeline, PipelineConfig, StageTimings};
+pub use pipeline::{
+    DEFAULT_REDUCED_VESSEL_SIGMAS_PX, EnhanceAt, FrameOutcome, FrameResult, Pipeline, PipelineConfig, StageTimings,
+};
 pub use quantize::{QuantizeParams, QuantizedFlow, quantize_flow, reduce_flow};

@@ -8,12 +8,20 @@
 //! kept polynomial expansion. With a reduction of 1 the decision uses the full-resolution flow
 //! itself, exactly as in the paper.
 //!
+//! Vessel enhancement may run at the flow's resolution ([`EnhanceAt::FlowResolution`], the
+//! default): each frame is reduced first and the Frangi filter runs on the reduced frame, with
+//! the sigmas (full-resolution pixels) divided by the reduction. The flow only resolves
+//! structures a few reduced pixels wide, and filtering 16x fewer pixels makes the enhancement
+//! about as cheap as the decoding; [`EnhanceAt::FullResolution`] enhances the frame as decoded
+//! (the paper's order, about 10 ms a 640x480 frame) and then reduces it.
+//!
 //! The keyframe flow itself may be computed on reduced frames too
 //! ([`PipelineConfig::flow_reduction`]; displacements multiplied back to full-resolution
 //! pixels): the network sees the flow reduced to 80x60 anyway, and the full-resolution flow
 //! (about 80 ms) dominated a keyframe's latency. When both reductions and both parameter sets
 //! are equal, the decision flow of a keyframe is its keyframe flow (computed once).
 
+use std::borrow::Cow;
 use std::time::{Duration, Instant};
 
 use crate::conv::resize_area;
@@ -25,11 +33,28 @@ use crate::image::{FrameBytes, Plane, decode_frame};
 use crate::keyframe::DEFAULT_TAU;
 use crate::quantize::{QuantizeParams, QuantizedFlow, quantize_flow};
 
+/// Smallest Frangi sigma accepted on a reduced frame, pixels of that frame.
+pub const MIN_REDUCED_SIGMA_PX: f64 = 0.5;
+
+/// The resolution the vessel enhancement runs at.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum EnhanceAt {
+    /// On the decoded frame, before any reduction (the paper's order).
+    FullResolution,
+    /// On each reduced frame the flows are computed on (decision and keyframe flow), with the
+    /// sigmas divided by the reduction.
+    #[default]
+    FlowResolution,
+}
+
 /// Configuration of a [`Pipeline`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct PipelineConfig {
-    /// Vessel enhancement before the flow; `None` feeds the grey frame as is.
+    /// Vessel enhancement before the flow; `None` feeds the grey frame as is. Its sigmas are in
+    /// full-resolution pixels whatever [`PipelineConfig::enhance_at`].
     pub enhance: Option<EnhanceParams>,
+    /// Where the enhancement runs.
+    pub enhance_at: EnhanceAt,
     /// Farneback parameters of the full-resolution flow between keyframes.
     pub flow: FarnebackParams,
     /// Farneback parameters of the keyframe-decision flow.
@@ -48,13 +73,22 @@ pub struct PipelineConfig {
 }
 
 impl Default for PipelineConfig {
-    /// Enhancement with its defaults, OpenCV's class-default Farneback for the keyframe flow,
-    /// the decision and the keyframe flow on frames reduced 4x with the same parameters (one
-    /// flow per keyframe), the paper's `tau` = 20 px and 1024 bins over the frame diagonal,
-    /// frames up to 1920x1080.
+    /// Enhancement at the flow's resolution with sigmas of 4 and 8 full-resolution pixels
+    /// ([`DEFAULT_REDUCED_VESSEL_SIGMAS_PX`]), OpenCV's class-default Farneback for the keyframe
+    /// flow, the decision and the keyframe flow on frames reduced 4x with the same parameters
+    /// (one flow per keyframe), the paper's `tau` = 20 px and 1024 bins over the frame
+    /// diagonal, frames up to 1920x1080.
     fn default() -> Self {
+        let base = EnhanceParams::default();
         Self {
-            enhance: Some(EnhanceParams::default()),
+            enhance: Some(EnhanceParams {
+                frangi: crate::frangi::FrangiParams {
+                    sigmas: DEFAULT_REDUCED_VESSEL_SIGMAS_PX.to_vec(),
+                    ..base.frangi
+                },
+                ..base
+            }),
+            enhance_at: EnhanceAt::FlowResolution,
             flow: FarnebackParams::OPENCV_DEFAULTS,
             decision_flow: FarnebackParams::OPENCV_DEFAULTS,
             decision_reduction: 4,
@@ -66,14 +100,68 @@ impl Default for PipelineConfig {
     }
 }
 
+/// Default Frangi sigmas for [`EnhanceAt::FlowResolution`], full-resolution pixels: 1 and 2
+/// pixels of a frame reduced 4x (vessels about 4 to 16 full-resolution pixels wide).
+pub const DEFAULT_REDUCED_VESSEL_SIGMAS_PX: [f64; 2] = [4.0, 8.0];
+
+/// The enhancement parameters for a frame reduced `reduction` times: sigmas divided by it.
+fn reduced_enhance(params: &EnhanceParams, reduction: usize) -> Result<EnhanceParams> {
+    let r = reduction as f64;
+    let mut sigmas = Vec::with_capacity(params.frangi.sigmas.len());
+    for &s in &params.frangi.sigmas {
+        let reduced = s / r;
+        if !(reduced >= MIN_REDUCED_SIGMA_PX) {
+            return Err(invalid(
+                "vessel sigmas",
+                format!(
+                    "a sigma of {s} px on frames reduced {reduction}x is {reduced} px of the reduced frame, below the \
+                     {MIN_REDUCED_SIGMA_PX} px the filter resolves: use sigmas of at least {} px or enhance at full \
+                     resolution",
+                    MIN_REDUCED_SIGMA_PX * r
+                ),
+            ));
+        }
+        sigmas.push(reduced);
+    }
+    let mut out = params.clone();
+    out.frangi.sigmas = sigmas;
+    out.frangi.validate()?;
+    Ok(out)
+}
+
+/// `base` reduced `reduction` times (area averaging), then enhanced with `enhance` if given;
+/// the enhancement's wall time is added to `enhance_time`.
+fn analysis_frame<'a>(
+    base: &'a Plane,
+    reduction: usize,
+    enhance: Option<&EnhanceParams>,
+    enhance_time: &mut Duration,
+) -> Result<Cow<'a, Plane>> {
+    let reduced = if reduction == 1 {
+        Cow::Borrowed(base)
+    } else {
+        let (w, h) = ((base.width() / reduction).max(1), (base.height() / reduction).max(1));
+        Cow::Owned(resize_area(base, w, h)?)
+    };
+    match enhance {
+        Some(p) => {
+            let t = Instant::now();
+            let enhanced = enhance_vessels(&reduced, p)?.0;
+            *enhance_time += t.elapsed();
+            Ok(Cow::Owned(enhanced))
+        }
+        None => Ok(reduced),
+    }
+}
+
 /// Wall time of each stage for one frame.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct StageTimings {
     /// Decoding to a grey plane.
     pub decode: Duration,
-    /// Vessel enhancement.
+    /// Vessel enhancement (at either resolution).
     pub enhance: Duration,
-    /// Keyframe decision (reduction, expansion and decision flow).
+    /// Keyframe decision (reduction, expansion and decision flow; not the enhancement).
     pub decide: Duration,
     /// Full-resolution flow (keyframes only).
     pub flow: Duration,
@@ -121,6 +209,10 @@ pub struct Pipeline {
     config: PipelineConfig,
     flow: Farneback,
     decision: Farneback,
+    /// Enhancement of the decision's and the keyframe flow's reduced frames
+    /// ([`EnhanceAt::FlowResolution`] only).
+    decision_enhance: Option<EnhanceParams>,
+    flow_enhance: Option<EnhanceParams>,
     reference: Option<Reference>,
     size: Option<(usize, usize)>,
 }
@@ -152,7 +244,17 @@ impl Pipeline {
         }
         let flow = Farneback::new(config.flow)?;
         let decision = Farneback::new(config.decision_flow)?;
-        Ok(Self { config, flow, decision, reference: None, size: None })
+        let (decision_enhance, flow_enhance) = match (&config.enhance, config.enhance_at) {
+            (Some(p), EnhanceAt::FlowResolution) => {
+                (Some(reduced_enhance(p, config.decision_reduction)?), Some(reduced_enhance(p, config.flow_reduction)?))
+            }
+            (Some(p), EnhanceAt::FullResolution) => {
+                p.frangi.validate()?;
+                (None, None)
+            }
+            (None, _) => (None, None),
+        };
+        Ok(Self { config, flow, decision, decision_enhance, flow_enhance, reference: None, size: None })
     }
 
     /// The configuration.
@@ -210,39 +312,38 @@ impl Pipeline {
         self.check_size(gray.width(), gray.height())?;
         let mut timings = StageTimings::default();
         let t = Instant::now();
-        let enhanced = match &self.config.enhance {
-            Some(p) => enhance_vessels(gray, p)?.0,
-            None => gray.clone(),
+        let full_enhanced;
+        let base: &Plane = match (&self.config.enhance, self.config.enhance_at) {
+            (Some(p), EnhanceAt::FullResolution) => {
+                full_enhanced = enhance_vessels(gray, p)?.0;
+                &full_enhanced
+            }
+            _ => gray,
         };
         timings.enhance = t.elapsed();
 
         let t = Instant::now();
+        let mut enhance_time = Duration::ZERO;
         let k = self.config.decision_reduction;
-        let small = if k == 1 {
-            None
-        } else {
-            let (w, h) = ((gray.width() / k).max(1), (gray.height() / k).max(1));
-            Some(resize_area(&enhanced, w, h)?)
-        };
-        let decision_frame = self.decision.prepare(small.as_ref().unwrap_or(&enhanced))?;
+        let decision_plane = analysis_frame(base, k, self.decision_enhance.as_ref(), &mut enhance_time)?;
+        let decision_frame = self.decision.prepare(&decision_plane)?;
         let r = self.config.flow_reduction;
         let shared = r == k && self.config.flow == self.config.decision_flow;
-        let prepare_flow_frame = |flow: &Farneback| -> Result<PreparedFrame> {
+        let flow_enhance = self.flow_enhance.as_ref();
+        let prepare_flow_frame = |flow: &Farneback, enhance_time: &mut Duration| -> Result<PreparedFrame> {
             if r == k {
-                // The decision's reduced frame (different parameters only).
-                flow.prepare(small.as_ref().unwrap_or(&enhanced))
-            } else if r == 1 {
-                flow.prepare(&enhanced)
+                // The decision's reduced (and enhanced) frame, other parameters only.
+                flow.prepare(&decision_plane)
             } else {
-                let (w, h) = ((gray.width() / r).max(1), (gray.height() / r).max(1));
-                flow.prepare(&resize_area(&enhanced, w, h)?)
+                flow.prepare(&*analysis_frame(base, r, flow_enhance, enhance_time)?)
             }
         };
         let Some(reference) = &self.reference else {
-            let full = if shared { decision_frame.clone() } else { prepare_flow_frame(&self.flow)? };
+            let full = if shared { decision_frame.clone() } else { prepare_flow_frame(&self.flow, &mut enhance_time)? };
             self.reference = Some(Reference { full, decision: decision_frame });
             self.size = Some((gray.width(), gray.height()));
-            timings.decide = t.elapsed();
+            timings.decide = t.elapsed().saturating_sub(enhance_time);
+            timings.enhance += enhance_time;
             return Ok(FrameResult { outcome: FrameOutcome::First, timings });
         };
         let decision_flow = self.decision.flow_prepared(&reference.decision, &decision_frame, None)?;
@@ -253,17 +354,19 @@ impl Pipeline {
             let scale = decision_frame.width() as f64 / gray.width() as f64;
             decision_flow.mean_magnitude() / scale
         };
-        timings.decide = t.elapsed();
+        timings.decide = t.elapsed().saturating_sub(enhance_time);
+        timings.enhance += enhance_time;
         if mean_magnitude < self.config.tau {
             return Ok(FrameResult { outcome: FrameOutcome::Skip { mean_magnitude }, timings });
         }
         let t = Instant::now();
+        let mut enhance_time = Duration::ZERO;
         let (full, mut flow) = if shared {
             // The decision flow is the keyframe flow (with no reduction: the paper's procedure
             // as is).
             (decision_frame.clone(), decision_flow)
         } else {
-            let full = prepare_flow_frame(&self.flow)?;
+            let full = prepare_flow_frame(&self.flow, &mut enhance_time)?;
             let flow = self.flow.flow_prepared(&reference.full, &full, None)?;
             (full, flow)
         };
@@ -271,7 +374,8 @@ impl Pipeline {
             // Reduced frames: back to full-resolution pixels.
             flow.scale_vectors(gray.width() as f32 / flow.width() as f32);
         }
-        timings.flow = t.elapsed();
+        timings.flow = t.elapsed().saturating_sub(enhance_time);
+        timings.enhance += enhance_time;
         let t = Instant::now();
         let mut quantize = self.config.quantize;
         // The range defaults to the frame's diagonal, not the reduced flow's.
@@ -342,6 +446,54 @@ mod tests {
                 o => panic!("{o:?}"),
             }
         }
+    }
+
+    #[test]
+    fn enhancement_at_flow_resolution_filters_the_reduced_frames() {
+        let (w, h) = (160, 120);
+        let enhance = EnhanceParams {
+            frangi: crate::frangi::FrangiParams { sigmas: vec![4.0, 8.0], ..EnhanceParams::default().frangi },
+            ..EnhanceParams::default()
+        };
+        let config = PipelineConfig {
+            enhance: Some(enhance.clone()),
+            enhance_at: EnhanceAt::FlowResolution,
+            tau: 0.5,
+            quantize: QuantizeParams { output_size: Some((40, 30)), ..QuantizeParams::default() },
+            ..PipelineConfig::default()
+        };
+        let mut p = Pipeline::new(config).unwrap();
+        let (f0, f1) = (texture(w, h, 0.0), texture(w, h, 2.0));
+        p.process(raw(&f0, w, h)).unwrap();
+        let FrameOutcome::Keyframe { flow, .. } = p.process(raw(&f1, w, h)).unwrap().outcome else {
+            panic!("not a keyframe")
+        };
+        // The same by hand: reduce 4x, enhance with sigmas 1 and 2 (reduced pixels), flow,
+        // displacements back to full-resolution pixels.
+        let reduced_params = EnhanceParams {
+            frangi: crate::frangi::FrangiParams { sigmas: vec![1.0, 2.0], ..enhance.frangi.clone() },
+            ..enhance
+        };
+        let by_hand = |bytes: &[u8]| {
+            let gray = crate::image::decode_frame(raw(bytes, w, h)).unwrap();
+            enhance_vessels(&resize_area(&gray, w / 4, h / 4).unwrap(), &reduced_params).unwrap().0
+        };
+        let fb = Farneback::new(FarnebackParams::OPENCV_DEFAULTS).unwrap();
+        let mut expected = fb.flow(&by_hand(&f0), &by_hand(&f1), None).unwrap();
+        expected.scale_vectors(4.0);
+        assert_eq!(flow, expected);
+
+        // Sigmas under half a reduced pixel are refused, naming the fix.
+        let small = PipelineConfig { enhance: Some(EnhanceParams::default()), ..PipelineConfig::default() };
+        let err = Pipeline::new(small).unwrap_err().to_string();
+        assert!(err.contains("at least 2 px"), "{err}");
+        // At full resolution the same sigmas are fine.
+        let full = PipelineConfig {
+            enhance: Some(EnhanceParams::default()),
+            enhance_at: EnhanceAt::FullResolution,
+            ..PipelineConfig::default()
+        };
+        assert!(Pipeline::new(full).is_ok());
     }
 
     #[test]

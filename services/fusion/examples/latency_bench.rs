@@ -3,7 +3,7 @@
 //! Hall samples sent at their timestamps) as a remote client would.
 //!
 //! ```sh
-//! cargo run --release -p capsule-fusion-service --example latency_bench -- [--seconds 20] [--sessions 1] [--max-batch 8] [--models DIR]
+//! cargo run --release -p capsule-fusion-service --example latency_bench -- [--seconds 20] [--sessions 1] [--max-batch 8] [--models DIR] [--csv FILE]
 //! ```
 //!
 //! Latency is client send to estimate received: per keyframe (the frame that completes a
@@ -33,11 +33,17 @@ struct Args {
     sessions: usize,
     max_batch: usize,
     models: Option<PathBuf>,
+    csv: Option<PathBuf>,
 }
 
 fn args() -> Args {
-    let mut a =
-        Args { seconds: 20.0, sessions: 1, max_batch: capsule_fusion_service::config::DEFAULT_MAX_BATCH, models: None };
+    let mut a = Args {
+        seconds: 20.0,
+        sessions: 1,
+        max_batch: capsule_fusion_service::config::DEFAULT_MAX_BATCH,
+        models: None,
+        csv: None,
+    };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
         let value = it.next().unwrap_or_else(|| panic!("{flag} needs a value"));
@@ -46,6 +52,7 @@ fn args() -> Args {
             "--sessions" => a.sessions = value.parse().unwrap(),
             "--max-batch" => a.max_batch = value.parse().unwrap(),
             "--models" => a.models = Some(PathBuf::from(value)),
+            "--csv" => a.csv = Some(PathBuf::from(value)),
             other => panic!("unknown flag {other}"),
         }
     }
@@ -88,6 +95,8 @@ async fn healthy(addr: std::net::SocketAddr, service: &str) -> Channel {
 
 /// One result: send-to-receive latency and the service's stage latencies.
 struct Sample {
+    session: usize,
+    sequence: u64,
     keyframe: bool,
     ms: f64,
     stages: v1::StageLatency,
@@ -295,6 +304,8 @@ async fn main() {
                     *sources.entry(e.source).or_default() += 1;
                 }
                 samples.push(Sample {
+                    session: s,
+                    sequence: e.sequence,
                     keyframe: e.keyframe,
                     ms: (now - t).as_secs_f64() * 1e3,
                     stages: e.latency.unwrap_or_default(),
@@ -329,6 +340,27 @@ async fn main() {
         v
     });
     let ms = |ns: u64| ns as f64 / 1e6;
+    if let Some(path) = &a.csv {
+        let mut out = String::from(
+            "session,sequence,keyframe,e2e_ms,decode_ms,preprocess_ms,magnetic_ms,inference_ms,total_ms\n",
+        );
+        for s in &all {
+            let l = &s.stages;
+            out += &format!(
+                "{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3}\n",
+                s.session,
+                s.sequence,
+                u8::from(s.keyframe),
+                s.ms,
+                ms(l.decode_ns),
+                ms(l.preprocess_ns),
+                ms(l.magnetic_ns),
+                ms(l.inference_ns),
+                ms(l.total_ns)
+            );
+        }
+        std::fs::write(path, out).unwrap();
+    }
     summary("end to end, per frame", all.iter().map(|s| s.ms).collect());
     summary("end to end, per keyframe", all.iter().filter(|s| s.keyframe).map(|s| s.ms).collect());
     summary("end to end, frames between keyframes", all.iter().filter(|s| !s.keyframe).map(|s| s.ms).collect());

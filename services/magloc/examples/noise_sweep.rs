@@ -4,7 +4,9 @@
 //!
 //! For each noise level (uT RMS per channel), re-samples the default rig along the
 //! trajectories of a few simulated sessions (levels 1-6) and runs the magloc service's
-//! `TrackSession` on them: position RMS error of the magnet, axis error, and the share of OK fits.
+//! `TrackSession` on them: position RMS error of the magnet, axis error, the share of OK fits,
+//! and the CPU time of a sample's fit (median, 99th percentile, mean: tracking, and the global
+//! re-initialisations it falls back to).
 #![allow(clippy::unwrap_used)]
 
 use capsule_magloc_service::config::SolverDefaults;
@@ -16,10 +18,11 @@ use nalgebra::Vector3;
 fn main() {
     let levels: Vec<f64> = std::env::args().skip(1).filter_map(|a| a.parse().ok()).collect();
     let levels = if levels.is_empty() { vec![0.3, 1.0, 2.0, 4.0, 8.0] } else { levels };
-    println!("noise_uT  fits  ok%   pos_rms_mm  pos_median_mm  axis_rms_deg");
+    println!("noise_uT  fits  ok%   pos_rms_mm  pos_median_mm  axis_rms_deg  fit_p50_ms  fit_p99_ms  fit_mean_ms");
     for noise in levels {
         let (mut n, mut ok, mut se, mut ae) = (0usize, 0usize, 0.0, 0.0);
         let mut errs = Vec::new();
+        let mut fit_ms = Vec::new();
         for trajectory in 1..=6 {
             let spec = SessionSpec {
                 stomach: trajectory % 5,
@@ -52,6 +55,7 @@ fn main() {
                 };
                 let (pose, _) = tracker.process(&sample);
                 n += 1;
+                fit_ms.push(pose.fit_latency_ns as f64 * 1e-6);
                 if pose.status != v1::FitStatus::Ok as i32 {
                     continue;
                 }
@@ -66,13 +70,19 @@ fn main() {
             }
         }
         errs.sort_by(f64::total_cmp);
+        fit_ms.sort_by(f64::total_cmp);
+        let fit_q =
+            |q: f64| fit_ms.get(((fit_ms.len() as f64 - 1.0) * q).round() as usize).copied().unwrap_or(f64::NAN);
         let k = ok.max(1) as f64;
         println!(
-            "{noise:8.2}  {n:5} {:5.1}  {:10.3}  {:13.3}  {:12.2}",
+            "{noise:8.2}  {n:5} {:5.1}  {:10.3}  {:13.3}  {:12.2}  {:10.3}  {:10.3}  {:11.3}",
             100.0 * ok as f64 / n as f64,
             1e3 * (se / k).sqrt(),
             1e3 * errs.get(errs.len() / 2).copied().unwrap_or(f64::NAN),
-            (ae / k).sqrt().to_degrees()
+            (ae / k).sqrt().to_degrees(),
+            fit_q(0.5),
+            fit_q(0.99),
+            fit_ms.iter().sum::<f64>() / fit_ms.len().max(1) as f64
         );
     }
 }

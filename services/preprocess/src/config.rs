@@ -14,8 +14,12 @@ pub const DEFAULT_OUTPUT_WIDTH: u32 = 160;
 pub const DEFAULT_OUTPUT_HEIGHT: u32 = 120;
 /// Default number of quantization bins (the paper's 1024).
 pub const DEFAULT_BINS: u32 = capsule_vision::quantize::DEFAULT_BINS;
-/// Default Frangi scales of the vessel enhancement, pixels (scikit-image's `range(1, 5)`).
-pub const DEFAULT_VESSEL_SIGMAS_PX: [f64; 4] = [1.0, 2.0, 3.0, 4.0];
+/// Default Frangi scales of the vessel enhancement, full-resolution pixels: 1 and 2 pixels of
+/// the 4x-reduced frames the enhancement runs on by default ([`DEFAULT_VESSEL_RESOLUTION`]).
+/// With `--vessel-resolution full`, scikit-image's `range(1, 5)` is the usual choice.
+pub const DEFAULT_VESSEL_SIGMAS_PX: [f64; 2] = capsule_vision::DEFAULT_REDUCED_VESSEL_SIGMAS_PX;
+/// Default resolution of the vessel enhancement: the flow's (reduced frames).
+pub const DEFAULT_VESSEL_RESOLUTION: VesselResolution = VesselResolution::Flow;
 /// Default strength of the vessel enhancement (`k` of `capsule_vision::enhance_vessels`).
 pub const DEFAULT_VESSEL_GAIN: f64 = 0.5;
 /// Default reduction of frames for the keyframe decision (see `capsule_vision::pipeline`).
@@ -40,6 +44,25 @@ pub const DEFAULT_CPU_JOBS: usize = 0;
 /// Largest accepted network input side, pixels.
 pub const MAX_OUTPUT_SIDE: u32 = 4096;
 
+/// Where the vessel enhancement runs (`capsule_vision::EnhanceAt`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum VesselResolution {
+    /// On each reduced frame the flow is computed on, sigmas divided by the reduction (fast).
+    Flow,
+    /// On the decoded frame before any reduction (the paper's order; about 10 ms a 640x480
+    /// frame with sigmas 1-4).
+    Full,
+}
+
+impl std::fmt::Display for VesselResolution {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Flow => "flow",
+            Self::Full => "full",
+        })
+    }
+}
+
 /// Per-stream pipeline defaults.
 #[derive(Debug, Clone, PartialEq, clap::Args)]
 pub struct PipelineDefaults {
@@ -55,13 +78,18 @@ pub struct PipelineDefaults {
     /// Quantization bins over [-diagonal, +diagonal].
     #[arg(long, env = "PREPROCESS_BINS", default_value_t = DEFAULT_BINS)]
     pub bins: u32,
-    /// Frangi scales of the vessel enhancement, pixels, comma-separated.
+    /// Frangi scales of the vessel enhancement, full-resolution pixels, comma-separated (on
+    /// reduced frames each must be at least half a reduced pixel).
     #[arg(long, env = "PREPROCESS_VESSEL_SIGMAS_PX", value_delimiter = ',', num_args = 1..,
           default_values_t = DEFAULT_VESSEL_SIGMAS_PX)]
     pub vessel_sigmas_px: Vec<f64>,
     /// Strength of the vessel enhancement; 0 disables it.
     #[arg(long, env = "PREPROCESS_VESSEL_GAIN", default_value_t = DEFAULT_VESSEL_GAIN)]
     pub vessel_gain: f64,
+    /// Where the vessel enhancement runs: `flow` (the reduced frames the flow is computed on)
+    /// or `full` (the decoded frame). A model must be served with the value it was trained with.
+    #[arg(long, env = "PREPROCESS_VESSEL_RESOLUTION", value_enum, default_value_t = DEFAULT_VESSEL_RESOLUTION)]
+    pub vessel_resolution: VesselResolution,
     /// Integer reduction of frames for the keyframe decision (1: the paper's full-resolution
     /// decision).
     #[arg(long, env = "PREPROCESS_DECISION_REDUCTION", default_value_t = DEFAULT_DECISION_REDUCTION)]
@@ -89,6 +117,7 @@ impl Default for PipelineDefaults {
             bins: DEFAULT_BINS,
             vessel_sigmas_px: DEFAULT_VESSEL_SIGMAS_PX.to_vec(),
             vessel_gain: DEFAULT_VESSEL_GAIN,
+            vessel_resolution: DEFAULT_VESSEL_RESOLUTION,
             decision_reduction: DEFAULT_DECISION_REDUCTION,
             flow_reduction: DEFAULT_FLOW_REDUCTION,
             max_frame_pixels: DEFAULT_MAX_FRAME_PIXELS,
@@ -154,8 +183,11 @@ mod tests {
             "1,2",
             "--max-streams",
             "3",
+            "--vessel-resolution",
+            "full",
         ])
         .unwrap();
+        assert_eq!(parsed.pipeline.vessel_resolution, VesselResolution::Full);
         assert_eq!(parsed.pipeline.keyframe_threshold_px, 12.5);
         assert_eq!(parsed.pipeline.vessel_sigmas_px, vec![1.0, 2.0]);
         assert_eq!(parsed.max_streams, 3);

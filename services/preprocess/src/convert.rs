@@ -13,11 +13,11 @@
 
 use capsule_proto::v1;
 use capsule_vision::{
-    EnhanceParams, FarnebackParams, FrameBytes, FrangiParams, PipelineConfig, QuantizeParams, QuantizedFlow, RawFormat,
-    VisionError,
+    EnhanceAt, EnhanceParams, FarnebackParams, FrameBytes, FrangiParams, PipelineConfig, QuantizeParams, QuantizedFlow,
+    RawFormat, VisionError,
 };
 
-use crate::config::{MAX_OUTPUT_SIDE, PipelineDefaults};
+use crate::config::{MAX_OUTPUT_SIDE, PipelineDefaults, VesselResolution};
 use crate::error::FrameError;
 
 const JPEG_SIGNATURE: &[u8] = &[0xFF, 0xD8, 0xFF];
@@ -72,8 +72,7 @@ pub fn pipeline_config(
     if !(gain.is_finite() && gain >= 0.0) {
         return Err(format!("vessel_gain {gain} must be finite and >= 0 (0 disables the enhancement)"));
     }
-    let sigmas =
-        if c.vessel_sigmas_px.is_empty() { defaults.vessel_sigmas_px.clone() } else { c.vessel_sigmas_px.clone() };
+    let sigmas = c_sigmas_or(defaults, c);
     let base = EnhanceParams::default();
     let frangi = FrangiParams { sigmas, ..base.frangi };
     frangi.validate().map_err(|e| match e {
@@ -97,8 +96,23 @@ pub fn pipeline_config(
     if defaults.max_frame_pixels == 0 {
         return Err("max_frame_pixels must be positive".into());
     }
+    let enhance_at = match defaults.vessel_resolution {
+        VesselResolution::Flow => EnhanceAt::FlowResolution,
+        VesselResolution::Full => EnhanceAt::FullResolution,
+    };
+    if let (Some(_), EnhanceAt::FlowResolution) = (&enhance, enhance_at) {
+        let reduction = defaults.decision_reduction.max(defaults.flow_reduction) as f64;
+        if let Some(s) = sigmas_below(&c_sigmas_or(defaults, c), reduction) {
+            return Err(format!(
+                "vessel_sigmas_px {s} is below half a pixel of the frames reduced {reduction}x the enhancement runs \
+                 on: use sigmas of at least {} px, or run the enhancement at full resolution",
+                0.5 * reduction
+            ));
+        }
+    }
     Ok(PipelineConfig {
         enhance,
+        enhance_at,
         flow,
         decision_flow: flow,
         decision_reduction: defaults.decision_reduction,
@@ -107,6 +121,15 @@ pub fn pipeline_config(
         quantize: QuantizeParams { bins, range: None, output_size: Some((width, height)) },
         max_pixels: usize::try_from(defaults.max_frame_pixels).unwrap_or(usize::MAX),
     })
+}
+
+fn c_sigmas_or(defaults: &PipelineDefaults, c: &v1::PreprocessConfig) -> Vec<f64> {
+    if c.vessel_sigmas_px.is_empty() { defaults.vessel_sigmas_px.clone() } else { c.vessel_sigmas_px.clone() }
+}
+
+/// The first sigma (full-resolution pixels) under half a pixel once reduced `reduction` times.
+fn sigmas_below(sigmas: &[f64], reduction: f64) -> Option<f64> {
+    sigmas.iter().copied().find(|s| s / reduction < capsule_vision::pipeline::MIN_REDUCED_SIGMA_PX)
 }
 
 fn encoding_name(e: v1::FrameEncoding) -> &'static str {
