@@ -1,14 +1,14 @@
 #!/usr/bin/env python3
 """Side-by-side timings for BENCHMARKS.md: OpenCV's Farneback (one thread) and scikit-image's
-Frangi on the same 640x480 inputs as `cargo run --release -p capsule-vision --example bench`
+Frangi on the same 640x480 inputs as `cargo run --release -p capsule-vision --example vision_bench`
 (Middlebury RubberWhale frame10/frame11 resized bilinearly to 640x480).
 
     python3 -m venv /tmp/vision-venv
     /tmp/vision-venv/bin/pip install opencv-python-headless scikit-image
-    cargo build --release -p capsule-vision --example bench
+    cargo build --release -p capsule-vision --example vision_bench
     /tmp/vision-venv/bin/python crates/capsule-vision/bench/compare_opencv.py [RUNS] [RUST_BENCH]
 
-RUST_BENCH (default: target/release/examples/bench under $CARGO_TARGET_DIR or the workspace)
+RUST_BENCH (default: target/release/examples/vision_bench under $CARGO_TARGET_DIR or the workspace)
 is run right after the Python timings, and again before them, so that both sides are measured
 in the same run on a machine whose load may vary.
 """
@@ -56,7 +56,7 @@ def rust_bench(path, runs):
 def main():
     runs = int(sys.argv[1]) if len(sys.argv) > 1 else 20
     target = os.environ.get("CARGO_TARGET_DIR", os.path.join(HERE, "..", "..", "..", "target"))
-    rust = sys.argv[2] if len(sys.argv) > 2 else os.path.join(target, "release", "examples", "bench")
+    rust = sys.argv[2] if len(sys.argv) > 2 else os.path.join(target, "release", "examples", "vision_bench")
     rust_bench(rust, runs)
     print("---")
     cv2.setNumThreads(1)

@@ -110,7 +110,7 @@ fn reduced_enhance(params: &EnhanceParams, reduction: usize) -> Result<EnhancePa
     let mut sigmas = Vec::with_capacity(params.frangi.sigmas.len());
     for &s in &params.frangi.sigmas {
         let reduced = s / r;
-        if !(reduced >= MIN_REDUCED_SIGMA_PX) {
+        if reduced.is_nan() || reduced < MIN_REDUCED_SIGMA_PX {
             return Err(invalid(
                 "vessel sigmas",
                 format!(

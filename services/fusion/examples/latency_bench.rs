@@ -78,6 +78,16 @@ fn summary(name: &str, mut ms: Vec<f64>) {
     );
 }
 
+/// CPU time the hypervisor gave to others while this guest wanted to run (`steal` of
+/// /proc/stat, all CPUs), milliseconds; `None` off Linux.
+fn steal_ms() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/stat").ok()?;
+    let cpu = stat.lines().next()?;
+    let steal: f64 = cpu.split_whitespace().nth(8)?.parse().ok()?;
+    // USER_HZ is 100 on every Linux this runs on.
+    Some(steal * 10.0)
+}
+
 fn load_average() -> String {
     std::fs::read_to_string("/proc/loadavg")
         .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
@@ -265,6 +275,7 @@ async fn main() {
 
     let inputs = Arc::new(inputs);
     let load_before = load_average();
+    let steal_before = steal_ms();
     let mut tasks = Vec::new();
     for s in 0..a.sessions {
         let mut client = client.clone();
@@ -325,12 +336,16 @@ async fn main() {
         }
     }
     let load_after = load_average();
+    let steal = steal_ms().zip(steal_before).map(|(a, b)| a - b);
     println!(
         "{} session(s) x {frame_count} frames at {:.0} fps, max_batch {}; load average before {load_before}, after {load_after}",
         a.sessions,
         session.frame_rate_hz(),
         a.max_batch
     );
+    if let Some(steal) = steal {
+        println!("CPU steal (hypervisor) during the run: {steal:.0} ms");
+    }
     println!("keyframe estimates by source: {:?}", {
         let mut v: Vec<_> = sources
             .iter()

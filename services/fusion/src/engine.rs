@@ -30,6 +30,39 @@ pub struct Models {
     default: String,
 }
 
+/// Runs one magnetic and one core step at every planned batch size, so that the first
+/// sessions do not pay tract's first-call costs (measured: about 30 ms on the first keyframe
+/// of a fresh model, 3 ms after). Errors are ignored: a model that cannot step fails its
+/// sessions' steps with a message later, as it would have. Returns the time it took.
+pub fn warm_up(model: &Model, batch_sizes: &[usize]) -> std::time::Duration {
+    let started = Instant::now();
+    let c = model.config();
+    for &n in batch_sizes {
+        let steps = (0..n)
+            .filter_map(|_| {
+                Some(Step {
+                    model: model.clone(),
+                    state: model.new_state([0.0, 0.0, 0.08, 1.0, 0.0, 0.0, 0.0]).ok()?,
+                    magnetic: if model.variant() == capsule_model::Variant::Fusion {
+                        vec![MagneticInput {
+                            position_m: [0.0, 0.0, 0.08],
+                            axis: [0.0, 0.0, 1.0],
+                            valid: true,
+                            dt_s: 0.01,
+                            camera_position_m: None,
+                        }]
+                    } else {
+                        Vec::new()
+                    },
+                    flow: Some(vec![(c.bins / 2) as f32; c.flow_len()]),
+                })
+            })
+            .collect();
+        run_batch(steps);
+    }
+    started.elapsed()
+}
+
 /// Batch sizes to plan for: powers of two up to `max_batch`, and `max_batch` itself.
 pub fn batch_sizes(max_batch: usize) -> Vec<usize> {
     let mut sizes: Vec<usize> =
@@ -62,7 +95,13 @@ impl Models {
         for entry in registry.bundles() {
             match registry.load(entry.version(), &options) {
                 Ok(model) => {
-                    tracing::info!(version = model.version(), variant = %model.variant(), "model loaded");
+                    let warm = warm_up(&model, &options.batch_sizes);
+                    tracing::info!(
+                        version = model.version(),
+                        variant = %model.variant(),
+                        warm_up_ms = warm.as_secs_f64() * 1e3,
+                        "model loaded"
+                    );
                     models.push(model);
                 }
                 Err(e) => {

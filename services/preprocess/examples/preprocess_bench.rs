@@ -4,7 +4,7 @@
 //! loopback, decode, JPEG decoding, vessel enhancement, keyframe decision, flow and
 //! quantization when a keyframe, and the answer back.
 //!
-//! `cargo run --release -p capsule-preprocess-service --example bench [-- FRAMES]`
+//! `cargo run --release -p capsule-preprocess-service --example preprocess_bench [-- FRAMES]`
 //!
 //! Two runs: the service's defaults (tau 20 px: most frames of a 30 fps session are not
 //! keyframes), and tau 0 (every frame a keyframe: full-resolution flow and quantization each

@@ -1,5 +1,5 @@
 //! Timing of the vision kernels at 640x480 (one thread). Run with
-//! `cargo run --release -p capsule-vision --example bench [-- RUNS]`.
+//! `cargo run --release -p capsule-vision --example vision_bench [-- RUNS]`.
 //! Inputs: Middlebury RubberWhale frame10/frame11 resized bilinearly to 640x480 (the same inputs
 //! `bench/compare_opencv.py` gives OpenCV and scikit-image).
 #![allow(clippy::print_stdout, clippy::unwrap_used)]

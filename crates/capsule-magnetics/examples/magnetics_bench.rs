@@ -1,6 +1,6 @@
 //! Timing of tracking fits and global initializations on the default 64-sensor array, one core.
 //!
-//! `cargo run --release -p capsule-magnetics --example bench`
+//! `cargo run --release -p capsule-magnetics --example magnetics_bench`
 //!
 //! Uses the realistic simulated scenario of `tests/common/scenario.rs` (noise, background drift,
 //! actuator coils on); the magnet follows a smooth path through the workspace at 200 Hz.
