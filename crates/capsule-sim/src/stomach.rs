@@ -498,11 +498,18 @@ impl Stomach {
     /// It converges fast because the displacement varies slowly across the wall. Returns the
     /// distance, the point and the map tap there.
     #[inline]
-    fn solve(&self, origin: [f32; 3], dir: [f32; 3], mut t: f32) -> (f32, [f32; 3], Tap) {
+    fn solve(&self, origin: [f32; 3], dir: [f32; 3], t: f32) -> (f32, [f32; 3], Tap) {
+        self.fixed_point(origin, dir, t, 1)
+    }
+
+    /// The fixed point from distance `t`, whose step there is the `first`-th of the ray's at
+    /// most [`MAX_STEPS`].
+    #[inline]
+    fn fixed_point(&self, origin: [f32; 3], dir: [f32; 3], mut t: f32, first: usize) -> (f32, [f32; 3], Tap) {
         let od = origin[0] * dir[0] + origin[1] * dir[1] + origin[2] * dir[2];
         let oo = origin[0] * origin[0] + origin[1] * origin[1] + origin[2] * origin[2];
         let mut step = self.step(origin, dir, od, oo, t);
-        for _ in 1..MAX_STEPS {
+        for _ in first..MAX_STEPS {
             if step.converged {
                 break;
             }
@@ -612,18 +619,7 @@ impl Stomach {
 
     /// [`Self::solve`] for a ray whose first step did not converge, from its next distance.
     fn solve_more(&self, origin: [f32; 3], dir: [f32; 3], t: f32) -> (f32, [f32; 3], Tap) {
-        let od = origin[0] * dir[0] + origin[1] * dir[1] + origin[2] * dir[2];
-        let oo = origin[0] * origin[0] + origin[1] * origin[1] + origin[2] * origin[2];
-        let mut t = t;
-        let mut step = self.step(origin, dir, od, oo, t);
-        for _ in 2..MAX_STEPS {
-            if step.converged {
-                break;
-            }
-            t = step.next;
-            step = self.step(origin, dir, od, oo, t);
-        }
-        (if step.converged { t } else { step.next }, step.point, step.tap)
+        self.fixed_point(origin, dir, t, 2)
     }
 }
 

@@ -177,11 +177,10 @@ impl FeatureConfig {
     /// SHA-256 over everything that shapes the features: the cache format, the preprocessing
     /// configuration and the localizer defaults.
     pub fn config_hash(&self) -> Result<[u8; 32], TrainError> {
-        let pipeline = capsule_preprocess_service::convert::pipeline_config(&self.pipeline_defaults()?, None)
-            .map_err(|e| TrainError::Config { field: "flow_width".into(), reason: e })?;
+        let pipeline = self.pipeline_description()?;
         let mut h = Sha256::new();
         h.update(format!(
-            "capsule-train features v{CACHE_FORMAT_VERSION}\npipeline {pipeline:?}\nsolver {:?}\noptions none\nseconds {:?}\n",
+            "capsule-train features v{CACHE_FORMAT_VERSION}\npipeline {pipeline}\nsolver {:?}\noptions none\nseconds {:?}\n",
             SolverDefaults::default(),
             self.session_seconds
         ));

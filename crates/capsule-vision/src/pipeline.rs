@@ -112,7 +112,7 @@ fn reduced_enhance(params: &EnhanceParams, reduction: usize) -> Result<EnhancePa
         let reduced = s / r;
         if reduced.is_nan() || reduced < MIN_REDUCED_SIGMA_PX {
             return Err(invalid(
-                "vessel sigmas",
+                "enhance.frangi.sigmas",
                 format!(
                     "a sigma of {s} px on frames reduced {reduction}x is {reduced} px of the reduced frame, below the \
                      {MIN_REDUCED_SIGMA_PX} px the filter resolves: use sigmas of at least {} px or enhance at full \
@@ -227,33 +227,47 @@ impl std::fmt::Debug for Pipeline {
     }
 }
 
-impl Pipeline {
-    /// Validates the configuration.
-    pub fn new(config: PipelineConfig) -> Result<Self> {
-        if !(config.tau >= 0.0 && config.tau.is_finite()) {
-            return Err(invalid("tau", format!("{} must be >= 0 and finite", config.tau)));
+impl PipelineConfig {
+    /// Checks every field a [`Pipeline`] would refuse (including the enhancement's sigmas on
+    /// the reduced frames), without building one.
+    pub fn validate(&self) -> Result<()> {
+        self.checked().map(|_| ())
+    }
+
+    /// The checks of [`PipelineConfig::validate`]; gives the enhancement parameters of the
+    /// decision's and the keyframe flow's reduced frames ([`EnhanceAt::FlowResolution`]).
+    fn checked(&self) -> Result<(Option<EnhanceParams>, Option<EnhanceParams>)> {
+        if !(self.tau >= 0.0 && self.tau.is_finite()) {
+            return Err(invalid("tau", format!("{} must be >= 0 and finite", self.tau)));
         }
-        if !(1..=64).contains(&config.flow_reduction) {
+        if !(1..=64).contains(&self.flow_reduction) {
             return Err(invalid("flow_reduction", "must be in 1..=64"));
         }
-        if !(1..=64).contains(&config.decision_reduction) {
+        if !(1..=64).contains(&self.decision_reduction) {
             return Err(invalid("decision_reduction", "must be in 1..=64"));
         }
-        if config.max_pixels == 0 {
+        if self.max_pixels == 0 {
             return Err(invalid("max_pixels", "must be positive"));
         }
-        let flow = Farneback::new(config.flow)?;
-        let decision = Farneback::new(config.decision_flow)?;
-        let (decision_enhance, flow_enhance) = match (&config.enhance, config.enhance_at) {
+        match (&self.enhance, self.enhance_at) {
             (Some(p), EnhanceAt::FlowResolution) => {
-                (Some(reduced_enhance(p, config.decision_reduction)?), Some(reduced_enhance(p, config.flow_reduction)?))
+                Ok((Some(reduced_enhance(p, self.decision_reduction)?), Some(reduced_enhance(p, self.flow_reduction)?)))
             }
             (Some(p), EnhanceAt::FullResolution) => {
                 p.frangi.validate()?;
-                (None, None)
+                Ok((None, None))
             }
-            (None, _) => (None, None),
-        };
+            (None, _) => Ok((None, None)),
+        }
+    }
+}
+
+impl Pipeline {
+    /// Validates the configuration ([`PipelineConfig::validate`] and the Farneback parameters).
+    pub fn new(config: PipelineConfig) -> Result<Self> {
+        let (decision_enhance, flow_enhance) = config.checked()?;
+        let flow = Farneback::new(config.flow)?;
+        let decision = Farneback::new(config.decision_flow)?;
         Ok(Self { config, flow, decision, decision_enhance, flow_enhance, reference: None, size: None })
     }
 

@@ -72,7 +72,8 @@ pub fn pipeline_config(
     if !(gain.is_finite() && gain >= 0.0) {
         return Err(format!("vessel_gain {gain} must be finite and >= 0 (0 disables the enhancement)"));
     }
-    let sigmas = c_sigmas_or(defaults, c);
+    let sigmas =
+        if c.vessel_sigmas_px.is_empty() { defaults.vessel_sigmas_px.clone() } else { c.vessel_sigmas_px.clone() };
     let base = EnhanceParams::default();
     let frangi = FrangiParams { sigmas, ..base.frangi };
     frangi.validate().map_err(|e| match e {
@@ -100,17 +101,7 @@ pub fn pipeline_config(
         VesselResolution::Flow => EnhanceAt::FlowResolution,
         VesselResolution::Full => EnhanceAt::FullResolution,
     };
-    if let (Some(_), EnhanceAt::FlowResolution) = (&enhance, enhance_at) {
-        let reduction = defaults.decision_reduction.max(defaults.flow_reduction) as f64;
-        if let Some(s) = sigmas_below(&c_sigmas_or(defaults, c), reduction) {
-            return Err(format!(
-                "vessel_sigmas_px {s} is below half a pixel of the frames reduced {reduction}x the enhancement runs \
-                 on: use sigmas of at least {} px, or run the enhancement at full resolution",
-                0.5 * reduction
-            ));
-        }
-    }
-    Ok(PipelineConfig {
+    let config = PipelineConfig {
         enhance,
         enhance_at,
         flow,
@@ -120,16 +111,17 @@ pub fn pipeline_config(
         tau,
         quantize: QuantizeParams { bins, range: None, output_size: Some((width, height)) },
         max_pixels: usize::try_from(defaults.max_frame_pixels).unwrap_or(usize::MAX),
-    })
-}
-
-fn c_sigmas_or(defaults: &PipelineDefaults, c: &v1::PreprocessConfig) -> Vec<f64> {
-    if c.vessel_sigmas_px.is_empty() { defaults.vessel_sigmas_px.clone() } else { c.vessel_sigmas_px.clone() }
-}
-
-/// The first sigma (full-resolution pixels) under half a pixel once reduced `reduction` times.
-fn sigmas_below(sigmas: &[f64], reduction: f64) -> Option<f64> {
-    sigmas.iter().copied().find(|s| s / reduction < capsule_vision::pipeline::MIN_REDUCED_SIGMA_PX)
+    };
+    // What only the combination refuses (sigmas too small for the reduced frames the
+    // enhancement runs on), named by the field that can fix it.
+    config.validate().map_err(|e| match e {
+        VisionError::InvalidParameter { name: "enhance.frangi.sigmas", reason } => {
+            let sigmas = config.enhance.as_ref().map(|p| p.frangi.sigmas.clone()).unwrap_or_default();
+            format!("vessel_sigmas_px {sigmas:?}: {reason}")
+        }
+        other => other.to_string(),
+    })?;
+    Ok(config)
 }
 
 fn encoding_name(e: v1::FrameEncoding) -> &'static str {
@@ -286,6 +278,13 @@ mod tests {
             },
             "farneback.pyr_scale",
         );
+        // Scikit-image's sigmas 1-4 are below half a pixel of the 4x-reduced frames the
+        // enhancement runs on by default, and fine at full resolution.
+        let small = v1::PreprocessConfig { vessel_sigmas_px: vec![1.0, 2.0, 3.0, 4.0], ..Default::default() };
+        let e = pipeline_config(&d, Some(&small)).unwrap_err();
+        assert!(e.starts_with("vessel_sigmas_px [1.0, 2.0, 3.0, 4.0]") && e.contains("at least 2 px"), "{e}");
+        let full = PipelineDefaults { vessel_resolution: VesselResolution::Full, ..d.clone() };
+        assert_eq!(pipeline_config(&full, Some(&small)).unwrap().enhance_at, EnhanceAt::FullResolution);
         let c = v1::PreprocessConfig { vessel_gain: Some(0.0), bins: Some(256), ..Default::default() };
         let p = pipeline_config(&d, Some(&c)).unwrap();
         assert!(p.enhance.is_none());
