@@ -85,21 +85,7 @@ fn init_tracing() {
 
 /// Completes on Ctrl-C (SIGINT) or SIGTERM (what `docker stop` and Kubernetes send).
 async fn ctrl_c() {
-    #[cfg(unix)]
-    {
-        use tokio::signal::unix::{SignalKind, signal};
-        if let Ok(mut term) = signal(SignalKind::terminate()) {
-            tokio::select! {
-                _ = tokio::signal::ctrl_c() => {}
-                _ = term.recv() => {}
-            }
-            return;
-        }
-    }
-    // If the signal cannot be installed, the service runs until killed.
-    if tokio::signal::ctrl_c().await.is_err() {
-        std::future::pending::<()>().await;
-    }
+    capsule_service::termination().await;
 }
 
 async fn serve_one(name: &str, handle: ServerHandle) -> anyhow::Result<()> {

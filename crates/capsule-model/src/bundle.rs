@@ -48,6 +48,11 @@ pub struct TrainingInfo {
     pub command: String,
     /// Wall time of the training, seconds.
     pub duration_s: Option<f64>,
+    /// The complete preprocessing the features were computed with; the fusion service sends it
+    /// to the preprocessing service. `None` in bundles from before it was recorded (they are
+    /// served with that service's defaults).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub preprocess: Option<crate::PreprocessRecord>,
     /// Anything else the trainer records.
     #[serde(flatten)]
     pub extra: BTreeMap<String, serde_json::Value>,
@@ -180,7 +185,7 @@ pub fn build_manifest(weights: &Weights, graphs: &onnx::Graphs, meta: &BundleMet
         );
         graph_io.insert(MAGNETIC_FILE.to_string(), io);
     }
-    Ok(Manifest {
+    let manifest = Manifest {
         format: MANIFEST_FORMAT,
         version: version_string(config.variant, created_unix_ns, &fusion_sha),
         variant: config.variant,
@@ -194,7 +199,11 @@ pub fn build_manifest(weights: &Weights, graphs: &onnx::Graphs, meta: &BundleMet
         training: meta.training.clone(),
         metrics: meta.metrics.clone(),
         export_check: meta.export_check.clone(),
-    })
+    };
+    // What `Bundle::open` would refuse is never written (e.g. a recorded preprocessing that
+    // disagrees with the network's input).
+    manifest.check(Path::new(MANIFEST_FILE))?;
+    Ok(manifest)
 }
 
 /// Writes the graphs of `weights` and their manifest as a new bundle in `registry_dir`
@@ -300,6 +309,15 @@ impl Manifest {
         self.normalization.validate().map_err(|e| ModelError::bundle(path, format!("normalization: {e}")))?;
         if !self.beta.is_finite() {
             return fail(format!("beta = {} is not finite", self.beta));
+        }
+        if let Some(p) = &self.training.preprocess {
+            let (w, h) = (self.config.flow_width, self.config.flow_height);
+            if p.output_width as usize != w || p.output_height as usize != h || p.bins != self.config.bins {
+                return fail(format!(
+                    "training.preprocess gives {}x{} flow in {} bins, the network takes {w}x{h} in {}",
+                    p.output_width, p.output_height, p.bins, self.config.bins
+                ));
+            }
         }
         let mut expected = vec![(FUSION_FILE, onnx::fusion_io(&self.config))];
         if let Some(io) = onnx::magnetic_io(&self.config) {

@@ -11,6 +11,7 @@
 pub mod bundle;
 pub mod error;
 pub mod onnx;
+pub mod preprocess;
 pub mod reference;
 pub mod registry;
 pub mod runtime;
@@ -22,6 +23,7 @@ pub use bundle::{
 };
 pub use error::{InputError, ModelError, Result};
 pub use onnx::{Dim, FUSION_FILE, GraphIo, Graphs, MAGNETIC_FILE, OPSET, TensorSpec, write_graphs};
+pub use preprocess::{FarnebackRecord, PreprocessRecord, VesselResolutionRecord};
 pub use registry::{InvalidBundle, Registry, RegistryEntry};
 pub use runtime::{Flow, MagneticInput, Model, RuntimeOptions, State};
 pub use weights::{Conv, Linear, LstmWeights, NetConfig, Normalization, SplitMix64, Tensor, Variant, Weights};

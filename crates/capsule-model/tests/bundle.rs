@@ -84,8 +84,11 @@ fn bundle_round_trip() {
         let model = Model::load(&info.dir).unwrap();
         assert_eq!(model.version(), info.version);
         assert_eq!(model.variant(), variant);
+        // An in-memory model is dated today (it has no creation time to keep): the same
+        // variant and graph hash, whatever the day the test runs.
         let in_memory = Model::from_weights(&w, &RuntimeOptions::default()).unwrap();
-        assert_eq!(in_memory.version(), info.version);
+        let kind_and_hash = |v: &str| (v.split('-').next().map(str::to_owned), v.rsplit('-').next().map(str::to_owned));
+        assert_eq!(kind_and_hash(in_memory.version()), kind_and_hash(&info.version));
         assert_eq!(step_once(&model), step_once(&in_memory));
         // Same weights, same day: the same version, refused.
         match write_bundle(&registry, &w, meta(DEC_12 + 1000)) {
@@ -384,4 +387,42 @@ fn graphs_use_only_the_documented_operators_at_opset_17() {
             assert!(node.domain.is_empty());
         }
     }
+}
+
+#[test]
+fn a_recorded_preprocessing_must_fit_the_network_input() {
+    let registry = temp_dir("preprocess-record");
+    let w = weights(Variant::Fusion, 3);
+    let record = |width: u32, bins: u32| capsule_model::PreprocessRecord {
+        keyframe_threshold_px: 8.0,
+        output_width: width,
+        output_height: 12,
+        bins,
+        vessel_sigmas_px: vec![4.0, 8.0],
+        vessel_gain: 1.0,
+        vessel_resolution: capsule_model::VesselResolutionRecord::Flow,
+        flow_reduction: 4,
+        decision_reduction: 4,
+        farneback: capsule_model::FarnebackRecord {
+            pyr_scale: 0.5,
+            levels: 5,
+            winsize: 13,
+            iterations: 10,
+            poly_n: 5,
+            poly_sigma: 1.1,
+            gaussian_window: false,
+        },
+    };
+    let with = |r| {
+        let mut m = meta(DEC_12);
+        m.training.preprocess = Some(r);
+        m
+    };
+    let e = write_bundle(&registry, &w, with(record(80, 1024))).unwrap_err().to_string();
+    assert!(e.contains("training.preprocess gives 80x12 flow in 1024 bins, the network takes 16x12"), "{e}");
+    let e = write_bundle(&registry, &w, with(record(16, 512))).unwrap_err().to_string();
+    assert!(e.contains("in 512 bins"), "{e}");
+    let info = write_bundle(&registry, &w, with(record(16, w.config.bins))).unwrap();
+    let bundle = Bundle::open(&info.dir).unwrap();
+    assert_eq!(bundle.manifest.training.preprocess, Some(record(16, w.config.bins)));
 }

@@ -174,7 +174,21 @@ impl<R: Read> SessionReader<R> {
 
     fn next_raw(&mut self) -> Result<Option<Step>, RecordError> {
         loop {
-            let event = match self.reader.next_event() {
+            // mcap's reader can panic on some corrupt chunk lengths (0.26: an unchecked
+            // subtraction in `LinearReader::next_event`, which overflows in builds with overflow
+            // checks). The file came from outside the process: its damage is an error here, and
+            // the reader is not used again after one (every error ends the iteration).
+            let messages = self.messages;
+            let reader = &mut self.reader;
+            let event = std::panic::catch_unwind(std::panic::AssertUnwindSafe(move || {
+                let moved = reader; // moved in: the closure is FnOnce and may return its borrow
+                moved.next_event()
+            }))
+            .map_err(|_| RecordError::Corrupt {
+                messages,
+                detail: "a chunk's record lengths are inconsistent (the MCAP reader failed on them)".into(),
+            })?;
+            let event = match event {
                 None => return Ok(None),
                 Some(Err(e)) => return Err(self.mcap_error(e)),
                 Some(Ok(ev)) => ev,

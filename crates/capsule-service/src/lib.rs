@@ -6,7 +6,7 @@
 //! | typed config: clap derive, `env` fallbacks, named default constants, `Default` for tests | [`ServerArgs`] (flatten it into a service's own `Args`) |
 //! | CPU-heavy work off the async reactor, bounded | [`CpuPool`] ([`CpuPool::run`]) |
 //! | counters, gauges (in-flight streams), latency histograms (p50/p99), Prometheus text over HTTP | [`metrics`] |
-//! | a shutdown signal services can watch to end long streams | [`Shutdown`] |
+//! | a shutdown signal services can watch to end long streams; SIGINT/SIGTERM for binaries | [`Shutdown`], [`termination`] |
 //!
 //! A service crate builds its tonic service, then:
 //!
@@ -16,7 +16,7 @@
 //! let registry = Registry::new("magloc");
 //! let handle = GrpcServer::new(ServerArgs::default(), registry)
 //!     .add_service(svc)
-//!     .start(async { let _ = tokio::signal::ctrl_c().await; })
+//!     .start(capsule_service::termination())
 //!     .await?;
 //! println!("listening on {}", handle.local_addr());
 //! handle.wait().await
@@ -36,4 +36,4 @@ pub use config::{
 pub use cpu::{CpuError, CpuPool, CpuTiming};
 pub use error::ServiceError;
 pub use server::{GrpcServer, ServerHandle, ShutdownTrigger};
-pub use shutdown::Shutdown;
+pub use shutdown::{Shutdown, termination};

@@ -48,3 +48,23 @@ impl ShutdownTrigger {
         self.tx.send_replace(true);
     }
 }
+
+/// Completes on Ctrl-C (SIGINT) or SIGTERM (what `docker stop` and Kubernetes send): the
+/// shutdown future every service binary passes to its server. If no handler can be installed
+/// the future never completes (the process runs until killed).
+pub async fn termination() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        if let Ok(mut term) = signal(SignalKind::terminate()) {
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+            return;
+        }
+    }
+    if tokio::signal::ctrl_c().await.is_err() {
+        std::future::pending::<()>().await;
+    }
+}

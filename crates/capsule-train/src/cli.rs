@@ -11,7 +11,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::dataset::Split;
 use crate::eval::{DEFAULT_PATH_LENGTHS_M, EvalConfig, evaluate, format_report};
-use crate::train::{self, InitialPose, Progress, TrainConfig};
+use crate::train::{self, InitialPose, Progress, Selection, TrainConfig};
 
 /// Network variant.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -85,6 +85,10 @@ pub struct TrainArgs {
     /// Epochs without validation improvement before stopping.
     #[arg(long, default_value_t = train::DEFAULT_PATIENCE)]
     pub patience: u32,
+    /// The validation figure that picks the kept epoch and drives early stopping: `loss`
+    /// (translation + beta x orientation) or `translation` (ATE).
+    #[arg(long, value_enum, default_value_t = Selection::default())]
+    pub select_on: Selection,
     /// Seed of initialisation, lane offsets, shuffling and dropout.
     #[arg(long, default_value_t = train::DEFAULT_SEED)]
     pub seed: u64,
@@ -131,6 +135,7 @@ impl TrainArgs {
         c.lane_windows = self.lane_windows;
         c.dropout = self.dropout;
         c.patience = self.patience;
+        c.select_on = self.select_on;
         c.seed = self.seed;
         c.beta = self.beta;
         c.core_hidden = self.core_hidden;

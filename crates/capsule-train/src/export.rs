@@ -344,6 +344,7 @@ pub fn publish(
         beta_method: if config.beta.is_some() { "given".to_owned() } else { BETA_METHOD.to_owned() },
         command: config.command_line.clone(),
         duration_s: Some(model.training_seconds),
+        preprocess: Some(config.feature_config().preprocess_record()?),
         extra,
     };
     let mut metric_extra = BTreeMap::new();

@@ -25,10 +25,12 @@ use std::time::Instant;
 use capsule_geometry::Pose;
 use capsule_magloc_service::TrackSession;
 use capsule_magloc_service::config::SolverDefaults;
+use capsule_model::PreprocessRecord;
 use capsule_preprocess_service::PreprocessSession;
 use capsule_preprocess_service::config::PipelineDefaults;
 use capsule_proto::v1;
 use capsule_record::{SessionEvent, SessionReader, pose_from_proto};
+use capsule_vision::PipelineConfig;
 use nalgebra::{Translation3, Unit, UnitQuaternion, Vector3};
 use sha2::{Digest, Sha256};
 
@@ -166,12 +168,25 @@ impl FeatureConfig {
         })
     }
 
+    /// The complete preprocessing configuration the features are computed with, as a bundle's
+    /// manifest records it (`training.preprocess`) and the fusion service sends it back.
+    pub fn preprocess_record(&self) -> Result<PreprocessRecord, TrainError> {
+        let explicit = capsule_preprocess_service::convert::explicit_config(&self.pipeline_defaults()?);
+        PreprocessRecord::from_proto(&explicit).map_err(TrainError::Internal)
+    }
+
+    /// The vision pipeline of [`Self::preprocess_record`], as the preprocessing service builds it
+    /// for a stream that sends that record.
+    fn pipeline(&self) -> Result<PipelineConfig, TrainError> {
+        let record = self.preprocess_record()?;
+        capsule_preprocess_service::convert::pipeline_config(&self.pipeline_defaults()?, Some(&record.to_proto()))
+            .map_err(|e| TrainError::Config { field: "flow_width".into(), reason: e })
+    }
+
     /// The preprocessing configuration the features are computed with (the vision pipeline's
-    /// `Debug` form), as recorded in a bundle's manifest: a model must be served with it.
+    /// `Debug` form), for people reading a manifest (`training.preprocessing`).
     pub fn pipeline_description(&self) -> Result<String, TrainError> {
-        let pipeline = capsule_preprocess_service::convert::pipeline_config(&self.pipeline_defaults()?, None)
-            .map_err(|e| TrainError::Config { field: "flow_width".into(), reason: e })?;
-        Ok(format!("{pipeline:?}"))
+        Ok(format!("{:?}", self.pipeline()?))
     }
 
     /// SHA-256 over everything that shapes the features: the cache format, the preprocessing
@@ -206,8 +221,7 @@ pub fn extract_session(path: &Path, config: &FeatureConfig) -> Result<SessionFea
         .as_ref()
         .and_then(pose_from_proto)
         .ok_or_else(|| session_err("the camera description has no valid camera_from_magnet (hand-eye)".into()))?;
-    let pipeline = capsule_preprocess_service::convert::pipeline_config(&config.pipeline_defaults()?, None)
-        .map_err(|e| session_err(format!("preprocessing configuration: {e}")))?;
+    let pipeline = config.pipeline().map_err(|e| session_err(format!("preprocessing configuration: {e}")))?;
     let mut preprocess = PreprocessSession::new(pipeline).map_err(|e| session_err(e.to_string()))?;
     let start = v1::TrackStart {
         layout: Some(header.sensor_layout.clone()),

@@ -24,7 +24,7 @@ pub mod train;
 pub use dataset::{Dataset, SessionEntry, Split};
 pub use features::{FeatureConfig, SessionFeatures};
 pub use net::FusionNet;
-pub use train::{BundleInfo, EpochReport, InitialPose, Progress, TrainConfig, train};
+pub use train::{BundleInfo, EpochReport, InitialPose, Progress, Selection, TrainConfig, train};
 
 /// Why training, export or evaluation failed. Messages say what to change.
 #[derive(Debug, thiserror::Error)]

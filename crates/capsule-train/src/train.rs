@@ -97,6 +97,27 @@ impl InitialPose {
     }
 }
 
+/// Which validation figure picks the epoch whose weights are kept (and drives early stopping).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize, Default, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Selection {
+    /// The validation loss: translation error plus beta times the orientation error.
+    #[default]
+    Loss,
+    /// The validation ATE in translation (the paper's figure of merit).
+    Translation,
+}
+
+impl Selection {
+    /// The figure to minimise.
+    pub fn figure(self, m: &Metrics) -> f64 {
+        match self {
+            Selection::Loss => m.validation_loss,
+            Selection::Translation => m.validation_ate_m,
+        }
+    }
+}
+
 /// Hyperparameters: the fields of `TrainRequest` (`proto/capsule/v1/trainer.proto`) and a few
 /// more; `TrainConfig::new` gives the documented defaults.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -115,6 +136,8 @@ pub struct TrainConfig {
     pub dropout: f64,
     /// Epochs without validation improvement before stopping.
     pub patience: u32,
+    /// What "improvement" is measured on.
+    pub select_on: Selection,
     pub seed: u64,
     /// Weight of the orientation term; `None`: estimated from the training split.
     pub beta: Option<f64>,
@@ -154,6 +177,7 @@ impl TrainConfig {
             window: DEFAULT_WINDOW,
             dropout: DEFAULT_DROPOUT,
             patience: DEFAULT_PATIENCE,
+            select_on: Selection::default(),
             seed: DEFAULT_SEED,
             beta: None,
             core_hidden: DEFAULT_CORE_HIDDEN,
@@ -215,6 +239,17 @@ impl TrainConfig {
         if let Some(v) = req.core_hidden {
             c.core_hidden = v;
         }
+        c.select_on = match v1::Selection::try_from(req.select_on) {
+            Ok(v1::Selection::Unspecified) => Selection::default(),
+            Ok(v1::Selection::Loss) => Selection::Loss,
+            Ok(v1::Selection::Translation) => Selection::Translation,
+            Err(_) => {
+                return Err(TrainError::Config {
+                    field: "select_on".into(),
+                    reason: format!("{} is not a Selection (1 loss, 2 translation)", req.select_on),
+                });
+            }
+        };
         c.command_line = format!("Trainer.Train {req:?}");
         c.validate()?;
         Ok((PathBuf::from(&req.dataset_dir), c))
@@ -1000,7 +1035,8 @@ pub fn fit_features(
         let valid = net.valid();
         let predicted = predict_sessions(&valid, &validation, policy, &plain)?;
         let metrics = score(&validation, &predicted, beta)?;
-        let improved = best.as_ref().is_none_or(|(b, ..)| metrics.validation_loss < *b);
+        let figure = config.select_on.figure(&metrics);
+        let improved = best.as_ref().is_none_or(|(b, ..)| figure < *b);
         let report = EpochReport {
             epoch,
             train_loss: if epoch_keyframes > 0.0 { epoch_loss / epoch_keyframes } else { f64::NAN },
@@ -1015,7 +1051,7 @@ pub fn fit_features(
         history.push(report.clone());
         progress(Progress::Epoch(report));
         if improved {
-            best = Some((metrics.validation_loss, epoch, valid.to_weights()?, metrics));
+            best = Some((figure, epoch, valid.to_weights()?, metrics));
             since_best = 0;
         } else {
             since_best += 1;
@@ -1095,6 +1131,20 @@ mod tests {
         assert_eq!((dir, c.variant, c.window, c.batch_size), (PathBuf::from("/x"), Variant::Dvo, 4, 64));
         let req = v1::TrainRequest { dataset_dir: "/x".into(), variant: 9, ..Default::default() };
         assert!(matches!(TrainConfig::from_request(&req), Err(TrainError::Config { field, .. }) if field == "variant"));
+        assert_eq!(c.select_on, Selection::Loss);
+        let req = v1::TrainRequest { dataset_dir: "/x".into(), select_on: 2, ..Default::default() };
+        assert_eq!(TrainConfig::from_request(&req).unwrap().1.select_on, Selection::Translation);
+        let req = v1::TrainRequest { dataset_dir: "/x".into(), select_on: 5, ..Default::default() };
+        assert!(
+            matches!(TrainConfig::from_request(&req), Err(TrainError::Config { field, .. }) if field == "select_on")
+        );
+    }
+
+    #[test]
+    fn selection_reads_the_figure_it_names() {
+        let m = Metrics { validation_loss: 0.5, validation_ate_m: 0.002, validation_rotation_rmse_deg: 3.0 };
+        assert_eq!(Selection::Loss.figure(&m), 0.5);
+        assert_eq!(Selection::Translation.figure(&m), 0.002);
     }
 
     #[test]

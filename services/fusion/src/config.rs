@@ -40,6 +40,9 @@ pub const DEFAULT_MAGNETIC_TIMEOUT_MS: u64 = 500;
 /// Default number of magnetic poses that may wait for the next keyframe before the oldest are
 /// applied without waiting (bounds memory when the camera stream stalls): 10 s at 100 Hz.
 pub const DEFAULT_MAX_PENDING_MAGNETIC: usize = 1024;
+/// Default interval between checks of the downstream services' health, milliseconds (0: no
+/// checks; the service then reports SERVING whatever their state).
+pub const DEFAULT_DOWNSTREAM_HEALTH_MS: u64 = 1_000;
 /// Default interval between flushes of a recording, milliseconds: an abrupt stop loses at most
 /// this much of it.
 pub const DEFAULT_RECORD_FLUSH_MS: u64 = 1_000;
@@ -100,6 +103,11 @@ pub struct Config {
     /// HTTP/2 keep-alive interval and timeout towards downstream services, milliseconds.
     #[arg(long, env = "FUSION_KEEPALIVE_MS", default_value_t = DEFAULT_KEEPALIVE_MS)]
     pub keepalive_ms: u64,
+    /// Interval between health checks of the preprocessing and magnetic localization services,
+    /// milliseconds: while either does not answer SERVING, this service reports NOT_SERVING
+    /// (0 disables the checks).
+    #[arg(long, env = "FUSION_DOWNSTREAM_HEALTH_MS", default_value_t = DEFAULT_DOWNSTREAM_HEALTH_MS)]
+    pub downstream_health_ms: u64,
     /// Age beyond which the latest valid magnetic fit is not recent at a keyframe (the estimate
     /// is VISION_ONLY), milliseconds.
     #[arg(long, env = "FUSION_MAGNETIC_TIMEOUT_MS", default_value_t = DEFAULT_MAGNETIC_TIMEOUT_MS)]
@@ -134,6 +142,7 @@ impl Default for Config {
             start_timeout_ms: DEFAULT_START_TIMEOUT_MS,
             connect_timeout_ms: DEFAULT_CONNECT_TIMEOUT_MS,
             keepalive_ms: DEFAULT_KEEPALIVE_MS,
+            downstream_health_ms: DEFAULT_DOWNSTREAM_HEALTH_MS,
             magnetic_timeout_ms: DEFAULT_MAGNETIC_TIMEOUT_MS,
             max_pending_magnetic: DEFAULT_MAX_PENDING_MAGNETIC,
             record_flush_ms: DEFAULT_RECORD_FLUSH_MS,

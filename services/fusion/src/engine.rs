@@ -102,6 +102,14 @@ impl Models {
                         warm_up_ms = warm.as_secs_f64() * 1e3,
                         "model loaded"
                     );
+                    if model.manifest().training.preprocess.is_none() {
+                        tracing::warn!(
+                            version = model.version(),
+                            "the bundle records no preprocessing (training.preprocess): its sessions get the \
+                             preprocessing service's defaults beyond input size, bins and keyframe threshold; \
+                             start that service with the settings the model was trained with"
+                        );
+                    }
                     models.push(model);
                 }
                 Err(e) => {

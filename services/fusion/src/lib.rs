@@ -15,6 +15,7 @@
 //! | [`recorder`] | the session's MCAP recording, flushed at least every second |
 //! | [`service`] | the tonic service: session cap, downstream streams, reader and joiner, backpressure |
 //! | [`metrics`] | `fusion_*` counters, gauges and per-stage latency histograms |
+//! | [`health`] | this service's health follows the downstream services' (NOT_SERVING while either is down) |
 //!
 //! Behaviour of `Localize`:
 //! - The first message must be a valid `start`: `session_id` of 1-128 characters from
@@ -56,6 +57,7 @@ pub mod config;
 pub mod convert;
 pub mod engine;
 pub mod error;
+pub mod health;
 pub mod metrics;
 pub mod recorder;
 pub mod service;
@@ -100,8 +102,27 @@ pub async fn serve_with_models(
     let registry = Registry::new("fusion");
     let metrics = metrics::FusionMetrics::new(&registry);
     let signal = GrpcServer::shutdown_signal();
+    let targets = vec![
+        health::Checked {
+            channel: downstream.preprocess_channel.clone(),
+            service: "capsule.v1.Preprocess",
+            name: downstream.preprocess_name.clone(),
+        },
+        health::Checked {
+            channel: downstream.magloc_channel.clone(),
+            service: "capsule.v1.MagneticLocalizer",
+            name: downstream.magloc_name.clone(),
+        },
+    ];
+    let watch = signal.1.clone();
     let service = FusionService::new(&config, models, downstream, metrics, signal.1.clone());
     let max = config.server.max_message_bytes;
     let server = FusionServer::new(service).max_decoding_message_size(max).max_encoding_message_size(max);
-    GrpcServer::new(config.server.clone(), registry).add_service(server).start_with(shutdown, signal).await
+    let handle =
+        GrpcServer::new(config.server.clone(), registry).add_service(server).start_with(shutdown, signal).await?;
+    if config.downstream_health_ms > 0 {
+        let interval = std::time::Duration::from_millis(config.downstream_health_ms);
+        tokio::spawn(health::follow_downstream(targets, interval, handle.health().clone(), watch));
+    }
+    Ok(handle)
 }

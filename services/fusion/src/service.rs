@@ -62,6 +62,9 @@ pub struct Downstream {
     pub preprocess_name: String,
     /// "the magnetic localizer at URL", for messages.
     pub magloc_name: String,
+    /// The channels under the two clients (for health checks).
+    pub preprocess_channel: Channel,
+    pub magloc_channel: Channel,
 }
 
 fn channel(url: &str, config: &Config) -> Result<Channel, String> {
@@ -80,15 +83,19 @@ impl Downstream {
     /// Clients for the configured addresses (connected on first use).
     pub fn new(config: &Config) -> Result<Self, String> {
         let max = config.server.max_message_bytes;
+        let preprocess_channel = channel(&config.preprocess_addr, config)?;
+        let magloc_channel = channel(&config.magloc_addr, config)?;
         Ok(Self {
-            preprocess: PreprocessClient::new(channel(&config.preprocess_addr, config)?)
+            preprocess: PreprocessClient::new(preprocess_channel.clone())
                 .max_decoding_message_size(max)
                 .max_encoding_message_size(max),
-            magloc: MagneticLocalizerClient::new(channel(&config.magloc_addr, config)?)
+            magloc: MagneticLocalizerClient::new(magloc_channel.clone())
                 .max_decoding_message_size(max)
                 .max_encoding_message_size(max),
             preprocess_name: format!("the preprocessing service at {}", config.preprocess_addr),
             magloc_name: format!("the magnetic localizer at {}", config.magloc_addr),
+            preprocess_channel,
+            magloc_channel,
         })
     }
 }
@@ -281,16 +288,7 @@ impl Inner {
             .get(&setup.model_version)
             .map_err(|m| FusionError::InvalidStart(format!("invalid start: {m}")))?
             .clone();
-        let c = model.config();
-        let pre_config = v1::PreprocessConfig {
-            output_width: u32::try_from(c.flow_width).ok(),
-            output_height: u32::try_from(c.flow_height).ok(),
-            bins: Some(c.bins),
-            // Keyframes as the model was trained on them: the trainer records its threshold in
-            // the manifest; absent, the preprocessing service's default applies.
-            keyframe_threshold_px: training_keyframe_threshold(model.manifest()),
-            ..Default::default()
-        };
+        let pre_config = preprocess_config_for(&model);
         let d = &self.downstream;
         let (pre_tx, pre_req) = mpsc::channel(self.config.frame_queue);
         pre_tx
@@ -875,13 +873,27 @@ impl Fusion for FusionService {
     }
 }
 
-/// The keyframe threshold (pixels) the model was trained with, from its manifest's
-/// `training.hyperparameters.keyframe_threshold_px`, if present and valid.
-fn training_keyframe_threshold(manifest: &capsule_model::Manifest) -> Option<f64> {
-    manifest
-        .training
-        .hyperparameters
-        .get("keyframe_threshold_px")
-        .and_then(serde_json::Value::as_f64)
-        .filter(|t| t.is_finite() && *t >= 0.0)
+/// What the preprocessing service is asked for on a session of `model`: the complete
+/// configuration its manifest records (`training.preprocess`), so that the model sees the
+/// features it was trained on whatever that service's defaults. Bundles from before it was
+/// recorded get the network's input size and bins and the trained keyframe threshold over the
+/// service's defaults (the loader warns about them).
+pub fn preprocess_config_for(model: &capsule_model::Model) -> v1::PreprocessConfig {
+    let manifest = model.manifest();
+    if let Some(record) = &manifest.training.preprocess {
+        return record.to_proto();
+    }
+    let c = model.config();
+    v1::PreprocessConfig {
+        output_width: u32::try_from(c.flow_width).ok(),
+        output_height: u32::try_from(c.flow_height).ok(),
+        bins: Some(c.bins),
+        keyframe_threshold_px: manifest
+            .training
+            .hyperparameters
+            .get("keyframe_threshold_px")
+            .and_then(serde_json::Value::as_f64)
+            .filter(|t| t.is_finite() && *t >= 0.0),
+        ..Default::default()
+    }
 }

@@ -442,7 +442,7 @@ async fn until_error(stream: &mut tonic::Streaming<v1::PoseEstimate>) -> tonic::
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_downstream_service_going_away_gives_unavailable_within_a_second() {
     for victim in ["magnetic localizer", "preprocessing service"] {
-        let mut chain = start_chain(|_| {}).await;
+        let mut chain = start_chain(|c| c.fusion.downstream_health_ms = 100).await;
         let s = Synthetic::default();
         let mut live = open_live(&mut chain, s.start("victim"), 8).await.unwrap();
         live.send_until_estimate(&s, 0, 10).await;
@@ -480,6 +480,26 @@ async fn a_downstream_service_going_away_gives_unavailable_within_a_second() {
         .unwrap();
         assert_eq!(status.code(), Code::Unavailable, "{status:?}");
         assert!(status.message().contains(victim), "{status:?}");
+        // And the fusion service's own health follows: NOT_SERVING, so that a balancer stops
+        // sending it sessions.
+        let channel = tonic::transport::Channel::from_shared(url(&chain.fusion)).unwrap().connect().await.unwrap();
+        let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+        let mut watch = health
+            .watch(tonic_health::pb::HealthCheckRequest { service: "capsule.v1.Fusion".into() })
+            .await
+            .unwrap()
+            .into_inner();
+        let not_serving = tonic_health::pb::health_check_response::ServingStatus::NotServing as i32;
+        tokio::time::timeout(Duration::from_secs(5), async {
+            while let Some(update) = watch.message().await.unwrap() {
+                if update.status == not_serving {
+                    return;
+                }
+            }
+            panic!("the health watch ended");
+        })
+        .await
+        .unwrap_or_else(|_| panic!("fusion still SERVING 5 s after the {victim} stopped"));
         chain.stop().await;
     }
 }
@@ -584,4 +604,57 @@ async fn a_recording_is_readable_while_its_session_runs() {
     assert!(finished && frames == 15);
     assert!(chain.data_dir.join("live-rec-1.mcap").exists());
     chain.stop().await;
+}
+
+/// A bundle that records its preprocessing is served with all of it (the vessel resolution
+/// and sigmas of the old default pair, which the preprocessing service's defaults refuse); a
+/// bundle that records none gets only its input size, bins and keyframe threshold.
+#[test]
+fn a_bundle_is_served_with_the_preprocessing_it_records() {
+    use capsule_preprocess_service::config::{PipelineDefaults, VesselResolution};
+    let trained = PipelineDefaults {
+        vessel_resolution: VesselResolution::Full,
+        vessel_sigmas_px: vec![1.0, 2.0, 3.0, 4.0],
+        keyframe_threshold_px: 8.0,
+        output_width: 80,
+        output_height: 60,
+        ..Default::default()
+    };
+    let explicit = capsule_preprocess_service::convert::explicit_config(&trained);
+    let record = capsule_model::PreprocessRecord::from_proto(&explicit).unwrap();
+    let dir = scratch("recorded-preprocess");
+    let weights = capsule_model::Weights::random(
+        capsule_model::NetConfig::default_for(capsule_model::Variant::Fusion),
+        capsule_model::Normalization::default(),
+        21,
+    )
+    .unwrap();
+    let meta = capsule_model::BundleMeta {
+        training: capsule_model::TrainingInfo { preprocess: Some(record), ..Default::default() },
+        ..Default::default()
+    };
+    capsule_model::write_bundle(&dir, &weights, meta).unwrap();
+    let loaded = capsule_fusion_service::Models::load(&dir, 1).unwrap();
+    let model = loaded.get("").unwrap();
+    let sent = capsule_fusion_service::service::preprocess_config_for(model);
+    assert_eq!(sent, explicit);
+    // The service's defaults refuse these sigmas; the stream's config is what applies.
+    let service_defaults = PipelineDefaults::default();
+    assert!(
+        capsule_preprocess_service::convert::pipeline_config(
+            &service_defaults,
+            Some(&v1::PreprocessConfig { vessel_sigmas_px: vec![1.0, 2.0, 3.0, 4.0], ..Default::default() })
+        )
+        .is_err()
+    );
+    assert_eq!(
+        capsule_preprocess_service::convert::pipeline_config(&service_defaults, Some(&sent)).unwrap(),
+        capsule_preprocess_service::convert::pipeline_config(&trained, None).unwrap()
+    );
+
+    let old = models();
+    let sent = capsule_fusion_service::service::preprocess_config_for(old.get("").unwrap());
+    assert_eq!((sent.output_width, sent.output_height, sent.bins), (Some(80), Some(60), Some(1024)));
+    assert_eq!(sent.vessel_resolution, 0, "unrecorded: the service's default");
+    assert!(sent.vessel_sigmas_px.is_empty() && sent.farneback.is_none());
 }

@@ -88,16 +88,30 @@ pub fn pipeline_config(
         Some(p) => farneback_from_proto(p)?,
         None => defaults.farneback,
     };
-    if defaults.decision_reduction == 0 || defaults.decision_reduction > 64 {
-        return Err(format!("decision_reduction {} is not in 1..=64", defaults.decision_reduction));
-    }
-    if defaults.flow_reduction == 0 || defaults.flow_reduction > 64 {
-        return Err(format!("flow_reduction {} is not in 1..=64", defaults.flow_reduction));
-    }
+    let reduction = |name: &str, value: Option<u32>, default: usize| -> Result<usize, String> {
+        let r = value.map_or(default, |v| v as usize);
+        if r == 0 || r > 64 {
+            return Err(format!("{name} {r} is not in 1..=64"));
+        }
+        Ok(r)
+    };
+    let decision_reduction = reduction("decision_reduction", c.decision_reduction, defaults.decision_reduction)?;
+    let flow_reduction = reduction("flow_reduction", c.flow_reduction, defaults.flow_reduction)?;
     if defaults.max_frame_pixels == 0 {
         return Err("max_frame_pixels must be positive".into());
     }
-    let enhance_at = match defaults.vessel_resolution {
+    let resolution = match v1::VesselResolution::try_from(c.vessel_resolution) {
+        Ok(v1::VesselResolution::Unspecified) => defaults.vessel_resolution,
+        Ok(v1::VesselResolution::Flow) => VesselResolution::Flow,
+        Ok(v1::VesselResolution::Full) => VesselResolution::Full,
+        Err(_) => {
+            return Err(format!(
+                "vessel_resolution {} is not a VesselResolution (1: flow, 2: full, 0: the service's default)",
+                c.vessel_resolution
+            ));
+        }
+    };
+    let enhance_at = match resolution {
         VesselResolution::Flow => EnhanceAt::FlowResolution,
         VesselResolution::Full => EnhanceAt::FullResolution,
     };
@@ -106,8 +120,8 @@ pub fn pipeline_config(
         enhance_at,
         flow,
         decision_flow: flow,
-        decision_reduction: defaults.decision_reduction,
-        flow_reduction: defaults.flow_reduction,
+        decision_reduction,
+        flow_reduction,
         tau,
         quantize: QuantizeParams { bins, range: None, output_size: Some((width, height)) },
         max_pixels: usize::try_from(defaults.max_frame_pixels).unwrap_or(usize::MAX),
@@ -122,6 +136,37 @@ pub fn pipeline_config(
         other => other.to_string(),
     })?;
     Ok(config)
+}
+
+/// `defaults` as a complete per-stream `PreprocessConfig`: every field that shapes the features
+/// set, so that [`pipeline_config`] gives the same pipeline over any service's defaults (only
+/// the frame-size limit stays the service's). The trainer records this in a bundle's manifest
+/// and the fusion service sends it back.
+pub fn explicit_config(defaults: &PipelineDefaults) -> v1::PreprocessConfig {
+    let f = &defaults.farneback;
+    v1::PreprocessConfig {
+        keyframe_threshold_px: Some(defaults.keyframe_threshold_px),
+        output_width: Some(defaults.output_width),
+        output_height: Some(defaults.output_height),
+        bins: Some(defaults.bins),
+        vessel_sigmas_px: defaults.vessel_sigmas_px.clone(),
+        vessel_gain: Some(defaults.vessel_gain),
+        farneback: Some(v1::FarnebackParams {
+            pyr_scale: f.pyr_scale,
+            levels: u32::try_from(f.levels).unwrap_or(u32::MAX),
+            winsize: u32::try_from(f.winsize).unwrap_or(u32::MAX),
+            iterations: u32::try_from(f.iterations).unwrap_or(u32::MAX),
+            poly_n: u32::try_from(f.poly_n).unwrap_or(u32::MAX),
+            poly_sigma: f.poly_sigma,
+            gaussian_window: f.gaussian_window,
+        }),
+        vessel_resolution: match defaults.vessel_resolution {
+            VesselResolution::Flow => v1::VesselResolution::Flow,
+            VesselResolution::Full => v1::VesselResolution::Full,
+        } as i32,
+        flow_reduction: Some(u32::try_from(defaults.flow_reduction).unwrap_or(u32::MAX)),
+        decision_reduction: Some(u32::try_from(defaults.decision_reduction).unwrap_or(u32::MAX)),
+    }
 }
 
 fn encoding_name(e: v1::FrameEncoding) -> &'static str {
@@ -248,6 +293,7 @@ pub fn quantized_to_proto(q: &QuantizedFlow) -> v1::QuantizedFlow {
 mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
+    use crate::config::DEFAULT_FARNEBACK;
 
     fn frame(encoding: v1::FrameEncoding, w: u32, h: u32, data: Vec<u8>) -> v1::Frame {
         v1::Frame { sequence: 1, timestamp_ns: 0, encoding: encoding as i32, width: w, height: h, data }
@@ -289,6 +335,31 @@ mod tests {
         let p = pipeline_config(&d, Some(&c)).unwrap();
         assert!(p.enhance.is_none());
         assert_eq!(p.quantize.bins, 256);
+    }
+
+    #[test]
+    fn an_explicit_config_overrides_every_default_that_shapes_features() {
+        let trained = PipelineDefaults {
+            vessel_resolution: VesselResolution::Full,
+            vessel_sigmas_px: vec![1.0, 2.0],
+            keyframe_threshold_px: 8.0,
+            flow_reduction: 2,
+            decision_reduction: 8,
+            bins: 512,
+            ..PipelineDefaults::default()
+        };
+        let expected = pipeline_config(&trained, None).unwrap();
+        let explicit = explicit_config(&trained);
+        // Served by a service started with different defaults, the stream gets what it asks for.
+        let other =
+            PipelineDefaults { farneback: FarnebackParams { levels: 2, ..DEFAULT_FARNEBACK }, ..Default::default() };
+        assert_ne!(pipeline_config(&other, None).unwrap(), expected);
+        assert_eq!(pipeline_config(&other, Some(&explicit)).unwrap(), expected);
+        assert_eq!(pipeline_config(&trained, Some(&explicit)).unwrap(), expected);
+        let bad = v1::PreprocessConfig { vessel_resolution: 7, ..explicit.clone() };
+        assert!(pipeline_config(&other, Some(&bad)).unwrap_err().starts_with("vessel_resolution 7"));
+        let bad = v1::PreprocessConfig { flow_reduction: Some(0), ..explicit };
+        assert!(pipeline_config(&other, Some(&bad)).unwrap_err().starts_with("flow_reduction 0"));
     }
 
     #[test]

@@ -10,10 +10,7 @@ async fn main() -> anyhow::Result<()> {
         .with_env_filter(EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .init();
     let config = capsule_preprocess_service::Config::parse();
-    let handle = capsule_preprocess_service::serve(config, async {
-        let _ = tokio::signal::ctrl_c().await;
-    })
-    .await?;
+    let handle = capsule_preprocess_service::serve(config, capsule_service::termination()).await?;
     handle.wait().await?;
     Ok(())
 }
