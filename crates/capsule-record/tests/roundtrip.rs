@@ -219,6 +219,33 @@ fn corruption_is_an_error_not_a_panic() {
     assert!(err.to_string().contains("corrupt") || err.to_string().contains("truncated"), "{err}");
 }
 
+/// A record inside an (uncompressed) chunk claiming more bytes than the chunk holds: mcap 0.26
+/// subtracts without a check there (a panic with overflow checks); the reader reports a
+/// corrupt file instead.
+#[test]
+fn a_chunk_record_longer_than_its_chunk_is_an_error() {
+    let (mut bytes, _) = session(30);
+    // Walk the top-level records (after the 8-byte magic) to the first chunk (opcode 0x06).
+    let mut at = 8usize;
+    while bytes[at] != 0x06 {
+        let len = u64::from_le_bytes(bytes[at + 1..at + 9].try_into().unwrap()) as usize;
+        at += 9 + len;
+    }
+    // Chunk body: start, end (8 + 8), uncompressed size (8), crc (4), compression "" (4),
+    // records length (8), then the records.
+    let body = at + 9;
+    assert_eq!(&bytes[body + 28..body + 32], &[0, 0, 0, 0], "the writer's chunks are uncompressed");
+    let records_len = u64::from_le_bytes(bytes[body + 32..body + 40].try_into().unwrap());
+    let first = body + 40;
+    bytes[first + 1..first + 9].copy_from_slice(&records_len.to_le_bytes());
+    let outcome = std::panic::catch_unwind(|| match SessionReader::new(Cursor::new(bytes)) {
+        Err(e) => Some(e.to_string()),
+        Ok(reader) => reader.filter_map(Result::err).map(|e| e.to_string()).next(),
+    });
+    let error = outcome.expect("the reader panicked").expect("the damage went unnoticed");
+    assert!(error.contains("corrupt") || error.contains("truncated"), "{error}");
+}
+
 #[test]
 fn writing_back_in_time_is_refused() {
     let mut w = SessionWriter::new(Cursor::new(Vec::new()), &header()).unwrap();
