@@ -33,8 +33,8 @@ async fn a_simulated_session_gets_a_pose_for_every_keyframe() {
 
 /// The accuracy target of issues 6 and 7: the trained fusion model beats magnetic-only on a
 /// held-out session. The committed default model does not beat magnetic-only in absolute
-/// translation on the test split (models/README.md: 1.106 against 0.980 mm; lower relative
-/// error and rotation ATE) nor on this test's 3 s clip of the fastest trajectory (fused 2.11 mm
+/// translation on the test split (models/README.md: 1.054 against 0.980 mm; lower relative
+/// error and rotation ATE) nor on this test's 3 s clip of the fastest trajectory (fused 1.97 mm
 /// against magnetic-only 1.06 mm), so this test is
 /// ignored until a model that does is committed; run it with
 /// `cargo test -p capsule-integration-tests -- --ignored`.
