@@ -65,6 +65,29 @@ pub async fn clip_async() -> &'static RecordedSession {
     tokio::task::spawn_blocking(clip).await.expect("the renderer does not panic")
 }
 
+/// The `capsule demo` session: its defaults (stomach 4 of the test split, camera 1, trajectory
+/// level 4, 15 s, seed 4242), rendered once per test process; call it off the async workers.
+pub fn demo_session() -> &'static RecordedSession {
+    static DEMO: OnceLock<RecordedSession> = OnceLock::new();
+    DEMO.get_or_init(|| {
+        let spec = SessionSpec {
+            stomach: 4,
+            camera: 1,
+            trajectory: 4,
+            seconds: 15.0,
+            seed: 4242,
+            frame_rate_hz: None,
+            hall_rate_hz: 100.0,
+        };
+        RecordedSession::simulate(spec, "it-demo", 2, &mut || {}).expect("the simulator runs")
+    })
+}
+
+/// [`demo_session`] from an async test.
+pub async fn demo_session_async() -> &'static RecordedSession {
+    tokio::task::spawn_blocking(demo_session).await.expect("the renderer does not panic")
+}
+
 /// A cluster on loopback serving [`models`], adjusted by `tweak`.
 pub async fn cluster(tweak: impl FnOnce(&mut ClusterConfig)) -> Cluster {
     let m = models();

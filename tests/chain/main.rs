@@ -3,9 +3,10 @@
 //! talk to Fusion as a remote client would. Every test runs on a tokio runtime of 2 workers, as
 //! the 2-core machines this project targets.
 //!
-//! The models are the trained defaults in `models/` when present (the fused estimate beating
-//! the magnetic-only one is the ignored accuracy test), else random-weights bundles of the same sizes (the plumbing is
-//! checked; the errors are meaningless).
+//! The models are the trained defaults in `models/` when present, else random-weights bundles
+//! of the same sizes (the plumbing is checked; the errors are meaningless). The accuracy tests
+//! (the fused estimate beating the magnetic-only one) need the trained ones: on the demo's 15 s
+//! session it runs; on the 3 s clip of the fastest trajectory it is ignored (not met yet).
 #![allow(clippy::unwrap_used)]
 
 mod fixtures;
@@ -28,7 +29,7 @@ use tonic::Code;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_simulated_session_gets_a_pose_for_every_keyframe() {
-    session_through_the_chain(false).await;
+    session_through_the_chain(clip_async().await, false).await;
 }
 
 /// The accuracy target of issues 6 and 7: the trained fusion model beats magnetic-only on a
@@ -42,13 +43,22 @@ async fn a_simulated_session_gets_a_pose_for_every_keyframe() {
 #[ignore = "the committed default fusion model does not beat magnetic-only on this clip yet (models/README.md)"]
 async fn the_trained_fusion_model_beats_magnetic_only() {
     assert!(models().trained, "needs the trained bundles in models/");
-    session_through_the_chain(true).await;
+    session_through_the_chain(clip_async().await, true).await;
+}
+
+/// The accuracy target on the README's demo session (`capsule demo`'s held-out session: 15 s,
+/// trajectory level 4, stomach 4 of the test split), through the whole chain: the committed
+/// fusion model's ATE is below magnetic-only's (models/README.md: 0.92 against 1.06 mm). The
+/// 3 s clip of the fastest trajectory above is the harder case it does not pass yet.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_trained_fusion_model_beats_magnetic_only_on_the_demo_session() {
+    assert!(models().trained, "needs the trained bundles in models/");
+    session_through_the_chain(demo_session_async().await, true).await;
 }
 
 /// Streams the clip; checks a pose for every keyframe, sources and latencies, the magnetic
 /// baseline, and (with `assert_accuracy`) fused ATE below magnetic-only.
-async fn session_through_the_chain(assert_accuracy: bool) {
-    let clip = clip_async().await;
+async fn session_through_the_chain(clip: &'static capsule_cluster::RecordedSession, assert_accuracy: bool) {
     let m = models();
     let cluster = cluster(|_| {}).await;
     let expected = preprocess_keyframes(&cluster, clip.frames().cloned().collect()).await;
