@@ -42,22 +42,26 @@ pub fn models() -> &'static Models {
 /// Seconds of the shared simulated session.
 pub const CLIP_SECONDS: f64 = 3.0;
 
-/// A held-out session (stomach 4 is in the data set's test split), short, with the fastest
-/// motion (level 6) so that it has several keyframes. Rendered once per test process; call it off the async workers.
+/// Stomach 4 (the data set's test split), camera 1, seed 4242, 100 Hz Hall samples: rendered
+/// on 2 threads.
+fn held_out(trajectory: u32, seconds: f64, name: &str) -> RecordedSession {
+    let spec = SessionSpec {
+        stomach: 4,
+        camera: 1,
+        trajectory,
+        seconds,
+        seed: 4242,
+        frame_rate_hz: None,
+        hall_rate_hz: 100.0,
+    };
+    RecordedSession::simulate(spec, name, 2, &mut || {}).expect("the simulator runs")
+}
+
+/// A held-out session, short, with the fastest motion (level 6) so that it has several
+/// keyframes. Rendered once per test process; call it off the async workers.
 pub fn clip() -> &'static RecordedSession {
     static CLIP: OnceLock<RecordedSession> = OnceLock::new();
-    CLIP.get_or_init(|| {
-        let spec = SessionSpec {
-            stomach: 4,
-            camera: 1,
-            trajectory: 6,
-            seconds: CLIP_SECONDS,
-            seed: 4242,
-            frame_rate_hz: None,
-            hall_rate_hz: 100.0,
-        };
-        RecordedSession::simulate(spec, "it-clip", 2, &mut || {}).expect("the simulator runs")
-    })
+    CLIP.get_or_init(|| held_out(6, CLIP_SECONDS, "it-clip"))
 }
 
 /// [`clip`] from an async test.
@@ -65,22 +69,11 @@ pub async fn clip_async() -> &'static RecordedSession {
     tokio::task::spawn_blocking(clip).await.expect("the renderer does not panic")
 }
 
-/// The `capsule demo` session: its defaults (stomach 4 of the test split, camera 1, trajectory
-/// level 4, 15 s, seed 4242), rendered once per test process; call it off the async workers.
+/// The `capsule demo` session: its defaults (the held-out stomach and camera, trajectory level
+/// 4, 15 s, seed 4242). Rendered once per test process; call it off the async workers.
 pub fn demo_session() -> &'static RecordedSession {
     static DEMO: OnceLock<RecordedSession> = OnceLock::new();
-    DEMO.get_or_init(|| {
-        let spec = SessionSpec {
-            stomach: 4,
-            camera: 1,
-            trajectory: 4,
-            seconds: 15.0,
-            seed: 4242,
-            frame_rate_hz: None,
-            hall_rate_hz: 100.0,
-        };
-        RecordedSession::simulate(spec, "it-demo", 2, &mut || {}).expect("the simulator runs")
-    })
+    DEMO.get_or_init(|| held_out(4, 15.0, "it-demo"))
 }
 
 /// [`demo_session`] from an async test.
