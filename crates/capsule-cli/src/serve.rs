@@ -83,11 +83,6 @@ fn init_tracing() {
     let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
 }
 
-/// Completes on Ctrl-C (SIGINT) or SIGTERM (what `docker stop` and Kubernetes send).
-async fn ctrl_c() {
-    capsule_service::termination().await;
-}
-
 async fn serve_one(name: &str, handle: ServerHandle) -> anyhow::Result<()> {
     println!("{name} listening on {}", url_of(handle.local_addr()));
     if let Some(m) = handle.metrics_addr() {
@@ -106,16 +101,21 @@ pub fn run(args: ServeArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Result
         match command {
             ServeCommand::All(all) => serve_all(all).await,
             ServeCommand::Preprocess(config) => {
-                serve_one("preprocess", capsule_preprocess_service::serve(config, ctrl_c()).await?).await
+                serve_one(
+                    "preprocess",
+                    capsule_preprocess_service::serve(config, capsule_service::termination()).await?,
+                )
+                .await
             }
             ServeCommand::Magloc(config) => {
-                serve_one("magloc", capsule_magloc_service::serve(config, ctrl_c()).await?).await
+                serve_one("magloc", capsule_magloc_service::serve(config, capsule_service::termination()).await?).await
             }
             ServeCommand::Fusion(config) => {
-                serve_one("fusion", capsule_fusion_service::serve(config, ctrl_c()).await?).await
+                serve_one("fusion", capsule_fusion_service::serve(config, capsule_service::termination()).await?).await
             }
             ServeCommand::Trainer(config) => {
-                serve_one("trainer", capsule_trainer_service::serve(config, ctrl_c()).await?).await
+                serve_one("trainer", capsule_trainer_service::serve(config, capsule_service::termination()).await?)
+                    .await
             }
         }
     })
@@ -174,7 +174,7 @@ async fn serve_all(args: AllArgs) -> anyhow::Result<()> {
         println!("  {name:<11} {:<24}{metrics}  {note}", url_of(handle.local_addr()));
     }
     println!("Ctrl-C to stop.");
-    ctrl_c().await;
+    capsule_service::termination().await;
     eprintln!("stopping (open sessions get {} ms to finish)", capsule_service::DEFAULT_SHUTDOWN_GRACE_MS);
     trainer.shutdown();
     let stopped = cluster.shutdown_and_wait().await;

@@ -16,9 +16,6 @@ use tonic_health::pb::health_check_response::ServingStatus as WireStatus;
 use tonic_health::pb::health_client::HealthClient;
 use tonic_health::server::HealthReporter;
 
-/// The gRPC service name this server reports.
-pub const FUSION_SERVICE: &str = "capsule.v1.Fusion";
-
 /// One downstream service to check.
 #[derive(Debug, Clone)]
 pub struct Checked {
@@ -73,7 +70,7 @@ pub async fn follow_downstream(
         serving = now;
         let status = if serving { ServingStatus::Serving } else { ServingStatus::NotServing };
         reporter.set_service_status("", status).await;
-        reporter.set_service_status(FUSION_SERVICE, status).await;
+        reporter.set_service_status(capsule_proto::v1::fusion_server::SERVICE_NAME, status).await;
         if serving {
             tracing::info!("downstream services are back: SERVING");
         } else {

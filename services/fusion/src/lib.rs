@@ -105,12 +105,12 @@ pub async fn serve_with_models(
     let targets = vec![
         health::Checked {
             channel: downstream.preprocess_channel.clone(),
-            service: "capsule.v1.Preprocess",
+            service: capsule_proto::v1::preprocess_server::SERVICE_NAME,
             name: downstream.preprocess_name.clone(),
         },
         health::Checked {
             channel: downstream.magloc_channel.clone(),
-            service: "capsule.v1.MagneticLocalizer",
+            service: capsule_proto::v1::magnetic_localizer_server::SERVICE_NAME,
             name: downstream.magloc_name.clone(),
         },
     ];
