@@ -197,8 +197,7 @@ impl VisualMagneticEkf {
     /// to the unobservable absolute roll).
     pub fn from_fix(config: EkfConfig, camera_from_magnet: Pose, fix: &MagneticFix) -> Result<Self> {
         check_pose(&camera_from_magnet, "camera_from_magnet")?;
-        let pose =
-            camera_pose_from_magnet(&fix.position, &fix.axis, &camera_from_magnet, &UnitQuaternion::identity());
+        let pose = camera_pose_from_magnet(&fix.position, &fix.axis, &camera_from_magnet, &UnitQuaternion::identity());
         let mut f = Self::new(config, camera_from_magnet, fix.time_s, &pose)?;
         let roll_axis = pose.rotation.inverse() * fix.axis.into_inner();
         let roll = roll_axis * roll_axis.transpose() * (std::f64::consts::PI * std::f64::consts::PI);
@@ -318,7 +317,14 @@ impl VisualMagneticEkf {
         y.fixed_rows_mut::<3>(0).copy_from(&(increment.relative.translation.vector - dp_hat));
         y.fixed_rows_mut::<3>(3).copy_from(&log_so3(&(dr_hat.inverse() * increment.relative.rotation)));
         let h = vo_jacobian(&rk, &dp_hat, &dr_hat);
-        let outcome = match gated_update(&self.s.cov, &h, &increment.covariance, &y, self.config.gate_vo_chi2, "ekf vo update")? {
+        let outcome = match gated_update(
+            &self.s.cov,
+            &h,
+            &increment.covariance,
+            &y,
+            self.config.gate_vo_chi2,
+            "ekf vo update",
+        )? {
             Gated::Rejected { d2 } => UpdateOutcome::Rejected { d2 },
             Gated::Accepted { dx, p, d2 } => {
                 inject(&mut self.s, &dx, p);

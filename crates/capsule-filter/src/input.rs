@@ -49,10 +49,7 @@ pub struct MagneticFix {
 const UNIT_TOLERANCE: f64 = 1e-6;
 
 /// `m` symmetrized, if it is finite and positive definite (Cholesky succeeds).
-pub(crate) fn checked_spd<const N: usize>(
-    m: &SMatrix<f64, N, N>,
-    what: &'static str,
-) -> Result<SMatrix<f64, N, N>> {
+pub(crate) fn checked_spd<const N: usize>(m: &SMatrix<f64, N, N>, what: &'static str) -> Result<SMatrix<f64, N, N>> {
     if !m.iter().all(|v| v.is_finite()) {
         return Err(FilterError::NonFinite(what));
     }

@@ -219,7 +219,8 @@ impl MagneticKalman {
         let dt = time_s - s.time_s;
         if dt > 0.0 {
             propagate(s, dt, &self.config);
-            self.camera_rotation = camera_pose_from_magnet(&s.p, &s.u, &self.camera_from_magnet, &self.camera_rotation).rotation;
+            self.camera_rotation =
+                camera_pose_from_magnet(&s.p, &s.u, &self.camera_from_magnet, &self.camera_rotation).rotation;
         }
         Ok(())
     }
@@ -279,7 +280,8 @@ impl MagneticKalman {
         s.cov.fixed_view_mut::<2, 2>(6, 6).copy_from(&r5.fixed_view::<2, 2>(3, 3));
         s.cov.fixed_view_mut::<3, 2>(0, 6).copy_from(&r5.fixed_view::<3, 2>(0, 3));
         s.cov.fixed_view_mut::<2, 3>(6, 0).copy_from(&r5.fixed_view::<2, 3>(3, 0));
-        self.camera_rotation = camera_pose_from_magnet(&s.p, &s.u, &self.camera_from_magnet, &self.camera_rotation).rotation;
+        self.camera_rotation =
+            camera_pose_from_magnet(&s.p, &s.u, &self.camera_from_magnet, &self.camera_rotation).rotation;
         self.state = Some(s);
         self.rejections = 0;
     }
