@@ -2,10 +2,12 @@
 //! visual-odometry increments.
 //!
 //! **Nominal state**: camera position `p` (world, m), orientation `R` (camera -> world),
-//! velocity `v` (world, m/s), angular velocity `w` (camera frame, rad/s), and a clone
-//! `(p_k, R_k)` of the pose at the last keyframe.
+//! velocity `v` (world, m/s), angular velocity `w` (camera frame, rad/s), a clone
+//! `(p_k, R_k)` of the pose at the last keyframe, and the scale `s` of the visual odometry's
+//! translations (1 for metric VO; monocular VO, or a network trained on other cameras, is off
+//! by an unknown factor that the absolute magnetic positions make observable).
 //!
-//! **Error state** (18): `[dp, dtheta, dv, dw, dp_k, dtheta_k]`, with **right** perturbations
+//! **Error state** (19): `[dp, dtheta, dv, dw, dp_k, dtheta_k, ds]`, with **right** perturbations
 //! of every rotation, `R = R_hat Exp(dtheta)`, everywhere (prediction, both measurements, the
 //! increments' noise).
 //!
@@ -24,10 +26,17 @@
 //! keyframe poses 0.1-0.3 s apart while fixes arrive every 10 ms, so it cannot drive the
 //! prediction at the Hall rate; and as a measurement between the cloned keyframe pose and the
 //! current pose it is weighed against the fixes with both covariances, and gated like them. The
-//! measurement is `dp = R_k^T (p - p_k)` and `dR = R_k^T R`, Jacobians
-//! `d dp / d dp = R_k^T`, `d dp / d dp_k = -R_k^T`, `d dp / d dtheta_k = [dp]x`,
-//! `d dR / d dtheta = I`, `d dR / d dtheta_k = -dR^T`. After each increment the current pose is
+//! measurement is `dp = s R_k^T (p - p_k)` and `dR = R_k^T R`, Jacobians
+//! `d dp / d dp = s R_k^T`, `d dp / d dp_k = -s R_k^T`, `d dp / d dtheta_k = s [R_k^T (p - p_k)]x`,
+//! `d dp / d ds = R_k^T (p - p_k)`, `d dR / d dtheta = I`, `d dR / d dtheta_k = -dR^T`. The scale
+//! is a random walk (`vo_scale_psd`). After each increment the current pose is
 //! cloned as the next keyframe. This is what carries the roll about the magnet's axis.
+//!
+//! **Without vision** (no increment for `vision_timeout_s`), the roll about the magnet axis is
+//! unobservable and the constant-rate model would let it wander; each fix then comes with a
+//! pseudo-measurement `w . (R_cm e_z) = 0` of sigma `roll_rate_sigma` (the camera turns about
+//! the magnet axis only as much as it must), which is the continuity rule of the magnetic-only
+//! baseline and of [`crate::MagneticKalman`] written as a measurement.
 //!
 //! **Robustness**: Joseph-form updates, symmetrized covariances checked positive definite after
 //! every update (an update that breaks it is undone and reported), chi-square gates, typed
@@ -44,7 +53,7 @@ use crate::linalg::{Gated, chi2_999, gated_update};
 use crate::pose::camera_pose_from_magnet;
 
 /// Error-state dimension.
-pub const EKF_DIM: usize = 18;
+pub const EKF_DIM: usize = 19;
 type Mat = SMatrix<f64, EKF_DIM, EKF_DIM>;
 
 /// Tolerance when matching an increment's start to the clone's time, seconds.
@@ -70,6 +79,14 @@ pub struct EkfConfig {
     /// Initial standard deviations: position (m), orientation (rad), velocity (m/s), angular
     /// velocity (rad/s).
     pub initial_sigmas: [f64; 4],
+    /// Initial standard deviation of the VO scale (about 1).
+    pub vo_scale_sigma: f64,
+    /// Random-walk power spectral density of the VO scale, 1/s.
+    pub vo_scale_psd: f64,
+    /// Without an increment for this long (s), the zero roll-rate pseudo-measurement is applied.
+    pub vision_timeout_s: f64,
+    /// Sigma of that pseudo-measurement, rad/s.
+    pub roll_rate_sigma: f64,
 }
 
 /// Tuned default of [`EkfConfig::accel_psd`].
@@ -87,6 +104,10 @@ impl Default for EkfConfig {
             gate_vo_chi2: chi2_999::DOF6,
             max_consecutive_rejections: 25,
             initial_sigmas: [0.002, 0.02, 0.02, 0.5],
+            vo_scale_sigma: 0.3,
+            vo_scale_psd: 1e-4,
+            vision_timeout_s: 1.0,
+            roll_rate_sigma: 0.05,
         }
     }
 }
@@ -113,6 +134,13 @@ impl EkfConfig {
         if !self.initial_sigmas.iter().all(|s| s.is_finite() && *s > 0.0) {
             return bad("initial_sigmas", "must be finite and > 0");
         }
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        if !(positive(self.vo_scale_sigma) && positive(self.vo_scale_psd)) {
+            return bad("vo_scale_sigma/vo_scale_psd", "must be finite and > 0");
+        }
+        if !(self.vision_timeout_s >= 0.0 && positive(self.roll_rate_sigma)) {
+            return bad("vision_timeout_s/roll_rate_sigma", "must be >= 0 (timeout, may be infinite) and > 0 (sigma)");
+        }
         Ok(())
     }
 }
@@ -130,6 +158,8 @@ pub struct EkfState {
     pub angular_velocity: Vector3<f64>,
     /// Covariance of `[dp, dtheta]` (right perturbation).
     pub pose_covariance: SMatrix<f64, 6, 6>,
+    /// The VO translation scale and its standard deviation.
+    pub vo_scale: (f64, f64),
 }
 
 /// The nominal state and its covariance (copied whole so an update can be undone).
@@ -141,6 +171,9 @@ struct Nominal {
     v: Vector3<f64>,
     w: Vector3<f64>,
     clone: Option<(f64, Vector3<f64>, UnitQuaternion<f64>)>,
+    scale: f64,
+    /// Time of the last increment (or of the start).
+    last_vo: f64,
     cov: Mat,
 }
 
@@ -172,6 +205,7 @@ impl VisualMagneticEkf {
             d[6 + i] = sv * sv;
             d[9 + i] = sw * sw;
         }
+        d[18] = config.vo_scale_sigma * config.vo_scale_sigma;
         let mut s = Nominal {
             time_s,
             p: initial_camera.translation.vector,
@@ -179,6 +213,8 @@ impl VisualMagneticEkf {
             v: Vector3::zeros(),
             w: Vector3::zeros(),
             clone: None,
+            scale: 1.0,
+            last_vo: time_s,
             cov: Mat::from_diagonal(&d),
         };
         clone_pose(&mut s);
@@ -261,9 +297,24 @@ impl VisualMagneticEkf {
             Gated::Accepted { dx, p, d2 } => {
                 self.rejections = 0;
                 inject(&mut self.s, &dx, p);
+                if self.s.time_s - self.s.last_vo > self.config.vision_timeout_s {
+                    self.roll_rate_prior()?;
+                }
                 Ok(UpdateOutcome::Accepted { d2 })
             }
         }
+    }
+
+    /// The zero roll-rate pseudo-measurement (see the module documentation).
+    fn roll_rate_prior(&mut self) -> Result<()> {
+        let mut h = SMatrix::<f64, 1, EKF_DIM>::zeros();
+        h.fixed_view_mut::<1, 3>(0, 9).copy_from(&self.m_c.transpose());
+        let y = SVector::<f64, 1>::new(-self.s.w.dot(&self.m_c));
+        let r = SMatrix::<f64, 1, 1>::new(self.config.roll_rate_sigma * self.config.roll_rate_sigma);
+        if let Gated::Accepted { dx, p, .. } = gated_update(&self.s.cov, &h, &r, &y, f64::INFINITY, "ekf roll prior")? {
+            inject(&mut self.s, &dx, p);
+        }
+        Ok(())
     }
 
     /// Lost: the position and axis jump to the fix (roll kept by continuity), velocities are
@@ -279,6 +330,7 @@ impl VisualMagneticEkf {
             d[6 + i] = sv * sv;
             d[9 + i] = sw * sw;
         }
+        d[18] = self.s.cov[(18, 18)];
         self.s.p = pose.translation.vector;
         self.s.rot = pose.rotation;
         self.s.v = Vector3::zeros();
@@ -314,9 +366,10 @@ impl VisualMagneticEkf {
         self.predict(increment.t1)?;
         let (dp_hat, dr_hat) = relative_of(&pk, &rk, &self.s.p, &self.s.rot);
         let mut y = SVector::<f64, 6>::zeros();
-        y.fixed_rows_mut::<3>(0).copy_from(&(increment.relative.translation.vector - dp_hat));
+        y.fixed_rows_mut::<3>(0).copy_from(&(increment.relative.translation.vector - dp_hat * self.s.scale));
         y.fixed_rows_mut::<3>(3).copy_from(&log_so3(&(dr_hat.inverse() * increment.relative.rotation)));
-        let h = vo_jacobian(&rk, &dp_hat, &dr_hat);
+        let h = vo_jacobian(&rk, &dp_hat, &dr_hat, self.s.scale);
+        self.s.last_vo = self.s.time_s;
         let outcome = match gated_update(
             &self.s.cov,
             &h,
@@ -348,10 +401,11 @@ impl VisualMagneticEkf {
             velocity: self.s.v,
             angular_velocity: self.s.w,
             pose_covariance: self.s.cov.fixed_view::<6, 6>(0, 0).into_owned(),
+            vo_scale: (self.s.scale, self.s.cov[(18, 18)].sqrt()),
         }
     }
 
-    /// The whole error-state covariance `[dp, dtheta, dv, dw, dp_k, dtheta_k]`.
+    /// The whole error-state covariance `[dp, dtheta, dv, dw, dp_k, dtheta_k, ds]`.
     pub fn covariance(&self) -> SMatrix<f64, EKF_DIM, EKF_DIM> {
         self.s.cov
     }
@@ -394,13 +448,20 @@ fn relative_of(
     (rk.inverse() * (p - pk), rk.inverse() * rot)
 }
 
-fn vo_jacobian(rk: &UnitQuaternion<f64>, dp: &Vector3<f64>, dr: &UnitQuaternion<f64>) -> SMatrix<f64, 6, EKF_DIM> {
+/// The 6x19 Jacobian of the increment `[s dp; dR]`; `dp` unscaled.
+fn vo_jacobian(
+    rk: &UnitQuaternion<f64>,
+    dp: &Vector3<f64>,
+    dr: &UnitQuaternion<f64>,
+    scale: f64,
+) -> SMatrix<f64, 6, EKF_DIM> {
     let rk_t = rk.to_rotation_matrix().into_inner().transpose();
     let dr_t = dr.to_rotation_matrix().into_inner().transpose();
     let mut h = SMatrix::<f64, 6, EKF_DIM>::zeros();
-    h.fixed_view_mut::<3, 3>(0, 0).copy_from(&rk_t);
-    h.fixed_view_mut::<3, 3>(0, 12).copy_from(&(-rk_t));
-    h.fixed_view_mut::<3, 3>(0, 15).copy_from(&skew(dp));
+    h.fixed_view_mut::<3, 3>(0, 0).copy_from(&(rk_t * scale));
+    h.fixed_view_mut::<3, 3>(0, 12).copy_from(&(-rk_t * scale));
+    h.fixed_view_mut::<3, 3>(0, 15).copy_from(&(skew(dp) * scale));
+    h.fixed_view_mut::<3, 1>(0, 18).copy_from(dp);
     h.fixed_view_mut::<3, 3>(3, 3).copy_from(&Matrix3::identity());
     h.fixed_view_mut::<3, 3>(3, 15).copy_from(&(-dr_t));
     h
@@ -431,6 +492,7 @@ fn propagate(s: &mut Nominal, dt: f64, config: &EkfConfig) {
         f[(3 + i, 9 + i)] = dt;
     }
     let mut q = Mat::zeros();
+    q[(18, 18)] = config.vo_scale_psd * dt;
     let (d3, d2) = (dt * dt * dt / 3.0, dt * dt / 2.0);
     for i in 0..3 {
         for (a, b, psd) in [(i, 6 + i, config.accel_psd), (3 + i, 9 + i, config.angular_accel_psd)] {
@@ -457,6 +519,7 @@ fn inject(s: &mut Nominal, dx: &SVector<f64, EKF_DIM>, cov: Mat) {
         *rk = *rk * exp_so3(&dx.fixed_rows::<3>(15).into_owned());
         rk.renormalize();
     }
+    s.scale += dx[18];
     s.cov = cov;
 }
 
@@ -491,8 +554,9 @@ pub(crate) mod testing {
         rk: &UnitQuaternion<f64>,
         p: &Vector3<f64>,
         rot: &UnitQuaternion<f64>,
+        scale: f64,
     ) -> (Vector3<f64>, UnitQuaternion<f64>, SMatrix<f64, 6, EKF_DIM>) {
         let (dp, dr) = relative_of(pk, rk, p, rot);
-        (dp, dr, vo_jacobian(rk, &dp, &dr))
+        (dp * scale, dr, vo_jacobian(rk, &dp, &dr, scale))
     }
 }

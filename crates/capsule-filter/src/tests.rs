@@ -264,7 +264,7 @@ fn magnetic_jacobian_matches_finite_differences() {
         }
     }
     // Columns beyond the pose are zero, and rotation about the magnet axis is invisible.
-    assert!(h.fixed_view::<5, 12>(0, 6).iter().all(|v| *v == 0.0));
+    assert!(h.fixed_view::<5, 13>(0, 6).iter().all(|v| *v == 0.0));
     let roll = h.fixed_view::<2, 3>(3, 3) * m_c;
     assert!(roll.norm() < 1e-12);
 }
@@ -275,20 +275,22 @@ fn vo_jacobian_matches_finite_differences() {
     let rk = UnitQuaternion::from_euler_angles(0.4, -0.7, 1.9);
     let p = Vector3::new(0.013, -0.018, 0.062);
     let rot = UnitQuaternion::from_euler_angles(0.45, -0.68, 1.95);
-    let (dp0, dr0, h) = testing::relative(&pk, &rk, &p, &rot);
+    let scale = 1.3;
+    let (dp0, dr0, h) = testing::relative(&pk, &rk, &p, &rot, scale);
     let eps = 1e-7;
-    // Columns: current dp 0..3, dtheta 3..6, clone dp 12..15, dtheta 15..18.
-    for col in [0, 1, 2, 3, 4, 5, 12, 13, 14, 15, 16, 17] {
+    // Columns: current dp 0..3, dtheta 3..6, clone dp 12..15, dtheta 15..18, scale 18.
+    for col in [0, 1, 2, 3, 4, 5, 12, 13, 14, 15, 16, 17, 18] {
         let mut d = Vector3::zeros();
         d[col % 3] = eps;
-        let (mut a, mut b, mut c, mut e) = (pk, rk, p, rot);
+        let (mut a, mut b, mut c, mut e, mut sc) = (pk, rk, p, rot, scale);
         match col {
             0..=2 => c += d,
             3..=5 => e = rot * exp_so3(&d),
             12..=14 => a += d,
-            _ => b = rk * exp_so3(&d),
+            15..=17 => b = rk * exp_so3(&d),
+            _ => sc += eps,
         }
-        let (dp1, dr1, _) = testing::relative(&a, &b, &c, &e);
+        let (dp1, dr1, _) = testing::relative(&a, &b, &c, &e, sc);
         let num_t = (dp1 - dp0) / eps;
         let num_r = log_so3(&(dr0.inverse() * dr1)) / eps;
         for i in 0..3 {
@@ -435,4 +437,35 @@ fn ekf_from_fix_starts_without_a_pose() {
     let eig = c.fixed_view::<3, 3>(3, 3).into_owned().symmetric_eigen().eigenvalues;
     assert!(eig.max() > 9.0);
     assert!(ekf.keyframe_time() == Some(0.0));
+}
+
+#[test]
+fn ekf_estimates_a_vo_scale_error() {
+    let mut rng = SimRng::new(6);
+    let start = truth(0.0, 0.5);
+    let mut ekf = VisualMagneticEkf::new(EkfConfig::default(), hand_eye(), 0.0, &start).unwrap();
+    let mut key = (0.0, start);
+    for j in 1..=3000 {
+        let t = j as f64 * HALL_DT;
+        let cam = truth(t, 0.5);
+        ekf.update_fix(&noisy_fix(t, &cam, &mut rng)).unwrap();
+        if j % 15 == 0 {
+            let inc = noisy_increment(key.0, t, &key.1, &cam, &mut rng, 0.5f64.to_radians(), 1.25);
+            ekf.update_vo(&inc).unwrap();
+            key = (t, cam);
+        }
+    }
+    let (s, sigma) = ekf.state().vo_scale;
+    println!("scale {s:.3} +- {sigma:.3}");
+    assert!((s - 1.25).abs() < 0.05 && (s - 1.25).abs() < 4.0 * sigma + 0.01, "scale {s} sigma {sigma}");
+}
+
+#[test]
+fn ekf_without_vision_keeps_the_roll_by_continuity() {
+    // No increments: the zero roll-rate pseudo-measurement keeps the roll like continuity does
+    // (no better, no worse), instead of letting it wander.
+    let r = run(20.0, 0.0, 0, 0.0, 7);
+    let (kal, ekf) = (rms(&r.kal_rot), rms(&r.ekf_rot));
+    println!("no vision: rotation rmse kalman {:.2} deg, ekf {:.2} deg", kal.to_degrees(), ekf.to_degrees());
+    assert!(ekf < 2.0 * kal + 2f64.to_radians(), "ekf {ekf} kalman {kal}");
 }
