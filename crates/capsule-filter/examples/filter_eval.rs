@@ -306,7 +306,12 @@ fn run(d: &Data, method: Method, vo_seed: u64) -> (Vec<Pose>, Vec<Pose>) {
                 let meas = Pose::from_parts(Translation3::from(dp * scale + nt), rel.rotation * exp_so3(&nr));
                 let inc = VoIncrement::with_sigmas(key.0, tf, meas, Vector3::repeat(sigma_t), Vector3::repeat(sigma_r))
                     .unwrap();
-                e.update_vo(&inc).unwrap();
+                match e.update_vo(&inc) {
+                    Ok(_) => {}
+                    // The filter restarted since the last keyframe: start a new one here.
+                    Err(capsule_filter::FilterError::KeyframeMismatch { .. }) => e.set_keyframe(tf).unwrap(),
+                    Err(err) => panic!("{err}"),
+                }
                 *key = (tf, truth);
             }
             let pose = if let Some(k) = kal {
@@ -457,10 +462,34 @@ fn tune(ds: &[Data]) -> (KalmanConfig, EkfConfig) {
             .min_by(|a, b| a.1.total_cmp(&b.1))
             .unwrap();
         e.angular_accel_psd = best.0;
+        let mut sigmas = grid(1e-3, 10.0, 9);
+        sigmas.push(f64::INFINITY);
+        let best = sigmas
+            .iter()
+            .map(|&a| {
+                let c = EkfConfig { roll_rate_sigma_with_vision: a, ..e };
+                (a, mean_score(ds, Method::Ekf(c, Some(1.0))).rot_deg)
+            })
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .unwrap();
+        e.roll_rate_sigma_with_vision = best.0;
         println!(
-            "  ekf accel_psd {:.3e} m^2/s^3, angular_accel_psd {:.3e} rad^2/s^3 -> rot {:.3} deg",
-            e.accel_psd, e.angular_accel_psd, best.1
+            "  ekf accel_psd {:.3e} m^2/s^3, angular_accel_psd {:.3e} rad^2/s^3, roll_rate_sigma_with_vision {:.3e} rad/s -> rot {:.3} deg",
+            e.accel_psd, e.angular_accel_psd, e.roll_rate_sigma_with_vision, best.1
         );
+    }
+    // Without vision: the roll-rate pseudo-measurement's sigma, by rotation.
+    let best = grid(1e-4, 1.0, 9)
+        .iter()
+        .map(|&a| (a, mean_score(ds, Method::Ekf(EkfConfig { roll_rate_sigma: a, ..e }, None)).rot_deg))
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .unwrap();
+    e.roll_rate_sigma = best.0;
+    println!("  ekf without vision: roll_rate_sigma {:.3e} rad/s -> rot {:.3} deg", e.roll_rate_sigma, best.1);
+    // Flagged fits: how much to inflate them (reported, not tuned: the default stays 3x).
+    for scale in [1.0, 2.0, 3.0, 5.0, 1e3] {
+        let m = mean_score(ds, Method::Kalman(KalmanConfig { flagged_sigma_scale: scale, ..k }));
+        println!("  kalman with flagged fits at {scale}x sigma: {:.3} mm / axis {:.3} deg", m.trans_mm, m.axis_deg);
     }
     (k, e)
 }
@@ -495,8 +524,15 @@ fn main() {
         (KalmanConfig::default(), EkfConfig::default())
     };
     println!(
-        "kalman: accel_psd {:.3e} axis_accel_psd {:.3e}; ekf: accel_psd {:.3e} angular_accel_psd {:.3e}; flagged x{}",
-        kcfg.accel_psd, kcfg.axis_accel_psd, ecfg.accel_psd, ecfg.angular_accel_psd, kcfg.flagged_sigma_scale
+        "kalman: accel_psd {:.3e} axis_accel_psd {:.3e}; ekf: accel_psd {:.3e} angular_accel_psd {:.3e} \
+         roll_rate_sigma {:.3e} roll_rate_sigma_with_vision {:.3e}; flagged x{}",
+        kcfg.accel_psd,
+        kcfg.axis_accel_psd,
+        ecfg.accel_psd,
+        ecfg.angular_accel_psd,
+        ecfg.roll_rate_sigma,
+        ecfg.roll_rate_sigma_with_vision,
+        kcfg.flagged_sigma_scale
     );
     let ds = load_all(&report);
     for d in &ds {
@@ -538,6 +574,17 @@ fn main() {
             write!(line, " | {:7.3} / {:6.2} / {:5.2}     ", s.trans_mm, s.rot_deg, s.axis_deg).unwrap();
         }
         println!("{line}");
+    }
+    // Cost per Hall step (single thread, frames' predictions included).
+    let d = &ds[0];
+    for (name, method) in &methods[1..4] {
+        let t = std::time::Instant::now();
+        let reps = 5;
+        for _ in 0..reps {
+            std::hint::black_box(run(d, *method, 1));
+        }
+        let per = t.elapsed().as_secs_f64() / (reps * d.steps.len()) as f64;
+        println!("cost {name}: {:.1} us per Hall step", per * 1e6);
     }
     println!("elapsed {:.1} s", started.elapsed().as_secs_f64());
 }

@@ -87,12 +87,20 @@ pub struct EkfConfig {
     pub vision_timeout_s: f64,
     /// Sigma of that pseudo-measurement, rad/s.
     pub roll_rate_sigma: f64,
+    /// Sigma of the same pseudo-measurement while vision is present (rad/s; infinity: none). A
+    /// prior that the capsule rarely turns about its own axis, weighed against the increments'
+    /// rotation noise; tuned (README).
+    pub roll_rate_sigma_with_vision: f64,
 }
 
 /// Tuned default of [`EkfConfig::accel_psd`].
-pub const DEFAULT_EKF_ACCEL_PSD: f64 = 2e-5;
+pub const DEFAULT_EKF_ACCEL_PSD: f64 = 1e-5;
+/// Tuned default of [`EkfConfig::roll_rate_sigma`].
+pub const DEFAULT_EKF_ROLL_RATE_SIGMA: f64 = 1e-4;
+/// Tuned default of [`EkfConfig::roll_rate_sigma_with_vision`].
+pub const DEFAULT_EKF_ROLL_RATE_SIGMA_WITH_VISION: f64 = 1.0;
 /// Tuned default of [`EkfConfig::angular_accel_psd`].
-pub const DEFAULT_EKF_ANGULAR_ACCEL_PSD: f64 = 0.05;
+pub const DEFAULT_EKF_ANGULAR_ACCEL_PSD: f64 = 3.162e-2;
 
 impl Default for EkfConfig {
     fn default() -> Self {
@@ -106,8 +114,9 @@ impl Default for EkfConfig {
             initial_sigmas: [0.002, 0.02, 0.02, 0.5],
             vo_scale_sigma: 0.3,
             vo_scale_psd: 1e-4,
-            vision_timeout_s: 1.0,
-            roll_rate_sigma: 0.05,
+            vision_timeout_s: 0.5,
+            roll_rate_sigma: DEFAULT_EKF_ROLL_RATE_SIGMA,
+            roll_rate_sigma_with_vision: DEFAULT_EKF_ROLL_RATE_SIGMA_WITH_VISION,
         }
     }
 }
@@ -140,6 +149,9 @@ impl EkfConfig {
         }
         if !(self.vision_timeout_s >= 0.0 && positive(self.roll_rate_sigma)) {
             return bad("vision_timeout_s/roll_rate_sigma", "must be >= 0 (timeout, may be infinite) and > 0 (sigma)");
+        }
+        if !(self.roll_rate_sigma_with_vision > 0.0) {
+            return bad("roll_rate_sigma_with_vision", "must be > 0 (infinity: no prior)");
         }
         Ok(())
     }
@@ -297,8 +309,13 @@ impl VisualMagneticEkf {
             Gated::Accepted { dx, p, d2 } => {
                 self.rejections = 0;
                 inject(&mut self.s, &dx, p);
-                if self.s.time_s - self.s.last_vo > self.config.vision_timeout_s {
-                    self.roll_rate_prior()?;
+                let sigma = if self.s.time_s - self.s.last_vo > self.config.vision_timeout_s {
+                    self.config.roll_rate_sigma
+                } else {
+                    self.config.roll_rate_sigma_with_vision
+                };
+                if sigma.is_finite() {
+                    self.roll_rate_prior(sigma)?;
                 }
                 Ok(UpdateOutcome::Accepted { d2 })
             }
@@ -306,11 +323,11 @@ impl VisualMagneticEkf {
     }
 
     /// The zero roll-rate pseudo-measurement (see the module documentation).
-    fn roll_rate_prior(&mut self) -> Result<()> {
+    fn roll_rate_prior(&mut self, sigma: f64) -> Result<()> {
         let mut h = SMatrix::<f64, 1, EKF_DIM>::zeros();
         h.fixed_view_mut::<1, 3>(0, 9).copy_from(&self.m_c.transpose());
         let y = SVector::<f64, 1>::new(-self.s.w.dot(&self.m_c));
-        let r = SMatrix::<f64, 1, 1>::new(self.config.roll_rate_sigma * self.config.roll_rate_sigma);
+        let r = SMatrix::<f64, 1, 1>::new(sigma * sigma);
         if let Gated::Accepted { dx, p, .. } = gated_update(&self.s.cov, &h, &r, &y, f64::INFINITY, "ekf roll prior")? {
             inject(&mut self.s, &dx, p);
         }
@@ -355,7 +372,10 @@ impl VisualMagneticEkf {
 
     /// Weighs an increment from the cloned keyframe (`increment.t0` must be its time) to
     /// `increment.t1` (predicting to it), then clones the pose at `t1` for the next one. A gated
-    /// increment still re-clones, so the next increment can be used.
+    /// increment still re-clones, so the next increment can be used. After a restart (the
+    /// filter lost the fixes and jumped to them) the clone is the restart's pose, and an
+    /// increment from an older keyframe is a [`FilterError::KeyframeMismatch`]: call
+    /// [`Self::set_keyframe`] at the increment's end and go on.
     pub fn update_vo(&mut self, increment: &VoIncrement) -> Result<UpdateOutcome> {
         let Some((tk, pk, rk)) = self.s.clone else {
             return Err(FilterError::KeyframeMismatch { clone: None, got: increment.t0 });

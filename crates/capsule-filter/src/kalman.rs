@@ -58,9 +58,9 @@ pub struct KalmanConfig {
 }
 
 /// Tuned defaults (README: `filter_eval --tune`).
-pub const DEFAULT_KALMAN_ACCEL_PSD: f64 = 2e-5;
+pub const DEFAULT_KALMAN_ACCEL_PSD: f64 = 1e-5;
 /// Tuned default of [`KalmanConfig::axis_accel_psd`].
-pub const DEFAULT_KALMAN_AXIS_ACCEL_PSD: f64 = 0.05;
+pub const DEFAULT_KALMAN_AXIS_ACCEL_PSD: f64 = 3.162e-2;
 
 impl Default for KalmanConfig {
     fn default() -> Self {
