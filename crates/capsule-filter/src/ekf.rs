@@ -150,7 +150,7 @@ impl EkfConfig {
         if !(self.vision_timeout_s >= 0.0 && positive(self.roll_rate_sigma)) {
             return bad("vision_timeout_s/roll_rate_sigma", "must be >= 0 (timeout, may be infinite) and > 0 (sigma)");
         }
-        if !(self.roll_rate_sigma_with_vision > 0.0) {
+        if self.roll_rate_sigma_with_vision.is_nan() || self.roll_rate_sigma_with_vision <= 0.0 {
             return bad("roll_rate_sigma_with_vision", "must be > 0 (infinity: no prior)");
         }
         Ok(())
@@ -501,7 +501,7 @@ fn clone_pose(s: &mut Nominal) {
 fn propagate(s: &mut Nominal, dt: f64, config: &EkfConfig) {
     let step = exp_so3(&(s.w * dt));
     s.p += s.v * dt;
-    s.rot = s.rot * step;
+    s.rot *= step;
     s.rot.renormalize();
     s.time_s += dt;
     let mut f = Mat::identity();
@@ -530,13 +530,13 @@ fn propagate(s: &mut Nominal, dt: f64, config: &EkfConfig) {
 /// The covariance is not re-projected for the reset (its Jacobian is I to first order).
 fn inject(s: &mut Nominal, dx: &SVector<f64, EKF_DIM>, cov: Mat) {
     s.p += dx.fixed_rows::<3>(0);
-    s.rot = s.rot * exp_so3(&dx.fixed_rows::<3>(3).into_owned());
+    s.rot *= exp_so3(&dx.fixed_rows::<3>(3).into_owned());
     s.rot.renormalize();
     s.v += dx.fixed_rows::<3>(6);
     s.w += dx.fixed_rows::<3>(9);
     if let Some((_, pk, rk)) = s.clone.as_mut() {
         *pk += dx.fixed_rows::<3>(12);
-        *rk = *rk * exp_so3(&dx.fixed_rows::<3>(15).into_owned());
+        *rk *= exp_so3(&dx.fixed_rows::<3>(15).into_owned());
         rk.renormalize();
     }
     s.scale += dx[18];
@@ -548,13 +548,16 @@ pub(crate) mod testing {
     //! Hooks for the Jacobian checks.
     use super::*;
 
+    /// The predicted magnet, the magnetic Jacobian and the tangent basis it uses.
+    pub(crate) type Linearized = ((Vector3<f64>, Unit<Vector3<f64>>), SMatrix<f64, 5, EKF_DIM>, [Vector3<f64>; 2]);
+
     /// `(h_mag(x), H_mag)` at a pose, basis at the predicted axis.
     pub(crate) fn magnetic(
         p: &Vector3<f64>,
         rot: &UnitQuaternion<f64>,
         t_cm: &Vector3<f64>,
         m_c: &Vector3<f64>,
-    ) -> ((Vector3<f64>, Unit<Vector3<f64>>), SMatrix<f64, 5, EKF_DIM>, [Vector3<f64>; 2]) {
+    ) -> Linearized {
         let m = magnet_of(p, rot, t_cm, m_c);
         let basis = tangent_basis(&m.1);
         (m, magnetic_jacobian(rot, t_cm, m_c, &basis), basis)

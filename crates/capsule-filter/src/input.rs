@@ -55,7 +55,7 @@ pub(crate) fn checked_spd<const N: usize>(m: &SMatrix<f64, N, N>, what: &'static
     }
     let s = (m + m.transpose()) * 0.5;
     let scale = s.diagonal().amax();
-    if !(scale > 0.0) || (m - m.transpose()).amax() > 1e-9 * scale {
+    if scale <= 0.0 || (m - m.transpose()).amax() > 1e-9 * scale {
         return Err(FilterError::NotPositiveDefinite(what));
     }
     if s.cholesky().is_none() {
@@ -71,7 +71,7 @@ fn finite3(v: &Vector3<f64>, what: &'static str) -> Result<()> {
 pub(crate) fn unit_axis(v: &Vector3<f64>, what: &'static str) -> Result<Unit<Vector3<f64>>> {
     finite3(v, what)?;
     let n = v.norm();
-    if !(n > 1e-9) {
+    if n <= 1e-9 {
         return Err(FilterError::Degenerate(what));
     }
     Ok(Unit::new_unchecked(v / n))
@@ -211,7 +211,7 @@ impl VoIncrement {
     /// symmetric positive-definite covariance.
     pub fn new(t0: f64, t1: f64, relative: Pose, covariance: Matrix6<f64>) -> Result<Self> {
         let (t0, t1) = (finite_time(t0)?, finite_time(t1)?);
-        if !(t1 > t0) {
+        if t1 <= t0 {
             return Err(FilterError::OutOfOrder { now: t0, got: t1 });
         }
         check_pose(&relative, "increment pose")?;

@@ -88,7 +88,7 @@ impl KalmanConfig {
         if !(self.flagged_sigma_scale.is_finite() && self.flagged_sigma_scale >= 1.0) {
             return bad("flagged_sigma_scale", "must be finite and >= 1");
         }
-        if !(self.gate_chi2 > 0.0) {
+        if self.gate_chi2.is_nan() || self.gate_chi2 <= 0.0 {
             return bad("gate_chi2", "must be > 0 (infinity disables the gate)");
         }
         if self.max_consecutive_rejections == 0 {
