@@ -400,11 +400,27 @@ fn describe_fits(d: &Data) {
             entry.2 += nees;
         }
     }
-    let mut line = format!("  fits {}:", d.name);
+    let refused = d.steps.iter().filter(|s| fix_of(s).is_none()).count();
+    let mut line = format!("  fits {} ({refused} not usable as fixes):", d.name);
     for (k, (n, se, nees)) in by {
         write!(line, " {k} {n} ({:.2} mm rms, nees {:.1})", 1e3 * (se / n as f64).sqrt(), nees / n as f64).unwrap();
     }
     println!("{line}");
+    // What the default Kalman filter's gate does with them.
+    let mut k =
+        MagneticKalman::with_initial_pose(KalmanConfig::default(), d.camera_from_magnet, 0.0, &d.initial).unwrap();
+    let (mut rejected_ok, mut rejected_flagged, mut restarts) = (0, 0, 0);
+    for s in &d.steps {
+        if let Some(f) = fix_of(s) {
+            match k.update(&f).unwrap() {
+                capsule_filter::UpdateOutcome::Rejected { .. } if s.status == FitStatus::Ok => rejected_ok += 1,
+                capsule_filter::UpdateOutcome::Rejected { .. } => rejected_flagged += 1,
+                capsule_filter::UpdateOutcome::Restarted => restarts += 1,
+                _ => {}
+            }
+        }
+    }
+    println!("    kalman gate: {rejected_ok} OK and {rejected_flagged} flagged fits rejected, {restarts} restarts");
 }
 
 fn mean_score(ds: &[Data], method: Method) -> Score {
