@@ -10,6 +10,37 @@
 //!
 //! Inputs are validated domain types ([`MagneticFix`], [`VoIncrement`]); every refusal is a
 //! [`FilterError`], never a panic. Units SI, poses body -> world (`capsule-geometry`).
+//!
+//! ```
+//! use capsule_filter::{
+//!     EkfConfig, FixQuality, KalmanConfig, MagneticFix, MagneticKalman, UpdateOutcome, VisualMagneticEkf,
+//!     VoIncrement,
+//! };
+//! use capsule_geometry::Pose;
+//! use nalgebra::{Matrix5, Translation3, UnitQuaternion, Vector3};
+//!
+//! // Hand-eye calibration: the magnet 12 mm behind the lens (magnet -> camera).
+//! let camera_from_magnet = Pose::from_parts(Translation3::new(0.0, 0.0, -0.012), UnitQuaternion::identity());
+//! let start = Pose::from_parts(Translation3::new(0.0, 0.0, 0.06), UnitQuaternion::identity());
+//! let mut kalman = MagneticKalman::with_initial_pose(KalmanConfig::default(), camera_from_magnet, 0.0, &start)?;
+//! let mut ekf = VisualMagneticEkf::new(EkfConfig::default(), camera_from_magnet, 0.0, &start)?;
+//!
+//! // A fix (normally `MagneticFix::from_estimate(t, &estimate)`): 1 mm, 1 degree.
+//! let s2 = [1e-6, 1e-6, 1e-6, 3e-4, 3e-4];
+//! let covariance = Matrix5::from_diagonal(&s2.into());
+//! let basis = [Vector3::x(), Vector3::y()];
+//! let fix = MagneticFix::new(0.01, Vector3::new(0.0, 0.0, 0.048), Vector3::z(), basis, covariance, FixQuality::Ok)?;
+//! assert!(matches!(kalman.update(&fix)?, UpdateOutcome::Accepted { .. }));
+//! ekf.update_fix(&fix)?;
+//!
+//! // A visual-odometry increment from the keyframe at 0 s (the EKF cloned it at the start).
+//! let still = VoIncrement::with_sigmas(0.0, 0.15, Pose::identity(), Vector3::repeat(1e-4), Vector3::repeat(0.01))?;
+//! ekf.update_vo(&still)?;
+//! let pose = ekf.camera_pose();
+//! assert!((pose.translation.vector - start.translation.vector).norm() < 1e-3);
+//! assert!(kalman.camera_pose().is_some());
+//! # Ok::<(), capsule_filter::FilterError>(())
+//! ```
 
 mod ekf;
 mod error;
