@@ -409,10 +409,26 @@ fn describe_fits(d: &Data) {
     // What the default Kalman filter's gate does with them.
     let mut k =
         MagneticKalman::with_initial_pose(KalmanConfig::default(), d.camera_from_magnet, 0.0, &d.initial).unwrap();
+    let mut e = VisualMagneticEkf::new(EkfConfig::default(), d.camera_from_magnet, 0.0, &d.initial).unwrap();
     let (mut rejected_ok, mut rejected_flagged, mut restarts) = (0, 0, 0);
+    // Consistency of the filters' position covariance after 1 s (mean 3 if calibrated).
+    let (mut nees_k, mut nees_e, mut n) = (0.0, 0.0, 0usize);
     for s in &d.steps {
         if let Some(f) = fix_of(s) {
-            match k.update(&f).unwrap() {
+            e.update_fix(&f).unwrap();
+            let outcome = k.update(&f).unwrap();
+            if s.t > 1.0 {
+                let ks = k.state().unwrap();
+                let err = ks.position - (s.truth * d.camera_from_magnet).translation.vector;
+                let c = ks.covariance.fixed_view::<3, 3>(0, 0).into_owned();
+                nees_k += c.cholesky().map_or(f64::NAN, |ch| err.dot(&ch.solve(&err)));
+                let es = e.state();
+                let err = es.pose.translation.vector - s.truth.translation.vector;
+                let c = es.pose_covariance.fixed_view::<3, 3>(0, 0).into_owned();
+                nees_e += c.cholesky().map_or(f64::NAN, |ch| err.dot(&ch.solve(&err)));
+                n += 1;
+            }
+            match outcome {
                 capsule_filter::UpdateOutcome::Rejected { .. } if s.status == FitStatus::Ok => rejected_ok += 1,
                 capsule_filter::UpdateOutcome::Rejected { .. } => rejected_flagged += 1,
                 capsule_filter::UpdateOutcome::Restarted => restarts += 1,
@@ -420,7 +436,12 @@ fn describe_fits(d: &Data) {
             }
         }
     }
-    println!("    kalman gate: {rejected_ok} OK and {rejected_flagged} flagged fits rejected, {restarts} restarts");
+    println!(
+        "    kalman gate: {rejected_ok} OK and {rejected_flagged} flagged fits rejected, {restarts} restarts; \
+         position NEES (3 if consistent): kalman {:.2}, ekf without vision {:.2}",
+        nees_k / n as f64,
+        nees_e / n as f64
+    );
 }
 
 fn mean_score(ds: &[Data], method: Method) -> Score {
