@@ -347,7 +347,9 @@ pub(crate) fn log_sphere(from: &Unit<Vector3<f64>>, to: &Unit<Vector3<f64>>) -> 
     let perp = to.into_inner() - from.into_inner() * c;
     let s = perp.norm();
     if s < 1e-15 {
-        return Vector3::zeros();
+        // Equal, or exactly opposite: then any tangent direction, at length pi (so the gate
+        // sees a half turn, not a perfect match).
+        return if c > 0.0 { Vector3::zeros() } else { tangent_basis(from)[0] * std::f64::consts::PI };
     }
     perp * (s.atan2(c) / s)
 }

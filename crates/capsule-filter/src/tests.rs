@@ -469,3 +469,29 @@ fn ekf_without_vision_keeps_the_roll_by_continuity() {
     println!("no vision: rotation rmse kalman {:.2} deg, ekf {:.2} deg", kal.to_degrees(), ekf.to_degrees());
     assert!(ekf < 2.0 * kal + 2f64.to_radians(), "ekf {ekf} kalman {kal}");
 }
+
+#[test]
+fn an_opposite_axis_is_a_half_turn_not_a_match() {
+    let u = Unit::new_normalize(Vector3::new(0.3, -0.2, 0.9));
+    let opposite = Unit::new_unchecked(-u.into_inner());
+    let g = log_sphere(&u, &opposite);
+    assert!((g.norm() - std::f64::consts::PI).abs() < 1e-12 && g.dot(&u).abs() < 1e-12);
+    // A flipped fix (the mirror solution) is gated by both filters.
+    let mut rng = SimRng::new(8);
+    let start = truth(0.0, 0.0);
+    let mut kal = MagneticKalman::with_initial_pose(KalmanConfig::default(), hand_eye(), 0.0, &start).unwrap();
+    let mut ekf = VisualMagneticEkf::new(EkfConfig::default(), hand_eye(), 0.0, &start).unwrap();
+    for j in 1..=200 {
+        let t = j as f64 * HALL_DT;
+        let f = noisy_fix(t, &truth(t, 0.0), &mut rng);
+        kal.update(&f).unwrap();
+        ekf.update_fix(&f).unwrap();
+    }
+    let t = 2.01;
+    let f = noisy_fix(t, &truth(t, 0.0), &mut rng);
+    let [ta, tb] = f.tangent_basis();
+    let flipped =
+        MagneticFix::new(t, f.position(), -f.axis().into_inner(), [tb, ta], f.covariance(), FixQuality::Ok).unwrap();
+    assert!(matches!(kal.update(&flipped).unwrap(), UpdateOutcome::Rejected { .. }));
+    assert!(matches!(ekf.update_fix(&flipped).unwrap(), UpdateOutcome::Rejected { .. }));
+}
