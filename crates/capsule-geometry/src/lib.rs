@@ -20,6 +20,7 @@ mod tum;
 
 pub use metrics::{
     AlignError, Alignment, ErrorStats, PoseRelation, Sim3, StatsError, absolute_errors, align_umeyama, relative_errors,
+    tilt_roll_errors_deg,
 };
 pub use se3::{
     Pose, closest_roll, exp_se3, exp_so3, log_se3, log_so3, quat_from_tum, quat_from_wxyz, quat_to_tum, quat_to_wxyz,

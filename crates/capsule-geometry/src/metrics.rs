@@ -1,6 +1,6 @@
 //! Trajectory alignment (Umeyama) and error metrics (APE/ATE and RPE), with evo's semantics.
 
-use nalgebra::{Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, Rotation3, Translation3, Unit, UnitQuaternion, Vector3};
 
 use crate::se3::{Pose, rotation_angle};
 
@@ -178,6 +178,38 @@ pub fn relative_errors(
         .collect())
 }
 
+/// The rotation error of matched poses split about a body axis (swing-twist decomposition of
+/// `reference^-1 * estimate`), degrees: `(tilt, roll)` per pair, where `tilt` is the angle
+/// between the axis as the reference and as the estimate point it in the world, and `roll` the
+/// remaining turn about the axis, in `[0, 180]`.
+///
+/// What it is for: a 5-DoF magnetic fit observes the magnet's axis but not the turn about it,
+/// so with the axis `camera_from_magnet * e_z` the tilt is what magnetics can observe and the
+/// roll is what only an initial pose, continuity or vision can supply.
+pub fn tilt_roll_errors_deg(
+    reference: &[Pose],
+    estimate: &[Pose],
+    axis: &Unit<Vector3<f64>>,
+) -> Result<Vec<(f64, f64)>, AlignError> {
+    if reference.len() != estimate.len() {
+        return Err(AlignError::LengthMismatch(reference.len(), estimate.len()));
+    }
+    Ok(reference
+        .iter()
+        .zip(estimate)
+        .map(|(r, e)| {
+            let error = r.rotation.inverse() * e.rotation;
+            let a = axis.into_inner();
+            let tilt = (error * a).dot(&a).clamp(-1.0, 1.0).acos();
+            // Twist: the error quaternion's vector part projected on the axis.
+            let q = error.quaternion();
+            let along = q.imag().dot(&a);
+            let roll = 2.0 * along.abs().atan2(q.w.abs());
+            (tilt.to_degrees(), roll.to_degrees())
+        })
+        .collect())
+}
+
 /// Summary statistics of a set of errors, as evo reports them (population standard deviation,
 /// median averaging the two middle values of an even count).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -296,5 +328,24 @@ mod tests {
         assert!(e.iter().all(|&x| x < 1e-15));
         assert!(relative_errors(&poses, &poses, 0, PoseRelation::TranslationPart).is_err());
         assert!(relative_errors(&poses, &poses, 5, PoseRelation::TranslationPart).is_err());
+    }
+
+    #[test]
+    fn tilt_and_roll_split_a_rotation_error_about_the_axis() {
+        let axis = Vector3::z_axis();
+        let reference = vec![Pose::identity(); 3];
+        let roll = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.5);
+        let tilt = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), 0.2);
+        let estimate = vec![
+            Pose::from_parts(Translation3::identity(), roll),
+            Pose::from_parts(Translation3::identity(), tilt),
+            Pose::from_parts(Translation3::identity(), tilt * roll),
+        ];
+        let e = tilt_roll_errors_deg(&reference, &estimate, &axis).unwrap();
+        assert!((e[0].0).abs() < 1e-9 && (e[0].1 - 0.5f64.to_degrees()).abs() < 1e-9);
+        assert!((e[1].0 - 0.2f64.to_degrees()).abs() < 1e-9 && e[1].1.abs() < 1e-9);
+        // Swing after twist: both parts come back.
+        assert!((e[2].0 - 0.2f64.to_degrees()).abs() < 1e-9 && (e[2].1 - 0.5f64.to_degrees()).abs() < 1e-9);
+        assert!(tilt_roll_errors_deg(&reference, &estimate[..1], &axis).is_err());
     }
 }
