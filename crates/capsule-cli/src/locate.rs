@@ -1,5 +1,6 @@
 //! `capsule locate`: runs the magnetic localizer over a recording, offline, with the very code
-//! the magloc service runs per stream (`capsule_magloc_service::TrackSession`), and writes the
+//! the magloc service runs per stream (`capsule_magnetics::TrackSession` through the service's
+//! wire side, `capsule_magloc_service::session`), and writes the
 //! magnet's trajectory (TUM) and a CSV of fit diagnostics.
 //!
 //! Inputs:
@@ -18,7 +19,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context as _, bail};
 use capsule_geometry::{Pose, StampedPose, Trajectory, write_tum};
-use capsule_magloc_service::TrackSession;
+use capsule_magloc_service::session;
 use capsule_magloc_service::config::SolverDefaults;
 use capsule_proto::v1;
 use capsule_record::{SessionEvent, SessionReader};
@@ -251,8 +252,8 @@ fn choose_side(rec: &Recording, candidates: [([f64; 3], [f64; 3]); 2]) -> anyhow
     let mut best: Option<(bool, f64, v1::TrackStart)> = None;
     for ws in candidates {
         let start = with_workspace(&rec.start, ws);
-        let mut session = TrackSession::from_start(&start, &SolverDefaults::default())?;
-        let (pose, _) = session.process(first);
+        let mut tracker = session::start(&start, &SolverDefaults::default())?;
+        let (pose, _) = session::answer(&mut tracker, first);
         let key = (pose.status == v1::FitStatus::Ok as i32, pose.residual_rms_t);
         let better = match &best {
             None => true,
@@ -326,7 +327,7 @@ pub fn run(args: LocateArgs) -> anyhow::Result<()> {
     if choose && let Some(layout) = rec.start.layout.clone() {
         rec.start = choose_side(&rec, csv_workspaces(&layout))?;
     }
-    let mut session = TrackSession::from_start(&rec.start, &SolverDefaults::default())?;
+    let mut tracker = session::start(&rec.start, &SolverDefaults::default())?;
     let mut poses = Vec::new();
     let mut diag = String::from(
         "sequence,timestamp_s,status,x_m,y_m,z_m,axis_x,axis_y,axis_z,moment_am2,residual_rms_t,iterations,\
@@ -338,7 +339,7 @@ pub fn run(args: LocateArgs) -> anyhow::Result<()> {
     let mut latency_ns = 0u64;
     let mut last_time = f64::NEG_INFINITY;
     for sample in &rec.samples {
-        let (pose, _) = session.process(sample);
+        let (pose, _) = session::answer(&mut tracker, sample);
         let t = sample.timestamp_ns as f64 * 1e-9;
         let status = pose.status;
         let message = pose.error.as_ref().map(|e| e.message.clone()).unwrap_or_default();

@@ -6,42 +6,23 @@
 //! one closest to its previous estimate (starting from the session's initial pose), which is
 //! what a tracker without vision can do.
 
-use capsule_geometry::{Pose, closest_roll};
+use capsule_geometry::Pose;
 use capsule_proto::v1;
-use capsule_record::pose_from_proto;
-use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
 /// The camera poses (camera -> world) of the fits with status OK, by timestamp, ns.
 ///
 /// `camera_from_magnet` is the hand-eye calibration (magnet -> camera); `initial` seeds the
-/// roll (the identity when absent).
+/// roll (the identity when absent). Each fit goes through
+/// [`capsule_geometry::camera_from_fit`] with the previous estimate's orientation.
 pub fn camera_track(fits: &[v1::MagneticPose], camera_from_magnet: &Pose, initial: Option<&Pose>) -> Vec<(u64, Pose)> {
-    let magnet_from_camera = camera_from_magnet.inverse();
-    let mut previous = initial.map_or(UnitQuaternion::identity(), |p| p.rotation);
+    let mut previous = initial.map_or(nalgebra::UnitQuaternion::identity(), |p| p.rotation);
     let mut track = Vec::new();
     for fit in fits {
-        if fit.status != v1::FitStatus::Ok as i32 {
+        let Some((position, axis)) = capsule_wire::magnetics::ok_fit(fit) else { continue };
+        let Some(camera) = capsule_geometry::camera_from_fit(&position, &axis.into_inner(), camera_from_magnet, Some(&previous))
+        else {
             continue;
-        }
-        let (Some(p), Some(a)) = (fit.position_m.as_ref(), fit.axis.as_ref()) else { continue };
-        let position = Vector3::new(p.x, p.y, p.z);
-        let axis = Vector3::new(a.x, a.y, a.z);
-        let norm = axis.norm();
-        if !(position.iter().all(|v| v.is_finite()) && norm.is_finite() && norm > 1e-9) {
-            continue;
-        }
-        let shortest = fit
-            .orientation
-            .as_ref()
-            .and_then(|q| pose_from_proto(&v1::Pose { timestamp_ns: 0, position_m: Some(*p), orientation: Some(*q) }))
-            .map(|pose| pose.rotation)
-            .unwrap_or_else(|| {
-                UnitQuaternion::rotation_between(&Vector3::z(), &(axis / norm))
-                    .unwrap_or_else(|| UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI))
-            });
-        let rotation = closest_roll(&shortest, &magnet_from_camera.rotation, &previous);
-        let magnet = Pose::from_parts(Translation3::from(position), rotation);
-        let camera = magnet * magnet_from_camera;
+        };
         previous = camera.rotation;
         track.push((fit.timestamp_ns, camera));
     }
@@ -68,6 +49,8 @@ pub fn latest_at(track: &[(u64, Pose)], at: &[u64]) -> Vec<(u64, Pose)> {
 #[cfg(test)]
 mod tests {
     #![allow(clippy::unwrap_used)]
+    use nalgebra::{Translation3, UnitQuaternion, Vector3};
+
     use super::*;
 
     fn fit(t: u64, magnet: &Pose) -> v1::MagneticPose {

@@ -7,7 +7,6 @@ use std::path::Path;
 use std::sync::Arc;
 
 use capsule_geometry::Pose;
-use capsule_magnetics::{CoilField, SensorAxes};
 use capsule_proto::v1;
 use capsule_record::{SessionEvent, SessionHeader, SessionReader, SessionWriter, pose_to_proto};
 use capsule_sim::{Session, SessionSpec, SimEvent};
@@ -204,61 +203,11 @@ impl RecordedSession {
 }
 
 /// The session file's header for a simulated session: camera, Hall array, coils and magnet
-/// from the simulator's rig, and the simulation parameters as metadata.
+/// from the simulator's rig (through `capsule_wire::magnetics`, the one domain -> wire layout
+/// conversion), and the simulation parameters as metadata.
 pub fn session_header(session: &Session, session_id: &str) -> Result<SessionHeader, ClusterError> {
     let c = session.camera();
     let rig = session.rig();
-    let mut sensors = Vec::new();
-    for (i, s) in rig.array.sensors().iter().enumerate() {
-        let axes = match s.axes {
-            SensorAxes::Triaxial => vec![v1::SensorAxis::X as i32, v1::SensorAxis::Y as i32, v1::SensorAxis::Z as i32],
-            SensorAxes::Single(v) => {
-                let v = v.normalize();
-                let axis = if (v - nalgebra::Vector3::z()).norm() < 1e-9 {
-                    v1::SensorAxis::Z
-                } else if (v - nalgebra::Vector3::x()).norm() < 1e-9 {
-                    v1::SensorAxis::X
-                } else if (v - nalgebra::Vector3::y()).norm() < 1e-9 {
-                    v1::SensorAxis::Y
-                } else {
-                    return Err(ClusterError::Session(format!(
-                        "sensor {i} measures along {v:?}, which the session format cannot describe"
-                    )));
-                };
-                vec![axis as i32]
-            }
-        };
-        let n = s.axes.count();
-        let q = s.orientation;
-        sensors.push(v1::Sensor {
-            id: format!("s{i}"),
-            position_m: Some(v1::Vector3 { x: s.position.x, y: s.position.y, z: s.position.z }),
-            orientation: Some(v1::Quaternion { w: q.w, x: q.i, y: q.j, z: q.k }),
-            axes,
-            gain: s.gain[..n].to_vec(),
-            offset_t: s.offset[..n].to_vec(),
-        });
-    }
-    let saturation_t = rig.array.sensors().iter().filter_map(|s| s.full_scale).fold(0.0, f64::max);
-    let coils = rig
-        .coils
-        .iter()
-        .enumerate()
-        .map(|(i, coil)| {
-            let (moment_per_ampere, field_per_ampere_t) = match &coil.field {
-                CoilField::Dipole { moment_per_ampere } => (*moment_per_ampere, Vec::new()),
-                CoilField::Table(t) => (0.0, t.clone()),
-            };
-            let a = coil.axis.normalize();
-            v1::Coil {
-                id: format!("coil{i}"),
-                position_m: Some(v1::Vector3 { x: coil.position.x, y: coil.position.y, z: coil.position.z }),
-                axis: Some(v1::Vector3 { x: a.x, y: a.y, z: a.z }),
-                moment_per_ampere,
-                field_per_ampere_t,
-            }
-        })
-        .collect();
     let spec = session.spec();
     let metadata: BTreeMap<String, String> = [
         ("session_id", session_id.to_string()),
@@ -291,18 +240,8 @@ pub fn session_header(session: &Session, session_id: &str) -> Result<SessionHead
             frame_rate_hz: session.frame_rate_hz(),
             camera_from_magnet: Some(pose_to_proto(0, &rig.camera_from_magnet)),
         },
-        sensor_layout: v1::SensorLayout {
-            name: "hall-8x8".into(),
-            sensors,
-            background_field_t: Some(v1::Vector3 {
-                x: rig.background_t.x,
-                y: rig.background_t.y,
-                z: rig.background_t.z,
-            }),
-            background_per_value_t: Vec::new(),
-            saturation_t,
-        },
-        coil_layout: v1::CoilLayout { coils },
+        sensor_layout: capsule_wire::magnetics::layout_to_proto(&rig.array, "hall-8x8", Some(rig.background_t)),
+        coil_layout: capsule_wire::magnetics::coils_to_proto(&rig.coils),
         magnet: v1::MagnetDescription { moment_am2: rig.magnet.moment_am2(), fit_moment: false },
         metadata,
     })

@@ -12,12 +12,16 @@
 //! - Lengths are metres, angles radians (degrees only where a name says `_deg`), timestamps of
 //!   trajectories seconds as `f64` (TUM's unit; the wire uses integer nanoseconds).
 //! - Tangent vectors of SE(3) are ordered `[rho; omega]` (translation part first).
+//! - A magnetic fit becomes a camera pose in one place, [`camera_from_fit`] (hand-eye
+//!   calibration, roll 0 or resolved by [`closest_roll`]).
 
+mod hand_eye;
 mod metrics;
 mod se3;
 mod trajectory;
 mod tum;
 
+pub use hand_eye::{axis_orientation, camera_from_fit};
 pub use metrics::{
     AlignError, Alignment, ErrorStats, PoseRelation, Sim3, StatsError, absolute_errors, align_umeyama, relative_errors,
 };

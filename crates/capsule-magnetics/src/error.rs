@@ -88,6 +88,10 @@ pub enum Error {
     /// A prior pose given for tracking is unusable.
     #[error("invalid prior pose: {0}")]
     InvalidPrior(String),
+    /// A described layout, coil set, magnet or solver option is unusable (the sentence names
+    /// the field; see [`crate::track`]).
+    #[error("{0}")]
+    InvalidSetup(String),
 }
 
 /// Result alias.

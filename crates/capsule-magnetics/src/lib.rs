@@ -13,6 +13,10 @@
 //!    ([`Localizer::locate`]) or from a prior ([`Localizer::track`]); a [`Tracker`] chains them
 //!    over a stream. Every [`Estimate`] carries a [`FitStatus`].
 //!
+//! 5. [`track`] is the per-stream core the magnetic localizer service runs: described layouts,
+//!    coils, magnet and options (validated there), the solver defaults ([`SolverSettings`]), a
+//!    [`TrackSession`] answering each sample, and a one-off [`track::locate`].
+//!
 //! Units are SI: metres, tesla, amperes, A*m^2.
 //!
 //! ```
@@ -59,6 +63,7 @@ pub mod layout;
 mod setup;
 pub mod sim;
 mod solver;
+pub mod track;
 
 pub use diff::{EdgeHandling, SecondDerivative};
 pub use error::{Error, Result};
@@ -67,4 +72,8 @@ pub use setup::{Background, Coil, CoilField, MagneticSetup, Sample};
 pub use solver::{
     Estimate, FitMethod, FitStatus, Localizer, LocalizerConfig, MagnetPose, MomentModel, ResidualModel, Tracker,
     Workspace, quaternion_from_axis,
+};
+pub use track::{
+    CoilSpec, Fit, HallSample, InitialGuess, Layout, LayoutSpec, LocateRequest, MagnetSpec, MeasuredAxis, SampleRejection,
+    SensorSpec, SolverOptions, SolverSettings, TrackSession, TrackStart,
 };

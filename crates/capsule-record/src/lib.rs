@@ -33,7 +33,9 @@ mod reader;
 mod writer;
 
 pub use reader::{SessionEvent, SessionReader};
-pub use writer::{SessionWriter, pose_from_proto, pose_to_proto};
+pub use writer::SessionWriter;
+/// The pose conversions are `capsule-wire`'s, re-exported for the session-file API.
+pub use capsule_wire::geometry::{pose_from_proto, pose_to_proto};
 
 use std::collections::BTreeMap;
 

@@ -243,24 +243,3 @@ impl<W: Write + Seek> SessionWriter<W> {
     }
 }
 
-/// A domain pose from a wire pose; `None` if it is incomplete or not finite.
-pub fn pose_from_proto(p: &v1::Pose) -> Option<Pose> {
-    let t = p.position_m.as_ref()?;
-    let q = p.orientation.as_ref()?;
-    let rotation = capsule_geometry::quat_from_wxyz(q.w, q.x, q.y, q.z)?;
-    if ![t.x, t.y, t.z].iter().all(|v| v.is_finite()) {
-        return None;
-    }
-    Some(Pose::from_parts(nalgebra::Translation3::new(t.x, t.y, t.z), rotation))
-}
-
-/// A wire pose from a domain pose.
-pub fn pose_to_proto(timestamp_ns: u64, pose: &Pose) -> v1::Pose {
-    let t = pose.translation.vector;
-    let [w, x, y, z] = capsule_geometry::quat_to_wxyz(&pose.rotation);
-    v1::Pose {
-        timestamp_ns,
-        position_m: Some(v1::Vector3 { x: t.x, y: t.y, z: t.z }),
-        orientation: Some(v1::Quaternion { w, x, y, z }),
-    }
-}

@@ -101,7 +101,7 @@ pub struct TrainArgs {
     pub core_hidden: u32,
     /// Keyframe threshold of the preprocessing, pixels (the service's default is 20; the fusion
     /// service must preprocess with the value the model was trained with).
-    #[arg(long, default_value_t = capsule_preprocess_service::config::DEFAULT_KEYFRAME_THRESHOLD_PX)]
+    #[arg(long, default_value_t = capsule_vision::DEFAULT_KEYFRAME_THRESHOLD_PX)]
     pub keyframe_threshold_px: f64,
     /// Use only the first SECONDS of each session (default: all).
     #[arg(long)]
@@ -264,7 +264,7 @@ pub struct EvalArgs {
     #[arg(long, value_delimiter = ',', default_values_t = DEFAULT_PATH_LENGTHS_M.map(|m| m * 1e3))]
     pub path_lengths_mm: Vec<f64>,
     /// Keyframe threshold of the preprocessing, pixels (as the bundles were trained with).
-    #[arg(long, default_value_t = capsule_preprocess_service::config::DEFAULT_KEYFRAME_THRESHOLD_PX)]
+    #[arg(long, default_value_t = capsule_vision::DEFAULT_KEYFRAME_THRESHOLD_PX)]
     pub keyframe_threshold_px: f64,
     /// Use only the first SECONDS of each session (as in training).
     #[arg(long)]
@@ -322,7 +322,7 @@ pub struct FeaturesArgs {
     #[arg(long, default_value_t = 60)]
     pub flow_height: usize,
     /// Keyframe threshold of the preprocessing, pixels.
-    #[arg(long, default_value_t = capsule_preprocess_service::config::DEFAULT_KEYFRAME_THRESHOLD_PX)]
+    #[arg(long, default_value_t = capsule_vision::DEFAULT_KEYFRAME_THRESHOLD_PX)]
     pub keyframe_threshold_px: f64,
     /// Use only the first SECONDS of each session.
     #[arg(long)]

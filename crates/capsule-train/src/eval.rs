@@ -14,7 +14,7 @@
 
 use std::path::{Path, PathBuf};
 
-use capsule_geometry::{Alignment, ErrorStats, Pose, PoseRelation, absolute_errors, closest_roll, rotation_angle};
+use capsule_geometry::{Alignment, ErrorStats, Pose, PoseRelation, absolute_errors, rotation_angle};
 use capsule_model::Variant;
 use capsule_model::runtime::{Flow, MagneticInput, Model};
 use serde::Serialize;
@@ -127,7 +127,6 @@ pub fn magnetic_only(s: &Prepared, initial: Option<&Pose>) -> Vec<Pose> {
             })
             .collect();
     };
-    let magnet_from_camera = f.camera_from_magnet.inverse();
     let mut camera = *initial;
     let mut next = 0;
     let mut out = Vec::with_capacity(s.keyframes());
@@ -136,10 +135,8 @@ pub fn magnetic_only(s: &Prepared, initial: Option<&Pose>) -> Vec<Pose> {
         while next < f.magnetic.len() && f.magnetic[next].timestamp_ns <= t {
             let m = &f.magnetic[next];
             next += 1;
-            if let Some(fit) = f.camera_pose_of(m) {
-                let magnet = fit * f.camera_from_magnet;
-                let rotation = closest_roll(&magnet.rotation, &magnet_from_camera.rotation, &camera.rotation);
-                camera = Pose::from_parts(magnet.translation, rotation) * magnet_from_camera;
+            if let Some(fit) = f.camera_pose_near(m, Some(&camera.rotation)) {
+                camera = fit;
             }
         }
         out.push(camera);

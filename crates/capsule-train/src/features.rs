@@ -1,12 +1,14 @@
-//! What the network sees of a session, computed with the services' own code, and its on-disk
-//! cache.
+//! What the network sees of a session, computed with the session cores the services run, and
+//! its on-disk cache.
 //!
-//! - Frames go through `capsule_preprocess_service::PreprocessSession` with the preprocessing
-//!   service's default configuration (`PipelineDefaults::default()`, no per-stream config)
-//!   except the output size, which is the network's flow input size.
-//! - Hall samples go through `capsule_magloc_service::TrackSession` with the magloc service's
-//!   defaults (`SolverDefaults::default()`, no `SolverOptions`), from the session header's sensor
-//!   layout, coils and magnet, exactly as a `Track` stream started with that header.
+//! - Frames go through `capsule_vision::PreprocessSession` (the preprocessing service's core)
+//!   with the default settings (`PreprocessSettings::default()`) except the output size, which is
+//!   the network's flow input size, and the keyframe threshold; the pipeline is built from the
+//!   complete settings exactly as the service builds it for a stream that sends them.
+//! - Hall samples go through `capsule_magnetics::TrackSession` (the magnetic localizer's core)
+//!   with the solver defaults (`SolverSettings::default()`, no options), from the session
+//!   header's sensor layout, coils and magnet converted by `capsule_wire`, exactly as a `Track`
+//!   stream started with that header.
 //!
 //! The cache holds one file per session (`<cache dir>/<session file stem>.features`): a
 //! versioned little-endian binary format (see [`encode`]) that starts with a magic number and
@@ -23,15 +25,12 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use capsule_geometry::Pose;
-use capsule_magloc_service::TrackSession;
-use capsule_magloc_service::config::SolverDefaults;
+use capsule_magnetics::{FitStatus, SolverSettings, TrackSession};
 use capsule_model::PreprocessRecord;
-use capsule_preprocess_service::PreprocessSession;
-use capsule_preprocess_service::config::PipelineDefaults;
-use capsule_proto::v1;
 use capsule_record::{SessionEvent, SessionReader, pose_from_proto};
-use capsule_vision::PipelineConfig;
-use nalgebra::{Translation3, Unit, UnitQuaternion, Vector3};
+use capsule_vision::settings::DEFAULT_MAX_FRAME_PIXELS;
+use capsule_vision::{PipelineConfig, PreprocessSession, PreprocessSettings};
+use nalgebra::{Translation3, UnitQuaternion, Vector3};
 use sha2::{Digest, Sha256};
 
 use crate::TrainError;
@@ -91,16 +90,17 @@ impl SessionFeatures {
     /// The camera pose a magnetic fit implies through the hand-eye calibration, with the
     /// localizer's roll convention (the shortest rotation taking +z to the axis).
     pub fn camera_pose_of(&self, fix: &MagneticFix) -> Option<Pose> {
+        self.camera_pose_near(fix, None)
+    }
+
+    /// The camera pose a magnetic fit implies through the hand-eye calibration, the roll closest
+    /// to `previous` (a camera orientation) when given ([`capsule_geometry::camera_from_fit`]).
+    pub fn camera_pose_near(&self, fix: &MagneticFix, previous: Option<&UnitQuaternion<f64>>) -> Option<Pose> {
         if !fix.valid {
             return None;
         }
-        let axis = Vector3::from(fix.axis);
-        if axis.norm().is_nan() || axis.norm() <= 1e-9 {
-            return None;
-        }
-        let rotation = capsule_magnetics::quaternion_from_axis(&Unit::new_normalize(axis));
-        let magnet = Pose::from_parts(Translation3::from(Vector3::from(fix.position)), rotation);
-        Some(magnet * self.camera_from_magnet.inverse())
+        let (position, axis) = (Vector3::from(fix.position), Vector3::from(fix.axis));
+        capsule_geometry::camera_from_fit(&position, &axis, &self.camera_from_magnet, previous)
     }
 
     /// The latest valid magnetic fit at or before `timestamp_ns`, through the hand-eye.
@@ -148,38 +148,33 @@ impl FeatureConfig {
             cache_dir: None,
             use_cache: true,
             threads: 2,
-            keyframe_threshold_px: capsule_preprocess_service::config::DEFAULT_KEYFRAME_THRESHOLD_PX,
+            keyframe_threshold_px: capsule_vision::DEFAULT_KEYFRAME_THRESHOLD_PX,
             session_seconds: None,
         }
     }
 
-    fn pipeline_defaults(&self) -> Result<PipelineDefaults, TrainError> {
+    /// The complete preprocessing configuration the features are computed with, as a bundle's
+    /// manifest records it (`training.preprocess`) and the fusion service sends it back.
+    pub fn preprocess_record(&self) -> Result<PreprocessRecord, TrainError> {
         let side = |v: usize, name: &str| {
             u32::try_from(v).ok().filter(|&v| v > 0).ok_or_else(|| TrainError::Config {
                 field: name.to_owned(),
                 reason: format!("{v} is not a valid flow input size"),
             })
         };
-        Ok(PipelineDefaults {
+        Ok(PreprocessSettings {
             output_width: side(self.flow_width, "flow_width")?,
             output_height: side(self.flow_height, "flow_height")?,
             keyframe_threshold_px: self.keyframe_threshold_px,
-            ..PipelineDefaults::default()
+            ..PreprocessSettings::default()
         })
     }
 
-    /// The complete preprocessing configuration the features are computed with, as a bundle's
-    /// manifest records it (`training.preprocess`) and the fusion service sends it back.
-    pub fn preprocess_record(&self) -> Result<PreprocessRecord, TrainError> {
-        let explicit = capsule_preprocess_service::convert::explicit_config(&self.pipeline_defaults()?);
-        PreprocessRecord::from_proto(&explicit).map_err(TrainError::Internal)
-    }
-
     /// The vision pipeline of [`Self::preprocess_record`], as the preprocessing service builds it
-    /// for a stream that sends that record.
+    /// for a stream that sends that record (under its default frame-size limit).
     fn pipeline(&self) -> Result<PipelineConfig, TrainError> {
-        let record = self.preprocess_record()?;
-        capsule_preprocess_service::convert::pipeline_config(&self.pipeline_defaults()?, Some(&record.to_proto()))
+        self.preprocess_record()?
+            .pipeline_config(DEFAULT_MAX_FRAME_PIXELS)
             .map_err(|e| TrainError::Config { field: "flow_width".into(), reason: e })
     }
 
@@ -195,8 +190,8 @@ impl FeatureConfig {
         let pipeline = self.pipeline_description()?;
         let mut h = Sha256::new();
         h.update(format!(
-            "capsule-train features v{CACHE_FORMAT_VERSION}\npipeline {pipeline}\nsolver {:?}\noptions none\nseconds {:?}\n",
-            SolverDefaults::default(),
+            "capsule-train features v{CACHE_FORMAT_VERSION}\npipeline {pipeline}\nsolver {}\noptions none\nseconds {:?}\n",
+            solver_description(&SolverSettings::default()),
             self.session_seconds
         ));
         Ok(h.finalize().into())
@@ -208,6 +203,17 @@ impl FeatureConfig {
         }
         Some(self.cache_dir.clone().unwrap_or_else(|| dataset_root.join(".feature-cache")))
     }
+}
+
+/// The solver defaults as the cache key has always spelled them (the `Debug` form of the magloc
+/// service's former `SolverDefaults`), so that caches computed before the defaults moved into
+/// `capsule-magnetics` still hit.
+fn solver_description(s: &SolverSettings) -> String {
+    format!(
+        "SolverDefaults {{ differentiate: {:?}, max_residual_rms_t: {:?}, workspace_min_m: {:?}, workspace_max_m: {:?}, \
+         max_iterations: {:?} }}",
+        s.differentiate, s.max_residual_rms_t, s.workspace_min_m, s.workspace_max_m, s.max_iterations
+    )
 }
 
 /// Runs one session file through the preprocessing and the magnetic localizer.
@@ -223,14 +229,14 @@ pub fn extract_session(path: &Path, config: &FeatureConfig) -> Result<SessionFea
         .ok_or_else(|| session_err("the camera description has no valid camera_from_magnet (hand-eye)".into()))?;
     let pipeline = config.pipeline().map_err(|e| session_err(format!("preprocessing configuration: {e}")))?;
     let mut preprocess = PreprocessSession::new(pipeline).map_err(|e| session_err(e.to_string()))?;
-    let start = v1::TrackStart {
-        layout: Some(header.sensor_layout.clone()),
-        coils: Some(header.coil_layout.clone()),
-        magnet: Some(header.magnet),
+    let start = capsule_magnetics::TrackStart {
+        layout: Some(capsule_wire::magnetics::layout_spec(&header.sensor_layout)),
+        coils: Some(capsule_wire::magnetics::coil_specs(&header.coil_layout)),
+        magnet: Some(capsule_wire::magnetics::magnet_spec(&header.magnet)),
         options: None,
     };
-    let mut tracker = TrackSession::from_start(&start, &SolverDefaults::default())
-        .map_err(|e| session_err(format!("the magnetic localizer refuses the session header: {e}")))?;
+    let mut tracker = TrackSession::from_start(&start, &SolverSettings::default())
+        .map_err(|e| session_err(format!("the magnetic localizer refuses the session header: invalid start: {e}")))?;
 
     let (w, h) = (config.flow_width, config.flow_height);
     let mut keyframes: Vec<Keyframe> = Vec::new();
@@ -258,7 +264,7 @@ pub fn extract_session(path: &Path, config: &FeatureConfig) -> Result<SessionFea
         }
         match event {
             SessionEvent::Frame(frame) => {
-                let (features, _) = preprocess.process(&frame, Instant::now());
+                let (features, _) = preprocess.process(&capsule_wire::vision::frame(&frame), Instant::now());
                 if features.error.is_some() {
                     rejected_frames += 1;
                     continue;
@@ -269,21 +275,22 @@ pub fn extract_session(path: &Path, config: &FeatureConfig) -> Result<SessionFea
                 let flow = match &features.flow {
                     None => Vec::new(),
                     Some(q) => {
-                        if (q.width as usize, q.height as usize) != (w, h) || q.values.len() != 2 * w * h {
+                        let values = q.as_slice();
+                        if (q.width(), q.height()) != (w, h) || values.len() != 2 * w * h {
                             return Err(session_err(format!(
                                 "frame {}: flow is {}x{} with {} values, expected {w}x{h}",
                                 frame.sequence,
-                                q.width,
-                                q.height,
-                                q.values.len()
+                                q.width(),
+                                q.height(),
+                                values.len()
                             )));
                         }
-                        bins = q.bins;
-                        range_px = q.range_px;
+                        bins = q.bins();
+                        range_px = q.range();
                         let mut planar = vec![0u16; 2 * w * h];
-                        for (i, pair) in q.values.chunks_exact(2).enumerate() {
-                            planar[i] = u16::try_from(pair[0]).unwrap_or(u16::MAX);
-                            planar[w * h + i] = u16::try_from(pair[1]).unwrap_or(u16::MAX);
+                        for (i, pair) in values.chunks_exact(2).enumerate() {
+                            planar[i] = pair[0];
+                            planar[w * h + i] = pair[1];
                         }
                         planar
                     }
@@ -302,15 +309,19 @@ pub fn extract_session(path: &Path, config: &FeatureConfig) -> Result<SessionFea
                 keyframes.push(Keyframe { timestamp_ns: frame.timestamp_ns, truth: truth.unwrap_or_default(), flow });
             }
             SessionEvent::Hall(sample) => {
-                let (pose, _) = tracker.process(&sample);
-                let valid = pose.status == v1::FitStatus::Ok as i32;
-                let p = pose.position_m.unwrap_or_default();
-                let a = pose.axis.unwrap_or_default();
-                let finite = [p.x, p.y, p.z, a.x, a.y, a.z].iter().all(|v| v.is_finite());
+                // As a `Track` stream answers: a rejected sample has no pose (zeros, not valid).
+                let (position, axis, valid) = match tracker.process(&capsule_wire::magnetics::hall_sample(&sample)) {
+                    Ok(fit) => {
+                        let (p, a) = (fit.estimate.pose.position, fit.estimate.pose.axis.into_inner());
+                        (p, a, fit.estimate.status == FitStatus::Ok)
+                    }
+                    Err(_) => (Vector3::zeros(), Vector3::zeros(), false),
+                };
+                let finite = position.iter().chain(axis.iter()).all(|v| v.is_finite());
                 magnetic.push(MagneticFix {
                     timestamp_ns: sample.timestamp_ns,
-                    position: [p.x, p.y, p.z],
-                    axis: [a.x, a.y, a.z],
+                    position: [position.x, position.y, position.z],
+                    axis: [axis.x, axis.y, axis.z],
                     valid: valid && finite,
                 });
             }
@@ -789,6 +800,24 @@ pub(crate) mod tests {
         let other = FeatureConfig::new(8, 6);
         assert_ne!(other.config_hash().unwrap(), config.config_hash().unwrap());
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// The cache key of the default bundles' configuration (80x60, threshold 8 px, whole
+    /// sessions), as computed before the preprocessing and solver defaults moved into the domain
+    /// crates: a cache made before still hits.
+    #[test]
+    fn the_cache_key_is_unchanged() {
+        let config = FeatureConfig { keyframe_threshold_px: 8.0, ..FeatureConfig::new(80, 60) };
+        assert_eq!(
+            config.pipeline_description().unwrap(),
+            "PipelineConfig { enhance: Some(EnhanceParams { frangi: FrangiParams { sigmas: [4.0, 8.0], alpha: 0.5, beta: 0.5, gamma: None, black_ridges: true, border: Reflect, downsample_from: Some(2.0) }, strength: 0.5, threads: 1 }), enhance_at: FlowResolution, flow: FarnebackParams { pyr_scale: 0.5, levels: 5, winsize: 13, iterations: 10, poly_n: 5, poly_sigma: 1.1, gaussian_window: false }, decision_flow: FarnebackParams { pyr_scale: 0.5, levels: 5, winsize: 13, iterations: 10, poly_n: 5, poly_sigma: 1.1, gaussian_window: false }, decision_reduction: 4, flow_reduction: 4, tau: 8.0, quantize: QuantizeParams { bins: 1024, range: None, output_size: Some((80, 60)) }, max_pixels: 2073600 }"
+        );
+        assert_eq!(
+            solver_description(&SolverSettings::default()),
+            "SolverDefaults { differentiate: false, max_residual_rms_t: None, workspace_min_m: [-0.05, -0.05, 0.03], workspace_max_m: [0.05, 0.05, 0.09], max_iterations: 300 }"
+        );
+        let hex: String = config.config_hash().unwrap().iter().map(|b| format!("{b:02x}")).collect();
+        assert_eq!(hex, "ff1245c89995095e1c5e81829b2abf1c024ac6a04271b8882e6f27342a896287");
     }
 
     #[test]

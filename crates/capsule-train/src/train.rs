@@ -185,7 +185,7 @@ impl TrainConfig {
             initial_pose: None,
             net: None,
             max_seconds: None,
-            keyframe_threshold_px: capsule_preprocess_service::config::DEFAULT_KEYFRAME_THRESHOLD_PX,
+            keyframe_threshold_px: capsule_vision::DEFAULT_KEYFRAME_THRESHOLD_PX,
             session_seconds: None,
             feature_threads: 2,
             cache_dir: None,

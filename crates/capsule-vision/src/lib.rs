@@ -13,6 +13,8 @@
 //! | [`keyframe`] | the paper's five-step keyframe selection |
 //! | [`quantize`] | 1024-bin flow quantisation and reduction to the network's size |
 //! | [`pipeline`] | the whole per-frame path for one stream, with per-stage timings |
+//! | [`settings`] | [`PreprocessSettings`]: the one domain form of a preprocessing configuration (serde), its defaults |
+//! | [`session`] | [`PreprocessSession`]: one stream's core, frames checked and answered in order |
 //! | [`flow`], [`npy`] | `.flo` and `.npy` files, end-point error |
 
 pub mod conv;
@@ -25,6 +27,8 @@ pub mod keyframe;
 pub mod npy;
 pub mod pipeline;
 pub mod quantize;
+pub mod session;
+pub mod settings;
 
 pub use error::{Result, VisionError};
 pub use farneback::{
@@ -39,3 +43,7 @@ pub use pipeline::{
     DEFAULT_REDUCED_VESSEL_SIGMAS_PX, EnhanceAt, FrameOutcome, FrameResult, Pipeline, PipelineConfig, StageTimings,
 };
 pub use quantize::{QuantizeParams, QuantizedFlow, quantize_flow, reduce_flow};
+pub use session::{Frame, FrameAnswer, FrameEncoding, FrameRejection, PreprocessSession, RejectKind};
+pub use settings::{
+    DEFAULT_KEYFRAME_THRESHOLD_PX, DEFAULT_MAX_FRAME_PIXELS, FarnebackSettings, PreprocessSettings, VesselResolution,
+};

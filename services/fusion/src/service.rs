@@ -881,7 +881,7 @@ impl Fusion for FusionService {
 pub fn preprocess_config_for(model: &capsule_model::Model) -> v1::PreprocessConfig {
     let manifest = model.manifest();
     if let Some(record) = &manifest.training.preprocess {
-        return record.to_proto();
+        return capsule_wire::vision::settings_to_proto(record);
     }
     let c = model.config();
     v1::PreprocessConfig {

@@ -26,7 +26,7 @@ use capsule_model::{Flow, MagneticInput, Model, State, Variant};
 use capsule_proto::v1;
 use nalgebra::{Quaternion, Translation3, UnitQuaternion};
 
-use crate::convert::{self, SessionSetup};
+use crate::convert::SessionSetup;
 use crate::error::InBand;
 
 /// Model work for one session: magnetic steps in order, then (optionally) one core step.
@@ -134,7 +134,7 @@ fn pose_from_values(v: &[f32; 7]) -> Option<Pose> {
 }
 
 fn is_ok(m: &v1::MagneticPose) -> bool {
-    m.status == v1::FitStatus::Ok as i32 && convert::magnet_position_axis(m).is_some()
+    m.status == v1::FitStatus::Ok as i32 && capsule_wire::magnetics::fit_position_axis(m).is_some()
 }
 
 impl SessionCore {
@@ -227,7 +227,7 @@ impl SessionCore {
                 None => 0.0,
             };
             self.last_stepped_ns = Some(m.timestamp_ns);
-            let input = match convert::magnet_position_axis(&m).filter(|_| is_ok(&m)) {
+            let input = match capsule_wire::magnetics::fit_position_axis(&m).filter(|_| is_ok(&m)) {
                 Some((p, a)) => MagneticInput {
                     position_m: [p.x as f32, p.y as f32, p.z as f32],
                     axis: [a.x as f32, a.y as f32, a.z as f32],
@@ -236,7 +236,7 @@ impl SessionCore {
                     // The anchor: the camera position through the hand-eye, with the fit's own
                     // roll convention, as the trainer computes it.
                     camera_position_m: self.setup.camera_from_magnet.as_ref().and_then(|hand_eye| {
-                        convert::camera_from_magnetic(&m, hand_eye, None)
+                        capsule_wire::magnetics::camera_from_magnetic(&m, hand_eye, None)
                             .map(|c| c.translation.vector.map(|v| v as f32).into())
                     }),
                 },
@@ -294,7 +294,7 @@ impl SessionCore {
             let from_magnetic = match (&self.setup.initial_pose, &self.setup.camera_from_magnet, &self.first_valid) {
                 (Some(p), _, _) => Some((*p, None)),
                 (None, Some(hand_eye), Some(m)) => {
-                    convert::camera_from_magnetic(m, hand_eye, None).map(|p| (p, Some(m.clone())))
+                    capsule_wire::magnetics::camera_from_magnetic(m, hand_eye, None).map(|p| (p, Some(m.clone())))
                 }
                 _ => None,
             };
@@ -342,12 +342,12 @@ impl SessionCore {
         let config = self.model.config();
         let flow = match &features.flow {
             None => Err("the keyframe has no flow".to_string()),
-            Some(f) => convert::flow_to_planar(f, config.flow_width, config.flow_height, config.bins, config.range_px),
+            Some(f) => capsule_wire::vision::flow_to_planar(f, config.flow_width, config.flow_height, config.bins, config.range_px),
         };
         let then = match &flow {
             Ok(_) => Then::Core,
             Err(why) => match (self.recent_valid(t).cloned(), &self.setup.camera_from_magnet) {
-                (Some(m), Some(hand_eye)) => match convert::camera_from_magnetic(&m, hand_eye, self.pose.as_ref()) {
+                (Some(m), Some(hand_eye)) => match capsule_wire::magnetics::camera_from_magnetic(&m, hand_eye, self.pose.as_ref()) {
                     Some(pose) => Then::MagneticOnly { pose, magnetic: m },
                     None => Then::Error(self.no_estimate(seq, t, why)),
                 },
@@ -439,7 +439,7 @@ impl SessionCore {
         Ok(v1::PoseEstimate {
             sequence: seq,
             timestamp_ns: t,
-            pose: Some(convert::pose_to_proto(t, &pose)),
+            pose: Some(capsule_wire::geometry::pose_to_proto(t, &pose)),
             source: source as i32,
             latency: Some(work.latency),
             model_version: self.model.version().to_string(),
@@ -457,7 +457,7 @@ impl SessionCore {
         Some(v1::PoseEstimate {
             sequence: features.sequence,
             timestamp_ns: features.timestamp_ns,
-            pose: Some(convert::pose_to_proto(features.timestamp_ns, &pose)),
+            pose: Some(capsule_wire::geometry::pose_to_proto(features.timestamp_ns, &pose)),
             source: self.source as i32,
             latency: Some(latency),
             model_version: self.model.version().to_string(),
@@ -585,7 +585,7 @@ mod tests {
         let e = step(&mut core, &keyframe(4, 250, 512)).unwrap();
         assert_eq!(e.source, v1::PoseSource::MagneticOnly as i32);
         let expected =
-            convert::camera_from_magnetic(&fit(4, 240, v1::FitStatus::Ok), &hand_eye(), Some(&prev)).unwrap();
+            capsule_wire::magnetics::camera_from_magnetic(&fit(4, 240, v1::FitStatus::Ok), &hand_eye(), Some(&prev)).unwrap();
         let got = capsule_record::pose_from_proto(e.pose.as_ref().unwrap()).unwrap();
         assert!((got.translation.vector - expected.translation.vector).norm() < 1e-6);
         assert!(got.rotation.angle_to(&expected.rotation) < 1e-6);

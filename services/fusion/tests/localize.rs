@@ -34,7 +34,7 @@ fn expected_keyframes(frames: &[v1::Frame]) -> Vec<u64> {
     frames
         .iter()
         .filter_map(|f| {
-            let (features, _) = session.process(f, Instant::now());
+            let (features, _) = capsule_preprocess_service::session::answer(&mut session, f, Instant::now());
             assert!(features.error.is_none(), "{features:?}");
             features.is_keyframe.then_some(f.sequence)
         })
@@ -621,7 +621,7 @@ fn a_bundle_is_served_with_the_preprocessing_it_records() {
         ..Default::default()
     };
     let explicit = capsule_preprocess_service::convert::explicit_config(&trained);
-    let record = capsule_model::PreprocessRecord::from_proto(&explicit).unwrap();
+    let record: capsule_model::PreprocessRecord = capsule_wire::vision::settings_from_proto(&explicit).unwrap();
     let dir = scratch("recorded-preprocess");
     let weights = capsule_model::Weights::random(
         capsule_model::NetConfig::default_for(capsule_model::Variant::Fusion),

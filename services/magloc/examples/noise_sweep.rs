@@ -10,7 +10,7 @@
 #![allow(clippy::unwrap_used)]
 
 use capsule_magloc_service::config::SolverDefaults;
-use capsule_magloc_service::{TrackSession, convert};
+use capsule_magloc_service::{convert, session};
 use capsule_proto::v1;
 use capsule_sim::{Session, SessionSpec};
 use nalgebra::Vector3;
@@ -41,7 +41,7 @@ fn main() {
                 magnet: Some(v1::MagnetDescription { moment_am2: rig.magnet.moment_am2(), fit_moment: false }),
                 options: None,
             };
-            let mut tracker = TrackSession::from_start(&start, &SolverDefaults::default()).unwrap();
+            let mut tracker = session::start(&start, &SolverDefaults::default()).unwrap();
             for j in 0..session.hall_count() {
                 let h = session.hall(j);
                 let t = h.timestamp_ns as f64 * 1e-9;
@@ -53,7 +53,7 @@ fn main() {
                     coil_currents_a: reading.currents_a,
                     layout: None,
                 };
-                let (pose, _) = tracker.process(&sample);
+                let (pose, _) = session::answer(&mut tracker, &sample);
                 n += 1;
                 fit_ms.push(pose.fit_latency_ns as f64 * 1e-6);
                 if pose.status != v1::FitStatus::Ok as i32 {

@@ -1,5 +1,7 @@
 //! The service's typed configuration: clap derive with `env` fallbacks, defaults as constants.
 
+use capsule_magnetics::SolverSettings;
+use capsule_magnetics::track as magnetics;
 use capsule_service::ServerArgs;
 
 /// Default cap on concurrent `Track` streams (the whole service); beyond it `RESOURCE_EXHAUSTED`.
@@ -13,13 +15,15 @@ pub const DEFAULT_CPU_JOBS: usize = 0;
 pub const DEFAULT_START_TIMEOUT_MS: u64 = 10_000;
 /// Default workspace box (m), for clients that send none: the box over the default 8x8 array
 /// (`capsule_magnetics::Workspace::default_above_grid`).
-pub const DEFAULT_WORKSPACE_MIN_M: [f64; 3] = [-0.05, -0.05, 0.03];
+pub const DEFAULT_WORKSPACE_MIN_M: [f64; 3] = magnetics::DEFAULT_WORKSPACE_MIN_M;
 /// Upper corner of the default workspace (m).
-pub const DEFAULT_WORKSPACE_MAX_M: [f64; 3] = [0.05, 0.05, 0.09];
+pub const DEFAULT_WORKSPACE_MAX_M: [f64; 3] = magnetics::DEFAULT_WORKSPACE_MAX_M;
 /// Default LM iteration cap.
-pub const DEFAULT_MAX_ITERATIONS: u32 = 300;
+pub const DEFAULT_MAX_ITERATIONS: u32 = magnetics::DEFAULT_MAX_ITERATIONS;
 
-/// Solver defaults, used where a client's `SolverOptions` leaves a field out.
+/// Solver defaults, used where a client's `SolverOptions` leaves a field out: flags over the
+/// domain defaults of [`capsule_magnetics::SolverSettings`] ([`SolverDefaults::settings`] is
+/// their domain form).
 #[derive(Debug, Clone, PartialEq, clap::Args)]
 pub struct SolverDefaults {
     /// Use second-order directional differentiation (whitened; planar grids only) by default.
@@ -42,35 +46,39 @@ pub struct SolverDefaults {
 }
 
 impl SolverDefaults {
+    /// The domain settings, checked (three workspace coordinates each, a valid box, positive
+    /// limits).
+    pub fn settings(&self) -> Result<SolverSettings, String> {
+        let corner = |v: &[f64]| match v {
+            [x, y, z] => Ok([*x, *y, *z]),
+            _ => Err("workspace corners take three numbers each, x,y,z in metres".to_string()),
+        };
+        let settings = SolverSettings {
+            differentiate: self.differentiate,
+            max_residual_rms_t: self.max_residual_rms_t,
+            workspace_min_m: corner(&self.workspace_min_m)?,
+            workspace_max_m: corner(&self.workspace_max_m)?,
+            max_iterations: self.max_iterations,
+        };
+        settings.validate()?;
+        Ok(settings)
+    }
+
     /// Checks what clap cannot: three workspace coordinates each, a valid box, positive limits.
     pub fn validate(&self) -> Result<(), String> {
-        let (lo, hi) = (&self.workspace_min_m, &self.workspace_max_m);
-        if lo.len() != 3 || hi.len() != 3 {
-            return Err("workspace corners take three numbers each, x,y,z in metres".into());
-        }
-        if (0..3).any(|i| !(lo[i].is_finite() && hi[i].is_finite() && lo[i] < hi[i])) {
-            return Err(format!("workspace must be finite with min < max on every axis, got {lo:?} .. {hi:?}"));
-        }
-        if let Some(r) = self.max_residual_rms_t
-            && !(r.is_finite() && r > 0.0)
-        {
-            return Err(format!("max_residual_rms_t must be positive, got {r}"));
-        }
-        if self.max_iterations == 0 {
-            return Err("max_iterations must be at least 1".into());
-        }
-        Ok(())
+        self.settings().map(|_| ())
     }
 }
 
 impl Default for SolverDefaults {
     fn default() -> Self {
+        let d = SolverSettings::default();
         Self {
-            differentiate: false,
-            max_residual_rms_t: None,
-            workspace_min_m: DEFAULT_WORKSPACE_MIN_M.to_vec(),
-            workspace_max_m: DEFAULT_WORKSPACE_MAX_M.to_vec(),
-            max_iterations: DEFAULT_MAX_ITERATIONS,
+            differentiate: d.differentiate,
+            max_residual_rms_t: d.max_residual_rms_t,
+            workspace_min_m: d.workspace_min_m.to_vec(),
+            workspace_max_m: d.workspace_max_m.to_vec(),
+            max_iterations: d.max_iterations,
         }
     }
 }

@@ -1,6 +1,5 @@
 //! The service's errors and their one mapping to `tonic::Status`.
 
-use capsule_proto::v1;
 use tonic::{Code, Status};
 
 /// Why a call (or a whole stream) fails. Per-sample problems are not here: they are answered
@@ -52,28 +51,6 @@ impl From<capsule_service::CpuError> for MaglocError {
     }
 }
 
-/// Why one sample was rejected: answered in-band, the stream goes on.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct SampleError {
-    /// The in-band code.
-    pub code: v1::ErrorCode,
-    /// A short metric label (`non_finite`, `value_count`, ...).
-    pub reason: &'static str,
-    /// What is wrong, without the sequence number (added by [`SampleError::in_band`]).
-    pub detail: String,
-}
-
-impl SampleError {
-    pub(crate) fn invalid(reason: &'static str, detail: impl Into<String>) -> Self {
-        Self { code: v1::ErrorCode::InvalidArgument, reason, detail: detail.into() }
-    }
-
-    pub(crate) fn precondition(reason: &'static str, detail: impl Into<String>) -> Self {
-        Self { code: v1::ErrorCode::FailedPrecondition, reason, detail: detail.into() }
-    }
-
-    /// The wire form, naming the sample: "sample 41: reading 3 (s1 axis y) is not finite (NaN)".
-    pub fn in_band(&self, sequence: u64) -> v1::InBandError {
-        v1::InBandError { code: self.code as i32, message: format!("sample {sequence}: {}", self.detail), sequence }
-    }
-}
+/// Why one sample was rejected: answered in-band (`capsule_wire::magnetics::in_band`), the
+/// stream goes on.
+pub use capsule_magnetics::SampleRejection as SampleError;

@@ -4,9 +4,9 @@
 //! | module | owns |
 //! | --- | --- |
 //! | [`config`] | clap/env configuration, defaults as constants |
-//! | [`convert`] | wire <-> validated domain types (layouts, coils, solver options, poses, covariance) |
+//! | [`convert`] | re-exports of `capsule_wire::magnetics` (the conversions live there, once) |
 //! | [`error`] | [`MaglocError`] and its one `tonic::Status` mapping; in-band [`error::SampleError`] |
-//! | [`session`] | the synchronous core: [`TrackSession::process`] answers one sample, [`session::locate`] one request |
+//! | [`session`] | the synchronous core is `capsule_magnetics`' [`TrackSession`]; [`session::answer`], [`session::start`] and [`session::locate`] are its wire side |
 //! | [`service`] | the tonic service: stream cap, bounded queues, fits on the CPU pool |
 //! | [`metrics`] | `magloc_*` counters, gauge and latency histograms |
 //!

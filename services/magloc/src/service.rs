@@ -78,7 +78,7 @@ async fn read_start(
         Some(v1::track_input::Input::Start(start)) => {
             let defaults = defaults.clone();
             // Validating a layout (and building differentiation operators) is CPU work too.
-            pool.run(move || TrackSession::from_start(&start, &defaults)).await?
+            pool.run(move || session::start(&start, &defaults)).await?
         }
         Some(v1::track_input::Input::Sample(s)) => Err(MaglocError::InvalidStart(format!(
             "the first message of a Track stream must be `start` (with the sensor layout); got sample {}",
@@ -134,7 +134,7 @@ impl MaglocService {
             };
             self.metrics.samples.inc();
             let job = self.pool.run_timed(move || {
-                let (pose, outcome) = session.process(&sample);
+                let (pose, outcome) = session::answer(&mut session, &sample);
                 (session, pose, outcome)
             });
             let ((back, pose, outcome), timing) = match job.await {

@@ -4,33 +4,31 @@
 //! (or for all of them when the stream sends no config).
 
 use capsule_service::ServerArgs;
-use capsule_vision::FarnebackParams;
+use capsule_vision::settings as vision;
+use capsule_vision::{FarnebackParams, FarnebackSettings, PreprocessSettings};
 
 /// Default keyframe threshold on the mean flow magnitude, pixels (the paper's 20 px).
-pub const DEFAULT_KEYFRAME_THRESHOLD_PX: f64 = capsule_vision::DEFAULT_TAU;
-/// Default network input width after reduction, pixels (640x480 frames reduced 4x).
-pub const DEFAULT_OUTPUT_WIDTH: u32 = 160;
+pub const DEFAULT_KEYFRAME_THRESHOLD_PX: f64 = vision::DEFAULT_KEYFRAME_THRESHOLD_PX;
+/// Default network input width after reduction, pixels.
+pub const DEFAULT_OUTPUT_WIDTH: u32 = vision::DEFAULT_OUTPUT_WIDTH;
 /// Default network input height after reduction, pixels.
-pub const DEFAULT_OUTPUT_HEIGHT: u32 = 120;
+pub const DEFAULT_OUTPUT_HEIGHT: u32 = vision::DEFAULT_OUTPUT_HEIGHT;
 /// Default number of quantization bins (the paper's 1024).
-pub const DEFAULT_BINS: u32 = capsule_vision::quantize::DEFAULT_BINS;
-/// Default Frangi scales of the vessel enhancement, full-resolution pixels: 1 and 2 pixels of
-/// the 4x-reduced frames the enhancement runs on by default ([`DEFAULT_VESSEL_RESOLUTION`]).
-/// With `--vessel-resolution full`, scikit-image's `range(1, 5)` is the usual choice.
-pub const DEFAULT_VESSEL_SIGMAS_PX: [f64; 2] = capsule_vision::DEFAULT_REDUCED_VESSEL_SIGMAS_PX;
+pub const DEFAULT_BINS: u32 = vision::DEFAULT_BINS;
+/// Default Frangi scales of the vessel enhancement, full-resolution pixels.
+pub const DEFAULT_VESSEL_SIGMAS_PX: [f64; 2] = vision::DEFAULT_VESSEL_SIGMAS_PX;
 /// Default resolution of the vessel enhancement: the flow's (reduced frames).
 pub const DEFAULT_VESSEL_RESOLUTION: VesselResolution = VesselResolution::Flow;
-/// Default strength of the vessel enhancement (`k` of `capsule_vision::enhance_vessels`).
-pub const DEFAULT_VESSEL_GAIN: f64 = 0.5;
-/// Default reduction of frames for the keyframe decision (see `capsule_vision::pipeline`).
-pub const DEFAULT_DECISION_REDUCTION: usize = 4;
-/// Default reduction of frames for the keyframe flow (equal to the decision's: one flow per
-/// keyframe; the network input is 80x60).
-pub const DEFAULT_FLOW_REDUCTION: usize = 4;
+/// Default strength of the vessel enhancement.
+pub const DEFAULT_VESSEL_GAIN: f64 = vision::DEFAULT_VESSEL_GAIN;
+/// Default reduction of frames for the keyframe decision.
+pub const DEFAULT_DECISION_REDUCTION: u32 = vision::DEFAULT_DECISION_REDUCTION;
+/// Default reduction of frames for the keyframe flow.
+pub const DEFAULT_FLOW_REDUCTION: u32 = vision::DEFAULT_FLOW_REDUCTION;
 /// Default Farneback parameters: OpenCV's class defaults.
-pub const DEFAULT_FARNEBACK: FarnebackParams = FarnebackParams::OPENCV_DEFAULTS;
+pub const DEFAULT_FARNEBACK: FarnebackParams = vision::DEFAULT_FARNEBACK;
 /// Default largest frame accepted, pixels (width x height): 1920x1080.
-pub const DEFAULT_MAX_FRAME_PIXELS: u64 = 1920 * 1080;
+pub const DEFAULT_MAX_FRAME_PIXELS: u64 = vision::DEFAULT_MAX_FRAME_PIXELS;
 /// Default cap on concurrent `Process` streams (the whole service); beyond it
 /// `RESOURCE_EXHAUSTED`. Each stream keeps its reference keyframe's pyramids (about 10 MB at
 /// 640x480).
@@ -42,7 +40,7 @@ pub const DEFAULT_QUEUE_DEPTH: usize = 4;
 pub const DEFAULT_CPU_JOBS: usize = 0;
 
 /// Largest accepted network input side, pixels.
-pub const MAX_OUTPUT_SIDE: u32 = 4096;
+pub const MAX_OUTPUT_SIDE: u32 = vision::MAX_OUTPUT_SIDE;
 
 /// Where the vessel enhancement runs (`capsule_vision::EnhanceAt`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -54,6 +52,16 @@ pub enum VesselResolution {
     Full,
 }
 
+impl VesselResolution {
+    /// The domain value.
+    pub fn domain(self) -> capsule_vision::VesselResolution {
+        match self {
+            Self::Flow => capsule_vision::VesselResolution::Flow,
+            Self::Full => capsule_vision::VesselResolution::Full,
+        }
+    }
+}
+
 impl std::fmt::Display for VesselResolution {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(match self {
@@ -63,7 +71,9 @@ impl std::fmt::Display for VesselResolution {
     }
 }
 
-/// Per-stream pipeline defaults.
+/// Per-stream pipeline defaults: flags over the domain defaults of
+/// [`capsule_vision::settings`] ([`PipelineDefaults::settings`] is their domain form), plus the
+/// frame-size limit, which stays the service's.
 #[derive(Debug, Clone, PartialEq, clap::Args)]
 pub struct PipelineDefaults {
     /// Keyframe threshold on the mean flow magnitude to the reference keyframe, pixels.
@@ -93,13 +103,13 @@ pub struct PipelineDefaults {
     /// Integer reduction of frames for the keyframe decision (1: the paper's full-resolution
     /// decision).
     #[arg(long, env = "PREPROCESS_DECISION_REDUCTION", default_value_t = DEFAULT_DECISION_REDUCTION)]
-    pub decision_reduction: usize,
+    pub decision_reduction: u32,
     /// Integer reduction of frames for the keyframe flow the network sees (1: full
     /// resolution; equal to the decision's: the decision flow is reused). Displacements are in
     /// full-resolution pixels either way. A model must be served with the value it was trained
     /// with.
     #[arg(long, env = "PREPROCESS_FLOW_REDUCTION", default_value_t = DEFAULT_FLOW_REDUCTION)]
-    pub flow_reduction: usize,
+    pub flow_reduction: u32,
     /// Largest accepted frame, pixels (width x height); larger frames are rejected in-band.
     #[arg(long, env = "PREPROCESS_MAX_FRAME_PIXELS", default_value_t = DEFAULT_MAX_FRAME_PIXELS)]
     pub max_frame_pixels: u64,
@@ -122,6 +132,25 @@ impl Default for PipelineDefaults {
             flow_reduction: DEFAULT_FLOW_REDUCTION,
             max_frame_pixels: DEFAULT_MAX_FRAME_PIXELS,
             farneback: DEFAULT_FARNEBACK,
+        }
+    }
+}
+
+impl PipelineDefaults {
+    /// The domain settings these flags give (not yet checked: see
+    /// [`PreprocessSettings::pipeline_config`]).
+    pub fn settings(&self) -> PreprocessSettings {
+        PreprocessSettings {
+            keyframe_threshold_px: self.keyframe_threshold_px,
+            output_width: self.output_width,
+            output_height: self.output_height,
+            bins: self.bins,
+            vessel_sigmas_px: self.vessel_sigmas_px.clone(),
+            vessel_gain: self.vessel_gain,
+            vessel_resolution: self.vessel_resolution.domain(),
+            flow_reduction: self.flow_reduction,
+            decision_reduction: self.decision_reduction,
+            farneback: FarnebackSettings::from_params(&self.farneback),
         }
     }
 }
@@ -175,6 +204,7 @@ mod tests {
     fn defaults_match_the_constants() {
         let parsed = Config::try_parse_from(["capsule-preprocess"]).unwrap();
         assert_eq!(parsed, Config::default());
+        assert_eq!(parsed.pipeline.settings(), PreprocessSettings::default());
         let parsed = Config::try_parse_from([
             "capsule-preprocess",
             "--keyframe-threshold-px",

@@ -1,6 +1,5 @@
 //! The service's errors and their one mapping to `tonic::Status`.
 
-use capsule_proto::v1;
 use tonic::{Code, Status};
 
 /// Why a whole stream fails. Per-frame problems are not here: they are answered in-band (see
@@ -55,38 +54,6 @@ impl From<capsule_service::CpuError> for PreprocessError {
     }
 }
 
-/// Why one frame was rejected: answered in-band, the stream goes on with the next frame and
-/// the reference keyframe is unchanged.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct FrameError {
-    /// The in-band code.
-    pub code: v1::ErrorCode,
-    /// A short metric label (`decode`, `byte_count`, ...).
-    pub reason: &'static str,
-    /// What is wrong, without the sequence number (added by [`FrameError::in_band`]).
-    pub detail: String,
-}
-
-impl FrameError {
-    pub(crate) fn invalid(reason: &'static str, detail: impl Into<String>) -> Self {
-        Self { code: v1::ErrorCode::InvalidArgument, reason, detail: detail.into() }
-    }
-
-    pub(crate) fn precondition(reason: &'static str, detail: impl Into<String>) -> Self {
-        Self { code: v1::ErrorCode::FailedPrecondition, reason, detail: detail.into() }
-    }
-
-    pub(crate) fn limit(reason: &'static str, detail: impl Into<String>) -> Self {
-        Self { code: v1::ErrorCode::ResourceExhausted, reason, detail: detail.into() }
-    }
-
-    pub(crate) fn internal(detail: impl Into<String>) -> Self {
-        Self { code: v1::ErrorCode::Internal, reason: "internal", detail: detail.into() }
-    }
-
-    /// The wire form, naming the frame: "frame 41: declared 640x480 raw RGB8 needs 921600
-    /// bytes, got 1024".
-    pub fn in_band(&self, sequence: u64) -> v1::InBandError {
-        v1::InBandError { code: self.code as i32, message: format!("frame {sequence}: {}", self.detail), sequence }
-    }
-}
+/// Why one frame was rejected: answered in-band (`capsule_wire::vision::in_band`), the stream
+/// goes on with the next frame and the reference keyframe is unchanged.
+pub use capsule_vision::FrameRejection as FrameError;

@@ -5,9 +5,9 @@
 //! | module | owns |
 //! | --- | --- |
 //! | [`config`] | clap/env configuration, defaults as constants |
-//! | [`convert`] | wire <-> validated domain types (stream config, frame checks, quantized flow) |
+//! | [`convert`] | the service's defaults under a stream's `PreprocessConfig` (conversions: `capsule-wire`) |
 //! | [`error`] | [`PreprocessError`] and its one `tonic::Status` mapping; in-band [`error::FrameError`] |
-//! | [`session`] | the synchronous core: [`PreprocessSession::process`] answers one frame |
+//! | [`session`] | the synchronous core is `capsule_vision`'s [`PreprocessSession`]; [`session::answer`] is its wire side |
 //! | [`service`] | the tonic service: stream cap, bounded queue, frames on the CPU pool |
 //! | [`metrics`] | `preprocess_*` counters, gauge and per-stage latency histograms |
 //!

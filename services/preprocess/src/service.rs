@@ -153,7 +153,7 @@ impl PreprocessService {
                 },
             };
             let job = self.pool.run_timed(move || {
-                let (features, outcome) = current.process(&frame, arrived);
+                let (features, outcome) = crate::session::answer(&mut current, &frame, arrived);
                 (current, features, outcome)
             });
             let ((back, mut features, outcome), timing) = match job.await {

@@ -1,0 +1,655 @@
+//! The synchronous core of a magnetic tracking stream and of a one-off localization, in domain
+//! types: descriptions of a layout, coils, magnet and solver options as a client gives them
+//! ([`LayoutSpec`], [`CoilSpec`], [`MagnetSpec`], [`SolverOptions`]: not yet validated), the
+//! solver's defaults ([`SolverSettings`]), one [`TrackSession`] per stream answering each
+//! [`HallSample`] with a fit or a [`SampleRejection`], and [`locate`].
+//!
+//! The magnetic localizer service runs it per `Track` stream (the wire mapping is
+//! `capsule-wire`'s) and the trainer and the CLI run it on recorded sessions.
+//!
+//! Layout rules: a sensor needs a position and at least one axis; orientation defaults to
+//! identity (a quaternion within 1 % of unit length is normalized); `gain`/`offset_t` are
+//! empty (1 and 0) or one per axis; axes `[X, Y, Z]` make a three-axis magnetometer, any other
+//! list one mono-axial channel per axis, in order; `saturation_t` (0: none) applies to every
+//! reading; `background_per_value_t` (one per value) overrides `background_field_t`. When
+//! differentiation is on, the layout must be a regular planar grid, listed row by row along the
+//! sensors' own x axis (as [`SensorArray::planar_grid`] lays it out).
+
+use std::time::Instant;
+
+use nalgebra::{Quaternion, Unit, UnitQuaternion, Vector3};
+
+use crate::diff::EdgeHandling;
+use crate::error::Error;
+use crate::layout::{GridSpec, Sensor, SensorArray};
+use crate::setup::{Background, Coil, CoilField, MagneticSetup, Sample};
+use crate::solver::{Estimate, Localizer, LocalizerConfig, MagnetPose, MomentModel, ResidualModel, Tracker, Workspace};
+
+/// Residual model used with differentiation (see [`crate::diff`]).
+pub const DIFFERENTIATION: ResidualModel = ResidualModel::WhitenedSecondDerivative(EdgeHandling::Shifted);
+/// Default workspace box (m), for clients that send none: the box over the default 8x8 array
+/// ([`Workspace::default_above_grid`]).
+pub const DEFAULT_WORKSPACE_MIN_M: [f64; 3] = [-0.05, -0.05, 0.03];
+/// Upper corner of the default workspace (m).
+pub const DEFAULT_WORKSPACE_MAX_M: [f64; 3] = [0.05, 0.05, 0.09];
+/// Default LM iteration cap.
+pub const DEFAULT_MAX_ITERATIONS: u32 = 300;
+/// A sensor quaternion whose norm is within this of 1 is normalized; beyond, it is rejected.
+const QUATERNION_NORM_TOLERANCE: f64 = 0.01;
+/// Positions agreeing within this (m) are the same grid node.
+const GRID_TOLERANCE_M: f64 = 1e-6;
+
+/// The solver's defaults, used where a client's [`SolverOptions`] leaves a field out.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SolverSettings {
+    /// Second-order directional differentiation (whitened; planar grids only).
+    pub differentiate: bool,
+    /// Residual RMS above which a fit is `ResidualTooHigh`, tesla; `None`: a 10 % relative residual.
+    pub max_residual_rms_t: Option<f64>,
+    /// Lower corner of the workspace, metres.
+    pub workspace_min_m: [f64; 3],
+    /// Upper corner of the workspace, metres.
+    pub workspace_max_m: [f64; 3],
+    /// LM iteration cap (evaluations, rounded up to a multiple of parameters + 1).
+    pub max_iterations: u32,
+}
+
+impl Default for SolverSettings {
+    fn default() -> Self {
+        Self {
+            differentiate: false,
+            max_residual_rms_t: None,
+            workspace_min_m: DEFAULT_WORKSPACE_MIN_M,
+            workspace_max_m: DEFAULT_WORKSPACE_MAX_M,
+            max_iterations: DEFAULT_MAX_ITERATIONS,
+        }
+    }
+}
+
+impl SolverSettings {
+    /// Checks a valid box and positive limits.
+    pub fn validate(&self) -> Result<(), String> {
+        let (lo, hi) = (&self.workspace_min_m, &self.workspace_max_m);
+        if (0..3).any(|i| !(lo[i].is_finite() && hi[i].is_finite() && lo[i] < hi[i])) {
+            return Err(format!("workspace must be finite with min < max on every axis, got {lo:?} .. {hi:?}"));
+        }
+        if let Some(r) = self.max_residual_rms_t
+            && !(r.is_finite() && r > 0.0)
+        {
+            return Err(format!("max_residual_rms_t must be positive, got {r}"));
+        }
+        if self.max_iterations == 0 {
+            return Err("max_iterations must be at least 1".into());
+        }
+        Ok(())
+    }
+}
+
+/// An axis a sensor measures, as described (an unknown value is kept so it is refused with it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MeasuredAxis {
+    X,
+    Y,
+    Z,
+    /// Not X, Y or Z (the raw value).
+    Invalid(i32),
+}
+
+/// One sensor as described by a client.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct SensorSpec {
+    pub id: String,
+    pub position_m: Option<Vector3<f64>>,
+    /// `(w, x, y, z)`, not yet checked to be unit.
+    pub orientation: Option<Quaternion<f64>>,
+    pub axes: Vec<MeasuredAxis>,
+    pub gain: Vec<f64>,
+    pub offset_t: Vec<f64>,
+}
+
+/// A sensor layout as described by a client.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct LayoutSpec {
+    pub name: String,
+    pub sensors: Vec<SensorSpec>,
+    pub background_field_t: Option<Vector3<f64>>,
+    pub background_per_value_t: Vec<f64>,
+    pub saturation_t: f64,
+}
+
+/// An actuator coil as described by a client.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct CoilSpec {
+    pub id: String,
+    pub position_m: Option<Vector3<f64>>,
+    pub axis: Option<Vector3<f64>>,
+    pub moment_per_ampere: f64,
+    /// One value per layout channel, per ampere; empty: a dipole of `moment_per_ampere`.
+    pub field_per_ampere_t: Vec<f64>,
+}
+
+/// The capsule's magnet as described by a client.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct MagnetSpec {
+    pub moment_am2: f64,
+    pub fit_moment: bool,
+}
+
+/// A client's solver options: each field absent takes the [`SolverSettings`] default.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct SolverOptions {
+    pub differentiate: Option<bool>,
+    pub max_residual_rms_t: Option<f64>,
+    pub workspace_min_m: Option<Vector3<f64>>,
+    pub workspace_max_m: Option<Vector3<f64>>,
+    pub max_iterations: Option<u32>,
+}
+
+/// What a tracking stream starts with.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct TrackStart {
+    pub layout: Option<LayoutSpec>,
+    pub coils: Option<Vec<CoilSpec>>,
+    pub magnet: Option<MagnetSpec>,
+    pub options: Option<SolverOptions>,
+}
+
+/// One sample of the array, as it arrives.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HallSample<'a> {
+    pub sequence: u64,
+    pub timestamp_ns: u64,
+    /// One raw reading per channel, tesla.
+    pub values_t: &'a [f64],
+    /// One current per coil, amperes.
+    pub coil_currents_a: &'a [f64],
+    /// A layout for this sample only.
+    pub layout: Option<LayoutSpec>,
+}
+
+/// A starting point for [`locate`] (position and axis are used; a positive moment overrides
+/// the magnet's).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct InitialGuess {
+    pub position_m: Option<Vector3<f64>>,
+    pub axis: Option<Vector3<f64>>,
+    pub moment_am2: f64,
+}
+
+/// A one-off localization.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LocateRequest<'a> {
+    pub sample: HallSample<'a>,
+    /// The layout, unless the sample carries one.
+    pub layout: Option<LayoutSpec>,
+    pub coils: Option<Vec<CoilSpec>>,
+    pub magnet: Option<MagnetSpec>,
+    pub options: Option<SolverOptions>,
+    pub initial_guess: Option<InitialGuess>,
+}
+
+/// The kind of a per-sample rejection (mapped to the wire's in-band codes at the edge).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RejectKind {
+    /// The sample itself is malformed.
+    InvalidArgument,
+    /// The sample does not fit what came before (order).
+    FailedPrecondition,
+}
+
+/// Why one sample was rejected: the stream goes on.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SampleRejection {
+    pub kind: RejectKind,
+    /// A short metric label (`non_finite`, `value_count`, ...).
+    pub reason: &'static str,
+    /// What is wrong, without the sequence number (see [`SampleRejection::message`]).
+    pub detail: String,
+}
+
+impl SampleRejection {
+    pub fn invalid(reason: &'static str, detail: impl Into<String>) -> Self {
+        Self { kind: RejectKind::InvalidArgument, reason, detail: detail.into() }
+    }
+
+    pub fn precondition(reason: &'static str, detail: impl Into<String>) -> Self {
+        Self { kind: RejectKind::FailedPrecondition, reason, detail: detail.into() }
+    }
+
+    /// The message naming the sample: "sample 41: value 3 (s1 axis y) is not finite (NaN)".
+    pub fn message(&self, sequence: u64) -> String {
+        format!("sample {sequence}: {}", self.detail)
+    }
+}
+
+/// A validated sensor layout.
+#[derive(Debug, Clone)]
+pub struct Layout {
+    /// The sensors, flattened into channels in description order.
+    pub array: SensorArray,
+    /// Background to subtract.
+    pub background: Background,
+    /// `"s3 axis y"` for each channel, for messages.
+    pub channel_names: Vec<String>,
+    /// The id (or index) of each domain sensor, for messages.
+    sensor_names: Vec<String>,
+}
+
+fn finite(v: &Vector3<f64>) -> bool {
+    v.iter().all(|x| x.is_finite())
+}
+
+fn axis_name(a: MeasuredAxis) -> &'static str {
+    match a {
+        MeasuredAxis::X => "x",
+        MeasuredAxis::Y => "y",
+        MeasuredAxis::Z => "z",
+        MeasuredAxis::Invalid(_) => "?",
+    }
+}
+
+fn quaternion(q: Option<&Quaternion<f64>>, what: &str) -> Result<UnitQuaternion<f64>, String> {
+    let Some(q) = q else { return Ok(UnitQuaternion::identity()) };
+    let n = q.norm();
+    if !n.is_finite() || (n - 1.0).abs() > QUATERNION_NORM_TOLERANCE {
+        return Err(format!("{what} is not a unit quaternion (norm {n})"));
+    }
+    Ok(UnitQuaternion::new_normalize(*q))
+}
+
+impl LayoutSpec {
+    /// Validates the layout. `want_grid`: detect a planar grid (needed for differentiation; it
+    /// costs building the operators, so only when asked). Errors are sentences naming the
+    /// sensor and field.
+    pub fn validate(&self, want_grid: bool) -> Result<Layout, String> {
+        if self.sensors.is_empty() {
+            return Err("layout has no sensors".into());
+        }
+        let saturation = self.saturation_t;
+        if !(saturation.is_finite() && saturation >= 0.0) {
+            return Err(format!("layout saturation_t must be finite and >= 0, got {saturation}"));
+        }
+        let full_scale = (saturation > 0.0).then_some(saturation);
+        let mut sensors = Vec::with_capacity(self.sensors.len());
+        let mut sensor_names = Vec::with_capacity(self.sensors.len());
+        let mut channel_names = Vec::new();
+        for (i, s) in self.sensors.iter().enumerate() {
+            let name = if s.id.is_empty() { format!("#{i}") } else { s.id.clone() };
+            let what = |msg: &str| format!("sensor {i} ({name}): {msg}");
+            let position = s.position_m.ok_or_else(|| what("position_m is missing"))?;
+            let orientation = quaternion(s.orientation.as_ref(), "orientation").map_err(|e| what(&e))?;
+            if s.axes.is_empty() {
+                return Err(what("lists no measured axes"));
+            }
+            if let Some(MeasuredAxis::Invalid(a)) = s.axes.iter().find(|a| matches!(a, MeasuredAxis::Invalid(_))) {
+                return Err(what(&format!("axis value {a} is not X, Y or Z")));
+            }
+            let axes = &s.axes;
+            let n = axes.len();
+            for (field, values) in [("gain", &s.gain), ("offset_t", &s.offset_t)] {
+                if !values.is_empty() && values.len() != n {
+                    return Err(what(&format!(
+                        "has {} {field} values for {n} axes (give one per axis, or none)",
+                        values.len()
+                    )));
+                }
+            }
+            let gain = |k: usize| s.gain.get(k).copied().unwrap_or(1.0);
+            let offset = |k: usize| s.offset_t.get(k).copied().unwrap_or(0.0);
+            for &a in axes {
+                channel_names.push(format!("{name} axis {}", axis_name(a)));
+            }
+            if axes.as_slice() == [MeasuredAxis::X, MeasuredAxis::Y, MeasuredAxis::Z] {
+                let mut sensor = Sensor::triaxial(position, orientation)
+                    .with_gain([gain(0), gain(1), gain(2)])
+                    .with_offset([offset(0), offset(1), offset(2)]);
+                sensor.full_scale = full_scale;
+                sensors.push(sensor);
+                sensor_names.push(name.clone());
+            } else {
+                for (k, a) in axes.iter().enumerate() {
+                    let dir = match a {
+                        MeasuredAxis::X => Vector3::x(),
+                        MeasuredAxis::Y => Vector3::y(),
+                        _ => Vector3::z(),
+                    };
+                    let mut sensor = Sensor::single_axis(position, orientation, dir)
+                        .with_gain([gain(k), 1.0, 1.0])
+                        .with_offset([offset(k), 0.0, 0.0]);
+                    sensor.full_scale = full_scale;
+                    sensors.push(sensor);
+                    sensor_names.push(name.clone());
+                }
+            }
+        }
+        let named = |e: Error| match e {
+            Error::InvalidSensor { sensor, reason } => {
+                format!("sensor {}: {reason}", sensor_names.get(sensor).map_or("?", String::as_str))
+            }
+            other => other.to_string(),
+        };
+        let array = match want_grid.then(|| detect_grid(&sensors)).flatten() {
+            Some(spec) => SensorArray::planar_grid(&spec).map_err(named)?,
+            None => SensorArray::new(sensors).map_err(named)?,
+        };
+        let background = if !self.background_per_value_t.is_empty() {
+            let n = array.channel_count();
+            if self.background_per_value_t.len() != n {
+                return Err(format!(
+                    "background_per_value_t has {} values but the layout has {n} values per sample",
+                    self.background_per_value_t.len()
+                ));
+            }
+            Background::PerChannel(self.background_per_value_t.clone())
+        } else if let Some(b) = self.background_field_t {
+            if !finite(&b) {
+                return Err("background_field_t is not finite".into());
+            }
+            Background::Uniform(b)
+        } else {
+            Background::None
+        };
+        Ok(Layout { array, background, channel_names, sensor_names })
+    }
+}
+
+/// The grid `sensors` form, if they are identical sensors on a regular planar grid listed row
+/// by row along their common frame's x axis.
+fn detect_grid(sensors: &[Sensor]) -> Option<GridSpec> {
+    let first = sensors.first()?;
+    let same = |s: &Sensor| {
+        s.axes == first.axes
+            && s.gain == first.gain
+            && s.offset == first.offset
+            && s.full_scale == first.full_scale
+            && s.orientation.angle_to(&first.orientation) < 1e-9
+    };
+    if sensors.len() < 4 || !sensors.iter().all(same) {
+        return None;
+    }
+    let frame = first.orientation;
+    let local: Vec<Vector3<f64>> = sensors.iter().map(|s| frame.inverse() * (s.position - first.position)).collect();
+    let pitch_x = local[1].x;
+    let nx = local.iter().take_while(|p| p.y.abs() < GRID_TOLERANCE_M).count();
+    if pitch_x.is_nan() || pitch_x <= GRID_TOLERANCE_M || nx < 2 || !sensors.len().is_multiple_of(nx) {
+        return None;
+    }
+    let ny = sensors.len() / nx;
+    let pitch_y = local.get(nx)?.y;
+    if pitch_y.is_nan() || pitch_y <= GRID_TOLERANCE_M || ny < 2 {
+        return None;
+    }
+    let half = Vector3::new((nx as f64 - 1.0) / 2.0 * pitch_x, (ny as f64 - 1.0) / 2.0 * pitch_y, 0.0);
+    let spec = GridSpec {
+        nx,
+        ny,
+        pitch_x,
+        pitch_y,
+        centre: first.position + frame * half,
+        frame,
+        axes: first.axes,
+        gain: first.gain,
+        offset: first.offset,
+        full_scale: first.full_scale,
+    };
+    let grid = SensorArray::planar_grid(&spec).ok()?;
+    let matches = grid.sensors().iter().zip(sensors).all(|(g, s)| (g.position - s.position).norm() < GRID_TOLERANCE_M);
+    matches.then_some(spec)
+}
+
+/// Validates the actuator coils; returns them with their ids (or indices), for messages.
+pub fn validate_coils(coils: Option<&[CoilSpec]>) -> Result<(Vec<Coil>, Vec<String>), String> {
+    let Some(coils) = coils else { return Ok((Vec::new(), Vec::new())) };
+    let mut out = Vec::with_capacity(coils.len());
+    let mut names = Vec::with_capacity(coils.len());
+    for (i, c) in coils.iter().enumerate() {
+        let name = if c.id.is_empty() { format!("#{i}") } else { c.id.clone() };
+        let what = |msg: &str| format!("coil {i} ({name}): {msg}");
+        let position = c.position_m.ok_or_else(|| what("position_m is missing"))?;
+        let axis = c.axis.ok_or_else(|| what("axis is missing"))?;
+        let field = if c.field_per_ampere_t.is_empty() {
+            CoilField::Dipole { moment_per_ampere: c.moment_per_ampere }
+        } else {
+            CoilField::Table(c.field_per_ampere_t.clone())
+        };
+        out.push(Coil { position, axis, field });
+        names.push(name);
+    }
+    Ok((out, names))
+}
+
+/// Names a domain error from building a setup or validating a sample with the described ids.
+pub fn describe(e: &Error, layout: &Layout, coil_names: &[String]) -> String {
+    let channel = |c: usize| layout.channel_names.get(c).map_or("?", String::as_str).to_owned();
+    match e {
+        Error::NonFiniteReading { channel: c, value } => {
+            format!("value {c} ({}) is not finite ({value})", channel(*c))
+        }
+        Error::Saturated { channel: c, value, full_scale } => {
+            format!("value {c} ({}) = {value} T is saturated (saturation_t {full_scale} T)", channel(*c))
+        }
+        Error::WrongReadingCount { expected, got } => {
+            format!("has {got} values but its layout has {expected} (one per sensor axis)")
+        }
+        Error::WrongCurrentCount { expected, got } => {
+            format!("has {got} coil currents but the stream has {expected} coils")
+        }
+        Error::NonFiniteCurrent { coil, value } => {
+            format!(
+                "coil current {coil} ({}) is not finite ({value})",
+                coil_names.get(*coil).map_or("?", String::as_str)
+            )
+        }
+        Error::InvalidCoil { coil, reason } => {
+            format!("coil {}: {reason}", coil_names.get(*coil).map_or("?", String::as_str))
+        }
+        Error::InvalidSensor { sensor, reason } => {
+            format!("sensor {}: {reason}", layout.sensor_names.get(*sensor).map_or("?", String::as_str))
+        }
+        other => other.to_string(),
+    }
+}
+
+/// The metric label of a sample error.
+pub fn reason(e: &Error) -> &'static str {
+    match e {
+        Error::NonFiniteReading { .. } | Error::NonFiniteCurrent { .. } => "non_finite",
+        Error::Saturated { .. } => "saturated",
+        Error::WrongReadingCount { .. } => "value_count",
+        Error::WrongCurrentCount { .. } => "current_count",
+        _ => "other",
+    }
+}
+
+/// Whether differentiation is on for these options.
+pub fn differentiate(options: Option<&SolverOptions>, defaults: &SolverSettings) -> bool {
+    options.and_then(|o| o.differentiate).unwrap_or(defaults.differentiate)
+}
+
+/// Builds the solver configuration from the magnet, the options and the defaults.
+pub fn localizer_config(
+    magnet: Option<&MagnetSpec>,
+    options: Option<&SolverOptions>,
+    defaults: &SolverSettings,
+) -> Result<LocalizerConfig, String> {
+    let moment = match magnet {
+        None => MomentModel::Free,
+        Some(m) if m.fit_moment => MomentModel::Free,
+        Some(m) if m.moment_am2.is_finite() && m.moment_am2 > 0.0 => MomentModel::Known(m.moment_am2),
+        Some(m) => {
+            return Err(format!(
+                "magnet.moment_am2 must be a positive number of A*m^2 unless fit_moment is set, got {}",
+                m.moment_am2
+            ));
+        }
+    };
+    let (min, max) = match options.map(|o| (o.workspace_min_m, o.workspace_max_m)) {
+        Some((Some(lo), Some(hi))) => (lo, hi),
+        Some((None, None)) | None => (Vector3::from(defaults.workspace_min_m), Vector3::from(defaults.workspace_max_m)),
+        Some(_) => return Err("options: give both workspace_min_m and workspace_max_m, or neither".into()),
+    };
+    let workspace = Workspace::new(min, max).map_err(|_| {
+        format!("options: workspace must be finite with min < max on every axis, got {min:?} .. {max:?}")
+    })?;
+    let mut config = LocalizerConfig::new(workspace, moment);
+    if differentiate(options, defaults) {
+        config = config.with_residual(DIFFERENTIATION);
+    }
+    if let Some(rms) = options.and_then(|o| o.max_residual_rms_t).or(defaults.max_residual_rms_t) {
+        if !(rms.is_finite() && rms > 0.0) {
+            return Err(format!("options: max_residual_rms_t must be positive, got {rms}"));
+        }
+        // The solver flags residual RMS above max_normalized_residual * noise: pick the noise so
+        // that threshold is the requested RMS.
+        config.noise_sigma = Some(rms / config.max_normalized_residual);
+    }
+    let iterations = options.and_then(|o| o.max_iterations).unwrap_or(defaults.max_iterations);
+    if iterations == 0 {
+        return Err("options: max_iterations must be at least 1".into());
+    }
+    let params = match moment {
+        MomentModel::Known(_) => 5,
+        MomentModel::Free => 6,
+    };
+    config.patience = (iterations as usize).div_ceil(params + 1).max(1);
+    Ok(config)
+}
+
+/// A validated starting point (position and axis are used).
+pub fn initial_guess(guess: &InitialGuess, strength: f64) -> Result<MagnetPose, String> {
+    let position = guess.position_m.ok_or("initial_guess.position_m is missing")?;
+    let axis = guess.axis.ok_or("initial_guess.axis is missing")?;
+    if !finite(&position) || !finite(&axis) || axis.norm() < 1e-9 {
+        return Err("initial_guess: position and axis must be finite, the axis non-zero".into());
+    }
+    let strength = if guess.moment_am2.is_finite() && guess.moment_am2 > 0.0 { guess.moment_am2 } else { strength };
+    Ok(MagnetPose { position, axis: Unit::new_normalize(axis), strength })
+}
+
+/// The fixed parts of a stream (or of one sample with its own layout): layout and setup.
+#[derive(Debug, Clone)]
+struct Setup {
+    layout: Layout,
+    setup: MagneticSetup,
+}
+
+fn build_setup(layout: &LayoutSpec, coils: &[Coil], coil_names: &[String], want_grid: bool) -> Result<Setup, String> {
+    let layout = layout.validate(want_grid)?;
+    if want_grid && layout.array.second_derivative(EdgeHandling::Shifted, true).is_err() {
+        return Err(format!(
+            "differentiation needs a regular planar grid of at least 3x3 identical sensors listed row by row \
+             along their x axis; this layout of {} sensors is not one (turn differentiate off)",
+            layout.array.sensors().len()
+        ));
+    }
+    let setup = MagneticSetup::new(layout.array.clone(), layout.background.clone(), coils)
+        .map_err(|e| describe(&e, &layout, coil_names))?;
+    Ok(Setup { layout, setup })
+}
+
+/// A fit and how long it took.
+#[derive(Debug, Clone)]
+pub struct Fit {
+    pub estimate: Estimate,
+    /// Wall time of the fit, nanoseconds.
+    pub latency_ns: u64,
+}
+
+fn nanos_since(started: Instant) -> u64 {
+    u64::try_from(started.elapsed().as_nanos()).unwrap_or(u64::MAX)
+}
+
+/// One tracking stream's state.
+#[derive(Debug, Clone)]
+pub struct TrackSession {
+    coils: Vec<Coil>,
+    coil_names: Vec<String>,
+    differentiate: bool,
+    stream: Setup,
+    tracker: Tracker,
+    /// Sequence and timestamp of the last sample that passed the ordering checks.
+    last: Option<(u64, u64)>,
+}
+
+impl TrackSession {
+    /// Validates a start; the error ([`Error::InvalidSetup`]) is a sentence naming the field.
+    pub fn from_start(start: &TrackStart, defaults: &SolverSettings) -> Result<Self, Error> {
+        let layout = start.layout.as_ref().ok_or_else(|| Error::InvalidSetup("it has no sensor layout".into()))?;
+        let differentiate = differentiate(start.options.as_ref(), defaults);
+        let (coils, coil_names) = validate_coils(start.coils.as_deref()).map_err(Error::InvalidSetup)?;
+        let stream = build_setup(layout, &coils, &coil_names, differentiate).map_err(Error::InvalidSetup)?;
+        let config =
+            localizer_config(start.magnet.as_ref(), start.options.as_ref(), defaults).map_err(Error::InvalidSetup)?;
+        let localizer = Localizer::new(config).map_err(|e| Error::InvalidSetup(e.to_string()))?;
+        Ok(Self { coils, coil_names, differentiate, stream, tracker: Tracker::new(localizer), last: None })
+    }
+
+    /// Answers one sample: a fit (whatever its status), or a rejection. Never fails otherwise.
+    pub fn process(&mut self, sample: &HallSample<'_>) -> Result<Fit, SampleRejection> {
+        let (seq, ts) = (sample.sequence, sample.timestamp_ns);
+        if let Some((last_seq, last_ts)) = self.last {
+            if seq <= last_seq {
+                return Err(SampleRejection::precondition(
+                    "sequence",
+                    format!("sequence number does not increase (previous sample was {last_seq})"),
+                ));
+            }
+            if ts < last_ts {
+                return Err(SampleRejection::precondition(
+                    "timestamp",
+                    format!("timestamp {ts} ns goes backwards (previous sample {last_seq} was at {last_ts} ns)"),
+                ));
+            }
+        }
+        self.last = Some((seq, ts));
+        let own;
+        let setup = match &sample.layout {
+            None => &self.stream,
+            Some(layout) => match build_setup(layout, &self.coils, &self.coil_names, self.differentiate) {
+                Ok(s) => {
+                    own = s;
+                    &own
+                }
+                Err(e) => return Err(SampleRejection::invalid("layout", format!("its layout is invalid: {e}"))),
+            },
+        };
+        let started = Instant::now();
+        let result = self.tracker.update(&setup.setup, &Sample::with_currents(sample.values_t, sample.coil_currents_a));
+        let latency_ns = nanos_since(started);
+        result
+            .map(|estimate| Fit { estimate, latency_ns })
+            .map_err(|e| SampleRejection::invalid(reason(&e), describe(&e, &setup.layout, &self.coil_names)))
+    }
+}
+
+/// A one-off localization: global initialization, or a fit from `initial_guess`. The error
+/// ([`Error::InvalidSetup`]) is a sentence naming the field, or the sample and its problem.
+pub fn locate(request: &LocateRequest<'_>, defaults: &SolverSettings) -> Result<Fit, Error> {
+    let invalid = Error::InvalidSetup;
+    let sample = &request.sample;
+    let layout = sample
+        .layout
+        .as_ref()
+        .or(request.layout.as_ref())
+        .ok_or_else(|| invalid("it has no sensor layout (in the request or its sample)".into()))?;
+    let differentiate = differentiate(request.options.as_ref(), defaults);
+    let (coils, coil_names) = validate_coils(request.coils.as_deref()).map_err(invalid)?;
+    let setup = build_setup(layout, &coils, &coil_names, differentiate).map_err(invalid)?;
+    let config = localizer_config(request.magnet.as_ref(), request.options.as_ref(), defaults).map_err(invalid)?;
+    let strength = match config.moment {
+        MomentModel::Known(s) => s,
+        MomentModel::Free => f64::NAN,
+    };
+    let localizer = Localizer::new(config).map_err(|e| invalid(e.to_string()))?;
+    let prior = request.initial_guess.as_ref().map(|g| initial_guess(g, strength)).transpose().map_err(invalid)?;
+    let readings = Sample::with_currents(sample.values_t, sample.coil_currents_a);
+    let started = Instant::now();
+    let result = match prior {
+        Some(prior) => localizer.track(&setup.setup, &readings, &prior),
+        None => localizer.locate(&setup.setup, &readings),
+    };
+    let latency_ns = nanos_since(started);
+    let estimate = result
+        .map_err(|e| invalid(format!("sample {}: {}", sample.sequence, describe(&e, &setup.layout, &coil_names))))?;
+    Ok(Fit { estimate, latency_ns })
+}
