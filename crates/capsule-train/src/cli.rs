@@ -224,7 +224,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
             say(&bar, format!("exporting epoch {best_epoch}: writing ONNX, checking tract against burn"));
         }
     };
-    let info = train::train(&config, &args.data, &args.out, &mut progress, &cancel)
+    let info = crate::train(&config, &args.data, &args.out, &mut progress, &cancel)
         .with_context(|| format!("training on {}", args.data.display()))?;
     bar.finish_and_clear();
     println!(

@@ -4,10 +4,11 @@
 //! | module | owns |
 //! | --- | --- |
 //! | [`dataset`] | a `capsule dataset` directory and its manifest (splits by stomach and camera) |
-//! | [`features`] | sessions through the preprocessing and magnetic localizer services' own code; the on-disk feature cache |
+//! | [`features`] | sessions through the session cores the services run (`capsule_vision::PreprocessSession`, `capsule_magnetics::TrackSession`); the on-disk feature cache |
 //! | [`net`] | the network in burn and its conversion to `capsule_model::Weights` |
-//! | [`train`] | [`TrainConfig`], normalisation and beta estimation, TBPTT lanes, Adam, early stopping, [`train()`] |
+//! | [`train`] | fitting: [`TrainConfig`] (`config`), lanes and batches (`lanes`), loss and normalisation (`loss`), the fitting loop (`fit`) |
 //! | [`export`] | writing the graphs, checking tract against burn, publishing the bundle |
+//! | `run` | [`train()`]: fit, then export and publish (above both, so neither imports the other) |
 //! | [`eval`] | trajectory errors of bundles, magnetic-only and against path length |
 //! | [`cli`] | `capsule train` and `capsule eval` arguments and entry points |
 
@@ -18,13 +19,15 @@ pub mod export;
 pub mod features;
 pub mod net;
 mod rng;
+mod run;
 pub mod synthetic;
 pub mod train;
 
 pub use dataset::{Dataset, SessionEntry, Split};
 pub use features::{FeatureConfig, SessionFeatures};
 pub use net::FusionNet;
-pub use train::{BundleInfo, EpochReport, InitialPose, Progress, Selection, TrainConfig, train};
+pub use run::train;
+pub use train::{BundleInfo, EpochReport, InitialPose, Progress, Selection, TrainConfig};
 
 /// Why training, export or evaluation failed. Messages say what to change.
 #[derive(Debug, thiserror::Error)]

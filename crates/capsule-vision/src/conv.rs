@@ -1,4 +1,6 @@
-//! The one separable-filter engine that Frangi, Farneback and the pyramid code share.
+//! The one separable-filter engine that Frangi, Farneback and the pyramid code share: borders,
+//! row and column passes, box sums. Kernel construction is [`crate::kernel`]'s and resizing
+//! [`crate::resize`]'s (re-exported here for existing callers).
 //!
 //! Kernels are applied as **correlation**: `out[x] = sum_j k[j] * in[x + j - r]` with
 //! `r = k.len() / 2` (odd lengths only). For symmetric kernels this is the same as convolution;
@@ -18,6 +20,9 @@
 
 use crate::error::{Result, invalid};
 use crate::image::Plane;
+pub use crate::kernel::{gaussian_kernel_opencv, gaussian_kernel_scipy};
+pub(crate) use crate::resize::linear_taps;
+pub use crate::resize::{resize_area, resize_bilinear};
 
 /// How values outside the image are made up.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -513,155 +518,6 @@ fn accumulate<const C: usize>(sum: &mut [[f64; C]], row: Option<&[[f32; C]]>, c:
     }
 }
 
-/// OpenCV's `getGaussianKernel(ksize, sigma, CV_32F)`: for `sigma <= 0` and `ksize` 1, 3, 5 or 7
-/// the fixed binomial-like tables, otherwise sampled and normalised with
-/// `sigma = 0.3 ((ksize - 1) / 2 - 1) + 0.8` when `sigma <= 0`.
-pub fn gaussian_kernel_opencv(ksize: usize, sigma: f64) -> Result<Vec<f32>> {
-    if ksize == 0 || ksize.is_multiple_of(2) {
-        return Err(invalid("ksize", format!("{ksize} is not odd")));
-    }
-    if sigma <= 0.0 {
-        let table: Option<&[f32]> = match ksize {
-            1 => Some(&[1.0]),
-            3 => Some(&[0.25, 0.5, 0.25]),
-            5 => Some(&[0.0625, 0.25, 0.375, 0.25, 0.0625]),
-            7 => Some(&[0.03125, 0.109375, 0.21875, 0.28125, 0.21875, 0.109375, 0.03125]),
-            _ => None,
-        };
-        if let Some(t) = table {
-            return Ok(t.to_vec());
-        }
-    }
-    let sigma = if sigma > 0.0 { sigma } else { ((ksize as f64 - 1.0) * 0.5 - 1.0) * 0.3 + 0.8 };
-    let c = (ksize / 2) as f64;
-    let scale = -0.5 / (sigma * sigma);
-    let raw: Vec<f64> = (0..ksize).map(|i| ((i as f64 - c).powi(2) * scale).exp()).collect();
-    let s: f64 = raw.iter().sum();
-    Ok(raw.iter().map(|v| (v / s) as f32).collect())
-}
-
-/// scipy's `_gaussian_kernel1d(sigma, order, radius)` for order 0 or 1, already mirrored for
-/// use as a correlation kernel here (scipy correlates with the reversed kernel). Order 1 is the
-/// derivative `x / sigma^2 * g(x)` of the normalised Gaussian (positive for rising intensity).
-pub fn gaussian_kernel_scipy(sigma: f64, order: u32, radius: usize) -> Result<Vec<f32>> {
-    if !(sigma > 0.0 && sigma.is_finite()) {
-        return Err(invalid("sigma", format!("{sigma} must be positive and finite")));
-    }
-    let s2 = sigma * sigma;
-    let xs: Vec<f64> = (-(radius as isize)..=radius as isize).map(|x| x as f64).collect();
-    let phi: Vec<f64> = xs.iter().map(|x| (-0.5 / s2 * x * x).exp()).collect();
-    let sum: f64 = phi.iter().sum();
-    match order {
-        0 => Ok(phi.iter().map(|p| (p / sum) as f32).collect()),
-        1 => Ok(xs.iter().zip(&phi).map(|(x, p)| (x / s2 * p / sum) as f32).collect()),
-        _ => Err(invalid("order", "only orders 0 and 1 are supported")),
-    }
-}
-
-/// Bilinear resize with OpenCV's `INTER_LINEAR` geometry: pixel centres aligned
-/// (`sx = (dx + 0.5) * src_w / dst_w - 0.5`), samples clamped at the borders.
-pub fn resize_bilinear(src: &Plane, dst_w: usize, dst_h: usize) -> Result<Plane> {
-    crate::image::checked_area(dst_w, dst_h)?;
-    let (sw, sh) = (src.width(), src.height());
-    if sw == dst_w && sh == dst_h {
-        return Ok(src.clone());
-    }
-    let xs = linear_taps(sw, dst_w);
-    let ys = linear_taps(sh, dst_h);
-    let mut dst = Plane::zeros_unchecked(dst_w, dst_h);
-    let mut tmp = vec![0.0f32; dst_w];
-    let mut tmp2 = vec![0.0f32; dst_w];
-    for (dy, &(y0, y1, fy)) in ys.iter().enumerate() {
-        horizontal_linear(src.row(y0), &xs, &mut tmp);
-        horizontal_linear(src.row(y1), &xs, &mut tmp2);
-        for ((o, &a), &b) in dst.row_mut(dy).iter_mut().zip(&tmp).zip(&tmp2) {
-            *o = a + fy * (b - a);
-        }
-    }
-    Ok(dst)
-}
-
-#[inline]
-fn horizontal_linear(row: &[f32], xs: &[(usize, usize, f32)], out: &mut [f32]) {
-    for (o, &(x0, x1, fx)) in out.iter_mut().zip(xs) {
-        let a = row[x0];
-        *o = a + fx * (row[x1] - a);
-    }
-}
-
-/// Source index pairs and weights of OpenCV's linear interpolation from `n_src` to `n_dst`.
-pub(crate) fn linear_taps(n_src: usize, n_dst: usize) -> Vec<(usize, usize, f32)> {
-    let scale = n_src as f64 / n_dst as f64;
-    (0..n_dst)
-        .map(|d| {
-            let f = ((d as f64 + 0.5) * scale - 0.5) as f32;
-            let s = f.floor();
-            let mut frac = f - s;
-            let mut s0 = s as isize;
-            if s0 < 0 {
-                s0 = 0;
-                frac = 0.0;
-            }
-            if s0 >= n_src as isize - 1 {
-                s0 = n_src as isize - 1;
-                frac = 0.0;
-            }
-            let s0 = s0 as usize;
-            (s0, (s0 + 1).min(n_src - 1), frac)
-        })
-        .collect()
-}
-
-/// Area-averaging resize (OpenCV `INTER_AREA` for shrinking: every destination pixel is the
-/// mean of the source area it covers, with fractional weights at its edges); for enlarging it
-/// falls back to [`resize_bilinear`], as OpenCV does.
-pub fn resize_area(src: &Plane, dst_w: usize, dst_h: usize) -> Result<Plane> {
-    crate::image::checked_area(dst_w, dst_h)?;
-    let (sw, sh) = (src.width(), src.height());
-    if dst_w > sw || dst_h > sh {
-        return resize_bilinear(src, dst_w, dst_h);
-    }
-    let xw = area_weights(sw, dst_w);
-    let yw = area_weights(sh, dst_h);
-    let mut tmp = Plane::zeros_unchecked(dst_w, sh);
-    for y in 0..sh {
-        let row = src.row(y);
-        for (o, taps) in tmp.row_mut(y).iter_mut().zip(&xw) {
-            *o = taps.iter().map(|&(i, wgt)| row[i] * wgt).sum();
-        }
-    }
-    let mut dst = Plane::zeros_unchecked(dst_w, dst_h);
-    for (dy, taps) in yw.iter().enumerate() {
-        let out = dst.row_mut(dy);
-        for &(i, wgt) in taps {
-            for (o, &v) in out.iter_mut().zip(tmp.row(i)) {
-                *o += wgt * v;
-            }
-        }
-    }
-    Ok(dst)
-}
-
-fn area_weights(n_src: usize, n_dst: usize) -> Vec<Vec<(usize, f32)>> {
-    let scale = n_src as f64 / n_dst as f64;
-    (0..n_dst)
-        .map(|d| {
-            let (a, b) = (d as f64 * scale, ((d + 1) as f64 * scale).min(n_src as f64));
-            let mut taps = Vec::new();
-            let mut i = a.floor() as usize;
-            while (i as f64) < b && i < n_src {
-                let lo = a.max(i as f64);
-                let hi = b.min(i as f64 + 1.0);
-                if hi > lo {
-                    taps.push((i, ((hi - lo) / scale) as f32));
-                }
-                i += 1;
-            }
-            taps
-        })
-        .collect()
-}
-
 #[cfg(test)]
 mod tests {
     #![allow(clippy::unwrap_used)]
@@ -818,34 +674,5 @@ mod tests {
                 assert_eq!(next, h);
             }
         }
-    }
-
-    #[test]
-    fn opencv_kernels() {
-        assert_eq!(gaussian_kernel_opencv(3, 0.0).unwrap(), vec![0.25, 0.5, 0.25]);
-        let k = gaussian_kernel_opencv(9, 1.5).unwrap();
-        assert!((k.iter().sum::<f32>() - 1.0).abs() < 1e-6);
-        assert!(gaussian_kernel_opencv(4, 1.0).is_err());
-        let d = gaussian_kernel_scipy(1.0, 1, 4).unwrap();
-        assert!(d[5] > 0.0 && d[3] < 0.0 && d[4] == 0.0);
-    }
-
-    #[test]
-    fn resizes() {
-        let src = test_plane(8, 6);
-        let same = resize_bilinear(&src, 8, 6).unwrap();
-        assert_eq!(same, src);
-        let half = resize_bilinear(&src, 4, 3).unwrap();
-        // Exact halving samples at the middle of each 2x2 block.
-        let expect =
-            (src.get(0, 0).unwrap() + src.get(1, 0).unwrap() + src.get(0, 1).unwrap() + src.get(1, 1).unwrap()) / 4.0;
-        assert!((half.get(0, 0).unwrap() - expect).abs() < 1e-4);
-        let area = resize_area(&src, 4, 3).unwrap();
-        assert!((area.get(0, 0).unwrap() - expect).abs() < 1e-4);
-        let area = resize_area(&src, 3, 2).unwrap();
-        let mean_src: f32 = src.data().iter().sum::<f32>() / 48.0;
-        let mean_dst: f32 = area.data().iter().sum::<f32>() / 6.0;
-        assert!((mean_src - mean_dst).abs() < 1e-3);
-        assert!(resize_bilinear(&src, 0, 3).is_err());
     }
 }

@@ -7,7 +7,9 @@
 //! | module | what |
 //! | --- | --- |
 //! | [`image`] | [`Plane`] (grey `f32`, 0..255 scale), PNG/JPEG/raw decoding, BT.601 grey |
-//! | [`conv`] | the shared separable-filter engine: borders, Gaussian kernels, box sums, resizes |
+//! | [`conv`] | the shared separable-filter engine: borders, row and column passes, box sums |
+//! | [`kernel`] | Gaussian kernels (OpenCV's and scipy's) |
+//! | [`resize`] | bilinear and area-averaging resizes (OpenCV's geometry) |
 //! | [`farneback`] | OpenCV-compatible Farneback flow, with reusable per-frame expansions |
 //! | [`mod@frangi`] | scikit-image-compatible Frangi vesselness and the vessel enhancement |
 //! | [`keyframe`] | the paper's five-step keyframe selection |
@@ -23,10 +25,12 @@ pub mod farneback;
 pub mod flow;
 pub mod frangi;
 pub mod image;
+pub mod kernel;
 pub mod keyframe;
 pub mod npy;
 pub mod pipeline;
 pub mod quantize;
+pub mod resize;
 pub mod session;
 pub mod settings;
 
