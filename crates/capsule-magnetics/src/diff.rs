@@ -41,7 +41,22 @@
 use nalgebra::DMatrix;
 
 use crate::error::{Error, Result};
-use crate::layout::GridInfo;
+
+/// Grid metadata kept by an array built from a [`crate::GridSpec`]: what the operators need
+/// (defined here so that `diff` does not import `layout`, which builds on it).
+#[derive(Debug, Clone, PartialEq)]
+pub struct GridInfo {
+    /// Nodes along x.
+    pub nx: usize,
+    /// Nodes along y.
+    pub ny: usize,
+    /// Spacing along x (m).
+    pub pitch_x: f64,
+    /// Spacing along y (m).
+    pub pitch_y: f64,
+    /// Channels per node.
+    pub channels_per_node: usize,
+}
 
 /// How nodes without four neighbours are treated.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]

@@ -11,6 +11,7 @@
 
 use nalgebra::{Unit, UnitQuaternion, Vector3};
 
+pub use crate::diff::GridInfo;
 use crate::diff::{EdgeHandling, SecondDerivative};
 use crate::error::{Error, Result};
 
@@ -159,21 +160,6 @@ impl GridSpec {
             full_scale: Some(0.01),
         }
     }
-}
-
-/// Grid metadata kept by an array built from a [`GridSpec`].
-#[derive(Debug, Clone, PartialEq)]
-pub struct GridInfo {
-    /// Nodes along x.
-    pub nx: usize,
-    /// Nodes along y.
-    pub ny: usize,
-    /// Spacing along x (m).
-    pub pitch_x: f64,
-    /// Spacing along y (m).
-    pub pitch_y: f64,
-    /// Channels per node.
-    pub channels_per_node: usize,
 }
 
 /// A validated sensor layout.

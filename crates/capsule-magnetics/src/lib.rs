@@ -65,9 +65,9 @@ pub mod sim;
 mod solver;
 pub mod track;
 
-pub use diff::{EdgeHandling, SecondDerivative};
+pub use diff::{EdgeHandling, GridInfo, SecondDerivative};
 pub use error::{Error, Result};
-pub use layout::{Channel, GridInfo, GridSpec, Sensor, SensorArray, SensorAxes};
+pub use layout::{Channel, GridSpec, Sensor, SensorArray, SensorAxes};
 pub use setup::{Background, Coil, CoilField, MagneticSetup, Sample};
 pub use solver::{
     Estimate, FitMethod, FitStatus, Localizer, LocalizerConfig, MagnetPose, MomentModel, ResidualModel, Tracker,
