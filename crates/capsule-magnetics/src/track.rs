@@ -299,7 +299,7 @@ impl LayoutSpec {
             for &a in axes {
                 channel_names.push(format!("{name} axis {}", axis_name(a)));
             }
-            if axes.as_slice() == [MeasuredAxis::X, MeasuredAxis::Y, MeasuredAxis::Z] {
+            if *axes == [MeasuredAxis::X, MeasuredAxis::Y, MeasuredAxis::Z] {
                 let mut sensor = Sensor::triaxial(position, orientation)
                     .with_gain([gain(0), gain(1), gain(2)])
                     .with_offset([offset(0), offset(1), offset(2)]);
