@@ -19,8 +19,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context as _, bail};
 use capsule_geometry::{Pose, StampedPose, Trajectory, write_tum};
-use capsule_magloc_service::session;
 use capsule_magloc_service::config::SolverDefaults;
+use capsule_magloc_service::session;
 use capsule_proto::v1;
 use capsule_record::{SessionEvent, SessionReader};
 use clap::Args;

@@ -19,7 +19,8 @@ pub fn camera_track(fits: &[v1::MagneticPose], camera_from_magnet: &Pose, initia
     let mut track = Vec::new();
     for fit in fits {
         let Some((position, axis)) = capsule_wire::magnetics::ok_fit(fit) else { continue };
-        let Some(camera) = capsule_geometry::camera_from_fit(&position, &axis.into_inner(), camera_from_magnet, Some(&previous))
+        let Some(camera) =
+            capsule_geometry::camera_from_fit(&position, &axis.into_inner(), camera_from_magnet, Some(&previous))
         else {
             continue;
         };

@@ -51,14 +51,10 @@ mod tests {
 
     #[test]
     fn roll_zero_and_roll_by_continuity() {
-        let hand_eye = Pose::from_parts(
-            Translation3::new(0.0, 0.0, -0.012),
-            UnitQuaternion::from_euler_angles(0.1, -0.2, 0.3),
-        );
-        let truth_magnet = Pose::from_parts(
-            Translation3::new(0.01, -0.02, 0.06),
-            UnitQuaternion::from_euler_angles(0.4, 0.5, 1.2),
-        );
+        let hand_eye =
+            Pose::from_parts(Translation3::new(0.0, 0.0, -0.012), UnitQuaternion::from_euler_angles(0.1, -0.2, 0.3));
+        let truth_magnet =
+            Pose::from_parts(Translation3::new(0.01, -0.02, 0.06), UnitQuaternion::from_euler_angles(0.4, 0.5, 1.2));
         let truth_camera = truth_magnet * hand_eye.inverse();
         let axis = truth_magnet.rotation * Vector3::z();
         let p = truth_magnet.translation.vector;

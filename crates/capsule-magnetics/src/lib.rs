@@ -74,6 +74,6 @@ pub use solver::{
     Workspace, quaternion_from_axis,
 };
 pub use track::{
-    CoilSpec, Fit, HallSample, InitialGuess, Layout, LayoutSpec, LocateRequest, MagnetSpec, MeasuredAxis, SampleRejection,
-    SensorSpec, SolverOptions, SolverSettings, TrackSession, TrackStart,
+    CoilSpec, Fit, HallSample, InitialGuess, Layout, LayoutSpec, LocateRequest, MagnetSpec, MeasuredAxis,
+    SampleRejection, SensorSpec, SolverOptions, SolverSettings, TrackSession, TrackStart,
 };

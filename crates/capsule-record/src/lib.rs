@@ -32,10 +32,10 @@
 mod reader;
 mod writer;
 
-pub use reader::{SessionEvent, SessionReader};
-pub use writer::SessionWriter;
 /// The pose conversions are `capsule-wire`'s, re-exported for the session-file API.
 pub use capsule_wire::geometry::{pose_from_proto, pose_to_proto};
+pub use reader::{SessionEvent, SessionReader};
+pub use writer::SessionWriter;
 
 use std::collections::BTreeMap;
 

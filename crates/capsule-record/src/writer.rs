@@ -242,4 +242,3 @@ impl<W: Write + Seek> SessionWriter<W> {
         Ok(self.writer.into_inner())
     }
 }
-

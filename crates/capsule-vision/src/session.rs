@@ -153,7 +153,10 @@ pub fn frame_bytes<'a>(frame: &Frame<'a>, max_pixels: u64) -> Result<FrameBytes<
         FrameEncoding::Jpeg | FrameEncoding::Png => {
             let signature = if encoding == FrameEncoding::Jpeg { JPEG_SIGNATURE } else { PNG_SIGNATURE };
             if data.is_empty() {
-                return Err(FrameRejection::invalid("signature", format!("declared {name} but the frame has no bytes")));
+                return Err(FrameRejection::invalid(
+                    "signature",
+                    format!("declared {name} but the frame has no bytes"),
+                ));
             }
             if !data.starts_with(signature) {
                 return Err(FrameRejection::invalid(

@@ -78,7 +78,8 @@ mod tests {
 
     #[test]
     fn poses_round_trip_and_client_poses_are_checked() {
-        let pose = Pose::from_parts(Translation3::new(1.0, -2.0, 3.0), UnitQuaternion::from_euler_angles(0.1, 0.2, 0.3));
+        let pose =
+            Pose::from_parts(Translation3::new(1.0, -2.0, 3.0), UnitQuaternion::from_euler_angles(0.1, 0.2, 0.3));
         let wire = pose_to_proto(7, &pose);
         let back = pose_from_proto(&wire).unwrap();
         assert!((back.translation.vector - pose.translation.vector).norm() < 1e-15);

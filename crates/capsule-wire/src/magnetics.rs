@@ -346,7 +346,6 @@ pub fn coils_to_proto(coils: &[Coil]) -> v1::CoilLayout {
     }
 }
 
-
 #[cfg(test)]
 mod tests {
     #![allow(clippy::unwrap_used)]

@@ -4,8 +4,8 @@ use std::time::Duration;
 
 use capsule_proto::v1;
 use capsule_vision::{
-    FarnebackSettings, Frame, FrameAnswer, FrameEncoding, FrameRejection, PreprocessSettings, QuantizedFlow, RejectKind,
-    VesselResolution, VisionError,
+    FarnebackSettings, Frame, FrameAnswer, FrameEncoding, FrameRejection, PreprocessSettings, QuantizedFlow,
+    RejectKind, VesselResolution, VisionError,
 };
 
 /// The domain frame of a wire frame (borrowing its bytes); an unknown encoding is kept, so the
@@ -336,7 +336,10 @@ mod tests {
         let explicit = settings_to_proto(&trained);
         // Served by a service started with different defaults, the stream gets what it asks for.
         let other = PreprocessSettings {
-            farneback: FarnebackSettings::from_params(&FarnebackParams { levels: 2, ..FarnebackParams::OPENCV_DEFAULTS }),
+            farneback: FarnebackSettings::from_params(&FarnebackParams {
+                levels: 2,
+                ..FarnebackParams::OPENCV_DEFAULTS
+            }),
             ..Default::default()
         };
         assert_ne!(pipeline(&other, None).unwrap(), expected);

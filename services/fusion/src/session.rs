@@ -342,15 +342,23 @@ impl SessionCore {
         let config = self.model.config();
         let flow = match &features.flow {
             None => Err("the keyframe has no flow".to_string()),
-            Some(f) => capsule_wire::vision::flow_to_planar(f, config.flow_width, config.flow_height, config.bins, config.range_px),
+            Some(f) => capsule_wire::vision::flow_to_planar(
+                f,
+                config.flow_width,
+                config.flow_height,
+                config.bins,
+                config.range_px,
+            ),
         };
         let then = match &flow {
             Ok(_) => Then::Core,
             Err(why) => match (self.recent_valid(t).cloned(), &self.setup.camera_from_magnet) {
-                (Some(m), Some(hand_eye)) => match capsule_wire::magnetics::camera_from_magnetic(&m, hand_eye, self.pose.as_ref()) {
-                    Some(pose) => Then::MagneticOnly { pose, magnetic: m },
-                    None => Then::Error(self.no_estimate(seq, t, why)),
-                },
+                (Some(m), Some(hand_eye)) => {
+                    match capsule_wire::magnetics::camera_from_magnetic(&m, hand_eye, self.pose.as_ref()) {
+                        Some(pose) => Then::MagneticOnly { pose, magnetic: m },
+                        None => Then::Error(self.no_estimate(seq, t, why)),
+                    }
+                }
                 _ => Then::Error(self.no_estimate(seq, t, why)),
             },
         };
@@ -585,7 +593,8 @@ mod tests {
         let e = step(&mut core, &keyframe(4, 250, 512)).unwrap();
         assert_eq!(e.source, v1::PoseSource::MagneticOnly as i32);
         let expected =
-            capsule_wire::magnetics::camera_from_magnetic(&fit(4, 240, v1::FitStatus::Ok), &hand_eye(), Some(&prev)).unwrap();
+            capsule_wire::magnetics::camera_from_magnetic(&fit(4, 240, v1::FitStatus::Ok), &hand_eye(), Some(&prev))
+                .unwrap();
         let got = capsule_record::pose_from_proto(e.pose.as_ref().unwrap()).unwrap();
         assert!((got.translation.vector - expected.translation.vector).norm() < 1e-6);
         assert!(got.rotation.angle_to(&expected.rotation) < 1e-6);

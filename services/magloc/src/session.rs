@@ -2,8 +2,8 @@
 //! ([`TrackSession`], [`capsule_magnetics::track::locate`]: domain descriptions in, fits out;
 //! the trainer and the CLI run the same); this module is its wire side. Runs on the CPU pool.
 
-use capsule_proto::v1;
 pub use capsule_magnetics::TrackSession;
+use capsule_proto::v1;
 use capsule_wire::magnetics as wire;
 
 use crate::config::SolverDefaults;
