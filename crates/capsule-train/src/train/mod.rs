@@ -43,7 +43,12 @@ pub use loss::*;
 #[cfg(test)]
 mod tests {
     #![allow(clippy::unwrap_used)]
+    use capsule_model::Variant;
+    use capsule_proto::v1;
+
     use super::*;
+    use crate::TrainError;
+    use crate::rng::Rng;
 
     #[test]
     fn bad_hyperparameters_name_the_field() {
