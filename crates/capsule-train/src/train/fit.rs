@@ -7,7 +7,6 @@ use std::time::{Duration, Instant};
 
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams};
-use burn::tensor::Tensor;
 use capsule_geometry::{Alignment, ErrorStats, PoseRelation, absolute_errors};
 use capsule_model::{NetConfig, Variant, Weights};
 use serde::Serialize;
@@ -18,7 +17,7 @@ use super::loss::*;
 use crate::TrainError;
 use crate::dataset::{Dataset, Split};
 use crate::features::{SessionFeatures, load_sessions, pose_from_array, pose_to_array};
-use crate::net::{FusionNet, NetState, matrix};
+use crate::net::{FusionNet, NetState};
 use crate::rng::Rng;
 
 /// One epoch's summary.
