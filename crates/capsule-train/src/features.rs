@@ -674,6 +674,7 @@ pub(crate) mod tests {
     #![allow(clippy::unwrap_used)]
     use std::collections::BTreeMap;
 
+    use capsule_proto::v1;
     use capsule_record::{SessionHeader, SessionWriter, pose_to_proto};
 
     use super::*;

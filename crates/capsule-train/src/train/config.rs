@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use capsule_geometry::Pose;
-use capsule_model::Variant;
+use capsule_model::{NetConfig, Variant};
 use capsule_proto::v1;
 use serde::Serialize;
 

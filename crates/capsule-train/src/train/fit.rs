@@ -7,6 +7,7 @@ use std::time::{Duration, Instant};
 
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams};
+use burn::tensor::Device;
 use capsule_geometry::{Alignment, ErrorStats, PoseRelation, absolute_errors};
 use capsule_model::{NetConfig, Variant, Weights};
 use serde::Serialize;
@@ -17,7 +18,7 @@ use super::loss::*;
 use crate::TrainError;
 use crate::dataset::{Dataset, Split};
 use crate::features::{SessionFeatures, load_sessions, pose_from_array, pose_to_array};
-use crate::net::{FusionNet, NetState};
+use crate::net::{FusionNet, NetState, read};
 use crate::rng::Rng;
 
 /// One epoch's summary.

@@ -43,6 +43,8 @@ pub use loss::*;
 #[cfg(test)]
 mod tests {
     #![allow(clippy::unwrap_used)]
+    use std::path::PathBuf;
+
     use capsule_model::Variant;
     use capsule_proto::v1;
 
