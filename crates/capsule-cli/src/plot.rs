@@ -1,11 +1,16 @@
 //! A PNG of estimated against ground-truth trajectories: a top view (x-y) and a side view
-//! (x-z), equal scales on both axes, millimetre ticks, a legend. Drawn with `image` alone (lines
-//! and a built-in 5x7 bitmap font), so nothing needs installing.
+//! (x-z), equal scales on both axes, millimetre ticks, a legend. Drawn with `plotters` on its
+//! bitmap backend, text in DejaVu Sans (vendored under `assets/fonts/` with its licence, read
+//! by `ab_glyph`), so nothing needs installing.
 
 use std::path::Path;
+use std::sync::OnceLock;
 
 use anyhow::Context as _;
-use image::{Rgb, RgbImage};
+use image::RgbImage;
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use plotters::style::FontStyle;
 
 /// One trajectory to draw: its positions (metres, world frame), label and colour.
 #[derive(Debug, Clone)]
@@ -17,35 +22,62 @@ pub struct Series {
 
 const WIDTH: u32 = 1200;
 const HEIGHT: u32 = 640;
-const PANEL_TOP: i64 = 50;
-const PANEL_HEIGHT: i64 = 460;
-const PANEL_WIDTH: i64 = 500;
-const PANEL_LEFT: [i64; 2] = [80, 680];
-const FONT_SCALE: i64 = 2;
-const BACKGROUND: Rgb<u8> = Rgb([255, 255, 255]);
-const INK: Rgb<u8> = Rgb([30, 30, 30]);
-const GRID: Rgb<u8> = Rgb([225, 225, 225]);
+/// Height of the band under the panels holding the legend and the title, pixels.
+const LEGEND_HEIGHT: u32 = 90;
+const MARGIN: u32 = 12;
+const X_LABEL_AREA: u32 = 50;
+const Y_LABEL_AREA: u32 = 70;
+const INK: RGBColor = RGBColor(30, 30, 30);
+const GRID: RGBColor = RGBColor(225, 225, 225);
+/// The family the vendored font is registered as.
+const FONT: &str = "sans-serif";
+static FONT_BYTES: &[u8] = include_bytes!("../assets/fonts/DejaVuSans.ttf");
 
-/// Draws `series` into a PNG at `path`; `title` goes above the legend.
+/// Registers the vendored font once; an error if it cannot be read (a broken build).
+fn font() -> anyhow::Result<()> {
+    static REGISTERED: OnceLock<bool> = OnceLock::new();
+    let ok = *REGISTERED.get_or_init(|| plotters::style::register_font(FONT, FontStyle::Normal, FONT_BYTES).is_ok());
+    anyhow::ensure!(ok, "the vendored plot font assets/fonts/DejaVuSans.ttf cannot be read");
+    Ok(())
+}
+
+fn drawing<E: std::error::Error + Send + Sync>(e: DrawingAreaErrorKind<E>) -> anyhow::Error {
+    anyhow::anyhow!("drawing the plot failed: {e}")
+}
+
+/// Draws `series` into a PNG at `path`; `title` goes under the legend.
 pub fn write_plot(path: &Path, title: &str, series: &[Series]) -> anyhow::Result<()> {
-    let mut img = RgbImage::from_pixel(WIDTH, HEIGHT, BACKGROUND);
-    for (panel, (name, axes)) in [("TOP VIEW (X-Y)", [0usize, 1]), ("SIDE VIEW (X-Z)", [0, 2])].into_iter().enumerate()
+    font()?;
+    let mut pixels = vec![0u8; (WIDTH * HEIGHT * 3) as usize];
     {
-        draw_panel(&mut img, PANEL_LEFT[panel], name, axes, series);
-    }
-    // Legend, one entry per series, below the panels.
-    let mut x = PANEL_LEFT[0];
-    let y = PANEL_TOP + PANEL_HEIGHT + 70;
-    for s in series {
-        let c = Rgb(s.color);
-        for dx in 0..36 {
-            thick_point(&mut img, x + dx, y + 6, c);
+        let root = BitMapBackend::with_buffer(&mut pixels, (WIDTH, HEIGHT)).into_drawing_area();
+        root.fill(&WHITE).map_err(drawing)?;
+        let (panels, legend) = root.split_vertically(HEIGHT - LEGEND_HEIGHT);
+        let halves = panels.split_evenly((1, 2));
+        for (area, (name, axes)) in halves.iter().zip([("top view (x-y)", [0usize, 1]), ("side view (x-z)", [0, 2])]) {
+            draw_panel(area, name, axes, series)?;
         }
-        draw_text(&mut img, x + 44, y, &s.label, INK);
-        x += 44 + text_width(&s.label) + 40;
+        draw_legend(&legend, title, series)?;
+        root.present().map_err(drawing)?;
     }
-    draw_text(&mut img, PANEL_LEFT[0], y + 30, title, INK);
+    let img = RgbImage::from_raw(WIDTH, HEIGHT, pixels).context("the plot buffer has the wrong size")?;
     img.save(path).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// One entry per series (a line in its colour, its label), then the title.
+fn draw_legend(area: &DrawingArea<BitMapBackend<'_>, Shift>, title: &str, series: &[Series]) -> anyhow::Result<()> {
+    let text = (FONT, 18).into_font().color(&INK);
+    let mut x = (MARGIN + Y_LABEL_AREA) as i32;
+    let y = 20;
+    for s in series {
+        let style = RGBColor(s.color[0], s.color[1], s.color[2]).stroke_width(3);
+        area.draw(&PathElement::new(vec![(x, y + 9), (x + 36, y + 9)], style)).map_err(drawing)?;
+        area.draw(&Text::new(s.label.clone(), (x + 44, y), text.clone())).map_err(drawing)?;
+        let (w, _) = area.estimate_text_size(&s.label, &text).map_err(drawing)?;
+        x += 44 + w as i32 + 40;
+    }
+    area.draw(&Text::new(title.to_string(), ((MARGIN + Y_LABEL_AREA) as i32, y + 34), text)).map_err(drawing)?;
+    Ok(())
 }
 
 /// Largest coordinate drawn, metres: anything farther is a diverged estimate, left out so that
@@ -56,9 +88,13 @@ fn plottable(p: &[f64; 3], axes: [usize; 2]) -> bool {
     axes.iter().all(|&a| p[a].is_finite() && p[a].abs() <= MAX_PLOTTED_M)
 }
 
-fn draw_panel(img: &mut RgbImage, left: i64, name: &str, axes: [usize; 2], series: &[Series]) {
-    let (top, w, h) = (PANEL_TOP, PANEL_WIDTH, PANEL_HEIGHT);
-    draw_text(img, left, top - 34, name, INK);
+fn draw_panel(
+    area: &DrawingArea<BitMapBackend<'_>, Shift>,
+    name: &str,
+    axes: [usize; 2],
+    series: &[Series],
+) -> anyhow::Result<()> {
+    let area = area.titled(name, (FONT, 22).into_font().color(&INK)).map_err(drawing)?;
     let mut lo = [f64::INFINITY; 2];
     let mut hi = [f64::NEG_INFINITY; 2];
     for p in series.iter().flat_map(|s| &s.points).filter(|p| plottable(p, axes)) {
@@ -72,59 +108,52 @@ fn draw_panel(img: &mut RgbImage, left: i64, name: &str, axes: [usize; 2], serie
         hi = [1.0; 2];
     }
     // Equal scale on both axes (millimetres per pixel), the data centred, 8 % margin.
+    let (aw, ah) = area.dim_in_pixel();
+    let w = f64::from(aw.saturating_sub(2 * MARGIN + Y_LABEL_AREA).max(1));
+    let h = f64::from(ah.saturating_sub(2 * MARGIN + X_LABEL_AREA).max(1));
     let span = [(hi[0] - lo[0]).max(1e-3), (hi[1] - lo[1]).max(1e-3)];
-    let scale = ((w as f64) / (span[0] * 1.16)).min((h as f64) / (span[1] * 1.16));
+    let scale = (w / (span[0] * 1.16)).min(h / (span[1] * 1.16));
     let centre = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0];
-    let to_px = |u: f64, v: f64| -> (i64, i64) {
-        let x = left as f64 + w as f64 / 2.0 + (u - centre[0]) * scale;
-        let y = top as f64 + h as f64 / 2.0 - (v - centre[1]) * scale;
-        (x.round() as i64, y.round() as i64)
-    };
-    let visible = [w as f64 / scale, h as f64 / scale];
+    let visible = [w / scale, h / scale];
     let step = [nice_step(visible[0]), nice_step(visible[1])];
-    // Grid and tick labels.
-    for k in 0..2 {
-        let first = ((centre[k] - visible[k] / 2.0) / step[k]).ceil() as i64;
-        let last = ((centre[k] + visible[k] / 2.0) / step[k]).floor() as i64;
-        for i in first..=last {
-            let value = i as f64 * step[k];
-            let label = format_tick(value, step[k]);
-            if k == 0 {
-                let (x, _) = to_px(value, centre[1]);
-                line(img, (x, top), (x, top + h), GRID, false);
-                draw_text(img, x - text_width(&label) / 2, top + h + 8, &label, INK);
-            } else {
-                let (_, y) = to_px(centre[0], value);
-                line(img, (left, y), (left + w, y), GRID, false);
-                draw_text(img, left - text_width(&label) - 8, y - 7, &label, INK);
-            }
-        }
-    }
-    let names = ["X", "Y", "Z"];
-    let x_label = format!("{} (MM)", names[axes[0]]);
-    draw_text(img, left + w / 2 - text_width(&x_label) / 2, top + h + 30, &x_label, INK);
-    draw_text(img, left - 70, top - 14, &format!("{} (MM)", names[axes[1]]), INK);
-    // Trajectories, then the frame on top.
+    let range = |k: usize| (centre[k] - visible[k] / 2.0)..(centre[k] + visible[k] / 2.0);
+    let ticks = |k: usize| ((visible[k] / step[k]).floor() as usize + 1).max(2);
+    let mut chart = ChartBuilder::on(&area)
+        .margin(MARGIN)
+        .x_label_area_size(X_LABEL_AREA)
+        .y_label_area_size(Y_LABEL_AREA)
+        .build_cartesian_2d(range(0), range(1))
+        .map_err(drawing)?;
+    let names = ["x", "y", "z"];
+    let (x_desc, y_desc) = (format!("{} (mm)", names[axes[0]]), format!("{} (mm)", names[axes[1]]));
+    let x_label = |v: &f64| format_tick(*v, step[0]);
+    let y_label = |v: &f64| format_tick(*v, step[1]);
+    chart
+        .configure_mesh()
+        .x_labels(ticks(0))
+        .y_labels(ticks(1))
+        .x_label_formatter(&x_label)
+        .y_label_formatter(&y_label)
+        .x_desc(x_desc)
+        .y_desc(y_desc)
+        .label_style((FONT, 15).into_font().color(&INK))
+        .axis_desc_style((FONT, 17).into_font().color(&INK))
+        .bold_line_style(GRID)
+        .light_line_style(WHITE)
+        .axis_style(INK)
+        .draw()
+        .map_err(drawing)?;
     for s in series {
-        let c = Rgb(s.color);
-        let pts: Vec<(i64, i64)> =
-            s.points.iter().filter(|p| plottable(p, axes)).map(|p| to_px(p[axes[0]] * 1e3, p[axes[1]] * 1e3)).collect();
-        for pair in pts.windows(2) {
-            line(img, pair[0], pair[1], c, true);
+        let color = RGBColor(s.color[0], s.color[1], s.color[2]);
+        let points: Vec<(f64, f64)> =
+            s.points.iter().filter(|p| plottable(p, axes)).map(|p| (p[axes[0]] * 1e3, p[axes[1]] * 1e3)).collect();
+        // The start is marked with a cross.
+        if let Some(&first) = points.first() {
+            chart.draw_series(std::iter::once(Cross::new(first, 6, color.stroke_width(2)))).map_err(drawing)?;
         }
-        if let Some(&first) = pts.first() {
-            for d in -3..=3 {
-                thick_point(img, first.0 + d, first.1, c);
-                thick_point(img, first.0, first.1 + d, c);
-            }
-        }
+        chart.draw_series(LineSeries::new(points, color.stroke_width(2))).map_err(drawing)?;
     }
-    for (a, b) in [((left, top), (left + w, top)), ((left + w, top), (left + w, top + h))] {
-        line(img, a, b, INK, false);
-    }
-    for (a, b) in [((left, top + h), (left + w, top + h)), ((left, top), (left, top + h))] {
-        line(img, a, b, INK, false);
-    }
+    Ok(())
 }
 
 /// A round step (1, 2 or 5 times a power of ten) giving about 5 ticks over `span`.
@@ -148,124 +177,6 @@ fn format_tick(value: f64, step: f64) -> String {
     let decimals = if step >= 1.0 { 0 } else { (-step.log10().floor()) as usize };
     let v = if value.abs() < step * 1e-6 { 0.0 } else { value };
     format!("{v:.decimals$}")
-}
-
-fn put(img: &mut RgbImage, x: i64, y: i64, c: Rgb<u8>) {
-    if x >= 0 && y >= 0 && x < i64::from(img.width()) && y < i64::from(img.height()) {
-        img.put_pixel(x as u32, y as u32, c);
-    }
-}
-
-fn thick_point(img: &mut RgbImage, x: i64, y: i64, c: Rgb<u8>) {
-    for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
-        put(img, x + dx, y + dy, c);
-    }
-}
-
-/// Bresenham's line, two pixels wide when `thick`.
-fn line(img: &mut RgbImage, (x0, y0): (i64, i64), (x1, y1): (i64, i64), c: Rgb<u8>, thick: bool) {
-    // Points far outside the image (a diverged estimate) are not walked pixel by pixel.
-    let limit = 4 * i64::from(WIDTH.max(HEIGHT));
-    if [x0, y0, x1, y1].iter().any(|v| v.abs() > limit) {
-        return;
-    }
-    let (dx, dy) = ((x1 - x0).abs(), -(y1 - y0).abs());
-    let (sx, sy) = (if x0 < x1 { 1 } else { -1 }, if y0 < y1 { 1 } else { -1 });
-    let (mut x, mut y, mut err) = (x0, y0, dx + dy);
-    loop {
-        if thick {
-            thick_point(img, x, y, c);
-        } else {
-            put(img, x, y, c);
-        }
-        if x == x1 && y == y1 {
-            break;
-        }
-        let e2 = 2 * err;
-        if e2 >= dy {
-            err += dy;
-            x += sx;
-        }
-        if e2 <= dx {
-            err += dx;
-            y += sy;
-        }
-    }
-}
-
-fn text_width(text: &str) -> i64 {
-    text.chars().count() as i64 * 6 * FONT_SCALE
-}
-
-/// Draws `text` (upper-cased; characters without a glyph as spaces) with its top-left at (x, y).
-fn draw_text(img: &mut RgbImage, x: i64, y: i64, text: &str, c: Rgb<u8>) {
-    for (i, ch) in text.chars().flat_map(char::to_uppercase).enumerate() {
-        let rows = glyph(ch);
-        let gx = x + i as i64 * 6 * FONT_SCALE;
-        for (r, bits) in rows.iter().enumerate() {
-            for col in 0..5 {
-                if bits & (0x10 >> col) != 0 {
-                    for sy in 0..FONT_SCALE {
-                        for sx in 0..FONT_SCALE {
-                            put(img, gx + col * FONT_SCALE + sx, y + r as i64 * FONT_SCALE + sy, c);
-                        }
-                    }
-                }
-            }
-        }
-    }
-}
-
-/// A 5x7 glyph, one row per entry, the leftmost column in bit 4.
-fn glyph(c: char) -> [u8; 7] {
-    match c {
-        '0' => [0x0E, 0x11, 0x13, 0x15, 0x19, 0x11, 0x0E],
-        '1' => [0x04, 0x0C, 0x04, 0x04, 0x04, 0x04, 0x0E],
-        '2' => [0x0E, 0x11, 0x01, 0x02, 0x04, 0x08, 0x1F],
-        '3' => [0x1F, 0x02, 0x04, 0x02, 0x01, 0x11, 0x0E],
-        '4' => [0x02, 0x06, 0x0A, 0x12, 0x1F, 0x02, 0x02],
-        '5' => [0x1F, 0x10, 0x1E, 0x01, 0x01, 0x11, 0x0E],
-        '6' => [0x06, 0x08, 0x10, 0x1E, 0x11, 0x11, 0x0E],
-        '7' => [0x1F, 0x01, 0x02, 0x04, 0x08, 0x08, 0x08],
-        '8' => [0x0E, 0x11, 0x11, 0x0E, 0x11, 0x11, 0x0E],
-        '9' => [0x0E, 0x11, 0x11, 0x0F, 0x01, 0x02, 0x0C],
-        'A' => [0x0E, 0x11, 0x11, 0x11, 0x1F, 0x11, 0x11],
-        'B' => [0x1E, 0x11, 0x11, 0x1E, 0x11, 0x11, 0x1E],
-        'C' => [0x0E, 0x11, 0x10, 0x10, 0x10, 0x11, 0x0E],
-        'D' => [0x1C, 0x12, 0x11, 0x11, 0x11, 0x12, 0x1C],
-        'E' => [0x1F, 0x10, 0x10, 0x1E, 0x10, 0x10, 0x1F],
-        'F' => [0x1F, 0x10, 0x10, 0x1E, 0x10, 0x10, 0x10],
-        'G' => [0x0E, 0x11, 0x10, 0x17, 0x11, 0x11, 0x0F],
-        'H' => [0x11, 0x11, 0x11, 0x1F, 0x11, 0x11, 0x11],
-        'I' => [0x0E, 0x04, 0x04, 0x04, 0x04, 0x04, 0x0E],
-        'J' => [0x07, 0x02, 0x02, 0x02, 0x02, 0x12, 0x0C],
-        'K' => [0x11, 0x12, 0x14, 0x18, 0x14, 0x12, 0x11],
-        'L' => [0x10, 0x10, 0x10, 0x10, 0x10, 0x10, 0x1F],
-        'M' => [0x11, 0x1B, 0x15, 0x15, 0x11, 0x11, 0x11],
-        'N' => [0x11, 0x11, 0x19, 0x15, 0x13, 0x11, 0x11],
-        'O' => [0x0E, 0x11, 0x11, 0x11, 0x11, 0x11, 0x0E],
-        'P' => [0x1E, 0x11, 0x11, 0x1E, 0x10, 0x10, 0x10],
-        'Q' => [0x0E, 0x11, 0x11, 0x11, 0x15, 0x12, 0x0D],
-        'R' => [0x1E, 0x11, 0x11, 0x1E, 0x14, 0x12, 0x11],
-        'S' => [0x0F, 0x10, 0x10, 0x0E, 0x01, 0x01, 0x1E],
-        'T' => [0x1F, 0x04, 0x04, 0x04, 0x04, 0x04, 0x04],
-        'U' => [0x11, 0x11, 0x11, 0x11, 0x11, 0x11, 0x0E],
-        'V' => [0x11, 0x11, 0x11, 0x11, 0x11, 0x0A, 0x04],
-        'W' => [0x11, 0x11, 0x11, 0x15, 0x15, 0x15, 0x0A],
-        'X' => [0x11, 0x11, 0x0A, 0x04, 0x0A, 0x11, 0x11],
-        'Y' => [0x11, 0x11, 0x11, 0x0A, 0x04, 0x04, 0x04],
-        'Z' => [0x1F, 0x01, 0x02, 0x04, 0x08, 0x10, 0x1F],
-        '-' => [0x00, 0x00, 0x00, 0x1F, 0x00, 0x00, 0x00],
-        '+' => [0x00, 0x04, 0x04, 0x1F, 0x04, 0x04, 0x00],
-        '=' => [0x00, 0x00, 0x1F, 0x00, 0x1F, 0x00, 0x00],
-        '.' => [0x00, 0x00, 0x00, 0x00, 0x00, 0x0C, 0x0C],
-        ',' => [0x00, 0x00, 0x00, 0x00, 0x0C, 0x04, 0x08],
-        ':' => [0x00, 0x0C, 0x0C, 0x00, 0x0C, 0x0C, 0x00],
-        '/' => [0x00, 0x01, 0x02, 0x04, 0x08, 0x10, 0x00],
-        '(' => [0x02, 0x04, 0x08, 0x08, 0x08, 0x04, 0x02],
-        ')' => [0x08, 0x04, 0x02, 0x02, 0x02, 0x04, 0x08],
-        _ => [0; 7],
-    }
 }
 
 #[cfg(test)]

@@ -2,10 +2,11 @@
 //!
 //! | need | here |
 //! | --- | --- |
-//! | serve tonic services with `grpc.health.v1.Health` (SERVING) and server reflection (v1, every `capsule.v1` file), port 0 allowed, graceful shutdown | [`GrpcServer`] -> [`ServerHandle`] |
+//! | serve tonic services with `grpc.health.v1.Health` (SERVING) and server reflection (v1 and v1alpha, every `capsule.v1` file), port 0 allowed, graceful shutdown | [`GrpcServer`] -> [`ServerHandle`] |
 //! | typed config: clap derive, `env` fallbacks, named default constants, `Default` for tests | [`ServerArgs`] (flatten it into a service's own `Args`) |
 //! | CPU-heavy work off the async reactor, bounded | [`CpuPool`] ([`CpuPool::run`]) |
 //! | counters, gauges (in-flight streams), latency histograms (p50/p99), Prometheus text over HTTP | [`metrics`] |
+//! | the skeleton of every streaming call: stream slots freed before the stream closes, the start message under a timeout, the in-band error, the input-order check, one status per condition ([`stream::ServiceCode`]) | [`stream`] |
 //! | a shutdown signal services can watch to end long streams; SIGINT/SIGTERM for binaries | [`Shutdown`], [`termination`] |
 //!
 //! A service crate builds its tonic service, then:
@@ -29,6 +30,7 @@ mod error;
 pub mod metrics;
 mod server;
 mod shutdown;
+pub mod stream;
 
 pub use config::{
     DEFAULT_GRPC_ADDR, DEFAULT_MAX_CONCURRENT_STREAMS, DEFAULT_MAX_MESSAGE_BYTES, DEFAULT_SHUTDOWN_GRACE_MS, ServerArgs,
@@ -37,3 +39,4 @@ pub use cpu::{CpuError, CpuPool, CpuTiming};
 pub use error::ServiceError;
 pub use server::{GrpcServer, ServerHandle, ShutdownTrigger};
 pub use shutdown::{Shutdown, termination};
+pub use stream::{ServiceCode, StreamError, StreamLimits, StreamSlots};

@@ -1,67 +1,82 @@
-//! Simple metrics: counters, gauges and latency histograms, rendered as Prometheus text.
+//! Metrics through the Prometheus project's `prometheus-client` crate: counters, gauges and
+//! latency **histograms**, exposed in the Prometheus text format (0.0.4).
 //!
 //! A [`Registry`] is created once per service with a prefix (`magloc`), and hands out metric
-//! handles (cheap clones over atomics or a mutex) that the service keeps beside its code.
-//! Names get the prefix: `registry.counter("samples_total", ..)` is `magloc_samples_total`.
-//! Several series of one metric differ by constant labels (`counter_with_labels`).
-//! Histograms keep an `hdrhistogram` of nanoseconds (3 significant digits, 1 ns .. 1 hour)
-//! and are exported as Prometheus summaries: quantiles 0.5, 0.9, 0.99 in seconds, `_sum` and
-//! `_count`. [`serve_metrics`] answers `GET /metrics` over HTTP/1.1 (axum).
+//! handles (cheap clones over atomics) that the service keeps beside its code. Names get the
+//! prefix: `registry.counter("samples_total", ..)` is `magloc_samples_total`. Several series of
+//! one metric differ by constant labels (`counter_with_labels`).
+//!
+//! Latencies are Prometheus histograms (`_bucket{le=..}`, `_sum`, `_count`; buckets
+//! [`latency_buckets_s`]: 10 us doubling to 10.5 s, then `+Inf`), which, unlike summaries, can be summed across
+//! replicas and turned into percentiles by `histogram_quantile()`. Each histogram also keeps an
+//! `hdrhistogram` of nanoseconds (3 significant digits) for the exact percentiles tests and
+//! benchmarks read ([`Histogram::snapshot`]). [`serve_metrics`] answers `GET /metrics` over
+//! HTTP/1.1 (axum).
 
-use std::fmt::Write as _;
+use std::collections::HashMap;
 use std::net::SocketAddr;
-use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Duration;
 
 use hdrhistogram::Histogram as Hdr;
+use prometheus_client::metrics::counter::Counter as PromCounter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge as PromGauge;
+use prometheus_client::metrics::histogram::{Histogram as PromHistogram, exponential_buckets};
 
-/// Largest latency a histogram records, nanoseconds (longer ones are clamped to it).
+/// Largest latency the exact (hdr) histogram records, nanoseconds (longer ones are clamped).
 const HISTOGRAM_MAX_NS: u64 = 3_600_000_000_000;
-/// Significant decimal digits a histogram keeps.
+/// Significant decimal digits the exact histogram keeps.
 const HISTOGRAM_SIGFIG: u8 = 3;
-/// Quantiles exported for every histogram.
-const QUANTILES: [f64; 3] = [0.5, 0.9, 0.99];
+/// Smallest bucket bound of the exported latency histograms, seconds.
+const LATENCY_BUCKET_START_S: f64 = 1e-5;
+/// Number of finite buckets (each twice the previous: 10 us .. 10.5 s), besides `+Inf`.
+const LATENCY_BUCKET_COUNT: u16 = 21;
+
+/// The upper bounds of every exported latency histogram's buckets, seconds.
+pub fn latency_buckets_s() -> Vec<f64> {
+    exponential_buckets(LATENCY_BUCKET_START_S, 2.0, LATENCY_BUCKET_COUNT).collect()
+}
 
 /// A monotonically increasing count.
 #[derive(Debug, Clone, Default)]
-pub struct Counter(Arc<AtomicU64>);
+pub struct Counter(PromCounter);
 
 impl Counter {
     /// Adds one.
     pub fn inc(&self) {
-        self.add(1);
+        self.0.inc();
     }
 
     /// Adds `n`.
     pub fn add(&self, n: u64) {
-        self.0.fetch_add(n, Ordering::Relaxed);
+        self.0.inc_by(n);
     }
 
     /// The current count.
     pub fn get(&self) -> u64 {
-        self.0.load(Ordering::Relaxed)
+        self.0.get()
     }
 }
 
 /// A value that goes up and down (for example streams in flight).
 #[derive(Debug, Clone, Default)]
-pub struct Gauge(Arc<AtomicI64>);
+pub struct Gauge(PromGauge);
 
 impl Gauge {
     /// Adds `n` (may be negative).
     pub fn add(&self, n: i64) {
-        self.0.fetch_add(n, Ordering::Relaxed);
+        self.0.inc_by(n);
     }
 
     /// Sets the value.
     pub fn set(&self, v: i64) {
-        self.0.store(v, Ordering::Relaxed);
+        self.0.set(v);
     }
 
     /// The current value.
     pub fn get(&self) -> i64 {
-        self.0.load(Ordering::Relaxed)
+        self.0.get()
     }
 
     /// Adds one now and subtracts it when the guard drops (a stream's lifetime, for example).
@@ -81,9 +96,13 @@ impl Drop for GaugeGuard {
     }
 }
 
-/// A latency histogram (nanosecond resolution, 3 significant digits).
+/// A latency histogram: exported with buckets, and kept exactly (nanoseconds, 3 significant
+/// digits) for [`Histogram::snapshot`].
 #[derive(Debug, Clone)]
-pub struct Histogram(Arc<Mutex<Hdr<u64>>>);
+pub struct Histogram {
+    exported: PromHistogram,
+    exact: Arc<Mutex<Hdr<u64>>>,
+}
 
 /// Percentiles of a histogram, for tests, logs and benchmarks.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -106,16 +125,17 @@ impl Histogram {
         let hdr = Hdr::new_with_bounds(1, HISTOGRAM_MAX_NS, HISTOGRAM_SIGFIG)
             .or_else(|_| Hdr::new(HISTOGRAM_SIGFIG))
             .unwrap_or_else(|_| unreachable!("3 significant figures is a valid histogram precision"));
-        Self(Arc::new(Mutex::new(hdr)))
+        Self { exported: PromHistogram::new(latency_buckets_s()), exact: Arc::new(Mutex::new(hdr)) }
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, Hdr<u64>> {
         // A panic while holding this lock cannot leave the histogram inconsistent.
-        self.0.lock().unwrap_or_else(PoisonError::into_inner)
+        self.exact.lock().unwrap_or_else(PoisonError::into_inner)
     }
 
     /// Records one duration.
     pub fn record(&self, d: Duration) {
+        self.exported.observe(d.as_secs_f64());
         let ns = u64::try_from(d.as_nanos()).unwrap_or(u64::MAX).clamp(1, HISTOGRAM_MAX_NS);
         self.lock().saturating_record(ns);
     }
@@ -133,79 +153,95 @@ impl Histogram {
     }
 }
 
+type Labels = Vec<(String, String)>;
+
+/// What a metric name is registered as.
 #[derive(Debug, Clone)]
 enum Kind {
     Counter(Counter),
+    LabelledCounter(Family<Labels, PromCounter>),
     Gauge(Gauge),
     Histogram(Histogram),
 }
 
-impl Kind {
-    fn type_name(&self) -> &'static str {
-        match self {
-            Kind::Counter(_) => "counter",
-            Kind::Gauge(_) => "gauge",
-            Kind::Histogram(_) => "summary",
-        }
-    }
-}
-
-#[derive(Debug, Clone)]
-struct Series {
-    name: String,
-    help: String,
-    labels: Vec<(String, String)>,
-    kind: Kind,
+#[derive(Debug)]
+struct Inner {
+    registry: prometheus_client::registry::Registry,
+    metrics: HashMap<String, Kind>,
 }
 
 /// The metrics of one service. Cheap to clone; every clone shares the same metrics.
 #[derive(Debug, Clone)]
 pub struct Registry {
-    prefix: String,
-    series: Arc<Mutex<Vec<Series>>>,
+    inner: Arc<Mutex<Inner>>,
+}
+
+/// The name `prometheus-client` registers: counters get their `_total` from the encoder.
+fn base_name<'a>(name: &'a str, kind: &Kind) -> &'a str {
+    match kind {
+        Kind::Counter(_) | Kind::LabelledCounter(_) => name.strip_suffix("_total").unwrap_or(name),
+        Kind::Gauge(_) | Kind::Histogram(_) => name,
+    }
 }
 
 impl Registry {
     /// A registry whose metric names start with `prefix_` (empty: no prefix).
     pub fn new(prefix: &str) -> Self {
-        Self { prefix: prefix.to_owned(), series: Arc::new(Mutex::new(Vec::new())) }
+        let registry = if prefix.is_empty() {
+            prometheus_client::registry::Registry::default()
+        } else {
+            prometheus_client::registry::Registry::with_prefix(prefix)
+        };
+        Self { inner: Arc::new(Mutex::new(Inner { registry, metrics: HashMap::new() })) }
     }
 
-    fn full_name(&self, name: &str) -> String {
-        if self.prefix.is_empty() { name.to_owned() } else { format!("{}_{name}", self.prefix) }
-    }
-
-    /// Returns the series `name{labels}`, creating it with `make` if it does not exist yet (so
-    /// two parts of a service asking for the same series share it).
-    fn get_or_insert(&self, name: &str, help: &str, labels: &[(&str, &str)], make: impl FnOnce() -> Kind) -> Kind {
-        let name = self.full_name(name);
-        let labels: Vec<(String, String)> = labels.iter().map(|(k, v)| ((*k).to_owned(), (*v).to_owned())).collect();
-        let mut series = self.series.lock().unwrap_or_else(PoisonError::into_inner);
-        if let Some(s) = series.iter().find(|s| s.name == name && s.labels == labels) {
-            return s.kind.clone();
+    /// The metric `name`, registering `make()` under it if it does not exist yet (so two parts
+    /// of a service asking for the same metric share it).
+    fn get_or_register(&self, name: &str, help: &str, make: impl FnOnce() -> Kind) -> Kind {
+        let mut inner = self.inner.lock().unwrap_or_else(PoisonError::into_inner);
+        if let Some(kind) = inner.metrics.get(name) {
+            return kind.clone();
         }
         let kind = make();
-        series.push(Series { name, help: help.to_owned(), labels, kind: kind.clone() });
+        // prometheus-client adds the full stop itself.
+        let help = help.trim_end().trim_end_matches('.');
+        let base = base_name(name, &kind).to_owned();
+        match &kind {
+            Kind::Counter(c) => inner.registry.register(base, help, c.0.clone()),
+            Kind::LabelledCounter(f) => inner.registry.register(base, help, f.clone()),
+            Kind::Gauge(g) => inner.registry.register(base, help, g.0.clone()),
+            Kind::Histogram(h) => inner.registry.register(base, help, h.exported.clone()),
+        }
+        inner.metrics.insert(name.to_owned(), kind.clone());
         kind
     }
 
     /// A counter (by convention its name ends in `_total`).
     pub fn counter(&self, name: &str, help: &str) -> Counter {
-        self.counter_with_labels(name, help, &[])
-    }
-
-    /// A counter series with constant labels, e.g. `&[("reason", "nan")]`.
-    pub fn counter_with_labels(&self, name: &str, help: &str, labels: &[(&str, &str)]) -> Counter {
-        match self.get_or_insert(name, help, labels, || Kind::Counter(Counter::default())) {
+        match self.get_or_register(name, help, || Kind::Counter(Counter::default())) {
             Kind::Counter(c) => c,
             // The name is taken by another kind: hand out a detached counter rather than panic.
             _ => Counter::default(),
         }
     }
 
+    /// A counter series with constant labels, e.g. `&[("reason", "nan")]`.
+    pub fn counter_with_labels(&self, name: &str, help: &str, labels: &[(&str, &str)]) -> Counter {
+        if labels.is_empty() {
+            return self.counter(name, help);
+        }
+        match self.get_or_register(name, help, || Kind::LabelledCounter(Family::default())) {
+            Kind::LabelledCounter(family) => {
+                let labels: Labels = labels.iter().map(|(k, v)| ((*k).to_owned(), (*v).to_owned())).collect();
+                Counter(family.get_or_create_owned(&labels))
+            }
+            _ => Counter::default(),
+        }
+    }
+
     /// A gauge.
     pub fn gauge(&self, name: &str, help: &str) -> Gauge {
-        match self.get_or_insert(name, help, &[], || Kind::Gauge(Gauge::default())) {
+        match self.get_or_register(name, help, || Kind::Gauge(Gauge::default())) {
             Kind::Gauge(g) => g,
             _ => Gauge::default(),
         }
@@ -213,7 +249,7 @@ impl Registry {
 
     /// A latency histogram (by convention its name ends in `_seconds`).
     pub fn histogram(&self, name: &str, help: &str) -> Histogram {
-        match self.get_or_insert(name, help, &[], || Kind::Histogram(Histogram::new())) {
+        match self.get_or_register(name, help, || Kind::Histogram(Histogram::new())) {
             Kind::Histogram(h) => h,
             _ => Histogram::new(),
         }
@@ -221,57 +257,13 @@ impl Registry {
 
     /// Every metric in the Prometheus text exposition format (version 0.0.4).
     pub fn render(&self) -> String {
-        let series = self.series.lock().unwrap_or_else(PoisonError::into_inner).clone();
+        let inner = self.inner.lock().unwrap_or_else(PoisonError::into_inner);
         let mut out = String::new();
-        let mut described: Vec<&str> = Vec::new();
-        for s in &series {
-            if !described.contains(&s.name.as_str()) {
-                described.push(&s.name);
-                let _ = writeln!(out, "# HELP {} {}", s.name, escape_help(&s.help));
-                let _ = writeln!(out, "# TYPE {} {}", s.name, s.kind.type_name());
-                // Keep every series of a metric together, as the format requires.
-                for t in series.iter().filter(|t| t.name == s.name) {
-                    render_series(&mut out, t);
-                }
-            }
+        if let Err(e) = prometheus_client::encoding::prometheus_text::encode(&mut out, &inner.registry) {
+            // Writing into a String cannot fail; say so rather than panic if it ever does.
+            tracing::warn!(error = %e, "encoding the metrics failed");
         }
         out
-    }
-}
-
-fn escape_help(help: &str) -> String {
-    help.replace('\\', "\\\\").replace('\n', "\\n")
-}
-
-fn label_text(labels: &[(String, String)], extra: Option<(&str, String)>) -> String {
-    let mut parts: Vec<String> = labels
-        .iter()
-        .map(|(k, v)| format!("{k}=\"{}\"", v.replace('\\', "\\\\").replace('"', "\\\"").replace('\n', "\\n")))
-        .collect();
-    if let Some((k, v)) = extra {
-        parts.push(format!("{k}=\"{v}\""));
-    }
-    if parts.is_empty() { String::new() } else { format!("{{{}}}", parts.join(",")) }
-}
-
-fn render_series(out: &mut String, s: &Series) {
-    match &s.kind {
-        Kind::Counter(c) => {
-            let _ = writeln!(out, "{}{} {}", s.name, label_text(&s.labels, None), c.get());
-        }
-        Kind::Gauge(g) => {
-            let _ = writeln!(out, "{}{} {}", s.name, label_text(&s.labels, None), g.get());
-        }
-        Kind::Histogram(h) => {
-            let h = h.lock();
-            for q in QUANTILES {
-                let v = if h.is_empty() { 0.0 } else { h.value_at_quantile(q) as f64 / 1e9 };
-                let _ = writeln!(out, "{}{} {v}", s.name, label_text(&s.labels, Some(("quantile", q.to_string()))));
-            }
-            let sum = h.mean() * h.len() as f64 / 1e9;
-            let _ = writeln!(out, "{}_sum{} {sum}", s.name, label_text(&s.labels, None));
-            let _ = writeln!(out, "{}_count{} {}", s.name, label_text(&s.labels, None), h.len());
-        }
     }
 }
 
@@ -286,7 +278,9 @@ pub(crate) async fn serve_metrics(
         "/metrics",
         get(move || {
             let registry = registry.clone();
-            async move { ([("content-type", "text/plain; version=0.0.4")], registry.render()) }
+            async move {
+                ([("content-type", prometheus_client::encoding::prometheus_text::CONTENT_TYPE)], registry.render())
+            }
         }),
     );
     axum::serve(listener, app).with_graceful_shutdown(shutdown).await
@@ -302,10 +296,11 @@ mod tests {
     use super::*;
 
     #[test]
-    fn renders_prometheus_text() {
+    fn renders_prometheus_text_with_histograms() {
         let r = Registry::new("svc");
         r.counter_with_labels("rejected_total", "Rejected samples.", &[("reason", "nan")]).add(2);
         r.counter_with_labels("rejected_total", "Rejected samples.", &[("reason", "count")]).inc();
+        r.counter("plain_total", "Plain.").inc();
         let g = r.gauge("streams", "Streams in flight.");
         let guard = g.track();
         let h = r.histogram("fit_seconds", "Fit latency.");
@@ -317,9 +312,15 @@ mod tests {
         assert!(text.contains("svc_rejected_total{reason=\"nan\"} 2"), "{text}");
         assert!(text.contains("svc_rejected_total{reason=\"count\"} 1"), "{text}");
         assert_eq!(text.matches("# HELP svc_rejected_total").count(), 1);
+        assert!(text.contains("# HELP svc_plain_total Plain.\n"), "{text}");
+        assert!(text.contains("svc_plain_total 1"), "{text}");
         assert!(text.contains("svc_streams 1"), "{text}");
+        assert!(text.contains("# TYPE svc_fit_seconds histogram"), "{text}");
         assert!(text.contains("svc_fit_seconds_count 100"), "{text}");
-        assert!(text.contains("svc_fit_seconds{quantile=\"0.5\"} 0.00005"), "{text}");
+        // 10 of the 100 values are at most 10 us; all are below 160 us.
+        let first = text.lines().find(|l| l.starts_with("svc_fit_seconds_bucket")).unwrap_or_default();
+        assert!(first.ends_with("} 10"), "{first}");
+        assert!(text.contains("svc_fit_seconds_bucket{le=\"+Inf\"} 100"), "{text}");
         drop(guard);
         assert_eq!(g.get(), 0);
         let snap = h.snapshot();

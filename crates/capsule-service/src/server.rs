@@ -22,7 +22,8 @@ type HttpRequest = tonic::codegen::http::Request<Body>;
 /// Builds and starts a gRPC server: add the service's tonic servers, then [`GrpcServer::start`].
 ///
 /// Every server also serves `grpc.health.v1.Health` (overall `""` and each added service
-/// SERVING once listening, NOT_SERVING once shutdown starts) and `grpc.reflection.v1` over
+/// SERVING once listening, NOT_SERVING once shutdown starts) and server reflection, both
+/// `grpc.reflection.v1` and `grpc.reflection.v1alpha`, over
 /// every `capsule.v1` file and the health service.
 pub struct GrpcServer {
     args: ServerArgs,
@@ -98,13 +99,19 @@ impl GrpcServer {
         for name in &names {
             reporter.set_service_status(name, ServingStatus::Serving).await;
         }
-        let reflection = tonic_reflection::server::Builder::configure()
-            .register_encoded_file_descriptor_set(capsule_proto::FILE_DESCRIPTOR_SET)
-            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-            .build_v1()
-            .map_err(|e| ServiceError::Reflection(e.to_string()))?;
+        // Both reflection versions: grpcurl and grpcio-reflection ask for v1, older grpcurl
+        // builds, Postman and some Python clients for v1alpha.
+        let reflection = || {
+            tonic_reflection::server::Builder::configure()
+                .register_encoded_file_descriptor_set(capsule_proto::FILE_DESCRIPTOR_SET)
+                .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        };
+        let reflection_v1 = reflection().build_v1().map_err(|e| ServiceError::Reflection(e.to_string()))?;
+        let reflection_v1alpha =
+            reflection().build_v1alpha().map_err(|e| ServiceError::Reflection(e.to_string()))?;
         routes.add_service(health_service);
-        routes.add_service(reflection);
+        routes.add_service(reflection_v1);
+        routes.add_service(reflection_v1alpha);
 
         let incoming = TcpIncoming::bind(args.grpc_addr)
             .map_err(|source| ServiceError::Bind { addr: args.grpc_addr, source })?

@@ -49,6 +49,13 @@ async fn serves_health_reflection_and_metrics_then_stops() {
         assert!(names.iter().any(|n| n == wanted), "{wanted} missing from {names:?}");
     }
 
+    // The same list through the older v1alpha protocol (older grpcurl builds, Postman, Python
+    // clients built on grpcio-reflection's v1alpha stubs).
+    let names = list_services_v1alpha(channel.clone()).await;
+    for wanted in ["capsule.v1.MagneticLocalizer", "capsule.v1.Preprocess", "grpc.health.v1.Health"] {
+        assert!(names.iter().any(|n| n == wanted), "{wanted} missing from v1alpha's {names:?}");
+    }
+
     let mut tcp = tokio::net::TcpStream::connect(handle.metrics_addr().unwrap()).await.unwrap();
     tcp.write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n").await.unwrap();
     let mut text = String::new();
@@ -61,4 +68,22 @@ async fn serves_health_reflection_and_metrics_then_stops() {
     stop_tx.send(()).unwrap();
     handle.wait().await.unwrap();
     assert!(signal.is_triggered());
+}
+
+async fn list_services_v1alpha(channel: Channel) -> Vec<String> {
+    use tonic_reflection::pb::v1alpha::ServerReflectionRequest;
+    use tonic_reflection::pb::v1alpha::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1alpha::server_reflection_request::MessageRequest;
+    use tonic_reflection::pb::v1alpha::server_reflection_response::MessageResponse;
+    let request = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::ListServices(String::new())),
+    };
+    let mut replies =
+        ServerReflectionClient::new(channel).server_reflection_info(tokio_stream::iter([request])).await.unwrap().into_inner();
+    let Some(MessageResponse::ListServicesResponse(list)) = replies.message().await.unwrap().unwrap().message_response
+    else {
+        panic!("no service list over v1alpha");
+    };
+    list.service.into_iter().map(|s| s.name).collect()
 }

@@ -218,8 +218,8 @@ impl Engine {
     /// Runs one session's step and returns it with its result.
     pub async fn run(&self, step: Step) -> Result<StepDone, FusionError> {
         let (reply, done) = oneshot::channel();
-        self.tx.send(Job { step, submitted: Instant::now(), reply }).await.map_err(|_| FusionError::ShuttingDown)?;
-        done.await.map_err(|_| FusionError::Internal("the model batcher dropped a step".into()))?
+        self.tx.send(Job { step, submitted: Instant::now(), reply }).await.map_err(|_| FusionError::shutting_down())?;
+        done.await.map_err(|_| FusionError::internal("the model batcher dropped a step".into()))?
     }
 }
 

@@ -1,79 +1,47 @@
-//! The service's errors and their one mapping to `tonic::Status`.
+//! The service's errors and their one mapping to `tonic::Status` ([`ServiceCode`]).
 
-use capsule_proto::v1;
+use capsule_service::stream::{Rejection, SampleInput, ServiceCode, StreamError};
 use tonic::{Code, Status};
+
+/// How the service names itself in messages.
+pub const SERVICE: &str = "the magnetic localizer";
 
 /// Why a call (or a whole stream) fails. Per-sample problems are not here: they are answered
 /// in-band (see [`SampleError`]).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum MaglocError {
-    /// The stream's first message is missing, is not `start`, or is invalid (`INVALID_ARGUMENT`).
+    /// The stream's start message is invalid (`INVALID_ARGUMENT`).
     #[error("{0}")]
     InvalidStart(String),
     /// A unary request is invalid (`INVALID_ARGUMENT`).
     #[error("{0}")]
     InvalidRequest(String),
-    /// A message arrived in the wrong order (`FAILED_PRECONDITION`).
-    #[error("{0}")]
-    OutOfOrder(String),
-    /// Too many streams at once (`RESOURCE_EXHAUSTED`).
-    #[error("too many Track streams at once (limit {limit}); retry later or use another replica")]
-    TooManyStreams {
-        /// The configured cap.
-        limit: usize,
-    },
-    /// The server is shutting down (`UNAVAILABLE`).
-    #[error("the magnetic localizer is shutting down; reconnect to another replica")]
-    ShuttingDown,
-    /// A bug (`INTERNAL`).
-    #[error("internal error: {0}")]
-    Internal(String),
+    /// What ends any stream: malformed or misplaced messages, no start, the stream cap,
+    /// shutdown, bugs (codes in [`StreamError`]).
+    #[error(transparent)]
+    Stream(#[from] StreamError),
+}
+
+impl ServiceCode for MaglocError {
+    fn code(&self) -> Code {
+        match self {
+            MaglocError::InvalidStart(_) | MaglocError::InvalidRequest(_) => Code::InvalidArgument,
+            MaglocError::Stream(e) => e.code(),
+        }
+    }
 }
 
 impl From<MaglocError> for Status {
     fn from(e: MaglocError) -> Self {
-        let code = match &e {
-            MaglocError::InvalidStart(_) | MaglocError::InvalidRequest(_) => Code::InvalidArgument,
-            MaglocError::OutOfOrder(_) => Code::FailedPrecondition,
-            MaglocError::TooManyStreams { .. } => Code::ResourceExhausted,
-            MaglocError::ShuttingDown => Code::Unavailable,
-            MaglocError::Internal(_) => Code::Internal,
-        };
-        Status::new(code, e.to_string())
+        e.to_status()
     }
 }
 
 impl From<capsule_service::CpuError> for MaglocError {
     fn from(e: capsule_service::CpuError) -> Self {
-        match e {
-            capsule_service::CpuError::Closed => MaglocError::ShuttingDown,
-            capsule_service::CpuError::Panicked(m) => MaglocError::Internal(format!("a fit panicked: {m}")),
-        }
+        StreamError::cpu(e, SERVICE, "a fit").into()
     }
 }
 
-/// Why one sample was rejected: answered in-band, the stream goes on.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct SampleError {
-    /// The in-band code.
-    pub code: v1::ErrorCode,
-    /// A short metric label (`non_finite`, `value_count`, ...).
-    pub reason: &'static str,
-    /// What is wrong, without the sequence number (added by [`SampleError::in_band`]).
-    pub detail: String,
-}
-
-impl SampleError {
-    pub(crate) fn invalid(reason: &'static str, detail: impl Into<String>) -> Self {
-        Self { code: v1::ErrorCode::InvalidArgument, reason, detail: detail.into() }
-    }
-
-    pub(crate) fn precondition(reason: &'static str, detail: impl Into<String>) -> Self {
-        Self { code: v1::ErrorCode::FailedPrecondition, reason, detail: detail.into() }
-    }
-
-    /// The wire form, naming the sample: "sample 41: reading 3 (s1 axis y) is not finite (NaN)".
-    pub fn in_band(&self, sequence: u64) -> v1::InBandError {
-        v1::InBandError { code: self.code as i32, message: format!("sample {sequence}: {}", self.detail), sequence }
-    }
-}
+/// Why one sample was rejected: answered in-band ("sample 41: ..."), the stream goes on.
+pub type SampleError = Rejection<SampleInput>;

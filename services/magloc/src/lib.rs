@@ -5,13 +5,14 @@
 //! | --- | --- |
 //! | [`config`] | clap/env configuration, defaults as constants |
 //! | [`convert`] | wire <-> validated domain types (layouts, coils, solver options, poses, covariance) |
-//! | [`error`] | [`MaglocError`] and its one `tonic::Status` mapping; in-band [`error::SampleError`] |
+//! | [`error`] | [`MaglocError`] and its one `tonic::Status` mapping (`ServiceCode`); in-band [`error::SampleError`] |
 //! | [`session`] | the synchronous core: [`TrackSession::process`] answers one sample, [`session::locate`] one request |
-//! | [`service`] | the tonic service: stream cap, bounded queues, fits on the CPU pool |
+//! | [`service`] | the tonic service on `capsule_service::stream`'s skeleton (slots, start timeout, bounded queues); fits on the CPU pool |
 //! | [`metrics`] | `magloc_*` counters, gauge and latency histograms |
 //!
-//! Behaviour of `Track`: the first message must be `start` with a valid layout, else the
-//! stream ends with `INVALID_ARGUMENT`; every sample then gets exactly one `MagneticPose`, in
+//! Behaviour of `Track`: the first message must be `start` with a valid layout: an invalid one
+//! ends the stream with `INVALID_ARGUMENT`, a sample first, no start at all or none within the
+//! start timeout with `FAILED_PRECONDITION`; every sample then gets exactly one `MagneticPose`, in
 //! order. A bad sample (non-finite value or current, wrong value or current count, saturated
 //! value, invalid per-sample layout, sequence not increasing, timestamp going backwards) gets
 //! status `REJECTED` and an in-band error naming its sequence number, and the stream goes on.

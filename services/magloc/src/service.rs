@@ -6,15 +6,13 @@ use std::time::Duration;
 
 use capsule_proto::v1;
 use capsule_proto::v1::magnetic_localizer_server::MagneticLocalizer;
+use capsule_service::stream::{self, Responses, StreamError, StreamLimits, StreamSlots};
 use capsule_service::{CpuPool, Shutdown};
-use tokio::sync::{Semaphore, mpsc};
 use tokio_stream::Stream;
-use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
-use tracing::Instrument as _;
 
 use crate::config::{Config, SolverDefaults};
-use crate::error::MaglocError;
+use crate::error::{MaglocError, SERVICE};
 use crate::metrics::MaglocMetrics;
 use crate::session::{self, TrackSession};
 
@@ -23,10 +21,8 @@ use crate::session::{self, TrackSession};
 pub struct MaglocService {
     defaults: Arc<SolverDefaults>,
     pool: CpuPool,
-    streams: Arc<Semaphore>,
-    max_streams: usize,
-    response_buffer: usize,
-    start_timeout: Duration,
+    slots: StreamSlots,
+    limits: StreamLimits,
     metrics: MaglocMetrics,
     shutdown: Shutdown,
 }
@@ -35,16 +31,18 @@ impl MaglocService {
     /// A service configured by `config`, counting into `metrics`, ending streams on `shutdown`.
     pub fn new(config: &Config, metrics: MaglocMetrics, shutdown: Shutdown) -> Self {
         let pool = if config.cpu_jobs == 0 { CpuPool::per_core() } else { CpuPool::new(config.cpu_jobs) };
-        Self {
-            defaults: Arc::new(config.solver.clone()),
-            pool,
-            streams: Arc::new(Semaphore::new(config.max_streams)),
+        let limits = StreamLimits {
             max_streams: config.max_streams,
-            response_buffer: config.response_buffer.max(1),
+            response_buffer: config.response_buffer,
             start_timeout: Duration::from_millis(config.start_timeout_ms),
-            metrics,
-            shutdown,
-        }
+        };
+        let slots = StreamSlots::new(
+            "Track streams",
+            limits.max_streams,
+            metrics.streams_refused.clone(),
+            metrics.streams_active.clone(),
+        );
+        Self { defaults: Arc::new(config.solver.clone()), pool, slots, limits, metrics, shutdown }
     }
 }
 
@@ -57,79 +55,50 @@ async fn read_start(
     defaults: &SolverDefaults,
     pool: &CpuPool,
 ) -> Result<TrackSession, MaglocError> {
-    let first = match tokio::time::timeout(timeout, inbound.message()).await {
-        Err(_) => {
-            return Err(MaglocError::InvalidStart(format!(
-                "no start message within {} ms: the first message of a Track stream must be `start`",
-                timeout.as_millis()
-            )));
-        }
-        Ok(Err(status)) => {
-            return Err(MaglocError::InvalidStart(format!("reading the start message failed: {}", status.message())));
-        }
-        Ok(Ok(None)) => {
-            return Err(MaglocError::InvalidStart(
-                "the stream ended before its start message: the first message of a Track stream must be `start`".into(),
-            ));
-        }
-        Ok(Ok(Some(m))) => m,
-    };
+    let first = stream::read_start(inbound, timeout, "Track").await?;
     match first.input {
         Some(v1::track_input::Input::Start(start)) => {
             let defaults = defaults.clone();
             // Validating a layout (and building differentiation operators) is CPU work too.
             pool.run(move || TrackSession::from_start(&start, &defaults)).await?
         }
-        Some(v1::track_input::Input::Sample(s)) => Err(MaglocError::InvalidStart(format!(
+        Some(v1::track_input::Input::Sample(s)) => Err(StreamError::OutOfOrder(format!(
             "the first message of a Track stream must be `start` (with the sensor layout); got sample {}",
             s.sequence
-        ))),
-        None => {
-            Err(MaglocError::InvalidStart("the first message of a Track stream is empty; it must be `start`".into()))
-        }
+        ))
+        .into()),
+        None => Err(StreamError::InvalidMessage(
+            "the first message of a Track stream is empty; it must be `start`".into(),
+        )
+        .into()),
     }
 }
 
 impl MaglocService {
     /// Answers every message of a started stream until the client ends it, it fails, or the
-    /// server shuts down.
+    /// server shuts down; the error, if any, is the stream's final status.
     async fn run_stream(
         self,
         mut session: TrackSession,
         mut inbound: Streaming<v1::TrackInput>,
-        tx: mpsc::Sender<Result<v1::MagneticPose, Status>>,
-    ) {
+        out: Responses<v1::MagneticPose>,
+    ) -> Result<(), Status> {
         let mut received: u64 = 1;
         loop {
-            let message = tokio::select! {
-                biased;
-                () = self.shutdown.wait() => {
-                    let _ = tx.send(Err(MaglocError::ShuttingDown.into())).await;
-                    return;
-                }
-                m = inbound.message() => m,
-            };
+            let message = stream::next_input(&mut inbound, &self.shutdown, SERVICE).await?;
             received += 1;
             let sample = match message {
-                Ok(None) => return,
-                Err(status) => {
-                    // The client reset or sent garbage; tell it if it is still listening.
-                    tracing::debug!(%status, "Track input failed");
-                    let _ = tx.send(Err(status)).await;
-                    return;
-                }
-                Ok(Some(v1::TrackInput { input: Some(v1::track_input::Input::Sample(sample)) })) => sample,
-                Ok(Some(v1::TrackInput { input: Some(v1::track_input::Input::Start(_)) })) => {
-                    let e = MaglocError::OutOfOrder(format!(
+                None => return Ok(()),
+                Some(v1::TrackInput { input: Some(v1::track_input::Input::Sample(sample)) }) => sample,
+                Some(v1::TrackInput { input: Some(v1::track_input::Input::Start(_)) }) => {
+                    return Err(StreamError::OutOfOrder(format!(
                         "message {received} is a second `start`: a Track stream has one start, first; open a new stream to change the layout"
-                    ));
-                    let _ = tx.send(Err(e.into())).await;
-                    return;
+                    ))
+                    .into());
                 }
-                Ok(Some(v1::TrackInput { input: None })) => {
-                    let e = MaglocError::OutOfOrder(format!("message {received} is empty: expected a sample"));
-                    let _ = tx.send(Err(e.into())).await;
-                    return;
+                Some(v1::TrackInput { input: None }) => {
+                    return Err(StreamError::InvalidMessage(format!("message {received} is empty: expected a sample"))
+                        .into());
                 }
             };
             self.metrics.samples.inc();
@@ -137,13 +106,7 @@ impl MaglocService {
                 let (pose, outcome) = session.process(&sample);
                 (session, pose, outcome)
             });
-            let ((back, pose, outcome), timing) = match job.await {
-                Ok(done) => done,
-                Err(e) => {
-                    let _ = tx.send(Err(MaglocError::from(e).into())).await;
-                    return;
-                }
-            };
+            let ((back, pose, outcome), timing) = job.await.map_err(MaglocError::from)?;
             session = back;
             self.metrics.cpu_wait.record(timing.queued);
             if pose.status != v1::FitStatus::Rejected as i32 {
@@ -152,13 +115,8 @@ impl MaglocService {
             self.metrics.outcome(outcome);
             // A full queue means the client is not reading: wait (backpressure), unless the
             // server is stopping.
-            tokio::select! {
-                biased;
-                () = self.shutdown.wait() => {
-                    let _ = tx.try_send(Err(MaglocError::ShuttingDown.into()));
-                    return;
-                }
-                sent = tx.send(Ok(pose)) => if sent.is_err() { return },
+            if let Err(e) = out.send(pose).await {
+                return e.outcome(SERVICE);
             }
         }
     }
@@ -169,31 +127,17 @@ impl MagneticLocalizer for MaglocService {
     type TrackStream = PoseStream;
 
     async fn track(&self, request: Request<Streaming<v1::TrackInput>>) -> Result<Response<Self::TrackStream>, Status> {
-        let permit = match self.streams.clone().try_acquire_owned() {
-            Ok(p) => p,
-            Err(_) => {
-                self.metrics.streams_refused.inc();
-                return Err(MaglocError::TooManyStreams { limit: self.max_streams }.into());
-            }
-        };
-        let active = self.metrics.streams_active.track();
+        let slot = self.slots.acquire().map_err(MaglocError::from)?;
         let peer = request.remote_addr().map(|a| a.to_string()).unwrap_or_default();
         let mut inbound = request.into_inner();
-        let session = read_start(&mut inbound, self.start_timeout, &self.defaults, &self.pool).await?;
+        let session = read_start(&mut inbound, self.limits.start_timeout, &self.defaults, &self.pool).await?;
         self.metrics.streams_opened.inc();
-        let (tx, rx) = mpsc::channel(self.response_buffer);
         let span = tracing::info_span!("track", %peer);
         let me = self.clone();
-        tokio::spawn(
-            async move {
-                // The permit and the gauge live as long as the stream, not the handler.
-                let _permit = permit;
-                let _active = active;
-                me.run_stream(session, inbound, tx).await;
-            }
-            .instrument(span),
-        );
-        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+        let responses = slot.serve(self.limits.response_buffer, self.shutdown.clone(), span, move |out| {
+            me.run_stream(session, inbound, out)
+        });
+        Ok(Response::new(Box::pin(responses)))
     }
 
     async fn locate(&self, request: Request<v1::LocateRequest>) -> Result<Response<v1::MagneticPose>, Status> {

@@ -5,6 +5,7 @@ use std::time::Instant;
 
 use capsule_magnetics::{Coil, Localizer, MagneticSetup, Sample, Tracker};
 use capsule_proto::v1;
+use capsule_service::stream::InputOrder;
 
 use crate::config::SolverDefaults;
 use crate::convert::{self, Layout};
@@ -53,8 +54,8 @@ pub struct TrackSession {
     differentiate: bool,
     stream: Setup,
     tracker: Tracker,
-    /// Sequence and timestamp of the last sample that passed the ordering checks.
-    last: Option<(u64, u64)>,
+    /// The last sample that passed the ordering checks.
+    order: InputOrder,
 }
 
 impl TrackSession {
@@ -71,7 +72,7 @@ impl TrackSession {
         let config =
             convert::localizer_config(start.magnet.as_ref(), start.options.as_ref(), defaults).map_err(invalid)?;
         let localizer = Localizer::new(config).map_err(|e| invalid(e.to_string()))?;
-        Ok(Self { coils, coil_names, differentiate, stream, tracker: Tracker::new(localizer), last: None })
+        Ok(Self { coils, coil_names, differentiate, stream, tracker: Tracker::new(localizer), order: InputOrder::default() })
     }
 
     /// Answers one sample: a fit, or a REJECTED pose with an in-band error. Never fails.
@@ -81,21 +82,9 @@ impl TrackSession {
             let outcome = Outcome::Rejected(e.reason);
             (convert::rejected_pose(seq, ts, &e), outcome)
         };
-        if let Some((last_seq, last_ts)) = self.last {
-            if seq <= last_seq {
-                return reject(SampleError::precondition(
-                    "sequence",
-                    format!("sequence number does not increase (previous sample was {last_seq})"),
-                ));
-            }
-            if ts < last_ts {
-                return reject(SampleError::precondition(
-                    "timestamp",
-                    format!("timestamp {ts} ns goes backwards (previous sample {last_seq} was at {last_ts} ns)"),
-                ));
-            }
+        if let Err(e) = self.order.check(seq, ts) {
+            return reject(e);
         }
-        self.last = Some((seq, ts));
         let own;
         let setup = match &sample.layout {
             None => &self.stream,

@@ -122,7 +122,7 @@ async fn simulated_track_is_accurate() {
     tcp.read_to_string(&mut text).await.unwrap();
     assert!(text.contains(&format!("magloc_samples_total {N}")), "{text}");
     assert!(text.contains(&format!("magloc_fits_total{{status=\"ok\"}} {N}")), "{text}");
-    assert!(text.contains("magloc_fit_latency_seconds{quantile=\"0.99\"}"), "{text}");
+    assert!(text.contains("magloc_fit_latency_seconds_bucket{le=\"+Inf\"}"), "{text}");
     server.handle.shutdown_and_wait().await.unwrap();
 }
 
@@ -219,8 +219,6 @@ async fn missing_or_invalid_start_ends_the_stream() {
     let mut server = start(Config::for_tests()).await;
     let rig = rig();
     let cases: Vec<(Vec<v1::TrackInput>, &str)> = vec![
-        (vec![], "ended before its start"),
-        (vec![sample_message(simulated(&rig, 0).0)], "must be `start` (with the sensor layout); got sample 0"),
         (vec![v1::TrackInput { input: None }], "empty"),
         (
             vec![v1::TrackInput { input: Some(v1::track_input::Input::Start(v1::TrackStart::default())) }],
@@ -275,10 +273,36 @@ async fn missing_or_invalid_start_ends_the_stream() {
         assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
         assert!(status.message().contains(wanted), "{:?} lacks {wanted:?}", status.message());
     }
+    // No start, or something else first, breaks the protocol's order (the same code in every
+    // service: ARCHITECTURE.md's status table).
+    let order_cases: Vec<(Vec<v1::TrackInput>, &str)> = vec![
+        (vec![], "ended before its start"),
+        (vec![sample_message(simulated(&rig, 0).0)], "must be `start` (with the sensor layout); got sample 0"),
+    ];
+    for (messages, wanted) in order_cases {
+        let status = track_error(&mut server.client, messages).await;
+        assert_eq!(status.code(), Code::FailedPrecondition, "{status:?}");
+        assert!(status.message().contains(wanted), "{:?} lacks {wanted:?}", status.message());
+    }
     // A second start later in the stream is a protocol violation.
     let messages = vec![start_message(&rig), sample_message(simulated(&rig, 0).0), start_message(&rig)];
     let status = track_error(&mut server.client, messages).await;
     assert_eq!(status.code(), Code::FailedPrecondition, "{status:?}");
+    server.handle.shutdown_and_wait().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_start_that_does_not_come_in_time_is_failed_precondition() {
+    let mut server = start(Config { start_timeout_ms: 200, ..Config::for_tests() }).await;
+    // The client keeps its side open and sends nothing.
+    let (tx, rx) = tokio::sync::mpsc::channel::<v1::TrackInput>(1);
+    let status = match server.client.track(tokio_stream::wrappers::ReceiverStream::new(rx)).await {
+        Err(status) => status,
+        Ok(response) => response.into_inner().message().await.unwrap_err(),
+    };
+    assert_eq!(status.code(), Code::FailedPrecondition, "{status:?}");
+    assert!(status.message().contains("no start message within 200 ms"), "{}", status.message());
+    drop(tx);
     server.handle.shutdown_and_wait().await.unwrap();
 }
 
@@ -298,20 +322,8 @@ async fn streams_beyond_the_cap_are_refused() {
     drop(tx);
     assert!(first.message().await.unwrap().is_none());
     drop(first);
-    // The permit is dropped just after the stream's last pose; retry (no sleeping) for a while.
-    let mut ok = false;
-    let deadline = std::time::Instant::now() + Duration::from_secs(10);
-    while std::time::Instant::now() < deadline {
-        match server.client.track(tokio_stream::iter(vec![start_message(&rig)])).await {
-            Ok(_) => {
-                ok = true;
-                break;
-            }
-            Err(s) if s.code() == Code::ResourceExhausted => tokio::task::yield_now().await,
-            Err(s) => panic!("{s:?}"),
-        }
-    }
-    assert!(ok, "the permit was not released");
+    // The slot is released before the stream closes: the next stream is accepted at once.
+    server.client.track(tokio_stream::iter(vec![start_message(&rig)])).await.expect("the slot was not released");
     server.handle.shutdown_and_wait().await.unwrap();
 }
 

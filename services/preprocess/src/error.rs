@@ -1,7 +1,10 @@
-//! The service's errors and their one mapping to `tonic::Status`.
+//! The service's errors and their one mapping to `tonic::Status` ([`ServiceCode`]).
 
-use capsule_proto::v1;
+use capsule_service::stream::{FrameInput, Rejection, ServiceCode, StreamError};
 use tonic::{Code, Status};
+
+/// How the service names itself in messages.
+pub const SERVICE: &str = "the preprocessing service";
 
 /// Why a whole stream fails. Per-frame problems are not here: they are answered in-band (see
 /// [`FrameError`]).
@@ -10,83 +13,33 @@ pub enum PreprocessError {
     /// The stream's `config` is invalid (`INVALID_ARGUMENT`); the message names the field.
     #[error("{0}")]
     InvalidConfig(String),
-    /// A message is malformed at the protocol level, for example empty (`INVALID_ARGUMENT`).
-    #[error("{0}")]
-    InvalidMessage(String),
-    /// A message arrived in the wrong order, for example a `config` after a frame
-    /// (`FAILED_PRECONDITION`).
-    #[error("{0}")]
-    OutOfOrder(String),
-    /// Too many streams at once (`RESOURCE_EXHAUSTED`).
-    #[error("too many Process streams at once (limit {limit}); retry later or use another replica")]
-    TooManyStreams {
-        /// The configured cap.
-        limit: usize,
-    },
-    /// The server is shutting down (`UNAVAILABLE`).
-    #[error("the preprocessing service is shutting down; reconnect to another replica")]
-    ShuttingDown,
-    /// A bug (`INTERNAL`).
-    #[error("internal error: {0}")]
-    Internal(String),
+    /// What ends any stream: malformed or misplaced messages (a `config` after a frame), the
+    /// stream cap, shutdown, bugs (codes in [`StreamError`]).
+    #[error(transparent)]
+    Stream(#[from] StreamError),
+}
+
+impl ServiceCode for PreprocessError {
+    fn code(&self) -> Code {
+        match self {
+            PreprocessError::InvalidConfig(_) => Code::InvalidArgument,
+            PreprocessError::Stream(e) => e.code(),
+        }
+    }
 }
 
 impl From<PreprocessError> for Status {
     fn from(e: PreprocessError) -> Self {
-        let code = match &e {
-            PreprocessError::InvalidConfig(_) | PreprocessError::InvalidMessage(_) => Code::InvalidArgument,
-            PreprocessError::OutOfOrder(_) => Code::FailedPrecondition,
-            PreprocessError::TooManyStreams { .. } => Code::ResourceExhausted,
-            PreprocessError::ShuttingDown => Code::Unavailable,
-            PreprocessError::Internal(_) => Code::Internal,
-        };
-        Status::new(code, e.to_string())
+        e.to_status()
     }
 }
 
 impl From<capsule_service::CpuError> for PreprocessError {
     fn from(e: capsule_service::CpuError) -> Self {
-        match e {
-            capsule_service::CpuError::Closed => PreprocessError::ShuttingDown,
-            capsule_service::CpuError::Panicked(m) => {
-                PreprocessError::Internal(format!("processing a frame panicked: {m}"))
-            }
-        }
+        StreamError::cpu(e, SERVICE, "processing a frame").into()
     }
 }
 
-/// Why one frame was rejected: answered in-band, the stream goes on with the next frame and
-/// the reference keyframe is unchanged.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct FrameError {
-    /// The in-band code.
-    pub code: v1::ErrorCode,
-    /// A short metric label (`decode`, `byte_count`, ...).
-    pub reason: &'static str,
-    /// What is wrong, without the sequence number (added by [`FrameError::in_band`]).
-    pub detail: String,
-}
-
-impl FrameError {
-    pub(crate) fn invalid(reason: &'static str, detail: impl Into<String>) -> Self {
-        Self { code: v1::ErrorCode::InvalidArgument, reason, detail: detail.into() }
-    }
-
-    pub(crate) fn precondition(reason: &'static str, detail: impl Into<String>) -> Self {
-        Self { code: v1::ErrorCode::FailedPrecondition, reason, detail: detail.into() }
-    }
-
-    pub(crate) fn limit(reason: &'static str, detail: impl Into<String>) -> Self {
-        Self { code: v1::ErrorCode::ResourceExhausted, reason, detail: detail.into() }
-    }
-
-    pub(crate) fn internal(detail: impl Into<String>) -> Self {
-        Self { code: v1::ErrorCode::Internal, reason: "internal", detail: detail.into() }
-    }
-
-    /// The wire form, naming the frame: "frame 41: declared 640x480 raw RGB8 needs 921600
-    /// bytes, got 1024".
-    pub fn in_band(&self, sequence: u64) -> v1::InBandError {
-        v1::InBandError { code: self.code as i32, message: format!("frame {sequence}: {}", self.detail), sequence }
-    }
-}
+/// Why one frame was rejected: answered in-band ("frame 41: ..."), the stream goes on with the
+/// next frame and the reference keyframe is unchanged.
+pub type FrameError = Rejection<FrameInput>;

@@ -6,28 +6,25 @@ use std::time::Instant;
 
 use capsule_proto::v1;
 use capsule_proto::v1::preprocess_server::Preprocess;
+use capsule_service::stream::{self, Responses, StreamError, StreamLimits, StreamSlots};
 use capsule_service::{CpuPool, Shutdown};
-use tokio::sync::{Semaphore, mpsc};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
-use tracing::Instrument as _;
 
 use crate::config::{Config, PipelineDefaults};
 use crate::convert;
-use crate::error::PreprocessError;
+use crate::error::{PreprocessError, SERVICE};
 use crate::metrics::PreprocessMetrics;
 use crate::session::PreprocessSession;
 
-type Responses = mpsc::Sender<Result<v1::FrameFeatures, Status>>;
 
 /// The service state shared by every call.
 #[derive(Debug, Clone)]
 pub struct PreprocessService {
     defaults: Arc<PipelineDefaults>,
     pool: CpuPool,
-    streams: Arc<Semaphore>,
-    max_streams: usize,
-    queue_depth: usize,
+    slots: StreamSlots,
+    limits: StreamLimits,
     metrics: PreprocessMetrics,
     shutdown: Shutdown,
     next_stream_id: Arc<AtomicU64>,
@@ -37,12 +34,23 @@ impl PreprocessService {
     /// A service configured by `config`, counting into `metrics`, ending streams on `shutdown`.
     pub fn new(config: &Config, metrics: PreprocessMetrics, shutdown: Shutdown) -> Self {
         let pool = if config.cpu_jobs == 0 { CpuPool::per_core() } else { CpuPool::new(config.cpu_jobs) };
+        // A Process stream needs no start message (its config is optional): no start timeout.
+        let limits = StreamLimits {
+            max_streams: config.max_streams,
+            response_buffer: config.queue_depth,
+            ..StreamLimits::default()
+        };
+        let slots = StreamSlots::new(
+            "Process streams",
+            limits.max_streams,
+            metrics.streams_refused.clone(),
+            metrics.streams_active.clone(),
+        );
         Self {
             defaults: Arc::new(config.pipeline.clone()),
             pool,
-            streams: Arc::new(Semaphore::new(config.max_streams)),
-            max_streams: config.max_streams,
-            queue_depth: config.queue_depth.max(1),
+            slots,
+            limits,
             metrics,
             shutdown,
             next_stream_id: Arc::new(AtomicU64::new(1)),
@@ -62,81 +70,54 @@ impl PreprocessService {
                 PreprocessError::InvalidConfig(format!("invalid config: {m}"))
             } else {
                 // The defaults are validated when the service starts.
-                PreprocessError::Internal(format!("the service's default pipeline is invalid: {m}"))
+                StreamError::Internal(format!("the service's default pipeline is invalid: {m}")).into()
             }
         })
     }
 
-    /// Sends `item` unless the client is gone; waits while the queue is full (backpressure),
-    /// unless the server is stopping. Returns whether the stream goes on.
-    async fn send(&self, tx: &Responses, item: Result<v1::FrameFeatures, Status>) -> bool {
-        tokio::select! {
-            biased;
-            () = self.shutdown.wait() => {
-                let _ = tx.try_send(Err(PreprocessError::ShuttingDown.into()));
-                false
-            }
-            sent = tx.send(item) => sent.is_ok(),
-        }
-    }
-
     /// Answers every message of a stream until the client ends it, it fails, a protocol
-    /// violation ends it, or the server shuts down.
-    async fn run_stream(&self, mut inbound: Streaming<v1::PreprocessInput>, tx: &Responses) {
+    /// violation ends it, or the server shuts down; the error, if any, is the stream's final
+    /// status.
+    async fn run_stream(
+        self,
+        mut inbound: Streaming<v1::PreprocessInput>,
+        out: Responses<v1::FrameFeatures>,
+    ) -> Result<(), Status> {
         let mut session: Option<PreprocessSession> = None;
         let mut received: u64 = 0;
         let mut frames: u64 = 0;
         loop {
-            let message = tokio::select! {
-                biased;
-                () = self.shutdown.wait() => {
-                    let _ = tx.send(Err(PreprocessError::ShuttingDown.into())).await;
-                    return;
-                }
-                m = inbound.message() => m,
-            };
+            let message = stream::next_input(&mut inbound, &self.shutdown, SERVICE).await?;
             let arrived = Instant::now();
             received += 1;
             let input = match message {
-                Ok(None) => return,
-                Err(status) => {
-                    // The client reset or sent garbage; tell it if it is still listening.
-                    tracing::debug!(%status, "Process input failed");
-                    let _ = tx.send(Err(status)).await;
-                    return;
-                }
-                Ok(Some(v1::PreprocessInput { input: None })) => {
-                    let e = PreprocessError::InvalidMessage(format!(
+                None => return Ok(()),
+                Some(v1::PreprocessInput { input: None }) => {
+                    return Err(StreamError::InvalidMessage(format!(
                         "message {received} is empty: expected a frame (or a config as the first message)"
-                    ));
-                    let _ = tx.send(Err(e.into())).await;
-                    return;
+                    ))
+                    .into());
                 }
-                Ok(Some(v1::PreprocessInput { input: Some(input) })) => input,
+                Some(v1::PreprocessInput { input: Some(input) }) => input,
             };
             let frame = match input {
                 v1::preprocess_input::Input::Config(config) => {
-                    let e = if frames > 0 {
-                        PreprocessError::OutOfOrder(format!(
+                    if frames > 0 {
+                        return Err(StreamError::OutOfOrder(format!(
                             "message {received} is a config after {frames} frame(s): a Process stream may send one \
                              config, as its first message; open a new stream to change the settings"
                         ))
-                    } else if received > 1 {
-                        PreprocessError::OutOfOrder(format!(
+                        .into());
+                    }
+                    if received > 1 {
+                        return Err(StreamError::OutOfOrder(format!(
                             "message {received} is a second config: a Process stream may send one config, as its \
                              first message"
                         ))
-                    } else {
-                        match self.session(Some(config)).await {
-                            Ok(s) => {
-                                session = Some(s);
-                                continue;
-                            }
-                            Err(e) => e,
-                        }
-                    };
-                    let _ = tx.send(Err(e.into())).await;
-                    return;
+                        .into());
+                    }
+                    session = Some(self.session(Some(config)).await?);
+                    continue;
                 }
                 v1::preprocess_input::Input::Frame(frame) => frame,
             };
@@ -144,25 +125,13 @@ impl PreprocessService {
             self.metrics.frames.inc();
             let mut current = match session.take() {
                 Some(s) => s,
-                None => match self.session(None).await {
-                    Ok(s) => s,
-                    Err(e) => {
-                        let _ = tx.send(Err(e.into())).await;
-                        return;
-                    }
-                },
+                None => self.session(None).await?,
             };
             let job = self.pool.run_timed(move || {
                 let (features, outcome) = current.process(&frame, arrived);
                 (current, features, outcome)
             });
-            let ((back, mut features, outcome), timing) = match job.await {
-                Ok(done) => done,
-                Err(e) => {
-                    let _ = tx.send(Err(PreprocessError::from(e).into())).await;
-                    return;
-                }
-            };
+            let ((back, mut features, outcome), timing) = job.await.map_err(PreprocessError::from)?;
             session = Some(back);
             let total = arrived.elapsed();
             if let Some(latency) = features.latency.as_mut() {
@@ -170,8 +139,10 @@ impl PreprocessService {
             }
             self.metrics.cpu_wait.record(timing.queued);
             self.metrics.outcome(outcome, total);
-            if !self.send(tx, Ok(features)).await {
-                return;
+            // A full queue means the client is not reading: wait (backpressure), unless the
+            // server is stopping.
+            if let Err(e) = out.send(features).await {
+                return e.outcome(SERVICE);
             }
         }
     }
@@ -185,31 +156,16 @@ impl Preprocess for PreprocessService {
         &self,
         request: Request<Streaming<v1::PreprocessInput>>,
     ) -> Result<Response<Self::ProcessStream>, Status> {
-        let permit = match self.streams.clone().try_acquire_owned() {
-            Ok(p) => p,
-            Err(_) => {
-                self.metrics.streams_refused.inc();
-                return Err(PreprocessError::TooManyStreams { limit: self.max_streams }.into());
-            }
-        };
-        let active = self.metrics.streams_active.track();
+        let slot = self.slots.acquire().map_err(PreprocessError::from)?;
         self.metrics.streams_opened.inc();
         let inbound = request.into_inner();
-        let (tx, rx) = mpsc::channel(self.queue_depth);
         let stream_id = self.next_stream_id.fetch_add(1, Ordering::Relaxed);
         let span = tracing::info_span!("process", stream_id);
         let me = self.clone();
-        tokio::spawn(
-            async move {
-                // The permit and the gauge live as long as the stream, not the handler, and are
-                // released before the client can see the stream end (so it may open another).
-                me.run_stream(inbound, &tx).await;
-                drop(permit);
-                drop(active);
-                drop(tx);
-            }
-            .instrument(span),
-        );
-        Ok(Response::new(ReceiverStream::new(rx)))
+        // The slot lives as long as the stream, not the handler, and is released before the
+        // client can see the stream end (so it may open another).
+        Ok(Response::new(slot.serve(self.limits.response_buffer, self.shutdown.clone(), span, move |out| {
+            me.run_stream(inbound, out)
+        })))
     }
 }

@@ -4,6 +4,7 @@
 use std::time::{Duration, Instant};
 
 use capsule_proto::v1;
+use capsule_service::stream::InputOrder;
 use capsule_vision::{FrameOutcome, Pipeline, PipelineConfig, StageTimings};
 
 use crate::convert;
@@ -32,8 +33,8 @@ fn nanos(d: Duration) -> u64 {
 pub struct PreprocessSession {
     pipeline: Pipeline,
     max_pixels: u64,
-    /// Sequence and timestamp of the last frame that passed the ordering checks.
-    last: Option<(u64, u64)>,
+    /// The last frame that passed the ordering checks.
+    order: InputOrder,
     /// Sequence of the reference keyframe.
     reference: Option<u64>,
     /// Keyframes so far (the next keyframe's index).
@@ -46,7 +47,7 @@ impl PreprocessSession {
     pub fn new(config: PipelineConfig) -> Result<Self, String> {
         let max_pixels = u64::try_from(config.max_pixels).unwrap_or(u64::MAX);
         let pipeline = Pipeline::new(config).map_err(|e| e.to_string())?;
-        Ok(Self { pipeline, max_pixels, last: None, reference: None, keyframes: 0 })
+        Ok(Self { pipeline, max_pixels, order: InputOrder::default(), reference: None, keyframes: 0 })
     }
 
     /// Answers one frame: its features, or an in-band error. Never fails. `received` is when
@@ -65,27 +66,9 @@ impl PreprocessSession {
             features.latency = Some(v1::StageLatency { total_ns: nanos(received.elapsed()), ..Default::default() });
             (features, Outcome::Rejected(e.reason))
         };
-        if let Some((last_seq, last_ts)) = self.last {
-            if seq <= last_seq {
-                return reject(
-                    features,
-                    FrameError::precondition(
-                        "sequence",
-                        format!("sequence number does not increase (the previous frame was {last_seq})"),
-                    ),
-                );
-            }
-            if ts < last_ts {
-                return reject(
-                    features,
-                    FrameError::precondition(
-                        "timestamp",
-                        format!("timestamp {ts} ns goes backwards (the previous frame {last_seq} was at {last_ts} ns)"),
-                    ),
-                );
-            }
+        if let Err(e) = self.order.check(seq, ts) {
+            return reject(features, e);
         }
-        self.last = Some((seq, ts));
         let bytes = match convert::frame_bytes(frame, self.max_pixels) {
             Ok(b) => b,
             Err(e) => return reject(features, e),

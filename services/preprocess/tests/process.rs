@@ -226,7 +226,7 @@ async fn simulated_jpeg_frames_get_one_answer_each() {
     assert!(text.contains("preprocess_keyframes_total"), "{text}");
     assert!(text.contains("preprocess_decode_seconds_count 6"), "{text}");
     assert!(text.contains("preprocess_enhance_seconds_count 6"), "{text}");
-    assert!(text.contains("preprocess_frame_seconds{quantile=\"0.99\"}"), "{text}");
+    assert!(text.contains("preprocess_frame_seconds_bucket{le=\"+Inf\"}"), "{text}");
 
     // Reflection lists the service, so grpcurl and other clients can discover it.
     use tonic_reflection::pb::v1::ServerReflectionRequest;

@@ -3,7 +3,9 @@
 //! | module | owns |
 //! | --- | --- |
 //! | [`config`] | clap/env configuration, defaults as constants |
-//! | [`service`] | the tonic service: request validation, the one-training slot, progress streaming, registry listing and bundle download |
+//! | [`convert`] | wire <-> domain: `TrainRequest` -> validated `TrainConfig` and dataset path (under the data root); manifests and progress -> `ModelInfo`, `TrainProgress` |
+//! | [`error`] | [`TrainerError`] and its one `tonic::Status` mapping (training failures by kind) |
+//! | [`service`] | the tonic service: the one-training slot, progress streaming, registry listing and bundle download |
 //! | [`metrics`] | `trainer_*` counters |
 //!
 //! - `Train` validates the request (every hyperparameter, named in the message) and the dataset
@@ -19,6 +21,8 @@
 //!   `NOT_FOUND`, listing the known versions.
 
 pub mod config;
+pub mod convert;
+pub mod error;
 pub mod metrics;
 pub mod service;
 
@@ -29,6 +33,7 @@ use capsule_service::metrics::Registry;
 use capsule_service::{GrpcServer, ServerHandle, ServiceError};
 
 pub use config::Config;
+pub use error::TrainerError;
 pub use service::TrainerService;
 
 /// Starts the service (with health, reflection and metrics) and returns once it listens.

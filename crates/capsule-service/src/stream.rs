@@ -1,0 +1,484 @@
+//! The skeleton every streaming call shares (preprocess `Process`, magloc `Track`, fusion
+//! `Localize`): stream slots, the start message under a timeout, the response queue, the final
+//! status, the in-band error, the input-order check, and the one mapping of errors to statuses.
+//!
+//! | need | here |
+//! | --- | --- |
+//! | caps, buffers and the start timeout of a service's streams | [`StreamLimits`] |
+//! | a cap on concurrent streams counting refusals and streams in flight | [`StreamSlots`] -> [`StreamSlot`] |
+//! | run a stream's body in its own task; slot freed **before** the response stream closes | [`StreamSlot::serve`] with [`Responses`] |
+//! | the first message within a time limit | [`read_start`] |
+//! | the protocol errors every stream has | [`StreamError`] |
+//! | one place per service mapping its error enum to `tonic::Status` | [`ServiceCode`] |
+//! | a rejected frame or sample, answered in-band | [`Rejection`], [`InBand`] |
+//! | sequence numbers increase, timestamps never go back | [`InputOrder`] |
+//!
+//! Status codes (the same in every service; ARCHITECTURE.md has the table): a malformed message
+//! is `INVALID_ARGUMENT`; a message in the wrong place, a stream ending before its start, and a
+//! start that does not arrive within the start timeout are `FAILED_PRECONDITION` (the client
+//! broke the protocol's order; `DEADLINE_EXCEEDED` is left to the client's own deadline, and
+//! retry policies treat it as retryable, which a stream that never sends its start is not); too
+//! many streams is `RESOURCE_EXHAUSTED`; shutting down is `UNAVAILABLE`; a bug is `INTERNAL`.
+
+use std::future::Future;
+use std::marker::PhantomData;
+use std::sync::Arc;
+use std::time::Duration;
+
+use capsule_proto::v1;
+use tokio::sync::{OwnedSemaphorePermit, Semaphore, mpsc};
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Code, Status, Streaming};
+use tracing::Instrument as _;
+
+use crate::cpu::CpuError;
+use crate::metrics::{Counter, Gauge, GaugeGuard};
+use crate::shutdown::Shutdown;
+
+/// How long a stream's final status may wait for room in a full response queue.
+pub const FINAL_STATUS_WAIT: Duration = Duration::from_secs(1);
+/// Default time a stream may take to send its start message, milliseconds.
+pub const DEFAULT_START_TIMEOUT_MS: u64 = 10_000;
+
+/// How a service caps and buffers its streams (each service fills it from its own flags).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StreamLimits {
+    /// Streams allowed at once over the whole service; more get `RESOURCE_EXHAUSTED`.
+    pub max_streams: usize,
+    /// Responses computed but not yet sent, per stream (at least 1). When the queue is full the
+    /// stream stops reading, so HTTP/2 flow control slows the client.
+    pub response_buffer: usize,
+    /// Time the first message may take (streams that require a start message).
+    pub start_timeout: Duration,
+}
+
+impl Default for StreamLimits {
+    fn default() -> Self {
+        Self { max_streams: 16, response_buffer: 4, start_timeout: Duration::from_millis(DEFAULT_START_TIMEOUT_MS) }
+    }
+}
+
+/// Maps a service's error enum to its gRPC code: implement it once per service and convert
+/// with [`ServiceCode::to_status`] (the message is the error's `Display`).
+pub trait ServiceCode: std::fmt::Display {
+    /// The gRPC code of this error.
+    fn code(&self) -> Code;
+
+    /// The status sent to the client.
+    fn to_status(&self) -> Status {
+        Status::new(self.code(), self.to_string())
+    }
+}
+
+/// What ends any stream, whatever the service.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum StreamError {
+    /// A message is malformed at the protocol level, for example empty, or could not be read
+    /// (`INVALID_ARGUMENT`).
+    #[error("{0}")]
+    InvalidMessage(String),
+    /// A message arrived in the wrong place (before `start`, a second `start`, a config after a
+    /// frame), or the start never came: the stream ended, or the start timeout passed
+    /// (`FAILED_PRECONDITION`).
+    #[error("{0}")]
+    OutOfOrder(String),
+    /// Too many streams at once (`RESOURCE_EXHAUSTED`).
+    #[error("too many {what} at once (limit {limit}); retry later or use another replica")]
+    TooManyStreams {
+        /// "Track streams", "Localize sessions", ...
+        what: &'static str,
+        /// The configured cap.
+        limit: usize,
+    },
+    /// The server is shutting down (`UNAVAILABLE`).
+    #[error("{service} is shutting down; reconnect to another replica")]
+    ShuttingDown {
+        /// "the magnetic localizer", ...
+        service: &'static str,
+    },
+    /// A bug (`INTERNAL`).
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl StreamError {
+    /// The error for CPU-pool work that failed: the pool closing means shutdown, a panic is a
+    /// bug in `job` ("a fit", "processing a frame").
+    pub fn cpu(e: CpuError, service: &'static str, job: &str) -> Self {
+        match e {
+            CpuError::Closed => StreamError::ShuttingDown { service },
+            CpuError::Panicked(m) => StreamError::Internal(format!("{job} panicked: {m}")),
+        }
+    }
+}
+
+impl ServiceCode for StreamError {
+    fn code(&self) -> Code {
+        match self {
+            StreamError::InvalidMessage(_) => Code::InvalidArgument,
+            StreamError::OutOfOrder(_) => Code::FailedPrecondition,
+            StreamError::TooManyStreams { .. } => Code::ResourceExhausted,
+            StreamError::ShuttingDown { .. } => Code::Unavailable,
+            StreamError::Internal(_) => Code::Internal,
+        }
+    }
+}
+
+impl From<StreamError> for Status {
+    fn from(e: StreamError) -> Self {
+        e.to_status()
+    }
+}
+
+/// Reads the first message of a stream of `rpc` ("Track", "Localize") within `timeout`. The
+/// caller checks that it is the start.
+pub async fn read_start<M>(inbound: &mut Streaming<M>, timeout: Duration, rpc: &str) -> Result<M, StreamError> {
+    match tokio::time::timeout(timeout, inbound.message()).await {
+        Err(_) => Err(StreamError::OutOfOrder(format!(
+            "no start message within {} ms: the first message of a {rpc} stream must be `start`",
+            timeout.as_millis()
+        ))),
+        Ok(Err(status)) => {
+            Err(StreamError::InvalidMessage(format!("reading the start message failed: {}", status.message())))
+        }
+        Ok(Ok(None)) => Err(StreamError::OutOfOrder(format!(
+            "the stream ended before its start message: the first message of a {rpc} stream must be `start`"
+        ))),
+        Ok(Ok(Some(m))) => Ok(m),
+    }
+}
+
+/// The cap on a service's concurrent streams. Cheap to clone; clones share the cap.
+#[derive(Debug, Clone)]
+pub struct StreamSlots {
+    semaphore: Arc<Semaphore>,
+    limit: usize,
+    what: &'static str,
+    refused: Counter,
+    active: Gauge,
+}
+
+impl StreamSlots {
+    /// `limit` slots for `what` ("Track streams"); refusals count into `refused`, slots in use
+    /// into `active`.
+    pub fn new(what: &'static str, limit: usize, refused: Counter, active: Gauge) -> Self {
+        Self { semaphore: Arc::new(Semaphore::new(limit)), limit, what, refused, active }
+    }
+
+    /// A slot, or `TooManyStreams` (counted) when all are taken. Never waits.
+    pub fn acquire(&self) -> Result<StreamSlot, StreamError> {
+        match self.semaphore.clone().try_acquire_owned() {
+            Ok(permit) => Ok(StreamSlot { _permit: permit, _active: self.active.track() }),
+            Err(_) => {
+                self.refused.inc();
+                Err(StreamError::TooManyStreams { what: self.what, limit: self.limit })
+            }
+        }
+    }
+
+    /// The cap.
+    pub fn limit(&self) -> usize {
+        self.limit
+    }
+
+    /// Slots in use now.
+    pub fn in_use(&self) -> usize {
+        self.limit.saturating_sub(self.semaphore.available_permits())
+    }
+}
+
+/// One stream's place under the cap (and its count in the active gauge), until dropped.
+#[derive(Debug)]
+pub struct StreamSlot {
+    _permit: OwnedSemaphorePermit,
+    _active: GaugeGuard,
+}
+
+/// Why a response could not be sent.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SendError {
+    /// The client no longer reads the stream.
+    ClientGone,
+    /// The server is stopping; the stream should end with `ShuttingDown`.
+    ShuttingDown,
+}
+
+impl SendError {
+    /// How a stream of `service` ends after this: quietly when the client is gone, with
+    /// `ShuttingDown` when the server stops.
+    pub fn outcome(self, service: &'static str) -> Result<(), Status> {
+        match self {
+            SendError::ClientGone => Ok(()),
+            SendError::ShuttingDown => Err(StreamError::ShuttingDown { service }.into()),
+        }
+    }
+}
+
+/// The next message of a started stream of `service`: `Ok(None)` when the client closed its
+/// side; the client's own error as it came; `ShuttingDown` as soon as the server stops.
+pub async fn next_input<M>(
+    inbound: &mut Streaming<M>,
+    shutdown: &Shutdown,
+    service: &'static str,
+) -> Result<Option<M>, Status> {
+    tokio::select! {
+        biased;
+        () = shutdown.wait() => Err(StreamError::ShuttingDown { service }.into()),
+        m = inbound.message() => m.inspect_err(|status| tracing::debug!(%status, "stream input failed")),
+    }
+}
+
+/// The sending side of a stream's bounded response queue, given to the stream's body.
+#[derive(Debug)]
+pub struct Responses<T> {
+    tx: mpsc::Sender<Result<T, Status>>,
+    shutdown: Shutdown,
+}
+
+impl<T> Clone for Responses<T> {
+    fn clone(&self) -> Self {
+        Self { tx: self.tx.clone(), shutdown: self.shutdown.clone() }
+    }
+}
+
+impl<T> Responses<T> {
+    /// Sends one response, waiting while the queue is full (backpressure) unless the server
+    /// starts stopping meanwhile.
+    pub async fn send(&self, item: T) -> Result<(), SendError> {
+        tokio::select! {
+            biased;
+            () = self.shutdown.wait() => Err(SendError::ShuttingDown),
+            sent = self.tx.send(Ok(item)) => sent.map_err(|_| SendError::ClientGone),
+        }
+    }
+}
+
+impl StreamSlot {
+    /// Runs a stream: `body` gets the response queue (capacity `buffer`, at least 1) and runs in
+    /// its own task under `span`; when it returns, the slot is released, then its error (if
+    /// any) is sent as the final status (waiting at most [`FINAL_STATUS_WAIT`] for room), then
+    /// the stream closes. The slot is free before the client can see the end of the stream, so
+    /// it may open the next one at once. `body` must not hand its [`Responses`] to tasks that
+    /// outlive it.
+    pub fn serve<T, F, Fut>(
+        self,
+        buffer: usize,
+        shutdown: Shutdown,
+        span: tracing::Span,
+        body: F,
+    ) -> ReceiverStream<Result<T, Status>>
+    where
+        T: Send + 'static,
+        F: FnOnce(Responses<T>) -> Fut,
+        Fut: Future<Output = Result<(), Status>> + Send + 'static,
+    {
+        let (tx, rx) = mpsc::channel(buffer.max(1));
+        let run = body(Responses { tx: tx.clone(), shutdown });
+        tokio::spawn(
+            async move {
+                let result = run.await;
+                // This task's sender keeps the stream open until the slot is released.
+                drop(self);
+                if let Err(status) = result {
+                    let _ = tokio::time::timeout(FINAL_STATUS_WAIT, tx.send(Err(status))).await;
+                }
+                drop(tx);
+            }
+            .instrument(span),
+        );
+        ReceiverStream::new(rx)
+    }
+}
+
+/// What an in-band error names: a frame or a sample.
+pub trait Subject {
+    /// The word in messages: "frame 41: ...".
+    const NOUN: &'static str;
+}
+
+/// Frames (the preprocessing service's inputs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FrameInput;
+
+impl Subject for FrameInput {
+    const NOUN: &'static str = "frame";
+}
+
+/// Hall samples (the magnetic localizer's inputs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SampleInput;
+
+impl Subject for SampleInput {
+    const NOUN: &'static str = "sample";
+}
+
+/// Why one input was rejected, before it is located: answered in-band, the stream goes on.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Rejection<S> {
+    /// The in-band code.
+    pub code: v1::ErrorCode,
+    /// A short metric label (`decode`, `non_finite`, ...).
+    pub reason: &'static str,
+    /// What is wrong, without the sequence number (added by [`Rejection::in_band`]).
+    pub detail: String,
+    subject: PhantomData<S>,
+}
+
+impl<S: Subject> Rejection<S> {
+    /// A rejection with `code`.
+    pub fn new(code: v1::ErrorCode, reason: &'static str, detail: impl Into<String>) -> Self {
+        Self { code, reason, detail: detail.into(), subject: PhantomData }
+    }
+
+    /// An invalid input (`INVALID_ARGUMENT`).
+    pub fn invalid(reason: &'static str, detail: impl Into<String>) -> Self {
+        Self::new(v1::ErrorCode::InvalidArgument, reason, detail)
+    }
+
+    /// An input that does not fit the stream's state, e.g. out of order (`FAILED_PRECONDITION`).
+    pub fn precondition(reason: &'static str, detail: impl Into<String>) -> Self {
+        Self::new(v1::ErrorCode::FailedPrecondition, reason, detail)
+    }
+
+    /// An input over a limit (`RESOURCE_EXHAUSTED`).
+    pub fn limit(reason: &'static str, detail: impl Into<String>) -> Self {
+        Self::new(v1::ErrorCode::ResourceExhausted, reason, detail)
+    }
+
+    /// A bug (`INTERNAL`).
+    pub fn internal(detail: impl Into<String>) -> Self {
+        Self::new(v1::ErrorCode::Internal, "internal", detail)
+    }
+
+    /// The sentence naming the input: "frame 41: declared 640x480 ...".
+    pub fn message(&self, sequence: u64) -> String {
+        format!("{} {sequence}: {}", S::NOUN, self.detail)
+    }
+
+    /// The wire form, naming the input.
+    pub fn in_band(&self, sequence: u64) -> v1::InBandError {
+        v1::InBandError { code: self.code as i32, message: self.message(sequence), sequence }
+    }
+
+    /// Located at input `sequence` (at `timestamp_ns`).
+    pub fn at(&self, sequence: u64, timestamp_ns: u64) -> InBand {
+        InBand { code: self.code, reason: self.reason, message: self.message(sequence), sequence, timestamp_ns }
+    }
+}
+
+/// One rejected input (or an answer that could not be made), located: answered in-band, the
+/// stream goes on.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct InBand {
+    /// The in-band code.
+    pub code: v1::ErrorCode,
+    /// A short metric label (`frame`, `sample`, `no_initial_pose`, ...).
+    pub reason: &'static str,
+    /// The full sentence, naming the input ("frame 41: ...").
+    pub message: String,
+    /// The sequence number of the input.
+    pub sequence: u64,
+    /// Its timestamp, ns.
+    pub timestamp_ns: u64,
+}
+
+impl InBand {
+    /// The wire form.
+    pub fn to_proto(&self) -> v1::InBandError {
+        v1::InBandError { code: self.code as i32, message: self.message.clone(), sequence: self.sequence }
+    }
+}
+
+/// The order rule of a stream's inputs: sequence numbers strictly increase, timestamps never go
+/// back. A rejected input does not move the reference.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct InputOrder {
+    last: Option<(u64, u64)>,
+}
+
+impl InputOrder {
+    /// Accepts input `sequence` at `timestamp_ns`, or says why it is out of order
+    /// (`FAILED_PRECONDITION`, reasons `sequence` and `timestamp`).
+    pub fn check<S: Subject>(&mut self, sequence: u64, timestamp_ns: u64) -> Result<(), Rejection<S>> {
+        if let Some((last_seq, last_ts)) = self.last {
+            if sequence <= last_seq {
+                return Err(Rejection::precondition(
+                    "sequence",
+                    format!("sequence number does not increase (the previous {} was {last_seq})", S::NOUN),
+                ));
+            }
+            if timestamp_ns < last_ts {
+                return Err(Rejection::precondition(
+                    "timestamp",
+                    format!(
+                        "timestamp {timestamp_ns} ns goes backwards (the previous {} {last_seq} was at {last_ts} ns)",
+                        S::NOUN
+                    ),
+                ));
+            }
+        }
+        self.last = Some((sequence, timestamp_ns));
+        Ok(())
+    }
+
+    /// The last accepted input's sequence number.
+    pub fn last_sequence(&self) -> Option<u64> {
+        self.last.map(|(s, _)| s)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    #[test]
+    fn order_rejects_repeats_and_going_back() {
+        let mut order = InputOrder::default();
+        order.check::<FrameInput>(1, 100).unwrap();
+        let e = order.check::<FrameInput>(1, 200).unwrap_err();
+        assert_eq!((e.code, e.reason), (v1::ErrorCode::FailedPrecondition, "sequence"));
+        assert_eq!(e.message(1), "frame 1: sequence number does not increase (the previous frame was 1)");
+        let e = order.check::<FrameInput>(2, 50).unwrap_err();
+        assert_eq!(e.reason, "timestamp");
+        assert!(e.message(2).contains("timestamp 50 ns goes backwards"), "{}", e.message(2));
+        // Rejected inputs do not move the reference.
+        order.check::<FrameInput>(2, 100).unwrap();
+        assert_eq!(order.last_sequence(), Some(2));
+    }
+
+    #[test]
+    fn every_condition_has_one_code() {
+        let cases = [
+            (StreamError::InvalidMessage("x".into()), Code::InvalidArgument),
+            (StreamError::OutOfOrder("x".into()), Code::FailedPrecondition),
+            (StreamError::TooManyStreams { what: "Track streams", limit: 2 }, Code::ResourceExhausted),
+            (StreamError::ShuttingDown { service: "the magnetic localizer" }, Code::Unavailable),
+            (StreamError::Internal("x".into()), Code::Internal),
+        ];
+        for (e, code) in cases {
+            assert_eq!(Status::from(e).code(), code);
+        }
+        let e = StreamError::cpu(CpuError::Closed, "the fusion service", "a model step");
+        assert_eq!(e.to_string(), "the fusion service is shutting down; reconnect to another replica");
+    }
+
+    #[tokio::test]
+    async fn the_slot_is_free_before_the_stream_closes() {
+        let slots = StreamSlots::new("test streams", 1, Counter::default(), Gauge::default());
+        let slot = slots.acquire().unwrap();
+        assert!(matches!(slots.acquire(), Err(StreamError::TooManyStreams { limit: 1, .. })));
+        let mut stream = slot.serve(1, Shutdown::never(), tracing::Span::none(), |out: Responses<u32>| async move {
+            out.send(7).await.map_err(|_| Status::cancelled("gone"))?;
+            Err(StreamError::OutOfOrder("done".into()).into())
+        });
+        use tokio_stream::StreamExt as _;
+        assert_eq!(stream.next().await.unwrap().unwrap(), 7);
+        let last = stream.next().await.unwrap().unwrap_err();
+        assert_eq!(last.code(), Code::FailedPrecondition);
+        // Deterministic: the final status is sent only after the slot is released.
+        assert_eq!(slots.in_use(), 0);
+        assert!(stream.next().await.is_none());
+        slots.acquire().unwrap();
+    }
+}

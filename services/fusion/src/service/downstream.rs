@@ -1,0 +1,197 @@
+//! The downstream services (preprocess, magloc): clients on shared channels, and opening a
+//! session: its `start` read and checked, its `Process` and `Track` streams and its recording.
+
+use std::collections::VecDeque;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use capsule_model::Model;
+use capsule_proto::v1;
+use capsule_proto::v1::magnetic_localizer_client::MagneticLocalizerClient;
+use capsule_proto::v1::preprocess_client::PreprocessClient;
+use capsule_service::stream;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::transport::Channel;
+use tonic::{Status, Streaming};
+
+use super::{Counts, Event, FrameMeta, Inner, Opened, Out, Recording};
+use crate::config::Config;
+use crate::convert::{self, SessionSetup};
+use crate::engine::Engine;
+use crate::error::{FusionError, InBand};
+use crate::metrics::FusionMetrics;
+use crate::recorder::{self, RecordItem, Recorder};
+use crate::session::{self, SessionCore};
+
+/// The downstream services, as clients on shared (multiplexed, lazily connected) channels.
+#[derive(Debug, Clone)]
+pub struct Downstream {
+    /// `Preprocess` client.
+    pub preprocess: PreprocessClient<Channel>,
+    /// `MagneticLocalizer` client.
+    pub magloc: MagneticLocalizerClient<Channel>,
+    /// "the preprocessing service at URL", for messages.
+    pub preprocess_name: String,
+    /// "the magnetic localizer at URL", for messages.
+    pub magloc_name: String,
+    /// The channels under the two clients (for health checks).
+    pub preprocess_channel: Channel,
+    pub magloc_channel: Channel,
+}
+
+fn channel(url: &str, config: &Config) -> Result<Channel, String> {
+    let keepalive = Duration::from_millis(config.keepalive_ms.max(1));
+    Ok(tonic::transport::Endpoint::from_shared(url.to_string())
+        .map_err(|e| format!("{url}: {e}"))?
+        .connect_timeout(Duration::from_millis(config.connect_timeout_ms.max(1)))
+        .tcp_nodelay(true)
+        .http2_keep_alive_interval(keepalive)
+        .keep_alive_timeout(keepalive)
+        .keep_alive_while_idle(true)
+        .connect_lazy())
+}
+
+impl Downstream {
+    /// Clients for the configured addresses (connected on first use).
+    pub fn new(config: &Config) -> Result<Self, String> {
+        let max = config.server.max_message_bytes;
+        let preprocess_channel = channel(&config.preprocess_addr, config)?;
+        let magloc_channel = channel(&config.magloc_addr, config)?;
+        Ok(Self {
+            preprocess: PreprocessClient::new(preprocess_channel.clone())
+                .max_decoding_message_size(max)
+                .max_encoding_message_size(max),
+            magloc: MagneticLocalizerClient::new(magloc_channel.clone())
+                .max_decoding_message_size(max)
+                .max_encoding_message_size(max),
+            preprocess_name: format!("the preprocessing service at {}", config.preprocess_addr),
+            magloc_name: format!("the magnetic localizer at {}", config.magloc_addr),
+            preprocess_channel,
+            magloc_channel,
+        })
+    }
+}
+
+fn open_error(name: &str, what: &str, status: &Status) -> FusionError {
+    match status.code() {
+        tonic::Code::InvalidArgument => FusionError::InvalidStart(format!(
+            "invalid start: {name} refused the session's {what}: {}",
+            status.message()
+        )),
+        tonic::Code::ResourceExhausted => {
+            FusionError::Exhausted(format!("{name} has no room for another session: {}", status.message()))
+        }
+        tonic::Code::Unavailable | tonic::Code::Unknown | tonic::Code::Cancelled | tonic::Code::DeadlineExceeded => {
+            FusionError::Unavailable(format!("{name} cannot be reached: {}", status.message()))
+        }
+        _ => FusionError::downstream(name, "refused the session", status),
+    }
+}
+
+impl Inner {
+    /// Reads and validates the `start`, then opens the downstream streams and the recording.
+    pub(super) async fn open(&self, inbound: &mut Streaming<v1::SessionInput>) -> Result<Opened, FusionError> {
+        let timeout = self.config.start_timeout();
+        let first = stream::read_start(inbound, timeout, "Localize").await?;
+        let start = match first.input {
+            Some(v1::session_input::Input::Start(s)) => s,
+            Some(v1::session_input::Input::Frame(f)) => {
+                return Err(FusionError::out_of_order(format!(
+                    "frame {} came before `start`: the first message of a Localize stream must be `start`",
+                    f.sequence
+                )));
+            }
+            Some(v1::session_input::Input::HallSample(s)) => {
+                return Err(FusionError::out_of_order(format!(
+                    "hall sample {} came before `start`: the first message of a Localize stream must be `start`",
+                    s.sequence
+                )));
+            }
+            Some(v1::session_input::Input::End(_)) => {
+                return Err(FusionError::out_of_order(
+                    "`end` came before `start`: the first message of a Localize stream must be `start`".into(),
+                ));
+            }
+            None => {
+                return Err(FusionError::invalid_message(
+                    "the first message is empty: the first message of a Localize stream must be `start`".into(),
+                ));
+            }
+        };
+        let setup =
+            convert::setup_from_start(&start).map_err(|m| FusionError::InvalidStart(format!("invalid start: {m}")))?;
+        let model = self
+            .models
+            .get(&setup.model_version)
+            .map_err(|m| FusionError::InvalidStart(format!("invalid start: {m}")))?
+            .clone();
+        let pre_config = preprocess_config_for(&model);
+        let d = &self.downstream;
+        let (pre_tx, pre_req) = mpsc::channel(self.config.frame_queue);
+        pre_tx
+            .try_send(v1::PreprocessInput { input: Some(v1::preprocess_input::Input::Config(pre_config)) })
+            .map_err(|_| FusionError::internal("the frame queue has no room for the config".into()))?;
+        let mut preprocess = d.preprocess.clone();
+        let open_pre = async move { preprocess.process(ReceiverStream::new(pre_req)).await };
+        let mag_channel = match &setup.track_start {
+            Some(track) => {
+                let (tx, rx) = mpsc::channel(self.config.sample_queue);
+                tx.try_send(v1::TrackInput { input: Some(v1::track_input::Input::Start(track.clone())) })
+                    .map_err(|_| FusionError::internal("the sample queue has no room for the start".into()))?;
+                Some((tx, rx))
+            }
+            None => None,
+        };
+        let (mag_tx, mag_req) = match mag_channel {
+            Some((tx, rx)) => (Some(tx), Some(rx)),
+            None => (None, None),
+        };
+        let mut magloc = d.magloc.clone();
+        let open_mag = async move {
+            match mag_req {
+                Some(rx) => Some(magloc.track(ReceiverStream::new(rx)).await),
+                None => None,
+            }
+        };
+        // Connecting is bounded by the channels' connect timeout; the calls themselves by the
+        // downstream's own start handling.
+        let limit = Duration::from_millis(self.config.connect_timeout_ms.max(1)) + timeout;
+        let opened = tokio::time::timeout(limit, async { tokio::join!(open_pre, open_mag) }).await;
+        let (pre, mag) = opened.map_err(|_| {
+            FusionError::Unavailable(format!(
+                "{} or {} did not open the session's streams within {} ms",
+                d.preprocess_name,
+                d.magloc_name,
+                limit.as_millis()
+            ))
+        })?;
+        let pre_rx = pre.map_err(|s| open_error(&d.preprocess_name, "preprocessing config", &s))?.into_inner();
+        let mag = match (mag, mag_tx) {
+            (Some(r), Some(tx)) => Some((
+                tx,
+                r.map_err(|s| open_error(&d.magloc_name, "sensor layout, coils or magnet", &s))?.into_inner(),
+            )),
+            _ => None,
+        };
+        let recording = if setup.record {
+            let header = recorder::header(&start, model.version());
+            let flush = Duration::from_millis(self.config.record_flush_ms);
+            let recorder = Recorder::start(
+                self.config.data_dir.clone(),
+                setup.session_id.clone(),
+                header,
+                self.config.record_queue,
+                flush,
+            )
+            .await
+            .map_err(|m| FusionError::Precondition(format!("cannot record the session: {m}")))?;
+            tracing::info!(path = %recorder.path().display(), "recording");
+            Some(Recording { recorder: Arc::new(recorder), failed: Arc::new(AtomicBool::new(false)) })
+        } else {
+            None
+        };
+        Ok(Opened { setup: Arc::new(setup), model, pre_tx, pre_rx, mag, recording })
+    }
+}

@@ -1,0 +1,246 @@
+//! The joiner: both downstream result streams joined by timestamp; keyframe steps on the
+//! batcher; estimates to the client and the recording.
+
+use std::collections::VecDeque;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use capsule_model::Model;
+use capsule_proto::v1;
+use capsule_proto::v1::magnetic_localizer_client::MagneticLocalizerClient;
+use capsule_proto::v1::preprocess_client::PreprocessClient;
+use capsule_service::stream;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::transport::Channel;
+use tonic::{Status, Streaming};
+
+use super::{Counts, Event, FrameMeta, Inner, Opened, Out, Recording};
+use crate::config::Config;
+use crate::convert::{self, SessionSetup};
+use crate::engine::Engine;
+use crate::error::{FusionError, InBand};
+use crate::metrics::FusionMetrics;
+use crate::recorder::{self, RecordItem, Recorder};
+use crate::session::{self, SessionCore};
+
+async fn next_magnetic(stream: &mut Option<Streaming<v1::MagneticPose>>) -> Result<Option<v1::MagneticPose>, Status> {
+    match stream {
+        Some(s) => s.message().await,
+        None => std::future::pending().await,
+    }
+}
+
+pub(super) struct Joiner {
+    pub(super) core: SessionCore,
+    pub(super) pre: Streaming<v1::FrameFeatures>,
+    pub(super) mag: Option<Streaming<v1::MagneticPose>>,
+    pub(super) out: Out,
+    pub(super) engine: Engine,
+    pub(super) recording: Option<Recording>,
+    pub(super) counts: Arc<Counts>,
+    pub(super) metrics: FusionMetrics,
+    pub(super) every_frame: bool,
+    pub(super) names: (String, String),
+    /// Capacity of the local queue of reader events.
+    pub(super) queue_cap: usize,
+    /// Longest wait for the first valid fit.
+    pub(super) magnetic_timeout: Duration,
+    /// Whether the preprocessing service closed its stream after answering every frame.
+    pub(super) pre_done: bool,
+}
+
+impl Joiner {
+    async fn send(&mut self, mut estimate: v1::PoseEstimate, received: Option<Instant>) -> Result<(), FusionError> {
+        if let (Some(l), Some(r)) = (estimate.latency.as_mut(), received) {
+            l.total_ns = u64::try_from(r.elapsed().as_nanos()).unwrap_or(u64::MAX);
+        }
+        self.metrics.estimate(&estimate);
+        if let Some(r) = &self.recording {
+            let (seq, ts) = (estimate.sequence, estimate.timestamp_ns);
+            if let Some(e) = r.record(RecordItem::Estimate(Box::new(estimate.clone())), seq, ts).await {
+                self.metrics.recording_errors.inc();
+                self.metrics.in_band(e.reason);
+                let _ = self.out.send(session::error_estimate(&e, self.core.model_version())).await;
+            }
+        }
+        Ok(self.out.send(estimate).await?)
+    }
+
+    /// Whether the client's input is over and the preprocessing service answered every frame.
+    fn all_frames_answered(&self) -> bool {
+        self.counts.input_closed.load(Ordering::Relaxed)
+            && self.counts.frames_answered.load(Ordering::Relaxed)
+                >= self.counts.frames_forwarded.load(Ordering::Relaxed)
+    }
+
+    async fn emit_error(&mut self, e: InBand) -> Result<(), FusionError> {
+        self.metrics.in_band(e.reason);
+        let estimate = session::error_estimate(&e, self.core.model_version());
+        self.send(estimate, None).await
+    }
+
+    async fn on_magnetic(&mut self, m: Result<Option<v1::MagneticPose>, Status>) -> Result<(), FusionError> {
+        let pose = match m {
+            Ok(Some(p)) => p,
+            Ok(None) => {
+                if self.counts.input_closed.load(Ordering::Relaxed)
+                    && self.counts.samples_answered.load(Ordering::Relaxed)
+                        >= self.counts.samples_forwarded.load(Ordering::Relaxed)
+                {
+                    self.mag = None;
+                    return Ok(());
+                }
+                return Err(FusionError::Unavailable(format!(
+                    "{} ended the session's Track stream unexpectedly",
+                    self.names.1
+                )));
+            }
+            Err(status) => return Err(FusionError::downstream(&self.names.1, "failed mid-session", &status)),
+        };
+        self.counts.samples_answered.fetch_add(1, Ordering::Relaxed);
+        self.metrics.samples_in_flight.add(-1);
+        if let Some(e) = self.core.on_magnetic(pose) {
+            self.emit_error(e).await?;
+        }
+        if let Some(step) = self.core.begin_flush() {
+            let done = self.engine.run(step).await?;
+            if let Some(why) = self.core.end_flush(done) {
+                tracing::warn!(error = %why, "applying waiting magnetic poses failed");
+            }
+        }
+        Ok(())
+    }
+
+    async fn on_features(&mut self, meta: FrameMeta, features: v1::FrameFeatures) -> Result<(), FusionError> {
+        self.counts.frames_answered.fetch_add(1, Ordering::Relaxed);
+        self.metrics.frames_in_flight.add(-1);
+        if features.sequence != meta.sequence {
+            return Err(FusionError::internal(format!(
+                "{} answered frame {} where frame {} was expected",
+                self.names.0, features.sequence, meta.sequence
+            )));
+        }
+        if let Some(err) = &features.error {
+            let e = InBand {
+                code: v1::ErrorCode::try_from(err.code).unwrap_or(v1::ErrorCode::InvalidArgument),
+                reason: "frame",
+                message: err.message.clone(),
+                sequence: features.sequence,
+                timestamp_ns: features.timestamp_ns,
+            };
+            return self.emit_error(e).await;
+        }
+        if !features.is_keyframe {
+            if self.every_frame
+                && let Some(e) = self.core.held(&features)
+            {
+                return self.send(e, Some(meta.received)).await;
+            }
+            return Ok(());
+        }
+        // Every sample forwarded before this frame is answered before its step.
+        while self.mag.is_some() && self.counts.samples_answered.load(Ordering::Relaxed) < meta.samples_before {
+            let m = next_magnetic(&mut self.mag).await;
+            self.on_magnetic(m).await?;
+        }
+        // The session starts at the first valid fit: it usually follows the first frame by a
+        // millisecond, so wait for it (bounded).
+        let deadline = tokio::time::Instant::now() + self.magnetic_timeout;
+        while self.mag.is_some() && self.core.waiting_for_first_fit() {
+            match tokio::time::timeout_at(deadline, next_magnetic(&mut self.mag)).await {
+                Ok(m) => self.on_magnetic(m).await?,
+                Err(_) => break,
+            }
+        }
+        let mut work = self.core.begin_keyframe(&features);
+        let done = match work.step.take() {
+            Some(step) => Some(self.engine.run(step).await?),
+            None => None,
+        };
+        match self.core.end_keyframe(work, done) {
+            Ok(estimate) => self.send(estimate, Some(meta.received)).await,
+            Err(e) => self.emit_error(e).await,
+        }
+    }
+
+    pub(super) async fn run(mut self, mut events: mpsc::Receiver<Event>) -> Result<(), FusionError> {
+        let mut queue: VecDeque<Event> = VecDeque::new();
+        let mut events_closed = false;
+        loop {
+            while matches!(queue.front(), Some(Event::Error(_))) {
+                if let Some(Event::Error(e)) = queue.pop_front() {
+                    self.emit_error(e).await?;
+                }
+            }
+            if events_closed && queue.is_empty() {
+                return self.drain().await;
+            }
+            let has_room = queue.len() < self.queue_cap;
+            tokio::select! {
+                m = next_magnetic(&mut self.mag), if self.mag.is_some() => self.on_magnetic(m).await?,
+                e = events.recv(), if !events_closed && has_room => match e {
+                    Some(e) => queue.push_back(e),
+                    None => events_closed = true,
+                },
+                f = self.pre.message(), if !self.pre_done => {
+                    let features = match f {
+                        Ok(Some(f)) => f,
+                        Ok(None) => {
+                            if self.all_frames_answered() {
+                                // The input is over and every frame answered; reader events
+                                // (in-band errors) may still be queued.
+                                self.pre_done = true;
+                                continue;
+                            }
+                            return Err(FusionError::Unavailable(format!(
+                                "{} ended the session's Process stream unexpectedly", self.names.0
+                            )));
+                        }
+                        Err(status) => {
+                            return Err(FusionError::downstream(&self.names.0, "failed mid-session", &status));
+                        }
+                    };
+                    let meta = match queue.pop_front() {
+                        Some(Event::Frame(m)) => m,
+                        // The reader queues a frame's record before forwarding the frame, so
+                        // it is in the channel (after any errors before it).
+                        _ => loop {
+                            match events.try_recv() {
+                                Ok(Event::Error(e)) => self.emit_error(e).await?,
+                                Ok(Event::Frame(m)) => break m,
+                                Err(_) => {
+                                    return Err(FusionError::internal(format!(
+                                        "{} answered frame {} that was not sent", self.names.0, features.sequence
+                                    )));
+                                }
+                            }
+                        },
+                    };
+                    self.on_features(meta, features).await?;
+                }
+                else => return Err(FusionError::internal("the session's joiner has nothing left to wait for".into())),
+            }
+        }
+    }
+
+    /// The client's input is over and every frame answered: the remaining magnetic answers,
+    /// then the end of both downstream streams.
+    async fn drain(&mut self) -> Result<(), FusionError> {
+        while self.mag.is_some() {
+            let m = next_magnetic(&mut self.mag).await;
+            self.on_magnetic(m).await?;
+        }
+        if self.pre_done {
+            return Ok(());
+        }
+        match self.pre.message().await {
+            Ok(None) => Ok(()),
+            Ok(Some(f)) => {
+                Err(FusionError::internal(format!("{} answered frame {} that was not sent", self.names.0, f.sequence)))
+            }
+            Err(status) => Err(FusionError::downstream(&self.names.0, "failed at the end of the session", &status)),
+        }
+    }
+}

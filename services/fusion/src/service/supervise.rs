@@ -1,0 +1,145 @@
+//! Supervision of a session: the reader and the joiner run together, the first to fail ends
+//! the session; then the downstream streams close, the recording finishes, and the outcome is
+//! counted.
+
+use std::collections::VecDeque;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use capsule_model::Model;
+use capsule_proto::v1;
+use capsule_proto::v1::magnetic_localizer_client::MagneticLocalizerClient;
+use capsule_proto::v1::preprocess_client::PreprocessClient;
+use capsule_service::stream;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::transport::Channel;
+use tonic::{Status, Streaming};
+
+use super::{Counts, Event, FrameMeta, Inner, Opened, Out, Recording};
+use crate::config::Config;
+use crate::convert::{self, SessionSetup};
+use crate::engine::Engine;
+use crate::error::{FusionError, InBand};
+use crate::metrics::FusionMetrics;
+use crate::recorder::{self, RecordItem, Recorder};
+use crate::session::{self, SessionCore};
+use super::joiner::Joiner;
+use super::reader::{Reader, ReaderEnd};
+
+/// How long a session whose downstream request stream closed waits for the downstream's own
+/// error before reporting a generic one.
+const DOWNSTREAM_ERROR_WAIT: Duration = Duration::from_secs(1);
+
+impl Inner {
+    /// Runs a started session to its end; the error, if any, is its final status.
+    pub(super) async fn run_session(
+        self: Arc<Self>,
+        opened: Opened,
+        inbound: Streaming<v1::SessionInput>,
+        out: Out,
+    ) -> Result<(), Status> {
+        let Opened { setup, model, pre_tx, pre_rx, mag, recording } = opened;
+        let counts = Arc::new(Counts::default());
+        let queue_cap = self.config.frame_queue + 4;
+        let (events_tx, events_rx) = mpsc::channel(queue_cap);
+        let (mag_tx, mag_rx) = match mag {
+            Some((tx, rx)) => (Some(tx), Some(rx)),
+            None => (None, None),
+        };
+        let reader = Reader {
+            setup: setup.clone(),
+            pre_tx,
+            mag_tx,
+            events: events_tx,
+            recording: recording.clone(),
+            counts: counts.clone(),
+            metrics: self.metrics.clone(),
+        };
+        let core = SessionCore::new(
+            model,
+            setup.clone(),
+            Duration::from_millis(self.config.magnetic_timeout_ms),
+            self.config.max_pending_magnetic,
+        );
+        let joiner = Joiner {
+            core,
+            pre: pre_rx,
+            mag: mag_rx,
+            out,
+            engine: self.engine.clone(),
+            recording: recording.clone(),
+            counts: counts.clone(),
+            metrics: self.metrics.clone(),
+            every_frame: self.config.estimate_every_frame,
+            names: (self.downstream.preprocess_name.clone(), self.downstream.magloc_name.clone()),
+            queue_cap,
+            magnetic_timeout: Duration::from_millis(self.config.magnetic_timeout_ms),
+            pre_done: false,
+        };
+        let mut reader = Box::pin(reader.run(inbound));
+        let mut joiner = Box::pin(joiner.run(events_rx));
+        let shutdown = self.shutdown.clone();
+        let result = tokio::select! {
+            biased;
+            () = shutdown.wait() => Err(FusionError::shutting_down()),
+            r = &mut reader => match r {
+                Ok(ReaderEnd::Finished) => tokio::select! {
+                    biased;
+                    () = shutdown.wait() => Err(FusionError::shutting_down()),
+                    j = &mut joiner => j,
+                },
+                Ok(ReaderEnd::DownstreamClosed) => match tokio::time::timeout(DOWNSTREAM_ERROR_WAIT, &mut joiner).await {
+                    Ok(Err(e)) => Err(e),
+                    _ => Err(FusionError::Unavailable(format!(
+                        "{} or {} closed the session's stream",
+                        self.downstream.preprocess_name, self.downstream.magloc_name
+                    ))),
+                },
+                Err(e) => Err(e),
+            },
+            j = &mut joiner => j,
+        };
+        // Dropping both closes the downstream streams.
+        drop(reader);
+        drop(joiner);
+        let unanswered = |f: &AtomicU64, a: &AtomicU64| {
+            i64::try_from(f.load(Ordering::Relaxed).saturating_sub(a.load(Ordering::Relaxed))).unwrap_or(0)
+        };
+        self.metrics.frames_in_flight.add(-unanswered(&counts.frames_forwarded, &counts.frames_answered));
+        self.metrics.samples_in_flight.add(-unanswered(&counts.samples_forwarded, &counts.samples_answered));
+        if let Some(r) = recording
+            && let Ok(recorder) = Arc::try_unwrap(r.recorder)
+        {
+            let path = recorder.path().display().to_string();
+            match recorder.finish().await {
+                Ok(n) => tracing::info!(%path, messages = n, "recording finished"),
+                Err(e) => {
+                    self.metrics.recording_errors.inc();
+                    tracing::warn!(%path, error = %e, "recording failed");
+                }
+            }
+        }
+        // The skeleton frees the slot before the client can see the stream end, so it may open
+        // another.
+        match result {
+            Ok(()) => {
+                self.metrics.ended(None);
+                tracing::info!("session ended");
+                Ok(())
+            }
+            Err(FusionError::ClientGone) => {
+                self.metrics.ended(Some(tonic::Code::Cancelled));
+                tracing::info!("session ended: the client went away");
+                Ok(())
+            }
+            Err(e) => {
+                let status = Status::from(e);
+                self.metrics.ended(Some(status.code()));
+                tracing::info!(code = ?status.code(), message = status.message(), "session ended");
+                Err(status)
+            }
+        }
+    }
+}
