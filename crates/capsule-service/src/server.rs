@@ -107,8 +107,7 @@ impl GrpcServer {
                 .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         };
         let reflection_v1 = reflection().build_v1().map_err(|e| ServiceError::Reflection(e.to_string()))?;
-        let reflection_v1alpha =
-            reflection().build_v1alpha().map_err(|e| ServiceError::Reflection(e.to_string()))?;
+        let reflection_v1alpha = reflection().build_v1alpha().map_err(|e| ServiceError::Reflection(e.to_string()))?;
         routes.add_service(health_service);
         routes.add_service(reflection_v1);
         routes.add_service(reflection_v1alpha);

@@ -32,30 +32,25 @@ mod supervise;
 
 pub use downstream::Downstream;
 
-use std::collections::VecDeque;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use capsule_model::Model;
 use capsule_proto::v1;
 use capsule_proto::v1::fusion_server::Fusion;
-use capsule_proto::v1::magnetic_localizer_client::MagneticLocalizerClient;
-use capsule_proto::v1::preprocess_client::PreprocessClient;
 use capsule_service::Shutdown;
-use capsule_service::stream::{self, Responses, StreamSlots};
+use capsule_service::stream::{Responses, StreamSlots};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
-use tonic::transport::Channel;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::config::Config;
-use crate::convert::{self, SessionSetup};
+use crate::convert::SessionSetup;
 use crate::engine::{Engine, Models};
 use crate::error::{FusionError, InBand};
 use crate::metrics::FusionMetrics;
-use crate::recorder::{self, RecordItem, Recorder};
-use crate::session::{self, SessionCore};
+use crate::recorder::{RecordItem, Recorder};
 
 type Out = Responses<v1::PoseEstimate>;
 
@@ -181,7 +176,6 @@ struct Opened {
     mag: Option<(mpsc::Sender<v1::TrackInput>, Streaming<v1::MagneticPose>)>,
     recording: Option<Recording>,
 }
-
 
 #[tonic::async_trait]
 impl Fusion for FusionService {

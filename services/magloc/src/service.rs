@@ -67,10 +67,10 @@ async fn read_start(
             s.sequence
         ))
         .into()),
-        None => Err(StreamError::InvalidMessage(
-            "the first message of a Track stream is empty; it must be `start`".into(),
-        )
-        .into()),
+        None => {
+            Err(StreamError::InvalidMessage("the first message of a Track stream is empty; it must be `start`".into())
+                .into())
+        }
     }
 }
 
@@ -97,8 +97,9 @@ impl MaglocService {
                     .into());
                 }
                 Some(v1::TrackInput { input: None }) => {
-                    return Err(StreamError::InvalidMessage(format!("message {received} is empty: expected a sample"))
-                        .into());
+                    return Err(
+                        StreamError::InvalidMessage(format!("message {received} is empty: expected a sample")).into()
+                    );
                 }
             };
             self.metrics.samples.inc();

@@ -72,7 +72,14 @@ impl TrackSession {
         let config =
             convert::localizer_config(start.magnet.as_ref(), start.options.as_ref(), defaults).map_err(invalid)?;
         let localizer = Localizer::new(config).map_err(|e| invalid(e.to_string()))?;
-        Ok(Self { coils, coil_names, differentiate, stream, tracker: Tracker::new(localizer), order: InputOrder::default() })
+        Ok(Self {
+            coils,
+            coil_names,
+            differentiate,
+            stream,
+            tracker: Tracker::new(localizer),
+            order: InputOrder::default(),
+        })
     }
 
     /// Answers one sample: a fit, or a REJECTED pose with an in-band error. Never fails.

@@ -17,7 +17,6 @@ use crate::error::{PreprocessError, SERVICE};
 use crate::metrics::PreprocessMetrics;
 use crate::session::PreprocessSession;
 
-
 /// The service state shared by every call.
 #[derive(Debug, Clone)]
 pub struct PreprocessService {
@@ -164,8 +163,10 @@ impl Preprocess for PreprocessService {
         let me = self.clone();
         // The slot lives as long as the stream, not the handler, and is released before the
         // client can see the stream end (so it may open another).
-        Ok(Response::new(slot.serve(self.limits.response_buffer, self.shutdown.clone(), span, move |out| {
-            me.run_stream(inbound, out)
-        })))
+        Ok(Response::new(
+            slot.serve(self.limits.response_buffer, self.shutdown.clone(), span, move |out| {
+                me.run_stream(inbound, out)
+            }),
+        ))
     }
 }

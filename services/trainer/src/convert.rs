@@ -32,7 +32,10 @@ pub fn resolve_dataset(root: &Path, dataset_dir: &str) -> Result<PathBuf, Traine
     })?;
     let joined = if requested.is_absolute() { requested.to_path_buf() } else { root.join(requested) };
     let path = joined.canonicalize().map_err(|e| {
-        TrainerError::InvalidRequest(format!("dataset_dir {dataset_dir:?} ({}) cannot be opened: {e}", joined.display()))
+        TrainerError::InvalidRequest(format!(
+            "dataset_dir {dataset_dir:?} ({}) cannot be opened: {e}",
+            joined.display()
+        ))
     })?;
     if !path.starts_with(&root) {
         return Err(TrainerError::InvalidRequest(format!(
@@ -93,7 +96,6 @@ pub fn epoch_to_wire(e: &capsule_train::EpochReport) -> v1::TrainProgress {
         })),
     }
 }
-
 
 /// A finished training's bundle on the wire.
 pub fn finished_to_wire(manifest: &Manifest, dir: &Path) -> v1::TrainProgress {

@@ -93,10 +93,7 @@ impl TrainerService {
         let dataset = convert::resolve_dataset(&self.data_root, &req.dataset_dir)?;
         let config = convert::train_config(&req)?;
         std::fs::create_dir_all(&self.registry).map_err(|e| {
-            TrainerError::Precondition(format!(
-                "the model registry {} cannot be created: {e}",
-                self.registry.display()
-            ))
+            TrainerError::Precondition(format!("the model registry {} cannot be created: {e}", self.registry.display()))
         })?;
         let cancel = Arc::new(AtomicBool::new(false));
         {
@@ -225,10 +222,7 @@ impl Trainer for TrainerService {
                 if version.is_empty() {
                     TrainerError::NotFound(format!("the registry {} holds no model", dir.display()))
                 } else {
-                    TrainerError::NotFound(format!(
-                        "no model {version:?} in the registry; known: {}",
-                        known.join(", ")
-                    ))
+                    TrainerError::NotFound(format!("no model {version:?} in the registry; known: {}", known.join(", ")))
                 }
             })
         })

@@ -1,12 +1,10 @@
 //! The downstream services (preprocess, magloc): clients on shared channels, and opening a
 //! session: its `start` read and checked, its `Process` and `Track` streams and its recording.
 
-use std::collections::VecDeque;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::time::{Duration, Instant};
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
 
-use capsule_model::Model;
 use capsule_proto::v1;
 use capsule_proto::v1::magnetic_localizer_client::MagneticLocalizerClient;
 use capsule_proto::v1::preprocess_client::PreprocessClient;
@@ -16,14 +14,11 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::Channel;
 use tonic::{Status, Streaming};
 
-use super::{Counts, Event, FrameMeta, Inner, Opened, Out, Recording};
+use super::{Inner, Opened, Recording, preprocess_config_for};
 use crate::config::Config;
-use crate::convert::{self, SessionSetup};
-use crate::engine::Engine;
-use crate::error::{FusionError, InBand};
-use crate::metrics::FusionMetrics;
-use crate::recorder::{self, RecordItem, Recorder};
-use crate::session::{self, SessionCore};
+use crate::convert;
+use crate::error::FusionError;
+use crate::recorder::{self, Recorder};
 
 /// The downstream services, as clients on shared (multiplexed, lazily connected) channels.
 #[derive(Debug, Clone)]

@@ -3,26 +3,18 @@
 
 use std::collections::VecDeque;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
-use capsule_model::Model;
 use capsule_proto::v1;
-use capsule_proto::v1::magnetic_localizer_client::MagneticLocalizerClient;
-use capsule_proto::v1::preprocess_client::PreprocessClient;
-use capsule_service::stream;
 use tokio::sync::mpsc;
-use tokio_stream::wrappers::ReceiverStream;
-use tonic::transport::Channel;
 use tonic::{Status, Streaming};
 
-use super::{Counts, Event, FrameMeta, Inner, Opened, Out, Recording};
-use crate::config::Config;
-use crate::convert::{self, SessionSetup};
+use super::{Counts, Event, FrameMeta, Out, Recording};
 use crate::engine::Engine;
 use crate::error::{FusionError, InBand};
 use crate::metrics::FusionMetrics;
-use crate::recorder::{self, RecordItem, Recorder};
+use crate::recorder::RecordItem;
 use crate::session::{self, SessionCore};
 
 async fn next_magnetic(stream: &mut Option<Streaming<v1::MagneticPose>>) -> Result<Option<v1::MagneticPose>, Status> {

@@ -1,29 +1,19 @@
 //! The reader: the client's messages in order, frames to the preprocessing service and samples
 //! to the magnetic localizer (both to the recording), events for the joiner.
 
-use std::collections::VecDeque;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::time::{Duration, Instant};
+use std::sync::atomic::Ordering;
+use std::time::Instant;
 
-use capsule_model::Model;
 use capsule_proto::v1;
-use capsule_proto::v1::magnetic_localizer_client::MagneticLocalizerClient;
-use capsule_proto::v1::preprocess_client::PreprocessClient;
-use capsule_service::stream;
 use tokio::sync::mpsc;
-use tokio_stream::wrappers::ReceiverStream;
-use tonic::transport::Channel;
-use tonic::{Status, Streaming};
+use tonic::Streaming;
 
-use super::{Counts, Event, FrameMeta, Inner, Opened, Out, Recording};
-use crate::config::Config;
-use crate::convert::{self, SessionSetup};
-use crate::engine::Engine;
+use super::{Counts, Event, FrameMeta, Recording};
+use crate::convert::SessionSetup;
 use crate::error::{FusionError, InBand};
 use crate::metrics::FusionMetrics;
-use crate::recorder::{self, RecordItem, Recorder};
-use crate::session::{self, SessionCore};
+use crate::recorder::RecordItem;
 
 /// How the reader ended without a protocol error.
 #[derive(Debug, PartialEq)]

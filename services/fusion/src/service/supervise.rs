@@ -2,31 +2,19 @@
 //! the session; then the downstream streams close, the recording finishes, and the outcome is
 //! counted.
 
-use std::collections::VecDeque;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::time::{Duration, Instant};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
 
-use capsule_model::Model;
 use capsule_proto::v1;
-use capsule_proto::v1::magnetic_localizer_client::MagneticLocalizerClient;
-use capsule_proto::v1::preprocess_client::PreprocessClient;
-use capsule_service::stream;
 use tokio::sync::mpsc;
-use tokio_stream::wrappers::ReceiverStream;
-use tonic::transport::Channel;
 use tonic::{Status, Streaming};
 
-use super::{Counts, Event, FrameMeta, Inner, Opened, Out, Recording};
-use crate::config::Config;
-use crate::convert::{self, SessionSetup};
-use crate::engine::Engine;
-use crate::error::{FusionError, InBand};
-use crate::metrics::FusionMetrics;
-use crate::recorder::{self, RecordItem, Recorder};
-use crate::session::{self, SessionCore};
 use super::joiner::Joiner;
 use super::reader::{Reader, ReaderEnd};
+use super::{Counts, Inner, Opened, Out};
+use crate::error::FusionError;
+use crate::session::SessionCore;
 
 /// How long a session whose downstream request stream closed waits for the downstream's own
 /// error before reporting a generic one.
