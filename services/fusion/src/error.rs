@@ -34,13 +34,13 @@ pub enum FusionError {
 
 impl FusionError {
     /// A message malformed at the protocol level (`INVALID_ARGUMENT`).
-    pub fn invalid_message(m: impl Into<String>) -> Self {
-        StreamError::InvalidMessage(m.into()).into()
+    pub fn invalid_message(m: String) -> Self {
+        StreamError::InvalidMessage(m).into()
     }
 
     /// A message in the wrong place (`FAILED_PRECONDITION`).
-    pub fn out_of_order(m: impl Into<String>) -> Self {
-        StreamError::OutOfOrder(m.into()).into()
+    pub fn out_of_order(m: String) -> Self {
+        StreamError::OutOfOrder(m).into()
     }
 
     /// The server is stopping (`UNAVAILABLE`).
@@ -49,8 +49,8 @@ impl FusionError {
     }
 
     /// A bug (`INTERNAL`).
-    pub fn internal(m: impl Into<String>) -> Self {
-        StreamError::Internal(m.into()).into()
+    pub fn internal(m: String) -> Self {
+        StreamError::Internal(m).into()
     }
 
     /// The error for a downstream call that failed with `status`. `service` names it ("the
