@@ -52,6 +52,7 @@
 //! # Ok::<(), capsule_magnetics::Error>(())
 //! ```
 
+pub mod cylinder;
 pub mod diff;
 pub mod dipole;
 mod error;
@@ -65,6 +66,7 @@ pub use error::{Error, Result};
 pub use layout::{Channel, GridInfo, GridSpec, Sensor, SensorArray, SensorAxes};
 pub use setup::{Background, Coil, CoilField, MagneticSetup, Sample};
 pub use solver::{
-    Estimate, FitMethod, FitStatus, Localizer, LocalizerConfig, MagnetPose, MomentModel, ResidualModel, Tracker,
+    Estimate, FitMethod, FitStatus, Localizer, LocalizerConfig, MagnetModel, MagnetPose, MomentModel, ResidualModel,
+    Tracker,
     Workspace, quaternion_from_axis,
 };

@@ -44,6 +44,7 @@ use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
 use nalgebra::storage::Owned;
 use nalgebra::{DMatrix, DVector, Dyn, Matrix3, Rotation3, Unit, UnitQuaternion, Vector3};
 
+use crate::cylinder::cylinder_field_and_pose_jacobian;
 use crate::diff::{EdgeHandling, SecondDerivative};
 use crate::dipole::{axis_from_angles, chart_centred_on, dipole_field_and_pose_jacobian, dipole_matrix};
 use crate::error::{Error, Result};
@@ -100,6 +101,23 @@ pub enum MomentModel {
     Free,
 }
 
+/// The field model the fit assumes for the magnet.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum MagnetModel {
+    /// A point dipole ([`crate::dipole`]).
+    #[default]
+    PointDipole,
+    /// An axially magnetized cylinder of this radius and length (m), exact field through
+    /// complete elliptic integrals ([`crate::cylinder`]). The global search's grid still uses
+    /// the dipole (a linear solve per node); the refinement and covariance use the cylinder.
+    Cylinder {
+        /// Radius, m.
+        radius: f64,
+        /// Length along the magnetization, m.
+        length: f64,
+    },
+}
+
 /// Which residuals the fit minimizes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum ResidualModel {
@@ -150,6 +168,8 @@ pub struct LocalizerConfig {
     pub tolerance: f64,
     /// LM patience: at most `patience * (n + 1)` evaluations per run, > 0.
     pub patience: usize,
+    /// The magnet's field model (default: point dipole).
+    pub magnet: MagnetModel,
 }
 
 impl LocalizerConfig {
@@ -173,7 +193,15 @@ impl LocalizerConfig {
             ambiguity_angle: 20f64.to_radians(),
             tolerance: 1e-10,
             patience: 50,
+            magnet: MagnetModel::PointDipole,
         }
+    }
+
+    /// Sets the magnet's field model.
+    #[must_use]
+    pub fn with_magnet(mut self, magnet: MagnetModel) -> Self {
+        self.magnet = magnet;
+        self
     }
 
     /// Sets the residual model.
@@ -225,6 +253,11 @@ impl LocalizerConfig {
         }
         if self.patience == 0 {
             return bad("patience must be >= 1");
+        }
+        if let MagnetModel::Cylinder { radius, length } = self.magnet
+            && !(radius.is_finite() && radius > 0.0 && length.is_finite() && length > 0.0)
+        {
+            return bad("cylinder radius and length must be finite and positive");
         }
         Ok(())
     }
@@ -347,6 +380,8 @@ struct Prepared<'a> {
     target: DVector<f64>,
     /// RMS of the measured features (their unit); residuals are divided by it.
     scale: f64,
+    /// The magnet's field model.
+    magnet: MagnetModel,
 }
 
 impl Prepared<'_> {
@@ -403,7 +438,21 @@ impl<'a, 'b> DipoleFit<'a, 'b> {
         let mut values = Vec::with_capacity(self.data.channels.len());
         let mut rows = Vec::with_capacity(if with_jacobian { self.data.channels.len() } else { 0 });
         for ch in self.data.channels {
-            let (b, j) = dipole_field_and_pose_jacobian(&ch.position, &p, &self.chart, theta, phi, strength);
+            let (b, j) = match self.data.magnet {
+                MagnetModel::PointDipole => {
+                    dipole_field_and_pose_jacobian(&ch.position, &p, &self.chart, theta, phi, strength)
+                }
+                MagnetModel::Cylinder { radius, length } => cylinder_field_and_pose_jacobian(
+                    &ch.position,
+                    &p,
+                    &self.chart,
+                    theta,
+                    phi,
+                    strength,
+                    radius,
+                    length,
+                ),
+            };
             let n = ch.direction.into_inner();
             values.push(n.dot(&b));
             if with_jacobian {
@@ -536,6 +585,7 @@ impl Localizer {
             op,
             target: DVector::from_iterator(features.len(), features.iter().map(|v| v / scale)),
             scale,
+            magnet: self.config.magnet,
         })
     }
 
