@@ -8,6 +8,8 @@
 //!   noise, colour response, JPEG quality);
 //! - [`trajectory`]: six complexity levels of smooth capsule motion;
 //! - [`magnetic`]: the capsule magnet, Hall array, actuator coils, background, noise;
+//! - [`clinical`]: the clinical magnetic world (calibration residuals, finite magnet, coil
+//!   table error, drift, interference, clock offset) beside the ideal one;
 //! - [`session`]: all of it as one timestamp-ordered stream of events.
 //!
 //! Conventions are those of `capsule-geometry`: world = sensor-array frame (z up), poses body ->
@@ -15,6 +17,7 @@
 //! session's start. Optional bubbles and debris are not simulated yet.
 
 pub mod camera;
+pub mod clinical;
 pub mod magnetic;
 mod noise;
 pub mod render;
@@ -24,6 +27,7 @@ pub mod stomach;
 pub mod trajectory;
 
 pub use camera::{CAMERAS, CameraSpec};
+pub use clinical::{ClinicalParams, ClinicalWorld, MagneticWorld};
 pub use magnetic::{HallReading, MagnetSpec, MagneticRig};
 pub use render::Renderer;
 pub use session::{Session, SessionSpec, SimEvent, SimFrame, SimHall};

@@ -9,6 +9,7 @@ use nalgebra::Vector3;
 
 use crate::SimError;
 use crate::camera::CameraSpec;
+use crate::clinical::{ClinicalWorld, MagneticWorld};
 use crate::magnetic::{HallReading, MagneticRig};
 use crate::noise::mix64;
 use crate::render::Renderer;
@@ -116,11 +117,18 @@ pub struct Session {
     trajectory: Trajectory,
     rig: MagneticRig,
     frame_rate_hz: f64,
+    world: MagneticWorld,
 }
 
 impl Session {
-    /// Validates `spec` (naming the offending option) and builds the scene.
+    /// Validates `spec` (naming the offending option) and builds the scene, in the ideal
+    /// magnetic world.
     pub fn new(spec: SessionSpec) -> Result<Self, SimError> {
+        Self::with_magnetics(spec, MagneticWorld::Ideal)
+    }
+
+    /// As [`Session::new`], in the magnetic world `world` (see [`crate::clinical`]).
+    pub fn with_magnetics(spec: SessionSpec, world: MagneticWorld) -> Result<Self, SimError> {
         let frame_rate_hz = spec.validate()?;
         let stomach_spec = StomachSpec::preset(spec.stomach)?;
         let camera = CameraSpec::preset(spec.camera)?;
@@ -134,7 +142,11 @@ impl Session {
         let mut rig = MagneticRig::default_with_seed(spec.seed);
         rig.rate_hz = spec.hall_rate_hz;
         rig.validate()?;
+        if let MagneticWorld::Clinical(params) = world {
+            rig.clinical = Some(ClinicalWorld::new(params, &rig, spec.seconds, mix64(spec.seed ^ 0xC1_1A1C))?);
+        }
         Ok(Self {
+            world,
             renderer: Arc::new(Renderer::new(camera)),
             spec,
             stomach: Arc::new(stomach),
@@ -158,6 +170,11 @@ impl Session {
 
     pub fn rig(&self) -> &MagneticRig {
         &self.rig
+    }
+
+    /// The magnetic world the session is simulated in.
+    pub fn magnetic_world(&self) -> &MagneticWorld {
+        &self.world
     }
 
     pub fn trajectory(&self) -> &Trajectory {
@@ -214,7 +231,16 @@ impl Session {
         let timestamp_ns = self.hall_time_ns(j);
         let t = timestamp_ns as f64 * 1e-9;
         let camera_pose = self.trajectory.pose(t);
-        let reading = self.rig.sample(t, &camera_pose, mix64(self.spec.seed ^ 0x4A11 ^ j));
+        let key = mix64(self.spec.seed ^ 0x4A11 ^ j);
+        let reading = match &self.rig.clinical {
+            None => self.rig.sample(t, &camera_pose, key),
+            // The Hall clock runs off the camera's: the sample stamped `t` was taken at
+            // `sample_time`. The ground truth stays on the camera's clock.
+            Some(world) => {
+                let taken = world.sample_time(t, j);
+                self.rig.sample(taken, &self.trajectory.pose(taken), key)
+            }
+        };
         SimHall { index: j, timestamp_ns, reading, camera_pose }
     }
 
