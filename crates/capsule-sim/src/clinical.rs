@@ -152,6 +152,21 @@ impl Default for ClinicalParams {
 }
 
 impl ClinicalParams {
+    /// These parameters with every static and slowly varying error (calibration residuals,
+    /// coil-table error, drifts) multiplied by `k`; the finite magnet, bursts and clock are
+    /// kept. For sensitivity studies (`filter_eval --clinical-scale`).
+    #[must_use]
+    pub fn scaled(mut self, k: f64) -> Self {
+        self.gain_sigma *= k;
+        self.offset_sigma_t *= k;
+        self.misalignment_sigma_rad *= k;
+        self.coil_scale_sigma *= k;
+        self.coil_channel_sigma *= k;
+        self.background_drift_t *= k;
+        self.offset_drift_t *= k;
+        self
+    }
+
     /// Checks every parameter (finite, non-negative, ranges ordered and positive where needed).
     pub fn validate(&self) -> Result<(), SimError> {
         let scalars = [
