@@ -1,6 +1,12 @@
 //! Filters against the raw magnetic fits on simulated sessions.
 //!
-//! `cargo run --release -p capsule-filter --example filter_eval [-- --tune] [--quick]`
+//! `cargo run --release -p capsule-filter --example filter_eval [-- --tune] [--quick]
+//! [--magnetics ideal|clinical] [--cylinder]`
+//!
+//! `--magnetics clinical` simulates the sessions in capsule-sim's clinical magnetic world
+//! (calibration residuals, finite magnet, coil-table error, drift, interference bursts, clock
+//! offset; the solver gets the nominal layout); `--cylinder` fits the magnet as the rig's finite
+//! cylinder (`MagnetModel::Cylinder`) instead of a point dipole.
 //!
 //! For each session (capsule-sim, Hall samples only: no frame is rendered) every sample is
 //! fitted by capsule-magnetics' `Tracker` configured as the magloc service's defaults (raw
@@ -25,6 +31,7 @@
 
 use std::fmt::Write as _;
 use std::path::PathBuf;
+use std::sync::OnceLock;
 
 use capsule_filter::{
     EkfConfig, FixQuality, KalmanConfig, MagneticFix, MagneticKalman, VisualMagneticEkf, VoIncrement,
@@ -33,13 +40,29 @@ use capsule_filter::{
 use capsule_geometry::{Alignment, ErrorStats, Pose, PoseRelation, absolute_errors, exp_so3};
 use capsule_magnetics::sim::SimRng;
 use capsule_magnetics::{
-    Background, Estimate, FitStatus, Localizer, LocalizerConfig, MagneticSetup, MomentModel, Sample, Tracker, Workspace,
+    Background, Estimate, FitStatus, Localizer, LocalizerConfig, MagnetModel, MagneticSetup, MomentModel, Sample,
+    Tracker, Workspace,
 };
-use capsule_sim::{Session, SessionSpec};
+use capsule_sim::{ClinicalParams, MagneticWorld, Session, SessionSpec};
 use nalgebra::{Matrix5, Translation3, Unit, Vector3};
 
 /// The magloc service's default LM evaluation cap (services/magloc/src/config.rs).
 const MAGLOC_MAX_ITERATIONS: usize = 300;
+/// The magnetic world and the solver's magnet model, from the command line.
+#[derive(Clone, Copy)]
+struct EvalOptions {
+    world: MagneticWorld,
+    cylinder: bool,
+    /// The solver's relative-residual test (magloc's default: 0.1).
+    max_relative_residual: f64,
+}
+
+static OPTIONS: OnceLock<EvalOptions> = OnceLock::new();
+
+fn options() -> EvalOptions {
+    OPTIONS.get().copied().unwrap_or(EvalOptions { world: MagneticWorld::Ideal, cylinder: false, max_relative_residual: 0.1 })
+}
+
 /// Keyframe spacing of the synthetic VO, seconds.
 const KEYFRAME_S: f64 = 0.15;
 /// Frame rate of the evaluation at frame times.
@@ -125,20 +148,36 @@ fn status_of(c: u8) -> FitStatus {
 }
 
 fn cache_path(spec: &Spec) -> PathBuf {
-    PathBuf::from("/tmp/capsule-filter-eval").join(format!("{}.txt", spec.name()))
+    // The ideal world's dipole fits keep their old file names.
+    let o = options();
+    let gate = if (o.max_relative_residual - 0.1).abs() > 1e-12 { format!("-rel{}", o.max_relative_residual) } else { String::new() };
+    let suffix = match (o.world, o.cylinder) {
+        (MagneticWorld::Ideal, false) => String::new(),
+        (MagneticWorld::Ideal, true) => "-ideal-cylinder".to_string(),
+        (MagneticWorld::Clinical(p), cyl) => {
+            // The parameters' fingerprint, so a changed world is refitted.
+            let text = format!("{p:?}");
+            let h = text.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3));
+            format!("-clinical-{:08x}{}", h >> 32, if cyl { "-cylinder" } else { "" })
+        }
+    };
+    PathBuf::from("/tmp/capsule-filter-eval").join(format!("{}{suffix}{gate}.txt", spec.name()))
 }
 
 /// Fits every Hall sample of a session (or reads the cache).
 fn load(spec: &Spec) -> Data {
-    let session = Session::new(SessionSpec {
-        stomach: spec.stomach,
-        camera: spec.camera,
-        trajectory: spec.level,
-        seconds: spec.seconds,
-        seed: spec.seed,
-        frame_rate_hz: Some(FPS),
-        hall_rate_hz: 100.0,
-    })
+    let session = Session::with_magnetics(
+        SessionSpec {
+            stomach: spec.stomach,
+            camera: spec.camera,
+            trajectory: spec.level,
+            seconds: spec.seconds,
+            seed: spec.seed,
+            frame_rate_hz: Some(FPS),
+            hall_rate_hz: 100.0,
+        },
+        options().world,
+    )
     .unwrap();
     let rig = session.rig().clone();
     let path = cache_path(spec);
@@ -161,6 +200,11 @@ fn load(spec: &Spec) -> Data {
             let mut config =
                 LocalizerConfig::new(Workspace::default_above_grid(), MomentModel::Known(rig.magnet.moment_am2()));
             config.patience = MAGLOC_MAX_ITERATIONS.div_ceil(6);
+            config.max_relative_residual = options().max_relative_residual;
+            if options().cylinder {
+                config.magnet =
+                    MagnetModel::Cylinder { radius: 0.5 * rig.magnet.diameter_m, length: rig.magnet.length_m };
+            }
             let mut tracker = Tracker::new(Localizer::new(config).unwrap());
             let mut out = Vec::new();
             let mut text = String::new();
@@ -551,6 +595,50 @@ fn load_all(specs: &[Spec]) -> Vec<Data> {
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let quick = args.iter().any(|a| a == "--quick");
+    let world = match args.iter().position(|a| a == "--magnetics").map(|i| args.get(i + 1)) {
+        None => MagneticWorld::Ideal,
+        Some(name) => MagneticWorld::from_name(name.map_or("", String::as_str)).unwrap(),
+    };
+    let cylinder = args.iter().any(|a| a == "--cylinder");
+    // `--clinical-scale K`: every calibration / coil / drift error of the clinical world times K.
+    let world = match (world, args.iter().position(|a| a == "--clinical-scale")) {
+        (MagneticWorld::Clinical(p), Some(i)) => {
+            let k: f64 = args.get(i + 1).and_then(|v| v.parse().ok()).unwrap_or(1.0);
+            MagneticWorld::Clinical(p.scaled(k))
+        }
+        (w, _) => w,
+    };
+    // `--max-relative-residual R`: the solver's quality test (default magloc's 0.1).
+    let max_relative_residual = args
+        .iter()
+        .position(|a| a == "--max-relative-residual")
+        .and_then(|i| args.get(i + 1))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0.1);
+    let _ = OPTIONS.set(EvalOptions { world, cylinder, max_relative_residual });
+    println!(
+        "magnetic world {} {:?}, solver magnet model {}, max relative residual {max_relative_residual}",
+        world.name(),
+        match world {
+            MagneticWorld::Clinical(p) => Some(p),
+            MagneticWorld::Ideal => None,
+        },
+        if cylinder { "cylinder" } else { "point dipole" }
+    );
+    // `--raw-only`: fit the tuning sessions and print the raw OK fits' errors (tuning the world).
+    if args.iter().any(|a| a == "--raw-only") {
+        let ds = load_all(if quick { &TUNE[..2] } else { &TUNE[..] });
+        let mut mean = Score::default();
+        for (i, d) in ds.iter().enumerate() {
+            describe_fits(d);
+            let (h, _) = evaluate(d, Method::Raw, 0xBEEF ^ (i as u64) << 4);
+            println!("tuning {} raw: {:.3} mm / {:.2} deg / {:.2} deg axis", d.name, h.trans_mm, h.rot_deg, h.axis_deg);
+            mean.trans_mm += h.trans_mm / ds.len() as f64;
+            mean.axis_deg += h.axis_deg / ds.len() as f64;
+        }
+        println!("tuning mean raw: {:.3} mm / {:.2} deg axis", mean.trans_mm, mean.axis_deg);
+        return;
+    }
     let (report, tune_on): (Vec<Spec>, Vec<Spec>) =
         if quick { (REPORT[..2].to_vec(), TUNE[..2].to_vec()) } else { (REPORT.to_vec(), TUNE.to_vec()) };
     let started = std::time::Instant::now();
