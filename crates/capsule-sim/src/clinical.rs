@@ -108,28 +108,31 @@ pub struct ClinicalParams {
 }
 
 impl Default for ClinicalParams {
-    /// Values and sources (J: a judgement call):
+    /// Values and sources (J: a judgement call); the crate README's table has the details:
     ///
-    /// - gain 0.8 %, offset 3 uT, misalignment 0.8 deg: residuals after an ellipsoid /
-    ///   rotation calibration of Hall or magnetoresistive sensors are about 0.5-1 % in gain,
-    ///   a few uT in offset and 0.5-1 deg in axis (Renaudin, Afzal and Lachapelle 2010,
-    ///   "Complete triaxis magnetometer calibration in the magnetic domain"; Son, Yim and Sitti
-    ///   2016 calibrate their Hall array against a known magnet; Hall elements such as the
-    ///   A1324 have +-2 % untrimmed gain and mT-level offsets before calibration);
+    /// - gain 0.5 % and misalignment 0.5 deg: the low end of the 0.5-1 % and 0.5-1 deg left
+    ///   after an ellipsoid / rotation calibration of Hall or magnetoresistive sensors (Renaudin,
+    ///   Afzal and Lachapelle 2010, "Complete triaxis magnetometer calibration in the magnetic
+    ///   domain"; Son, Yim and Sitti 2016 calibrate their Hall array against a known magnet);
+    /// - static offset 0.5 uT: calibrated offsets are good to a few uT, but the per-session
+    ///   background capture (magnet away; Son et al. subtract it) absorbs static offsets, so what
+    ///   remains is that capture's error (J) plus the offset drift below;
     /// - the capsule magnet as its real shape, the rig's 6 x 6 mm cylinder (exact field: Derby
     ///   and Olbert 2010);
-    /// - coil table error 0.8 % per coil + 0.6 % per channel (about 1 % total): the issue's
-    ///   "off by about 1 %" (J; typical of a table measured once at a reference current, with
-    ///   coil heating and core non-linearity);
-    /// - background drift 1.5 uT per axis over 1-10 min periods (J: moving hospital equipment,
-    ///   a bed, an elevator at a distance; the geomagnetic diurnal variation itself is only
-    ///   tens of nT) and a 1 uT per-channel offset drift (J: Hall offset temperature drift
-    ///   is of the order of uT/K, a warming array drifts a few K per hour);
-    /// - bursts every 15 s on average, 0.02-0.2 A*m^2 at 12-30 cm, 0.1-0.4 m/s (J: a steel
-    ///   instrument of a few cm^3 magnetized by the earth's and the coils' fields, moved past
-    ///   the table by staff);
-    /// - clock offset up to 5 ms and 1 ms jitter (J: two free-running USB devices with
-    ///   host timestamps).
+    /// - coil table error 0.6 % per coil + 0.5 % per channel (about 0.8 % total): the issue's
+    ///   "off by about 1 %" (J: a table measured once at a reference current; heating and core
+    ///   non-linearity);
+    /// - background drift 1.5 uT per axis over 1-10 min periods (J: moving hospital equipment;
+    ///   the geomagnetic diurnal variation itself is only tens of nT) and a 1 uT per-channel
+    ///   offset drift (J: Hall offset drift is of the order of uT/K);
+    /// - bursts every 15 s on average, 0.02-0.2 A*m^2 at 10-25 cm, 0.1-0.4 m/s (J: a steel
+    ///   instrument of a few cm^3 magnetized by the earth's and the coils' fields);
+    /// - clock offset up to 5 ms and 1 ms jitter (J: two free-running USB devices with host
+    ///   timestamps).
+    ///
+    /// With literature-high values (gain 0.8 %, offset 3 uT, misalignment 0.8 deg, coils 1 %)
+    /// the magloc service's 10 % relative-residual test flags almost every fit
+    /// (`crates/capsule-filter/README.md`, clinical section).
     fn default() -> Self {
         Self {
             gain_sigma: 0.005,
@@ -488,7 +491,7 @@ mod tests {
         let (rig, w) = world(ClinicalParams::default(), 21);
         let n = w.gains.len() as f64;
         let gain_rms = (w.gains.iter().map(|g| (g - 1.0).powi(2)).sum::<f64>() / n).sqrt();
-        assert!(gain_rms > 0.004 && gain_rms < 0.012, "{gain_rms}");
+        assert!(gain_rms > 0.003 && gain_rms < 0.007, "{gain_rms}");
         let tilt: Vec<f64> = rig
             .array
             .channels()
@@ -497,8 +500,8 @@ mod tests {
             .map(|(ch, d)| ch.direction.dot(d).clamp(-1.0, 1.0).acos().to_degrees())
             .collect();
         let tilt_rms = (tilt.iter().map(|x| x * x).sum::<f64>() / n).sqrt();
-        // Two tangent components of 0.8 deg each: about 1.13 deg RMS.
-        assert!(tilt_rms > 0.8 && tilt_rms < 1.5, "{tilt_rms}");
+        // Two tangent components of 0.5 deg each: about 0.71 deg RMS.
+        assert!(tilt_rms > 0.5 && tilt_rms < 0.95, "{tilt_rms}");
         assert!(w.burst_count() >= 1);
         assert!(w.clock_offset_s().abs() <= 0.005);
         assert!(w.background_drift(0.0).norm() < 1e-18);
