@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context as _, bail};
 use capsule_proto::v1;
 use capsule_record::SessionWriter;
-use capsule_sim::{CAMERAS, STOMACHS, Session, SessionSpec, SimEvent};
+use capsule_sim::{CAMERAS, MagneticWorld, STOMACHS, Session, SessionSpec, SimEvent};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
@@ -33,6 +33,11 @@ pub struct SimulateArgs {
     /// Hall-array sample rate, hertz.
     #[arg(long, default_value_t = 100.0)]
     hall_rate: f64,
+    /// Magnetic world: `ideal` (point-dipole magnet, exact calibration, white noise) or
+    /// `clinical` (calibration residuals, finite magnet, coil-table error, drift, interference,
+    /// clock offset; see capsule-sim's README). Recorded in the session metadata.
+    #[arg(long, default_value = "ideal", value_parser = ["ideal", "clinical"])]
+    magnetics: String,
     /// Rendering threads (default: every core).
     #[arg(long)]
     threads: Option<usize>,
@@ -70,6 +75,11 @@ pub struct DatasetArgs {
     /// Hall-array sample rate, hertz.
     #[arg(long, default_value_t = 100.0)]
     hall_rate: f64,
+    /// Magnetic world: `ideal` (point-dipole magnet, exact calibration, white noise) or
+    /// `clinical` (calibration residuals, finite magnet, coil-table error, drift, interference,
+    /// clock offset; see capsule-sim's README). Recorded in each session's metadata and the manifest.
+    #[arg(long, default_value = "ideal", value_parser = ["ideal", "clinical"])]
+    magnetics: String,
     /// Rendering threads (default: every core).
     #[arg(long)]
     threads: Option<usize>,
@@ -111,8 +121,14 @@ fn progress(len: u64, what: &str) -> ProgressBar {
 }
 
 /// Simulates `spec` into `out`; returns the number of frames written.
-fn write_session(spec: SessionSpec, out: &Path, threads: usize, bar: &ProgressBar) -> anyhow::Result<u64> {
-    let session = Session::new(spec)?;
+fn write_session(
+    spec: SessionSpec,
+    world: MagneticWorld,
+    out: &Path,
+    threads: usize,
+    bar: &ProgressBar,
+) -> anyhow::Result<u64> {
+    let session = Session::with_magnetics(spec, world)?;
     let id = out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "session".into());
     let header = capsule_cluster::session::session_header(&session, &id)?;
     let mut writer = SessionWriter::create(out, &header).with_context(|| format!("cannot create {}", out.display()))?;
@@ -160,11 +176,12 @@ pub fn simulate(args: SimulateArgs) -> anyhow::Result<()> {
         frame_rate_hz: args.fps,
         hall_rate_hz: args.hall_rate,
     };
+    let world = MagneticWorld::from_name(&args.magnetics)?;
     // Validate before creating the file, so a bad option leaves nothing behind.
     let frames_expected = spec.frame_count()?;
     let bar = progress(frames_expected, "simulating");
     let started = std::time::Instant::now();
-    let frames = write_session(spec, &args.out, threads(args.threads), &bar)?;
+    let frames = write_session(spec, world, &args.out, threads(args.threads), &bar)?;
     bar.finish_and_clear();
     eprintln!(
         "wrote {} ({frames} frames, {:.1} frames/s)",
@@ -189,6 +206,8 @@ struct ManifestSession {
 #[derive(Debug, Serialize)]
 struct Manifest {
     generator: String,
+    /// The magnetic world every session was simulated in (`ideal` or `clinical`).
+    magnetics: String,
     split_rule: String,
     sessions: Vec<ManifestSession>,
 }
@@ -209,6 +228,7 @@ pub fn dataset(args: DatasetArgs) -> anyhow::Result<()> {
             bail!("{option}: {bad} is not among the {limit} used (ids 0-{})", limit - 1);
         }
     }
+    let world = MagneticWorld::from_name(&args.magnetics)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
     let mut plan = Vec::new();
     for stomach in 0..args.stomachs {
@@ -242,7 +262,7 @@ pub fn dataset(args: DatasetArgs) -> anyhow::Result<()> {
     let mut sessions = Vec::new();
     for (spec, split, _) in plan {
         let file = format!("s{}_c{}_t{}.mcap", spec.stomach, spec.camera, spec.trajectory);
-        let frames = write_session(spec.clone(), &args.out.join(&file), threads, &bar)?;
+        let frames = write_session(spec.clone(), world, &args.out.join(&file), threads, &bar)?;
         sessions.push(ManifestSession {
             file,
             split,
@@ -257,6 +277,7 @@ pub fn dataset(args: DatasetArgs) -> anyhow::Result<()> {
     bar.finish_and_clear();
     let manifest = Manifest {
         generator: format!("capsule dataset {}", env!("CARGO_PKG_VERSION")),
+        magnetics: world.name().to_string(),
         split_rule: format!(
             "test: stomach in {:?} or camera in {:?}; validation: other sessions with stomach in {:?}; train: the rest (never split by frame)",
             args.test_stomachs, args.test_cameras, args.validation_stomachs

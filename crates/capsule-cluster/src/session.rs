@@ -272,6 +272,13 @@ pub fn session_header(session: &Session, session_id: &str) -> Result<SessionHead
         ("hall_rate_hz", spec.hall_rate_hz.to_string()),
     ]
     .into_iter()
+    // The ideal world is the default and is not written, so its files stay as they were.
+    .chain(match session.magnetic_world() {
+        capsule_sim::MagneticWorld::Ideal => None,
+        world @ capsule_sim::MagneticWorld::Clinical(params) => {
+            Some(("magnetics", format!("{} {params:?}", world.name())))
+        }
+    })
     .map(|(k, v)| (k.to_string(), v))
     .collect();
     Ok(SessionHeader {

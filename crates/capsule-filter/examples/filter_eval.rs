@@ -60,7 +60,11 @@ struct EvalOptions {
 static OPTIONS: OnceLock<EvalOptions> = OnceLock::new();
 
 fn options() -> EvalOptions {
-    OPTIONS.get().copied().unwrap_or(EvalOptions { world: MagneticWorld::Ideal, cylinder: false, max_relative_residual: 0.1 })
+    OPTIONS.get().copied().unwrap_or(EvalOptions {
+        world: MagneticWorld::Ideal,
+        cylinder: false,
+        max_relative_residual: 0.1,
+    })
 }
 
 /// Keyframe spacing of the synthetic VO, seconds.
@@ -150,14 +154,19 @@ fn status_of(c: u8) -> FitStatus {
 fn cache_path(spec: &Spec) -> PathBuf {
     // The ideal world's dipole fits keep their old file names.
     let o = options();
-    let gate = if (o.max_relative_residual - 0.1).abs() > 1e-12 { format!("-rel{}", o.max_relative_residual) } else { String::new() };
+    let gate = if (o.max_relative_residual - 0.1).abs() > 1e-12 {
+        format!("-rel{}", o.max_relative_residual)
+    } else {
+        String::new()
+    };
     let suffix = match (o.world, o.cylinder) {
         (MagneticWorld::Ideal, false) => String::new(),
         (MagneticWorld::Ideal, true) => "-ideal-cylinder".to_string(),
         (MagneticWorld::Clinical(p), cyl) => {
             // The parameters' fingerprint, so a changed world is refitted.
             let text = format!("{p:?}");
-            let h = text.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3));
+            let h =
+                text.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3));
             format!("-clinical-{:08x}{}", h >> 32, if cyl { "-cylinder" } else { "" })
         }
     };

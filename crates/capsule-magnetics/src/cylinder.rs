@@ -313,12 +313,15 @@ mod tests {
         let strength = 0.178;
         let mu0m = mu0_magnetization(strength, a, len);
         for z in [0.004, 0.01, 0.03, -0.02] {
-            let want = 0.5 * mu0m * ((z + b) / ((z + b) * (z + b) + a * a).sqrt() - (z - b) / ((z - b).powi(2) + a * a).sqrt());
+            let want = 0.5
+                * mu0m
+                * ((z + b) / ((z + b) * (z + b) + a * a).sqrt() - (z - b) / ((z - b).powi(2) + a * a).sqrt());
             let got = cylinder_field(&Vector3::zeros(), &(Vector3::z() * strength), &Vector3::new(0.0, 0.0, z), a, len);
             assert!((got.z - want).abs() < 1e-12 * want.abs(), "z {z}: {} vs {want}", got.z);
             assert!(got.x.abs() < 1e-15 && got.y.abs() < 1e-15);
             // Just off the axis too (the radial formula is continuous there).
-            let near = cylinder_field(&Vector3::zeros(), &(Vector3::z() * strength), &Vector3::new(1e-7, 0.0, z), a, len);
+            let near =
+                cylinder_field(&Vector3::zeros(), &(Vector3::z() * strength), &Vector3::new(1e-7, 0.0, z), a, len);
             assert!((near.z - want).abs() < 1e-6 * want.abs());
         }
     }
@@ -328,7 +331,11 @@ mod tests {
         let (a, len) = (0.003, 0.006);
         let centre = Vector3::new(0.01, -0.02, 0.05);
         let m = Vector3::new(0.05, -0.1, 0.13);
-        for (dir, d) in [(Vector3::new(1.0, 0.3, -0.4), 0.1), (Vector3::new(-0.2, 0.5, 0.7), 0.3), (Vector3::new(0.0, 0.0, -1.0), 0.2)] {
+        for (dir, d) in [
+            (Vector3::new(1.0, 0.3, -0.4), 0.1),
+            (Vector3::new(-0.2, 0.5, 0.7), 0.3),
+            (Vector3::new(0.0, 0.0, -1.0), 0.2),
+        ] {
             let point = centre + dir.normalize() * d;
             let cyl = cylinder_field(&centre, &m, &point, a, len);
             let dip = dipole_field(&centre, &m, &point);

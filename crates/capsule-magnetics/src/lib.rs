@@ -67,6 +67,5 @@ pub use layout::{Channel, GridInfo, GridSpec, Sensor, SensorArray, SensorAxes};
 pub use setup::{Background, Coil, CoilField, MagneticSetup, Sample};
 pub use solver::{
     Estimate, FitMethod, FitStatus, Localizer, LocalizerConfig, MagnetModel, MagnetPose, MomentModel, ResidualModel,
-    Tracker,
-    Workspace, quaternion_from_axis,
+    Tracker, Workspace, quaternion_from_axis,
 };

@@ -74,7 +74,8 @@ fn cylinder_model_is_not_worse_than_the_dipole_on_real_recordings() {
         for tracking in [false, true] {
             let (pd, mut ad, nd) = errors(recording, MagnetModel::PointDipole, tracking);
             let (pc, mut ac, nc) = errors(recording, REAL_MAGNET, tracking);
-            let pick = |v: &[f64]| v.iter().zip(&near).filter(|(_, d)| **d < NEAR_MM).map(|(e, _)| *e).collect::<Vec<_>>();
+            let pick =
+                |v: &[f64]| v.iter().zip(&near).filter(|(_, d)| **d < NEAR_MM).map(|(e, _)| *e).collect::<Vec<_>>();
             let (mut near_d, mut near_c) = (pick(&pd), pick(&pc));
             let (mnd, mnc) = (median(&mut near_d), median(&mut near_c));
             if !tracking {

@@ -260,7 +260,8 @@ impl ClinicalWorld {
             let helper = if n.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
             let t1 = (helper - n * n.dot(&helper)).normalize();
             let t2 = n.cross(&t1);
-            let tilt = t1 * (params.misalignment_sigma_rad * rng.normal()) + t2 * (params.misalignment_sigma_rad * rng.normal());
+            let tilt = t1 * (params.misalignment_sigma_rad * rng.normal())
+                + t2 * (params.misalignment_sigma_rad * rng.normal());
             directions.push(UnitQuaternion::from_scaled_axis(tilt) * n);
             gains.push(1.0 + params.gain_sigma * rng.normal());
             offsets_t.push(params.offset_sigma_t * rng.normal());
@@ -282,9 +283,9 @@ impl ClinicalWorld {
         let drift = (0..3)
             .map(|_| {
                 let period = rng.range(params.background_drift_period_s.0, params.background_drift_period_s.1);
-                let amplitude = Vector3::new(rng.normal(), rng.normal(), rng.normal()) * (params.background_drift_t / 3f64.sqrt());
-                let phase =
-                    Vector3::new(rng.range(0.0, 6.3), rng.range(0.0, 6.3), rng.range(0.0, 6.3));
+                let amplitude =
+                    Vector3::new(rng.normal(), rng.normal(), rng.normal()) * (params.background_drift_t / 3f64.sqrt());
+                let phase = Vector3::new(rng.range(0.0, 6.3), rng.range(0.0, 6.3), rng.range(0.0, 6.3));
                 Drift { amplitude, omega: std::f64::consts::TAU / period, phase }
             })
             .collect();
@@ -405,16 +406,19 @@ impl ClinicalWorld {
                 let mut along = n.dot(&b);
                 for (k, (coil, i)) in rig.coils.iter().zip(&currents_a).enumerate() {
                     let nominal = match &coil.field {
-                        CoilField::Dipole { moment_per_ampere } => {
-                            n.dot(&dipole_field(&coil.position, &(coil.axis.normalize() * *moment_per_ampere), &ch.position))
-                        }
+                        CoilField::Dipole { moment_per_ampere } => n.dot(&dipole_field(
+                            &coil.position,
+                            &(coil.axis.normalize() * *moment_per_ampere),
+                            &ch.position,
+                        )),
                         CoilField::Table(table) => table.get(c).copied().unwrap_or(0.0),
                     };
                     let factor = self.coil_factors.get(k).and_then(|f| f.get(c)).copied().unwrap_or(1.0);
                     along += nominal * factor * i;
                 }
                 let (drift_amp, drift_rate, drift_phase) = self.offset_drift[c];
-                let offset_t = self.offsets_t[c] + drift_amp * ((drift_rate * t + drift_phase).sin() - drift_phase.sin());
+                let offset_t =
+                    self.offsets_t[c] + drift_amp * ((drift_rate * t + drift_phase).sin() - drift_phase.sin());
                 let noise = rig.noise_t * f64::from(gaussian(hash(noise_key, c as u64, 7, 0)));
                 let gain = ch.gain * self.gains[c];
                 let mut raw = gain * (along + noise) + ch.offset + ch.gain * offset_t;
@@ -475,7 +479,8 @@ mod tests {
             ..ClinicalParams::default()
         };
         let (rig, w) = world(zero, 9);
-        let pose = Pose::from_parts(Translation3::new(0.01, -0.02, 0.07), UnitQuaternion::from_euler_angles(0.3, 0.2, 0.1));
+        let pose =
+            Pose::from_parts(Translation3::new(0.01, -0.02, 0.07), UnitQuaternion::from_euler_angles(0.3, 0.2, 0.1));
         for t in [0.0, 0.7, 13.1] {
             let ideal = rig.sample(t, &pose, 11);
             let clinical = w.sample(&rig, t, &pose, 11);
