@@ -43,7 +43,7 @@ use capsule_magnetics::{
     Background, Estimate, FitStatus, Localizer, LocalizerConfig, MagnetModel, MagneticSetup, MomentModel, Sample,
     Tracker, Workspace,
 };
-use capsule_sim::{ClinicalParams, MagneticWorld, Session, SessionSpec};
+use capsule_sim::{MagneticWorld, Session, SessionSpec};
 use nalgebra::{Matrix5, Translation3, Unit, Vector3};
 
 /// The magloc service's default LM evaluation cap (services/magloc/src/config.rs).
