@@ -275,9 +275,7 @@ pub fn session_header(session: &Session, session_id: &str) -> Result<SessionHead
     // The ideal world is the default and is not written, so its files stay as they were.
     .chain(match session.magnetic_world() {
         capsule_sim::MagneticWorld::Ideal => None,
-        world @ capsule_sim::MagneticWorld::Clinical(params) => {
-            Some(("magnetics", format!("{} {params:?}", world.name())))
-        }
+        capsule_sim::MagneticWorld::Clinical(params) => Some(("magnetics", format!("clinical {params:?}"))),
     })
     .map(|(k, v)| (k.to_string(), v))
     .collect();

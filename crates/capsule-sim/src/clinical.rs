@@ -19,7 +19,7 @@
 //! - a clock offset and jitter of the Hall stream against the camera's clock.
 //!
 //! Everything is deterministic per seed. [`ClinicalParams::default`] documents each value and
-//! its source; see also the crate README's "Clinical magnetic world" section.
+//! its source; see also the crate README's "Magnetic worlds" section.
 
 use capsule_geometry::Pose;
 use capsule_magnetics::CoilField;
