@@ -56,6 +56,7 @@
 //! # Ok::<(), capsule_magnetics::Error>(())
 //! ```
 
+pub mod cylinder;
 pub mod diff;
 pub mod dipole;
 mod error;
@@ -70,8 +71,8 @@ pub use error::{Error, Result};
 pub use layout::{Channel, GridSpec, Sensor, SensorArray, SensorAxes};
 pub use setup::{Background, Coil, CoilField, MagneticSetup, Sample};
 pub use solver::{
-    Estimate, FitMethod, FitStatus, Localizer, LocalizerConfig, MagnetPose, MomentModel, ResidualModel, Tracker,
-    Workspace, quaternion_from_axis,
+    Estimate, FitMethod, FitStatus, Localizer, LocalizerConfig, MagnetModel, MagnetPose, MomentModel, ResidualModel,
+    Tracker, Workspace, quaternion_from_axis,
 };
 pub use track::{
     CoilSpec, Fit, HallSample, InitialGuess, Layout, LayoutSpec, LocateRequest, MagnetSpec, MeasuredAxis,
