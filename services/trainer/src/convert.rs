@@ -20,7 +20,7 @@ pub fn train_config(req: &v1::TrainRequest) -> Result<TrainConfig, TrainerError>
 pub fn resolve_dataset(root: &Path, dataset_dir: &str) -> Result<PathBuf, TrainerError> {
     if dataset_dir.trim().is_empty() {
         return Err(TrainerError::InvalidRequest(
-            "dataset_dir is empty: name a directory made by `capsule dataset` (it holds manifest.json)",
+            "dataset_dir is empty: name a directory made by `capsule dataset` (it holds manifest.json)".to_string(),
         ));
     }
     let requested = Path::new(dataset_dir);
