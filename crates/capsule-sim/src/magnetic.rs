@@ -13,7 +13,6 @@ use capsule_magnetics::{Coil, CoilField, SensorArray};
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
 use crate::SimError;
-use crate::clinical::ClinicalWorld;
 use crate::noise::{Rng, gaussian, hash};
 
 /// A cylindrical permanent magnet, axially magnetized.
@@ -70,9 +69,6 @@ pub struct MagneticRig {
     pub lsb_t: f64,
     /// Sample rate, hertz.
     pub rate_hz: f64,
-    /// The clinical world's errors, if the session is simulated in it (`None`: the ideal world).
-    /// The fields above stay the nominal values the solver is given.
-    pub clinical: Option<ClinicalWorld>,
 }
 
 /// One simulated array reading with its ground truth.
@@ -131,7 +127,6 @@ impl MagneticRig {
             noise_t: 2.0e-6,
             lsb_t: 0.1e-6,
             rate_hz: 100.0,
-            clinical: None,
         }
     }
 
@@ -172,9 +167,6 @@ impl MagneticRig {
     /// The array's reading at time `t` with the capsule camera at `camera_pose`;
     /// `noise_key` selects the noise realization.
     pub fn sample(&self, t: f64, camera_pose: &Pose, noise_key: u64) -> HallReading {
-        if let Some(world) = &self.clinical {
-            return world.sample(self, t, camera_pose, noise_key);
-        }
         let magnet = self.magnet_pose(camera_pose);
         let position = magnet.translation.vector;
         let axis = magnet.rotation * Vector3::z();

@@ -118,6 +118,9 @@ pub struct Session {
     rig: MagneticRig,
     frame_rate_hz: f64,
     world: MagneticWorld,
+    /// The clinical world's errors, if the session is simulated in it (`None`: the ideal rig's
+    /// readings, exactly).
+    clinical: Option<ClinicalWorld>,
 }
 
 impl Session {
@@ -142,11 +145,15 @@ impl Session {
         let mut rig = MagneticRig::default_with_seed(spec.seed);
         rig.rate_hz = spec.hall_rate_hz;
         rig.validate()?;
-        if let MagneticWorld::Clinical(params) = world {
-            rig.clinical = Some(ClinicalWorld::new(params, &rig, spec.seconds, mix64(spec.seed ^ 0xC1_1A1C))?);
-        }
+        let clinical = match world {
+            MagneticWorld::Clinical(params) => {
+                Some(ClinicalWorld::new(params, &rig, spec.seconds, mix64(spec.seed ^ 0xC1_1A1C))?)
+            }
+            MagneticWorld::Ideal => None,
+        };
         Ok(Self {
             world,
+            clinical,
             renderer: Arc::new(Renderer::new(camera)),
             spec,
             stomach: Arc::new(stomach),
@@ -232,13 +239,13 @@ impl Session {
         let t = timestamp_ns as f64 * 1e-9;
         let camera_pose = self.trajectory.pose(t);
         let key = mix64(self.spec.seed ^ 0x4A11 ^ j);
-        let reading = match &self.rig.clinical {
+        let reading = match &self.clinical {
             None => self.rig.sample(t, &camera_pose, key),
             // The Hall clock runs off the camera's: the sample stamped `t` was taken at
             // `sample_time`. The ground truth stays on the camera's clock.
             Some(world) => {
                 let taken = world.sample_time(t, j);
-                self.rig.sample(taken, &self.trajectory.pose(taken), key)
+                world.sample(&self.rig, taken, &self.trajectory.pose(taken), key)
             }
         };
         SimHall { index: j, timestamp_ns, reading, camera_pose }
