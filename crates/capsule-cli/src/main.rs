@@ -81,7 +81,10 @@ fn main() -> ExitCode {
         Command::Serve(args) => runtime().and_then(|rt| serve::run(args, &rt)),
         Command::Stream(args) => runtime().and_then(|rt| stream::run(args, &rt)),
         Command::Train(args) => capsule_train::cli::run(&args),
-        Command::Eval(args) => capsule_train::cli::run_eval(&args),
+        Command::Eval(args) => capsule_train::cli::run_eval(&args).and_then(|report| match (&args.plot, report) {
+            (Some(path), Some(report)) => plot::write_length_plot(path, &report),
+            _ => Ok(()),
+        }),
         Command::Features(args) => capsule_train::cli::run_features(&args),
     };
     match result {

@@ -307,3 +307,153 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
+
+/// One curve of [`write_curves`]: `(x, y)` points, label and colour.
+#[derive(Debug, Clone)]
+pub struct Curve {
+    pub label: String,
+    pub color: [u8; 3],
+    pub points: Vec<(f64, f64)>,
+}
+
+/// One panel of [`write_curves`]: axis labels and its curves.
+#[derive(Debug, Clone)]
+pub struct Panel {
+    pub x_label: String,
+    pub y_label: String,
+    pub curves: Vec<Curve>,
+}
+
+/// Distinct colours for up to eight curves (then repeating).
+pub const PALETTE: [[u8; 3]; 8] = [
+    [31, 119, 180],
+    [255, 127, 14],
+    [44, 160, 44],
+    [214, 39, 40],
+    [148, 103, 189],
+    [140, 86, 75],
+    [227, 119, 194],
+    [127, 127, 127],
+];
+
+/// Two side-by-side panels of curves, linear x, logarithmic y (decade grid), a legend below
+/// (the curves of the first panel), `title` under it. Non-positive or non-finite points are
+/// left out.
+pub fn write_curves(path: &Path, title: &str, panels: &[Panel; 2]) -> anyhow::Result<()> {
+    let mut img = RgbImage::from_pixel(WIDTH, HEIGHT, BACKGROUND);
+    for (panel, left) in panels.iter().zip(PANEL_LEFT) {
+        draw_curves(&mut img, left, panel);
+    }
+    let mut x = PANEL_LEFT[0];
+    let mut y = PANEL_TOP + PANEL_HEIGHT + 60;
+    for c in &panels[0].curves {
+        let label = c.label.to_uppercase();
+        if x + 80 + text_width(&label) > i64::from(WIDTH) {
+            x = PANEL_LEFT[0];
+            y += 22;
+        }
+        for dx in 0..36 {
+            thick_point(&mut img, x + dx, y + 6, Rgb(c.color));
+        }
+        draw_text(&mut img, x + 44, y, &label, INK);
+        x += 44 + text_width(&label) + 40;
+    }
+    draw_text(&mut img, PANEL_LEFT[0], y + 28, &title.to_uppercase(), INK);
+    img.save(path).with_context(|| format!("cannot write {}", path.display()))
+}
+
+fn draw_curves(img: &mut RgbImage, left: i64, panel: &Panel) {
+    let (top, w, h) = (PANEL_TOP, PANEL_WIDTH, PANEL_HEIGHT);
+    let ok = |&(x, y): &(f64, f64)| x.is_finite() && y.is_finite() && y > 0.0;
+    let pts = || panel.curves.iter().flat_map(|c| c.points.iter().copied()).filter(ok);
+    let (mut x0, mut x1) = (f64::INFINITY, f64::NEG_INFINITY);
+    let (mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY);
+    for (x, y) in pts() {
+        (x0, x1) = (x0.min(x), x1.max(x));
+        (y0, y1) = (y0.min(y.log10()), y1.max(y.log10()));
+    }
+    if !(x0.is_finite() && y0.is_finite()) {
+        (x0, x1, y0, y1) = (0.0, 1.0, 0.0, 1.0);
+    }
+    let (x0, x1) = (0.0f64.min(x0), if x1 > x0 { x1 * 1.05 } else { x0 + 1.0 });
+    let (y0, y1) = (y0.floor(), if y1.ceil() > y0.floor() { y1.ceil() } else { y0.floor() + 1.0 });
+    let to_px = |x: f64, ly: f64| -> (i64, i64) {
+        let px = left as f64 + (x - x0) / (x1 - x0) * w as f64;
+        let py = top as f64 + h as f64 - (ly - y0) / (y1 - y0) * h as f64;
+        (px.round() as i64, py.round() as i64)
+    };
+    let step = nice_step(x1 - x0);
+    let mut i = (x0 / step).ceil() as i64;
+    while (i as f64) * step <= x1 {
+        let v = i as f64 * step;
+        let (px, _) = to_px(v, y0);
+        line(img, (px, top), (px, top + h), GRID, false);
+        let label = format_tick(v, step);
+        draw_text(img, px - text_width(&label) / 2, top + h + 8, &label, INK);
+        i += 1;
+    }
+    let mut d = y0 as i64;
+    while d as f64 <= y1 {
+        for m in [1.0, 2.0, 5.0] {
+            let ly = d as f64 + f64::log10(m);
+            if ly > y1 + 1e-9 {
+                break;
+            }
+            let (_, py) = to_px(x0, ly);
+            line(img, (left, py), (left + w, py), GRID, false);
+            let v = 10f64.powf(ly);
+            let label = format_tick(v, 10f64.powf(d as f64));
+            draw_text(img, left - text_width(&label) - 8, py - 7, &label, INK);
+        }
+        d += 1;
+    }
+    let x_label = panel.x_label.to_uppercase();
+    draw_text(img, left + w / 2 - text_width(&x_label) / 2, top + h + 30, &x_label, INK);
+    draw_text(img, left - 70, top - 30, &panel.y_label.to_uppercase(), INK);
+    for c in &panel.curves {
+        let px: Vec<(i64, i64)> = c.points.iter().filter(|p| ok(p)).map(|&(x, y)| to_px(x, y.log10())).collect();
+        for pair in px.windows(2) {
+            line(img, pair[0], pair[1], Rgb(c.color), true);
+        }
+        for &(x, y) in &px {
+            for dd in -3..=3 {
+                thick_point(img, x + dd, y, Rgb(c.color));
+                thick_point(img, x, y + dd, Rgb(c.color));
+            }
+        }
+    }
+    for (a, b) in [
+        ((left, top), (left + w, top)),
+        ((left + w, top), (left + w, top + h)),
+        ((left, top + h), (left + w, top + h)),
+        ((left, top), (left, top + h)),
+    ] {
+        line(img, a, b, INK, false);
+    }
+}
+
+/// `capsule eval --plot`: every method's mean relative error against path length (the paper's
+/// Figs. 8-9), translation and rotation.
+pub fn write_length_plot(path: &Path, report: &capsule_train::eval::EvalReport) -> anyhow::Result<()> {
+    let curves = |rotation: bool| -> Vec<Curve> {
+        report
+            .methods
+            .iter()
+            .zip(PALETTE.iter().cycle())
+            .map(|(m, &color)| Curve {
+                label: m.method.clone(),
+                color,
+                points: m
+                    .by_length
+                    .iter()
+                    .map(|l| (l.length_m * 1e3, if rotation { l.rotation_deg } else { l.translation_m * 1e3 }))
+                    .collect(),
+            })
+            .collect()
+    };
+    let panels = [
+        Panel { x_label: "path length (mm)".into(), y_label: "translation error (mm)".into(), curves: curves(false) },
+        Panel { x_label: "path length (mm)".into(), y_label: "rotation error (deg)".into(), curves: curves(true) },
+    ];
+    write_curves(path, &format!("error against path length, {} split", report.split), &panels)
+}

@@ -107,7 +107,7 @@ impl Default for EkfConfig {
         Self {
             accel_psd: DEFAULT_EKF_ACCEL_PSD,
             angular_accel_psd: DEFAULT_EKF_ANGULAR_ACCEL_PSD,
-            flagged_sigma_scale: 3.0,
+            flagged_sigma_scale: 1.0,
             gate_fix_chi2: chi2_999::DOF5,
             gate_vo_chi2: chi2_999::DOF6,
             max_consecutive_rejections: 25,

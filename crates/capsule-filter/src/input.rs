@@ -26,7 +26,7 @@ pub enum FixQuality {
     /// Every solver test passed: the covariance is used as is.
     Ok,
     /// Flagged, used with its covariance inflated by [`crate::FilterConfig`]'s
-    /// `flagged_sigma_scale` squared (3x sigma by default) and gated like any fix.
+    /// `flagged_sigma_scale` squared (1x by default: measured calibrated, crate README) and gated like any fix.
     Flagged(FlagReason),
 }
 

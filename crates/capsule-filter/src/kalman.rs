@@ -67,7 +67,7 @@ impl Default for KalmanConfig {
         Self {
             accel_psd: DEFAULT_KALMAN_ACCEL_PSD,
             axis_accel_psd: DEFAULT_KALMAN_AXIS_ACCEL_PSD,
-            flagged_sigma_scale: 3.0,
+            flagged_sigma_scale: 1.0,
             gate_chi2: chi2_999::DOF5,
             max_consecutive_rejections: 25,
             initial_sigmas: [0.002, 0.02, 0.05, 0.5],

@@ -10,7 +10,10 @@ use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::dataset::Split;
-use crate::eval::{DEFAULT_PATH_LENGTHS_M, EvalConfig, evaluate, format_report};
+use crate::eval::{
+    DEFAULT_PATH_LENGTHS_M, DEFAULT_VO_NOISE, EvalConfig, EvalReport, VoNoise, evaluate, format_report, format_trials,
+    tune_vo,
+};
 use crate::train::{self, InitialPose, Progress, Selection, TrainConfig};
 
 /// Network variant.
@@ -281,11 +284,33 @@ pub struct EvalArgs {
     /// Sessions whose features are computed at once.
     #[arg(long, default_value_t = 2)]
     pub feature_threads: usize,
+    /// EKF VO noise: constant translation sigma per axis, millimetres.
+    #[arg(long, default_value_t = DEFAULT_VO_NOISE.translation_m * 1e3)]
+    pub vo_sigma_translation_mm: f64,
+    /// EKF VO noise: translation sigma per axis proportional to the increment's length.
+    #[arg(long, default_value_t = DEFAULT_VO_NOISE.translation_rel)]
+    pub vo_sigma_translation_rel: f64,
+    /// EKF VO noise: constant rotation sigma per axis, degrees.
+    #[arg(long, default_value_t = DEFAULT_VO_NOISE.rotation_deg)]
+    pub vo_sigma_rotation_deg: f64,
+    /// EKF VO noise: rotation sigma per axis proportional to the increment's angle.
+    #[arg(long, default_value_t = DEFAULT_VO_NOISE.rotation_rel)]
+    pub vo_sigma_rotation_rel: f64,
+    /// Sigma scale of flagged magnetic fits in both filters (default: the filters' own).
+    #[arg(long)]
+    pub flagged_sigma_scale: Option<f64>,
+    /// Grid-search the EKF VO noise for the DVO bundle's increments instead of evaluating
+    /// (validation split only); prints the best trials.
+    #[arg(long)]
+    pub tune_vo: bool,
+    /// Draw the error against path length of every method as a PNG here (`capsule` binary).
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
 }
 
 /// `capsule eval`: per-session and overall ATE of each bundle and of magnetic-only, and the
-/// error against path length.
-pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
+/// error against path length; the report (`None` when tuning).
+pub fn run_eval(args: &EvalArgs) -> anyhow::Result<Option<EvalReport>> {
     let config = EvalConfig {
         bundles: args.bundles.clone(),
         dataset: args.data.clone(),
@@ -297,14 +322,31 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
         use_cache: !args.no_cache,
         keyframe_threshold_px: args.keyframe_threshold_px,
         session_seconds: args.session_seconds,
+        vo_noise: VoNoise {
+            translation_m: args.vo_sigma_translation_mm * 1e-3,
+            translation_rel: args.vo_sigma_translation_rel,
+            rotation_deg: args.vo_sigma_rotation_deg,
+            rotation_rel: args.vo_sigma_rotation_rel,
+        },
+        flagged_sigma_scale: args.flagged_sigma_scale,
     };
+    if args.tune_vo {
+        let trials = tune_vo(&config, &|name| eprintln!("features: {name}"))?;
+        println!("VO noise grid on the {} split, best first (score = trans mm + rot deg / 10):", config.split);
+        print!("{}", format_trials(&trials, 15));
+        if let Some(path) = &args.json {
+            std::fs::write(path, serde_json::to_string_pretty(&trials)?)
+                .with_context(|| format!("cannot write {}", path.display()))?;
+        }
+        return Ok(None);
+    }
     let report = evaluate(&config, &|name| eprintln!("features: {name}"))?;
     print!("{}", format_report(&report));
     if let Some(path) = &args.json {
         std::fs::write(path, serde_json::to_string_pretty(&report)?)
             .with_context(|| format!("cannot write {}", path.display()))?;
     }
-    Ok(())
+    Ok(Some(report))
 }
 
 #[derive(Debug, Clone, Args)]

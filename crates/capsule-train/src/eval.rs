@@ -10,22 +10,100 @@
 //! - against path length (the paper's Figs. 8-9): for every keyframe `i` and each length `L`,
 //!   the first keyframe `j` at least `L` further along the ground-truth path; the relative
 //!   pose error `(G_i^-1 G_j)^-1 (E_i^-1 E_j)`, its translation norm and rotation angle,
-//!   averaged over all such pairs.
+//!   averaged over all such pairs;
+//! - rotation split about the magnet's axis (`camera_from_magnet * e_z` in the camera frame,
+//!   [`capsule_geometry::tilt_roll_errors_deg`]): the tilt (the axis itself, which a 5-DoF fit
+//!   observes) and the roll about it (which magnetics cannot observe: only the initial pose,
+//!   continuity or vision carry it).
+//!
+//! Baselines beside the bundles, all causal, on the same features, every session run whole
+//! from the `--initial-pose` policy's pose (magnetic by default):
+//!
+//! - `magnetic-only`: the latest OK fit (roll by continuity from the initial pose with `truth`);
+//! - `magnetic-kalman`: [`capsule_filter::MagneticKalman`] at the Hall rate over every usable
+//!   fit (flagged ones with their covariance), predicted to each keyframe's time;
+//! - `ekf-dvo`: [`capsule_filter::VisualMagneticEkf`] over the same fits and the DVO bundle's
+//!   own per-keyframe increments `E_{k-1}^-1 E_k` (the bundle run alone, as [`run_bundle`]
+//!   runs it) with the VO noise model [`VoNoise`] (tuned on the validation split,
+//!   [`tune_vo_noise`]);
+//! - `ekf-fusion`: the same with the fusion bundle's increments, which are **not independent**
+//!   of the magnetic input (the network saw the fits).
 
 use std::path::{Path, PathBuf};
 
-use capsule_geometry::{Alignment, ErrorStats, Pose, PoseRelation, absolute_errors, rotation_angle};
+use capsule_filter::{
+    EkfConfig, FixQuality, FlagReason, KalmanConfig, MagneticKalman, VisualMagneticEkf, VoIncrement,
+};
+use capsule_geometry::{
+    Alignment, ErrorStats, Pose, PoseRelation, absolute_errors, rotation_angle, tilt_roll_errors_deg,
+};
 use capsule_model::Variant;
+use nalgebra::{Matrix5, Unit, Vector3};
 use capsule_model::runtime::{Flow, MagneticInput, Model};
 use serde::Serialize;
 
 use crate::TrainError;
 use crate::dataset::{Dataset, Split};
-use crate::features::{FeatureConfig, load_sessions, pose_from_array, pose_to_array};
+use crate::features::{FeatureConfig, FitKind, SessionFeatures, load_sessions, pose_from_array, pose_to_array};
 use crate::train::{InitialPose, Prepared};
 
 /// Path lengths of the relative errors by default, metres.
 pub const DEFAULT_PATH_LENGTHS_M: [f64; 5] = [0.005, 0.01, 0.02, 0.04, 0.08];
+
+/// The VO noise model the EKF is told, per axis: translation sigma
+/// `translation_m + translation_rel * |t|` (metres) and rotation sigma
+/// `rotation_deg + rotation_rel * angle` (degrees) of each increment.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct VoNoise {
+    pub translation_m: f64,
+    pub translation_rel: f64,
+    pub rotation_deg: f64,
+    pub rotation_rel: f64,
+}
+
+/// The DVO bundle's VO noise, tuned with `capsule eval --tune-vo --split validation` (grid in
+/// [`tune_vo_noise`], models/README.md).
+pub const DEFAULT_VO_NOISE: VoNoise =
+    VoNoise { translation_m: 1e-3, translation_rel: 0.3, rotation_deg: 3.0, rotation_rel: 0.3 };
+
+impl Default for VoNoise {
+    fn default() -> Self {
+        DEFAULT_VO_NOISE
+    }
+}
+
+impl VoNoise {
+    fn validate(&self) -> Result<(), TrainError> {
+        let ok = |v: f64| v.is_finite() && v >= 0.0;
+        let fine = ok(self.translation_m)
+            && ok(self.translation_rel)
+            && ok(self.rotation_deg)
+            && ok(self.rotation_rel)
+            && self.translation_m > 0.0
+            && self.rotation_deg > 0.0;
+        if fine {
+            Ok(())
+        } else {
+            Err(TrainError::Config {
+                field: "vo_noise".into(),
+                reason: format!("{self:?}: sigmas must be finite, the constant parts > 0, the relative >= 0"),
+            })
+        }
+    }
+
+    /// Per-axis sigmas (metres, radians) of an increment.
+    pub fn sigmas(&self, relative: &Pose) -> (Vector3<f64>, Vector3<f64>) {
+        let t = self.translation_m + self.translation_rel * relative.translation.vector.norm();
+        let r = self.rotation_deg.to_radians() + self.rotation_rel * rotation_angle(&relative.rotation);
+        (Vector3::repeat(t), Vector3::repeat(r))
+    }
+}
+
+/// Method names of the baselines.
+pub const MAGNETIC_ONLY: &str = "magnetic-only";
+pub const MAGNETIC_KALMAN: &str = "magnetic-kalman";
+pub const EKF_DVO: &str = "ekf-dvo";
+pub const EKF_FUSION: &str = "ekf-fusion (not independent)";
 
 /// What to evaluate.
 #[derive(Debug, Clone, PartialEq)]
@@ -42,6 +120,10 @@ pub struct EvalConfig {
     /// Preprocessing keyframe threshold and session length, as the bundles were trained with.
     pub keyframe_threshold_px: f64,
     pub session_seconds: Option<f64>,
+    /// The VO noise model of the EKF baselines.
+    pub vo_noise: VoNoise,
+    /// Sigma scale of flagged fits in both filters (`None`: the filters' default).
+    pub flagged_sigma_scale: Option<f64>,
 }
 
 /// Errors of one method on one session.
@@ -52,6 +134,10 @@ pub struct SessionScore {
     pub keyframes: usize,
     pub ate_translation_m: f64,
     pub ate_rotation_deg: f64,
+    /// RMSE of the magnet axis' direction error (observable by 5-DoF fits).
+    pub ate_tilt_deg: f64,
+    /// RMSE of the turn about the magnet axis (unobservable by magnetics).
+    pub ate_roll_deg: f64,
 }
 
 /// Relative error at one path length.
@@ -70,6 +156,8 @@ pub struct MethodScore {
     /// RMSE over every keyframe of every session.
     pub ate_translation_m: f64,
     pub ate_rotation_deg: f64,
+    pub ate_tilt_deg: f64,
+    pub ate_roll_deg: f64,
     pub keyframes: usize,
     pub by_length: Vec<LengthError>,
 }
@@ -79,6 +167,227 @@ pub struct EvalReport {
     pub split: Split,
     pub sessions: Vec<SessionScore>,
     pub methods: Vec<MethodScore>,
+    /// The VO noise the EKF baselines were told.
+    pub vo_noise: VoNoise,
+    /// Remarks (a baseline skipped and why, what the tilt and roll mean).
+    pub notes: Vec<String>,
+}
+
+/// Why the rotation is split (printed and in the JSON).
+pub const TILT_ROLL_NOTE: &str = "tilt = error of the magnet axis' direction, which every 5-DoF magnetic fit observes; \
+roll = turn about that axis, which magnetics cannot observe (only the initial pose, continuity or vision carry it)";
+
+fn filter_err(session: &str) -> impl Fn(capsule_filter::FilterError) -> TrainError + '_ {
+    move |e| TrainError::Internal(format!("{session}: filter: {e}"))
+}
+
+/// Seconds of `ts` after `t0` (negative before).
+fn seconds_since(ts: u64, t0: u64) -> f64 {
+    (i128::from(ts) - i128::from(t0)) as f64 * 1e-9
+}
+
+/// The filters' fix of a cached fit at `time_s`: `None` when the fit has no pose or no finite
+/// covariance (diverged, no signal, refused sample) or the filter crate refuses it.
+fn filter_fix(m: &crate::features::MagneticFix, time_s: f64) -> Option<capsule_filter::MagneticFix> {
+    let quality = match m.status {
+        FitKind::Ok => FixQuality::Ok,
+        FitKind::HighResidual => FixQuality::Flagged(FlagReason::HighResidual),
+        FitKind::Ambiguous => FixQuality::Flagged(FlagReason::Ambiguous),
+        FitKind::IllConditioned => FixQuality::Flagged(FlagReason::IllConditioned),
+        FitKind::OutOfWorkspace => FixQuality::Flagged(FlagReason::OutOfWorkspace),
+        FitKind::Diverged | FitKind::NoSignal | FitKind::Rejected => return None,
+    };
+    let u = m.uncertainty.as_ref()?;
+    let covariance = Matrix5::from_row_slice(&u.covariance);
+    let [ta, tb] = u.tangent_basis;
+    capsule_filter::MagneticFix::new(
+        time_s,
+        Vector3::from(m.position),
+        Vector3::from(m.axis),
+        [Vector3::from(ta), Vector3::from(tb)],
+        covariance,
+        quality,
+    )
+    .ok()
+}
+
+/// Filter settings of the baselines.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FilterSettings {
+    pub kalman: KalmanConfig,
+    pub ekf: EkfConfig,
+}
+
+impl FilterSettings {
+    fn new(flagged_sigma_scale: Option<f64>) -> Self {
+        let mut kalman = KalmanConfig::default();
+        let mut ekf = EkfConfig::default();
+        if let Some(scale) = flagged_sigma_scale {
+            kalman.flagged_sigma_scale = scale;
+            ekf.flagged_sigma_scale = scale;
+        }
+        Self { kalman, ekf }
+    }
+}
+
+/// `magnetic-kalman` poses at each keyframe after the first: [`MagneticKalman`] started at
+/// `initial` (keyframe 0's time), updated with every usable fit after it at the Hall rate, and
+/// predicted to each keyframe's time; the camera pose through the hand-eye, roll by continuity.
+pub fn magnetic_kalman(s: &Prepared, initial: &Pose, config: KalmanConfig) -> Result<Vec<Pose>, TrainError> {
+    let f = &s.features;
+    let err = filter_err(&f.name);
+    let t0 = f.keyframes[0].timestamp_ns;
+    let mut kalman = MagneticKalman::with_initial_pose(config, f.camera_from_magnet, 0.0, initial).map_err(&err)?;
+    let mut next = f.magnetic.partition_point(|m| m.timestamp_ns <= t0);
+    let mut last = *initial;
+    let mut out = Vec::with_capacity(s.keyframes());
+    for k in 1..s.keyframes() {
+        let tk = f.keyframes[k].timestamp_ns;
+        while next < f.magnetic.len() && f.magnetic[next].timestamp_ns <= tk {
+            let m = &f.magnetic[next];
+            next += 1;
+            if let Some(fix) = filter_fix(m, seconds_since(m.timestamp_ns, t0)) {
+                // A refused update leaves the state as it was: go on with the next fit.
+                let _ = kalman.update(&fix);
+            }
+        }
+        kalman.predict(seconds_since(tk, t0)).map_err(&err)?;
+        if let Some(p) = kalman.camera_pose() {
+            last = p;
+        }
+        out.push(last);
+    }
+    Ok(out)
+}
+
+/// EKF poses at each keyframe after the first: [`VisualMagneticEkf`] started at `initial`, the
+/// usable fits at the Hall rate, and at each keyframe `k` the increment `E_{k-1}^-1 E_k` of
+/// `vo` (a bundle's poses at keyframes `1..`, `vo_start` its pose at keyframe 0) with `noise`.
+/// Without `vo`, the EKF runs on the fits alone.
+pub fn ekf_track(
+    s: &Prepared,
+    initial: &Pose,
+    config: EkfConfig,
+    vo: Option<(&Pose, &[Pose])>,
+    noise: &VoNoise,
+) -> Result<Vec<Pose>, TrainError> {
+    let f = &s.features;
+    let err = filter_err(&f.name);
+    let t0 = f.keyframes[0].timestamp_ns;
+    let mut ekf = VisualMagneticEkf::new(config, f.camera_from_magnet, 0.0, initial).map_err(&err)?;
+    ekf.set_keyframe(0.0).map_err(&err)?;
+    let mut next = f.magnetic.partition_point(|m| m.timestamp_ns <= t0);
+    let mut previous = vo.map(|(start, _)| *start);
+    let mut previous_t = 0.0;
+    let mut out = Vec::with_capacity(s.keyframes());
+    for k in 1..s.keyframes() {
+        let tk = f.keyframes[k].timestamp_ns;
+        while next < f.magnetic.len() && f.magnetic[next].timestamp_ns <= tk {
+            let m = &f.magnetic[next];
+            next += 1;
+            if let Some(fix) = filter_fix(m, seconds_since(m.timestamp_ns, t0)) {
+                let _ = ekf.update_fix(&fix);
+            }
+        }
+        let t = seconds_since(tk, t0);
+        match (vo, previous) {
+            (Some((_, poses)), Some(prev)) if k - 1 < poses.len() => {
+                let current = poses[k - 1];
+                let relative = prev.inverse() * current;
+                let (st, sr) = noise.sigmas(&relative);
+                let used = VoIncrement::with_sigmas(previous_t, t, relative, st, sr)
+                    .ok()
+                    .map(|inc| ekf.update_vo(&inc).is_ok())
+                    .unwrap_or(false);
+                if !used {
+                    // Not usable, or the filter restarted since the last keyframe: re-clone here.
+                    ekf.set_keyframe(t).map_err(&err)?;
+                }
+                previous = Some(current);
+            }
+            _ => ekf.predict(t).map_err(&err)?,
+        }
+        previous_t = t;
+        out.push(ekf.camera_pose());
+    }
+    Ok(out)
+}
+
+/// The grid [`tune_vo_noise`] searches (every combination).
+pub const VO_TUNING_GRID: ([f64; 4], [f64; 4], [f64; 4], [f64; 3]) =
+    ([1e-4, 3e-4, 1e-3, 3e-3], [0.0, 0.1, 0.3, 1.0], [0.3, 1.0, 3.0, 10.0], [0.0, 0.3, 1.0]);
+
+/// One point of the VO tuning grid and its score on the split.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct VoTrial {
+    pub noise: VoNoise,
+    pub ate_translation_m: f64,
+    pub ate_rotation_deg: f64,
+    /// `translation (mm) + rotation (deg) / 10`: what is minimised.
+    pub score: f64,
+}
+
+/// Grid search of the EKF's VO noise for one bundle's increments over `sessions` (the
+/// validation split: `capsule eval --tune-vo` refuses any other), minimising translation ATE (mm)
+/// plus rotation ATE (deg) / 10 over every keyframe; trials sorted best first.
+pub fn tune_vo_noise(
+    sessions: &[Prepared],
+    initials: &[Pose],
+    vo: &[(Pose, Vec<Pose>)],
+    config: EkfConfig,
+) -> Result<Vec<VoTrial>, TrainError> {
+    let (ta, tr, ra, rr) = VO_TUNING_GRID;
+    let mut grid = Vec::new();
+    for &translation_m in &ta {
+        for &translation_rel in &tr {
+            for &rotation_deg in &ra {
+                for &rotation_rel in &rr {
+                    grid.push(VoNoise { translation_m, translation_rel, rotation_deg, rotation_rel });
+                }
+            }
+        }
+    }
+    let trial = |noise: &VoNoise| -> Result<VoTrial, TrainError> {
+        let (mut t_all, mut r_all) = (Vec::new(), Vec::new());
+        for ((s, initial), (start, poses)) in sessions.iter().zip(initials).zip(vo) {
+            let estimate = ekf_track(s, initial, config, Some((start, poses)), noise)?;
+            let truth: Vec<Pose> = s.features.keyframes[1..].iter().map(|k| k.truth).collect();
+            t_all.extend(
+                absolute_errors(&truth, &estimate, PoseRelation::TranslationPart, Alignment::None)
+                    .map_err(|e| TrainError::Internal(e.to_string()))?,
+            );
+            r_all.extend(
+                absolute_errors(&truth, &estimate, PoseRelation::RotationAngleDeg, Alignment::None)
+                    .map_err(|e| TrainError::Internal(e.to_string()))?,
+            );
+        }
+        let t = rmse(&t_all);
+        let r = rmse(&r_all);
+        Ok(VoTrial { noise: *noise, ate_translation_m: t, ate_rotation_deg: r, score: t * 1e3 + r / 10.0 })
+    };
+    let results: Vec<Result<VoTrial, TrainError>> = std::thread::scope(|scope| {
+        let half = grid.len().div_ceil(2);
+        let handles: Vec<_> = grid
+            .chunks(half.max(1))
+            .map(|chunk| scope.spawn(move || chunk.iter().map(&trial).collect::<Vec<_>>()))
+            .collect();
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().unwrap_or_else(|_| vec![Err(TrainError::Internal("a tuning thread panicked".into()))]))
+            .collect()
+    });
+    let mut trials: Vec<VoTrial> = results.into_iter().collect::<Result<_, _>>()?;
+    trials.sort_by(|a, b| a.score.total_cmp(&b.score));
+    Ok(trials)
+}
+
+fn rmse(v: &[f64]) -> f64 {
+    ErrorStats::from_errors(v).map(|s| s.rmse).unwrap_or(f64::NAN)
+}
+
+/// The magnet axis in the camera frame (the hand-eye's rotation of +z).
+fn magnet_axis(f: &SessionFeatures) -> Unit<Vector3<f64>> {
+    Unit::new_normalize(f.camera_from_magnet.rotation * Vector3::z())
 }
 
 /// Poses of a bundle on a session, one per keyframe after the first.
@@ -171,8 +480,8 @@ fn by_length(truth: &[Pose], estimate: &[Pose], lengths: &[f64], sums: &mut [(f6
     }
 }
 
-/// Evaluates `config.bundles` and magnetic-only on a split.
-pub fn evaluate(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Result<EvalReport, TrainError> {
+/// The bundles and the split's prepared sessions of `config`.
+fn load(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Result<(Vec<Model>, Vec<Prepared>), TrainError> {
     if config.bundles.is_empty() {
         return Err(TrainError::Config { field: "bundles".into(), reason: "give at least one bundle".into() });
     }
@@ -182,6 +491,7 @@ pub fn evaluate(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Resu
             reason: format!("{:?}: lengths must be positive", config.path_lengths_m),
         });
     }
+    config.vo_noise.validate()?;
     let models: Vec<Model> = config
         .bundles
         .iter()
@@ -226,43 +536,113 @@ pub fn evaluate(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Resu
     if sessions.is_empty() {
         return Err(TrainError::Dataset(format!("no {} session has two keyframes", config.split)));
     }
+    Ok((models, sessions))
+}
 
+/// The policy's pose of a bundle at keyframe 0, as [`run_bundle`] starts it.
+fn bundle_start(m: &Model, s: &Prepared, config: &EvalConfig) -> Pose {
+    config.initial_pose.unwrap_or(InitialPose::default_for(m.variant())).pose(&s.features, 0)
+}
+
+/// Where the filters start: the `--initial-pose` policy (magnetic when not given).
+fn filter_start(s: &Prepared, config: &EvalConfig) -> Pose {
+    config.initial_pose.unwrap_or(InitialPose::Magnetic).pose(&s.features, 0)
+}
+
+/// `capsule eval --tune-vo`: the grid of [`tune_vo_noise`] for the first DVO bundle's increments,
+/// on the validation split only (tuning on the test split would report a fitted figure).
+pub fn tune_vo(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Result<Vec<VoTrial>, TrainError> {
+    if config.split != Split::Validation {
+        return Err(TrainError::Config {
+            field: "split".into(),
+            reason: format!("VO noise is tuned on the validation split only, not {}", config.split),
+        });
+    }
+    let (models, sessions) = load(config, on_session)?;
+    let dvo = models
+        .iter()
+        .find(|m| m.variant() == Variant::Dvo)
+        .ok_or_else(|| TrainError::Config { field: "bundles".into(), reason: "tuning needs a DVO bundle".into() })?;
+    let mut vo = Vec::with_capacity(sessions.len());
+    for s in &sessions {
+        let start = bundle_start(dvo, s, config);
+        vo.push((start, run_bundle(dvo, s, config.initial_pose.unwrap_or(InitialPose::default_for(Variant::Dvo)))?));
+    }
+    let initials: Vec<Pose> = sessions.iter().map(|s| filter_start(s, config)).collect();
+    tune_vo_noise(&sessions, &initials, &vo, FilterSettings::new(config.flagged_sigma_scale).ekf)
+}
+
+/// Evaluates `config.bundles` and the baselines on a split.
+pub fn evaluate(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Result<EvalReport, TrainError> {
+    let (models, sessions) = load(config, on_session)?;
+    let filters = FilterSettings::new(config.flagged_sigma_scale);
+    let dvo = models.iter().position(|m| m.variant() == Variant::Dvo);
+    let fusion = models.iter().position(|m| m.variant() == Variant::Fusion);
+    let mut notes = vec![TILT_ROLL_NOTE.to_owned()];
     let mut names: Vec<String> = models.iter().map(|m| m.version().to_owned()).collect();
-    names.push("magnetic-only".to_owned());
+    names.push(MAGNETIC_ONLY.to_owned());
+    names.push(MAGNETIC_KALMAN.to_owned());
+    if dvo.is_some() {
+        names.push(EKF_DVO.to_owned());
+    } else {
+        notes.push(format!("{EKF_DVO} skipped: no DVO bundle given (its increments are the VO)"));
+    }
+    if fusion.is_some() {
+        names.push(EKF_FUSION.to_owned());
+        notes.push(format!(
+            "{EKF_FUSION}: the fusion bundle's increments as VO; they are not independent of the magnetic fits the EKF \
+             also weighs (the network saw them), so the EKF over-trusts them"
+        ));
+    }
     let methods = names.len();
     let mut scores = Vec::new();
     let mut all_trans: Vec<Vec<f64>> = vec![Vec::new(); methods];
     let mut all_rot: Vec<Vec<f64>> = vec![Vec::new(); methods];
+    let mut all_tilt: Vec<Vec<f64>> = vec![Vec::new(); methods];
+    let mut all_roll: Vec<Vec<f64>> = vec![Vec::new(); methods];
     let mut sums: Vec<Vec<(f64, f64, usize)>> = vec![vec![(0.0, 0.0, 0); config.path_lengths_m.len()]; methods];
     for s in &sessions {
         let truth: Vec<Pose> = s.features.keyframes[1..].iter().map(|k| k.truth).collect();
-        for (mi, name) in names.iter().enumerate() {
-            let estimate = match models.get(mi) {
-                Some(m) => run_bundle(m, s, config.initial_pose.unwrap_or(InitialPose::default_for(m.variant())))?,
-                None => {
-                    let initial =
-                        (config.initial_pose == Some(InitialPose::Truth)).then(|| s.features.keyframes[0].truth);
-                    magnetic_only(s, initial.as_ref())
-                }
-            };
-            let t = absolute_errors(&truth, &estimate, PoseRelation::TranslationPart, Alignment::None)
+        let mut estimates: Vec<Vec<Pose>> = Vec::with_capacity(methods);
+        for m in &models {
+            estimates.push(run_bundle(m, s, config.initial_pose.unwrap_or(InitialPose::default_for(m.variant())))?);
+        }
+        let initial = (config.initial_pose == Some(InitialPose::Truth)).then(|| s.features.keyframes[0].truth);
+        estimates.push(magnetic_only(s, initial.as_ref()));
+        let start = filter_start(s, config);
+        estimates.push(magnetic_kalman(s, &start, filters.kalman)?);
+        for bundle in [dvo, fusion].into_iter().flatten() {
+            let vo_start = bundle_start(&models[bundle], s, config);
+            let vo = (&vo_start, estimates[bundle].as_slice());
+            let e = ekf_track(s, &start, filters.ekf, Some(vo), &config.vo_noise)?;
+            estimates.push(e);
+        }
+        let axis = magnet_axis(&s.features);
+        for ((mi, name), estimate) in names.iter().enumerate().zip(&estimates) {
+            let t = absolute_errors(&truth, estimate, PoseRelation::TranslationPart, Alignment::None)
                 .map_err(|e| TrainError::Internal(e.to_string()))?;
-            let r = absolute_errors(&truth, &estimate, PoseRelation::RotationAngleDeg, Alignment::None)
+            let r = absolute_errors(&truth, estimate, PoseRelation::RotationAngleDeg, Alignment::None)
                 .map_err(|e| TrainError::Internal(e.to_string()))?;
-            let rmse = |v: &[f64]| ErrorStats::from_errors(v).map(|s| s.rmse).unwrap_or(f64::NAN);
+            let (tilt, roll): (Vec<f64>, Vec<f64>) = tilt_roll_errors_deg(&truth, estimate, &axis)
+                .map_err(|e| TrainError::Internal(e.to_string()))?
+                .into_iter()
+                .unzip();
             scores.push(SessionScore {
                 session: s.features.name.clone(),
                 method: name.clone(),
                 keyframes: truth.len(),
                 ate_translation_m: rmse(&t),
                 ate_rotation_deg: rmse(&r),
+                ate_tilt_deg: rmse(&tilt),
+                ate_roll_deg: rmse(&roll),
             });
             all_trans[mi].extend(t);
             all_rot[mi].extend(r);
-            by_length(&truth, &estimate, &config.path_lengths_m, &mut sums[mi]);
+            all_tilt[mi].extend(tilt);
+            all_roll[mi].extend(roll);
+            by_length(&truth, estimate, &config.path_lengths_m, &mut sums[mi]);
         }
     }
-    let rmse = |v: &[f64]| ErrorStats::from_errors(v).map(|s| s.rmse).unwrap_or(f64::NAN);
     let methods = names
         .iter()
         .enumerate()
@@ -270,6 +650,8 @@ pub fn evaluate(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Resu
             method: name.clone(),
             ate_translation_m: rmse(&all_trans[mi]),
             ate_rotation_deg: rmse(&all_rot[mi]),
+            ate_tilt_deg: rmse(&all_tilt[mi]),
+            ate_roll_deg: rmse(&all_roll[mi]),
             keyframes: all_trans[mi].len(),
             by_length: config
                 .path_lengths_m
@@ -284,7 +666,7 @@ pub fn evaluate(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Resu
                 .collect(),
         })
         .collect();
-    Ok(EvalReport { split: config.split, sessions: scores, methods })
+    Ok(EvalReport { split: config.split, sessions: scores, methods, vo_noise: config.vo_noise, notes })
 }
 
 /// The report as the tables `capsule eval` prints.
@@ -292,30 +674,74 @@ pub fn format_report(report: &EvalReport) -> String {
     use std::fmt::Write as _;
     let mut out = String::new();
     let _ = writeln!(out, "split: {}", report.split);
+    let v = &report.vo_noise;
+    let _ = writeln!(
+        out,
+        "EKF VO noise per axis: translation {:.2} mm + {:.2} x |t|, rotation {:.2} deg + {:.2} x angle",
+        v.translation_m * 1e3,
+        v.translation_rel,
+        v.rotation_deg,
+        v.rotation_rel
+    );
     let _ = writeln!(out, "\nper session (ATE, no alignment):");
-    let _ =
-        writeln!(out, "{:<22} {:<30} {:>9} {:>14} {:>14}", "session", "method", "keyframes", "trans (mm)", "rot (deg)");
+    let _ = writeln!(
+        out,
+        "{:<22} {:<30} {:>9} {:>11} {:>10} {:>10} {:>10}",
+        "session", "method", "keyframes", "trans (mm)", "rot (deg)", "tilt (deg)", "roll (deg)"
+    );
     for s in &report.sessions {
         let _ = writeln!(
             out,
-            "{:<22} {:<30} {:>9} {:>14.3} {:>14.3}",
+            "{:<22} {:<30} {:>9} {:>11.3} {:>10.3} {:>10.3} {:>10.3}",
             s.session,
             s.method,
             s.keyframes,
             s.ate_translation_m * 1e3,
-            s.ate_rotation_deg
+            s.ate_rotation_deg,
+            s.ate_tilt_deg,
+            s.ate_roll_deg
         );
     }
+    let _ = writeln!(out, "\ntranslation ATE (mm) per session:");
+    let mut sessions: Vec<&str> = Vec::new();
+    for s in &report.sessions {
+        if !sessions.contains(&s.session.as_str()) {
+            sessions.push(&s.session);
+        }
+    }
+    let _ = write!(out, "{:<22}", "session");
+    for m in &report.methods {
+        let _ = write!(out, " {:>14}", short(&m.method));
+    }
+    let _ = writeln!(out);
+    for name in &sessions {
+        let _ = write!(out, "{name:<22}");
+        for m in &report.methods {
+            let v = report
+                .sessions
+                .iter()
+                .find(|s| s.session == *name && s.method == m.method)
+                .map_or(f64::NAN, |s| s.ate_translation_m * 1e3);
+            let _ = write!(out, " {v:>14.3}");
+        }
+        let _ = writeln!(out);
+    }
     let _ = writeln!(out, "\noverall (RMSE over every keyframe):");
-    let _ = writeln!(out, "{:<30} {:>9} {:>14} {:>14}", "method", "keyframes", "trans (mm)", "rot (deg)");
+    let _ = writeln!(
+        out,
+        "{:<30} {:>9} {:>11} {:>10} {:>10} {:>10}",
+        "method", "keyframes", "trans (mm)", "rot (deg)", "tilt (deg)", "roll (deg)"
+    );
     for m in &report.methods {
         let _ = writeln!(
             out,
-            "{:<30} {:>9} {:>14.3} {:>14.3}",
+            "{:<30} {:>9} {:>11.3} {:>10.3} {:>10.3} {:>10.3}",
             m.method,
             m.keyframes,
             m.ate_translation_m * 1e3,
-            m.ate_rotation_deg
+            m.ate_rotation_deg,
+            m.ate_tilt_deg,
+            m.ate_roll_deg
         );
     }
     let _ = writeln!(out, "\nerror against path length (mean relative error over pairs this far apart):");
@@ -333,6 +759,43 @@ pub fn format_report(report: &EvalReport) -> String {
                 l.pairs
             );
         }
+    }
+    if !report.notes.is_empty() {
+        let _ = writeln!(out, "\nnotes:");
+        for n in &report.notes {
+            let _ = writeln!(out, "- {n}");
+        }
+    }
+    out
+}
+
+/// A method name cut to a table column.
+fn short(name: &str) -> String {
+    let name = name.split(' ').next().unwrap_or(name);
+    name.chars().take(14).collect()
+}
+
+/// The grid search as `capsule eval --tune-vo` prints it (best first, the first `top`).
+pub fn format_trials(trials: &[VoTrial], top: usize) -> String {
+    use std::fmt::Write as _;
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "{:>8} {:>8} {:>9} {:>8} {:>11} {:>10} {:>8}",
+        "t (mm)", "t rel", "r (deg)", "r rel", "trans (mm)", "rot (deg)", "score"
+    );
+    for t in trials.iter().take(top) {
+        let _ = writeln!(
+            out,
+            "{:>8.2} {:>8.2} {:>9.2} {:>8.2} {:>11.3} {:>10.3} {:>8.3}",
+            t.noise.translation_m * 1e3,
+            t.noise.translation_rel,
+            t.noise.rotation_deg,
+            t.noise.rotation_rel,
+            t.ate_translation_m * 1e3,
+            t.ate_rotation_deg,
+            t.score
+        );
     }
     out
 }

@@ -36,8 +36,15 @@ use sha2::{Digest, Sha256};
 use crate::TrainError;
 use crate::dataset::{Dataset, SessionEntry};
 
-/// Format version of the cache files; bump when the layout or the extraction changes.
-pub const CACHE_FORMAT_VERSION: u32 = 2;
+/// Format version of the cache files; bump when the layout changes. Version 3 added each fit's
+/// status and covariance; a version-2 file (same extraction, no covariance) is upgraded by
+/// refitting its Hall samples alone (about a minute per session, not the frames' ten).
+pub const CACHE_FORMAT_VERSION: u32 = 3;
+/// The previous format, still read (its magnetic fits are recomputed).
+const CACHE_FORMAT_V2: u32 = 2;
+/// Version of the extraction itself, part of the cache key; bump when the features computed
+/// change (the preprocessing, the localizer, what is kept of them).
+pub const FEATURE_KEY_VERSION: u32 = 2;
 const CACHE_MAGIC: &[u8; 8] = b"CAPSFEAT";
 /// Largest cache file read, bytes (a 100 s session at 80x60 is about 30 MB).
 const CACHE_LIMIT: u64 = 1 << 30;
@@ -65,6 +72,94 @@ pub struct MagneticFix {
     pub axis: [f64; 3],
     /// Whether the fit's status is OK (else the position and axis are not to be used).
     pub valid: bool,
+    /// The solver's verdict (a sample the localizer refused: [`FitKind::Rejected`]).
+    pub status: FitKind,
+    /// The solver's covariance and tangent basis, when finite (what the filters weigh).
+    pub uncertainty: Option<FitUncertainty>,
+}
+
+/// A fit's status as the localizer gave it, for filters that weigh flagged fits.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FitKind {
+    Ok,
+    HighResidual,
+    Ambiguous,
+    IllConditioned,
+    OutOfWorkspace,
+    Diverged,
+    NoSignal,
+    /// The sample was refused before fitting (no pose).
+    Rejected,
+}
+
+impl FitKind {
+    fn of(status: FitStatus) -> Self {
+        match status {
+            FitStatus::Ok => FitKind::Ok,
+            FitStatus::ResidualTooHigh => FitKind::HighResidual,
+            FitStatus::Ambiguous => FitKind::Ambiguous,
+            FitStatus::IllConditioned => FitKind::IllConditioned,
+            FitStatus::OutOfWorkspace => FitKind::OutOfWorkspace,
+            FitStatus::Diverged => FitKind::Diverged,
+            FitStatus::NoSignal => FitKind::NoSignal,
+        }
+    }
+
+    fn code(self) -> u8 {
+        match self {
+            FitKind::Ok => 0,
+            FitKind::HighResidual => 1,
+            FitKind::Ambiguous => 2,
+            FitKind::IllConditioned => 3,
+            FitKind::OutOfWorkspace => 4,
+            FitKind::Diverged => 5,
+            FitKind::NoSignal => 6,
+            FitKind::Rejected => 7,
+        }
+    }
+
+    fn from_code(code: u8) -> Option<Self> {
+        Some(match code {
+            0 => FitKind::Ok,
+            1 => FitKind::HighResidual,
+            2 => FitKind::Ambiguous,
+            3 => FitKind::IllConditioned,
+            4 => FitKind::OutOfWorkspace,
+            5 => FitKind::Diverged,
+            6 => FitKind::NoSignal,
+            7 => FitKind::Rejected,
+            _ => return None,
+        })
+    }
+}
+
+/// The solver's 5x5 covariance of `(x, y, z, a, b)` (metres, radians; row-major) where the true
+/// axis is `axis + a t_a + b t_b` with `tangent_basis = [t_a, t_b]`
+/// (`capsule_magnetics::Estimate`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FitUncertainty {
+    pub covariance: [f64; 25],
+    pub tangent_basis: [[f64; 3]; 2],
+}
+
+impl FitUncertainty {
+    /// The top-left 5x5 of an estimate's covariance and its basis, if all finite.
+    pub fn of(estimate: &capsule_magnetics::Estimate) -> Option<Self> {
+        let c = &estimate.covariance;
+        if c.nrows() < 5 || c.ncols() < 5 {
+            return None;
+        }
+        let mut covariance = [0.0; 25];
+        for r in 0..5 {
+            for k in 0..5 {
+                covariance[r * 5 + k] = c[(r, k)];
+            }
+        }
+        let [ta, tb] = estimate.tangent_basis;
+        let tangent_basis = [[ta.x, ta.y, ta.z], [tb.x, tb.y, tb.z]];
+        let finite = covariance.iter().chain(tangent_basis.iter().flatten()).all(|v| v.is_finite());
+        finite.then_some(Self { covariance, tangent_basis })
+    }
 }
 
 /// Everything training needs of one session.
@@ -190,7 +285,7 @@ impl FeatureConfig {
         let pipeline = self.pipeline_description()?;
         let mut h = Sha256::new();
         h.update(format!(
-            "capsule-train features v{CACHE_FORMAT_VERSION}\npipeline {pipeline}\nsolver {}\noptions none\nseconds {:?}\n",
+            "capsule-train features v{FEATURE_KEY_VERSION}\npipeline {pipeline}\nsolver {}\noptions none\nseconds {:?}\n",
             solver_description(&SolverSettings::default()),
             self.session_seconds
         ));
@@ -308,23 +403,7 @@ pub fn extract_session(path: &Path, config: &FeatureConfig) -> Result<SessionFea
                 }
                 keyframes.push(Keyframe { timestamp_ns: frame.timestamp_ns, truth: truth.unwrap_or_default(), flow });
             }
-            SessionEvent::Hall(sample) => {
-                // As a `Track` stream answers: a rejected sample has no pose (zeros, not valid).
-                let (position, axis, valid) = match tracker.process(&capsule_wire::magnetics::hall_sample(&sample)) {
-                    Ok(fit) => {
-                        let (p, a) = (fit.estimate.pose.position, fit.estimate.pose.axis.into_inner());
-                        (p, a, fit.estimate.status == FitStatus::Ok)
-                    }
-                    Err(_) => (Vector3::zeros(), Vector3::zeros(), false),
-                };
-                let finite = position.iter().chain(axis.iter()).all(|v| v.is_finite());
-                magnetic.push(MagneticFix {
-                    timestamp_ns: sample.timestamp_ns,
-                    position: [position.x, position.y, position.z],
-                    axis: [axis.x, axis.y, axis.z],
-                    valid: valid && finite,
-                });
-            }
+            SessionEvent::Hall(sample) => magnetic.push(fit_sample(&mut tracker, &sample)),
             SessionEvent::CameraTruth { timestamp_ns, pose } => {
                 if let Some(i) = pending.remove(&timestamp_ns) {
                     keyframes[i].truth = pose;
@@ -353,6 +432,68 @@ pub fn extract_session(path: &Path, config: &FeatureConfig) -> Result<SessionFea
         magnetic,
         rejected_frames,
     })
+}
+
+/// One Hall sample through the localizer, as a `Track` stream answers it: a rejected sample has
+/// no pose (zeros, not valid).
+fn fit_sample(tracker: &mut TrackSession, sample: &capsule_proto::v1::HallSample) -> MagneticFix {
+    let (position, axis, status, uncertainty) = match tracker.process(&capsule_wire::magnetics::hall_sample(sample)) {
+        Ok(fit) => {
+            let (p, a) = (fit.estimate.pose.position, fit.estimate.pose.axis.into_inner());
+            (p, a, FitKind::of(fit.estimate.status), FitUncertainty::of(&fit.estimate))
+        }
+        Err(_) => (Vector3::zeros(), Vector3::zeros(), FitKind::Rejected, None),
+    };
+    let finite = position.iter().chain(axis.iter()).all(|v| v.is_finite());
+    let (position, axis, uncertainty) =
+        if finite { (position, axis, uncertainty) } else { (Vector3::zeros(), Vector3::zeros(), None) };
+    MagneticFix {
+        timestamp_ns: sample.timestamp_ns,
+        position: [position.x, position.y, position.z],
+        axis: [axis.x, axis.y, axis.z],
+        valid: status == FitKind::Ok && finite,
+        status,
+        uncertainty,
+    }
+}
+
+/// The magnetic fits of a session file alone (its Hall samples through the localizer, the
+/// frames skipped), under the same session-length limit as [`extract_session`].
+pub fn extract_magnetic(path: &Path, config: &FeatureConfig) -> Result<Vec<MagneticFix>, TrainError> {
+    let session_err = |m: String| TrainError::Session { path: path.display().to_string(), reason: m };
+    let reader = SessionReader::open(path).map_err(|e| session_err(e.to_string()))?;
+    let header = reader.header().clone();
+    let start = capsule_magnetics::TrackStart {
+        layout: Some(capsule_wire::magnetics::layout_spec(&header.sensor_layout)),
+        coils: Some(capsule_wire::magnetics::coil_specs(&header.coil_layout)),
+        magnet: Some(capsule_wire::magnetics::magnet_spec(&header.magnet)),
+        options: None,
+    };
+    let mut tracker = TrackSession::from_start(&start, &SolverSettings::default())
+        .map_err(|e| session_err(format!("the magnetic localizer refuses the session header: invalid start: {e}")))?;
+    let limit_ns = config.session_seconds.map(|s| (s * 1e9) as u64);
+    let mut first_ns: Option<u64> = None;
+    let mut magnetic = Vec::new();
+    for event in reader {
+        let event = event.map_err(|e| session_err(e.to_string()))?;
+        let ts = match &event {
+            SessionEvent::Frame(f) => Some(f.timestamp_ns),
+            SessionEvent::Hall(h) => Some(h.timestamp_ns),
+            SessionEvent::CameraTruth { timestamp_ns, .. } => Some(*timestamp_ns),
+            _ => None,
+        };
+        if let (Some(limit), Some(ts)) = (limit_ns, ts) {
+            let start = *first_ns.get_or_insert(ts);
+            if ts.saturating_sub(start) > limit {
+                break;
+            }
+        }
+        if let SessionEvent::Hall(sample) = event {
+            magnetic.push(fit_sample(&mut tracker, &sample));
+        }
+    }
+    magnetic.sort_by_key(|m: &MagneticFix| m.timestamp_ns);
+    Ok(magnetic)
 }
 
 /// What a cache file is valid for.
@@ -393,7 +534,9 @@ fn put_pose(out: &mut Vec<u8>, p: &Pose) {
 /// name_len u32 | name utf-8 | flow_width u32 | flow_height u32 | bins u32 | range_px f64
 /// rejected_frames u64 | camera_from_magnet 7 x f64 (x y z qw qx qy qz)
 /// keyframes u32 | per keyframe: timestamp_ns u64, truth 7 x f64, has_flow u8, [2*W*H x u16]
-/// magnetic u32 | per fix: timestamp_ns u64, position 3 x f64, axis 3 x f64, valid u8
+/// magnetic u32 | per fix: timestamp_ns u64, position 3 x f64, axis 3 x f64, valid u8,
+///   status u8 (FitKind), has_uncertainty u8, [covariance 25 x f64 row-major, tangent basis 6 x f64]
+///   (version 2 stopped after valid)
 /// sha256 [32] of everything before
 /// ```
 pub fn encode(features: &SessionFeatures, key: &CacheKey) -> Vec<u8> {
@@ -428,6 +571,16 @@ pub fn encode(features: &SessionFeatures, key: &CacheKey) -> Vec<u8> {
             out.extend_from_slice(&v.to_le_bytes());
         }
         out.push(u8::from(m.valid));
+        out.push(m.status.code());
+        match &m.uncertainty {
+            None => out.push(0),
+            Some(u) => {
+                out.push(1);
+                for v in u.covariance.iter().chain(u.tangent_basis.iter().flatten()) {
+                    out.extend_from_slice(&v.to_le_bytes());
+                }
+            }
+        }
     }
     let digest: [u8; 32] = Sha256::digest(&out).into();
     out.extend_from_slice(&digest);
@@ -485,6 +638,15 @@ impl<'a> Cursor<'a> {
 /// Parses a cache file written by [`encode`] for `key`; any defect is an error (the caller
 /// recomputes).
 pub fn decode(data: &[u8], key: &CacheKey) -> Result<SessionFeatures, String> {
+    match decode_any(data, key)? {
+        (f, CACHE_FORMAT_VERSION) => Ok(f),
+        (_, v) => Err(format!("format version {v}, expected {CACHE_FORMAT_VERSION}")),
+    }
+}
+
+/// [`decode`], also of a version-2 file (fits without status beyond valid, no covariance);
+/// answers the version read.
+fn decode_any(data: &[u8], key: &CacheKey) -> Result<(SessionFeatures, u32), String> {
     if data.len() < CACHE_MAGIC.len() + 4 + 32 {
         return Err("too short".into());
     }
@@ -498,7 +660,7 @@ pub fn decode(data: &[u8], key: &CacheKey) -> Result<SessionFeatures, String> {
         return Err("not a feature cache file (bad magic)".into());
     }
     let version = c.u32()?;
-    if version != CACHE_FORMAT_VERSION {
+    if version != CACHE_FORMAT_VERSION && version != CACHE_FORMAT_V2 {
         return Err(format!("format version {version}, expected {CACHE_FORMAT_VERSION}"));
     }
     let stored = CacheKey { config_hash: c.array()?, source_len: c.u64()?, source_mtime_ns: c.u64()? };
@@ -542,22 +704,36 @@ pub fn decode(data: &[u8], key: &CacheKey) -> Result<SessionFeatures, String> {
         let position = [c.f64()?, c.f64()?, c.f64()?];
         let axis = [c.f64()?, c.f64()?, c.f64()?];
         let valid = c.u8()? != 0;
-        magnetic.push(MagneticFix { timestamp_ns, position, axis, valid });
+        let (status, uncertainty) = if version == CACHE_FORMAT_V2 {
+            (if valid { FitKind::Ok } else { FitKind::Rejected }, None)
+        } else {
+            let status = FitKind::from_code(c.u8()?).ok_or("unknown fit status")?;
+            let uncertainty = match c.u8()? {
+                0 => None,
+                1 => {
+                    let mut covariance = [0.0; 25];
+                    for v in &mut covariance {
+                        *v = c.f64()?;
+                    }
+                    let mut tangent_basis = [[0.0; 3]; 2];
+                    for v in tangent_basis.iter_mut().flatten() {
+                        *v = c.f64()?;
+                    }
+                    Some(FitUncertainty { covariance, tangent_basis })
+                }
+                other => return Err(format!("uncertainty flag {other}")),
+            };
+            (status, uncertainty)
+        };
+        magnetic.push(MagneticFix { timestamp_ns, position, axis, valid, status, uncertainty });
     }
     if c.at != body.len() {
         return Err("trailing bytes".into());
     }
-    Ok(SessionFeatures {
-        name,
-        flow_width,
-        flow_height,
-        bins,
-        range_px,
-        camera_from_magnet,
-        keyframes,
-        magnetic,
-        rejected_frames,
-    })
+    Ok((
+        SessionFeatures { name, flow_width, flow_height, bins, range_px, camera_from_magnet, keyframes, magnetic, rejected_frames },
+        version,
+    ))
 }
 
 /// Where a session's cache file lives.
@@ -575,6 +751,8 @@ pub enum CacheOutcome {
     Computed,
     /// Computed because the cache file was unusable (the reason).
     Recomputed(String),
+    /// Read from a version-2 file, its magnetic fits recomputed for their covariance, rewritten.
+    Upgraded,
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
@@ -606,8 +784,26 @@ pub fn load_session(
         Ok(m) if m.len() > CACHE_LIMIT => CacheOutcome::Recomputed(format!("{} bytes is too large", m.len())),
         Ok(_) => match std::fs::read(&file) {
             Err(e) => CacheOutcome::Recomputed(e.to_string()),
-            Ok(bytes) => match decode(&bytes, &key) {
-                Ok(f) => return Ok((f, CacheOutcome::Hit)),
+            Ok(bytes) => match decode_any(&bytes, &key) {
+                Ok((f, CACHE_FORMAT_VERSION)) => return Ok((f, CacheOutcome::Hit)),
+                Ok((mut f, _)) => {
+                    // Version 2: the frames' features stand; refit the Hall samples for the
+                    // status and covariance, and check they are the same fits.
+                    let refit = extract_magnetic(path, config)?;
+                    let same = refit.len() == f.magnetic.len()
+                        && refit.iter().zip(&f.magnetic).all(|(a, b)| {
+                            a.timestamp_ns == b.timestamp_ns
+                                && a.valid == b.valid
+                                && a.position == b.position
+                                && a.axis == b.axis
+                        });
+                    if same {
+                        f.magnetic = refit;
+                        let _ = write_atomic(&file, &encode(&f, &key));
+                        return Ok((f, CacheOutcome::Upgraded));
+                    }
+                    CacheOutcome::Recomputed("a version-2 file whose fits differ from a refit".into())
+                }
                 Err(reason) => CacheOutcome::Recomputed(reason),
             },
         },

@@ -5,7 +5,7 @@
 use capsule_geometry::{Pose, exp_so3};
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
-use crate::features::{Keyframe, MagneticFix, SessionFeatures};
+use crate::features::{FitKind, Keyframe, MagneticFix, SessionFeatures};
 use crate::rng::Rng;
 
 /// Magnetic samples per keyframe interval (10 ms apart, keyframes 50 ms apart) before jitter.
@@ -59,11 +59,14 @@ pub fn session(name: &str, keyframes: usize, width: usize, height: usize, seed: 
         let noise = Vector3::new(rng.unit() - 0.5, rng.unit() - 0.5, rng.unit() - 0.5) * 0.001;
         let p = magnet.translation.vector + noise;
         let a = magnet.rotation * Vector3::z();
+        let valid = rng.unit() > 0.1;
         magnetic.push(MagneticFix {
             timestamp_ns: (t * 1e9).round() as u64,
             position: [p.x, p.y, p.z],
             axis: [a.x, a.y, a.z],
-            valid: rng.unit() > 0.1,
+            valid,
+            status: if valid { FitKind::Ok } else { FitKind::HighResidual },
+            uncertainty: None,
         });
     }
     magnetic.sort_by_key(|m| m.timestamp_ns);
