@@ -31,15 +31,13 @@
 
 use std::path::{Path, PathBuf};
 
-use capsule_filter::{
-    EkfConfig, FixQuality, FlagReason, KalmanConfig, MagneticKalman, VisualMagneticEkf, VoIncrement,
-};
+use capsule_filter::{EkfConfig, FixQuality, FlagReason, KalmanConfig, MagneticKalman, VisualMagneticEkf, VoIncrement};
 use capsule_geometry::{
     Alignment, ErrorStats, Pose, PoseRelation, absolute_errors, rotation_angle, tilt_roll_errors_deg,
 };
 use capsule_model::Variant;
-use nalgebra::{Matrix5, Unit, Vector3};
 use capsule_model::runtime::{Flow, MagneticInput, Model};
+use nalgebra::{Matrix5, Unit, Vector3};
 use serde::Serialize;
 
 use crate::TrainError;
@@ -64,7 +62,7 @@ pub struct VoNoise {
 /// The DVO bundle's VO noise, tuned with `capsule eval --tune-vo --split validation` (grid in
 /// [`tune_vo_noise`], models/README.md).
 pub const DEFAULT_VO_NOISE: VoNoise =
-    VoNoise { translation_m: 1e-3, translation_rel: 0.3, rotation_deg: 3.0, rotation_rel: 0.3 };
+    VoNoise { translation_m: 1e-4, translation_rel: 0.0, rotation_deg: 0.3, rotation_rel: 0.3 };
 
 impl Default for VoNoise {
     fn default() -> Self {
@@ -373,7 +371,9 @@ pub fn tune_vo_noise(
             .collect();
         handles
             .into_iter()
-            .flat_map(|h| h.join().unwrap_or_else(|_| vec![Err(TrainError::Internal("a tuning thread panicked".into()))]))
+            .flat_map(|h| {
+                h.join().unwrap_or_else(|_| vec![Err(TrainError::Internal("a tuning thread panicked".into()))])
+            })
             .collect()
     });
     let mut trials: Vec<VoTrial> = results.into_iter().collect::<Result<_, _>>()?;
@@ -803,4 +803,44 @@ pub fn format_trials(trials: &[VoTrial], top: usize) -> String {
 /// Opens a bundle directory (for a quick check of a path before evaluating).
 pub fn bundle_exists(dir: &Path) -> bool {
     dir.join(capsule_model::bundle::MANIFEST_FILE).is_file()
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    fn ate(truth: &[Pose], estimate: &[Pose]) -> f64 {
+        rmse(&absolute_errors(truth, estimate, PoseRelation::TranslationPart, Alignment::None).unwrap())
+    }
+
+    /// On noisy synthetic fits the filters beat the raw latest fit, and the EKF given the true
+    /// increments as VO beats the Kalman filter in rotation (it carries the roll).
+    #[test]
+    fn the_filters_beat_the_raw_fits_on_synthetic_data() {
+        let s = Prepared::new(crate::synthetic::session("x.mcap", 200, 4, 3, 3));
+        let truth: Vec<Pose> = s.features.keyframes[1..].iter().map(|k| k.truth).collect();
+        let start = s.features.keyframes[0].truth;
+        let raw = magnetic_only(&s, Some(&start));
+        let kalman = magnetic_kalman(&s, &start, KalmanConfig::default()).unwrap();
+        let ekf = ekf_track(&s, &start, EkfConfig::default(), Some((&start, &truth)), &VoNoise::default()).unwrap();
+        let (r, k, e) = (ate(&truth, &raw), ate(&truth, &kalman), ate(&truth, &ekf));
+        assert!(k < r, "kalman {k} raw {r}");
+        assert!(e < r, "ekf {e} raw {r}");
+        let rot = |est: &[Pose]| {
+            rmse(&absolute_errors(&truth, est, PoseRelation::RotationAngleDeg, Alignment::None).unwrap())
+        };
+        assert!(rot(&ekf) < rot(&kalman), "ekf {} kalman {}", rot(&ekf), rot(&kalman));
+    }
+
+    #[test]
+    fn vo_noise_grows_with_the_increment_and_is_validated() {
+        let n = VoNoise { translation_m: 1e-3, translation_rel: 0.5, rotation_deg: 1.0, rotation_rel: 0.0 };
+        let step = Pose::from_parts(nalgebra::Translation3::new(0.002, 0.0, 0.0), nalgebra::UnitQuaternion::identity());
+        let (t, r) = n.sigmas(&step);
+        assert!((t.x - 2e-3).abs() < 1e-12 && (r.z - 1f64.to_radians()).abs() < 1e-12);
+        assert!(n.validate().is_ok());
+        assert!(VoNoise { translation_m: 0.0, ..n }.validate().is_err());
+        assert!(VoNoise { rotation_rel: f64::NAN, ..n }.validate().is_err());
+    }
 }

@@ -731,7 +731,17 @@ fn decode_any(data: &[u8], key: &CacheKey) -> Result<(SessionFeatures, u32), Str
         return Err("trailing bytes".into());
     }
     Ok((
-        SessionFeatures { name, flow_width, flow_height, bins, range_px, camera_from_magnet, keyframes, magnetic, rejected_frames },
+        SessionFeatures {
+            name,
+            flow_width,
+            flow_height,
+            bins,
+            range_px,
+            camera_from_magnet,
+            keyframes,
+            magnetic,
+            rejected_frames,
+        },
         version,
     ))
 }
@@ -1025,5 +1035,41 @@ pub(crate) mod tests {
         assert_eq!(decode(&bytes, &key).unwrap(), s);
         let other = CacheKey { source_len: 12, ..key };
         assert!(decode(&bytes, &other).unwrap_err().contains("stale"));
+        assert!(s.magnetic.iter().all(|m| m.uncertainty.is_some()));
+    }
+
+    /// A version-2 file (fits without status or covariance) keeps its frames' features and gets
+    /// its fits recomputed from the Hall samples, then hits as version 3.
+    #[test]
+    fn a_version_2_cache_file_is_upgraded() {
+        let dir = std::env::temp_dir().join(format!("capsule-train-cache-v2-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let session = dir.join("s.mcap");
+        write_session(&session, 8);
+        let config = FeatureConfig::new(16, 12);
+        let cache = dir.join("cache");
+        let (first, _) = load_session(&session, Some(&cache), &config).unwrap();
+        // Write it as version 2 did: the fits' last two fields absent.
+        let key = CacheKey::of(&session, &config).unwrap();
+        let v3 = encode(&first, &key);
+        let body = &v3[..v3.len() - 32];
+        let magnetic_at =
+            body.len() - first.magnetic.iter().map(|m| 57 + 2 + m.uncertainty.map_or(0, |_| 31 * 8)).sum::<usize>();
+        let mut v2 = body[..magnetic_at].to_vec();
+        v2[8..12].copy_from_slice(&CACHE_FORMAT_V2.to_le_bytes());
+        let mut at = magnetic_at;
+        for m in &first.magnetic {
+            v2.extend_from_slice(&body[at..at + 57]);
+            at += 57 + 2 + m.uncertainty.map_or(0, |_| 31 * 8);
+        }
+        let digest: [u8; 32] = Sha256::digest(&v2).into();
+        v2.extend_from_slice(&digest);
+        let file = cache_path(&cache, "s.mcap");
+        std::fs::write(&file, &v2).unwrap();
+        let (upgraded, outcome) = load_session(&session, Some(&cache), &config).unwrap();
+        assert_eq!((outcome, &upgraded), (CacheOutcome::Upgraded, &first));
+        assert_eq!(load_session(&session, Some(&cache), &config).unwrap().1, CacheOutcome::Hit);
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -5,7 +5,7 @@
 use capsule_geometry::{Pose, exp_so3};
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
-use crate::features::{FitKind, Keyframe, MagneticFix, SessionFeatures};
+use crate::features::{FitKind, FitUncertainty, Keyframe, MagneticFix, SessionFeatures};
 use crate::rng::Rng;
 
 /// Magnetic samples per keyframe interval (10 ms apart, keyframes 50 ms apart) before jitter.
@@ -66,7 +66,7 @@ pub fn session(name: &str, keyframes: usize, width: usize, height: usize, seed: 
             axis: [a.x, a.y, a.z],
             valid,
             status: if valid { FitKind::Ok } else { FitKind::HighResidual },
-            uncertainty: None,
+            uncertainty: Some(uncertainty(&a)),
         });
     }
     magnetic.sort_by_key(|m| m.timestamp_ns);
@@ -81,4 +81,17 @@ pub fn session(name: &str, keyframes: usize, width: usize, height: usize, seed: 
         magnetic,
         rejected_frames: 0,
     }
+}
+
+/// The covariance of the synthetic fits: uniform +-0.5 mm noise per axis (sigma 0.29 mm), the
+/// axis exact (0.01 rad stated), in a tangent basis of `axis`.
+fn uncertainty(axis: &Vector3<f64>) -> FitUncertainty {
+    let seed = if axis.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
+    let ta = axis.cross(&seed).normalize();
+    let tb = axis.cross(&ta).normalize();
+    let mut covariance = [0.0; 25];
+    for (i, v) in [1e-6 / 12.0, 1e-6 / 12.0, 1e-6 / 12.0, 1e-4, 1e-4].into_iter().enumerate() {
+        covariance[i * 6] = v;
+    }
+    FitUncertainty { covariance, tangent_basis: [[ta.x, ta.y, ta.z], [tb.x, tb.y, tb.z]] }
 }
