@@ -294,9 +294,7 @@ pub fn ekf_track(
                 let relative = prev.inverse() * current;
                 let (st, sr) = noise.sigmas(&relative);
                 let used = VoIncrement::with_sigmas(previous_t, t, relative, st, sr)
-                    .ok()
-                    .map(|inc| ekf.update_vo(&inc).is_ok())
-                    .unwrap_or(false);
+                    .is_ok_and(|inc| ekf.update_vo(&inc).is_ok());
                 if !used {
                     // Not usable, or the filter restarted since the last keyframe: re-clone here.
                     ekf.set_keyframe(t).map_err(&err)?;
