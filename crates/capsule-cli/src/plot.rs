@@ -247,100 +247,82 @@ pub const PALETTE: [[u8; 3]; 8] = [
     [127, 127, 127],
 ];
 
-/// Two side-by-side panels of curves, linear x, logarithmic y (decade grid), a legend below
-/// (the curves of the first panel), `title` under it. Non-positive or non-finite points are
-/// left out.
+/// Two side-by-side panels of curves, linear x, logarithmic y, a legend below (the curves of
+/// the first panel), `title` under it. Non-positive or non-finite points are left out.
 pub fn write_curves(path: &Path, title: &str, panels: &[Panel; 2]) -> anyhow::Result<()> {
-    let mut img = RgbImage::from_pixel(WIDTH, HEIGHT, BACKGROUND);
-    for (panel, left) in panels.iter().zip(PANEL_LEFT) {
-        draw_curves(&mut img, left, panel);
-    }
-    let mut x = PANEL_LEFT[0];
-    let mut y = PANEL_TOP + PANEL_HEIGHT + 60;
-    for c in &panels[0].curves {
-        let label = c.label.to_uppercase();
-        if x + 80 + text_width(&label) > i64::from(WIDTH) {
-            x = PANEL_LEFT[0];
-            y += 22;
+    font()?;
+    let mut pixels = vec![0u8; (WIDTH * HEIGHT * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut pixels, (WIDTH, HEIGHT)).into_drawing_area();
+        root.fill(&WHITE).map_err(drawing)?;
+        let (top, legend) = root.split_vertically(HEIGHT - LEGEND_HEIGHT);
+        for (area, panel) in top.split_evenly((1, 2)).iter().zip(panels) {
+            draw_curves(area, panel)?;
         }
-        for dx in 0..36 {
-            thick_point(&mut img, x + dx, y + 6, Rgb(c.color));
+        let text = (FONT, 18).into_font().color(&INK);
+        let mut x = (MARGIN + Y_LABEL_AREA) as i32;
+        let mut y = 12;
+        for c in &panels[0].curves {
+            let (w, _) = legend.estimate_text_size(&c.label, &text).map_err(drawing)?;
+            if x + 84 + w as i32 > WIDTH as i32 {
+                x = (MARGIN + Y_LABEL_AREA) as i32;
+                y += 24;
+            }
+            let style = RGBColor(c.color[0], c.color[1], c.color[2]).stroke_width(3);
+            legend.draw(&PathElement::new(vec![(x, y + 9), (x + 36, y + 9)], style)).map_err(drawing)?;
+            legend.draw(&Text::new(c.label.clone(), (x + 44, y), text.clone())).map_err(drawing)?;
+            x += 44 + w as i32 + 40;
         }
-        draw_text(&mut img, x + 44, y, &label, INK);
-        x += 44 + text_width(&label) + 40;
+        legend.draw(&Text::new(title.to_string(), ((MARGIN + Y_LABEL_AREA) as i32, y + 30), text)).map_err(drawing)?;
+        root.present().map_err(drawing)?;
     }
-    draw_text(&mut img, PANEL_LEFT[0], y + 28, &title.to_uppercase(), INK);
+    let img = RgbImage::from_raw(WIDTH, HEIGHT, pixels).context("the plot buffer has the wrong size")?;
     img.save(path).with_context(|| format!("cannot write {}", path.display()))
 }
 
-fn draw_curves(img: &mut RgbImage, left: i64, panel: &Panel) {
-    let (top, w, h) = (PANEL_TOP, PANEL_WIDTH, PANEL_HEIGHT);
+fn draw_curves(area: &DrawingArea<BitMapBackend<'_>, Shift>, panel: &Panel) -> anyhow::Result<()> {
     let ok = |&(x, y): &(f64, f64)| x.is_finite() && y.is_finite() && y > 0.0;
-    let pts = || panel.curves.iter().flat_map(|c| c.points.iter().copied()).filter(ok);
     let (mut x0, mut x1) = (f64::INFINITY, f64::NEG_INFINITY);
     let (mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY);
-    for (x, y) in pts() {
+    for (x, y) in panel.curves.iter().flat_map(|c| c.points.iter().copied()).filter(ok) {
         (x0, x1) = (x0.min(x), x1.max(x));
-        (y0, y1) = (y0.min(y.log10()), y1.max(y.log10()));
+        (y0, y1) = (y0.min(y), y1.max(y));
     }
     if !(x0.is_finite() && y0.is_finite()) {
-        (x0, x1, y0, y1) = (0.0, 1.0, 0.0, 1.0);
+        (x0, x1, y0, y1) = (0.0, 1.0, 1.0, 10.0);
     }
     let (x0, x1) = (0.0f64.min(x0), if x1 > x0 { x1 * 1.05 } else { x0 + 1.0 });
-    let (y0, y1) = (y0.floor(), if y1.ceil() > y0.floor() { y1.ceil() } else { y0.floor() + 1.0 });
-    let to_px = |x: f64, ly: f64| -> (i64, i64) {
-        let px = left as f64 + (x - x0) / (x1 - x0) * w as f64;
-        let py = top as f64 + h as f64 - (ly - y0) / (y1 - y0) * h as f64;
-        (px.round() as i64, py.round() as i64)
-    };
+    // Whole decades around the data.
+    let (y0, y1) = (10f64.powf(y0.log10().floor()), 10f64.powf(y1.log10().ceil().max(y0.log10().floor() + 1.0)));
     let step = nice_step(x1 - x0);
-    let mut i = (x0 / step).ceil() as i64;
-    while (i as f64) * step <= x1 {
-        let v = i as f64 * step;
-        let (px, _) = to_px(v, y0);
-        line(img, (px, top), (px, top + h), GRID, false);
-        let label = format_tick(v, step);
-        draw_text(img, px - text_width(&label) / 2, top + h + 8, &label, INK);
-        i += 1;
-    }
-    let mut d = y0 as i64;
-    while d as f64 <= y1 {
-        for m in [1.0, 2.0, 5.0] {
-            let ly = d as f64 + f64::log10(m);
-            if ly > y1 + 1e-9 {
-                break;
-            }
-            let (_, py) = to_px(x0, ly);
-            line(img, (left, py), (left + w, py), GRID, false);
-            let v = 10f64.powf(ly);
-            let label = format_tick(v, 10f64.powf(d as f64));
-            draw_text(img, left - text_width(&label) - 8, py - 7, &label, INK);
-        }
-        d += 1;
-    }
-    let x_label = panel.x_label.to_uppercase();
-    draw_text(img, left + w / 2 - text_width(&x_label) / 2, top + h + 30, &x_label, INK);
-    draw_text(img, left - 70, top - 30, &panel.y_label.to_uppercase(), INK);
+    let x_label = |v: &f64| format_tick(*v, step);
+    let y_label = |v: &f64| format_tick(*v, 10f64.powf(v.log10().floor()));
+    let mut chart = ChartBuilder::on(area)
+        .margin(MARGIN)
+        .x_label_area_size(X_LABEL_AREA)
+        .y_label_area_size(Y_LABEL_AREA)
+        .build_cartesian_2d(x0..x1, (y0..y1).log_scale())
+        .map_err(drawing)?;
+    chart
+        .configure_mesh()
+        .x_label_formatter(&x_label)
+        .y_label_formatter(&y_label)
+        .x_desc(panel.x_label.clone())
+        .y_desc(panel.y_label.clone())
+        .label_style((FONT, 15).into_font().color(&INK))
+        .axis_desc_style((FONT, 17).into_font().color(&INK))
+        .bold_line_style(GRID)
+        .light_line_style(WHITE)
+        .axis_style(INK)
+        .draw()
+        .map_err(drawing)?;
     for c in &panel.curves {
-        let px: Vec<(i64, i64)> = c.points.iter().filter(|p| ok(p)).map(|&(x, y)| to_px(x, y.log10())).collect();
-        for pair in px.windows(2) {
-            line(img, pair[0], pair[1], Rgb(c.color), true);
-        }
-        for &(x, y) in &px {
-            for dd in -3..=3 {
-                thick_point(img, x + dd, y, Rgb(c.color));
-                thick_point(img, x, y + dd, Rgb(c.color));
-            }
-        }
+        let color = RGBColor(c.color[0], c.color[1], c.color[2]);
+        let points: Vec<(f64, f64)> = c.points.iter().copied().filter(|p| ok(p)).collect();
+        chart.draw_series(LineSeries::new(points.clone(), color.stroke_width(2))).map_err(drawing)?;
+        chart.draw_series(points.into_iter().map(|p| Circle::new(p, 4, color.filled()))).map_err(drawing)?;
     }
-    for (a, b) in [
-        ((left, top), (left + w, top)),
-        ((left + w, top), (left + w, top + h)),
-        ((left, top + h), (left + w, top + h)),
-        ((left, top), (left, top + h)),
-    ] {
-        line(img, a, b, INK, false);
-    }
+    Ok(())
 }
 
 /// `capsule eval --plot`: every method's mean relative error against path length (the paper's

@@ -27,7 +27,7 @@ enum Command {
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Train(a) => capsule_train::cli::run(&a),
-        Command::Eval(a) => capsule_train::cli::run_eval(&a),
+        Command::Eval(a) => capsule_train::cli::run_eval(&a).map(|_| ()),
         Command::Features(a) => capsule_train::cli::run_features(&a),
     }
 }
