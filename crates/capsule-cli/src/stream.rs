@@ -149,6 +149,14 @@ pub fn run(args: StreamArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Resul
     };
     let recorded = session::RecordedSession { header, ..Default::default() };
     let start = recorded.start_message(&session_id, &args.model_version, initial.as_ref(), args.record);
+    // The magnet's axis in the camera frame, to split the rotation error into what magnetic fits
+    // observe and what they cannot.
+    let magnet_axis = start
+        .camera
+        .as_ref()
+        .and_then(|c| c.camera_from_magnet.as_ref())
+        .and_then(capsule_record::pose_from_proto)
+        .and_then(|hand_eye| nalgebra::Unit::try_new(hand_eye.rotation * nalgebra::Vector3::z(), 1e-9));
     let collected = Arc::new(Mutex::new(Collected::default()));
     let inputs = LazyInputs { reader, collected: collected.clone() };
     let options = StreamOptions {
@@ -231,6 +239,17 @@ pub fn run(args: StreamArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Resul
             a.rotation_rmse_deg,
             a.count
         );
+        if let Some((tilt, roll)) = magnet_axis.and_then(|axis| eval::tilt_roll(&estimated, truth_at, &axis)) {
+            println!(
+                "  rotation split about the magnet's axis: tilt {tilt:.2} deg (the axis, which magnetic fits observe), \
+                 roll {roll:.2} deg (the turn about it, which they cannot: {})",
+                if initial.is_some() {
+                    "carried from the initial pose by continuity and vision"
+                } else {
+                    "without an initial pose it is unknown, so a large roll error is expected; try --initial-pose-from-truth"
+                }
+            );
+        }
     }
     if let Some(out) = &args.out {
         write_poses_tum(out, &estimated)?;

@@ -3,7 +3,7 @@
 
 use std::time::Duration;
 
-use capsule_geometry::{Alignment, ErrorStats, Pose, PoseRelation, absolute_errors};
+use capsule_geometry::{Alignment, ErrorStats, Pose, PoseRelation, absolute_errors, tilt_roll_errors_deg};
 use capsule_proto::v1;
 use capsule_record::pose_from_proto;
 
@@ -33,6 +33,22 @@ pub fn ate(estimate: &[(u64, Pose)], truth_at: impl Fn(u64) -> Option<Pose>) -> 
         rotation_rmse_deg: ErrorStats::from_errors(&rot).ok()?.rmse,
         count: truth.len(),
     })
+}
+
+/// The rotation error of `estimate` split about the magnet's axis (`axis_in_camera`: the
+/// hand-eye's `camera_from_magnet` rotation applied to +z): RMSE of the tilt (the axis' direction,
+/// which every 5-DoF magnetic fit observes) and of the roll (the turn about it, which magnetics
+/// cannot observe: only an initial pose, continuity or vision carry it), degrees.
+pub fn tilt_roll(
+    estimate: &[(u64, Pose)],
+    truth_at: impl Fn(u64) -> Option<Pose>,
+    axis_in_camera: &nalgebra::Unit<nalgebra::Vector3<f64>>,
+) -> Option<(f64, f64)> {
+    let (truth, est): (Vec<Pose>, Vec<Pose>) = estimate.iter().filter_map(|(t, p)| Some((truth_at(*t)?, *p))).unzip();
+    let errors = tilt_roll_errors_deg(&truth, &est, axis_in_camera).ok()?;
+    let tilt: Vec<f64> = errors.iter().map(|e| e.0).collect();
+    let roll: Vec<f64> = errors.iter().map(|e| e.1).collect();
+    Some((ErrorStats::from_errors(&tilt).ok()?.rmse, ErrorStats::from_errors(&roll).ok()?.rmse))
 }
 
 /// The poses of the keyframe estimates of `estimates` (those carrying a valid pose), by
