@@ -345,17 +345,8 @@ pub fn extract_session(path: &Path, config: &FeatureConfig) -> Result<SessionFea
     let mut first_ns: Option<u64> = None;
     for event in reader {
         let event = event.map_err(|e| session_err(e.to_string()))?;
-        let ts = match &event {
-            SessionEvent::Frame(f) => Some(f.timestamp_ns),
-            SessionEvent::Hall(h) => Some(h.timestamp_ns),
-            SessionEvent::CameraTruth { timestamp_ns, .. } => Some(*timestamp_ns),
-            _ => None,
-        };
-        if let (Some(limit), Some(ts)) = (limit_ns, ts) {
-            let start = *first_ns.get_or_insert(ts);
-            if ts.saturating_sub(start) > limit {
-                break;
-            }
+        if beyond_limit(&event, limit_ns, &mut first_ns) {
+            break;
         }
         match event {
             SessionEvent::Frame(frame) => {
@@ -476,17 +467,8 @@ pub fn extract_magnetic(path: &Path, config: &FeatureConfig) -> Result<Vec<Magne
     let mut magnetic = Vec::new();
     for event in reader {
         let event = event.map_err(|e| session_err(e.to_string()))?;
-        let ts = match &event {
-            SessionEvent::Frame(f) => Some(f.timestamp_ns),
-            SessionEvent::Hall(h) => Some(h.timestamp_ns),
-            SessionEvent::CameraTruth { timestamp_ns, .. } => Some(*timestamp_ns),
-            _ => None,
-        };
-        if let (Some(limit), Some(ts)) = (limit_ns, ts) {
-            let start = *first_ns.get_or_insert(ts);
-            if ts.saturating_sub(start) > limit {
-                break;
-            }
+        if beyond_limit(&event, limit_ns, &mut first_ns) {
+            break;
         }
         if let SessionEvent::Hall(sample) = event {
             magnetic.push(fit_sample(&mut tracker, &sample));
@@ -873,6 +855,21 @@ pub fn pose_from_array(v: &[f64]) -> Option<Pose> {
     }
     let q = capsule_geometry::quat_from_wxyz(v[3], v[4], v[5], v[6])?;
     Some(Pose::from_parts(Translation3::new(v[0], v[1], v[2]), q))
+}
+
+/// Whether `event` lies beyond `limit_ns` after the first timed event (`first_ns`, set on the
+/// first call): how a `--seconds` limit cuts a session, the same for extraction and cache upgrade.
+fn beyond_limit(event: &SessionEvent, limit_ns: Option<u64>, first_ns: &mut Option<u64>) -> bool {
+    let ts = match event {
+        SessionEvent::Frame(f) => Some(f.timestamp_ns),
+        SessionEvent::Hall(h) => Some(h.timestamp_ns),
+        SessionEvent::CameraTruth { timestamp_ns, .. } => Some(*timestamp_ns),
+        _ => None,
+    };
+    match (limit_ns, ts) {
+        (Some(limit), Some(ts)) => ts.saturating_sub(*first_ns.get_or_insert(ts)) > limit,
+        _ => false,
+    }
 }
 
 #[cfg(test)]
