@@ -39,6 +39,42 @@ const QUATERNION_NORM_TOLERANCE: f64 = 0.01;
 /// Positions agreeing within this (m) are the same grid node.
 const GRID_TOLERANCE_M: f64 = 1e-6;
 
+// Limits on what a client may describe (a start's, a `Locate` request's or one sample's own
+// layout and coils). Validating a layout, building its setup and every fit cost time in
+// proportion to its size, so each count and length is bounded; beyond a limit the description
+// is refused (`INVALID_ARGUMENT` for a start or a request, in-band for a sample's layout) with
+// a message naming the field, the value and the limit. Lists that must match a sensor's axes
+// or the layout's channels (`gain`, `offset_t`, `background_per_value_t`,
+// `field_per_ampere_t`, a sample's values) are bounded through those.
+
+/// Most sensors a layout may list: 16 times the default 8x8 array.
+pub const MAX_SENSORS: usize = 1024;
+/// Most axes one sensor may list (a three-axis magnetometer lists X, Y, Z).
+pub const MAX_AXES_PER_SENSOR: usize = 3;
+/// Most channels (values per sample) a layout can have: every sensor with every axis.
+pub const MAX_CHANNELS: usize = MAX_SENSORS * MAX_AXES_PER_SENSOR;
+/// Most actuator coils.
+pub const MAX_COILS: usize = 64;
+/// Longest layout name, sensor id or coil id, bytes (UTF-8).
+pub const MAX_ID_BYTES: usize = 128;
+
+/// Checks a count against its limit: "`field` lists `n` `what`; the limit is `limit`".
+fn at_most(field: &str, n: usize, what: &str, limit: usize) -> Result<(), String> {
+    if n > limit {
+        return Err(format!("{field} lists {n} {what}; the limit is {limit}"));
+    }
+    Ok(())
+}
+
+/// Checks an id's length against [`MAX_ID_BYTES`] (the id itself is not repeated: it may be
+/// huge).
+fn short_id(field: &str, id: &str) -> Result<(), String> {
+    if id.len() > MAX_ID_BYTES {
+        return Err(format!("{field} is {} bytes long; the limit is {MAX_ID_BYTES}", id.len()));
+    }
+    Ok(())
+}
+
 /// The solver's defaults, used where a client's [`SolverOptions`] leaves a field out.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SolverSettings {
@@ -265,6 +301,12 @@ impl LayoutSpec {
         if self.sensors.is_empty() {
             return Err("layout has no sensors".into());
         }
+        at_most("layout.sensors", self.sensors.len(), "sensors", MAX_SENSORS)?;
+        short_id("layout.name", &self.name)?;
+        for (i, s) in self.sensors.iter().enumerate() {
+            short_id(&format!("layout.sensors[{i}].id"), &s.id)?;
+            at_most(&format!("layout.sensors[{i}].axes"), s.axes.len(), "axes", MAX_AXES_PER_SENSOR)?;
+        }
         let saturation = self.saturation_t;
         if !(saturation.is_finite() && saturation >= 0.0) {
             return Err(format!("layout saturation_t must be finite and >= 0, got {saturation}"));
@@ -400,6 +442,11 @@ fn detect_grid(sensors: &[Sensor]) -> Option<GridSpec> {
 /// Validates the actuator coils; returns them with their ids (or indices), for messages.
 pub fn validate_coils(coils: Option<&[CoilSpec]>) -> Result<(Vec<Coil>, Vec<String>), String> {
     let Some(coils) = coils else { return Ok((Vec::new(), Vec::new())) };
+    at_most("coils", coils.len(), "coils", MAX_COILS)?;
+    for (i, c) in coils.iter().enumerate() {
+        short_id(&format!("coils[{i}].id"), &c.id)?;
+        at_most(&format!("coils[{i}].field_per_ampere_t"), c.field_per_ampere_t.len(), "values", MAX_CHANNELS)?;
+    }
     let mut out = Vec::with_capacity(coils.len());
     let mut names = Vec::with_capacity(coils.len());
     for (i, c) in coils.iter().enumerate() {
@@ -566,8 +613,11 @@ pub struct TrackSession {
     coil_names: Vec<String>,
     differentiate: bool,
     stream: Setup,
+    /// The last sample's own layout and its setup, reused while the samples repeat that layout
+    /// (a setup is rebuilt only when a sample's layout changes).
+    own: Option<(LayoutSpec, Setup)>,
     tracker: Tracker,
-    /// Sequence and timestamp of the last sample that passed the ordering checks.
+    /// Sequence and timestamp of the last fitted sample (a rejected sample never moves it).
     last: Option<(u64, u64)>,
 }
 
@@ -581,10 +631,12 @@ impl TrackSession {
         let config =
             localizer_config(start.magnet.as_ref(), start.options.as_ref(), defaults).map_err(Error::InvalidSetup)?;
         let localizer = Localizer::new(config).map_err(|e| Error::InvalidSetup(e.to_string()))?;
-        Ok(Self { coils, coil_names, differentiate, stream, tracker: Tracker::new(localizer), last: None })
+        Ok(Self { coils, coil_names, differentiate, stream, own: None, tracker: Tracker::new(localizer), last: None })
     }
 
     /// Answers one sample: a fit (whatever its status), or a rejection. Never fails otherwise.
+    /// A rejected sample changes no state: neither the order reference (sequence, timestamp)
+    /// nor the tracker's prior.
     pub fn process(&mut self, sample: &HallSample<'_>) -> Result<Fit, SampleRejection> {
         let (seq, ts) = (sample.sequence, sample.timestamp_ns);
         if let Some((last_seq, last_ts)) = self.last {
@@ -601,24 +653,26 @@ impl TrackSession {
                 ));
             }
         }
-        self.last = Some((seq, ts));
-        let own;
+        // The order reference and the tracker's prior move only with a fitted sample (below):
+        // a sample rejected for its content (a corrupt sequence number with it) changes nothing.
         let setup = match &sample.layout {
             None => &self.stream,
-            Some(layout) => match build_setup(layout, &self.coils, &self.coil_names, self.differentiate) {
-                Ok(s) => {
-                    own = s;
-                    &own
+            Some(layout) => match &self.own {
+                Some((spec, setup)) if spec == layout => setup,
+                _ => {
+                    let built = build_setup(layout, &self.coils, &self.coil_names, self.differentiate)
+                        .map_err(|e| SampleRejection::invalid("layout", format!("its layout is invalid: {e}")))?;
+                    &self.own.insert((layout.clone(), built)).1
                 }
-                Err(e) => return Err(SampleRejection::invalid("layout", format!("its layout is invalid: {e}"))),
             },
         };
         let started = Instant::now();
         let result = self.tracker.update(&setup.setup, &Sample::with_currents(sample.values_t, sample.coil_currents_a));
         let latency_ns = nanos_since(started);
-        result
-            .map(|estimate| Fit { estimate, latency_ns })
-            .map_err(|e| SampleRejection::invalid(reason(&e), describe(&e, &setup.layout, &self.coil_names)))
+        let estimate =
+            result.map_err(|e| SampleRejection::invalid(reason(&e), describe(&e, &setup.layout, &self.coil_names)))?;
+        self.last = Some((seq, ts));
+        Ok(Fit { estimate, latency_ns })
     }
 }
 
@@ -652,4 +706,79 @@ pub fn locate(request: &LocateRequest<'_>, defaults: &SolverSettings) -> Result<
     let estimate = result
         .map_err(|e| invalid(format!("sample {}: {}", sample.sequence, describe(&e, &setup.layout, &coil_names))))?;
     Ok(Fit { estimate, latency_ns })
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    /// `n` mono-axial sensors on a line 1 cm apart, measuring z.
+    fn line(n: usize) -> LayoutSpec {
+        let sensors = (0..n)
+            .map(|i| SensorSpec {
+                id: format!("s{i}"),
+                position_m: Some(Vector3::new(0.01 * i as f64, 0.0, 0.0)),
+                axes: vec![MeasuredAxis::Z],
+                ..Default::default()
+            })
+            .collect();
+        LayoutSpec { name: "line".into(), sensors, ..Default::default() }
+    }
+
+    fn coil(i: usize) -> CoilSpec {
+        CoilSpec {
+            id: format!("c{i}"),
+            position_m: Some(Vector3::new(0.0, 0.1 + 0.01 * i as f64, 0.0)),
+            axis: Some(Vector3::z()),
+            moment_per_ampere: 1.0,
+            field_per_ampere_t: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn counts_and_lengths_are_bounded() {
+        assert!(line(MAX_SENSORS).validate(false).is_ok());
+        let e = line(100_000).validate(false).unwrap_err();
+        assert_eq!(e, "layout.sensors lists 100000 sensors; the limit is 1024");
+        let mut l = line(4);
+        l.sensors[2].id = "x".repeat(1000);
+        assert_eq!(l.validate(false).unwrap_err(), "layout.sensors[2].id is 1000 bytes long; the limit is 128");
+        let mut l = line(4);
+        l.name = "n".repeat(129);
+        assert_eq!(l.validate(false).unwrap_err(), "layout.name is 129 bytes long; the limit is 128");
+        let mut l = line(4);
+        l.sensors[1].axes = vec![MeasuredAxis::Z; 4];
+        assert_eq!(l.validate(false).unwrap_err(), "layout.sensors[1].axes lists 4 axes; the limit is 3");
+
+        let coils: Vec<CoilSpec> = (0..MAX_COILS + 1).map(coil).collect();
+        assert_eq!(validate_coils(Some(&coils)).unwrap_err(), "coils lists 65 coils; the limit is 64");
+        assert!(validate_coils(Some(&coils[..MAX_COILS])).is_ok());
+        let mut c = vec![coil(0)];
+        c[0].id = "c".repeat(200);
+        assert_eq!(validate_coils(Some(&c)).unwrap_err(), "coils[0].id is 200 bytes long; the limit is 128");
+        c[0] = CoilSpec { field_per_ampere_t: vec![0.0; MAX_CHANNELS + 1], ..coil(0) };
+        assert_eq!(
+            validate_coils(Some(&c)).unwrap_err(),
+            "coils[0].field_per_ampere_t lists 3073 values; the limit is 3072"
+        );
+
+        // A start is refused, a sample's own layout rejected in-band.
+        let start = TrackStart { layout: Some(line(MAX_SENSORS + 1)), ..Default::default() };
+        let e = TrackSession::from_start(&start, &SolverSettings::default()).unwrap_err();
+        assert!(e.to_string().contains("layout.sensors lists 1025 sensors; the limit is 1024"), "{e}");
+        let start = TrackStart { layout: Some(line(8)), ..Default::default() };
+        let mut session = TrackSession::from_start(&start, &SolverSettings::default()).unwrap();
+        let values = vec![0.0; 8];
+        let sample = HallSample {
+            sequence: 1,
+            timestamp_ns: 1,
+            values_t: &values,
+            coil_currents_a: &[],
+            layout: Some(line(5000)),
+        };
+        let e = session.process(&sample).unwrap_err();
+        assert_eq!((e.kind, e.reason), (RejectKind::InvalidArgument, "layout"));
+        assert!(e.message(1).ends_with("layout.sensors lists 5000 sensors; the limit is 1024"), "{}", e.message(1));
+    }
 }

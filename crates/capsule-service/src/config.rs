@@ -16,6 +16,13 @@ pub const DEFAULT_MAX_CONCURRENT_STREAMS: u32 = 64;
 pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 16 << 20;
 /// Default time given to open streams to finish after shutdown is asked for, milliseconds.
 pub const DEFAULT_SHUTDOWN_GRACE_MS: u64 = 5_000;
+/// Default interval of the server's HTTP/2 keepalive pings on each connection, milliseconds
+/// (0: none). A client whose connection is gone (its host crashed, a network cut) stops
+/// answering them, and the connection and its streams are closed.
+pub const DEFAULT_HTTP2_KEEPALIVE_INTERVAL_MS: u64 = 30_000;
+/// Default time a keepalive ping may wait for its acknowledgement before the connection is
+/// closed, milliseconds.
+pub const DEFAULT_HTTP2_KEEPALIVE_TIMEOUT_MS: u64 = 20_000;
 
 /// Where and how a service listens.
 #[derive(Debug, Clone, PartialEq, Eq, clap::Args)]
@@ -35,6 +42,13 @@ pub struct ServerArgs {
     /// After shutdown is asked for, how long open streams may take to finish, milliseconds.
     #[arg(long, env = "CAPSULE_SHUTDOWN_GRACE_MS", default_value_t = DEFAULT_SHUTDOWN_GRACE_MS)]
     pub shutdown_grace_ms: u64,
+    /// Interval of HTTP/2 keepalive pings on each client connection, milliseconds (0: none).
+    #[arg(long, env = "CAPSULE_HTTP2_KEEPALIVE_INTERVAL_MS", default_value_t = DEFAULT_HTTP2_KEEPALIVE_INTERVAL_MS)]
+    pub http2_keepalive_interval_ms: u64,
+    /// Time a keepalive ping may wait for its acknowledgement before the connection is closed,
+    /// milliseconds.
+    #[arg(long, env = "CAPSULE_HTTP2_KEEPALIVE_TIMEOUT_MS", default_value_t = DEFAULT_HTTP2_KEEPALIVE_TIMEOUT_MS)]
+    pub http2_keepalive_timeout_ms: u64,
 }
 
 impl ServerArgs {
@@ -48,6 +62,16 @@ impl ServerArgs {
     pub fn shutdown_grace(&self) -> Duration {
         Duration::from_millis(self.shutdown_grace_ms)
     }
+
+    /// The HTTP/2 keepalive interval, `None` when pings are off.
+    pub fn http2_keepalive_interval(&self) -> Option<Duration> {
+        (self.http2_keepalive_interval_ms > 0).then(|| Duration::from_millis(self.http2_keepalive_interval_ms))
+    }
+
+    /// The HTTP/2 keepalive timeout (at least 1 ms).
+    pub fn http2_keepalive_timeout(&self) -> Duration {
+        Duration::from_millis(self.http2_keepalive_timeout_ms.max(1))
+    }
 }
 
 impl Default for ServerArgs {
@@ -58,6 +82,8 @@ impl Default for ServerArgs {
             max_concurrent_streams: DEFAULT_MAX_CONCURRENT_STREAMS,
             max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
             shutdown_grace_ms: DEFAULT_SHUTDOWN_GRACE_MS,
+            http2_keepalive_interval_ms: DEFAULT_HTTP2_KEEPALIVE_INTERVAL_MS,
+            http2_keepalive_timeout_ms: DEFAULT_HTTP2_KEEPALIVE_TIMEOUT_MS,
         }
     }
 }
@@ -83,5 +109,12 @@ mod tests {
         let cli = Cli::try_parse_from(["x", "--grpc-addr", "0.0.0.0:0", "--metrics-addr", "127.0.0.1:9100"]).unwrap();
         assert_eq!(cli.server.grpc_addr.port(), 0);
         assert_eq!(cli.server.metrics_addr.unwrap().port(), 9100);
+        assert_eq!(cli.server.http2_keepalive_interval(), Some(Duration::from_secs(30)));
+        assert_eq!(cli.server.http2_keepalive_timeout(), Duration::from_secs(20));
+        let cli =
+            Cli::try_parse_from(["x", "--http2-keepalive-interval-ms", "0", "--http2-keepalive-timeout-ms", "500"])
+                .unwrap();
+        assert_eq!(cli.server.http2_keepalive_interval(), None);
+        assert_eq!(cli.server.http2_keepalive_timeout(), Duration::from_millis(500));
     }
 }

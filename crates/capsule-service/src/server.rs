@@ -164,6 +164,10 @@ impl GrpcServer {
         };
         let server = tonic::transport::Server::builder()
             .max_concurrent_streams(args.max_concurrent_streams)
+            // Pings on every connection: one whose peer stopped answering is closed with its
+            // streams (and their slots), whatever the client's own deadline.
+            .http2_keepalive_interval(args.http2_keepalive_interval())
+            .http2_keepalive_timeout(Some(args.http2_keepalive_timeout()))
             .add_routes(routes.routes())
             .serve_with_incoming_shutdown(incoming, on_stop);
         let grace_over = {

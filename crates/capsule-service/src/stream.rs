@@ -8,6 +8,7 @@
 //! | a cap on concurrent streams counting refusals and streams in flight | [`StreamSlots`] -> [`StreamSlot`] |
 //! | run a stream's body in its own task; slot freed **before** the response stream closes | [`StreamSlot::serve`] with [`Responses`] |
 //! | the first message within a time limit | [`read_start`] |
+//! | every later message within the idle timeout | [`next_input`], [`read_within`] |
 //! | the protocol errors every stream has | [`StreamError`] |
 //! | one place per service mapping its error enum to `tonic::Status` | [`ServiceCode`] |
 //! | a rejected frame or sample, answered in-band | [`Rejection`], [`InBand`] |
@@ -18,7 +19,10 @@
 //! start that does not arrive within the start timeout are `FAILED_PRECONDITION` (the client
 //! broke the protocol's order; `DEADLINE_EXCEEDED` is left to the client's own deadline, and
 //! retry policies treat it as retryable, which a stream that never sends its start is not); too
-//! many streams is `RESOURCE_EXHAUSTED`; shutting down is `UNAVAILABLE`; a bug is `INTERNAL`.
+//! many streams is `RESOURCE_EXHAUSTED`; shutting down is `UNAVAILABLE`; a bug is `INTERNAL`;
+//! a started stream whose client sends nothing for the idle timeout is `DEADLINE_EXCEEDED` (a
+//! server-side time limit passed; `CANCELLED` stays what a client that went away gives, so the
+//! two are told apart in logs and metrics), and its slot is freed.
 
 use std::future::Future;
 use std::marker::PhantomData;
@@ -39,6 +43,9 @@ use crate::shutdown::Shutdown;
 pub const FINAL_STATUS_WAIT: Duration = Duration::from_secs(1);
 /// Default time a stream may take to send its start message, milliseconds.
 pub const DEFAULT_START_TIMEOUT_MS: u64 = 10_000;
+/// Default time a stream may go without a message from its client once it is open,
+/// milliseconds (0: no limit). A real-time client sends frames or samples many times a second.
+pub const DEFAULT_IDLE_TIMEOUT_MS: u64 = 30_000;
 
 /// How a service caps and buffers its streams (each service fills it from its own flags).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -50,11 +57,20 @@ pub struct StreamLimits {
     pub response_buffer: usize,
     /// Time the first message may take (streams that require a start message).
     pub start_timeout: Duration,
+    /// Time the stream may wait for the client's next message (zero: no limit). Beyond it the
+    /// stream ends with `DEADLINE_EXCEEDED` ([`StreamError::Idle`]) and its slot is freed. Only
+    /// the time spent waiting for input counts, not the time the server takes to answer.
+    pub idle_timeout: Duration,
 }
 
 impl Default for StreamLimits {
     fn default() -> Self {
-        Self { max_streams: 16, response_buffer: 4, start_timeout: Duration::from_millis(DEFAULT_START_TIMEOUT_MS) }
+        Self {
+            max_streams: 16,
+            response_buffer: 4,
+            start_timeout: Duration::from_millis(DEFAULT_START_TIMEOUT_MS),
+            idle_timeout: Duration::from_millis(DEFAULT_IDLE_TIMEOUT_MS),
+        }
     }
 }
 
@@ -96,6 +112,15 @@ pub enum StreamError {
         /// "the magnetic localizer", ...
         service: &'static str,
     },
+    /// The client sent nothing for the idle timeout (`DEADLINE_EXCEEDED`).
+    #[error(
+        "no message from the client for {timeout_ms} ms (the idle timeout): the stream is closed; send inputs \
+         more often, or end the stream when done and open a new one"
+    )]
+    Idle {
+        /// The configured idle timeout, milliseconds.
+        timeout_ms: u64,
+    },
     /// A bug (`INTERNAL`).
     #[error("internal error: {0}")]
     Internal(String),
@@ -119,6 +144,7 @@ impl ServiceCode for StreamError {
             StreamError::OutOfOrder(_) => Code::FailedPrecondition,
             StreamError::TooManyStreams { .. } => Code::ResourceExhausted,
             StreamError::ShuttingDown { .. } => Code::Unavailable,
+            StreamError::Idle { .. } => Code::DeadlineExceeded,
             StreamError::Internal(_) => Code::Internal,
         }
     }
@@ -214,17 +240,37 @@ impl SendError {
     }
 }
 
-/// The next message of a started stream of `service`: `Ok(None)` when the client closed its
-/// side; the client's own error as it came; `ShuttingDown` as soon as the server stops.
+/// The next message of a stream within `idle` (zero: no limit): what the stream gave (a
+/// message, `None` when the client closed its side, or the client's own error), or
+/// [`StreamError::Idle`] when nothing came in time. The one idle-timeout rule of every stream;
+/// [`next_input`] adds shutdown to it.
+pub async fn read_within<M>(
+    inbound: &mut Streaming<M>,
+    idle: Duration,
+) -> Result<Result<Option<M>, Status>, StreamError> {
+    if idle.is_zero() {
+        return Ok(inbound.message().await);
+    }
+    tokio::time::timeout(idle, inbound.message()).await.map_err(|_| {
+        let timeout_ms = u64::try_from(idle.as_millis()).unwrap_or(u64::MAX);
+        tracing::info!(timeout_ms, "stream idle: closing it");
+        StreamError::Idle { timeout_ms }
+    })
+}
+
+/// The next message of a stream of `service`: `Ok(None)` when the client closed its side; the
+/// client's own error as it came; `ShuttingDown` as soon as the server stops; `Idle`
+/// (`DEADLINE_EXCEEDED`) when the client sent nothing for `idle` (zero: no limit).
 pub async fn next_input<M>(
     inbound: &mut Streaming<M>,
     shutdown: &Shutdown,
     service: &'static str,
+    idle: Duration,
 ) -> Result<Option<M>, Status> {
     tokio::select! {
         biased;
         () = shutdown.wait() => Err(StreamError::ShuttingDown { service }.into()),
-        m = inbound.message() => m.inspect_err(|status| tracing::debug!(%status, "stream input failed")),
+        m = read_within(inbound, idle) => m?.inspect_err(|status| tracing::debug!(%status, "stream input failed")),
     }
 }
 
@@ -454,6 +500,7 @@ mod tests {
             (StreamError::OutOfOrder("x".into()), Code::FailedPrecondition),
             (StreamError::TooManyStreams { what: "Track streams", limit: 2 }, Code::ResourceExhausted),
             (StreamError::ShuttingDown { service: "the magnetic localizer" }, Code::Unavailable),
+            (StreamError::Idle { timeout_ms: 200 }, Code::DeadlineExceeded),
             (StreamError::Internal("x".into()), Code::Internal),
         ];
         for (e, code) in cases {

@@ -142,10 +142,94 @@ fn rgb_to_gray(p: &[u8]) -> f32 {
     GRAY_WEIGHTS[0] * f32::from(p[0]) + GRAY_WEIGHTS[1] * f32::from(p[1]) + GRAY_WEIGHTS[2] * f32::from(p[2])
 }
 
+/// The start-of-image marker every JPEG begins with.
+const JPEG_SOI: [u8; 2] = [0xFF, 0xD8];
+
+/// Checks that a JPEG is complete: its marker segments, then every scan's entropy-coded data,
+/// up to the end-of-image marker (EOI). The decoder (zune-jpeg through `image`, in its lenient
+/// mode) does not report a JPEG cut short: it fills the rows it never received with grey and
+/// succeeds. Walking the structure finds the cut wherever it falls: segments are skipped by
+/// their lengths (an EOI inside a thumbnail does not count) and inside entropy-coded data a
+/// 0xFF byte is always stuffed (`FF 00`) or a restart marker, so the first real marker after a
+/// scan is the next segment or the EOI. Bytes after the EOI are allowed; stray bytes between
+/// segments are skipped, as decoders do. Corrupt entropy-coded data that keeps the structure is
+/// not detected (the decoder decodes it as best it can).
+pub fn check_jpeg_complete(bytes: &[u8]) -> Result<()> {
+    let truncated = || {
+        VisionError::Decode(format!(
+            "the JPEG ends after {} bytes, before its end-of-image marker (truncated?); send the complete frame",
+            bytes.len()
+        ))
+    };
+    if !bytes.starts_with(&JPEG_SOI) {
+        return Err(VisionError::Decode("the bytes do not start with a JPEG start-of-image marker".into()));
+    }
+    let mut i = JPEG_SOI.len();
+    let mut scans = 0usize;
+    loop {
+        // The next marker: 0xFF (fill bytes and stray bytes before it skipped), then its code.
+        let ff = bytes.get(i..).and_then(|rest| rest.iter().position(|&b| b == 0xFF)).ok_or_else(truncated)?;
+        i += ff;
+        while bytes.get(i) == Some(&0xFF) {
+            i += 1;
+        }
+        let marker = *bytes.get(i).ok_or_else(truncated)?;
+        i += 1;
+        match marker {
+            // End of image.
+            0xD9 => {
+                if scans == 0 {
+                    return Err(VisionError::Decode(
+                        "the JPEG ends (end-of-image marker) before any image data (no scan)".into(),
+                    ));
+                }
+                return Ok(());
+            }
+            // Markers without a length: restarts, TEM, and a stuffed zero outside a scan.
+            0xD0..=0xD7 | 0x01 | 0x00 => continue,
+            _ => {}
+        }
+        let length = match bytes.get(i..i + 2) {
+            Some(&[hi, lo]) => usize::from(u16::from_be_bytes([hi, lo])),
+            _ => return Err(truncated()),
+        };
+        if length < 2 {
+            return Err(VisionError::Decode(format!(
+                "the JPEG segment at byte {} has length {length} (at least 2); the data is corrupt",
+                i - 2
+            )));
+        }
+        i += length;
+        if i > bytes.len() {
+            return Err(truncated());
+        }
+        if marker == 0xDA {
+            // Start of scan: entropy-coded data up to the next marker that is neither a stuffed
+            // 0xFF nor a restart.
+            scans += 1;
+            loop {
+                let ff = bytes.get(i..).and_then(|rest| rest.iter().position(|&b| b == 0xFF)).ok_or_else(truncated)?;
+                i += ff;
+                match bytes.get(i + 1) {
+                    None => return Err(truncated()),
+                    Some(0x00 | 0xD0..=0xD7) => i += 2,
+                    // Fill bytes before a marker.
+                    Some(0xFF) => i += 1,
+                    Some(_) => break,
+                }
+            }
+        }
+    }
+}
+
 /// Decodes a PNG or JPEG (format guessed from the bytes) into a grey plane (0..255 scale).
 /// Grey images keep their values; colour images use [`GRAY_WEIGHTS`]; 16-bit images are scaled
-/// to 0..255; alpha is ignored.
+/// to 0..255; alpha is ignored. A JPEG must be complete ([`check_jpeg_complete`]): one cut
+/// short is a decode error, not an image with grey rows.
 pub fn decode(bytes: &[u8]) -> Result<Plane> {
+    if bytes.starts_with(&JPEG_SOI) {
+        check_jpeg_complete(bytes)?;
+    }
     let img = image::load_from_memory(bytes).map_err(|e| VisionError::Decode(e.to_string()))?;
     let (w, h) = (img.width() as usize, img.height() as usize);
     checked_area(w, h)?;
@@ -263,6 +347,35 @@ mod tests {
         assert_eq!((p.width(), p.height()), (16, 8));
         let expect = 0.299 * 200.0 + 0.587 * 100.0 + 0.114 * 50.0;
         assert!(p.data().iter().all(|&v| (v - expect).abs() < 3.0), "{:?}", &p.data()[..4]);
+    }
+
+    fn textured_jpeg(w: u32, h: u32) -> Vec<u8> {
+        let data: Vec<u8> =
+            (0..w * h).map(|i| ((i % w) as f32 * 0.7).sin().mul_add(60.0, 128.0 + (i / w) as f32) as u8).collect();
+        let img = image::GrayImage::from_raw(w, h, data).unwrap();
+        let mut buf = Vec::new();
+        img.write_to(&mut std::io::Cursor::new(&mut buf), image::ImageFormat::Jpeg).unwrap();
+        buf
+    }
+
+    #[test]
+    fn a_truncated_jpeg_is_a_decode_error() {
+        let large = textured_jpeg(320, 240);
+        assert!(decode(&large).is_ok());
+        // Cut to a third: the header is whole, so the size reads, but rows are missing.
+        let third = &large[..large.len() / 3];
+        assert_eq!(encoded_dimensions(third).unwrap(), (320, 240));
+        let e = decode(third).unwrap_err();
+        assert!(e.to_string().contains("before its end-of-image marker (truncated?)"), "{e}");
+        // Every cut is found, down to the last byte of the end-of-image marker.
+        let full = textured_jpeg(64, 48);
+        for n in 2..full.len() {
+            assert!(check_jpeg_complete(&full[..n]).is_err(), "a JPEG cut to {n} of {} bytes passed", full.len());
+        }
+        // Bytes after the end-of-image marker are allowed.
+        let mut padded = full.clone();
+        padded.extend([0, 0, 0]);
+        assert!(decode(&padded).is_ok());
     }
 
     proptest::proptest! {

@@ -243,7 +243,7 @@ pub struct FrameAnswer {
 pub struct PreprocessSession {
     pipeline: Pipeline,
     max_pixels: u64,
-    /// Sequence and timestamp of the last frame that passed the ordering checks.
+    /// Sequence and timestamp of the last accepted frame (a rejected frame never moves it).
     last: Option<(u64, u64)>,
     /// Sequence of the reference keyframe.
     reference: Option<u64>,
@@ -261,7 +261,8 @@ impl PreprocessSession {
     }
 
     /// Answers one frame: its features, or a rejection. Never fails. `received` is when the
-    /// frame arrived; `total` is measured from it up to the return.
+    /// frame arrived; `total` is measured from it up to the return. A rejected frame changes no
+    /// state: neither the order reference (sequence, timestamp) nor the reference keyframe.
     pub fn process(&mut self, frame: &Frame<'_>, received: Instant) -> (FrameAnswer, Outcome) {
         let (seq, ts) = (frame.sequence, frame.timestamp_ns);
         let mut answer = FrameAnswer {
@@ -303,7 +304,8 @@ impl PreprocessSession {
                 );
             }
         }
-        self.last = Some((seq, ts));
+        // The order reference moves only with an accepted frame (below): a frame rejected for
+        // its content (a corrupt sequence number with it) changes nothing.
         let bytes = match frame_bytes(frame, self.max_pixels) {
             Ok(b) => b,
             Err(e) => return reject(answer, e),
@@ -312,6 +314,7 @@ impl PreprocessSession {
             Ok(r) => r,
             Err(e) => return reject(answer, rejection(&e)),
         };
+        self.last = Some((seq, ts));
         let t = result.timings;
         answer.decode = t.decode;
         answer.preprocess = t.enhance + t.decide + t.flow + t.quantize;
@@ -409,5 +412,35 @@ mod tests {
         assert_eq!((q.width(), q.height(), q.bins(), q.as_slice().len()), (160, 120, 1024, 160 * 120 * 2));
         let (f, _) = s.process(&gray(15, 500, w, h, &t45), now());
         assert_eq!(f.reference_sequence, 14);
+    }
+
+    #[test]
+    fn a_rejected_frame_changes_no_state() {
+        let settings = PreprocessSettings { keyframe_threshold_px: 2.5, vessel_gain: 0.0, ..Default::default() };
+        let config = settings.pipeline_config(DEFAULT_MAX_FRAME_PIXELS).unwrap();
+        let mut s = PreprocessSession::new(config).unwrap();
+        let (w, h) = (160, 120);
+        let now = Instant::now;
+        let (t0, t1) = (texture(w, h, 0.0), texture(w, h, 1.0));
+        let (f, _) = s.process(&gray(10, 100, w, h, &t0), now());
+        assert!(f.is_keyframe && f.error.is_none());
+        // Corrupt sequence numbers and timestamps on frames rejected for their content: bytes
+        // missing, an undecodable JPEG, the wrong size for the stream.
+        let short = &t1[..100];
+        let (_, o) = s.process(&gray(u64::MAX, u64::MAX, w, h, short), now());
+        assert_eq!(o, Outcome::Rejected("byte_count"));
+        let jpeg = [0xFF, 0xD8, 0xFF, 0x00, 0x01];
+        let bad = Frame { encoding: FrameEncoding::Jpeg, ..gray(u64::MAX - 1, u64::MAX, w, h, &jpeg) };
+        assert_eq!(s.process(&bad, now()).1, Outcome::Rejected("decode"));
+        let small = texture(80, 60, 1.0);
+        let (_, o) = s.process(&gray(1_000_000, 1_000_000_000, 80, 60, &small), now());
+        assert_eq!(o, Outcome::Rejected("frame_size"));
+        // The stream goes on from frame 10 as if they had not come.
+        let (f, o) = s.process(&gray(11, 200, w, h, &t1), now());
+        assert!(f.error.is_none() && matches!(o, Outcome::Skip(_)), "{:?}", f.error);
+        assert_eq!(f.reference_sequence, 10);
+        // An out-of-order frame does not move the reference either.
+        assert_eq!(s.process(&gray(5, 300, w, h, &t1), now()).1, Outcome::Rejected("sequence"));
+        assert!(s.process(&gray(12, 250, w, h, &t1), now()).0.error.is_none());
     }
 }

@@ -44,6 +44,33 @@ pub const DEFAULT_MAX_FRAME_PIXELS: u64 = 1920 * 1080;
 pub const MAX_OUTPUT_SIDE: u32 = 4096;
 /// Largest accepted frame reduction.
 pub const MAX_REDUCTION: u32 = 64;
+/// Most Frangi scales a configuration may list (`vessel_sigmas_px`).
+pub const MAX_VESSEL_SIGMAS: usize = 64;
+/// Largest estimated Farneback work per frame ([`flow_work`]), in box-window pixel-iterations:
+/// about ten times that of OpenCV's default parameters on unreduced 1920x1080 frames (3.7e7),
+/// a few seconds of CPU a frame. Each parameter is bounded on its own
+/// ([`FarnebackParams::validate`]), but not their product: `pyr_scale` 0.99 with 32 levels and
+/// 1000 iterations would take hours a frame.
+pub const MAX_FLOW_WORK_PER_FRAME: f64 = 4.0e8;
+
+/// The estimated work of one Farneback flow between frames of `pixels` pixels, in box-window
+/// pixel-iterations (one pixel through one iteration with a box window, about 20 ns here):
+/// every pyramid level's area (`pixels * pyr_scale^(2k)`, `k = 0..=levels`; an upper bound, the
+/// pyramid may stop earlier at 32 pixels) times the iterations, each costing one unit with a
+/// box window and `1 + winsize / 4` with a Gaussian one (a separable blur of five planes), plus
+/// the polynomial expansion of each level (nine separable passes of `2 poly_n + 1` taps).
+pub fn flow_work(p: &FarnebackParams, pixels: f64) -> f64 {
+    let s2 = p.pyr_scale * p.pyr_scale;
+    let mut area = 0.0;
+    let mut level = 1.0;
+    for _ in 0..=p.levels {
+        area += level;
+        level *= s2;
+    }
+    let window = if p.gaussian_window { 1.0 + p.winsize as f64 / 4.0 } else { 1.0 };
+    let expansion = 9.0 * (2 * p.poly_n + 1) as f64 / 40.0;
+    pixels * area * (p.iterations as f64 * window + expansion)
+}
 
 /// Where the vessel enhancement runs ([`EnhanceAt`]); serialized `"flow"` / `"full"`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -196,6 +223,11 @@ impl PreprocessSettings {
         if !(gain.is_finite() && gain >= 0.0) {
             return Err(format!("vessel_gain {gain} must be finite and >= 0 (0 disables the enhancement)"));
         }
+        let sigmas = self.vessel_sigmas_px.len();
+        if sigmas > MAX_VESSEL_SIGMAS {
+            // Checked first: the message must not repeat a list this long.
+            return Err(format!("vessel_sigmas_px lists {sigmas} scales; the limit is {MAX_VESSEL_SIGMAS}"));
+        }
         let base = EnhanceParams::default();
         let frangi = FrangiParams { sigmas: self.vessel_sigmas_px.clone(), ..base.frangi };
         frangi.validate().map_err(|e| match e {
@@ -215,6 +247,31 @@ impl PreprocessSettings {
         let flow_reduction = reduction("flow_reduction", self.flow_reduction)?;
         if max_frame_pixels == 0 {
             return Err("max_frame_pixels must be positive".into());
+        }
+        // The combination: every frame gets a decision flow on frames reduced by
+        // `decision_reduction`, a keyframe a second flow unless the reductions are equal (then
+        // the decision's is reused); a stream may send frames of up to `max_frame_pixels`.
+        let pixels = max_frame_pixels as f64;
+        let reduced = |r: usize| pixels / (r * r) as f64;
+        let mut work = flow_work(&flow, reduced(decision_reduction));
+        if flow_reduction != decision_reduction {
+            work += flow_work(&flow, reduced(flow_reduction));
+        }
+        if work > MAX_FLOW_WORK_PER_FRAME {
+            let f = &self.farneback;
+            return Err(format!(
+                "farneback parameters pyr_scale {}, levels {}, iterations {}, winsize {}{}, poly_n {} with \
+                 decision_reduction {decision_reduction} and flow_reduction {flow_reduction} on frames of up to \
+                 {max_frame_pixels} pixels cost about {work:.1e} pixel-iterations a frame, more than the budget of \
+                 {MAX_FLOW_WORK_PER_FRAME:.1e}: lower levels, pyr_scale or iterations (or winsize with a Gaussian \
+                 window), or reduce the frames more",
+                f.pyr_scale,
+                f.levels,
+                f.iterations,
+                f.winsize,
+                if f.gaussian_window { " (Gaussian window)" } else { "" },
+                f.poly_n,
+            ));
         }
         let config = PipelineConfig {
             enhance,
@@ -252,6 +309,31 @@ mod tests {
         assert_eq!(p.quantize.output_size, Some((160, 120)));
         let d = PipelineConfig::default();
         assert_eq!((p.enhance, p.enhance_at, p.flow, p.decision_reduction), (d.enhance, d.enhance_at, d.flow, 4));
+    }
+
+    #[test]
+    fn the_flow_work_of_a_combination_is_bounded() {
+        let default = PreprocessSettings::default();
+        // OpenCV's defaults on unreduced 1080p frames are within the budget, ten times over.
+        let full = PreprocessSettings { decision_reduction: 1, flow_reduction: 1, ..default.clone() };
+        let pixels = DEFAULT_MAX_FRAME_PIXELS as f64;
+        let work = flow_work(&DEFAULT_FARNEBACK, pixels);
+        assert!((3.0e7..4.0e7).contains(&work), "{work:e}");
+        assert!(full.pipeline_config(DEFAULT_MAX_FRAME_PIXELS).is_ok());
+        // Each parameter within its own range, the combination hours a frame.
+        let farneback = FarnebackSettings { pyr_scale: 0.99, levels: 32, iterations: 1000, ..Default::default() };
+        let costly = PreprocessSettings { farneback: farneback.clone(), ..default.clone() };
+        assert!(farneback.params().validate().is_ok());
+        let e = costly.pipeline_config(DEFAULT_MAX_FRAME_PIXELS).unwrap_err();
+        assert!(e.starts_with("farneback parameters pyr_scale 0.99, levels 32, iterations 1000, winsize 13"), "{e}");
+        assert!(e.contains("on frames of up to 2073600 pixels cost about 3.2e9"), "{e}");
+        assert!(e.contains("more than the budget of 4.0e8"), "{e}");
+        // The same on tiny frames is cheap, and so allowed.
+        assert!(costly.pipeline_config(64 * 48).is_ok());
+        // A Gaussian window's cost grows with its size.
+        let wide = FarnebackSettings { winsize: 255, gaussian_window: true, iterations: 100, ..Default::default() };
+        let e = PreprocessSettings { farneback: wide, ..default }.pipeline_config(DEFAULT_MAX_FRAME_PIXELS);
+        assert!(e.unwrap_err().contains("winsize 255 (Gaussian window)"));
     }
 
     #[test]

@@ -29,6 +29,9 @@ pub const DEFAULT_MAX_BATCH: usize = 8;
 pub const DEFAULT_INFERENCE_JOBS: usize = 1;
 /// Default time a `Localize` stream may take to send its `start` message, milliseconds.
 pub const DEFAULT_START_TIMEOUT_MS: u64 = 10_000;
+/// Default time a started `Localize` session may go without a message from its client,
+/// milliseconds (0: no limit).
+pub const DEFAULT_IDLE_TIMEOUT_MS: u64 = capsule_service::stream::DEFAULT_IDLE_TIMEOUT_MS;
 /// Default time allowed to connect to a downstream service, milliseconds.
 pub const DEFAULT_CONNECT_TIMEOUT_MS: u64 = 2_000;
 /// Default HTTP/2 keep-alive interval (and timeout) towards downstream services, milliseconds:
@@ -97,6 +100,11 @@ pub struct Config {
     /// Time a `Localize` stream may take to send `start`, milliseconds.
     #[arg(long, env = "FUSION_START_TIMEOUT_MS", default_value_t = DEFAULT_START_TIMEOUT_MS)]
     pub start_timeout_ms: u64,
+    /// Time a started `Localize` session may go without a message from its client (frame,
+    /// sample or end), milliseconds; then it ends with DEADLINE_EXCEEDED, its downstream streams
+    /// close and its slot is freed (0: no limit).
+    #[arg(long, env = "FUSION_IDLE_TIMEOUT_MS", default_value_t = DEFAULT_IDLE_TIMEOUT_MS)]
+    pub idle_timeout_ms: u64,
     /// Time allowed to connect to a downstream service, milliseconds.
     #[arg(long, env = "FUSION_CONNECT_TIMEOUT_MS", default_value_t = DEFAULT_CONNECT_TIMEOUT_MS)]
     pub connect_timeout_ms: u64,
@@ -140,6 +148,7 @@ impl Default for Config {
             max_batch: DEFAULT_MAX_BATCH,
             inference_jobs: DEFAULT_INFERENCE_JOBS,
             start_timeout_ms: DEFAULT_START_TIMEOUT_MS,
+            idle_timeout_ms: DEFAULT_IDLE_TIMEOUT_MS,
             connect_timeout_ms: DEFAULT_CONNECT_TIMEOUT_MS,
             keepalive_ms: DEFAULT_KEEPALIVE_MS,
             downstream_health_ms: DEFAULT_DOWNSTREAM_HEALTH_MS,
@@ -202,6 +211,11 @@ impl Config {
     pub fn start_timeout(&self) -> Duration {
         Duration::from_millis(self.start_timeout_ms)
     }
+
+    /// The idle timeout of a started session (zero: no limit).
+    pub fn idle_timeout(&self) -> Duration {
+        Duration::from_millis(self.idle_timeout_ms)
+    }
 }
 
 #[cfg(test)]
@@ -224,9 +238,12 @@ mod tests {
             "http://10.0.0.1:9000",
             "--models-dir",
             "/tmp/m",
+            "--idle-timeout-ms",
+            "250",
         ])
         .unwrap();
         assert_eq!(parsed.max_sessions, 3);
+        assert_eq!(parsed.idle_timeout(), Duration::from_millis(250));
         assert_eq!(parsed.magloc_addr, "http://10.0.0.1:9000");
         assert_eq!(parsed.models_dir, PathBuf::from("/tmp/m"));
         let bad = Config { record_flush_ms: 5000, ..Config::default() };

@@ -11,6 +11,17 @@ use capsule_wire::geometry::checked_pose;
 pub const MAX_SESSION_ID_LEN: usize = 128;
 /// Largest camera side accepted, pixels.
 pub const MAX_CAMERA_SIDE: u32 = 8192;
+/// Longest `model_version` and `camera.name`, bytes. (The sensor layout and coils are bounded
+/// by the magnetic localizer, which refuses them naming the field and the limit:
+/// `capsule_magnetics::track::MAX_SENSORS` and its neighbours.)
+pub const MAX_NAME_BYTES: usize = 128;
+
+fn short_name(field: &str, value: &str) -> Result<(), String> {
+    if value.len() > MAX_NAME_BYTES {
+        return Err(format!("{field} is {} bytes long; the limit is {MAX_NAME_BYTES}", value.len()));
+    }
+    Ok(())
+}
 
 /// A validated `start`.
 #[derive(Debug, Clone)]
@@ -53,6 +64,7 @@ pub fn check_session_id(id: &str) -> Result<(), String> {
 }
 
 fn check_camera(c: &v1::CameraDescription) -> Result<(), String> {
+    short_name("camera.name", &c.name)?;
     if c.width == 0 || c.height == 0 || c.width > MAX_CAMERA_SIDE || c.height > MAX_CAMERA_SIDE {
         return Err(format!(
             "camera width and height must be in 1..={MAX_CAMERA_SIDE} pixels, got {}x{}",
@@ -74,6 +86,7 @@ fn check_camera(c: &v1::CameraDescription) -> Result<(), String> {
 /// Validates a `start`; errors are sentences naming the field ("invalid start: ...").
 pub fn setup_from_start(start: &v1::SessionStart) -> Result<SessionSetup, String> {
     check_session_id(&start.session_id)?;
+    short_name("model_version", &start.model_version)?;
     let camera = start.camera.as_ref().ok_or("start has no camera description")?;
     check_camera(camera)?;
     let initial_pose = start.initial_pose.as_ref().map(|p| checked_pose(p, "initial_pose")).transpose()?;
@@ -128,5 +141,34 @@ mod tests {
         assert!(check_session_id("..").is_err());
         assert!(check_session_id(&"x".repeat(129)).is_err());
         assert!(check_session_id(&"x".repeat(128)).is_ok());
+    }
+
+    #[test]
+    fn names_are_bounded() {
+        let camera = v1::CameraDescription {
+            name: "c".repeat(129),
+            width: 160,
+            height: 120,
+            fx_px: 100.0,
+            fy_px: 100.0,
+            ..Default::default()
+        };
+        let pose = v1::Pose {
+            position_m: Some(v1::Vector3::default()),
+            orientation: Some(v1::Quaternion { w: 1.0, ..Default::default() }),
+            ..Default::default()
+        };
+        let start = v1::SessionStart {
+            session_id: "s".into(),
+            camera: Some(camera.clone()),
+            initial_pose: Some(pose),
+            ..Default::default()
+        };
+        assert_eq!(setup_from_start(&start).unwrap_err(), "camera.name is 129 bytes long; the limit is 128");
+        let named = v1::CameraDescription { name: "c".repeat(128), ..camera };
+        let start = v1::SessionStart { camera: Some(named), ..start };
+        assert!(setup_from_start(&start).is_ok());
+        let start = v1::SessionStart { model_version: "m".repeat(5000), ..start };
+        assert_eq!(setup_from_start(&start).unwrap_err(), "model_version is 5000 bytes long; the limit is 128");
     }
 }

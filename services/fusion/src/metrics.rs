@@ -52,8 +52,16 @@ const SOURCES: [&str; 5] = ["fused", "vision_only", "magnetic_only", "initial", 
 /// Every in-band reason the service produces.
 pub const IN_BAND_REASONS: [&str; 8] =
     ["frame", "frame_size", "sample", "no_magnetics", "no_initial_pose", "no_estimate", "recording", "other"];
-const OUTCOMES: [&str; 7] =
-    ["ok", "invalid_argument", "failed_precondition", "resource_exhausted", "unavailable", "cancelled", "internal"];
+const OUTCOMES: [&str; 8] = [
+    "ok",
+    "invalid_argument",
+    "failed_precondition",
+    "resource_exhausted",
+    "unavailable",
+    "cancelled",
+    "deadline_exceeded",
+    "internal",
+];
 
 /// The metric label of a pose source.
 pub fn source_label(source: v1::PoseSource) -> &'static str {
@@ -75,6 +83,7 @@ pub fn outcome_label(code: Option<tonic::Code>) -> &'static str {
         Some(tonic::Code::ResourceExhausted) => "resource_exhausted",
         Some(tonic::Code::Unavailable) => "unavailable",
         Some(tonic::Code::Cancelled) => "cancelled",
+        Some(tonic::Code::DeadlineExceeded) => "deadline_exceeded",
         Some(_) => "internal",
     }
 }

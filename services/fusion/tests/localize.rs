@@ -225,6 +225,19 @@ async fn protocol_violations_end_the_stream_with_their_status() {
             Code::InvalidArgument,
             "the magnetic localizer at http://127.0.0.1",
         ),
+        (
+            with(&|st| {
+                let layout = st.sensor_layout.as_mut().unwrap();
+                layout.sensors = vec![layout.sensors[0].clone(); 100_000];
+            }),
+            Code::InvalidArgument,
+            "layout.sensors lists 100000 sensors; the limit is 1024",
+        ),
+        (
+            with(&|st| st.model_version = "m".repeat(100_000)),
+            Code::InvalidArgument,
+            "model_version is 100000 bytes long; the limit is 128",
+        ),
     ];
     for (messages, code, wanted) in cases {
         let status = localize_error(&mut chain.client, messages).await;
@@ -276,6 +289,16 @@ async fn bad_inputs_are_answered_in_band_and_the_session_goes_on() {
     let mut early = s.frame(15);
     early.timestamp_ns = s.frame_time_ns(3);
     messages.push(frame_input(early));
+    // Inputs rejected for their content with corrupt sequence numbers: nothing after them is
+    // out of order.
+    let mut corrupt = s.frame(13);
+    corrupt.sequence = 1_000_000;
+    corrupt.data.truncate(100);
+    messages.push(frame_input(corrupt));
+    let mut corrupt = s.sample(38);
+    corrupt.sequence = 1_000_000;
+    corrupt.values_t.truncate(10);
+    messages.push(sample_input(corrupt));
     // Then good input again: later frames still get estimates.
     let rest: Vec<v1::SessionInput> = s
         .inputs(40)
@@ -294,13 +317,15 @@ async fn bad_inputs_are_answered_in_band_and_the_session_goes_on() {
     for e in &errors {
         println!("{}", e.message);
     }
-    let wanted: [(u64, v1::ErrorCode, &str); 6] = [
+    let wanted: [(u64, v1::ErrorCode, &str); 8] = [
         (37, v1::ErrorCode::InvalidArgument, "sample 37: value 5"),
         (38, v1::ErrorCode::FailedPrecondition, "sample 38: timestamp 1000 ns goes backwards"),
         (12, v1::ErrorCode::InvalidArgument, "frame 12:"),
         (13, v1::ErrorCode::InvalidArgument, "frame 13:"),
         (14, v1::ErrorCode::InvalidArgument, "frame 14: 80x60 does not match the session's camera (160x120)"),
         (15, v1::ErrorCode::FailedPrecondition, "frame 15: timestamp"),
+        (1_000_000, v1::ErrorCode::InvalidArgument, "frame 1000000:"),
+        (1_000_000, v1::ErrorCode::InvalidArgument, "sample 1000000:"),
     ];
     assert_eq!(errors.len(), wanted.len(), "{errors:?}");
     for (seq, code, text) in wanted {
@@ -316,8 +341,8 @@ async fn bad_inputs_are_answered_in_band_and_the_session_goes_on() {
     assert!(after.len() >= 3, "estimates after the bad inputs: {after:?}");
     assert!(posed.iter().skip(1).all(|e| e.source == SOURCE_FUSED), "{posed:?}");
     let text = metrics_text(&chain.fusion).await;
-    assert_eq!(metric(&text, "fusion_in_band_errors_total{reason=\"sample\"}"), 2.0);
-    assert_eq!(metric(&text, "fusion_in_band_errors_total{reason=\"frame\"}"), 3.0);
+    assert_eq!(metric(&text, "fusion_in_band_errors_total{reason=\"sample\"}"), 3.0);
+    assert_eq!(metric(&text, "fusion_in_band_errors_total{reason=\"frame\"}"), 4.0);
     assert_eq!(metric(&text, "fusion_in_band_errors_total{reason=\"frame_size\"}"), 1.0);
     chain.stop().await;
 }
@@ -437,6 +462,43 @@ async fn until_error(stream: &mut tonic::Streaming<v1::PoseEstimate>) -> tonic::
             Err(status) => return status,
         }
     }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_idle_session_ends_with_deadline_exceeded_and_frees_its_streams() {
+    let mut chain = start_chain(|c| {
+        c.fusion.max_sessions = 1;
+        c.fusion.idle_timeout_ms = 300;
+    })
+    .await;
+    let s = Synthetic::default();
+    let mut a = open_live(&mut chain, s.start("idle"), 8).await.unwrap();
+    assert_eq!(a.send_until_estimate(&s, 0, 10).await.source, SOURCE_INITIAL);
+    // Then nothing, the client's side still open: the service ends the session.
+    let ended = tokio::time::timeout(Duration::from_secs(10), until_error(&mut a.stream)).await;
+    let status = ended.expect("the idle session was not ended");
+    assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}");
+    assert!(status.message().contains("no message from the client for 300 ms"), "{}", status.message());
+    let info = chain.client.get_info(v1::GetInfoRequest {}).await.unwrap().into_inner();
+    assert_eq!(info.active_sessions, 0);
+    // Its downstream streams close (the downstream services see their input end).
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let pre = metric(&metrics_text(chain.preprocess.as_ref().unwrap()).await, "preprocess_process_streams_active");
+        let mag = metric(&metrics_text(chain.magloc.as_ref().unwrap()).await, "magloc_track_streams_active");
+        if pre == 0.0 && mag == 0.0 {
+            break;
+        }
+        assert!(Instant::now() < deadline, "downstream streams still open: {pre} Process, {mag} Track");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    // The slot is free for the next session.
+    let mut b = open_live(&mut chain, s.start("next"), 8).await.unwrap();
+    assert_eq!(b.send_until_estimate(&s, 0, 10).await.source, SOURCE_INITIAL);
+    let text = metrics_text(&chain.fusion).await;
+    assert_eq!(metric(&text, "fusion_sessions_ended_total{outcome=\"deadline_exceeded\"}"), 1.0);
+    drop((a, b));
+    chain.stop().await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

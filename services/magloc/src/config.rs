@@ -13,6 +13,8 @@ pub const DEFAULT_RESPONSE_BUFFER: usize = 16;
 pub const DEFAULT_CPU_JOBS: usize = 0;
 /// Default time a `Track` stream may take to send its `start` message, milliseconds.
 pub const DEFAULT_START_TIMEOUT_MS: u64 = 10_000;
+/// Default time a started `Track` stream may go without a message, milliseconds (0: no limit).
+pub const DEFAULT_IDLE_TIMEOUT_MS: u64 = capsule_service::stream::DEFAULT_IDLE_TIMEOUT_MS;
 /// Default workspace box (m), for clients that send none: the box over the default 8x8 array
 /// (`capsule_magnetics::Workspace::default_above_grid`).
 pub const DEFAULT_WORKSPACE_MIN_M: [f64; 3] = magnetics::DEFAULT_WORKSPACE_MIN_M;
@@ -105,6 +107,10 @@ pub struct Config {
     /// Time a `Track` stream may take to send `start`, milliseconds.
     #[arg(long, env = "MAGLOC_START_TIMEOUT_MS", default_value_t = DEFAULT_START_TIMEOUT_MS)]
     pub start_timeout_ms: u64,
+    /// Time a started `Track` stream may go without a sample, milliseconds; then it ends with
+    /// DEADLINE_EXCEEDED and frees its slot (0: no limit).
+    #[arg(long, env = "MAGLOC_IDLE_TIMEOUT_MS", default_value_t = DEFAULT_IDLE_TIMEOUT_MS)]
+    pub idle_timeout_ms: u64,
     #[command(flatten)]
     pub solver: SolverDefaults,
 }
@@ -117,6 +123,7 @@ impl Default for Config {
             response_buffer: DEFAULT_RESPONSE_BUFFER,
             cpu_jobs: DEFAULT_CPU_JOBS,
             start_timeout_ms: DEFAULT_START_TIMEOUT_MS,
+            idle_timeout_ms: DEFAULT_IDLE_TIMEOUT_MS,
             solver: SolverDefaults::default(),
         }
     }

@@ -35,6 +35,7 @@ impl MaglocService {
             max_streams: config.max_streams,
             response_buffer: config.response_buffer,
             start_timeout: Duration::from_millis(config.start_timeout_ms),
+            idle_timeout: Duration::from_millis(config.idle_timeout_ms),
         };
         let slots = StreamSlots::new(
             "Track streams",
@@ -85,7 +86,7 @@ impl MaglocService {
     ) -> Result<(), Status> {
         let mut received: u64 = 1;
         loop {
-            let message = stream::next_input(&mut inbound, &self.shutdown, SERVICE).await?;
+            let message = stream::next_input(&mut inbound, &self.shutdown, SERVICE, self.limits.idle_timeout).await?;
             received += 1;
             let sample = match message {
                 None => return Ok(()),

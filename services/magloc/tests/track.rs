@@ -198,6 +198,36 @@ async fn bad_samples_are_answered_in_band_and_the_stream_goes_on() {
     server.handle.shutdown_and_wait().await.unwrap();
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_rejected_sample_does_not_move_the_sequence() {
+    let mut server = start(Config::for_tests()).await;
+    let rig = rig();
+    let good = |k: u64| simulated(&rig, k).0;
+    // Samples rejected for their content, with corrupt sequence numbers and timestamps.
+    let mut nan = good(3);
+    (nan.sequence, nan.timestamp_ns) = (u64::MAX, u64::MAX);
+    nan.values_t[0] = f64::NAN;
+    let mut short = good(3);
+    short.sequence = 1_000_000;
+    short.values_t.truncate(10);
+    let mut bad_layout = good(3);
+    bad_layout.sequence = 2_000_000;
+    bad_layout.layout = Some(v1::SensorLayout::default());
+    let mut messages = vec![start_message(&rig)];
+    messages.extend((0..3).map(|k| sample_message(good(k))));
+    messages.extend([nan, short, bad_layout].into_iter().map(sample_message));
+    messages.extend((3..6).map(|k| sample_message(good(k))));
+    let mut responses = server.client.track(tokio_stream::iter(messages)).await.unwrap().into_inner();
+    let mut poses = Vec::new();
+    while let Some(pose) = responses.message().await.unwrap() {
+        poses.push(pose);
+    }
+    let statuses: Vec<i32> = poses.iter().map(|p| p.status).collect();
+    let (ok, rejected) = (v1::FitStatus::Ok as i32, v1::FitStatus::Rejected as i32);
+    assert_eq!(statuses, [ok, ok, ok, rejected, rejected, rejected, ok, ok, ok], "{poses:?}");
+    server.handle.shutdown_and_wait().await.unwrap();
+}
+
 async fn track_error(client: &mut MagneticLocalizerClient<Channel>, messages: Vec<v1::TrackInput>) -> tonic::Status {
     match client.track(tokio_stream::iter(messages)).await {
         Err(status) => status,
@@ -267,6 +297,41 @@ async fn missing_or_invalid_start_ends_the_stream() {
             },
             "workspace_min_m and workspace_max_m",
         ),
+        (
+            {
+                // 100,000 sensors: refused by the limit, naming the field, the value and the limit.
+                let mut start = start_message(&rig);
+                if let Some(v1::track_input::Input::Start(s)) = &mut start.input {
+                    let layout = s.layout.as_mut().unwrap();
+                    let one = layout.sensors[0].clone();
+                    layout.sensors = vec![one; 100_000];
+                }
+                vec![start]
+            },
+            "layout.sensors lists 100000 sensors; the limit is 1024",
+        ),
+        (
+            {
+                let mut start = start_message(&rig);
+                if let Some(v1::track_input::Input::Start(s)) = &mut start.input {
+                    let coils = s.coils.as_mut().unwrap();
+                    let one = coils.coils[0].clone();
+                    coils.coils = vec![one; 1000];
+                }
+                vec![start]
+            },
+            "coils lists 1000 coils; the limit is 64",
+        ),
+        (
+            {
+                let mut start = start_message(&rig);
+                if let Some(v1::track_input::Input::Start(s)) = &mut start.input {
+                    s.layout.as_mut().unwrap().sensors[7].id = "x".repeat(10_000);
+                }
+                vec![start]
+            },
+            "layout.sensors[7].id is 10000 bytes long; the limit is 128",
+        ),
     ];
     for (messages, wanted) in cases {
         let status = track_error(&mut server.client, messages).await;
@@ -302,6 +367,29 @@ async fn a_start_that_does_not_come_in_time_is_failed_precondition() {
     };
     assert_eq!(status.code(), Code::FailedPrecondition, "{status:?}");
     assert!(status.message().contains("no start message within 200 ms"), "{}", status.message());
+    drop(tx);
+    server.handle.shutdown_and_wait().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_idle_stream_ends_with_deadline_exceeded_and_frees_its_slot() {
+    let mut server = start(Config { max_streams: 1, idle_timeout_ms: 200, ..Config::for_tests() }).await;
+    let rig = rig();
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    tx.send(start_message(&rig)).await.unwrap();
+    tx.send(sample_message(simulated(&rig, 0).0)).await.unwrap();
+    let mut open = server.client.track(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
+    assert_eq!(open.message().await.unwrap().unwrap().sequence, 0);
+    // Then nothing, the client's side still open: the server ends the stream.
+    let ended = tokio::time::timeout(Duration::from_secs(10), open.message()).await;
+    let status = ended.expect("the idle stream was not ended").unwrap_err();
+    assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}");
+    assert!(status.message().contains("no message from the client for 200 ms"), "{}", status.message());
+    // Its slot is free.
+    let messages = vec![start_message(&rig), sample_message(simulated(&rig, 0).0)];
+    let mut responses = server.client.track(tokio_stream::iter(messages)).await.unwrap().into_inner();
+    assert_eq!(responses.message().await.unwrap().unwrap().status, v1::FitStatus::Ok as i32);
+    assert!(responses.message().await.unwrap().is_none());
     drop(tx);
     server.handle.shutdown_and_wait().await.unwrap();
 }

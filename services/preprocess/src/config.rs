@@ -38,6 +38,8 @@ pub const DEFAULT_MAX_STREAMS: usize = 16;
 pub const DEFAULT_QUEUE_DEPTH: usize = 4;
 /// Default number of frames processed at once over all streams (0: one per core).
 pub const DEFAULT_CPU_JOBS: usize = 0;
+/// Default time a `Process` stream may go without a message, milliseconds (0: no limit).
+pub const DEFAULT_IDLE_TIMEOUT_MS: u64 = capsule_service::stream::DEFAULT_IDLE_TIMEOUT_MS;
 
 /// Largest accepted network input side, pixels.
 pub const MAX_OUTPUT_SIDE: u32 = vision::MAX_OUTPUT_SIDE;
@@ -170,6 +172,10 @@ pub struct Config {
     /// Frames processed at once over all streams (0: one per core).
     #[arg(long, env = "PREPROCESS_CPU_JOBS", default_value_t = DEFAULT_CPU_JOBS)]
     pub cpu_jobs: usize,
+    /// Time a `Process` stream may go without a message (the first one included), milliseconds;
+    /// then it ends with DEADLINE_EXCEEDED and frees its slot (0: no limit).
+    #[arg(long, env = "PREPROCESS_IDLE_TIMEOUT_MS", default_value_t = DEFAULT_IDLE_TIMEOUT_MS)]
+    pub idle_timeout_ms: u64,
     #[command(flatten)]
     pub pipeline: PipelineDefaults,
 }
@@ -181,6 +187,7 @@ impl Default for Config {
             max_streams: DEFAULT_MAX_STREAMS,
             queue_depth: DEFAULT_QUEUE_DEPTH,
             cpu_jobs: DEFAULT_CPU_JOBS,
+            idle_timeout_ms: DEFAULT_IDLE_TIMEOUT_MS,
             pipeline: PipelineDefaults::default(),
         }
     }
@@ -215,8 +222,11 @@ mod tests {
             "3",
             "--vessel-resolution",
             "full",
+            "--idle-timeout-ms",
+            "250",
         ])
         .unwrap();
+        assert_eq!(parsed.idle_timeout_ms, 250);
         assert_eq!(parsed.pipeline.vessel_resolution, VesselResolution::Full);
         assert_eq!(parsed.pipeline.keyframe_threshold_px, 12.5);
         assert_eq!(parsed.pipeline.vessel_sigmas_px, vec![1.0, 2.0]);

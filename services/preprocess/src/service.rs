@@ -2,7 +2,7 @@
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use capsule_proto::v1;
 use capsule_proto::v1::preprocess_server::Preprocess;
@@ -33,10 +33,12 @@ impl PreprocessService {
     /// A service configured by `config`, counting into `metrics`, ending streams on `shutdown`.
     pub fn new(config: &Config, metrics: PreprocessMetrics, shutdown: Shutdown) -> Self {
         let pool = if config.cpu_jobs == 0 { CpuPool::per_core() } else { CpuPool::new(config.cpu_jobs) };
-        // A Process stream needs no start message (its config is optional): no start timeout.
+        // A Process stream needs no start message (its config is optional): no start timeout,
+        // but the idle timeout applies from the first message on.
         let limits = StreamLimits {
             max_streams: config.max_streams,
             response_buffer: config.queue_depth,
+            idle_timeout: Duration::from_millis(config.idle_timeout_ms),
             ..StreamLimits::default()
         };
         let slots = StreamSlots::new(
@@ -86,7 +88,7 @@ impl PreprocessService {
         let mut received: u64 = 0;
         let mut frames: u64 = 0;
         loop {
-            let message = stream::next_input(&mut inbound, &self.shutdown, SERVICE).await?;
+            let message = stream::next_input(&mut inbound, &self.shutdown, SERVICE, self.limits.idle_timeout).await?;
             let arrived = Instant::now();
             received += 1;
             let input = match message {

@@ -2,6 +2,8 @@
 //! (never a sleep), frames streamed over gRPC.
 #![allow(clippy::unwrap_used)]
 
+use std::time::Duration;
+
 use capsule_preprocess_service::Config;
 use capsule_proto::v1;
 use capsule_proto::v1::preprocess_client::PreprocessClient;
@@ -261,6 +263,12 @@ async fn bad_frames_are_answered_in_band_and_the_stream_goes_on() {
     let good = texture(W, H, 0);
     let mut not_jpeg = vec![0xFF, 0xD8, 0xFF];
     not_jpeg.extend((0..500u32).map(|i| (i * 37 % 251) as u8));
+    // Frame 0 (the last accepted before frame 8: rejected frames do not move the order
+    // reference) is at 2 ns, frame 8 at 1 ns.
+    let mut first = frame(0, v1::FrameEncoding::Png, W, H, png(W, H, &good));
+    if let Some(v1::preprocess_input::Input::Frame(f)) = &mut first.input {
+        f.timestamp_ns = 2;
+    }
     let mut backwards = gray(8, W, H, 0);
     if let Some(v1::preprocess_input::Input::Frame(f)) = &mut backwards.input {
         f.timestamp_ns = 1;
@@ -268,7 +276,7 @@ async fn bad_frames_are_answered_in_band_and_the_stream_goes_on() {
     let settings = v1::PreprocessConfig { keyframe_threshold_px: Some(8.0), ..Default::default() };
     let inputs = vec![
         config(settings),
-        frame(0, v1::FrameEncoding::Png, W, H, png(W, H, &good)),
+        first,
         frame(1, v1::FrameEncoding::Jpeg, W, H, not_jpeg),
         frame(2, v1::FrameEncoding::RawRgb8, W, H, good.clone()),
         frame(3, v1::FrameEncoding::Png, 300, 200, png(W, H, &good)),
@@ -321,6 +329,48 @@ async fn bad_frames_are_answered_in_band_and_the_stream_goes_on() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_rejected_frame_does_not_move_the_sequence() {
+    let mut server = start(Config::for_tests()).await;
+    // Frames rejected for their content, with corrupt sequence numbers and timestamps.
+    let mut short = gray(5, W, H, 0);
+    if let Some(v1::preprocess_input::Input::Frame(f)) = &mut short.input {
+        f.data.truncate(100);
+        (f.sequence, f.timestamp_ns) = (u64::MAX, u64::MAX);
+    }
+    let garbage = frame(1_000_000, v1::FrameEncoding::Jpeg, W, H, vec![0xFF, 0xD8, 0xFF, 1, 2, 3]);
+    let inputs = vec![gray(0, W, H, 0), short, garbage, gray(1, W, H, 1), gray(2, W, H, 2)];
+    let (answers, status) = run(&mut server.client, inputs).await;
+    assert!(status.is_none(), "{status:?}");
+    assert_eq!(answers.len(), 5);
+    assert!(answers[1].error.is_some() && answers[2].error.is_some());
+    for a in [&answers[0], &answers[3], &answers[4]] {
+        assert!(a.error.is_none(), "frame {} was rejected: {:?}", a.sequence, a.error);
+        assert_eq!(a.reference_sequence, 0);
+    }
+    server.handle.shutdown_and_wait().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_truncated_jpeg_is_answered_in_band() {
+    let mut server = start(Config::for_tests()).await;
+    let whole = |seq: u64, dx: i64| frame(seq, v1::FrameEncoding::Jpeg, W, H, jpeg(W, H, &texture(W, H, dx)));
+    let mut cut = jpeg(W, H, &texture(W, H, 1));
+    cut.truncate(cut.len() / 3);
+    let inputs = vec![whole(0, 0), frame(1, v1::FrameEncoding::Jpeg, W, H, cut), whole(2, 2)];
+    let (answers, status) = run(&mut server.client, inputs).await;
+    assert!(status.is_none(), "{status:?}");
+    assert_eq!(answers.len(), 3);
+    let e = answers[1].error.as_ref().expect("the truncated JPEG was accepted");
+    assert_eq!(e.code, v1::ErrorCode::InvalidArgument as i32, "{e:?}");
+    assert!(e.message.starts_with("frame 1: cannot decode the image: the JPEG ends after"), "{}", e.message);
+    assert!(e.message.contains("truncated"), "{}", e.message);
+    // The session goes on.
+    assert!(answers[0].error.is_none() && answers[2].error.is_none(), "{answers:?}");
+    assert_eq!(answers[2].reference_sequence, 0);
+    server.handle.shutdown_and_wait().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn protocol_violations_end_the_stream() {
     let mut server = start(Config::for_tests()).await;
     let c = || config(v1::PreprocessConfig::default());
@@ -344,6 +394,10 @@ async fn protocol_violations_end_the_stream() {
         (v1::PreprocessConfig { output_height: Some(0), ..Default::default() }, "output_height"),
         (v1::PreprocessConfig { vessel_sigmas_px: vec![0.0], ..Default::default() }, "vessel_sigmas_px"),
         (
+            v1::PreprocessConfig { vessel_sigmas_px: vec![1.0; 100_000], ..Default::default() },
+            "vessel_sigmas_px lists 100000 scales; the limit is 64",
+        ),
+        (
             v1::PreprocessConfig {
                 farneback: Some(v1::FarnebackParams {
                     pyr_scale: 0.5,
@@ -357,6 +411,22 @@ async fn protocol_violations_end_the_stream() {
                 ..Default::default()
             },
             "farneback.poly_n",
+        ),
+        (
+            // Each parameter in its range; together hours a frame.
+            v1::PreprocessConfig {
+                farneback: Some(v1::FarnebackParams {
+                    pyr_scale: 0.99,
+                    levels: 32,
+                    winsize: 13,
+                    iterations: 1000,
+                    poly_n: 5,
+                    poly_sigma: 1.1,
+                    gaussian_window: false,
+                }),
+                ..Default::default()
+            },
+            "farneback parameters pyr_scale 0.99, levels 32, iterations 1000",
         ),
     ];
     for (settings, field) in invalid {
@@ -372,6 +442,36 @@ async fn protocol_violations_end_the_stream() {
     let status = status.unwrap();
     assert_eq!((answers.len(), status.code()), (1, Code::InvalidArgument));
     assert!(status.message().contains("message 2 is empty"), "{}", status.message());
+    server.handle.shutdown_and_wait().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_idle_stream_ends_with_deadline_exceeded_and_frees_its_slot() {
+    let config = Config { max_streams: 1, idle_timeout_ms: 200, ..Config::for_tests() };
+    let mut server = start(config).await;
+    let (tx, rx) = mpsc::channel(1);
+    let mut open = server.client.process(ReceiverStream::new(rx)).await.unwrap().into_inner();
+    tx.send(gray(0, W, H, 0)).await.unwrap();
+    assert!(open.message().await.unwrap().unwrap().is_keyframe);
+    // Then nothing, the client's side still open: the server ends the stream.
+    let ended = tokio::time::timeout(Duration::from_secs(10), open.message()).await;
+    let status = ended.expect("the idle stream was not ended").unwrap_err();
+    assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}");
+    assert!(status.message().contains("no message from the client for 200 ms"), "{}", status.message());
+    // Its slot is free.
+    let (answers, status) = run(&mut server.client, vec![gray(0, W, H, 0)]).await;
+    assert!(status.is_none() && answers.len() == 1, "{status:?}");
+    // A stream that never sends anything is ended too.
+    let (silent, rx) = mpsc::channel::<v1::PreprocessInput>(1);
+    let status = match server.client.process(ReceiverStream::new(rx)).await {
+        Err(status) => status,
+        Ok(r) => {
+            let mut stream = r.into_inner();
+            tokio::time::timeout(Duration::from_secs(10), stream.message()).await.unwrap().unwrap_err()
+        }
+    };
+    assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}");
+    drop((tx, silent));
     server.handle.shutdown_and_wait().await.unwrap();
 }
 

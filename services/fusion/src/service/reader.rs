@@ -3,9 +3,10 @@
 
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use capsule_proto::v1;
+use capsule_service::stream;
 use tokio::sync::mpsc;
 use tonic::Streaming;
 
@@ -32,6 +33,8 @@ pub(super) struct Reader {
     pub(super) recording: Option<Recording>,
     pub(super) counts: Arc<Counts>,
     pub(super) metrics: FusionMetrics,
+    /// Longest wait for the client's next message (zero: no limit).
+    pub(super) idle_timeout: Duration,
 }
 
 impl Reader {
@@ -59,7 +62,9 @@ impl Reader {
         let camera = (self.setup.camera.width, self.setup.camera.height);
         let mut received: u64 = 1;
         loop {
-            let message = match inbound.message().await {
+            // The session ends (DEADLINE_EXCEEDED) when the client sends nothing for the idle
+            // timeout; supervision then closes the downstream streams.
+            let message = match stream::read_within(inbound, self.idle_timeout).await? {
                 Ok(Some(m)) => m,
                 Ok(None) => return Ok(ReaderEnd::Finished),
                 Err(status) => {

@@ -44,6 +44,7 @@ impl Inner {
             recording: recording.clone(),
             counts: counts.clone(),
             metrics: self.metrics.clone(),
+            idle_timeout: self.config.idle_timeout(),
         };
         let core = SessionCore::new(
             model,
