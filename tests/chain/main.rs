@@ -6,7 +6,8 @@
 //! The models are the trained defaults in `models/` when present, else random-weights bundles
 //! of the same sizes (the plumbing is checked; the errors are meaningless). The accuracy tests
 //! (the fused estimate beating the magnetic-only one) need the trained ones: on the demo's 15 s
-//! session it runs; on the 3 s clip of the fastest trajectory it is ignored (not met yet).
+//! session it runs; on the 3 s clip of the fastest trajectory it is ignored (not met yet). The
+//! service's default, the magnetic Kalman filter, is held to the same comparison on that clip.
 #![allow(clippy::unwrap_used)]
 
 mod fixtures;
@@ -29,7 +30,15 @@ use tonic::Code;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_simulated_session_gets_a_pose_for_every_keyframe() {
-    session_through_the_chain(clip_async().await, false).await;
+    session_through_the_chain(clip_async().await, Model::Network, false).await;
+}
+
+/// The served default (a session naming no model gets the magnetic Kalman filter) beats the raw
+/// latest fit on the 3 s clip of the fastest trajectory, through the whole chain: keyframes
+/// answered, sources, and translation ATE at most 0.8x magnetic-only's.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_served_default_beats_magnetic_only_on_the_fastest_clip() {
+    session_through_the_chain(clip_async().await, Model::ServedDefault, true).await;
 }
 
 /// The accuracy target of issues 6 and 7: the trained fusion model beats magnetic-only on a
@@ -43,7 +52,7 @@ async fn a_simulated_session_gets_a_pose_for_every_keyframe() {
 #[ignore = "the committed default fusion model does not beat magnetic-only on this clip yet (models/README.md)"]
 async fn the_trained_fusion_model_beats_magnetic_only() {
     assert!(models().trained, "needs the trained bundles in models/");
-    session_through_the_chain(clip_async().await, true).await;
+    session_through_the_chain(clip_async().await, Model::Network, true).await;
 }
 
 /// The accuracy target on the README's demo session (`capsule demo`'s held-out session: 15 s,
@@ -53,12 +62,26 @@ async fn the_trained_fusion_model_beats_magnetic_only() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_trained_fusion_model_beats_magnetic_only_on_the_demo_session() {
     assert!(models().trained, "needs the trained bundles in models/");
-    session_through_the_chain(demo_session_async().await, true).await;
+    session_through_the_chain(demo_session_async().await, Model::Network, true).await;
+}
+
+/// What a chain test's session asks for.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Model {
+    /// The committed (or random-weights) fusion bundle, by name.
+    Network,
+    /// No name: the service's default, `magnetic-kalman`.
+    ServedDefault,
 }
 
 /// Streams the clip; checks a pose for every keyframe, sources and latencies, the magnetic
-/// baseline, and (with `assert_accuracy`) fused ATE below magnetic-only.
-async fn session_through_the_chain(clip: &'static capsule_cluster::RecordedSession, assert_accuracy: bool) {
+/// baseline, and (with `assert_accuracy`) the estimate's ATE below magnetic-only (the served
+/// default's at most 0.8x).
+async fn session_through_the_chain(
+    clip: &'static capsule_cluster::RecordedSession,
+    model: Model,
+    assert_accuracy: bool,
+) {
     let m = models();
     let cluster = cluster(|_| {}).await;
     let expected = preprocess_keyframes(&cluster, clip.frames().cloned().collect()).await;
@@ -67,7 +90,7 @@ async fn session_through_the_chain(clip: &'static capsule_cluster::RecordedSessi
     let mut fusion = fusion_client(&cluster).await;
     let report = client::stream_session(
         &mut fusion,
-        start(clip, "it-keyframes", &m.bundles.fusion),
+        start(clip, "it-keyframes", if model == Model::Network { &m.bundles.fusion } else { "" }),
         clip.inputs.clone(),
         &StreamOptions::default(),
         &mut |_: &ReceivedEstimate| {},
@@ -82,17 +105,21 @@ async fn session_through_the_chain(clip: &'static capsule_cluster::RecordedSessi
     );
     let keyframes: Vec<&v1::PoseEstimate> = report.poses().map(|e| &e.estimate).filter(|e| e.keyframe).collect();
     assert_eq!(keyframes.iter().map(|e| e.sequence).collect::<Vec<_>>(), expected, "one pose per keyframe, in order");
+    let (version, source) = match model {
+        Model::Network => (m.bundles.fusion.as_str(), v1::PoseSource::Fused),
+        Model::ServedDefault => ("magnetic-kalman", v1::PoseSource::MagneticOnly),
+    };
     for e in &keyframes {
-        assert_eq!(e.model_version, m.bundles.fusion);
+        assert_eq!(e.model_version, version);
         assert!(e.pose.as_ref().and_then(pose_from_proto).is_some(), "keyframe {} has no finite pose", e.sequence);
         let latency = e.latency.unwrap();
         assert!(latency.total_ns > 0, "keyframe {} reports no total latency", e.sequence);
     }
     assert_eq!(keyframes[0].source, v1::PoseSource::Initial as i32, "the first keyframe starts the session");
-    let fused = keyframes.iter().filter(|e| e.source == v1::PoseSource::Fused as i32).count();
+    let fused = keyframes.iter().filter(|e| e.source == source as i32).count();
     assert!(
         fused * 10 >= (keyframes.len() - 1) * 8,
-        "with the magnetic stream healthy, keyframes after the first are fused: {fused} of {}",
+        "with the magnetic stream healthy, keyframes after the first are {source:?}: {fused} of {}",
         keyframes.len() - 1
     );
 
@@ -109,7 +136,7 @@ async fn session_through_the_chain(clip: &'static capsule_cluster::RecordedSessi
     let fused_ate = eval::ate(&fused_poses, |t| clip.truth_at(t)).unwrap();
     let magnetic_ate = eval::ate(&magnetic_poses, |t| clip.truth_at(t)).unwrap();
     eprintln!(
-        "{} frames, {} keyframes; ATE over {} keyframes: fused {:.2} mm / {:.2} deg, magnetic-only {:.2} mm / {:.2} deg ({} models)",
+        "{} frames, {} keyframes; ATE over {} keyframes: {version} {:.2} mm / {:.2} deg, magnetic-only {:.2} mm / {:.2} deg ({} models)",
         clip.frames().count(),
         expected.len(),
         fused_ate.count,
@@ -121,9 +148,10 @@ async fn session_through_the_chain(clip: &'static capsule_cluster::RecordedSessi
     );
     assert!(magnetic_ate.translation_rmse_m < 0.01, "the magnetic baseline itself works: {magnetic_ate:?}");
     if assert_accuracy {
+        let factor = if model == Model::ServedDefault { 0.8 } else { 1.0 };
         assert!(
-            fused_ate.translation_rmse_m < magnetic_ate.translation_rmse_m,
-            "the trained fusion model beats magnetic-only: {fused_ate:?} vs {magnetic_ate:?}"
+            fused_ate.translation_rmse_m < factor * magnetic_ate.translation_rmse_m,
+            "{version} beats magnetic-only ({factor}x): {fused_ate:?} vs {magnetic_ate:?}"
         );
     }
     cluster.shutdown_and_wait().await.unwrap();

@@ -4,8 +4,9 @@
 //! 2. Simulates a held-out session (a stomach of the data set's test split).
 //! 3. Starts preprocess, magloc and fusion in this process on loopback ports.
 //! 4. Streams the session through `Fusion.Localize` at 30 fps as a remote client would (the
-//!    fusion model), then again with the DVO model, and the Hall samples through
-//!    `MagneticLocalizer.Track` for the magnetic-only baseline.
+//!    fusion model), then again naming no model (the service's default, the magnetic Kalman
+//!    filter) and with the DVO model, and the Hall samples through `MagneticLocalizer.Track` for
+//!    the magnetic-only baseline.
 //! 5. Prints the ATE of each against the ground truth and the fused session's end-to-end
 //!    latency; writes the session file (inputs, ground truth, fused estimates), TUM files and a
 //!    plot into the output directory.
@@ -110,6 +111,9 @@ struct Row {
     model_version: Option<String>,
     ate_translation_mm: Option<f64>,
     ate_rotation_deg: Option<f64>,
+    /// The rotation error split about the magnet's axis.
+    ate_tilt_deg: Option<f64>,
+    ate_roll_deg: Option<f64>,
     poses: usize,
 }
 
@@ -130,13 +134,26 @@ struct Summary {
     in_band_errors: usize,
 }
 
-fn row(name: &str, version: Option<&str>, ate: Option<Ate>, poses: usize) -> Row {
+fn row(name: &str, version: Option<&str>, ate: Option<Ate>, split: Option<(f64, f64)>, poses: usize) -> Row {
     Row {
         estimate: name.into(),
         model_version: version.map(str::to_string),
         ate_translation_mm: ate.map(|a| a.translation_rmse_m * 1e3),
         ate_rotation_deg: ate.map(|a| a.rotation_rmse_deg),
+        ate_tilt_deg: split.map(|s| s.0),
+        ate_roll_deg: split.map(|s| s.1),
         poses,
+    }
+}
+
+/// The table's name of a served model version.
+fn estimate_name(version: &str) -> String {
+    if version == "magnetic-kalman" {
+        "magnetic Kalman filter".into()
+    } else if version.starts_with("dvo-") {
+        "DVO (vision only)".into()
+    } else {
+        format!("model {version}")
     }
 }
 
@@ -207,14 +224,22 @@ pub fn run(args: DemoArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Result<
         cluster.shutdown_and_wait().await?;
         outcome
     })?;
-    let (fused, dvo, magnetic_fits) = result;
+    let Outcome { fused, default, dvo, fits: magnetic_fits } = result;
     ensure_ok("fused", &fused)?;
+    ensure_ok("default-model", &default)?;
     ensure_ok("DVO", &dvo)?;
+    // What a session naming no model got (`capsule serve --default-model`).
+    let default_version = default
+        .poses()
+        .map(|p| p.estimate.model_version.clone())
+        .next()
+        .context("the default-model session returned no pose")?;
 
     // The figures.
     let truth_at = |t: u64| session.truth_at(t);
     let fused_poses = eval::poses_of(fused.estimates.iter().map(|e| &e.estimate));
     let dvo_poses = eval::poses_of(dvo.estimates.iter().map(|e| &e.estimate));
+    let default_poses = eval::poses_of(default.estimates.iter().map(|e| &e.estimate));
     let camera_from_magnet = session
         .header
         .camera
@@ -229,6 +254,11 @@ pub fn run(args: DemoArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Result<
     let fused_ate = eval::ate(&fused_poses, truth_at);
     let magnetic_ate = eval::ate(&magnetic_poses, truth_at);
     let dvo_ate = eval::ate(&dvo_poses, truth_at);
+    let default_ate = eval::ate(&default_poses, truth_at);
+    // The rotation error split about the magnet's axis: tilt (observed by every fit) and roll
+    // (unobservable magnetically; carried from the initial pose).
+    let magnet_axis = nalgebra::Unit::new_normalize(camera_from_magnet.rotation * nalgebra::Vector3::z());
+    let split = |poses: &[(u64, Pose)]| eval::tilt_roll(poses, truth_at, &magnet_axis);
     let latency = LatencyStats::of(&fused.latencies());
     let keyframe_latency = LatencyStats::of(&fused.keyframe_latencies());
     let errors: Vec<&v1::InBandError> = fused.errors().collect();
@@ -245,6 +275,7 @@ pub fn run(args: DemoArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Result<
         ("fused.tum", &fused_poses),
         ("magnetic.tum", &magnetic_poses),
         ("dvo.tum", &dvo_poses),
+        ("default.tum", &default_poses),
     ] {
         if !poses.is_empty() {
             write_poses_tum(&args.out.join(name), poses)?;
@@ -263,7 +294,12 @@ pub fn run(args: DemoArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Result<
         &format!("{session_id}: camera positions, ATE in the legend"),
         &[
             Series { label: "ground truth".into(), color: [20, 20, 20], points: positions(&truth_poses) },
-            Series { label: label("fused", fused_ate), color: [0, 100, 220], points: positions(&fused_poses) },
+            Series {
+                label: label(&format!("{default_version} (default)"), default_ate),
+                color: [30, 150, 60],
+                points: positions(&default_poses),
+            },
+            Series { label: label("fused network", fused_ate), color: [0, 100, 220], points: positions(&fused_poses) },
             Series {
                 label: label("magnetic only", magnetic_ate),
                 color: [230, 120, 0],
@@ -272,11 +308,18 @@ pub fn run(args: DemoArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Result<
             Series { label: label("DVO", dvo_ate), color: [200, 30, 40], points: positions(&dvo_poses) },
         ],
     )?;
-    let rows = vec![
-        row("fused", Some(&fusion_version), fused_ate, fused_poses.len()),
-        row("magnetic only", None, magnetic_ate, magnetic_poses.len()),
-        row("DVO", Some(&dvo_version), dvo_ate, dvo_poses.len()),
-    ];
+    let default_name = if default_version == fusion_version {
+        "served default: fused network".to_string()
+    } else {
+        format!("served default: {}", estimate_name(&default_version))
+    };
+    let mut rows =
+        vec![row(&default_name, Some(&default_version), default_ate, split(&default_poses), default_poses.len())];
+    if default_version != fusion_version {
+        rows.push(row("fused network", Some(&fusion_version), fused_ate, split(&fused_poses), fused_poses.len()));
+    }
+    rows.push(row("magnetic only (latest fit)", None, magnetic_ate, split(&magnetic_poses), magnetic_poses.len()));
+    rows.push(row("DVO (vision only)", Some(&dvo_version), dvo_ate, split(&dvo_poses), dvo_poses.len()));
     let summary = Summary {
         session: session_id.clone(),
         frames: frame_count,
@@ -306,19 +349,30 @@ pub fn run(args: DemoArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Result<
         println!("(random-weights models: the fused and DVO errors are meaningless; the plumbing is what ran)");
     }
     println!();
-    println!("| estimate | model | ATE translation (mm) | ATE rotation (deg) | poses |");
-    println!("| --- | --- | --- | --- | --- |");
+    println!("| estimate | model | ATE translation (mm) | ATE rotation (deg) | tilt (deg) | roll (deg) | poses |");
+    println!("| --- | --- | --- | --- | --- | --- | --- |");
     for r in &summary.results {
         let f = |v: Option<f64>, d: usize| v.map_or_else(|| "-".into(), |v| format!("{v:.d$}"));
         println!(
-            "| {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {} |",
             r.estimate,
             r.model_version.as_deref().unwrap_or("-"),
             f(r.ate_translation_mm, 2),
             f(r.ate_rotation_deg, 2),
+            f(r.ate_tilt_deg, 2),
+            f(r.ate_roll_deg, 2),
             r.poses
         );
     }
+    println!(
+        "tilt: the magnet axis' direction, which every 5-DoF magnetic fit observes; roll: the turn about it, which \
+         magnetics cannot observe (here carried from the initial pose by continuity, and by vision in the networks)."
+    );
+    println!(
+        "The service serves {default_version} by default because it is the most accurate method measured on the test \
+         split (models/README.md); the fusion network does not beat it yet. Ask for a model by name with \
+         `model_version`, or change the default with `capsule serve --default-model`."
+    );
     println!();
     println!(
         "end-to-end latency, client send -> pose received ({}):",
@@ -365,7 +419,14 @@ pub fn run(args: DemoArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Result<
     Ok(())
 }
 
-type Outcome = (StreamReport, StreamReport, Vec<v1::MagneticPose>);
+/// The demo's streams: the fusion network at 30 fps, the service's default (a session naming no
+/// model), DVO, and the magnetic fits straight from `MagneticLocalizer.Track`.
+struct Outcome {
+    fused: StreamReport,
+    default: StreamReport,
+    dvo: StreamReport,
+    fits: Vec<v1::MagneticPose>,
+}
 
 async fn run_sessions(
     args: &DemoArgs,
@@ -390,15 +451,18 @@ async fn run_sessions(
     let fused = stream_one(&mut fusion, session, initial, fusion_version, pacing, last_frame, template).await;
 
     eprintln!(
-        "      again with {dvo_version} (as fast as possible), and the Hall samples through MagneticLocalizer.Track"
+        "      again with the service's default model and with {dvo_version} (as fast as possible), and the Hall \
+         samples through MagneticLocalizer.Track"
     );
     let magloc = client::connect(&cluster.magloc_url()).await?;
     let mut magloc = MagneticLocalizerClient::new(magloc);
-    let (dvo, fits) = tokio::join!(
+    let mut fusion2 = fusion.clone();
+    let (default, dvo, fits) = tokio::join!(
+        stream_one(&mut fusion2, session, initial, "", Pacing::AsFastAsPossible, last_frame, template),
         stream_one(&mut fusion, session, initial, dvo_version, Pacing::AsFastAsPossible, last_frame, template),
         client::track_magnetic(&mut magloc, session.track_start(), session.hall_samples().cloned().collect()),
     );
-    Ok((fused, dvo, fits?))
+    Ok(Outcome { fused, default, dvo, fits: fits? })
 }
 
 async fn stream_one(
@@ -410,7 +474,7 @@ async fn stream_one(
     last_frame: u64,
     template: &str,
 ) -> StreamReport {
-    let id = format!("{}-{}", session.session_id("demo"), version);
+    let id = format!("{}-{}", session.session_id("demo"), if version.is_empty() { "default" } else { version });
     let start = session.start_message(&id, version, Some(initial), false);
     let options = StreamOptions { pacing, ..StreamOptions::default() };
     let progress = bar(last_frame + 1, template, "");

@@ -11,6 +11,7 @@
 //! that direction (the cluster's copy refused directions other than x, y or z), and coil axes
 //! are sent as they are (the cluster's copy normalized them; the simulator's are unit).
 
+use capsule_filter::{FixQuality, FlagReason, MagneticFix};
 use capsule_geometry::Pose;
 use capsule_magnetics::track::{RejectKind, SampleRejection};
 use capsule_magnetics::{
@@ -18,7 +19,7 @@ use capsule_magnetics::{
     MagnetSpec, MeasuredAxis, SensorArray, SensorAxes, SensorSpec, SolverOptions, TrackStart,
 };
 use capsule_proto::v1;
-use nalgebra::{DMatrix, Unit, Vector3};
+use nalgebra::{DMatrix, Matrix5, Unit, Vector3};
 
 use crate::geometry::{quaternion, vector, vector_to_proto};
 
@@ -279,6 +280,44 @@ pub fn camera_from_magnetic(m: &v1::MagneticPose, camera_from_magnet: &Pose, pre
     capsule_geometry::camera_from_fit(&position, &axis.into_inner(), camera_from_magnet, previous.map(|p| &p.rotation))
 }
 
+/// The filters' fix of a wire magnetic pose: OK as is, HIGH_RESIDUAL / AMBIGUOUS /
+/// OUT_OF_WORKSPACE flagged (the filter inflates their covariance); REJECTED, DIVERGED and
+/// anything without a finite position, a non-zero axis and a positive-definite covariance give
+/// `None`. The wire covariance is `(x, y, z, theta, phi)` row-major (`common.proto`); the
+/// filter's is `(x, y, z, a, b)` in the tangent basis `[e_theta, e_phi]`, where `a = d theta`
+/// and `b = sin(theta) d phi`. On a pole (phi undefined, infinite variance) the fix is refused.
+pub fn magnetic_fix(m: &v1::MagneticPose) -> Option<MagneticFix> {
+    let quality = match v1::FitStatus::try_from(m.status).ok()? {
+        v1::FitStatus::Ok => FixQuality::Ok,
+        v1::FitStatus::HighResidual => FixQuality::Flagged(FlagReason::HighResidual),
+        v1::FitStatus::Ambiguous => FixQuality::Flagged(FlagReason::Ambiguous),
+        v1::FitStatus::OutOfWorkspace => FixQuality::Flagged(FlagReason::OutOfWorkspace),
+        _ => return None,
+    };
+    let (position, axis) = fit_position_axis(m)?;
+    let c = &m.covariance;
+    // 5x5, or 6x6 with the moment's row and column last.
+    let n = [5usize, 6].into_iter().find(|n| c.len() == n * n)?;
+    let wire = Matrix5::from_fn(|r, k| c[r * n + k]);
+    if !wire.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let u = axis.into_inner();
+    let theta = u.z.clamp(-1.0, 1.0).acos();
+    let phi = u.y.atan2(u.x);
+    let sin_t = theta.sin();
+    if sin_t < 1e-6 {
+        return None;
+    }
+    let e_theta = Vector3::new(theta.cos() * phi.cos(), theta.cos() * phi.sin(), -sin_t);
+    let e_phi = Vector3::new(-phi.sin(), phi.cos(), 0.0);
+    let mut j = Matrix5::<f64>::identity();
+    j[(4, 4)] = sin_t;
+    let tangent = j * wire * j.transpose();
+    let time_s = m.timestamp_ns as f64 * 1e-9;
+    MagneticFix::new(time_s, position, u, [e_theta, e_phi], (tangent + tangent.transpose()) * 0.5, quality).ok()
+}
+
 /// The wire form of a domain layout (for clients and tools): each sensor's position,
 /// orientation, axes and calibration, a uniform background and one saturation level (the
 /// largest full scale; 0 when none). A mono-axial sensor measuring along an arbitrary direction
@@ -353,6 +392,96 @@ mod tests {
     use nalgebra::{Translation3, UnitQuaternion};
 
     use super::*;
+
+    #[test]
+    fn wire_fits_become_filter_fixes() {
+        let v = |x, y, z| Some(v1::Vector3 { x, y, z });
+        let mut cov = vec![0.0; 25];
+        for (i, s2) in [1e-8, 1e-8, 1e-8, 1e-4, 4e-4].into_iter().enumerate() {
+            cov[i * 6] = s2;
+        }
+        // The axis 45 degrees from the pole: b = sin(theta) d phi.
+        let h = std::f64::consts::FRAC_1_SQRT_2;
+        let m = v1::MagneticPose {
+            timestamp_ns: 2_000_000_000,
+            status: v1::FitStatus::HighResidual as i32,
+            position_m: v(0.0, 0.01, 0.08),
+            axis: v(h, 0.0, h),
+            covariance: cov.clone(),
+            ..Default::default()
+        };
+        let fix = magnetic_fix(&m).unwrap();
+        assert!((fix.time_s() - 2.0).abs() < 1e-12);
+        assert!(matches!(fix.quality(), FixQuality::Flagged(_)));
+        let c = fix.covariance();
+        assert!((c[(3, 3)] - 1e-4).abs() < 1e-12 && (c[(4, 4)] - 2e-4).abs() < 1e-12, "{c}");
+        let ok = v1::MagneticPose { status: v1::FitStatus::Ok as i32, ..m.clone() };
+        assert_eq!(magnetic_fix(&ok).unwrap().quality(), FixQuality::Ok);
+        for bad in [
+            v1::MagneticPose { status: v1::FitStatus::Rejected as i32, ..m.clone() },
+            v1::MagneticPose { status: v1::FitStatus::Diverged as i32, ..m.clone() },
+            v1::MagneticPose { covariance: vec![], ..m.clone() },
+            v1::MagneticPose { covariance: vec![f64::INFINITY; 25], ..m.clone() },
+            v1::MagneticPose { axis: v(0.0, 0.0, 1.0), ..m.clone() },
+            v1::MagneticPose { position_m: None, ..m.clone() },
+        ] {
+            assert!(magnetic_fix(&bad).is_none(), "{bad:?}");
+        }
+    }
+
+    /// The solver's tangent-chart covariance, sent as `(theta, phi)` and read back by
+    /// [`magnetic_fix`], describes the same uncertainty of the axis: the 3x3 tensors
+    /// `B C B^T` of the two charts agree, whatever tangent basis the solver chose.
+    #[test]
+    fn fit_covariance_round_trips_through_the_wire() {
+        let axis = Unit::new_normalize(Vector3::new(0.3, -0.5, 0.8));
+        // A solver basis rotated 0.7 rad within the tangent plane.
+        let (e0, e1) = {
+            let a = axis.into_inner();
+            let t0 = a.cross(&Vector3::z()).normalize();
+            let t1 = a.cross(&t0);
+            (t0 * 0.7f64.cos() + t1 * 0.7f64.sin(), t1 * 0.7f64.cos() - t0 * 0.7f64.sin())
+        };
+        let mut c = DMatrix::<f64>::from_row_slice(
+            5,
+            5,
+            &[
+                4e-8, 1e-9, 0.0, 2e-7, 0.0, //
+                1e-9, 3e-8, 0.0, 0.0, 1e-7, //
+                0.0, 0.0, 9e-8, 0.0, 0.0, //
+                2e-7, 0.0, 0.0, 4e-4, 1e-4, //
+                0.0, 1e-7, 0.0, 1e-4, 9e-4,
+            ],
+        );
+        c = (&c + c.transpose()) * 0.5;
+        let est = Estimate {
+            status: FitStatus::Ok,
+            method: capsule_magnetics::FitMethod::Tracking,
+            pose: capsule_magnetics::MagnetPose { position: Vector3::new(0.01, 0.02, 0.07), axis, strength: 0.1 },
+            orientation: capsule_magnetics::quaternion_from_axis(&axis),
+            residual_rms: 1e-7,
+            relative_residual: 0.01,
+            residual_count: 192,
+            iterations: 3,
+            evaluations: 4,
+            condition: 10.0,
+            covariance: c.clone(),
+            tangent_basis: [e0, e1],
+        };
+        let wire = pose_to_proto(&est, 7, 1_500_000_000, 0);
+        let fix = magnetic_fix(&wire).unwrap();
+        assert_eq!(fix.quality(), FixQuality::Ok);
+        assert!((fix.time_s() - 1.5).abs() < 1e-12);
+        let tensor = |basis: [Vector3<f64>; 2], cov: &Matrix5<f64>| {
+            let b = nalgebra::Matrix3x2::from_columns(&basis);
+            b * cov.fixed_view::<2, 2>(3, 3) * b.transpose()
+        };
+        let solver = tensor([e0, e1], &Matrix5::from_fn(|r, k| c[(r, k)]));
+        let back = tensor(fix.tangent_basis(), &fix.covariance());
+        assert!((solver - back).abs().max() < 1e-12 * solver.abs().max().max(1.0), "{solver} vs {back}");
+        let pos = |m: &Matrix5<f64>| m.fixed_view::<3, 3>(0, 0).into_owned();
+        assert!((pos(&fix.covariance()) - pos(&Matrix5::from_fn(|r, k| c[(r, k)]))).abs().max() < 1e-20);
+    }
 
     #[test]
     fn a_layout_round_trips_into_a_valid_setup() {

@@ -118,7 +118,7 @@ fn batching(models: &std::path::Path) {
     use capsule_fusion_service::engine::{Models, run_batch};
     use capsule_fusion_service::session::Step;
     let models = Models::load(models, 8).unwrap();
-    let model = models.get("").unwrap().clone();
+    let model = models.network(models.default_version()).expect("a network bundle").clone();
     let c = model.config().clone();
     let steps = |n: usize| -> Vec<Step> {
         (0..n)

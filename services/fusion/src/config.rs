@@ -11,6 +11,11 @@ pub const DEFAULT_PREPROCESS_ADDR: &str = "http://127.0.0.1:50052";
 pub const DEFAULT_MAGLOC_ADDR: &str = "http://127.0.0.1:50053";
 /// Default model registry directory (bundles named by version, see `docs/model.md`).
 pub const DEFAULT_MODELS_DIR: &str = "models";
+/// What a session naming no model gets (`--default-model`): the built-in magnetic Kalman filter,
+/// the most accurate method measured (models/README.md).
+pub const DEFAULT_MODEL: &str = crate::filter::MAGNETIC_KALMAN;
+/// The `--default-model` value that picks the newest network bundle.
+pub const NEWEST_MODEL: &str = "newest";
 /// Default directory recordings are written to (`<session_id>.mcap`).
 pub const DEFAULT_DATA_DIR: &str = "recordings";
 /// Default cap on concurrent `Localize` sessions; beyond it `RESOURCE_EXHAUSTED`.
@@ -63,10 +68,17 @@ pub struct Config {
     /// URL of the magnetic localization service (`capsule.v1.MagneticLocalizer`).
     #[arg(long, env = "FUSION_MAGLOC_ADDR", default_value = DEFAULT_MAGLOC_ADDR)]
     pub magloc_addr: String,
-    /// Model registry directory: one bundle directory per version; the newest fusion bundle is
-    /// the default.
+    /// Model registry directory: one bundle directory per version (`--default-model` picks
+    /// what a session naming none gets).
     #[arg(long, env = "FUSION_MODELS_DIR", default_value = DEFAULT_MODELS_DIR)]
     pub models_dir: PathBuf,
+    /// The model a session gets when its start names none: a bundle version, `magnetic-kalman`
+    /// (the built-in Kalman filter over the magnetic fits), or `newest` (the newest fusion
+    /// bundle, else the newest DVO bundle, else `magnetic-kalman`). The default is
+    /// `magnetic-kalman`: on the test split it is the most accurate method in translation and in
+    /// the observable tilt (models/README.md), ahead of the committed fusion network.
+    #[arg(long, env = "FUSION_DEFAULT_MODEL", default_value = DEFAULT_MODEL)]
+    pub default_model: String,
     /// Directory recorded sessions are written to, as `<session_id>.mcap`.
     #[arg(long, env = "FUSION_DATA_DIR", default_value = DEFAULT_DATA_DIR)]
     pub data_dir: PathBuf,
@@ -131,6 +143,7 @@ impl Default for Config {
             preprocess_addr: DEFAULT_PREPROCESS_ADDR.into(),
             magloc_addr: DEFAULT_MAGLOC_ADDR.into(),
             models_dir: PathBuf::from(DEFAULT_MODELS_DIR),
+            default_model: DEFAULT_MODEL.into(),
             data_dir: PathBuf::from(DEFAULT_DATA_DIR),
             max_sessions: DEFAULT_MAX_SESSIONS,
             frame_queue: DEFAULT_FRAME_QUEUE,
@@ -163,6 +176,8 @@ impl Config {
             magloc_addr: magloc_addr.into(),
             models_dir,
             data_dir,
+            // The tests' sessions naming no model exercise the network path.
+            default_model: NEWEST_MODEL.into(),
             ..Self::default()
         }
     }

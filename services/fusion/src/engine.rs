@@ -20,14 +20,19 @@ use capsule_service::CpuPool;
 use tokio::sync::{Mutex, mpsc, oneshot};
 
 use crate::error::FusionError;
+use crate::filter::{Estimator, MAGNETIC_KALMAN};
 use crate::metrics::FusionMetrics;
 use crate::session::{Step, StepDone};
 
-/// The model bundles this replica serves, by version.
+/// The model bundles this replica serves, by version, and the built-in `magnetic-kalman`
+/// filter (always served).
 #[derive(Debug, Clone)]
 pub struct Models {
     by_version: BTreeMap<String, Model>,
     default: String,
+    /// The newest fusion bundle, else the newest DVO bundle: what a session naming no model
+    /// gets when the default is the filter and the session has no magnetic stream.
+    newest_network: Option<String>,
 }
 
 /// Runs one magnetic and one core step at every planned batch size, so that the first
@@ -76,8 +81,9 @@ pub fn batch_sizes(max_batch: usize) -> Vec<usize> {
 impl Models {
     /// Loads every valid bundle of the registry directory `dir` (`capsule_model::Registry`: one
     /// directory per version, hidden and invalid ones skipped, the latter with a warning). No
-    /// valid bundle at all is an error. The default is the newest fusion bundle (by creation
-    /// time), else the newest DVO bundle.
+    /// valid bundle at all is a warning: the replica then serves `magnetic-kalman` only. The
+    /// default is the newest fusion bundle (by creation time), else the newest DVO bundle, else
+    /// `magnetic-kalman`. An unreadable directory is an error.
     pub fn load(dir: &Path, max_batch: usize) -> Result<Self, String> {
         let registry = capsule_model::Registry::open(dir).map_err(|e| {
             format!(
@@ -118,13 +124,14 @@ impl Models {
                 }
             }
         }
-        Self::from_models(models).map_err(|e| {
-            if failures.is_empty() {
-                format!("{e} in {}", dir.display())
-            } else {
-                format!("{e} in {}: {}", dir.display(), failures.join("; "))
-            }
-        })
+        if models.is_empty() {
+            tracing::warn!(
+                dir = %dir.display(),
+                failures = %failures.join("; "),
+                "no loadable model bundle: serving the built-in {MAGNETIC_KALMAN} filter only"
+            );
+        }
+        Self::from_models(models)
     }
 
     /// A set of already loaded models (for tests and embedding); the default is chosen as in
@@ -137,17 +144,60 @@ impl Models {
                 .max_by_key(|m| (m.manifest().created_unix_ns, m.version().to_string()))
                 .map(|m| m.version().to_string())
         };
-        let default = newest(capsule_model::Variant::Fusion)
+        let newest_network = newest(capsule_model::Variant::Fusion)
             .or_else(|| newest(capsule_model::Variant::Dvo))
-            .ok_or_else(|| "no loadable model bundle".to_string())?;
-        let by_version = models.into_iter().map(|m| (m.version().to_string(), m)).collect();
-        Ok(Self { by_version, default })
+            .filter(|v| v != MAGNETIC_KALMAN);
+        let default = newest_network.clone().unwrap_or_else(|| MAGNETIC_KALMAN.to_string());
+        let by_version: BTreeMap<String, Model> = models
+            .into_iter()
+            .filter(|m| {
+                let builtin = m.version() == MAGNETIC_KALMAN;
+                if builtin {
+                    tracing::warn!("model bundle {MAGNETIC_KALMAN} skipped: the name is the built-in filter's");
+                }
+                !builtin
+            })
+            .map(|m| (m.version().to_string(), m))
+            .collect();
+        Ok(Self { by_version, default, newest_network })
     }
 
-    /// The model of `version`, or the default for an empty version.
-    pub fn get(&self, version: &str) -> Result<&Model, String> {
+    /// The same models with `version` as the default: a loaded bundle, `magnetic-kalman`, or
+    /// `newest` (or empty) to keep the default chosen by [`Models::load`] (the newest fusion
+    /// bundle, else DVO, else `magnetic-kalman`).
+    pub fn with_default(mut self, version: &str) -> Result<Self, String> {
+        if version.is_empty() || version == crate::config::NEWEST_MODEL {
+            return Ok(self);
+        }
+        if version != MAGNETIC_KALMAN && !self.by_version.contains_key(version) {
+            return Err(format!(
+                "the default model {version:?} (--default-model) is not served; this replica serves {} (or pass \
+                 {:?} for the newest network bundle)",
+                self.versions().join(", "),
+                crate::config::NEWEST_MODEL
+            ));
+        }
+        self.default = version.to_string();
+        Ok(self)
+    }
+
+    /// What a session naming no model runs: the default, except that a session without a
+    /// magnetic stream (`has_magnetics` false) gets the newest network bundle when the default
+    /// is the filter (which would have nothing to filter).
+    pub fn default_for(&self, has_magnetics: bool) -> Result<Estimator, String> {
+        match (&self.newest_network, has_magnetics) {
+            (Some(network), false) if self.default == MAGNETIC_KALMAN => self.get(network),
+            _ => self.get(""),
+        }
+    }
+
+    /// What a session asking for `version` runs (the default for an empty version).
+    pub fn get(&self, version: &str) -> Result<Estimator, String> {
         let version = if version.is_empty() { self.default.as_str() } else { version };
-        self.by_version.get(version).ok_or_else(|| {
+        if version == MAGNETIC_KALMAN {
+            return Ok(Estimator::MagneticKalman);
+        }
+        self.by_version.get(version).cloned().map(Estimator::Network).ok_or_else(|| {
             format!(
                 "unknown model version {version:?}; this replica serves {} (leave model_version empty for the default, {})",
                 self.versions().join(", "),
@@ -156,9 +206,21 @@ impl Models {
         })
     }
 
-    /// Every version, sorted.
+    /// Every version, sorted, `magnetic-kalman` among them.
     pub fn versions(&self) -> Vec<String> {
-        self.by_version.keys().cloned().collect()
+        let mut v: Vec<String> = self.by_version.keys().cloned().chain([MAGNETIC_KALMAN.to_string()]).collect();
+        v.sort();
+        v
+    }
+
+    /// The newest fusion bundle, else the newest DVO bundle, if any is loaded.
+    pub fn newest_network(&self) -> Option<&Model> {
+        self.by_version.get(self.newest_network.as_deref()?)
+    }
+
+    /// The loaded network bundle of `version`, if any.
+    pub fn network(&self, version: &str) -> Option<&Model> {
+        self.by_version.get(version)
     }
 
     /// The default version.

@@ -11,6 +11,7 @@
 //! | [`convert`] | wire <-> validated domain types: the `start`, poses, magnetic poses through the hand-eye calibration, flows into the network's input |
 //! | [`error`] | [`FusionError`] and its one `tonic::Status` mapping; in-band [`error::InBand`] |
 //! | [`session`] | the synchronous core of a session: magnetic poses and keyframes in, model [`session::Step`]s and estimates out; the pose-source rules |
+//! | [`filter`] | the built-in estimators served as models (`magnetic-kalman`: capsule-filter's `MagneticKalman` over the fits) |
 //! | [`engine`] | the model bundles served ([`engine::Models`]) and the batcher running steps on the CPU pool ([`engine::Engine`]) |
 //! | [`recorder`] | the session's MCAP recording, flushed at least every second |
 //! | [`service`] | the tonic service: session cap, downstream streams, reader and joiner, backpressure |
@@ -57,6 +58,7 @@ pub mod config;
 pub mod convert;
 pub mod engine;
 pub mod error;
+pub mod filter;
 pub mod health;
 pub mod metrics;
 pub mod recorder;
@@ -91,13 +93,14 @@ pub async fn serve(
     serve_with_models(config, models, shutdown).await
 }
 
-/// As [`serve`], with models already loaded.
+/// As [`serve`], with models already loaded (`config.default_model` applies to them).
 pub async fn serve_with_models(
     config: Config,
     models: Models,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<ServerHandle, ServiceError> {
     config.validate().map_err(ServiceError::Config)?;
+    let models = models.with_default(&config.default_model).map_err(ServiceError::Config)?;
     let downstream = service::Downstream::new(&config).map_err(ServiceError::Config)?;
     let registry = Registry::new("fusion");
     let metrics = metrics::FusionMetrics::new(&registry);

@@ -36,7 +36,6 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Instant;
 
-use capsule_model::Model;
 use capsule_proto::v1;
 use capsule_proto::v1::fusion_server::Fusion;
 use capsule_service::Shutdown;
@@ -49,6 +48,7 @@ use crate::config::Config;
 use crate::convert::SessionSetup;
 use crate::engine::{Engine, Models};
 use crate::error::{FusionError, InBand};
+use crate::filter::Estimator;
 use crate::metrics::FusionMetrics;
 use crate::recorder::{RecordItem, Recorder};
 
@@ -170,7 +170,7 @@ impl Recording {
 /// Everything a started session has.
 struct Opened {
     setup: Arc<SessionSetup>,
-    model: Model,
+    model: Estimator,
     pre_tx: mpsc::Sender<v1::PreprocessInput>,
     pre_rx: Streaming<v1::FrameFeatures>,
     mag: Option<(mpsc::Sender<v1::TrackInput>, Streaming<v1::MagneticPose>)>,

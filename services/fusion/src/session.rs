@@ -28,6 +28,7 @@ use nalgebra::{Quaternion, Translation3, UnitQuaternion};
 
 use crate::convert::SessionSetup;
 use crate::error::InBand;
+use crate::filter::{Estimator, KalmanTrack};
 
 /// Model work for one session: magnetic steps in order, then (optionally) one core step.
 #[derive(Debug)]
@@ -75,6 +76,8 @@ enum Then {
     Core,
     /// No usable flow: the magnetic pose through the hand-eye calibration.
     MagneticOnly { pose: Pose, magnetic: v1::MagneticPose },
+    /// A built-in filter's estimate (`magnetic-kalman`), with the latest valid fit it weighed.
+    Filtered { pose: Pose, magnetic: Option<v1::MagneticPose> },
     /// No estimate: an in-band error.
     Error(InBand),
 }
@@ -93,7 +96,12 @@ pub struct KeyframeWork {
 /// One session's fusion state.
 #[derive(Debug)]
 pub struct SessionCore {
-    model: Model,
+    /// The network, `None` for a built-in filter.
+    model: Option<Model>,
+    /// The version estimates carry.
+    version: String,
+    /// The built-in Kalman filter, for a `magnetic-kalman` session.
+    kalman: Option<KalmanTrack>,
     setup: Arc<SessionSetup>,
     magnetic_timeout_ns: u64,
     max_pending: usize,
@@ -138,10 +146,18 @@ fn is_ok(m: &v1::MagneticPose) -> bool {
 }
 
 impl SessionCore {
-    /// A session using `model`, set up by `setup`.
-    pub fn new(model: Model, setup: Arc<SessionSetup>, magnetic_timeout: Duration, max_pending: usize) -> Self {
+    /// A session using `estimator`, set up by `setup`. A filter session needs the hand-eye
+    /// calibration (a magnetic stream); without it every keyframe gets an in-band error.
+    pub fn new(estimator: Estimator, setup: Arc<SessionSetup>, magnetic_timeout: Duration, max_pending: usize) -> Self {
+        let version = estimator.version().to_string();
+        let (model, kalman) = match estimator {
+            Estimator::Network(m) => (Some(m), None),
+            Estimator::MagneticKalman => (None, setup.camera_from_magnet.map(KalmanTrack::new)),
+        };
         Self {
             model,
+            version,
+            kalman,
             setup,
             magnetic_timeout_ns: u64::try_from(magnetic_timeout.as_nanos()).unwrap_or(u64::MAX),
             max_pending: max_pending.max(2),
@@ -158,7 +174,7 @@ impl SessionCore {
 
     /// The model's version.
     pub fn model_version(&self) -> &str {
-        self.model.version()
+        &self.version
     }
 
     /// Whether the session has started (its first estimate was made).
@@ -204,6 +220,11 @@ impl SessionCore {
             // Nothing to step yet; keep the newest.
             self.pending.pop_front();
         }
+        if self.kalman.is_some() && self.initialized && self.pending.len() > self.max_pending {
+            // The filter needs no batcher: apply the oldest now.
+            let n = self.pending.len() - self.max_pending / 2;
+            self.kalman_apply(None, n);
+        }
         None
     }
 
@@ -247,7 +268,7 @@ impl SessionCore {
             }
             inputs.push(input);
         }
-        if self.model.variant() == Variant::Dvo {
+        if self.model.as_ref().is_some_and(|m| m.variant() == Variant::Dvo) {
             // The DVO network has no magnetic path; the fits still serve the fallbacks.
             inputs.clear();
         }
@@ -266,9 +287,10 @@ impl SessionCore {
             return None;
         }
         let n = self.pending.len() - self.max_pending / 2;
+        let model = self.model.clone()?;
         let magnetic = self.take_magnetic(None, n);
         let state = self.state.take()?;
-        Some(Step { model: self.model.clone(), state, magnetic, flow: None })
+        Some(Step { model, state, magnetic, flow: None })
     }
 
     /// Takes back the state after a flush.
@@ -289,6 +311,23 @@ impl SessionCore {
             sequence: seq,
             timestamp_ns: t,
             latency,
+        };
+        if self.kalman.is_some() {
+            let (then, latency) = self.kalman_keyframe(seq, t, latency);
+            return work(None, then, latency);
+        }
+        let Some(model) = self.model.clone() else {
+            let e = InBand {
+                code: v1::ErrorCode::FailedPrecondition,
+                reason: "other",
+                message: format!(
+                    "frame {seq}: the {} filter needs a magnetic stream (sensor_layout and camera.camera_from_magnet)",
+                    self.version
+                ),
+                sequence: seq,
+                timestamp_ns: t,
+            };
+            return work(None, Then::Error(e), latency);
         };
         if !self.initialized {
             let from_magnetic = match (&self.setup.initial_pose, &self.setup.camera_from_magnet, &self.first_valid) {
@@ -311,7 +350,7 @@ impl SessionCore {
                 };
                 return work(None, Then::Error(e), latency);
             };
-            let state = match self.model.new_state(pose_values(&pose)) {
+            let state = match model.new_state(pose_values(&pose)) {
                 Ok(s) => s,
                 Err(e) => {
                     let e = InBand {
@@ -331,7 +370,7 @@ impl SessionCore {
                 self.state = Some(state);
                 None
             } else {
-                Some(Step { model: self.model.clone(), state, magnetic: magnetic_inputs, flow: None })
+                Some(Step { model, state, magnetic: magnetic_inputs, flow: None })
             };
             return work(step, Then::Initial { pose, magnetic }, latency);
         }
@@ -339,7 +378,7 @@ impl SessionCore {
         if let Some(m) = self.recent_valid(t) {
             latency.magnetic_ns = m.fit_latency_ns;
         }
-        let config = self.model.config();
+        let config = model.config();
         let flow = match &features.flow {
             None => Err("the keyframe has no flow".to_string()),
             Some(f) => capsule_wire::vision::flow_to_planar(
@@ -377,7 +416,76 @@ impl SessionCore {
             self.state = Some(state);
             return work(None, then, latency);
         }
-        work(Some(Step { model: self.model.clone(), state, magnetic: magnetic_inputs, flow }), then, latency)
+        work(Some(Step { model, state, magnetic: magnetic_inputs, flow }), then, latency)
+    }
+
+    /// Applies the pending poses at or before `until_ns` (all for `None`, at most `limit`) to
+    /// the Kalman filter, in order; updates the latest valid fit.
+    fn kalman_apply(&mut self, until_ns: Option<u64>, limit: usize) {
+        let mut applied = 0;
+        while let Some(front) = self.pending.front() {
+            if applied >= limit || until_ns.is_some_and(|t| front.timestamp_ns > t) {
+                break;
+            }
+            let Some(m) = self.pending.pop_front() else { break };
+            applied += 1;
+            if let Some(k) = self.kalman.as_mut() {
+                k.apply(&m);
+            }
+            if is_ok(&m) {
+                self.latest_valid = Some(m);
+            }
+        }
+    }
+
+    /// A `magnetic-kalman` keyframe: the filter started (at `initial_pose`, else the first valid
+    /// fit with roll 0), the fits up to the keyframe weighed, its camera pose predicted to it.
+    fn kalman_keyframe(&mut self, seq: u64, t: u64, mut latency: v1::StageLatency) -> (Then, v1::StageLatency) {
+        let error = |code: v1::ErrorCode, reason: &'static str, message: String| {
+            Then::Error(InBand { code, reason, message, sequence: seq, timestamp_ns: t })
+        };
+        let started = self.kalman.as_ref().is_some_and(KalmanTrack::started);
+        if !started {
+            let from = match (&self.setup.initial_pose, &self.setup.camera_from_magnet, &self.first_valid) {
+                (Some(p), _, _) => {
+                    // From the oldest fit waiting, so that all of them are weighed.
+                    let since = self.pending.front().map_or(t, |m| m.timestamp_ns.min(t));
+                    Some((*p, since, None))
+                }
+                (None, Some(hand_eye), Some(m)) => capsule_wire::magnetics::camera_from_magnetic(m, hand_eye, None)
+                    .map(|p| (p, m.timestamp_ns, Some(m.clone()))),
+                _ => None,
+            };
+            let Some((pose, since_ns, magnetic)) = from else {
+                let message = format!(
+                    "frame {seq}: no initial pose yet (the start has no initial_pose and no valid magnetic fit has \
+                     arrived); the session starts at the next keyframe that has one"
+                );
+                return (error(v1::ErrorCode::FailedPrecondition, "no_initial_pose", message), latency);
+            };
+            let Some(k) = self.kalman.as_mut() else {
+                return (error(v1::ErrorCode::Internal, "other", format!("frame {seq}: no filter")), latency);
+            };
+            if let Err(why) = k.start(&pose, since_ns as f64 * 1e-9) {
+                let message = format!("frame {seq}: the initial pose is unusable: {why}");
+                return (error(v1::ErrorCode::InvalidArgument, "no_initial_pose", message), latency);
+            }
+            self.initialized = true;
+            self.kalman_apply(Some(t), usize::MAX);
+            return (Then::Initial { pose, magnetic }, latency);
+        }
+        self.kalman_apply(Some(t), usize::MAX);
+        let used = self.recent_valid(t).cloned();
+        if let Some(m) = &used {
+            latency.magnetic_ns = m.fit_latency_ns;
+        }
+        match self.kalman.as_ref().and_then(|k| k.camera_at(t as f64 * 1e-9)) {
+            Some(pose) => (Then::Filtered { pose, magnetic: used }, latency),
+            None => {
+                let message = format!("frame {seq}: the magnetic filter has no finite estimate");
+                (error(v1::ErrorCode::Internal, "other", message), latency)
+            }
+        }
     }
 
     fn no_estimate(&self, seq: u64, t: u64, why: &str) -> InBand {
@@ -421,6 +529,7 @@ impl SessionCore {
                 work.latency.magnetic_ns = magnetic.fit_latency_ns;
                 (pose, v1::PoseSource::MagneticOnly, Some(magnetic))
             }
+            Then::Filtered { pose, magnetic } => (pose, v1::PoseSource::MagneticOnly, magnetic),
             Then::Core => {
                 let pose = self.state.as_ref().and_then(|s| pose_from_values(&s.pose));
                 let Some(pose) = pose else {
@@ -433,8 +542,8 @@ impl SessionCore {
                     });
                 };
                 let used = self.recent_valid(t).cloned();
-                match (&used, self.model.variant()) {
-                    (Some(_), Variant::Fusion) => (pose, v1::PoseSource::Fused, used),
+                match (&used, self.model.as_ref().map(Model::variant)) {
+                    (Some(_), Some(Variant::Fusion)) => (pose, v1::PoseSource::Fused, used),
                     _ => {
                         work.latency.magnetic_ns = 0;
                         (pose, v1::PoseSource::VisionOnly, None)
@@ -450,7 +559,7 @@ impl SessionCore {
             pose: Some(capsule_wire::geometry::pose_to_proto(t, &pose)),
             source: source as i32,
             latency: Some(work.latency),
-            model_version: self.model.version().to_string(),
+            model_version: self.version.clone(),
             magnetic,
             error: None,
             keyframe: true,
@@ -468,7 +577,7 @@ impl SessionCore {
             pose: Some(capsule_wire::geometry::pose_to_proto(features.timestamp_ns, &pose)),
             source: self.source as i32,
             latency: Some(latency),
-            model_version: self.model.version().to_string(),
+            model_version: self.version.clone(),
             magnetic: None,
             error: None,
             keyframe: false,
@@ -556,7 +665,8 @@ mod tests {
 
     #[test]
     fn sources_follow_the_rules() {
-        let mut core = SessionCore::new(model(Variant::Fusion), setup(None), Duration::from_millis(100), 64);
+        let mut core =
+            SessionCore::new(Estimator::Network(model(Variant::Fusion)), setup(None), Duration::from_millis(100), 64);
         // No fit yet: the first keyframe cannot start the session.
         let e = step(&mut core, &keyframe(0, 0, 1024)).unwrap_err();
         assert_eq!(e.reason, "no_initial_pose");
@@ -612,7 +722,12 @@ mod tests {
     #[test]
     fn an_initial_pose_and_a_dvo_model_give_vision_only() {
         let start = Pose::from_parts(Translation3::new(0.0, 0.01, 0.07), UnitQuaternion::identity());
-        let mut core = SessionCore::new(model(Variant::Dvo), setup(Some(start)), Duration::from_millis(100), 64);
+        let mut core = SessionCore::new(
+            Estimator::Network(model(Variant::Dvo)),
+            setup(Some(start)),
+            Duration::from_millis(100),
+            64,
+        );
         assert!(core.on_magnetic(fit(0, 1, v1::FitStatus::Ok)).is_none());
         let e = step(&mut core, &keyframe(0, 2, 1024)).unwrap();
         assert_eq!(e.source, v1::PoseSource::Initial as i32);
@@ -627,7 +742,8 @@ mod tests {
 
     #[test]
     fn waiting_magnetic_poses_are_bounded() {
-        let mut core = SessionCore::new(model(Variant::Fusion), setup(None), Duration::from_millis(100), 8);
+        let mut core =
+            SessionCore::new(Estimator::Network(model(Variant::Fusion)), setup(None), Duration::from_millis(100), 8);
         for j in 0..20 {
             assert!(core.on_magnetic(fit(j, j, v1::FitStatus::Ok)).is_none());
         }

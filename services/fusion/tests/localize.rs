@@ -41,10 +41,12 @@ fn expected_keyframes(frames: &[v1::Frame]) -> Vec<u64> {
         .collect()
 }
 
+fn simulated_session(seconds: f64) -> Session {
+    Session::new(SessionSpec { stomach: 1, camera: 0, trajectory: 3, seconds, seed: 4, ..Default::default() }).unwrap()
+}
+
 fn simulated_inputs(seconds: f64) -> (v1::SessionStart, Vec<v1::SessionInput>, Vec<v1::Frame>) {
-    let session =
-        Session::new(SessionSpec { stomach: 1, camera: 0, trajectory: 3, seconds, seed: 4, ..Default::default() })
-            .unwrap();
+    let session = simulated_session(seconds);
     let c = session.camera();
     let rig = session.rig();
     let start = v1::SessionStart {
@@ -154,7 +156,8 @@ async fn a_simulated_session_gets_one_fused_estimate_per_keyframe_and_is_recorde
     // GetInfo and metrics.
     let info = chain.client.get_info(v1::GetInfoRequest {}).await.unwrap().into_inner();
     assert_eq!(&info.default_model_version, fusion_version);
-    assert_eq!(info.model_versions.len(), 2);
+    assert_eq!(info.model_versions.len(), 3);
+    assert!(info.model_versions.iter().any(|v| v == "magnetic-kalman"), "{:?}", info.model_versions);
     assert_eq!(info.max_sessions, capsule_fusion_service::config::DEFAULT_MAX_SESSIONS as u32);
     let text = metrics_text(&chain.fusion).await;
     assert_eq!(metric(&text, "fusion_estimates_total{source=\"fused\"}"), (keyframes.len() - 1) as f64);
@@ -635,7 +638,7 @@ fn a_bundle_is_served_with_the_preprocessing_it_records() {
     };
     capsule_model::write_bundle(&dir, &weights, meta).unwrap();
     let loaded = capsule_fusion_service::Models::load(&dir, 1).unwrap();
-    let model = loaded.get("").unwrap();
+    let model = loaded.network(loaded.default_version()).unwrap();
     let sent = capsule_fusion_service::service::preprocess_config_for(model);
     assert_eq!(sent, explicit);
     // The service's defaults refuse these sigmas; the stream's config is what applies.
@@ -653,8 +656,98 @@ fn a_bundle_is_served_with_the_preprocessing_it_records() {
     );
 
     let old = models();
-    let sent = capsule_fusion_service::service::preprocess_config_for(old.get("").unwrap());
+    let sent = capsule_fusion_service::service::preprocess_config_for(old.network(old.default_version()).unwrap());
     assert_eq!((sent.output_width, sent.output_height, sent.bins), (Some(80), Some(60), Some(1024)));
     assert_eq!(sent.vessel_resolution, 0, "unrecorded: the service's default");
     assert!(sent.vessel_sigmas_px.is_empty() && sent.farneback.is_none());
+}
+
+/// Mean translation error (m) of the estimates after the first against the simulated truth,
+/// and of the raw latest fit each used (through the hand-eye calibration) on the same keyframes.
+fn translation_errors(session: &Session, estimates: &[v1::PoseEstimate]) -> (f64, f64) {
+    let hand_eye = session.rig().camera_from_magnet;
+    let (mut filtered, mut raw, mut n) = (0.0, 0.0, 0usize);
+    for e in estimates.iter().skip(1) {
+        let truth = session.camera_pose_at(e.timestamp_ns).translation.vector;
+        let pose = capsule_record::pose_from_proto(e.pose.as_ref().unwrap()).unwrap();
+        let fit = e.magnetic.as_ref().expect("the latest valid fit");
+        let fit_pose = capsule_wire::magnetics::camera_from_magnetic(fit, &hand_eye, None).unwrap();
+        filtered += (pose.translation.vector - truth).norm();
+        raw += (fit_pose.translation.vector - truth).norm();
+        n += 1;
+    }
+    assert!(n >= 3, "{n} estimates after the first");
+    (filtered / n as f64, raw / n as f64)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_magnetic_kalman_filter_is_served_and_beats_the_raw_fits() {
+    let mut chain = start_chain(|_| {}).await;
+    let (mut start, inputs, frames) = simulated_inputs(3.0);
+    start.model_version = "magnetic-kalman".into();
+    start.record = false;
+    let keyframes = expected_keyframes(&frames);
+    let mut messages = vec![start_input(start)];
+    messages.extend(inputs);
+    let mut stream = chain.client.localize(tokio_stream::iter(messages)).await.unwrap().into_inner();
+    let estimates = collect(&mut stream).await.unwrap();
+    // The filter's sessions get the newest network's preprocessing: the same keyframes.
+    assert_eq!(estimates.iter().map(|e| e.sequence).collect::<Vec<_>>(), keyframes, "one estimate per keyframe");
+    for (i, e) in estimates.iter().enumerate() {
+        assert!(e.error.is_none(), "{e:?}");
+        assert!(e.keyframe);
+        assert_eq!(e.model_version, "magnetic-kalman");
+        let expected = if i == 0 { SOURCE_INITIAL } else { v1::PoseSource::MagneticOnly as i32 };
+        assert_eq!(e.source, expected, "{e:?}");
+        let l = e.latency.unwrap();
+        assert!(l.decode_ns > 0 && l.total_ns > 0, "{l:?}");
+        assert_eq!(l.inference_ns, 0, "no model step");
+        if i > 0 {
+            let m = e.magnetic.as_ref().unwrap();
+            assert!(m.timestamp_ns <= e.timestamp_ns, "a fit after the keyframe was used");
+        }
+    }
+    let (filtered, raw) = translation_errors(&simulated_session(3.0), &estimates);
+    assert!(filtered < raw, "magnetic-kalman {:.3} mm vs raw fits {:.3} mm", filtered * 1e3, raw * 1e3);
+    chain.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_service_without_a_loadable_bundle_serves_the_magnetic_kalman_filter() {
+    let empty = scratch("no-models");
+    let mut chain = start_chain_loading(|c| c.fusion.models_dir = empty.clone(), true).await;
+    let info = chain.client.get_info(v1::GetInfoRequest {}).await.unwrap().into_inner();
+    assert_eq!(info.model_versions, vec!["magnetic-kalman".to_string()]);
+    assert_eq!(info.default_model_version, "magnetic-kalman");
+    let (mut start, inputs, _) = simulated_inputs(1.0);
+    start.record = false;
+    let mut messages = vec![start_input(start)];
+    messages.extend(inputs);
+    let mut stream = chain.client.localize(tokio_stream::iter(messages)).await.unwrap().into_inner();
+    let estimates = collect(&mut stream).await.unwrap();
+    assert!(estimates.len() >= 2, "{estimates:?}");
+    assert!(estimates.iter().all(|e| e.error.is_none() && e.model_version == "magnetic-kalman"), "{estimates:?}");
+    // A network version this replica does not have is refused at the start.
+    let (mut start, _, _) = simulated_inputs(0.2);
+    start.model_version = "no-such-model".into();
+    let status = localize_error(&mut chain.client, vec![start_input(start), end_input()]).await;
+    assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+    chain.stop().await;
+
+    // --default-model: a named bundle or the filter; an unknown name is refused.
+    let (dir, fusion_version, _) = registry();
+    let models = capsule_fusion_service::Models::load(dir, 1).unwrap();
+    assert_eq!(models.default_version(), fusion_version);
+    assert_eq!(models.clone().with_default("newest").unwrap().default_version(), fusion_version.as_str());
+    assert_eq!(models.clone().with_default(fusion_version).unwrap().default_version(), fusion_version.as_str());
+    assert!(models.clone().with_default("nope").unwrap_err().contains("not served"));
+    // The shipped default: the filter, whatever bundles are loaded.
+    let default = capsule_fusion_service::Config::default().default_model;
+    assert_eq!(default, "magnetic-kalman");
+    let models = models.with_default(&default).unwrap();
+    assert_eq!(models.default_version(), "magnetic-kalman");
+    // A session naming no model gets the filter when it streams Hall samples, and the newest
+    // network (vision then carries it) when it has no magnetic stream to filter.
+    assert_eq!(models.default_for(true).unwrap().version(), "magnetic-kalman");
+    assert_eq!(models.default_for(false).unwrap().version(), fusion_version.as_str());
 }

@@ -18,6 +18,7 @@ use super::{Inner, Opened, Recording, preprocess_config_for};
 use crate::config::Config;
 use crate::convert;
 use crate::error::FusionError;
+use crate::filter::Estimator;
 use crate::recorder::{self, Recorder};
 
 /// The downstream services, as clients on shared (multiplexed, lazily connected) channels.
@@ -117,12 +118,28 @@ impl Inner {
         };
         let setup =
             convert::setup_from_start(&start).map_err(|m| FusionError::InvalidStart(format!("invalid start: {m}")))?;
-        let model = self
-            .models
-            .get(&setup.model_version)
-            .map_err(|m| FusionError::InvalidStart(format!("invalid start: {m}")))?
-            .clone();
-        let pre_config = preprocess_config_for(&model);
+        let model = if setup.model_version.is_empty() {
+            self.models.default_for(setup.camera_from_magnet.is_some())
+        } else {
+            self.models.get(&setup.model_version)
+        }
+        .map_err(|m| FusionError::InvalidStart(format!("invalid start: {m}")))?;
+        let pre_config = match &model {
+            Estimator::Network(m) => preprocess_config_for(m),
+            // The filter only needs the keyframes' times: those of the newest network's
+            // preprocessing (the same keyframes as a network session), else the preprocessing
+            // service's defaults.
+            Estimator::MagneticKalman => {
+                if setup.camera_from_magnet.is_none() {
+                    return Err(FusionError::InvalidStart(format!(
+                        "invalid start: model {} filters magnetic fits: the start needs a sensor_layout, a magnet \
+                         and camera.camera_from_magnet",
+                        model.version()
+                    )));
+                }
+                self.models.newest_network().map(preprocess_config_for).unwrap_or_default()
+            }
+        };
         let d = &self.downstream;
         let (pre_tx, pre_req) = mpsc::channel(self.config.frame_queue);
         pre_tx

@@ -88,6 +88,12 @@ pub struct ChainConfig {
 /// Starts preprocess and magloc, then fusion pointed at them; `adjust` may change any config
 /// (fusion's downstream addresses are filled in after it).
 pub async fn start_chain(adjust: impl FnOnce(&mut ChainConfig)) -> Chain {
+    start_chain_loading(adjust, false).await
+}
+
+/// As [`start_chain`]; with `load`, fusion loads its models itself from its `models_dir`
+/// (`capsule_fusion_service::serve`, with `default_model`) instead of getting [`models`].
+pub async fn start_chain_loading(adjust: impl FnOnce(&mut ChainConfig), load: bool) -> Chain {
     let mut preprocess = capsule_preprocess_service::Config::for_tests();
     // Small synthetic frames move a few pixels per frame: keyframes every few frames.
     preprocess.pipeline.keyframe_threshold_px = 8.0;
@@ -106,8 +112,11 @@ pub async fn start_chain(adjust: impl FnOnce(&mut ChainConfig)) -> Chain {
     fusion_config.preprocess_addr = url(&pre);
     fusion_config.magloc_addr = url(&mag);
     let data_dir = fusion_config.data_dir.clone();
-    let fusion =
-        capsule_fusion_service::serve_with_models(fusion_config, models(), std::future::pending()).await.unwrap();
+    let fusion = if load {
+        capsule_fusion_service::serve(fusion_config, std::future::pending()).await.unwrap()
+    } else {
+        capsule_fusion_service::serve_with_models(fusion_config, models(), std::future::pending()).await.unwrap()
+    };
     let channel = wait_healthy(&fusion, "capsule.v1.Fusion").await;
     Chain {
         preprocess: Some(pre),
