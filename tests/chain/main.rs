@@ -454,3 +454,76 @@ async fn a_client_faster_than_the_chain_is_slowed_and_memory_stays_bounded() {
     drop(stream);
     cluster.shutdown_and_wait().await.unwrap();
 }
+
+/// Bearer tokens on every service of the chain (`--auth-tokens`): health stays open; Fusion
+/// without a token is UNAUTHENTICATED, with an unknown one too, with a read-only one
+/// PERMISSION_DENIED for `Localize` (but `GetInfo` works), and with a `stream` token the session
+/// runs end to end (fusion passes the client's token on to preprocess and magloc, which check it
+/// too: calling them without one is refused).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bearer_tokens_guard_every_service_and_a_granted_session_runs() {
+    use capsule_service::auth::token_hash_line;
+    let clip = clip_async().await;
+    let m = models();
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("it-auth");
+    std::fs::create_dir_all(&dir).unwrap();
+    let tokens = dir.join("tokens");
+    std::fs::write(
+        &tokens,
+        format!(
+            "ward-3 stream {}\ndashboard read {}\n",
+            token_hash_line("ward-secret"),
+            token_hash_line("dash-secret")
+        ),
+    )
+    .unwrap();
+    // Cluster::start itself health-checks every service without a token: health is open.
+    let cluster = cluster(|c| c.auth_tokens = Some(tokens.clone())).await;
+
+    let localize_with = |token: Option<&'static str>| {
+        let url = cluster.fusion_url();
+        async move {
+            let mut fusion = capsule_proto::v1::fusion_client::FusionClient::new(client::connect(&url).await.unwrap());
+            let options = StreamOptions { token: token.map(str::to_string), ..StreamOptions::default() };
+            client::stream_session(
+                &mut fusion,
+                start(clip, "it-auth", &models().bundles.fusion),
+                clip.inputs.clone(),
+                &options,
+                &mut |_: &ReceivedEstimate| {},
+            )
+            .await
+        }
+    };
+    for (token, code) in [
+        (None, Code::Unauthenticated),
+        (Some("wrong-secret"), Code::Unauthenticated),
+        (Some("dash-secret"), Code::PermissionDenied),
+    ] {
+        let report = localize_with(token).await;
+        let status = report.status.expect_err("refused");
+        assert_eq!(status.code(), code, "{token:?}: {status:?}");
+        assert!(report.estimates.is_empty());
+    }
+    let report = localize_with(Some("ward-secret")).await;
+    report.status.as_ref().unwrap();
+    assert!(report.poses().count() >= 4, "a granted session runs: {} poses", report.poses().count());
+    assert_eq!(report.errors().count(), 0, "{:?}", report.errors().collect::<Vec<_>>());
+
+    // GetInfo needs `read`.
+    let mut fusion = fusion_client(&cluster).await;
+    let mut info = tonic::Request::new(v1::GetInfoRequest {});
+    info.metadata_mut().insert("authorization", client::bearer("dash-secret").unwrap());
+    let info = fusion.get_info(info).await.unwrap().into_inner();
+    assert!(info.model_versions.contains(&m.bundles.fusion));
+    let e = fusion.get_info(v1::GetInfoRequest {}).await.unwrap_err();
+    assert_eq!(e.code(), Code::Unauthenticated);
+
+    // The downstream services check tokens too.
+    let mut magloc = MagneticLocalizerClient::new(client::connect(&cluster.magloc_url()).await.unwrap());
+    let e = client::track_magnetic(&mut magloc, clip.track_start(), clip.hall_samples().take(3).cloned().collect())
+        .await
+        .unwrap_err();
+    assert!(format!("{e}").contains("bearer token") || format!("{e:?}").contains("Unauthenticated"), "{e:?}");
+    cluster.shutdown_and_wait().await.unwrap();
+}

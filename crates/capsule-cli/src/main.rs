@@ -10,6 +10,7 @@ mod plot;
 mod serve;
 mod sim;
 mod stream;
+mod token;
 mod traj;
 mod vision;
 
@@ -51,6 +52,9 @@ enum Command {
     Serve(serve::ServeArgs),
     /// Stream a session file to a running Fusion service and write the returned trajectory.
     Stream(stream::StreamArgs),
+    /// Bearer tokens for services started with `--auth-tokens`.
+    #[command(subcommand)]
+    Token(token::TokenCommand),
     /// Train the fusion network (or its DVO ablation) on a data set from `capsule dataset`, on
     /// CPU, and publish a verified model bundle (ONNX + manifest) into a registry directory.
     Train(capsule_train::cli::TrainArgs),
@@ -80,6 +84,7 @@ fn main() -> ExitCode {
         Command::Demo(args) => runtime().and_then(|rt| demo::run(args, &rt)),
         Command::Serve(args) => runtime().and_then(|rt| serve::run(args, &rt)),
         Command::Stream(args) => runtime().and_then(|rt| stream::run(args, &rt)),
+        Command::Token(cmd) => token::run(cmd),
         Command::Train(args) => capsule_train::cli::run(&args),
         Command::Eval(args) => capsule_train::cli::run_eval(&args).and_then(|report| match (&args.plot, report) {
             (Some(path), Some(report)) => plot::write_length_plot(path, &report),

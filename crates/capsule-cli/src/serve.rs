@@ -72,9 +72,14 @@ pub struct AllArgs {
     /// Fusion answers every frame (non-keyframes with the latest pose), not only keyframes.
     #[arg(long, env = "CAPSULE_ESTIMATE_EVERY_FRAME")]
     estimate_every_frame: bool,
-    /// Serve Prometheus metrics for every service, each on a free port (printed).
+    /// Serve Prometheus metrics for every service, each on a free loopback port (printed;
+    /// metrics have no authentication, so they never bind another interface here).
     #[arg(long)]
     metrics: bool,
+    /// Token file (`capsule token new` prints its lines): every call but health then needs a
+    /// bearer token with the method's scope, on every service.
+    #[arg(long, env = "CAPSULE_AUTH_TOKENS")]
+    auth_tokens: Option<PathBuf>,
 }
 
 fn init_tracing() {
@@ -133,12 +138,14 @@ async fn serve_all(args: AllArgs) -> anyhow::Result<()> {
         metrics: args.metrics,
         shutdown_grace_ms: capsule_service::DEFAULT_SHUTDOWN_GRACE_MS,
         estimate_every_frame: args.estimate_every_frame,
+        auth_tokens: args.auth_tokens.clone(),
     };
     let cluster = Cluster::start(&config).await?;
     let trainer_config = capsule_trainer_service::Config {
         server: ServerArgs {
             grpc_addr: SocketAddr::new(args.host, args.trainer_port),
-            metrics_addr: args.metrics.then_some(SocketAddr::new(args.host, 0)),
+            metrics_addr: args.metrics.then_some(SocketAddr::from(([127, 0, 0, 1], 0))),
+            auth_tokens: args.auth_tokens.clone(),
             ..ServerArgs::default()
         },
         registry: args.trainer_registry.clone().unwrap_or_else(|| args.models_dir.clone()),

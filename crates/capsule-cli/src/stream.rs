@@ -49,6 +49,10 @@ pub struct StreamArgs {
     /// Give up when the service sends nothing for this long, seconds.
     #[arg(long, default_value_t = 30.0)]
     idle_timeout: f64,
+    /// File holding the bearer token to present (its first line), for a service started with
+    /// `--auth-tokens` (`capsule token new` issues one).
+    #[arg(long, env = "CAPSULE_TOKEN_FILE")]
+    token_file: Option<PathBuf>,
     /// In-band errors printed one by one (the rest are counted).
     #[arg(long, default_value_t = 20)]
     max_errors_shown: usize,
@@ -162,6 +166,7 @@ pub fn run(args: StreamArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Resul
     let options = StreamOptions {
         pacing: if args.realtime { Pacing::RealTime { speed: args.speed } } else { Pacing::AsFastAsPossible },
         idle_timeout: Duration::from_secs_f64(args.idle_timeout),
+        token: args.token_file.as_deref().map(crate::token::read_token).transpose()?,
         ..StreamOptions::default()
     };
     eprintln!(

@@ -44,6 +44,8 @@ pub struct StreamOptions {
     pub idle_timeout: Duration,
     /// Send `end` after the last input (a client that vanishes does not).
     pub send_end: bool,
+    /// Bearer token sent as `authorization` metadata (a service started with `--auth-tokens`).
+    pub token: Option<String>,
 }
 
 impl Default for StreamOptions {
@@ -53,6 +55,7 @@ impl Default for StreamOptions {
             send_buffer: DEFAULT_SEND_BUFFER,
             idle_timeout: Duration::from_secs(30),
             send_end: true,
+            token: None,
         }
     }
 }
@@ -141,6 +144,12 @@ fn error_chain(e: &dyn std::error::Error) -> String {
     s
 }
 
+/// The `authorization` metadata value of a bearer token.
+pub fn bearer(token: &str) -> Result<tonic::metadata::AsciiMetadataValue, tonic::Status> {
+    tonic::metadata::AsciiMetadataValue::try_from(format!("Bearer {}", token.trim()))
+        .map_err(|_| tonic::Status::invalid_argument("the bearer token is not printable ASCII (check the token file)"))
+}
+
 /// Streams `start`, then `inputs`, then `end` to `Fusion.Localize`, collecting every estimate.
 /// `on_estimate` sees each estimate as it arrives (progress output).
 pub async fn stream_session<I>(
@@ -155,6 +164,19 @@ where
     I::IntoIter: Send + 'static,
 {
     let began = Instant::now();
+    let credential = match options.token.as_deref().map(bearer).transpose() {
+        Ok(c) => c,
+        Err(status) => {
+            return StreamReport {
+                estimates: Vec::new(),
+                status: Err(status),
+                frames_sent: 0,
+                samples_sent: 0,
+                max_send_lag: Duration::ZERO,
+                elapsed: began.elapsed(),
+            };
+        }
+    };
     let times = Arc::new(Mutex::new(SendTimes::default()));
     let (tx, rx) = mpsc::channel::<(v1::SessionInput, Option<(u64, Instant)>)>(options.send_buffer.max(1));
     let counts = Arc::new(Mutex::new((0u64, 0u64, Duration::ZERO)));
@@ -175,6 +197,10 @@ where
         }
         message
     });
+    let mut request = tonic::Request::new(request);
+    if let Some(v) = credential {
+        request.metadata_mut().insert("authorization", v);
+    }
     let mut estimates = Vec::new();
     let status = match client.localize(request).await {
         Err(status) => Err(status),

@@ -34,6 +34,9 @@ pub struct ClusterConfig {
     pub shutdown_grace_ms: u64,
     /// Fusion answers every frame (non-keyframes with the latest pose), not only keyframes.
     pub estimate_every_frame: bool,
+    /// Token file every service checks bearer tokens against (`capsule_service::auth`); fusion
+    /// passes each client's token on to preprocess and magloc. `None`: no authentication.
+    pub auth_tokens: Option<PathBuf>,
 }
 
 impl ClusterConfig {
@@ -50,15 +53,18 @@ impl ClusterConfig {
             metrics: false,
             shutdown_grace_ms: 1_000,
             estimate_every_frame: false,
+            auth_tokens: None,
         }
     }
 
     fn server_args(&self, port: u16) -> ServerArgs {
-        let metrics = self.metrics.then_some(SocketAddr::new(self.host, 0));
+        // Metrics carry no authentication: loopback only, whatever interface gRPC binds.
+        let metrics = self.metrics.then_some(SocketAddr::new(IpAddr::V4(Ipv4Addr::LOCALHOST), 0));
         ServerArgs {
             grpc_addr: SocketAddr::new(self.host, port),
             metrics_addr: metrics,
             shutdown_grace_ms: self.shutdown_grace_ms,
+            auth_tokens: self.auth_tokens.clone(),
             ..ServerArgs::default()
         }
     }

@@ -35,6 +35,11 @@ pub struct ServerArgs {
     /// After shutdown is asked for, how long open streams may take to finish, milliseconds.
     #[arg(long, env = "CAPSULE_SHUTDOWN_GRACE_MS", default_value_t = DEFAULT_SHUTDOWN_GRACE_MS)]
     pub shutdown_grace_ms: u64,
+    /// Token file (`IDENTITY SCOPES sha256:HEX` per line, see `capsule_service::auth`): every
+    /// call but health then needs `authorization: Bearer <token>` with the method's scope.
+    /// Unset: no authentication (loopback development only).
+    #[arg(long, env = "CAPSULE_AUTH_TOKENS")]
+    pub auth_tokens: Option<std::path::PathBuf>,
 }
 
 impl ServerArgs {
@@ -58,6 +63,7 @@ impl Default for ServerArgs {
             max_concurrent_streams: DEFAULT_MAX_CONCURRENT_STREAMS,
             max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
             shutdown_grace_ms: DEFAULT_SHUTDOWN_GRACE_MS,
+            auth_tokens: None,
         }
     }
 }

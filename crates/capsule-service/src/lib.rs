@@ -7,6 +7,7 @@
 //! | CPU-heavy work off the async reactor, bounded | [`CpuPool`] ([`CpuPool::run`]) |
 //! | counters, gauges (in-flight streams), latency histograms (p50/p99), Prometheus text over HTTP | [`metrics`] |
 //! | the skeleton of every streaming call: stream slots freed before the stream closes, the start message under a timeout, the in-band error, the input-order check, one status per condition ([`stream::ServiceCode`]) | [`stream`] |
+//! | bearer tokens from a token file, scopes per method (`UNAUTHENTICATED` / `PERMISSION_DENIED`), health open, the caller's identity for handlers | [`auth`] (`--auth-tokens`) |
 //! | a shutdown signal services can watch to end long streams; SIGINT/SIGTERM for binaries | [`Shutdown`], [`termination`] |
 //!
 //! A service crate builds its tonic service, then:
@@ -24,6 +25,7 @@
 //! # }
 //! ```
 
+pub mod auth;
 mod config;
 mod cpu;
 mod error;

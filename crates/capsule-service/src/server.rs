@@ -95,6 +95,11 @@ impl GrpcServer {
         signal: Shutdown,
     ) -> Result<ServerHandle, ServiceError> {
         let Self { args, registry, mut routes, names } = self;
+        let tokens =
+            args.auth_tokens.as_deref().map(crate::auth::Tokens::load).transpose().map_err(ServiceError::Config)?;
+        if let Some(t) = &tokens {
+            tracing::info!(tokens = ?t, "bearer-token authentication on");
+        }
         let (reporter, health_service) = tonic_health::server::health_reporter();
         for name in &names {
             reporter.set_service_status(name, ServingStatus::Serving).await;
@@ -164,6 +169,7 @@ impl GrpcServer {
         };
         let server = tonic::transport::Server::builder()
             .max_concurrent_streams(args.max_concurrent_streams)
+            .layer(crate::auth::AuthLayer::new(tokens))
             .add_routes(routes.routes())
             .serve_with_incoming_shutdown(incoming, on_stop);
         let grace_over = {

@@ -115,6 +115,10 @@ pub struct Config {
     /// HTTP/2 keep-alive interval and timeout towards downstream services, milliseconds.
     #[arg(long, env = "FUSION_KEEPALIVE_MS", default_value_t = DEFAULT_KEEPALIVE_MS)]
     pub keepalive_ms: u64,
+    /// File holding the bearer token fusion presents to preprocess and magloc (first line).
+    /// Unset: each session passes its client's own `authorization` on.
+    #[arg(long, env = "FUSION_DOWNSTREAM_TOKEN_FILE")]
+    pub downstream_token_file: Option<PathBuf>,
     /// Interval between health checks of the preprocessing and magnetic localization services,
     /// milliseconds: while either does not answer SERVING, this service reports NOT_SERVING
     /// (0 disables the checks).
@@ -155,6 +159,7 @@ impl Default for Config {
             start_timeout_ms: DEFAULT_START_TIMEOUT_MS,
             connect_timeout_ms: DEFAULT_CONNECT_TIMEOUT_MS,
             keepalive_ms: DEFAULT_KEEPALIVE_MS,
+            downstream_token_file: None,
             downstream_health_ms: DEFAULT_DOWNSTREAM_HEALTH_MS,
             magnetic_timeout_ms: DEFAULT_MAGNETIC_TIMEOUT_MS,
             max_pending_magnetic: DEFAULT_MAX_PENDING_MAGNETIC,

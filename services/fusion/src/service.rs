@@ -195,8 +195,10 @@ impl Fusion for FusionService {
         };
         let peer = request.remote_addr().map(|a| a.to_string()).unwrap_or_default();
         let number = inner.next_session.fetch_add(1, Ordering::Relaxed);
+        // The client's credential, passed on to the downstream services unless fusion has its own.
+        let credential = request.metadata().get("authorization").cloned();
         let mut inbound = request.into_inner();
-        let opened = match inner.open(&mut inbound).await {
+        let opened = match inner.open(&mut inbound, credential).await {
             Ok(o) => o,
             Err(e) => {
                 let status = Status::from(e);

@@ -11,6 +11,7 @@ use capsule_proto::v1::preprocess_client::PreprocessClient;
 use capsule_service::stream;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
+use tonic::metadata::AsciiMetadataValue;
 use tonic::transport::Channel;
 use tonic::{Status, Streaming};
 
@@ -35,6 +36,30 @@ pub struct Downstream {
     /// The channels under the two clients (for health checks).
     pub preprocess_channel: Channel,
     pub magloc_channel: Channel,
+    /// `authorization` metadata fusion presents downstream (`--downstream-token-file`); `None`:
+    /// the client's own is passed on.
+    pub credential: Option<AsciiMetadataValue>,
+}
+
+/// The `Bearer` metadata value of the token in `path` (its first line, trimmed).
+fn credential_from(path: &std::path::Path) -> Result<AsciiMetadataValue, String> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| format!("cannot read the downstream token file {}: {e}", path.display()))?;
+    let token = text.lines().next().unwrap_or("").trim();
+    if token.is_empty() {
+        return Err(format!("the downstream token file {} is empty", path.display()));
+    }
+    AsciiMetadataValue::try_from(format!("Bearer {token}"))
+        .map_err(|_| format!("the downstream token in {} is not printable ASCII", path.display()))
+}
+
+/// `request` with the `authorization` metadata `credential`, if any.
+fn with_credential<T>(message: T, credential: Option<&AsciiMetadataValue>) -> tonic::Request<T> {
+    let mut request = tonic::Request::new(message);
+    if let Some(c) = credential {
+        request.metadata_mut().insert("authorization", c.clone());
+    }
+    request
 }
 
 fn channel(url: &str, config: &Config) -> Result<Channel, String> {
@@ -66,6 +91,7 @@ impl Downstream {
             magloc_name: format!("the magnetic localizer at {}", config.magloc_addr),
             preprocess_channel,
             magloc_channel,
+            credential: config.downstream_token_file.as_deref().map(credential_from).transpose()?,
         })
     }
 }
@@ -88,7 +114,11 @@ fn open_error(name: &str, what: &str, status: &Status) -> FusionError {
 
 impl Inner {
     /// Reads and validates the `start`, then opens the downstream streams and the recording.
-    pub(super) async fn open(&self, inbound: &mut Streaming<v1::SessionInput>) -> Result<Opened, FusionError> {
+    pub(super) async fn open(
+        &self,
+        inbound: &mut Streaming<v1::SessionInput>,
+        client_credential: Option<AsciiMetadataValue>,
+    ) -> Result<Opened, FusionError> {
         let timeout = self.config.start_timeout();
         let first = stream::read_start(inbound, timeout, "Localize").await?;
         let start = match first.input {
@@ -141,12 +171,14 @@ impl Inner {
             }
         };
         let d = &self.downstream;
+        let credential = d.credential.clone().or(client_credential);
         let (pre_tx, pre_req) = mpsc::channel(self.config.frame_queue);
         pre_tx
             .try_send(v1::PreprocessInput { input: Some(v1::preprocess_input::Input::Config(pre_config)) })
             .map_err(|_| FusionError::internal("the frame queue has no room for the config".into()))?;
         let mut preprocess = d.preprocess.clone();
-        let open_pre = async move { preprocess.process(ReceiverStream::new(pre_req)).await };
+        let pre_call = with_credential(ReceiverStream::new(pre_req), credential.as_ref());
+        let open_pre = async move { preprocess.process(pre_call).await };
         let mag_channel = match &setup.track_start {
             Some(track) => {
                 let (tx, rx) = mpsc::channel(self.config.sample_queue);
@@ -163,7 +195,7 @@ impl Inner {
         let mut magloc = d.magloc.clone();
         let open_mag = async move {
             match mag_req {
-                Some(rx) => Some(magloc.track(ReceiverStream::new(rx)).await),
+                Some(rx) => Some(magloc.track(with_credential(ReceiverStream::new(rx), credential.as_ref())).await),
                 None => None,
             }
         };
