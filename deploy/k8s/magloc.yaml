@@ -21,6 +21,9 @@ spec:
           args: ["magloc"]
           env:
             - {name: CAPSULE_GRPC_ADDR, value: "0.0.0.0:50051"}
+            # Plaintext on the pod network only behind a mesh that encrypts it; otherwise mount a TLS
+            # secret and set CAPSULE_TLS_CERT / CAPSULE_TLS_KEY (and CAPSULE_TLS_CLIENT_CA) instead.
+            - {name: CAPSULE_INSECURE, value: "true"}
             - {name: CAPSULE_METRICS_ADDR, value: "0.0.0.0:9090"}
             - {name: CAPSULE_SHUTDOWN_GRACE_MS, value: "20000"}
             - {name: MAGLOC_MAX_STREAMS, value: "64"}

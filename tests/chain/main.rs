@@ -527,3 +527,63 @@ async fn bearer_tokens_guard_every_service_and_a_granted_session_runs() {
     assert!(format!("{e}").contains("bearer token") || format!("{e:?}").contains("Unauthenticated"), "{e:?}");
     cluster.shutdown_and_wait().await.unwrap();
 }
+
+/// TLS on every service of the chain (a development PKI from `capsule_service::tls::dev_pki`,
+/// as `capsule certs` writes it): a client trusting the CA streams a session end to end (fusion
+/// reaches preprocess and magloc over mutual TLS); a plaintext client gets nothing from the TLS
+/// port; preprocess and magloc refuse a TLS client without a certificate from the CA and accept
+/// one with it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tls_everywhere_and_mutual_tls_downstream() {
+    use capsule_service::tls::{ClientTls, dev_pki};
+    let clip = clip_async().await;
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("it-tls-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dev_pki(&["localhost".into(), "127.0.0.1".into()], "it-client").unwrap().write(&dir).unwrap();
+    let cluster = cluster(|c| c.tls_dir = Some(dir.clone())).await;
+    let fusion_url = cluster.fusion_url();
+    assert!(fusion_url.starts_with("https://"), "{fusion_url}");
+
+    let ca_only = ClientTls { ca: Some(dir.join("ca.pem")), ..ClientTls::default() };
+    let mut fusion = capsule_proto::v1::fusion_client::FusionClient::new(
+        client::connect_with(&fusion_url, &ca_only).await.unwrap(),
+    );
+    let report = client::stream_session(
+        &mut fusion,
+        start(clip, "it-tls", &models().bundles.fusion),
+        clip.inputs.clone(),
+        &StreamOptions::default(),
+        &mut |_: &ReceivedEstimate| {},
+    )
+    .await;
+    report.status.as_ref().unwrap();
+    assert!(report.poses().count() >= 4, "{} poses over TLS", report.poses().count());
+    assert_eq!(report.errors().count(), 0, "{:?}", report.errors().collect::<Vec<_>>());
+
+    // Plaintext to the TLS port: no answer.
+    let plain = fusion_url.replace("https://", "http://");
+    let refused = match client::connect(&plain).await {
+        Err(_) => true,
+        Ok(channel) => capsule_proto::v1::fusion_client::FusionClient::new(channel)
+            .get_info(v1::GetInfoRequest {})
+            .await
+            .is_err(),
+    };
+    assert!(refused, "a plaintext client must not get through to a TLS port");
+
+    // Mutual TLS on the downstream services.
+    let health = |url: String, tls: ClientTls| async move {
+        let channel = client::connect_with(&url, &tls).await?;
+        capsule_cluster::health::wait_serving(channel, &url, "capsule.v1.MagneticLocalizer", Duration::from_secs(2))
+            .await
+    };
+    assert!(health(cluster.magloc_url(), ca_only.clone()).await.is_err(), "no client certificate: refused");
+    let with_cert = ClientTls {
+        cert: Some(dir.join("client.pem")),
+        key: Some(dir.join("client.key")),
+        ..ca_only.clone()
+    };
+    health(cluster.magloc_url(), with_cert).await.unwrap();
+    cluster.shutdown_and_wait().await.unwrap();
+    std::fs::remove_dir_all(&dir).unwrap();
+}

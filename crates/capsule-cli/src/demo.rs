@@ -409,7 +409,7 @@ pub fn run(args: DemoArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Result<
         println!("  {}", e.message);
     }
     println!(
-        "wrote {} (Foxglove / mcap CLI), {}, groundtruth/fused/magnetic/dvo .tum, {} in {:.0} s",
+        "wrote {} (Foxglove / mcap CLI), {}, groundtruth/default/fused/magnetic/dvo .tum, {} in {:.0} s",
         mcap.display(),
         plot.display(),
         summary_path.display(),

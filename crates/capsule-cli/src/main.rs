@@ -11,6 +11,7 @@ mod serve;
 mod sim;
 mod stream;
 mod token;
+mod certs;
 mod traj;
 mod vision;
 
@@ -55,6 +56,9 @@ enum Command {
     /// Bearer tokens for services started with `--auth-tokens`.
     #[command(subcommand)]
     Token(token::TokenCommand),
+    /// A development PKI for TLS: a CA, a server certificate for the given hosts (also usable
+    /// as the services' client certificate for mutual TLS) and a client certificate.
+    Certs(certs::CertsArgs),
     /// Train the fusion network (or its DVO ablation) on a data set from `capsule dataset`, on
     /// CPU, and publish a verified model bundle (ONNX + manifest) into a registry directory.
     Train(capsule_train::cli::TrainArgs),
@@ -85,6 +89,7 @@ fn main() -> ExitCode {
         Command::Serve(args) => runtime().and_then(|rt| serve::run(args, &rt)),
         Command::Stream(args) => runtime().and_then(|rt| stream::run(args, &rt)),
         Command::Token(cmd) => token::run(cmd),
+        Command::Certs(args) => certs::run(args),
         Command::Train(args) => capsule_train::cli::run(&args),
         Command::Eval(args) => capsule_train::cli::run_eval(&args).and_then(|report| match (&args.plot, report) {
             (Some(path), Some(report)) => plot::write_length_plot(path, &report),

@@ -80,6 +80,14 @@ pub struct AllArgs {
     /// bearer token with the method's scope, on every service.
     #[arg(long, env = "CAPSULE_AUTH_TOKENS")]
     auth_tokens: Option<PathBuf>,
+    /// Directory with `ca.pem`, `server.pem`, `server.key` (`capsule certs --out DIR`): every
+    /// service speaks TLS; preprocess and magloc require fusion's client certificate (mutual
+    /// TLS). Clients then connect with `https://` and `--ca DIR/ca.pem`.
+    #[arg(long, env = "CAPSULE_TLS_DIR")]
+    tls_dir: Option<PathBuf>,
+    /// Serve plaintext on a --host other than loopback (behind a TLS-terminating proxy only).
+    #[arg(long, env = "CAPSULE_INSECURE")]
+    insecure: bool,
 }
 
 fn init_tracing() {
@@ -139,6 +147,8 @@ async fn serve_all(args: AllArgs) -> anyhow::Result<()> {
         shutdown_grace_ms: capsule_service::DEFAULT_SHUTDOWN_GRACE_MS,
         estimate_every_frame: args.estimate_every_frame,
         auth_tokens: args.auth_tokens.clone(),
+        tls_dir: args.tls_dir.clone(),
+        insecure: args.insecure,
     };
     let cluster = Cluster::start(&config).await?;
     let trainer_config = capsule_trainer_service::Config {
@@ -146,6 +156,9 @@ async fn serve_all(args: AllArgs) -> anyhow::Result<()> {
             grpc_addr: SocketAddr::new(args.host, args.trainer_port),
             metrics_addr: args.metrics.then_some(SocketAddr::from(([127, 0, 0, 1], 0))),
             auth_tokens: args.auth_tokens.clone(),
+            tls_cert: args.tls_dir.as_ref().map(|d| d.join("server.pem")),
+            tls_key: args.tls_dir.as_ref().map(|d| d.join("server.key")),
+            insecure: args.insecure,
             ..ServerArgs::default()
         },
         registry: args.trainer_registry.clone().unwrap_or_else(|| args.models_dir.clone()),
@@ -160,9 +173,10 @@ async fn serve_all(args: AllArgs) -> anyhow::Result<()> {
             return Err(anyhow::Error::new(e).context("the trainer service did not start"));
         }
     };
-    let trainer_url = url_of(trainer.local_addr());
+    let tls = args.tls_dir.is_some();
+    let trainer_url = capsule_cluster::cluster::url_with(trainer.local_addr(), tls);
     capsule_cluster::health::wait_serving(
-        capsule_cluster::client::connect(&trainer_url).await?,
+        capsule_cluster::client::connect_with(&trainer_url, &cluster.client_tls).await?,
         &trainer_url,
         "capsule.v1.Trainer",
         capsule_cluster::cluster::HEALTH_TIMEOUT,
@@ -178,7 +192,7 @@ async fn serve_all(args: AllArgs) -> anyhow::Result<()> {
     for (name, handle, note) in rows {
         let metrics =
             handle.metrics_addr().map(|m: SocketAddr| format!("  metrics http://{m}/metrics")).unwrap_or_default();
-        println!("  {name:<11} {:<24}{metrics}  {note}", url_of(handle.local_addr()));
+        println!("  {name:<11} {:<24}{metrics}  {note}", capsule_cluster::cluster::url_with(handle.local_addr(), tls));
     }
     println!("Ctrl-C to stop.");
     capsule_service::termination().await;

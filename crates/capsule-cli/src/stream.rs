@@ -53,6 +53,15 @@ pub struct StreamArgs {
     /// `--auth-tokens` (`capsule token new` issues one).
     #[arg(long, env = "CAPSULE_TOKEN_FILE")]
     token_file: Option<PathBuf>,
+    /// CA certificate (PEM) the server's certificate chains to, for an `https://` server
+    /// (`capsule certs` makes `ca.pem`).
+    #[arg(long, env = "CAPSULE_CA")]
+    ca: Option<PathBuf>,
+    /// Client certificate and key (PEM) for a server requiring mutual TLS.
+    #[arg(long, env = "CAPSULE_CLIENT_CERT", requires = "key")]
+    cert: Option<PathBuf>,
+    #[arg(long, env = "CAPSULE_CLIENT_KEY", requires = "cert")]
+    key: Option<PathBuf>,
     /// In-band errors printed one by one (the rest are counted).
     #[arg(long, default_value_t = 20)]
     max_errors_shown: usize,
@@ -176,7 +185,13 @@ pub fn run(args: StreamArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Resul
         if args.realtime { format!(" at {}x real time", args.speed) } else { String::new() }
     );
     let report = runtime.block_on(async {
-        let channel = client::connect(&args.server).await?;
+        let tls = capsule_service::tls::ClientTls {
+            ca: args.ca.clone(),
+            cert: args.cert.clone(),
+            key: args.key.clone(),
+            domain: None,
+        };
+        let channel = client::connect_with(&args.server, &tls).await?;
         let mut fusion = FusionClient::new(channel)
             .max_decoding_message_size(capsule_service::DEFAULT_MAX_MESSAGE_BYTES)
             .max_encoding_message_size(capsule_service::DEFAULT_MAX_MESSAGE_BYTES);

@@ -16,6 +16,7 @@ use capsule_proto::v1::magnetic_localizer_client::MagneticLocalizerClient;
 use tokio::sync::mpsc;
 use tokio_stream::StreamExt as _;
 use tokio_stream::wrappers::ReceiverStream;
+use capsule_service::tls::ClientTls;
 use tonic::transport::Channel;
 
 use crate::ClusterError;
@@ -126,10 +127,20 @@ struct SendTimes {
 
 /// Connects a channel to `url` (`http://host:port`).
 pub async fn connect(url: &str) -> Result<Channel, ClusterError> {
-    let endpoint = Channel::from_shared(url.to_string())
+    connect_with(url, &ClientTls::default()).await
+}
+
+/// As [`connect`], over TLS when `tls` sets a CA or a client certificate (an `https://` URL).
+pub async fn connect_with(url: &str, tls: &ClientTls) -> Result<Channel, ClusterError> {
+    let mut endpoint = Channel::from_shared(url.to_string())
         .map_err(|e| ClusterError::Connect { url: url.into(), detail: format!("not a URL: {e}") })?
         .connect_timeout(Duration::from_secs(5))
         .tcp_nodelay(true);
+    if let Some(config) = tls.config().map_err(|detail| ClusterError::Connect { url: url.into(), detail })? {
+        endpoint = endpoint
+            .tls_config(config)
+            .map_err(|e| ClusterError::Connect { url: url.into(), detail: error_chain(&e) })?;
+    }
     endpoint.connect().await.map_err(|e| ClusterError::Connect { url: url.into(), detail: error_chain(&e) })
 }
 

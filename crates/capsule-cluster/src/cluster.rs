@@ -10,7 +10,9 @@ use capsule_service::{ServerArgs, ServerHandle};
 
 use crate::ClusterError;
 use crate::client::connect;
+use crate::client::connect_with;
 use crate::health::wait_serving;
+use capsule_service::tls::ClientTls;
 
 /// How long a freshly started service may take to report SERVING.
 pub const HEALTH_TIMEOUT: Duration = Duration::from_secs(30);
@@ -37,6 +39,13 @@ pub struct ClusterConfig {
     /// Token file every service checks bearer tokens against (`capsule_service::auth`); fusion
     /// passes each client's token on to preprocess and magloc. `None`: no authentication.
     pub auth_tokens: Option<PathBuf>,
+    /// Directory with `ca.pem`, `server.pem`, `server.key` (`capsule certs`): every service
+    /// speaks TLS with that certificate; preprocess and magloc require a client certificate
+    /// from that CA (mutual TLS), which fusion presents (the same certificate). `None`:
+    /// plaintext (loopback only, or `insecure`).
+    pub tls_dir: Option<PathBuf>,
+    /// Allow plaintext on an address other than loopback (`--insecure`).
+    pub insecure: bool,
 }
 
 impl ClusterConfig {
@@ -54,7 +63,34 @@ impl ClusterConfig {
             shutdown_grace_ms: 1_000,
             estimate_every_frame: false,
             auth_tokens: None,
+            tls_dir: None,
+            insecure: false,
         }
+    }
+
+    /// The client side of the cluster's TLS (the CA, and the services' certificate as the
+    /// client identity); empty without `tls_dir`.
+    pub fn client_tls(&self) -> ClientTls {
+        match &self.tls_dir {
+            Some(dir) => ClientTls {
+                ca: Some(dir.join("ca.pem")),
+                cert: Some(dir.join("server.pem")),
+                key: Some(dir.join("server.key")),
+                domain: None,
+            },
+            None => ClientTls::default(),
+        }
+    }
+
+    fn server_args_mtls(&self, port: u16, mutual: bool) -> ServerArgs {
+        let mut args = self.server_args(port);
+        if let Some(dir) = &self.tls_dir {
+            args.tls_cert = Some(dir.join("server.pem"));
+            args.tls_key = Some(dir.join("server.key"));
+            args.tls_client_ca = mutual.then(|| dir.join("ca.pem"));
+        }
+        args.insecure = self.insecure;
+        args
     }
 
     fn server_args(&self, port: u16) -> ServerArgs {
@@ -76,11 +112,18 @@ pub struct Cluster {
     pub preprocess: ServerHandle,
     pub magloc: ServerHandle,
     pub fusion: ServerHandle,
+    /// How clients reach the services (TLS settings; empty for plaintext).
+    pub client_tls: ClientTls,
 }
 
 /// `http://addr`, the URL a client connects to.
 pub fn url_of(addr: SocketAddr) -> String {
     format!("http://{addr}")
+}
+
+/// `https://addr` with TLS, else `http://addr`.
+pub fn url_with(addr: SocketAddr, tls: bool) -> String {
+    if tls { format!("https://{addr}") } else { url_of(addr) }
 }
 
 impl Cluster {
@@ -89,7 +132,7 @@ impl Cluster {
     pub async fn start(config: &ClusterConfig) -> Result<Self, ClusterError> {
         let preprocess = capsule_preprocess_service::serve(
             capsule_preprocess_service::Config {
-                server: config.server_args(config.preprocess_port),
+                server: config.server_args_mtls(config.preprocess_port, true),
                 ..capsule_preprocess_service::Config::default()
             },
             std::future::pending(),
@@ -98,26 +141,27 @@ impl Cluster {
         .map_err(|source| ClusterError::Start { service: "preprocess", source })?;
         let magloc = capsule_magloc_service::serve(
             capsule_magloc_service::Config {
-                server: config.server_args(config.magloc_port),
+                server: config.server_args_mtls(config.magloc_port, true),
                 ..capsule_magloc_service::Config::default()
             },
             std::future::pending(),
         )
         .await
         .map_err(|source| ClusterError::Start { service: "magloc", source })?;
+        let tls = config.tls_dir.is_some();
         let fusion_config = crate::fusion_glue::config(
-            config.server_args(config.fusion_port),
-            &url_of(preprocess.local_addr()),
-            &url_of(magloc.local_addr()),
+            config.server_args_mtls(config.fusion_port, false),
+            &url_with(preprocess.local_addr(), tls),
+            &url_with(magloc.local_addr(), tls),
             config,
         );
         let fusion = crate::fusion_glue::serve(fusion_config)
             .await
             .map_err(|source| ClusterError::Start { service: "fusion", source })?;
-        let me = Self { preprocess, magloc, fusion };
+        let me = Self { preprocess, magloc, fusion, client_tls: config.client_tls() };
         for (name, handle) in me.services() {
-            let url = url_of(handle.local_addr());
-            wait_serving(connect(&url).await?, &url, name, HEALTH_TIMEOUT).await?;
+            let url = url_with(handle.local_addr(), tls);
+            wait_serving(connect_with(&url, &me.client_tls).await?, &url, name, HEALTH_TIMEOUT).await?;
         }
         Ok(me)
     }
@@ -132,15 +176,15 @@ impl Cluster {
     }
 
     pub fn fusion_url(&self) -> String {
-        url_of(self.fusion.local_addr())
+        url_with(self.fusion.local_addr(), self.client_tls.is_set())
     }
 
     pub fn magloc_url(&self) -> String {
-        url_of(self.magloc.local_addr())
+        url_with(self.magloc.local_addr(), self.client_tls.is_set())
     }
 
     pub fn preprocess_url(&self) -> String {
-        url_of(self.preprocess.local_addr())
+        url_with(self.preprocess.local_addr(), self.client_tls.is_set())
     }
 
     /// Asks every service to stop, fusion first (its sessions end before their downstreams).

@@ -40,6 +40,20 @@ pub struct ServerArgs {
     /// Unset: no authentication (loopback development only).
     #[arg(long, env = "CAPSULE_AUTH_TOKENS")]
     pub auth_tokens: Option<std::path::PathBuf>,
+    /// TLS certificate (PEM, chain allowed): the server then speaks TLS only.
+    #[arg(long, env = "CAPSULE_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<std::path::PathBuf>,
+    /// Private key of `--tls-cert` (PEM).
+    #[arg(long, env = "CAPSULE_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<std::path::PathBuf>,
+    /// CA certificate (PEM) client certificates must chain to: mutual TLS, a client without
+    /// one is refused during the handshake.
+    #[arg(long, env = "CAPSULE_TLS_CLIENT_CA")]
+    pub tls_client_ca: Option<std::path::PathBuf>,
+    /// Serve plaintext on an address other than loopback (only behind a TLS-terminating proxy
+    /// or in an isolated test network); without it, such a bind is refused.
+    #[arg(long, env = "CAPSULE_INSECURE")]
+    pub insecure: bool,
 }
 
 impl ServerArgs {
@@ -64,6 +78,10 @@ impl Default for ServerArgs {
             max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
             shutdown_grace_ms: DEFAULT_SHUTDOWN_GRACE_MS,
             auth_tokens: None,
+            tls_cert: None,
+            tls_key: None,
+            tls_client_ca: None,
+            insecure: false,
         }
     }
 }

@@ -8,6 +8,7 @@
 //! | counters, gauges (in-flight streams), latency histograms (p50/p99), Prometheus text over HTTP | [`metrics`] |
 //! | the skeleton of every streaming call: stream slots freed before the stream closes, the start message under a timeout, the in-band error, the input-order check, one status per condition ([`stream::ServiceCode`]) | [`stream`] |
 //! | bearer tokens from a token file, scopes per method (`UNAUTHENTICATED` / `PERMISSION_DENIED`), health open, the caller's identity for handlers | [`auth`] (`--auth-tokens`) |
+//! | TLS on every server (`--tls-cert`/`--tls-key`, mutual with `--tls-client-ca`), plaintext only on loopback unless `--insecure`, client TLS settings, a development PKI | [`tls`] |
 //! | a shutdown signal services can watch to end long streams; SIGINT/SIGTERM for binaries | [`Shutdown`], [`termination`] |
 //!
 //! A service crate builds its tonic service, then:
@@ -33,6 +34,7 @@ pub mod metrics;
 mod server;
 mod shutdown;
 pub mod stream;
+pub mod tls;
 
 pub use config::{
     DEFAULT_GRPC_ADDR, DEFAULT_MAX_CONCURRENT_STREAMS, DEFAULT_MAX_MESSAGE_BYTES, DEFAULT_SHUTDOWN_GRACE_MS, ServerArgs,

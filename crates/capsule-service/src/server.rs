@@ -95,6 +95,8 @@ impl GrpcServer {
         signal: Shutdown,
     ) -> Result<ServerHandle, ServiceError> {
         let Self { args, registry, mut routes, names } = self;
+        let tls = args.server_tls().map_err(ServiceError::Config)?;
+        let tls_on = tls.is_some();
         let tokens =
             args.auth_tokens.as_deref().map(crate::auth::Tokens::load).transpose().map_err(ServiceError::Config)?;
         if let Some(t) = &tokens {
@@ -167,7 +169,11 @@ impl GrpcServer {
             }
             trigger.fire();
         };
-        let server = tonic::transport::Server::builder()
+        let mut builder = tonic::transport::Server::builder();
+        if let Some(tls) = tls {
+            builder = builder.tls_config(tls).map_err(|e| ServiceError::Config(format!("TLS: {e}")))?;
+        }
+        let server = builder
             .max_concurrent_streams(args.max_concurrent_streams)
             .layer(crate::auth::AuthLayer::new(tokens))
             .add_routes(routes.routes())
@@ -197,7 +203,7 @@ impl GrpcServer {
             }
             result
         });
-        tracing::info!(%local_addr, ?metrics_addr, services = ?names, "serving");
+        tracing::info!(%local_addr, ?metrics_addr, services = ?names, tls = tls_on, "serving");
         Ok(ServerHandle { local_addr, metrics_addr, stop: stop_tx, task, health: reporter, signal })
     }
 }

@@ -11,6 +11,33 @@ pub const DEFAULT_PREPROCESS_ADDR: &str = "http://127.0.0.1:50052";
 pub const DEFAULT_MAGLOC_ADDR: &str = "http://127.0.0.1:50053";
 /// Default model registry directory (bundles named by version, see `docs/model.md`).
 pub const DEFAULT_MODELS_DIR: &str = "models";
+/// Fusion's TLS settings towards its downstream services (the clap form of
+/// `capsule_service::tls::ClientTls`).
+#[derive(Debug, Clone, Default, PartialEq, Eq, clap::Args)]
+pub struct DownstreamTlsArgs {
+    /// CA certificate (PEM) the downstream services' certificates chain to.
+    #[arg(long = "downstream-ca", env = "FUSION_DOWNSTREAM_CA")]
+    pub ca: Option<PathBuf>,
+    /// Fusion's client certificate (PEM) for downstream services requiring mutual TLS.
+    #[arg(long = "downstream-cert", env = "FUSION_DOWNSTREAM_CERT", requires = "key")]
+    pub cert: Option<PathBuf>,
+    /// Its private key (PEM).
+    #[arg(long = "downstream-key", env = "FUSION_DOWNSTREAM_KEY", requires = "cert")]
+    pub key: Option<PathBuf>,
+}
+
+impl DownstreamTlsArgs {
+    /// The client TLS settings (empty: plaintext).
+    pub fn client_tls(&self) -> capsule_service::tls::ClientTls {
+        capsule_service::tls::ClientTls {
+            ca: self.ca.clone(),
+            cert: self.cert.clone(),
+            key: self.key.clone(),
+            domain: None,
+        }
+    }
+}
+
 /// What a session naming no model gets (`--default-model`): the built-in magnetic Kalman filter,
 /// the most accurate method measured (models/README.md).
 pub const DEFAULT_MODEL: &str = crate::filter::MAGNETIC_KALMAN;
@@ -119,6 +146,10 @@ pub struct Config {
     /// Unset: each session passes its client's own `authorization` on.
     #[arg(long, env = "FUSION_DOWNSTREAM_TOKEN_FILE")]
     pub downstream_token_file: Option<PathBuf>,
+    /// TLS towards preprocess and magloc (their URLs then `https://`): the CA their
+    /// certificates chain to, and fusion's client certificate and key for mutual TLS.
+    #[command(flatten)]
+    pub downstream_tls: DownstreamTlsArgs,
     /// Interval between health checks of the preprocessing and magnetic localization services,
     /// milliseconds: while either does not answer SERVING, this service reports NOT_SERVING
     /// (0 disables the checks).
@@ -160,6 +191,7 @@ impl Default for Config {
             connect_timeout_ms: DEFAULT_CONNECT_TIMEOUT_MS,
             keepalive_ms: DEFAULT_KEEPALIVE_MS,
             downstream_token_file: None,
+            downstream_tls: DownstreamTlsArgs::default(),
             downstream_health_ms: DEFAULT_DOWNSTREAM_HEALTH_MS,
             magnetic_timeout_ms: DEFAULT_MAGNETIC_TIMEOUT_MS,
             max_pending_magnetic: DEFAULT_MAX_PENDING_MAGNETIC,

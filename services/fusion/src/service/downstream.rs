@@ -64,8 +64,14 @@ fn with_credential<T>(message: T, credential: Option<&AsciiMetadataValue>) -> to
 
 fn channel(url: &str, config: &Config) -> Result<Channel, String> {
     let keepalive = Duration::from_millis(config.keepalive_ms.max(1));
-    Ok(tonic::transport::Endpoint::from_shared(url.to_string())
-        .map_err(|e| format!("{url}: {e}"))?
+    let mut endpoint = tonic::transport::Endpoint::from_shared(url.to_string()).map_err(|e| format!("{url}: {e}"))?;
+    if let Some(tls) = config.downstream_tls.client_tls().config()? {
+        if !url.starts_with("https://") {
+            return Err(format!("{url}: TLS towards the downstream services (--downstream-ca/-cert) needs an https:// URL"));
+        }
+        endpoint = endpoint.tls_config(tls).map_err(|e| format!("{url}: TLS: {e}"))?;
+    }
+    Ok(endpoint
         .connect_timeout(Duration::from_millis(config.connect_timeout_ms.max(1)))
         .tcp_nodelay(true)
         .http2_keep_alive_interval(keepalive)
