@@ -6,7 +6,8 @@
 //! The models are the trained defaults in `models/` when present, else random-weights bundles
 //! of the same sizes (the plumbing is checked; the errors are meaningless). The accuracy tests
 //! (the fused estimate beating the magnetic-only one) need the trained ones: on the demo's 15 s
-//! session it runs; on the 3 s clip of the fastest trajectory it is ignored (not met yet).
+//! session it runs; on the 3 s clip of the fastest trajectory it is ignored (not met yet). The
+//! service's default, the magnetic Kalman filter, is held to the same comparison on that clip.
 #![allow(clippy::unwrap_used)]
 
 mod fixtures;
@@ -29,7 +30,15 @@ use tonic::Code;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_simulated_session_gets_a_pose_for_every_keyframe() {
-    session_through_the_chain(clip_async().await, false).await;
+    session_through_the_chain(clip_async().await, Model::Network, false).await;
+}
+
+/// The served default (a session naming no model gets the magnetic Kalman filter) beats the raw
+/// latest fit on the 3 s clip of the fastest trajectory, through the whole chain: keyframes
+/// answered, sources, and translation ATE at most 0.8x magnetic-only's.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_served_default_beats_magnetic_only_on_the_fastest_clip() {
+    session_through_the_chain(clip_async().await, Model::ServedDefault, true).await;
 }
 
 /// The accuracy target of issues 6 and 7: the trained fusion model beats magnetic-only on a
@@ -43,7 +52,7 @@ async fn a_simulated_session_gets_a_pose_for_every_keyframe() {
 #[ignore = "the committed default fusion model does not beat magnetic-only on this clip yet (models/README.md)"]
 async fn the_trained_fusion_model_beats_magnetic_only() {
     assert!(models().trained, "needs the trained bundles in models/");
-    session_through_the_chain(clip_async().await, true).await;
+    session_through_the_chain(clip_async().await, Model::Network, true).await;
 }
 
 /// The accuracy target on the README's demo session (`capsule demo`'s held-out session: 15 s,
@@ -53,12 +62,26 @@ async fn the_trained_fusion_model_beats_magnetic_only() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_trained_fusion_model_beats_magnetic_only_on_the_demo_session() {
     assert!(models().trained, "needs the trained bundles in models/");
-    session_through_the_chain(demo_session_async().await, true).await;
+    session_through_the_chain(demo_session_async().await, Model::Network, true).await;
+}
+
+/// What a chain test's session asks for.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Model {
+    /// The committed (or random-weights) fusion bundle, by name.
+    Network,
+    /// No name: the service's default, `magnetic-kalman`.
+    ServedDefault,
 }
 
 /// Streams the clip; checks a pose for every keyframe, sources and latencies, the magnetic
-/// baseline, and (with `assert_accuracy`) fused ATE below magnetic-only.
-async fn session_through_the_chain(clip: &'static capsule_cluster::RecordedSession, assert_accuracy: bool) {
+/// baseline, and (with `assert_accuracy`) the estimate's ATE below magnetic-only (the served
+/// default's at most 0.8x).
+async fn session_through_the_chain(
+    clip: &'static capsule_cluster::RecordedSession,
+    model: Model,
+    assert_accuracy: bool,
+) {
     let m = models();
     let cluster = cluster(|_| {}).await;
     let expected = preprocess_keyframes(&cluster, clip.frames().cloned().collect()).await;
@@ -67,7 +90,7 @@ async fn session_through_the_chain(clip: &'static capsule_cluster::RecordedSessi
     let mut fusion = fusion_client(&cluster).await;
     let report = client::stream_session(
         &mut fusion,
-        start(clip, "it-keyframes", &m.bundles.fusion),
+        start(clip, "it-keyframes", if model == Model::Network { &m.bundles.fusion } else { "" }),
         clip.inputs.clone(),
         &StreamOptions::default(),
         &mut |_: &ReceivedEstimate| {},
@@ -82,17 +105,21 @@ async fn session_through_the_chain(clip: &'static capsule_cluster::RecordedSessi
     );
     let keyframes: Vec<&v1::PoseEstimate> = report.poses().map(|e| &e.estimate).filter(|e| e.keyframe).collect();
     assert_eq!(keyframes.iter().map(|e| e.sequence).collect::<Vec<_>>(), expected, "one pose per keyframe, in order");
+    let (version, source) = match model {
+        Model::Network => (m.bundles.fusion.as_str(), v1::PoseSource::Fused),
+        Model::ServedDefault => ("magnetic-kalman", v1::PoseSource::MagneticOnly),
+    };
     for e in &keyframes {
-        assert_eq!(e.model_version, m.bundles.fusion);
+        assert_eq!(e.model_version, version);
         assert!(e.pose.as_ref().and_then(pose_from_proto).is_some(), "keyframe {} has no finite pose", e.sequence);
         let latency = e.latency.unwrap();
         assert!(latency.total_ns > 0, "keyframe {} reports no total latency", e.sequence);
     }
     assert_eq!(keyframes[0].source, v1::PoseSource::Initial as i32, "the first keyframe starts the session");
-    let fused = keyframes.iter().filter(|e| e.source == v1::PoseSource::Fused as i32).count();
+    let fused = keyframes.iter().filter(|e| e.source == source as i32).count();
     assert!(
         fused * 10 >= (keyframes.len() - 1) * 8,
-        "with the magnetic stream healthy, keyframes after the first are fused: {fused} of {}",
+        "with the magnetic stream healthy, keyframes after the first are {source:?}: {fused} of {}",
         keyframes.len() - 1
     );
 
@@ -109,7 +136,7 @@ async fn session_through_the_chain(clip: &'static capsule_cluster::RecordedSessi
     let fused_ate = eval::ate(&fused_poses, |t| clip.truth_at(t)).unwrap();
     let magnetic_ate = eval::ate(&magnetic_poses, |t| clip.truth_at(t)).unwrap();
     eprintln!(
-        "{} frames, {} keyframes; ATE over {} keyframes: fused {:.2} mm / {:.2} deg, magnetic-only {:.2} mm / {:.2} deg ({} models)",
+        "{} frames, {} keyframes; ATE over {} keyframes: {version} {:.2} mm / {:.2} deg, magnetic-only {:.2} mm / {:.2} deg ({} models)",
         clip.frames().count(),
         expected.len(),
         fused_ate.count,
@@ -121,9 +148,10 @@ async fn session_through_the_chain(clip: &'static capsule_cluster::RecordedSessi
     );
     assert!(magnetic_ate.translation_rmse_m < 0.01, "the magnetic baseline itself works: {magnetic_ate:?}");
     if assert_accuracy {
+        let factor = if model == Model::ServedDefault { 0.8 } else { 1.0 };
         assert!(
-            fused_ate.translation_rmse_m < magnetic_ate.translation_rmse_m,
-            "the trained fusion model beats magnetic-only: {fused_ate:?} vs {magnetic_ate:?}"
+            fused_ate.translation_rmse_m < factor * magnetic_ate.translation_rmse_m,
+            "{version} beats magnetic-only ({factor}x): {fused_ate:?} vs {magnetic_ate:?}"
         );
     }
     cluster.shutdown_and_wait().await.unwrap();
@@ -425,4 +453,137 @@ async fn a_client_faster_than_the_chain_is_slowed_and_memory_stays_bounded() {
     assert!(max_in_flight <= MAX_FRAMES_IN_FLIGHT, "{max_in_flight} frames in flight: nothing slowed the client");
     drop(stream);
     cluster.shutdown_and_wait().await.unwrap();
+}
+
+/// Bearer tokens on every service of the chain (`--auth-tokens`): health stays open; Fusion
+/// without a token is UNAUTHENTICATED, with an unknown one too, with a read-only one
+/// PERMISSION_DENIED for `Localize` (but `GetInfo` works), and with a `stream` token the session
+/// runs end to end (fusion passes the client's token on to preprocess and magloc, which check it
+/// too: calling them without one is refused).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bearer_tokens_guard_every_service_and_a_granted_session_runs() {
+    use capsule_service::auth::token_hash_line;
+    let clip = clip_async().await;
+    let m = models();
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("it-auth");
+    std::fs::create_dir_all(&dir).unwrap();
+    let tokens = dir.join("tokens");
+    std::fs::write(
+        &tokens,
+        format!(
+            "ward-3 stream {}\ndashboard read {}\n",
+            token_hash_line("ward-secret"),
+            token_hash_line("dash-secret")
+        ),
+    )
+    .unwrap();
+    // Cluster::start itself health-checks every service without a token: health is open.
+    let cluster = cluster(|c| c.auth_tokens = Some(tokens.clone())).await;
+
+    let localize_with = |token: Option<&'static str>| {
+        let url = cluster.fusion_url();
+        async move {
+            let mut fusion = capsule_proto::v1::fusion_client::FusionClient::new(client::connect(&url).await.unwrap());
+            let options = StreamOptions { token: token.map(str::to_string), ..StreamOptions::default() };
+            client::stream_session(
+                &mut fusion,
+                start(clip, "it-auth", &models().bundles.fusion),
+                clip.inputs.clone(),
+                &options,
+                &mut |_: &ReceivedEstimate| {},
+            )
+            .await
+        }
+    };
+    for (token, code) in [
+        (None, Code::Unauthenticated),
+        (Some("wrong-secret"), Code::Unauthenticated),
+        (Some("dash-secret"), Code::PermissionDenied),
+    ] {
+        let report = localize_with(token).await;
+        let status = report.status.expect_err("refused");
+        assert_eq!(status.code(), code, "{token:?}: {status:?}");
+        assert!(report.estimates.is_empty());
+    }
+    let report = localize_with(Some("ward-secret")).await;
+    report.status.as_ref().unwrap();
+    assert!(report.poses().count() >= 4, "a granted session runs: {} poses", report.poses().count());
+    assert_eq!(report.errors().count(), 0, "{:?}", report.errors().collect::<Vec<_>>());
+
+    // GetInfo needs `read`.
+    let mut fusion = fusion_client(&cluster).await;
+    let mut info = tonic::Request::new(v1::GetInfoRequest {});
+    info.metadata_mut().insert("authorization", client::bearer("dash-secret").unwrap());
+    let info = fusion.get_info(info).await.unwrap().into_inner();
+    assert!(info.model_versions.contains(&m.bundles.fusion));
+    let e = fusion.get_info(v1::GetInfoRequest {}).await.unwrap_err();
+    assert_eq!(e.code(), Code::Unauthenticated);
+
+    // The downstream services check tokens too.
+    let mut magloc = MagneticLocalizerClient::new(client::connect(&cluster.magloc_url()).await.unwrap());
+    let e = client::track_magnetic(&mut magloc, clip.track_start(), clip.hall_samples().take(3).cloned().collect())
+        .await
+        .unwrap_err();
+    assert!(format!("{e}").contains("bearer token") || format!("{e:?}").contains("Unauthenticated"), "{e:?}");
+    cluster.shutdown_and_wait().await.unwrap();
+}
+
+/// TLS on every service of the chain (a development PKI from `capsule_service::tls::dev_pki`,
+/// as `capsule certs` writes it): a client trusting the CA streams a session end to end (fusion
+/// reaches preprocess and magloc over mutual TLS); a plaintext client gets nothing from the TLS
+/// port; preprocess and magloc refuse a TLS client without a certificate from the CA and accept
+/// one with it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tls_everywhere_and_mutual_tls_downstream() {
+    use capsule_service::tls::{ClientTls, dev_pki};
+    let clip = clip_async().await;
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("it-tls-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dev_pki(&["localhost".into(), "127.0.0.1".into()], "it-client").unwrap().write(&dir).unwrap();
+    let cluster = cluster(|c| c.tls_dir = Some(dir.clone())).await;
+    let fusion_url = cluster.fusion_url();
+    assert!(fusion_url.starts_with("https://"), "{fusion_url}");
+
+    let ca_only = ClientTls { ca: Some(dir.join("ca.pem")), ..ClientTls::default() };
+    let mut fusion = capsule_proto::v1::fusion_client::FusionClient::new(
+        client::connect_with(&fusion_url, &ca_only).await.unwrap(),
+    );
+    let report = client::stream_session(
+        &mut fusion,
+        start(clip, "it-tls", &models().bundles.fusion),
+        clip.inputs.clone(),
+        &StreamOptions::default(),
+        &mut |_: &ReceivedEstimate| {},
+    )
+    .await;
+    report.status.as_ref().unwrap();
+    assert!(report.poses().count() >= 4, "{} poses over TLS", report.poses().count());
+    assert_eq!(report.errors().count(), 0, "{:?}", report.errors().collect::<Vec<_>>());
+
+    // Plaintext to the TLS port: no answer.
+    let plain = fusion_url.replace("https://", "http://");
+    let refused = match client::connect(&plain).await {
+        Err(_) => true,
+        Ok(channel) => capsule_proto::v1::fusion_client::FusionClient::new(channel)
+            .get_info(v1::GetInfoRequest {})
+            .await
+            .is_err(),
+    };
+    assert!(refused, "a plaintext client must not get through to a TLS port");
+
+    // Mutual TLS on the downstream services.
+    let health = |url: String, tls: ClientTls| async move {
+        let channel = client::connect_with(&url, &tls).await?;
+        capsule_cluster::health::wait_serving(channel, &url, "capsule.v1.MagneticLocalizer", Duration::from_secs(2))
+            .await
+    };
+    assert!(health(cluster.magloc_url(), ca_only.clone()).await.is_err(), "no client certificate: refused");
+    let with_cert = ClientTls {
+        cert: Some(dir.join("client.pem")),
+        key: Some(dir.join("client.key")),
+        ..ca_only.clone()
+    };
+    health(cluster.magloc_url(), with_cert).await.unwrap();
+    cluster.shutdown_and_wait().await.unwrap();
+    std::fs::remove_dir_all(&dir).unwrap();
 }

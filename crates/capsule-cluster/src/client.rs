@@ -16,6 +16,7 @@ use capsule_proto::v1::magnetic_localizer_client::MagneticLocalizerClient;
 use tokio::sync::mpsc;
 use tokio_stream::StreamExt as _;
 use tokio_stream::wrappers::ReceiverStream;
+use capsule_service::tls::ClientTls;
 use tonic::transport::Channel;
 
 use crate::ClusterError;
@@ -44,6 +45,8 @@ pub struct StreamOptions {
     pub idle_timeout: Duration,
     /// Send `end` after the last input (a client that vanishes does not).
     pub send_end: bool,
+    /// Bearer token sent as `authorization` metadata (a service started with `--auth-tokens`).
+    pub token: Option<String>,
 }
 
 impl Default for StreamOptions {
@@ -53,6 +56,7 @@ impl Default for StreamOptions {
             send_buffer: DEFAULT_SEND_BUFFER,
             idle_timeout: Duration::from_secs(30),
             send_end: true,
+            token: None,
         }
     }
 }
@@ -123,10 +127,20 @@ struct SendTimes {
 
 /// Connects a channel to `url` (`http://host:port`).
 pub async fn connect(url: &str) -> Result<Channel, ClusterError> {
-    let endpoint = Channel::from_shared(url.to_string())
+    connect_with(url, &ClientTls::default()).await
+}
+
+/// As [`connect`], over TLS when `tls` sets a CA or a client certificate (an `https://` URL).
+pub async fn connect_with(url: &str, tls: &ClientTls) -> Result<Channel, ClusterError> {
+    let mut endpoint = Channel::from_shared(url.to_string())
         .map_err(|e| ClusterError::Connect { url: url.into(), detail: format!("not a URL: {e}") })?
         .connect_timeout(Duration::from_secs(5))
         .tcp_nodelay(true);
+    if let Some(config) = tls.config().map_err(|detail| ClusterError::Connect { url: url.into(), detail })? {
+        endpoint = endpoint
+            .tls_config(config)
+            .map_err(|e| ClusterError::Connect { url: url.into(), detail: error_chain(&e) })?;
+    }
     endpoint.connect().await.map_err(|e| ClusterError::Connect { url: url.into(), detail: error_chain(&e) })
 }
 
@@ -139,6 +153,12 @@ fn error_chain(e: &dyn std::error::Error) -> String {
         source = inner.source();
     }
     s
+}
+
+/// The `authorization` metadata value of a bearer token.
+pub fn bearer(token: &str) -> Result<tonic::metadata::AsciiMetadataValue, tonic::Status> {
+    tonic::metadata::AsciiMetadataValue::try_from(format!("Bearer {}", token.trim()))
+        .map_err(|_| tonic::Status::invalid_argument("the bearer token is not printable ASCII (check the token file)"))
 }
 
 /// Streams `start`, then `inputs`, then `end` to `Fusion.Localize`, collecting every estimate.
@@ -155,6 +175,19 @@ where
     I::IntoIter: Send + 'static,
 {
     let began = Instant::now();
+    let credential = match options.token.as_deref().map(bearer).transpose() {
+        Ok(c) => c,
+        Err(status) => {
+            return StreamReport {
+                estimates: Vec::new(),
+                status: Err(status),
+                frames_sent: 0,
+                samples_sent: 0,
+                max_send_lag: Duration::ZERO,
+                elapsed: began.elapsed(),
+            };
+        }
+    };
     let times = Arc::new(Mutex::new(SendTimes::default()));
     let (tx, rx) = mpsc::channel::<(v1::SessionInput, Option<(u64, Instant)>)>(options.send_buffer.max(1));
     let counts = Arc::new(Mutex::new((0u64, 0u64, Duration::ZERO)));
@@ -175,6 +208,10 @@ where
         }
         message
     });
+    let mut request = tonic::Request::new(request);
+    if let Some(v) = credential {
+        request.metadata_mut().insert("authorization", v);
+    }
     let mut estimates = Vec::new();
     let status = match client.localize(request).await {
         Err(status) => Err(status),

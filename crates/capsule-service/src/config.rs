@@ -49,6 +49,25 @@ pub struct ServerArgs {
     /// milliseconds.
     #[arg(long, env = "CAPSULE_HTTP2_KEEPALIVE_TIMEOUT_MS", default_value_t = DEFAULT_HTTP2_KEEPALIVE_TIMEOUT_MS)]
     pub http2_keepalive_timeout_ms: u64,
+    /// Token file (`IDENTITY SCOPES sha256:HEX` per line, see `capsule_service::auth`): every
+    /// call but health then needs `authorization: Bearer <token>` with the method's scope.
+    /// Unset: no authentication (loopback development only).
+    #[arg(long, env = "CAPSULE_AUTH_TOKENS")]
+    pub auth_tokens: Option<std::path::PathBuf>,
+    /// TLS certificate (PEM, chain allowed): the server then speaks TLS only.
+    #[arg(long, env = "CAPSULE_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<std::path::PathBuf>,
+    /// Private key of `--tls-cert` (PEM).
+    #[arg(long, env = "CAPSULE_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<std::path::PathBuf>,
+    /// CA certificate (PEM) client certificates must chain to: mutual TLS, a client without
+    /// one is refused during the handshake.
+    #[arg(long, env = "CAPSULE_TLS_CLIENT_CA")]
+    pub tls_client_ca: Option<std::path::PathBuf>,
+    /// Serve plaintext on an address other than loopback (only behind a TLS-terminating proxy
+    /// or in an isolated test network); without it, such a bind is refused.
+    #[arg(long, env = "CAPSULE_INSECURE")]
+    pub insecure: bool,
 }
 
 impl ServerArgs {
@@ -84,6 +103,11 @@ impl Default for ServerArgs {
             shutdown_grace_ms: DEFAULT_SHUTDOWN_GRACE_MS,
             http2_keepalive_interval_ms: DEFAULT_HTTP2_KEEPALIVE_INTERVAL_MS,
             http2_keepalive_timeout_ms: DEFAULT_HTTP2_KEEPALIVE_TIMEOUT_MS,
+            auth_tokens: None,
+            tls_cert: None,
+            tls_key: None,
+            tls_client_ca: None,
+            insecure: false,
         }
     }
 }

@@ -95,6 +95,13 @@ impl GrpcServer {
         signal: Shutdown,
     ) -> Result<ServerHandle, ServiceError> {
         let Self { args, registry, mut routes, names } = self;
+        let tls = args.server_tls().map_err(ServiceError::Config)?;
+        let tls_on = tls.is_some();
+        let tokens =
+            args.auth_tokens.as_deref().map(crate::auth::Tokens::load).transpose().map_err(ServiceError::Config)?;
+        if let Some(t) = &tokens {
+            tracing::info!(tokens = ?t, "bearer-token authentication on");
+        }
         let (reporter, health_service) = tonic_health::server::health_reporter();
         for name in &names {
             reporter.set_service_status(name, ServingStatus::Serving).await;
@@ -162,12 +169,17 @@ impl GrpcServer {
             }
             trigger.fire();
         };
-        let server = tonic::transport::Server::builder()
+        let mut builder = tonic::transport::Server::builder();
+        if let Some(tls) = tls {
+            builder = builder.tls_config(tls).map_err(|e| ServiceError::Config(format!("TLS: {e}")))?;
+        }
+        let server = builder
             .max_concurrent_streams(args.max_concurrent_streams)
             // Pings on every connection: one whose peer stopped answering is closed with its
             // streams (and their slots), whatever the client's own deadline.
             .http2_keepalive_interval(args.http2_keepalive_interval())
             .http2_keepalive_timeout(Some(args.http2_keepalive_timeout()))
+            .layer(crate::auth::AuthLayer::new(tokens))
             .add_routes(routes.routes())
             .serve_with_incoming_shutdown(incoming, on_stop);
         let grace_over = {
@@ -195,7 +207,7 @@ impl GrpcServer {
             }
             result
         });
-        tracing::info!(%local_addr, ?metrics_addr, services = ?names, "serving");
+        tracing::info!(%local_addr, ?metrics_addr, services = ?names, tls = tls_on, "serving");
         Ok(ServerHandle { local_addr, metrics_addr, stop: stop_tx, task, health: reporter, signal })
     }
 }

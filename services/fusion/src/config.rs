@@ -11,6 +11,38 @@ pub const DEFAULT_PREPROCESS_ADDR: &str = "http://127.0.0.1:50052";
 pub const DEFAULT_MAGLOC_ADDR: &str = "http://127.0.0.1:50053";
 /// Default model registry directory (bundles named by version, see `docs/model.md`).
 pub const DEFAULT_MODELS_DIR: &str = "models";
+/// Fusion's TLS settings towards its downstream services (the clap form of
+/// `capsule_service::tls::ClientTls`).
+#[derive(Debug, Clone, Default, PartialEq, Eq, clap::Args)]
+pub struct DownstreamTlsArgs {
+    /// CA certificate (PEM) the downstream services' certificates chain to.
+    #[arg(long = "downstream-ca", env = "FUSION_DOWNSTREAM_CA")]
+    pub ca: Option<PathBuf>,
+    /// Fusion's client certificate (PEM) for downstream services requiring mutual TLS.
+    #[arg(long = "downstream-cert", env = "FUSION_DOWNSTREAM_CERT", requires = "key")]
+    pub cert: Option<PathBuf>,
+    /// Its private key (PEM).
+    #[arg(long = "downstream-key", env = "FUSION_DOWNSTREAM_KEY", requires = "cert")]
+    pub key: Option<PathBuf>,
+}
+
+impl DownstreamTlsArgs {
+    /// The client TLS settings (empty: plaintext).
+    pub fn client_tls(&self) -> capsule_service::tls::ClientTls {
+        capsule_service::tls::ClientTls {
+            ca: self.ca.clone(),
+            cert: self.cert.clone(),
+            key: self.key.clone(),
+            domain: None,
+        }
+    }
+}
+
+/// What a session naming no model gets (`--default-model`): the built-in magnetic Kalman filter,
+/// the most accurate method measured (models/README.md).
+pub const DEFAULT_MODEL: &str = crate::filter::MAGNETIC_KALMAN;
+/// The `--default-model` value that picks the newest network bundle.
+pub const NEWEST_MODEL: &str = "newest";
 /// Default directory recordings are written to (`<session_id>.mcap`).
 pub const DEFAULT_DATA_DIR: &str = "recordings";
 /// Default cap on concurrent `Localize` sessions; beyond it `RESOURCE_EXHAUSTED`.
@@ -66,10 +98,17 @@ pub struct Config {
     /// URL of the magnetic localization service (`capsule.v1.MagneticLocalizer`).
     #[arg(long, env = "FUSION_MAGLOC_ADDR", default_value = DEFAULT_MAGLOC_ADDR)]
     pub magloc_addr: String,
-    /// Model registry directory: one bundle directory per version; the newest fusion bundle is
-    /// the default.
+    /// Model registry directory: one bundle directory per version (`--default-model` picks
+    /// what a session naming none gets).
     #[arg(long, env = "FUSION_MODELS_DIR", default_value = DEFAULT_MODELS_DIR)]
     pub models_dir: PathBuf,
+    /// The model a session gets when its start names none: a bundle version, `magnetic-kalman`
+    /// (the built-in Kalman filter over the magnetic fits), or `newest` (the newest fusion
+    /// bundle, else the newest DVO bundle, else `magnetic-kalman`). The default is
+    /// `magnetic-kalman`: on the test split it is the most accurate method in translation and in
+    /// the observable tilt (models/README.md), ahead of the committed fusion network.
+    #[arg(long, env = "FUSION_DEFAULT_MODEL", default_value = DEFAULT_MODEL)]
+    pub default_model: String,
     /// Directory recorded sessions are written to, as `<session_id>.mcap`.
     #[arg(long, env = "FUSION_DATA_DIR", default_value = DEFAULT_DATA_DIR)]
     pub data_dir: PathBuf,
@@ -111,6 +150,14 @@ pub struct Config {
     /// HTTP/2 keep-alive interval and timeout towards downstream services, milliseconds.
     #[arg(long, env = "FUSION_KEEPALIVE_MS", default_value_t = DEFAULT_KEEPALIVE_MS)]
     pub keepalive_ms: u64,
+    /// File holding the bearer token fusion presents to preprocess and magloc (first line).
+    /// Unset: each session passes its client's own `authorization` on.
+    #[arg(long, env = "FUSION_DOWNSTREAM_TOKEN_FILE")]
+    pub downstream_token_file: Option<PathBuf>,
+    /// TLS towards preprocess and magloc (their URLs then `https://`): the CA their
+    /// certificates chain to, and fusion's client certificate and key for mutual TLS.
+    #[command(flatten)]
+    pub downstream_tls: DownstreamTlsArgs,
     /// Interval between health checks of the preprocessing and magnetic localization services,
     /// milliseconds: while either does not answer SERVING, this service reports NOT_SERVING
     /// (0 disables the checks).
@@ -139,6 +186,7 @@ impl Default for Config {
             preprocess_addr: DEFAULT_PREPROCESS_ADDR.into(),
             magloc_addr: DEFAULT_MAGLOC_ADDR.into(),
             models_dir: PathBuf::from(DEFAULT_MODELS_DIR),
+            default_model: DEFAULT_MODEL.into(),
             data_dir: PathBuf::from(DEFAULT_DATA_DIR),
             max_sessions: DEFAULT_MAX_SESSIONS,
             frame_queue: DEFAULT_FRAME_QUEUE,
@@ -151,6 +199,8 @@ impl Default for Config {
             idle_timeout_ms: DEFAULT_IDLE_TIMEOUT_MS,
             connect_timeout_ms: DEFAULT_CONNECT_TIMEOUT_MS,
             keepalive_ms: DEFAULT_KEEPALIVE_MS,
+            downstream_token_file: None,
+            downstream_tls: DownstreamTlsArgs::default(),
             downstream_health_ms: DEFAULT_DOWNSTREAM_HEALTH_MS,
             magnetic_timeout_ms: DEFAULT_MAGNETIC_TIMEOUT_MS,
             max_pending_magnetic: DEFAULT_MAX_PENDING_MAGNETIC,
@@ -172,6 +222,8 @@ impl Config {
             magloc_addr: magloc_addr.into(),
             models_dir,
             data_dir,
+            // The tests' sessions naming no model exercise the network path.
+            default_model: NEWEST_MODEL.into(),
             ..Self::default()
         }
     }
