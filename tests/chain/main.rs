@@ -41,6 +41,15 @@ async fn the_served_default_beats_magnetic_only_on_the_fastest_clip() {
     session_through_the_chain(clip_async().await, Model::ServedDefault, true).await;
 }
 
+/// The EKF over the trained fusion network (`<bundle>+ekf`: the network's keyframe poses as
+/// odometry, every fit weighed) beats the raw latest fit on the same clip, through the whole
+/// chain: translation ATE at most 0.8x magnetic-only's.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_ekf_over_the_trained_network_beats_magnetic_only_on_the_fastest_clip() {
+    assert!(models().trained, "needs the trained bundles in models/");
+    session_through_the_chain(clip_async().await, Model::NetworkEkf, true).await;
+}
+
 /// The accuracy target of issues 6 and 7: the trained fusion model beats magnetic-only on a
 /// held-out session. The committed default model does not beat magnetic-only in absolute
 /// translation on the test split (models/README.md: 1.054 against 0.980 mm; lower relative
@@ -72,11 +81,13 @@ enum Model {
     Network,
     /// No name: the service's default, `magnetic-kalman`.
     ServedDefault,
+    /// The EKF over the fusion bundle, `<bundle>+ekf`.
+    NetworkEkf,
 }
 
 /// Streams the clip; checks a pose for every keyframe, sources and latencies, the magnetic
-/// baseline, and (with `assert_accuracy`) the estimate's ATE below magnetic-only (the served
-/// default's at most 0.8x).
+/// baseline, and (with `assert_accuracy`) the estimate's ATE below magnetic-only (the filters'
+/// at most 0.8x).
 async fn session_through_the_chain(
     clip: &'static capsule_cluster::RecordedSession,
     model: Model,
@@ -88,9 +99,15 @@ async fn session_through_the_chain(
     assert!(expected.len() >= 4, "the clip should have several keyframes, got {expected:?}");
 
     let mut fusion = fusion_client(&cluster).await;
+    let ekf = format!("{}+ekf", m.bundles.fusion);
+    let asked = match model {
+        Model::Network => m.bundles.fusion.as_str(),
+        Model::NetworkEkf => ekf.as_str(),
+        Model::ServedDefault => "",
+    };
     let report = client::stream_session(
         &mut fusion,
-        start(clip, "it-keyframes", if model == Model::Network { &m.bundles.fusion } else { "" }),
+        start(clip, "it-keyframes", asked),
         clip.inputs.clone(),
         &StreamOptions::default(),
         &mut |_: &ReceivedEstimate| {},
@@ -108,6 +125,7 @@ async fn session_through_the_chain(
     let (version, source) = match model {
         Model::Network => (m.bundles.fusion.as_str(), v1::PoseSource::Fused),
         Model::ServedDefault => ("magnetic-kalman", v1::PoseSource::MagneticOnly),
+        Model::NetworkEkf => (ekf.as_str(), v1::PoseSource::Fused),
     };
     for e in &keyframes {
         assert_eq!(e.model_version, version);
@@ -148,7 +166,7 @@ async fn session_through_the_chain(
     );
     assert!(magnetic_ate.translation_rmse_m < 0.01, "the magnetic baseline itself works: {magnetic_ate:?}");
     if assert_accuracy {
-        let factor = if model == Model::ServedDefault { 0.8 } else { 1.0 };
+        let factor = if model == Model::Network { 1.0 } else { 0.8 };
         assert!(
             fused_ate.translation_rmse_m < factor * magnetic_ate.translation_rmse_m,
             "{version} beats magnetic-only ({factor}x): {fused_ate:?} vs {magnetic_ate:?}"
@@ -545,9 +563,8 @@ async fn tls_everywhere_and_mutual_tls_downstream() {
     assert!(fusion_url.starts_with("https://"), "{fusion_url}");
 
     let ca_only = ClientTls { ca: Some(dir.join("ca.pem")), ..ClientTls::default() };
-    let mut fusion = capsule_proto::v1::fusion_client::FusionClient::new(
-        client::connect_with(&fusion_url, &ca_only).await.unwrap(),
-    );
+    let mut fusion =
+        capsule_proto::v1::fusion_client::FusionClient::new(client::connect_with(&fusion_url, &ca_only).await.unwrap());
     let report = client::stream_session(
         &mut fusion,
         start(clip, "it-tls", &models().bundles.fusion),
@@ -564,10 +581,9 @@ async fn tls_everywhere_and_mutual_tls_downstream() {
     let plain = fusion_url.replace("https://", "http://");
     let refused = match client::connect(&plain).await {
         Err(_) => true,
-        Ok(channel) => capsule_proto::v1::fusion_client::FusionClient::new(channel)
-            .get_info(v1::GetInfoRequest {})
-            .await
-            .is_err(),
+        Ok(channel) => {
+            capsule_proto::v1::fusion_client::FusionClient::new(channel).get_info(v1::GetInfoRequest {}).await.is_err()
+        }
     };
     assert!(refused, "a plaintext client must not get through to a TLS port");
 
@@ -578,11 +594,8 @@ async fn tls_everywhere_and_mutual_tls_downstream() {
             .await
     };
     assert!(health(cluster.magloc_url(), ca_only.clone()).await.is_err(), "no client certificate: refused");
-    let with_cert = ClientTls {
-        cert: Some(dir.join("client.pem")),
-        key: Some(dir.join("client.key")),
-        ..ca_only.clone()
-    };
+    let with_cert =
+        ClientTls { cert: Some(dir.join("client.pem")), key: Some(dir.join("client.key")), ..ca_only.clone() };
     health(cluster.magloc_url(), with_cert).await.unwrap();
     cluster.shutdown_and_wait().await.unwrap();
     std::fs::remove_dir_all(&dir).unwrap();

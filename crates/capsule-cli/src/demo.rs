@@ -150,6 +150,8 @@ fn row(name: &str, version: Option<&str>, ate: Option<Ate>, split: Option<(f64, 
 fn estimate_name(version: &str) -> String {
     if version == "magnetic-kalman" {
         "magnetic Kalman filter".into()
+    } else if version.ends_with("+ekf") {
+        "EKF: fits + fused network's motion".into()
     } else if version.starts_with("dvo-") {
         "DVO (vision only)".into()
     } else {
@@ -224,10 +226,13 @@ pub fn run(args: DemoArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Result<
         cluster.shutdown_and_wait().await?;
         outcome
     })?;
-    let Outcome { fused, default, dvo, fits: magnetic_fits } = result;
+    let Outcome { fused, default, dvo, filters, fits: magnetic_fits } = result;
     ensure_ok("fused", &fused)?;
     ensure_ok("default-model", &default)?;
     ensure_ok("DVO", &dvo)?;
+    for (version, report) in &filters {
+        ensure_ok(version, report)?;
+    }
     // What a session naming no model got (`capsule serve --default-model`).
     let default_version = default
         .poses()
@@ -317,6 +322,12 @@ pub fn run(args: DemoArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Result<
         vec![row(&default_name, Some(&default_version), default_ate, split(&default_poses), default_poses.len())];
     if default_version != fusion_version {
         rows.push(row("fused network", Some(&fusion_version), fused_ate, split(&fused_poses), fused_poses.len()));
+    }
+    // The other filters the service serves (the default's row is above).
+    for (version, report) in filters.iter().filter(|(v, _)| *v != default_version) {
+        let poses = eval::poses_of(report.estimates.iter().map(|e| &e.estimate));
+        let ate = eval::ate(&poses, truth_at);
+        rows.push(row(&estimate_name(version), Some(version), ate, split(&poses), poses.len()));
     }
     rows.push(row("magnetic only (latest fit)", None, magnetic_ate, split(&magnetic_poses), magnetic_poses.len()));
     rows.push(row("DVO (vision only)", Some(&dvo_version), dvo_ate, split(&dvo_poses), dvo_poses.len()));
@@ -425,6 +436,8 @@ struct Outcome {
     fused: StreamReport,
     default: StreamReport,
     dvo: StreamReport,
+    /// `magnetic-kalman` and the EKF over the fusion bundle, by version.
+    filters: Vec<(String, StreamReport)>,
     fits: Vec<v1::MagneticPose>,
 }
 
@@ -451,18 +464,23 @@ async fn run_sessions(
     let fused = stream_one(&mut fusion, session, initial, fusion_version, pacing, last_frame, template).await;
 
     eprintln!(
-        "      again with the service's default model and with {dvo_version} (as fast as possible), and the Hall \
-         samples through MagneticLocalizer.Track"
+        "      again with the service's default model, {dvo_version}, magnetic-kalman and {fusion_version}+ekf (as \
+         fast as possible), and the Hall samples through MagneticLocalizer.Track"
     );
     let magloc = client::connect(&cluster.magloc_url()).await?;
     let mut magloc = MagneticLocalizerClient::new(magloc);
-    let mut fusion2 = fusion.clone();
-    let (default, dvo, fits) = tokio::join!(
-        stream_one(&mut fusion2, session, initial, "", Pacing::AsFastAsPossible, last_frame, template),
-        stream_one(&mut fusion, session, initial, dvo_version, Pacing::AsFastAsPossible, last_frame, template),
+    let (mut fusion2, mut fusion3, mut fusion4) = (fusion.clone(), fusion.clone(), fusion.clone());
+    let ekf = format!("{fusion_version}+ekf");
+    let fast = Pacing::AsFastAsPossible;
+    let (default, dvo, kalman, odometry, fits) = tokio::join!(
+        stream_one(&mut fusion2, session, initial, "", fast, last_frame, template),
+        stream_one(&mut fusion, session, initial, dvo_version, fast, last_frame, template),
+        stream_one(&mut fusion3, session, initial, "magnetic-kalman", fast, last_frame, template),
+        stream_one(&mut fusion4, session, initial, &ekf, fast, last_frame, template),
         client::track_magnetic(&mut magloc, session.track_start(), session.hall_samples().cloned().collect()),
     );
-    Ok(Outcome { fused, default, dvo, fits: fits? })
+    let filters = vec![("magnetic-kalman".to_string(), kalman), (ekf, odometry)];
+    Ok(Outcome { fused, default, dvo, filters, fits: fits? })
 }
 
 async fn stream_one(
@@ -474,7 +492,9 @@ async fn stream_one(
     last_frame: u64,
     template: &str,
 ) -> StreamReport {
-    let id = format!("{}-{}", session.session_id("demo"), if version.is_empty() { "default" } else { version });
+    // Session ids take [A-Za-z0-9._-]: `<bundle>+ekf` becomes `<bundle>-ekf`.
+    let model = if version.is_empty() { "default".to_string() } else { version.replace('+', "-") };
+    let id = format!("{}-{model}", session.session_id("demo"));
     let start = session.start_message(&id, version, Some(initial), false);
     let options = StreamOptions { pacing, ..StreamOptions::default() };
     let progress = bar(last_frame + 1, template, "");

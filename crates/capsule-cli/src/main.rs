@@ -4,6 +4,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod certs;
 mod demo;
 mod locate;
 mod plot;
@@ -11,7 +12,6 @@ mod serve;
 mod sim;
 mod stream;
 mod token;
-mod certs;
 mod traj;
 mod vision;
 

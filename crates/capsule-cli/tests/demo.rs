@@ -27,7 +27,14 @@ fn demo_runs_the_whole_chain_and_writes_its_outputs() {
     let stdout = String::from_utf8_lossy(&run.stdout);
     let stderr = String::from_utf8_lossy(&run.stderr);
     assert!(run.status.success(), "stdout:\n{stdout}\nstderr:\n{stderr}");
-    for row in ["| fused |", "| magnetic only |", "| DVO |", "p99"] {
+    for row in [
+        "| served default: magnetic Kalman filter | magnetic-kalman |",
+        "| fused network |",
+        "| EKF: fits + fused network's motion |",
+        "| magnetic only (latest fit) |",
+        "| DVO (vision only) |",
+        "p99",
+    ] {
         assert!(stdout.contains(row), "the table has {row:?}:\n{stdout}");
     }
     for file in ["session.mcap", "trajectories.png", "summary.json", "groundtruth.tum", "fused.tum", "magnetic.tum"] {
@@ -48,7 +55,15 @@ fn demo_runs_the_whole_chain_and_writes_its_outputs() {
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["frames"], 60);
-    assert!(summary["results"][1]["ate_translation_mm"].as_f64().unwrap() < 10.0, "magnetic-only works: {summary}");
+    let results = summary["results"].as_array().unwrap();
+    let magnetic = results.iter().find(|r| r["estimate"] == "magnetic only (latest fit)").unwrap();
+    assert!(magnetic["ate_translation_mm"].as_f64().unwrap() < 10.0, "magnetic-only works: {summary}");
+    // The filters weigh every fit: below 10 mm even with random-weights networks.
+    for r in results.iter().filter(|r| r["model_version"].as_str().is_some_and(|v| !v.starts_with("dvo-"))) {
+        if r["estimate"] != "fused network" {
+            assert!(r["ate_translation_mm"].as_f64().unwrap() < 10.0, "{r}");
+        }
+    }
     let png = image::open(out.join("trajectories.png")).unwrap();
     assert!(png.width() > 0);
     std::fs::remove_dir_all(&out).unwrap();

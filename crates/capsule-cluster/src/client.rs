@@ -13,10 +13,10 @@ use std::time::{Duration, Instant};
 use capsule_proto::v1;
 use capsule_proto::v1::fusion_client::FusionClient;
 use capsule_proto::v1::magnetic_localizer_client::MagneticLocalizerClient;
+use capsule_service::tls::ClientTls;
 use tokio::sync::mpsc;
 use tokio_stream::StreamExt as _;
 use tokio_stream::wrappers::ReceiverStream;
-use capsule_service::tls::ClientTls;
 use tonic::transport::Channel;
 
 use crate::ClusterError;

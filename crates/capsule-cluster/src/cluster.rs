@@ -9,7 +9,6 @@ use std::time::Duration;
 use capsule_service::{ServerArgs, ServerHandle};
 
 use crate::ClusterError;
-use crate::client::connect;
 use crate::client::connect_with;
 use crate::health::wait_serving;
 use capsule_service::tls::ClientTls;

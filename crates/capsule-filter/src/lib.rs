@@ -6,7 +6,10 @@
 //! - [`VisualMagneticEkf`]: an error-state EKF on the camera pose (right perturbation on SO(3))
 //!   with velocity and angular rate, taking the fixes as 5-DoF absolute measurements and
 //!   visual-odometry increments as relative-pose measurements by stochastic cloning, so vision
-//!   carries the roll about the magnet axis.
+//!   carries the roll about the magnet axis;
+//! - [`OdometryEkf`]: that EKF driven by an odometry's keyframe poses (their increments, with
+//!   the noise model [`VoNoise`]): what `capsule eval`'s `ekf-*` methods and the fusion
+//!   service's `+ekf` models run.
 //!
 //! Inputs are validated domain types ([`MagneticFix`], [`VoIncrement`]); every refusal is a
 //! [`FilterError`], never a panic. Units SI, poses body -> world (`capsule-geometry`).
@@ -47,6 +50,7 @@ mod error;
 mod input;
 mod kalman;
 mod linalg;
+mod odometry;
 mod pose;
 
 pub use ekf::{DEFAULT_EKF_ACCEL_PSD, DEFAULT_EKF_ANGULAR_ACCEL_PSD, EKF_DIM, EkfConfig, EkfState, VisualMagneticEkf};
@@ -57,6 +61,7 @@ pub use kalman::{
     UpdateOutcome,
 };
 pub use linalg::chi2_999;
+pub use odometry::{DEFAULT_VO_NOISE, OdometryEkf, VoNoise};
 pub use pose::camera_pose_from_magnet;
 
 #[cfg(test)]

@@ -155,9 +155,8 @@ fn civil_from_days(days: i64) -> (i32, u8, u8) {
 
 /// Validity of the development certificates: from yesterday, for `days`.
 fn validity(params: &mut rcgen::CertificateParams, days: i64) {
-    let today = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| (d.as_secs() / 86_400) as i64);
+    let today =
+        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| (d.as_secs() / 86_400) as i64);
     let (y, m, d) = civil_from_days(today - 1);
     params.not_before = rcgen::date_time_ymd(y, m, d);
     let (y, m, d) = civil_from_days(today + days);
@@ -172,9 +171,7 @@ pub const DEV_CERT_DAYS: i64 = 365;
 /// authentication (the services use one certificate both to serve and to call each other), and
 /// a client certificate named `client_name`. Keys are ECDSA P-256; valid [`DEV_CERT_DAYS`].
 pub fn dev_pki(hosts: &[String], client_name: &str) -> Result<DevPki, String> {
-    use rcgen::{
-        BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, KeyPair, KeyUsagePurpose,
-    };
+    use rcgen::{BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, KeyPair, KeyUsagePurpose};
     let err = |e: rcgen::Error| format!("cannot make the development certificates: {e}");
     if hosts.is_empty() {
         return Err("the server certificate needs at least one host name or address".into());
@@ -191,8 +188,7 @@ pub fn dev_pki(hosts: &[String], client_name: &str) -> Result<DevPki, String> {
     let mut server_params = CertificateParams::new(hosts.to_vec()).map_err(err)?;
     server_params.distinguished_name.push(DnType::CommonName, hosts[0].clone());
     server_params.key_usages = vec![KeyUsagePurpose::DigitalSignature];
-    server_params.extended_key_usages =
-        vec![ExtendedKeyUsagePurpose::ServerAuth, ExtendedKeyUsagePurpose::ClientAuth];
+    server_params.extended_key_usages = vec![ExtendedKeyUsagePurpose::ServerAuth, ExtendedKeyUsagePurpose::ClientAuth];
     validity(&mut server_params, DEV_CERT_DAYS);
     let server = server_params.signed_by(&server_key, &ca, &ca_key).map_err(err)?;
 

@@ -31,7 +31,7 @@
 
 use std::path::{Path, PathBuf};
 
-use capsule_filter::{EkfConfig, FixQuality, FlagReason, KalmanConfig, MagneticKalman, VisualMagneticEkf, VoIncrement};
+use capsule_filter::{EkfConfig, FixQuality, FlagReason, KalmanConfig, MagneticKalman, OdometryEkf};
 use capsule_geometry::{
     Alignment, ErrorStats, Pose, PoseRelation, absolute_errors, rotation_angle, tilt_roll_errors_deg,
 };
@@ -48,53 +48,12 @@ use crate::train::{InitialPose, Prepared};
 /// Path lengths of the relative errors by default, metres.
 pub const DEFAULT_PATH_LENGTHS_M: [f64; 5] = [0.005, 0.01, 0.02, 0.04, 0.08];
 
-/// The VO noise model the EKF is told, per axis: translation sigma
-/// `translation_m + translation_rel * |t|` (metres) and rotation sigma
-/// `rotation_deg + rotation_rel * angle` (degrees) of each increment.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct VoNoise {
-    pub translation_m: f64,
-    pub translation_rel: f64,
-    pub rotation_deg: f64,
-    pub rotation_rel: f64,
-}
+/// The VO noise model the EKF is told (capsule-filter's, one definition for the evaluation and
+/// the fusion service).
+pub use capsule_filter::{DEFAULT_VO_NOISE, VoNoise};
 
-/// The DVO bundle's VO noise, tuned with `capsule eval --tune-vo --split validation` (grid in
-/// [`tune_vo_noise`], models/README.md).
-pub const DEFAULT_VO_NOISE: VoNoise =
-    VoNoise { translation_m: 1e-4, translation_rel: 0.0, rotation_deg: 0.3, rotation_rel: 0.3 };
-
-impl Default for VoNoise {
-    fn default() -> Self {
-        DEFAULT_VO_NOISE
-    }
-}
-
-impl VoNoise {
-    fn validate(&self) -> Result<(), TrainError> {
-        let ok = |v: f64| v.is_finite() && v >= 0.0;
-        let fine = ok(self.translation_m)
-            && ok(self.translation_rel)
-            && ok(self.rotation_deg)
-            && ok(self.rotation_rel)
-            && self.translation_m > 0.0
-            && self.rotation_deg > 0.0;
-        if fine {
-            Ok(())
-        } else {
-            Err(TrainError::Config {
-                field: "vo_noise".into(),
-                reason: format!("{self:?}: sigmas must be finite, the constant parts > 0, the relative >= 0"),
-            })
-        }
-    }
-
-    /// Per-axis sigmas (metres, radians) of an increment.
-    pub fn sigmas(&self, relative: &Pose) -> (Vector3<f64>, Vector3<f64>) {
-        let t = self.translation_m + self.translation_rel * relative.translation.vector.norm();
-        let r = self.rotation_deg.to_radians() + self.rotation_rel * rotation_angle(&relative.rotation);
-        (Vector3::repeat(t), Vector3::repeat(r))
-    }
+fn validate_vo_noise(noise: &VoNoise) -> Result<(), TrainError> {
+    noise.validate().map_err(|e| TrainError::Config { field: "vo_noise".into(), reason: e.to_string() })
 }
 
 /// Method names of the baselines.
@@ -258,8 +217,8 @@ pub fn magnetic_kalman(s: &Prepared, initial: &Pose, config: KalmanConfig) -> Re
     Ok(out)
 }
 
-/// EKF poses at each keyframe after the first: [`VisualMagneticEkf`] started at `initial`, the
-/// usable fits at the Hall rate, and at each keyframe `k` the increment `E_{k-1}^-1 E_k` of
+/// EKF poses at each keyframe after the first: [`OdometryEkf`] started at `initial`, the usable
+/// fits at the Hall rate, and at each keyframe `k` the increment `E_{k-1}^-1 E_k` of
 /// `vo` (a bundle's poses at keyframes `1..`, `vo_start` its pose at keyframe 0) with `noise`.
 /// Without `vo`, the EKF runs on the fits alone.
 pub fn ekf_track(
@@ -272,11 +231,9 @@ pub fn ekf_track(
     let f = &s.features;
     let err = filter_err(&f.name);
     let t0 = f.keyframes[0].timestamp_ns;
-    let mut ekf = VisualMagneticEkf::new(config, f.camera_from_magnet, 0.0, initial).map_err(&err)?;
-    ekf.set_keyframe(0.0).map_err(&err)?;
+    let mut ekf = OdometryEkf::new(config, *noise, f.camera_from_magnet, 0.0, initial, vo.map(|(start, _)| start))
+        .map_err(&err)?;
     let mut next = f.magnetic.partition_point(|m| m.timestamp_ns <= t0);
-    let mut previous = vo.map(|(start, _)| *start);
-    let mut previous_t = 0.0;
     let mut out = Vec::with_capacity(s.keyframes());
     for k in 1..s.keyframes() {
         let tk = f.keyframes[k].timestamp_ns;
@@ -287,24 +244,8 @@ pub fn ekf_track(
                 let _ = ekf.update_fix(&fix);
             }
         }
-        let t = seconds_since(tk, t0);
-        match (vo, previous) {
-            (Some((_, poses)), Some(prev)) if k - 1 < poses.len() => {
-                let current = poses[k - 1];
-                let relative = prev.inverse() * current;
-                let (st, sr) = noise.sigmas(&relative);
-                let used = VoIncrement::with_sigmas(previous_t, t, relative, st, sr)
-                    .is_ok_and(|inc| ekf.update_vo(&inc).is_ok());
-                if !used {
-                    // Not usable, or the filter restarted since the last keyframe: re-clone here.
-                    ekf.set_keyframe(t).map_err(&err)?;
-                }
-                previous = Some(current);
-            }
-            _ => ekf.predict(t).map_err(&err)?,
-        }
-        previous_t = t;
-        out.push(ekf.camera_pose());
+        let odometry = vo.and_then(|(_, poses)| poses.get(k - 1));
+        out.push(ekf.keyframe(seconds_since(tk, t0), odometry).map_err(&err)?);
     }
     Ok(out)
 }
@@ -489,7 +430,7 @@ fn load(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Result<(Vec<
             reason: format!("{:?}: lengths must be positive", config.path_lengths_m),
         });
     }
-    config.vo_noise.validate()?;
+    validate_vo_noise(&config.vo_noise)?;
     let models: Vec<Model> = config
         .bundles
         .iter()
@@ -829,16 +770,5 @@ mod tests {
             rmse(&absolute_errors(&truth, est, PoseRelation::RotationAngleDeg, Alignment::None).unwrap())
         };
         assert!(rot(&ekf) < rot(&kalman), "ekf {} kalman {}", rot(&ekf), rot(&kalman));
-    }
-
-    #[test]
-    fn vo_noise_grows_with_the_increment_and_is_validated() {
-        let n = VoNoise { translation_m: 1e-3, translation_rel: 0.5, rotation_deg: 1.0, rotation_rel: 0.0 };
-        let step = Pose::from_parts(nalgebra::Translation3::new(0.002, 0.0, 0.0), nalgebra::UnitQuaternion::identity());
-        let (t, r) = n.sigmas(&step);
-        assert!((t.x - 2e-3).abs() < 1e-12 && (r.z - 1f64.to_radians()).abs() < 1e-12);
-        assert!(n.validate().is_ok());
-        assert!(VoNoise { translation_m: 0.0, ..n }.validate().is_err());
-        assert!(VoNoise { rotation_rel: f64::NAN, ..n }.validate().is_err());
     }
 }

@@ -287,6 +287,12 @@ pub fn camera_from_magnetic(m: &v1::MagneticPose, camera_from_magnet: &Pose, pre
 /// filter's is `(x, y, z, a, b)` in the tangent basis `[e_theta, e_phi]`, where `a = d theta`
 /// and `b = sin(theta) d phi`. On a pole (phi undefined, infinite variance) the fix is refused.
 pub fn magnetic_fix(m: &v1::MagneticPose) -> Option<MagneticFix> {
+    magnetic_fix_at(m, m.timestamp_ns as f64 * 1e-9)
+}
+
+/// [`magnetic_fix`] at `time_s` on the caller's own clock (seconds since a session's start,
+/// say) instead of the timestamp in seconds.
+pub fn magnetic_fix_at(m: &v1::MagneticPose, time_s: f64) -> Option<MagneticFix> {
     let quality = match v1::FitStatus::try_from(m.status).ok()? {
         v1::FitStatus::Ok => FixQuality::Ok,
         v1::FitStatus::HighResidual => FixQuality::Flagged(FlagReason::HighResidual),
@@ -314,7 +320,6 @@ pub fn magnetic_fix(m: &v1::MagneticPose) -> Option<MagneticFix> {
     let mut j = Matrix5::<f64>::identity();
     j[(4, 4)] = sin_t;
     let tangent = j * wire * j.transpose();
-    let time_s = m.timestamp_ns as f64 * 1e-9;
     MagneticFix::new(time_s, position, u, [e_theta, e_phi], (tangent + tangent.transpose()) * 0.5, quality).ok()
 }
 

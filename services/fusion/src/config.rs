@@ -43,6 +43,9 @@ impl DownstreamTlsArgs {
 pub const DEFAULT_MODEL: &str = crate::filter::MAGNETIC_KALMAN;
 /// The `--default-model` value that picks the newest network bundle.
 pub const NEWEST_MODEL: &str = "newest";
+/// The `--default-model` value that picks the EKF over the newest network bundle
+/// (`<bundle>+ekf`; `magnetic-kalman` when no bundle is loaded).
+pub const NEWEST_EKF_MODEL: &str = "newest+ekf";
 /// Default directory recordings are written to (`<session_id>.mcap`).
 pub const DEFAULT_DATA_DIR: &str = "recordings";
 /// Default cap on concurrent `Localize` sessions; beyond it `RESOURCE_EXHAUSTED`.

@@ -20,7 +20,7 @@ use capsule_service::CpuPool;
 use tokio::sync::{Mutex, mpsc, oneshot};
 
 use crate::error::FusionError;
-use crate::filter::{Estimator, MAGNETIC_KALMAN};
+use crate::filter::{EKF_SUFFIX, Estimator, MAGNETIC_KALMAN, ekf_version};
 use crate::metrics::FusionMetrics;
 use crate::session::{Step, StepDone};
 
@@ -165,16 +165,31 @@ impl Models {
     /// The same models with `version` as the default: a loaded bundle, `magnetic-kalman`, or
     /// `newest` (or empty) to keep the default chosen by [`Models::load`] (the newest fusion
     /// bundle, else DVO, else `magnetic-kalman`).
+    /// `newest+ekf` is the EKF over the newest network bundle (`magnetic-kalman` when there is
+    /// none, with a warning).
     pub fn with_default(mut self, version: &str) -> Result<Self, String> {
         if version.is_empty() || version == crate::config::NEWEST_MODEL {
             return Ok(self);
         }
-        if version != MAGNETIC_KALMAN && !self.by_version.contains_key(version) {
+        if version == crate::config::NEWEST_EKF_MODEL {
+            self.default = match &self.newest_network {
+                Some(network) => ekf_version(network),
+                None => {
+                    tracing::warn!(
+                        "default model {version}: no network bundle is loaded; the default is {MAGNETIC_KALMAN}"
+                    );
+                    MAGNETIC_KALMAN.to_string()
+                }
+            };
+            return Ok(self);
+        }
+        if self.get(version).is_err() {
             return Err(format!(
                 "the default model {version:?} (--default-model) is not served; this replica serves {} (or pass \
-                 {:?} for the newest network bundle)",
+                 {:?} for the newest network bundle, {:?} for the EKF over it)",
                 self.versions().join(", "),
-                crate::config::NEWEST_MODEL
+                crate::config::NEWEST_MODEL,
+                crate::config::NEWEST_EKF_MODEL,
             ));
         }
         self.default = version.to_string();
@@ -183,10 +198,14 @@ impl Models {
 
     /// What a session naming no model runs: the default, except that a session without a
     /// magnetic stream (`has_magnetics` false) gets the newest network bundle when the default
-    /// is the filter (which would have nothing to filter).
+    /// is a filter (which would have no fits to filter): for `<bundle>+ekf`, that bundle.
     pub fn default_for(&self, has_magnetics: bool) -> Result<Estimator, String> {
-        match (&self.newest_network, has_magnetics) {
-            (Some(network), false) if self.default == MAGNETIC_KALMAN => self.get(network),
+        if has_magnetics {
+            return self.get("");
+        }
+        match (self.default.strip_suffix(EKF_SUFFIX), &self.newest_network) {
+            (Some(bundle), _) => self.get(bundle),
+            (None, Some(network)) if self.default == MAGNETIC_KALMAN => self.get(network),
             _ => self.get(""),
         }
     }
@@ -197,6 +216,9 @@ impl Models {
         if version == MAGNETIC_KALMAN {
             return Ok(Estimator::MagneticKalman);
         }
+        if let Some(model) = version.strip_suffix(EKF_SUFFIX).and_then(|bundle| self.by_version.get(bundle)) {
+            return Ok(Estimator::OdometryEkf { model: model.clone(), version: version.to_string() });
+        }
         self.by_version.get(version).cloned().map(Estimator::Network).ok_or_else(|| {
             format!(
                 "unknown model version {version:?}; this replica serves {} (leave model_version empty for the default, {})",
@@ -206,9 +228,15 @@ impl Models {
         })
     }
 
-    /// Every version, sorted, `magnetic-kalman` among them.
+    /// Every version, sorted: the bundles, the EKF over each (`<bundle>+ekf`) and
+    /// `magnetic-kalman`.
     pub fn versions(&self) -> Vec<String> {
-        let mut v: Vec<String> = self.by_version.keys().cloned().chain([MAGNETIC_KALMAN.to_string()]).collect();
+        let mut v: Vec<String> = self
+            .by_version
+            .keys()
+            .flat_map(|b| [b.clone(), ekf_version(b)])
+            .chain([MAGNETIC_KALMAN.to_string()])
+            .collect();
         v.sort();
         v
     }

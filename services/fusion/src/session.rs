@@ -28,7 +28,7 @@ use nalgebra::{Quaternion, Translation3, UnitQuaternion};
 
 use crate::convert::SessionSetup;
 use crate::error::InBand;
-use crate::filter::{Estimator, KalmanTrack};
+use crate::filter::{Estimator, KalmanTrack, OdometryTrack};
 
 /// Model work for one session: magnetic steps in order, then (optionally) one core step.
 #[derive(Debug)]
@@ -102,6 +102,8 @@ pub struct SessionCore {
     version: String,
     /// The built-in Kalman filter, for a `magnetic-kalman` session.
     kalman: Option<KalmanTrack>,
+    /// The EKF over the network's poses and the fits, for a `<bundle>+ekf` session.
+    odometry: Option<OdometryTrack>,
     setup: Arc<SessionSetup>,
     magnetic_timeout_ns: u64,
     max_pending: usize,
@@ -150,14 +152,18 @@ impl SessionCore {
     /// calibration (a magnetic stream); without it every keyframe gets an in-band error.
     pub fn new(estimator: Estimator, setup: Arc<SessionSetup>, magnetic_timeout: Duration, max_pending: usize) -> Self {
         let version = estimator.version().to_string();
-        let (model, kalman) = match estimator {
-            Estimator::Network(m) => (Some(m), None),
-            Estimator::MagneticKalman => (None, setup.camera_from_magnet.map(KalmanTrack::new)),
+        let (model, kalman, odometry) = match estimator {
+            Estimator::Network(m) => (Some(m), None, None),
+            Estimator::MagneticKalman => (None, setup.camera_from_magnet.map(KalmanTrack::new), None),
+            Estimator::OdometryEkf { model, .. } => {
+                (Some(model), None, setup.camera_from_magnet.map(OdometryTrack::new))
+            }
         };
         Self {
             model,
             version,
             kalman,
+            odometry,
             setup,
             magnetic_timeout_ns: u64::try_from(magnetic_timeout.as_nanos()).unwrap_or(u64::MAX),
             max_pending: max_pending.max(2),
@@ -248,6 +254,9 @@ impl SessionCore {
                 None => 0.0,
             };
             self.last_stepped_ns = Some(m.timestamp_ns);
+            if let Some(track) = self.odometry.as_mut() {
+                track.apply(&m);
+            }
             let input = match capsule_wire::magnetics::fit_position_axis(&m).filter(|_| is_ok(&m)) {
                 Some((p, a)) => MagneticInput {
                     position_m: [p.x as f32, p.y as f32, p.z as f32],
@@ -363,6 +372,18 @@ impl SessionCore {
                     return work(None, Then::Error(e), latency);
                 }
             };
+            if let Some(track) = self.odometry.as_mut()
+                && let Err(why) = track.start(&pose, t, &pose)
+            {
+                let e = InBand {
+                    code: v1::ErrorCode::InvalidArgument,
+                    reason: "no_initial_pose",
+                    message: format!("frame {seq}: the initial pose is unusable: {why}"),
+                    sequence: seq,
+                    timestamp_ns: t,
+                };
+                return work(None, Then::Error(e), latency);
+            }
             self.initialized = true;
             // The magnetic stream up to the first keyframe steps the fresh state.
             let magnetic_inputs = self.take_magnetic(Some(t), usize::MAX);
@@ -488,6 +509,16 @@ impl SessionCore {
         }
     }
 
+    fn filter_failed(&self, seq: u64, t: u64, why: &str) -> InBand {
+        InBand {
+            code: v1::ErrorCode::Internal,
+            reason: "other",
+            message: format!("frame {seq}: the {} filter failed: {why}", self.version),
+            sequence: seq,
+            timestamp_ns: t,
+        }
+    }
+
     fn no_estimate(&self, seq: u64, t: u64, why: &str) -> InBand {
         InBand {
             code: v1::ErrorCode::Aborted,
@@ -527,6 +558,11 @@ impl SessionCore {
                     state.pose = pose_values(&pose);
                 }
                 work.latency.magnetic_ns = magnetic.fit_latency_ns;
+                // The network restarts from the fit; the EKF weighs no increment across it.
+                let pose = match self.odometry.as_mut() {
+                    Some(track) => track.keyframe(t, &pose, true).map_err(|why| self.filter_failed(seq, t, &why))?,
+                    None => pose,
+                };
                 (pose, v1::PoseSource::MagneticOnly, Some(magnetic))
             }
             Then::Filtered { pose, magnetic } => (pose, v1::PoseSource::MagneticOnly, magnetic),
@@ -542,11 +578,20 @@ impl SessionCore {
                     });
                 };
                 let used = self.recent_valid(t).cloned();
-                match (&used, self.model.as_ref().map(Model::variant)) {
-                    (Some(_), Some(Variant::Fusion)) => (pose, v1::PoseSource::Fused, used),
-                    _ => {
+                if let Some(track) = self.odometry.as_mut() {
+                    let fused = track.keyframe(t, &pose, false).map_err(|why| self.filter_failed(seq, t, &why))?;
+                    let source = if used.is_some() { v1::PoseSource::Fused } else { v1::PoseSource::VisionOnly };
+                    if used.is_none() {
                         work.latency.magnetic_ns = 0;
-                        (pose, v1::PoseSource::VisionOnly, None)
+                    }
+                    (fused, source, used)
+                } else {
+                    match (&used, self.model.as_ref().map(Model::variant)) {
+                        (Some(_), Some(Variant::Fusion)) => (pose, v1::PoseSource::Fused, used),
+                        _ => {
+                            work.latency.magnetic_ns = 0;
+                            (pose, v1::PoseSource::VisionOnly, None)
+                        }
                     }
                 }
             }

@@ -156,8 +156,10 @@ async fn a_simulated_session_gets_one_fused_estimate_per_keyframe_and_is_recorde
     // GetInfo and metrics.
     let info = chain.client.get_info(v1::GetInfoRequest {}).await.unwrap().into_inner();
     assert_eq!(&info.default_model_version, fusion_version);
-    assert_eq!(info.model_versions.len(), 3);
+    // Two bundles, the EKF over each, the Kalman filter.
+    assert_eq!(info.model_versions.len(), 5, "{:?}", info.model_versions);
     assert!(info.model_versions.iter().any(|v| v == "magnetic-kalman"), "{:?}", info.model_versions);
+    assert!(info.model_versions.contains(&format!("{fusion_version}+ekf")), "{:?}", info.model_versions);
     assert_eq!(info.max_sessions, capsule_fusion_service::config::DEFAULT_MAX_SESSIONS as u32);
     let text = metrics_text(&chain.fusion).await;
     assert_eq!(metric(&text, "fusion_estimates_total{source=\"fused\"}"), (keyframes.len() - 1) as f64);
@@ -772,6 +774,57 @@ async fn the_magnetic_kalman_filter_is_served_and_beats_the_raw_fits() {
     let (filtered, raw) = translation_errors(&simulated_session(3.0), &estimates);
     assert!(filtered < raw, "magnetic-kalman {:.3} mm vs raw fits {:.3} mm", filtered * 1e3, raw * 1e3);
     chain.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_ekf_over_a_bundle_is_served_under_its_own_name() {
+    let mut chain = start_chain(|_| {}).await;
+    let (_, fusion_version, _) = registry();
+    let version = format!("{fusion_version}+ekf");
+    let (mut start, inputs, frames) = simulated_inputs(3.0);
+    start.model_version = version.clone();
+    start.record = false;
+    let keyframes = expected_keyframes(&frames);
+    let mut messages = vec![start_input(start)];
+    messages.extend(inputs);
+    let mut stream = chain.client.localize(tokio_stream::iter(messages)).await.unwrap().into_inner();
+    let estimates = collect(&mut stream).await.unwrap();
+    // The bundle's own preprocessing and steps: its keyframes, a model step on each.
+    assert_eq!(estimates.iter().map(|e| e.sequence).collect::<Vec<_>>(), keyframes, "one estimate per keyframe");
+    for (i, e) in estimates.iter().enumerate() {
+        assert!(e.error.is_none(), "{e:?}");
+        assert_eq!(e.model_version, version);
+        let expected = if i == 0 { SOURCE_INITIAL } else { v1::PoseSource::Fused as i32 };
+        assert_eq!(e.source, expected, "{e:?}");
+        if i > 0 {
+            assert!(e.latency.unwrap().inference_ns > 0, "the network stepped");
+            let m = e.magnetic.as_ref().unwrap();
+            assert!(m.timestamp_ns <= e.timestamp_ns, "a fit after the keyframe was used");
+        }
+    }
+    // The network here has random weights: its increments are noise, which the EKF's gates
+    // and the fits keep in bounds (the trained bundle's accuracy is tests/chain's).
+    let (filtered, raw) = translation_errors(&simulated_session(3.0), &estimates);
+    assert!(filtered < 3.0 * raw + 1e-3, "ekf {:.3} mm vs raw fits {:.3} mm", filtered * 1e3, raw * 1e3);
+    // Without a magnetic stream there is nothing to weigh: refused at the start.
+    let (mut start, _, _) = simulated_inputs(0.2);
+    start.model_version = version.clone();
+    start.sensor_layout = None;
+    start.initial_pose = Some(capsule_record::pose_to_proto(0, &simulated_session(0.2).camera_pose_at(0)));
+    let status = localize_error(&mut chain.client, vec![start_input(start), end_input()]).await;
+    assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+    assert!(status.message().contains("weighs magnetic fits"), "{status:?}");
+    chain.stop().await;
+
+    // --default-model newest+ekf: the EKF over the newest network bundle; a session without
+    // magnetics then gets that bundle alone.
+    let (dir, _, _) = registry();
+    let models = capsule_fusion_service::Models::load(dir, 1).unwrap().with_default("newest+ekf").unwrap();
+    assert_eq!(models.default_version(), version);
+    assert_eq!(models.default_for(true).unwrap().version(), version);
+    assert_eq!(models.default_for(false).unwrap().version(), fusion_version.as_str());
+    let empty = capsule_fusion_service::Models::from_models(Vec::new()).unwrap().with_default("newest+ekf").unwrap();
+    assert_eq!(empty.default_version(), "magnetic-kalman");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

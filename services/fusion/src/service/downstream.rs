@@ -67,7 +67,9 @@ fn channel(url: &str, config: &Config) -> Result<Channel, String> {
     let mut endpoint = tonic::transport::Endpoint::from_shared(url.to_string()).map_err(|e| format!("{url}: {e}"))?;
     if let Some(tls) = config.downstream_tls.client_tls().config()? {
         if !url.starts_with("https://") {
-            return Err(format!("{url}: TLS towards the downstream services (--downstream-ca/-cert) needs an https:// URL"));
+            return Err(format!(
+                "{url}: TLS towards the downstream services (--downstream-ca/-cert) needs an https:// URL"
+            ));
         }
         endpoint = endpoint.tls_config(tls).map_err(|e| format!("{url}: TLS: {e}"))?;
     }
@@ -162,6 +164,16 @@ impl Inner {
         .map_err(|m| FusionError::InvalidStart(format!("invalid start: {m}")))?;
         let pre_config = match &model {
             Estimator::Network(m) => preprocess_config_for(m),
+            Estimator::OdometryEkf { model: m, .. } => {
+                if setup.camera_from_magnet.is_none() {
+                    return Err(FusionError::InvalidStart(format!(
+                        "invalid start: model {} weighs magnetic fits with the network's poses: the start needs a \
+                         sensor_layout, a magnet and camera.camera_from_magnet",
+                        model.version()
+                    )));
+                }
+                preprocess_config_for(m)
+            }
             // The filter only needs the keyframes' times: those of the newest network's
             // preprocessing (the same keyframes as a network session), else the preprocessing
             // service's defaults.
