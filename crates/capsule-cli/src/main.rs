@@ -50,7 +50,7 @@ enum Command {
     /// the trajectory error of the fused, magnetic-only and DVO estimates and the latency.
     Demo(demo::DemoArgs),
     /// Run the cluster's services: all of them in this process (default), or one.
-    Serve(serve::ServeArgs),
+    Serve(Box<serve::ServeArgs>),
     /// Stream a session file to a running Fusion service and write the returned trajectory.
     Stream(stream::StreamArgs),
     /// Bearer tokens for services started with `--auth-tokens`.
@@ -86,7 +86,7 @@ fn main() -> ExitCode {
         Command::Vessels(args) => vision::vessels(args),
         Command::Locate(args) => locate::run(args),
         Command::Demo(args) => runtime().and_then(|rt| demo::run(args, &rt)),
-        Command::Serve(args) => runtime().and_then(|rt| serve::run(args, &rt)),
+        Command::Serve(args) => runtime().and_then(|rt| serve::run(*args, &rt)),
         Command::Stream(args) => runtime().and_then(|rt| stream::run(args, &rt)),
         Command::Token(cmd) => token::run(cmd),
         Command::Certs(args) => certs::run(args),

@@ -142,6 +142,7 @@ impl OdometryEkf {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use crate::input::FixQuality;

@@ -106,6 +106,19 @@ pub enum StreamError {
         /// The configured cap.
         limit: usize,
     },
+    /// One identity already holds its share of the streams (`RESOURCE_EXHAUSTED`).
+    #[error(
+        "identity {identity:?} already has {limit} {what} open, the limit per identity; end one before opening \
+         another, or ask the operator for a higher limit"
+    )]
+    TooManyForIdentity {
+        /// "Localize sessions", ...
+        what: &'static str,
+        /// The caller's identity (the token file's name; not secret).
+        identity: String,
+        /// The configured cap per identity.
+        limit: usize,
+    },
     /// The server is shutting down (`UNAVAILABLE`).
     #[error("{service} is shutting down; reconnect to another replica")]
     ShuttingDown {
@@ -142,7 +155,7 @@ impl ServiceCode for StreamError {
         match self {
             StreamError::InvalidMessage(_) => Code::InvalidArgument,
             StreamError::OutOfOrder(_) => Code::FailedPrecondition,
-            StreamError::TooManyStreams { .. } => Code::ResourceExhausted,
+            StreamError::TooManyStreams { .. } | StreamError::TooManyForIdentity { .. } => Code::ResourceExhausted,
             StreamError::ShuttingDown { .. } => Code::Unavailable,
             StreamError::Idle { .. } => Code::DeadlineExceeded,
             StreamError::Internal(_) => Code::Internal,
@@ -182,19 +195,80 @@ pub struct StreamSlots {
     what: &'static str,
     refused: Counter,
     active: Gauge,
+    /// The cap per identity, when there is one.
+    per_identity: Option<Arc<PerIdentity>>,
+}
+
+/// Streams open per identity, under a cap.
+#[derive(Debug)]
+struct PerIdentity {
+    limit: usize,
+    open: std::sync::Mutex<std::collections::HashMap<String, usize>>,
+}
+
+/// One identity's count of one stream, until dropped.
+#[derive(Debug)]
+struct IdentityGuard {
+    table: Arc<PerIdentity>,
+    identity: String,
+}
+
+impl Drop for IdentityGuard {
+    fn drop(&mut self) {
+        let mut open = self.table.open.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        if let Some(n) = open.get_mut(&self.identity) {
+            *n = n.saturating_sub(1);
+            if *n == 0 {
+                open.remove(&self.identity);
+            }
+        }
+    }
 }
 
 impl StreamSlots {
     /// `limit` slots for `what` ("Track streams"); refusals count into `refused`, slots in use
     /// into `active`.
     pub fn new(what: &'static str, limit: usize, refused: Counter, active: Gauge) -> Self {
-        Self { semaphore: Arc::new(Semaphore::new(limit)), limit, what, refused, active }
+        Self { semaphore: Arc::new(Semaphore::new(limit)), limit, what, refused, active, per_identity: None }
+    }
+
+    /// The same slots with at most `limit` of them held by any one identity (0: no cap per
+    /// identity), so that one client cannot take every slot ([`StreamSlots::acquire_for`]).
+    pub fn with_identity_limit(mut self, limit: usize) -> Self {
+        self.per_identity = (limit > 0).then(|| Arc::new(PerIdentity { limit, open: Default::default() }));
+        self
     }
 
     /// A slot, or `TooManyStreams` (counted) when all are taken. Never waits.
     pub fn acquire(&self) -> Result<StreamSlot, StreamError> {
+        self.acquire_for(None)
+    }
+
+    /// A slot for a caller: `TooManyForIdentity` when `identity` (authenticated callers; `None`
+    /// without authentication) already holds its cap, `TooManyStreams` when all are taken; both
+    /// counted as refused. Never waits.
+    pub fn acquire_for(&self, identity: Option<&str>) -> Result<StreamSlot, StreamError> {
+        let guard = match (&self.per_identity, identity) {
+            (Some(table), Some(identity)) => {
+                let mut open = table.open.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+                let n = open.entry(identity.to_string()).or_default();
+                if *n >= table.limit {
+                    drop(open);
+                    self.refused.inc();
+                    return Err(StreamError::TooManyForIdentity {
+                        what: self.what,
+                        identity: identity.to_string(),
+                        limit: table.limit,
+                    });
+                }
+                *n += 1;
+                Some(IdentityGuard { table: table.clone(), identity: identity.to_string() })
+            }
+            _ => None,
+        };
         match self.semaphore.clone().try_acquire_owned() {
-            Ok(permit) => Ok(StreamSlot { _permit: permit, _active: self.active.track() }),
+            // On refusal the identity's count is given back with `guard`.
+            Ok(permit) => Ok(StreamSlot { _permit: permit, _active: self.active.track(), _identity: guard }),
             Err(_) => {
                 self.refused.inc();
                 Err(StreamError::TooManyStreams { what: self.what, limit: self.limit })
@@ -218,6 +292,7 @@ impl StreamSlots {
 pub struct StreamSlot {
     _permit: OwnedSemaphorePermit,
     _active: GaugeGuard,
+    _identity: Option<IdentityGuard>,
 }
 
 /// Why a response could not be sent.
@@ -508,6 +583,33 @@ mod tests {
         }
         let e = StreamError::cpu(CpuError::Closed, "the fusion service", "a model step");
         assert_eq!(e.to_string(), "the fusion service is shutting down; reconnect to another replica");
+    }
+
+    #[test]
+    fn one_identity_cannot_take_every_slot() {
+        let refused = Counter::default();
+        let slots = StreamSlots::new("test streams", 3, refused.clone(), Gauge::default()).with_identity_limit(2);
+        let a1 = slots.acquire_for(Some("ward-1")).unwrap();
+        let _a2 = slots.acquire_for(Some("ward-1")).unwrap();
+        let e = slots.acquire_for(Some("ward-1")).unwrap_err();
+        assert!(matches!(&e, StreamError::TooManyForIdentity { limit: 2, identity, .. } if identity == "ward-1"));
+        assert_eq!(e.code(), Code::ResourceExhausted);
+        assert!(e.to_string().starts_with("identity \"ward-1\" already has 2 test streams open"), "{e}");
+        // Another identity gets the last slot; then the cap of all applies, to anyone.
+        let b1 = slots.acquire_for(Some("ward-2")).unwrap();
+        assert!(matches!(slots.acquire_for(Some("ward-3")), Err(StreamError::TooManyStreams { limit: 3, .. })));
+        assert!(matches!(slots.acquire_for(None), Err(StreamError::TooManyStreams { .. })));
+        assert_eq!(refused.get(), 3);
+        // A refusal by the cap of all gives the identity's count back; a closed stream does too.
+        drop(b1);
+        let _b2 = slots.acquire_for(Some("ward-2")).unwrap();
+        drop(a1);
+        let _a3 = slots.acquire_for(Some("ward-1")).unwrap();
+        assert!(matches!(slots.acquire_for(Some("ward-3")), Err(StreamError::TooManyStreams { .. })));
+        // Without a cap per identity, one identity may take them all.
+        let open = StreamSlots::new("test streams", 2, Counter::default(), Gauge::default()).with_identity_limit(0);
+        let _x = open.acquire_for(Some("ward-1")).unwrap();
+        assert!(open.acquire_for(Some("ward-1")).is_ok());
     }
 
     #[tokio::test]

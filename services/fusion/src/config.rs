@@ -118,6 +118,10 @@ pub struct Config {
     /// Concurrent `Localize` sessions allowed; more get RESOURCE_EXHAUSTED.
     #[arg(long, env = "FUSION_MAX_SESSIONS", default_value_t = DEFAULT_MAX_SESSIONS)]
     pub max_sessions: usize,
+    /// Concurrent `Localize` sessions one authenticated identity (`--auth-tokens`) may hold;
+    /// more get RESOURCE_EXHAUSTED naming the identity (0: only `--max-sessions` applies).
+    #[arg(long, env = "FUSION_MAX_SESSIONS_PER_IDENTITY", default_value_t = 0)]
+    pub max_sessions_per_identity: usize,
     /// Frames queued per session towards the preprocessing service before the session stops
     /// reading its client.
     #[arg(long, env = "FUSION_FRAME_QUEUE", default_value_t = DEFAULT_FRAME_QUEUE)]
@@ -192,6 +196,7 @@ impl Default for Config {
             default_model: DEFAULT_MODEL.into(),
             data_dir: PathBuf::from(DEFAULT_DATA_DIR),
             max_sessions: DEFAULT_MAX_SESSIONS,
+            max_sessions_per_identity: 0,
             frame_queue: DEFAULT_FRAME_QUEUE,
             sample_queue: DEFAULT_SAMPLE_QUEUE,
             response_queue: DEFAULT_RESPONSE_QUEUE,

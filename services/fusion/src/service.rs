@@ -102,7 +102,8 @@ impl FusionService {
                     config.max_sessions,
                     metrics.sessions_refused.clone(),
                     metrics.sessions_active.clone(),
-                ),
+                )
+                .with_identity_limit(config.max_sessions_per_identity),
                 metrics,
                 shutdown,
                 next_session: AtomicU64::new(1),
@@ -186,7 +187,9 @@ impl Fusion for FusionService {
         request: Request<Streaming<v1::SessionInput>>,
     ) -> Result<Response<Self::LocalizeStream>, Status> {
         let inner = &self.inner;
-        let slot = match inner.slots.acquire() {
+        // The caller's identity, when the server authenticates (capsule_service::auth).
+        let identity = request.extensions().get::<capsule_service::auth::Identity>().map(|i| i.name.clone());
+        let slot = match inner.slots.acquire_for(identity.as_deref()) {
             Ok(s) => s,
             Err(e) => {
                 inner.metrics.ended(Some(tonic::Code::ResourceExhausted));

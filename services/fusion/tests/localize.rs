@@ -424,6 +424,52 @@ impl Live {
     }
 }
 
+async fn open_as(chain: &mut Chain, token: &str, start: v1::SessionStart) -> Result<Live, tonic::Status> {
+    let (tx, rx) = mpsc::channel(8);
+    tx.send(start_input(start)).await.unwrap();
+    let mut request = tonic::Request::new(ReceiverStream::new(rx));
+    request.metadata_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
+    let stream = chain.client.localize(request).await?.into_inner();
+    Ok(Live { tx, stream })
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_identity_cannot_take_every_session() {
+    use capsule_service::auth::token_hash_line;
+    let tokens = scratch("identity-quota").join("tokens");
+    let lines = format!("ward-1 stream {}\nward-2 stream {}\n", token_hash_line("one"), token_hash_line("two"));
+    std::fs::write(&tokens, lines).unwrap();
+    let mut chain = start_chain(|c| {
+        c.fusion.max_sessions = 3;
+        c.fusion.max_sessions_per_identity = 2;
+        c.fusion.server.auth_tokens = Some(tokens.clone());
+    })
+    .await;
+    let s = Synthetic::default();
+    let mut a = open_as(&mut chain, "one", s.start("a")).await.unwrap();
+    let mut b = open_as(&mut chain, "one", s.start("b")).await.unwrap();
+    assert_eq!(a.send_until_estimate(&s, 0, 10).await.source, SOURCE_INITIAL);
+    assert_eq!(b.send_until_estimate(&s, 0, 10).await.source, SOURCE_INITIAL);
+    // A third session of ward-1 is refused although a slot is free; ward-2 gets it.
+    let status = match open_as(&mut chain, "one", s.start("c")).await {
+        Err(status) => status,
+        Ok(mut third) => collect(&mut third.stream).await.unwrap_err().0,
+    };
+    assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
+    assert!(status.message().contains("identity \"ward-1\" already has 2 Localize sessions open"), "{status:?}");
+    let mut other = open_as(&mut chain, "two", s.start("d")).await.unwrap();
+    assert_eq!(other.send_until_estimate(&s, 0, 10).await.source, SOURCE_INITIAL);
+    // When one of ward-1's sessions ends, ward-1 may open another.
+    b.tx.send(end_input()).await.unwrap();
+    collect(&mut b.stream).await.unwrap();
+    let mut again = open_as(&mut chain, "one", s.start("e")).await.unwrap();
+    assert_eq!(again.send_until_estimate(&s, 0, 10).await.source, SOURCE_INITIAL);
+    let e = a.send_until_estimate(&s, 10, 30).await;
+    assert_eq!(e.source, SOURCE_FUSED, "the others go on");
+    drop((a, other, again));
+    chain.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sessions_beyond_the_cap_are_refused_and_the_others_go_on() {
     let mut chain = start_chain(|c| c.fusion.max_sessions = 2).await;
