@@ -359,31 +359,26 @@ impl SessionCore {
                 };
                 return work(None, Then::Error(e), latency);
             };
-            let state = match model.new_state(pose_values(&pose)) {
+            // The network's state and, for `<bundle>+ekf`, the EKF both start at the pose.
+            let started = model.new_state(pose_values(&pose)).map_err(|e| e.to_string()).and_then(|state| {
+                match self.odometry.as_mut() {
+                    Some(track) => track.start(&pose, t, &pose).map(|()| state),
+                    None => Ok(state),
+                }
+            });
+            let state = match started {
                 Ok(s) => s,
-                Err(e) => {
+                Err(why) => {
                     let e = InBand {
                         code: v1::ErrorCode::InvalidArgument,
                         reason: "no_initial_pose",
-                        message: format!("frame {seq}: the initial pose is unusable: {e}"),
+                        message: format!("frame {seq}: the initial pose is unusable: {why}"),
                         sequence: seq,
                         timestamp_ns: t,
                     };
                     return work(None, Then::Error(e), latency);
                 }
             };
-            if let Some(track) = self.odometry.as_mut()
-                && let Err(why) = track.start(&pose, t, &pose)
-            {
-                let e = InBand {
-                    code: v1::ErrorCode::InvalidArgument,
-                    reason: "no_initial_pose",
-                    message: format!("frame {seq}: the initial pose is unusable: {why}"),
-                    sequence: seq,
-                    timestamp_ns: t,
-                };
-                return work(None, Then::Error(e), latency);
-            }
             self.initialized = true;
             // The magnetic stream up to the first keyframe steps the fresh state.
             let magnetic_inputs = self.take_magnetic(Some(t), usize::MAX);
