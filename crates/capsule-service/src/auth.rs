@@ -11,6 +11,12 @@
 //! caller's [`Identity`] is put in the request's extensions for the handlers. Without a token file
 //! the layer lets everything through (the loopback development default). Tokens are compared by
 //! their hashes in constant time; neither tokens nor hashes are logged.
+//!
+//! A site with an identity provider gives its public key(s) instead, or as well
+//! (`--auth-jwt-key`, see [`crate::jwt`]): a bearer token shaped like a JWT is then verified
+//! against them, any other against the token file. Both files are re-read when they change
+//! ([`crate::reload`], `--reload-interval-ms`): a token revoked in the file is refused from the
+//! next call on, without a restart.
 
 use std::collections::BTreeSet;
 use std::fmt;
@@ -20,6 +26,8 @@ use std::task::{Context, Poll};
 
 use sha2::{Digest, Sha256};
 use tonic::codegen::http;
+
+use crate::reload::Reloadable;
 
 /// What a token may do.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
@@ -197,25 +205,61 @@ impl Tokens {
         }
         found
     }
+}
+
+/// What a server accepts: a token file, JWT public keys, or both (read from files, swapped whole
+/// on reload).
+#[derive(Debug, Default)]
+pub struct Credentials {
+    /// Opaque tokens from the token file.
+    pub tokens: Option<Tokens>,
+    /// JWTs signed by the configured keys.
+    pub jwt: Option<crate::jwt::JwtVerifier>,
+}
+
+impl Credentials {
+    /// Reads the configured files; `None` when neither is configured (no authentication).
+    pub fn load(tokens: Option<&Path>, jwt: Option<&crate::jwt::JwtConfig>) -> Result<Option<Self>, String> {
+        if tokens.is_none() && jwt.is_none() {
+            return Ok(None);
+        }
+        Ok(Some(Self {
+            tokens: tokens.map(Tokens::load).transpose()?,
+            jwt: jwt.map(crate::jwt::JwtVerifier::load).transpose()?,
+        }))
+    }
 
     /// Decides a call to `path` with the `authorization` header value `header`.
     pub fn authorize(&self, path: &str, header: Option<&str>) -> Result<Option<Identity>, tonic::Status> {
         let Some(scope) = required_scope(path) else { return Ok(None) };
         let Some(header) = header else {
             return Err(tonic::Status::unauthenticated(format!(
-                "{path} needs a bearer token: send the metadata `authorization: Bearer <token>` (a deployment's \
-                 administrator issues tokens with `capsule token new`)"
+                "{path} needs a bearer token: send the metadata `authorization: Bearer <token>` (a token from the \
+                 deployment's identity provider, or one its administrator issued with `capsule token new`)"
             )));
         };
         let token =
             header.strip_prefix("Bearer ").or_else(|| header.strip_prefix("bearer ")).map(str::trim).ok_or_else(
                 || tonic::Status::unauthenticated("the authorization metadata must be `Bearer <token>`".to_string()),
             )?;
-        let identity = self.identify(token).ok_or_else(|| {
-            tonic::Status::unauthenticated(
-                "the bearer token is not recognised (mistyped, revoked, or issued by another deployment)".to_string(),
-            )
-        })?;
+        let identity = match (&self.jwt, &self.tokens) {
+            (Some(jwt), _) if crate::jwt::looks_like_jwt(token) => {
+                jwt.verify(token).map_err(tonic::Status::unauthenticated)?
+            }
+            (_, Some(tokens)) => tokens.identify(token).cloned().ok_or_else(|| {
+                tonic::Status::unauthenticated(
+                    "the bearer token is not recognised (mistyped, revoked, or issued by another deployment)"
+                        .to_string(),
+                )
+            })?,
+            (Some(_), None) => {
+                return Err(tonic::Status::unauthenticated(
+                    "the bearer token is not a JWT, and this deployment accepts only JWTs from its identity provider"
+                        .to_string(),
+                ));
+            }
+            (None, None) => return Ok(None),
+        };
         if !identity.allows(scope) {
             return Err(tonic::Status::permission_denied(format!(
                 "identity {} lacks the `{scope}` scope that {path} needs (it has: {})",
@@ -223,21 +267,33 @@ impl Tokens {
                 identity.scopes.iter().map(|s| s.name()).collect::<Vec<_>>().join(", ")
             )));
         }
-        Ok(Some(identity.clone()))
+        Ok(Some(identity))
     }
 }
 
-/// The tower layer: every request through [`Tokens::authorize`] (or through untouched without
-/// tokens).
+impl Tokens {
+    /// Decides a call with this token file alone (see [`Credentials::authorize`]).
+    pub fn authorize(&self, path: &str, header: Option<&str>) -> Result<Option<Identity>, tonic::Status> {
+        Credentials { tokens: Some(self.clone()), jwt: None }.authorize(path, header)
+    }
+}
+
+/// The tower layer: every request through [`Credentials::authorize`] (or through untouched
+/// without credentials).
 #[derive(Debug, Clone, Default)]
 pub struct AuthLayer {
-    tokens: Option<Tokens>,
+    tokens: Option<Reloadable<Credentials>>,
 }
 
 impl AuthLayer {
-    /// Checks requests against `tokens`; `None` lets every request through.
-    pub fn new(tokens: Option<Tokens>) -> Self {
+    /// Checks requests against the credentials in force; `None` lets every request through.
+    pub fn new(tokens: Option<Reloadable<Credentials>>) -> Self {
         Self { tokens }
+    }
+
+    /// Checks requests against a fixed token file.
+    pub fn with_tokens(tokens: Tokens) -> Self {
+        Self::new(Some(Reloadable::fixed(Credentials { tokens: Some(tokens), jwt: None })))
     }
 }
 
@@ -253,7 +309,7 @@ impl<S> tower::Layer<S> for AuthLayer {
 #[derive(Debug, Clone)]
 pub struct Auth<S> {
     inner: S,
-    tokens: Option<Tokens>,
+    tokens: Option<Reloadable<Credentials>>,
 }
 
 impl<S, B> tower::Service<http::Request<B>> for Auth<S>
@@ -273,7 +329,7 @@ where
     fn call(&mut self, mut request: http::Request<B>) -> Self::Future {
         if let Some(tokens) = &self.tokens {
             let header = request.headers().get(http::header::AUTHORIZATION).and_then(|v| v.to_str().ok());
-            match tokens.authorize(request.uri().path(), header) {
+            match tokens.get().authorize(request.uri().path(), header) {
                 Ok(Some(identity)) => {
                     request.extensions_mut().insert(identity);
                 }

@@ -24,6 +24,9 @@ pub const DEFAULT_HTTP2_KEEPALIVE_INTERVAL_MS: u64 = 30_000;
 /// closed, milliseconds.
 pub const DEFAULT_HTTP2_KEEPALIVE_TIMEOUT_MS: u64 = 20_000;
 
+/// Default interval of the checks for changed certificates and credentials, milliseconds.
+pub const DEFAULT_RELOAD_INTERVAL_MS: u64 = 10_000;
+
 /// Where and how a service listens.
 #[derive(Debug, Clone, PartialEq, Eq, clap::Args)]
 pub struct ServerArgs {
@@ -54,6 +57,21 @@ pub struct ServerArgs {
     /// Unset: no authentication (loopback development only).
     #[arg(long, env = "CAPSULE_AUTH_TOKENS")]
     pub auth_tokens: Option<std::path::PathBuf>,
+    /// PEM file of the identity provider's public key(s) (RSA, EC or Ed25519; several for a
+    /// rotation): bearer tokens shaped like a JWT are verified against them (see
+    /// `capsule_service::jwt`). May be given with or without `--auth-tokens`.
+    #[arg(long, env = "CAPSULE_AUTH_JWT_KEY")]
+    pub auth_jwt_key: Option<std::path::PathBuf>,
+    /// The `iss` claim every JWT must carry.
+    #[arg(long, env = "CAPSULE_AUTH_JWT_ISSUER", requires = "auth_jwt_key")]
+    pub auth_jwt_issuer: Option<String>,
+    /// An audience (`aud`) every JWT must list.
+    #[arg(long, env = "CAPSULE_AUTH_JWT_AUDIENCE", requires = "auth_jwt_key")]
+    pub auth_jwt_audience: Option<String>,
+    /// How often the certificate, key, client CA, token file and JWT keys are checked for
+    /// changes and reloaded, milliseconds (0: read once at start).
+    #[arg(long, env = "CAPSULE_RELOAD_INTERVAL_MS", default_value_t = DEFAULT_RELOAD_INTERVAL_MS)]
+    pub reload_interval_ms: u64,
     /// TLS certificate (PEM, chain allowed): the server then speaks TLS only.
     #[arg(long, env = "CAPSULE_TLS_CERT", requires = "tls_key")]
     pub tls_cert: Option<std::path::PathBuf>,
@@ -87,6 +105,20 @@ impl ServerArgs {
         (self.http2_keepalive_interval_ms > 0).then(|| Duration::from_millis(self.http2_keepalive_interval_ms))
     }
 
+    /// The reload interval, `None` when files are read once.
+    pub fn reload_interval(&self) -> Option<Duration> {
+        (self.reload_interval_ms > 0).then(|| Duration::from_millis(self.reload_interval_ms))
+    }
+
+    /// The JWT verifier's configuration, when `--auth-jwt-key` is given.
+    pub fn jwt_config(&self) -> Option<crate::jwt::JwtConfig> {
+        self.auth_jwt_key.as_ref().map(|k| crate::jwt::JwtConfig {
+            public_keys: k.clone(),
+            issuer: self.auth_jwt_issuer.clone(),
+            audience: self.auth_jwt_audience.clone(),
+        })
+    }
+
     /// The HTTP/2 keepalive timeout (at least 1 ms).
     pub fn http2_keepalive_timeout(&self) -> Duration {
         Duration::from_millis(self.http2_keepalive_timeout_ms.max(1))
@@ -104,6 +136,10 @@ impl Default for ServerArgs {
             http2_keepalive_interval_ms: DEFAULT_HTTP2_KEEPALIVE_INTERVAL_MS,
             http2_keepalive_timeout_ms: DEFAULT_HTTP2_KEEPALIVE_TIMEOUT_MS,
             auth_tokens: None,
+            auth_jwt_key: None,
+            auth_jwt_issuer: None,
+            auth_jwt_audience: None,
+            reload_interval_ms: DEFAULT_RELOAD_INTERVAL_MS,
             tls_cert: None,
             tls_key: None,
             tls_client_ca: None,

@@ -10,6 +10,7 @@
 //! carried into the closure.
 
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use tokio::sync::Semaphore;
@@ -106,6 +107,31 @@ impl CpuPool {
     }
 }
 
+/// Sets its flag when dropped: the job's future was dropped (its caller cancelled) or finished.
+struct CancelOnDrop(Arc<AtomicBool>);
+
+impl Drop for CancelOnDrop {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Relaxed);
+    }
+}
+
+impl CpuPool {
+    /// As [`CpuPool::run_timed`], handing `job` a flag that turns true when this call's future is
+    /// dropped (the stream that asked for the work is gone). A job that polls the flag (for
+    /// example through `capsule_vision::budget`) stops early and frees its CPU for live work;
+    /// one that does not runs to its end, as with [`CpuPool::run_timed`].
+    pub async fn run_cancellable<T, F>(&self, job: F) -> Result<(T, CpuTiming), CpuError>
+    where
+        F: FnOnce(Arc<AtomicBool>) -> T + Send + 'static,
+        T: Send + 'static,
+    {
+        let flag = Arc::new(AtomicBool::new(false));
+        let _cancel = CancelOnDrop(flag.clone());
+        self.run_timed(move || job(flag)).await
+    }
+}
+
 impl Default for CpuPool {
     fn default() -> Self {
         Self::per_core()
@@ -115,7 +141,7 @@ impl Default for CpuPool {
 #[cfg(test)]
 mod tests {
     #![allow(clippy::unwrap_used)]
-    use std::sync::atomic::{AtomicUsize, Ordering};
+    use std::sync::atomic::AtomicUsize;
 
     use super::*;
 
@@ -144,5 +170,34 @@ mod tests {
         let err = pool.run(|| -> u32 { panic!("boom") }).await.unwrap_err();
         assert_eq!(err, CpuError::Panicked("boom".into()));
         assert_eq!(pool.available(), 2);
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_dropped_call_tells_its_running_job() {
+        let pool = CpuPool::new(1);
+        let (started_tx, started_rx) = std::sync::mpsc::channel();
+        let (stopped_tx, stopped_rx) = std::sync::mpsc::channel();
+        let call = {
+            let pool = pool.clone();
+            tokio::spawn(async move {
+                pool.run_cancellable(move |flag| {
+                    started_tx.send(()).unwrap();
+                    // Polls the flag as a long computation would between its iterations.
+                    for _ in 0..10_000 {
+                        if flag.load(Ordering::Relaxed) {
+                            stopped_tx.send(true).unwrap();
+                            return;
+                        }
+                        std::thread::sleep(Duration::from_millis(1));
+                    }
+                    stopped_tx.send(false).unwrap();
+                })
+                .await
+            })
+        };
+        tokio::task::spawn_blocking(move || started_rx.recv().unwrap()).await.unwrap();
+        call.abort();
+        let stopped = tokio::task::spawn_blocking(move || stopped_rx.recv().unwrap()).await.unwrap();
+        assert!(stopped, "the job ran to its end after its caller was gone");
     }
 }

@@ -3,6 +3,7 @@
 use std::convert::Infallible;
 use std::future::Future;
 use std::net::SocketAddr;
+use std::path::PathBuf;
 
 use tokio::task::JoinHandle;
 use tonic::body::Body;
@@ -15,6 +16,7 @@ use tonic_health::server::HealthReporter;
 use crate::config::ServerArgs;
 use crate::error::ServiceError;
 use crate::metrics::{self, Registry};
+use crate::reload::Reloadable;
 use crate::shutdown::Shutdown;
 
 type HttpRequest = tonic::codegen::http::Request<Body>;
@@ -95,13 +97,48 @@ impl GrpcServer {
         signal: Shutdown,
     ) -> Result<ServerHandle, ServiceError> {
         let Self { args, registry, mut routes, names } = self;
-        let tls = args.server_tls().map_err(ServiceError::Config)?;
+        // One internal signal drives everything: the caller's future, or ServerHandle::shutdown.
+        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+        let stop_wait = {
+            let stop_rx = stop_rx.clone();
+            move || {
+                let mut rx = stop_rx.clone();
+                async move {
+                    let _ = rx.wait_for(|s| *s).await;
+                }
+            }
+        };
+        let reload_every = args.reload_interval();
+        let tls = match args.server_tls().map_err(ServiceError::Config)? {
+            Some(files) => {
+                let build = {
+                    let files = files.clone();
+                    move || files.build()
+                };
+                Some(
+                    Reloadable::watch("TLS certificate", files.paths(), reload_every, build, stop_wait())
+                        .map_err(ServiceError::Config)?,
+                )
+            }
+            None => None,
+        };
         let tls_on = tls.is_some();
-        let tokens =
-            args.auth_tokens.as_deref().map(crate::auth::Tokens::load).transpose().map_err(ServiceError::Config)?;
-        if let Some(t) = &tokens {
-            tracing::info!(tokens = ?t, "bearer-token authentication on");
-        }
+        let jwt = args.jwt_config();
+        let mut auth_files: Vec<PathBuf> = args.auth_tokens.iter().cloned().collect();
+        auth_files.extend(jwt.as_ref().map(|j| j.public_keys.clone()));
+        let tokens = if auth_files.is_empty() {
+            None
+        } else {
+            let token_file = args.auth_tokens.clone();
+            let build = move || {
+                crate::auth::Credentials::load(token_file.as_deref(), jwt.as_ref())
+                    .and_then(|c| c.ok_or_else(|| "no credentials configured".to_string()))
+            };
+            let creds = Reloadable::watch("credentials", auth_files, reload_every, build, stop_wait())
+                .map_err(ServiceError::Config)?;
+            tracing::info!(credentials = ?creds.get(), "bearer-token authentication on");
+            Some(creds)
+        };
         let (reporter, health_service) = tonic_health::server::health_reporter();
         for name in &names {
             reporter.set_service_status(name, ServingStatus::Serving).await;
@@ -119,10 +156,10 @@ impl GrpcServer {
         routes.add_service(reflection_v1);
         routes.add_service(reflection_v1alpha);
 
-        let incoming = TcpIncoming::bind(args.grpc_addr)
-            .map_err(|source| ServiceError::Bind { addr: args.grpc_addr, source })?
-            .with_nodelay(Some(true));
-        let local_addr = incoming.local_addr().map_err(|source| ServiceError::Bind { addr: args.grpc_addr, source })?;
+        let listener = tokio::net::TcpListener::bind(args.grpc_addr)
+            .await
+            .map_err(|source| ServiceError::Bind { addr: args.grpc_addr, source })?;
+        let local_addr = listener.local_addr().map_err(|source| ServiceError::Bind { addr: args.grpc_addr, source })?;
         let metrics_listener = match args.metrics_addr {
             Some(addr) => {
                 Some(metrics::bind_metrics(addr).await.map_err(|source| ServiceError::Bind { addr, source })?)
@@ -134,17 +171,6 @@ impl GrpcServer {
             None => None,
         };
 
-        // One internal signal drives everything: the caller's future, or ServerHandle::shutdown.
-        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-        let stop_wait = {
-            let stop_rx = stop_rx.clone();
-            move || {
-                let mut rx = stop_rx.clone();
-                async move {
-                    let _ = rx.wait_for(|s| *s).await;
-                }
-            }
-        };
         let external_stop = stop_tx.clone();
         let watcher = tokio::spawn(async move {
             shutdown.await;
@@ -169,19 +195,25 @@ impl GrpcServer {
             }
             trigger.fire();
         };
-        let mut builder = tonic::transport::Server::builder();
-        if let Some(tls) = tls {
-            builder = builder.tls_config(tls).map_err(|e| ServiceError::Config(format!("TLS: {e}")))?;
-        }
-        let server = builder
+        let router = tonic::transport::Server::builder()
             .max_concurrent_streams(args.max_concurrent_streams)
             // Pings on every connection: one whose peer stopped answering is closed with its
             // streams (and their slots), whatever the client's own deadline.
             .http2_keepalive_interval(args.http2_keepalive_interval())
             .http2_keepalive_timeout(Some(args.http2_keepalive_timeout()))
             .layer(crate::auth::AuthLayer::new(tokens))
-            .add_routes(routes.routes())
-            .serve_with_incoming_shutdown(incoming, on_stop);
+            .add_routes(routes.routes());
+        // TLS through our own acceptor (certificates reloaded while serving), plaintext through
+        // tonic's.
+        let server: std::pin::Pin<Box<dyn Future<Output = Result<(), tonic::transport::Error>> + Send>> = match tls {
+            Some(config) => {
+                Box::pin(router.serve_with_incoming_shutdown(crate::tls::tls_incoming(listener, config), on_stop))
+            }
+            None => {
+                let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
+                Box::pin(router.serve_with_incoming_shutdown(incoming, on_stop))
+            }
+        };
         let grace_over = {
             let after_stop = stop_wait();
             async move {

@@ -397,7 +397,16 @@ impl StreamSlot {
         let run = body(Responses { tx: tx.clone(), shutdown });
         tokio::spawn(
             async move {
-                let result = run.await;
+                // A client that is gone (cancelled, reset, its connection closed) drops the
+                // response stream: the work is dropped with it at once (its CPU job told, its
+                // downstream streams closed), not when it next tries to answer.
+                let result = tokio::select! {
+                    r = run => r,
+                    () = tx.closed() => {
+                        tracing::debug!("the client is gone: the stream's work is dropped");
+                        Ok(())
+                    }
+                };
                 // This task's sender keeps the stream open until the slot is released.
                 drop(self);
                 if let Err(status) = result {

@@ -6,14 +6,18 @@
 //! speaks TLS only; with `--tls-client-ca` too, it also requires a client certificate signed by
 //! that CA (mutual TLS: fusion presents one to preprocess and magloc). Without a certificate the
 //! server speaks plaintext h2c, which it accepts only on a loopback address unless `--insecure`
-//! says the operator means it (behind a TLS-terminating proxy, in a test network). Certificates
-//! are read when the server starts: rotate them by restarting the service (rolling, behind the
-//! cluster's readiness probes); hot reload is not implemented.
+//! says the operator means it (behind a TLS-terminating proxy, in a test network).
+//!
+//! The server's certificate, key and client CA are re-read when they change
+//! ([`crate::reload`], `--reload-interval-ms`): new connections get the new certificate, open
+//! ones keep their session. A half-written rotation (a new certificate with the old key) fails to
+//! build and the previous files stay in force until the rotation is complete. Client TLS (fusion
+//! calling preprocess and magloc) is read when a connection is made.
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
-use tonic::transport::{Certificate, ClientTlsConfig, Identity, ServerTlsConfig};
+use tonic::transport::{Certificate, ClientTlsConfig, Identity};
 
 use crate::config::ServerArgs;
 
@@ -49,23 +53,148 @@ pub fn ca_certificate(path: &Path) -> Result<Certificate, String> {
     Ok(Certificate::from_pem(pem))
 }
 
+/// The files a TLS server is built from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ServerTlsFiles {
+    pub cert: PathBuf,
+    pub key: PathBuf,
+    /// Client CA: mutual TLS when set.
+    pub client_ca: Option<PathBuf>,
+}
+
+fn tls_err(e: impl std::fmt::Display) -> String {
+    format!("TLS configuration: {e}")
+}
+
+impl ServerTlsFiles {
+    /// Every file, for the reload watcher.
+    pub fn paths(&self) -> Vec<PathBuf> {
+        let mut p = vec![self.cert.clone(), self.key.clone()];
+        p.extend(self.client_ca.clone());
+        p
+    }
+
+    /// Reads the files into a rustls server configuration (HTTP/2 by ALPN, the ring provider
+    /// tonic uses; client certificates verified against the client CA when set).
+    pub fn build(&self) -> Result<rustls::ServerConfig, String> {
+        use rustls::pki_types::pem::PemObject as _;
+        use rustls::pki_types::{CertificateDer, PrivateKeyDer};
+        let cert_pem = read(&self.cert, "certificate")?;
+        check_pem(&cert_pem, &self.cert, "certificate", "CERTIFICATE-----")?;
+        let key_pem = read(&self.key, "private key")?;
+        check_pem(&key_pem, &self.key, "private key", "PRIVATE KEY-----")?;
+        let chain = CertificateDer::pem_slice_iter(&cert_pem)
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| format!("the certificate {}: {e}", self.cert.display()))?;
+        let key = PrivateKeyDer::from_pem_slice(&key_pem)
+            .map_err(|e| format!("the private key {}: {e}", self.key.display()))?;
+        // ring, as tonic's `tls-ring` feature (rustls 0.23.48 deprecates it only for lacking
+        // post-quantum key exchange; aws-lc-rs would need a C and CMake build here).
+        #[allow(deprecated)]
+        let provider = std::sync::Arc::new(rustls::crypto::ring::default_provider());
+        let builder = rustls::ServerConfig::builder_with_provider(provider.clone())
+            .with_safe_default_protocol_versions()
+            .map_err(tls_err)?;
+        let builder = match &self.client_ca {
+            Some(ca) => {
+                let pem = read(ca, "CA certificate")?;
+                check_pem(&pem, ca, "CA certificate", "CERTIFICATE-----")?;
+                let mut roots = rustls::RootCertStore::empty();
+                for c in CertificateDer::pem_slice_iter(&pem) {
+                    let c = c.map_err(|e| format!("the CA certificate {}: {e}", ca.display()))?;
+                    roots.add(c).map_err(|e| format!("the CA certificate {}: {e}", ca.display()))?;
+                }
+                let verifier =
+                    rustls::server::WebPkiClientVerifier::builder_with_provider(std::sync::Arc::new(roots), provider)
+                        .build()
+                        .map_err(tls_err)?;
+                builder.with_client_cert_verifier(verifier)
+            }
+            None => builder.with_no_client_auth(),
+        };
+        let mut config = builder.with_single_cert(chain, key).map_err(|e| {
+            format!(
+                "the certificate {} and the key {} do not make a server identity: {e}",
+                self.cert.display(),
+                self.key.display()
+            )
+        })?;
+        config.alpn_protocols = vec![b"h2".to_vec()];
+        Ok(config)
+    }
+}
+
+/// Most TLS handshakes in progress at once on one server; a connection beyond is closed at once
+/// (a handshake flood costs bounded CPU and memory).
+pub const MAX_TLS_HANDSHAKES: usize = 256;
+/// Time a client gets to complete its TLS handshake.
+pub const TLS_HANDSHAKE_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(10);
+
+/// The server's incoming connections over TLS: accepts on `listener`, runs each handshake in
+/// its own task (at most [`MAX_TLS_HANDSHAKES`], each within [`TLS_HANDSHAKE_TIMEOUT`]) with the
+/// configuration in force when the connection arrived, and yields the established ones. A failed
+/// handshake is logged and dropped, never an error of the server. Ends when the stream is
+/// dropped.
+pub(crate) fn tls_incoming(
+    listener: tokio::net::TcpListener,
+    config: crate::reload::Reloadable<rustls::ServerConfig>,
+) -> tokio_stream::wrappers::ReceiverStream<
+    Result<tokio_rustls::server::TlsStream<tokio::net::TcpStream>, std::io::Error>,
+> {
+    let (tx, rx) = tokio::sync::mpsc::channel(64);
+    let handshakes = std::sync::Arc::new(tokio::sync::Semaphore::new(MAX_TLS_HANDSHAKES));
+    tokio::spawn(async move {
+        loop {
+            let (tcp, peer) = tokio::select! {
+                r = listener.accept() => match r {
+                    Ok(c) => c,
+                    Err(e) => {
+                        // Out of descriptors and the like: back off instead of spinning.
+                        tracing::warn!(error = %e, "accept failed");
+                        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+                        continue;
+                    }
+                },
+                () = tx.closed() => return,
+            };
+            let _ = tcp.set_nodelay(true);
+            let Ok(permit) = handshakes.clone().try_acquire_owned() else {
+                tracing::warn!(%peer, "too many TLS handshakes in progress: connection closed");
+                continue;
+            };
+            let acceptor = tokio_rustls::TlsAcceptor::from(config.get());
+            let tx = tx.clone();
+            tokio::spawn(async move {
+                let _permit = permit;
+                match tokio::time::timeout(TLS_HANDSHAKE_TIMEOUT, acceptor.accept(tcp)).await {
+                    Ok(Ok(tls)) => {
+                        let _ = tx.send(Ok(tls)).await;
+                    }
+                    Ok(Err(e)) => tracing::info!(%peer, error = %e, "TLS handshake failed"),
+                    Err(_) => tracing::info!(%peer, "TLS handshake timed out"),
+                }
+            });
+        }
+    });
+    tokio_stream::wrappers::ReceiverStream::new(rx)
+}
+
 /// Whether `addr` is a loopback address (plaintext is allowed there).
 pub fn is_loopback(addr: &SocketAddr) -> bool {
     addr.ip().is_loopback()
 }
 
 impl ServerArgs {
-    /// The server's TLS configuration (`None`: plaintext), after the transport rules: a
-    /// certificate needs its key (and the other way round), a client CA needs a certificate, and
-    /// plaintext on an address other than loopback needs `--insecure`.
-    pub fn server_tls(&self) -> Result<Option<ServerTlsConfig>, String> {
+    /// The server's TLS files (`None`: plaintext), after the transport rules: a certificate
+    /// needs its key (and the other way round), a client CA needs a certificate, and plaintext on
+    /// an address other than loopback needs `--insecure`. The files are read once to check them.
+    pub fn server_tls(&self) -> Result<Option<ServerTlsFiles>, String> {
         match (&self.tls_cert, &self.tls_key) {
             (Some(cert), Some(key)) => {
-                let mut config = ServerTlsConfig::new().identity(identity(cert, key)?);
-                if let Some(ca) = &self.tls_client_ca {
-                    config = config.client_ca_root(ca_certificate(ca)?);
-                }
-                Ok(Some(config))
+                let files =
+                    ServerTlsFiles { cert: cert.clone(), key: key.clone(), client_ca: self.tls_client_ca.clone() };
+                files.build()?;
+                Ok(Some(files))
             }
             (Some(_), None) | (None, Some(_)) => {
                 Err("--tls-cert and --tls-key go together: give both (PEM files) or neither".into())

@@ -74,6 +74,15 @@ pub enum VisionError {
     /// Reading or writing a file failed.
     #[error("i/o error: {0}")]
     Io(String),
+    /// The work was cancelled (its stream is gone; see [`crate::budget`]).
+    #[error("cancelled")]
+    Cancelled,
+    /// The work ran past its CPU deadline (see [`crate::budget`]).
+    #[error("the frame's work exceeded its CPU deadline of {limit_ms} ms")]
+    DeadlineExceeded {
+        /// The deadline, milliseconds.
+        limit_ms: u64,
+    },
 }
 
 impl From<std::io::Error> for VisionError {

@@ -419,6 +419,7 @@ impl Farneback {
         let levels = geo
             .iter()
             .map(|g| {
+                crate::budget::check()?;
                 let img = smooth_and_resize(frame, g.smooth_ksize, g.smooth_sigma, g.width, g.height)?;
                 poly_expand(&img, &self.basis)
             })
@@ -456,6 +457,7 @@ impl Farneback {
         }
         let mut flow: Option<(Plane, Plane)> = None;
         for (k, g) in geo.iter().enumerate().rev() {
+            crate::budget::check()?;
             let (mut u, mut v) = match (flow.take(), initial) {
                 (Some((pu, pv)), _) => {
                     let s = (1.0 / self.params.pyr_scale) as f32;
@@ -492,6 +494,7 @@ impl Farneback {
             let k = window_kernel(half);
             let mut m = vec![[0.0f32; 5]; w * h];
             for _ in 0..self.params.iterations {
+                crate::budget::check()?;
                 for y in 0..h {
                     update_matrices_row(r0, r1, u, v, &col_w, row_w[y], y, &mut m[y * w..(y + 1) * w]);
                 }
@@ -517,6 +520,7 @@ impl Farneback {
         let mut nu = Plane::zeros_unchecked(w, h);
         let mut nv = Plane::zeros_unchecked(w, h);
         for _ in 0..self.params.iterations {
+            crate::budget::check()?;
             {
                 let (ou, ov) = (&*u, &*v);
                 let (ud, vd) = (nu.data_mut(), nv.data_mut());

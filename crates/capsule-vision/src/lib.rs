@@ -19,6 +19,7 @@
 //! | [`session`] | [`PreprocessSession`]: one stream's core, frames checked and answered in order |
 //! | [`flow`], [`npy`] | `.flo` and `.npy` files, end-point error |
 
+pub mod budget;
 pub mod conv;
 pub mod error;
 pub mod farneback;

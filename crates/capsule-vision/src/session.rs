@@ -196,6 +196,15 @@ pub fn rejection(e: &VisionError) -> FrameRejection {
         }
         VisionError::TooLarge { .. } => FrameRejection::limit("too_large", e.to_string()),
         VisionError::InvalidParameter { name: "frame", reason } => FrameRejection::limit("too_large", reason.clone()),
+        VisionError::Cancelled => FrameRejection::limit("cancelled", "the stream was cancelled"),
+        VisionError::DeadlineExceeded { limit_ms } => FrameRejection::limit(
+            "cpu_deadline",
+            format!(
+                "the frame's work exceeded the per-frame CPU deadline of {limit_ms} ms and was stopped (the stream \
+                 and its reference keyframe are unchanged): lower the flow's levels, iterations or window, or the \
+                 frame size"
+            ),
+        ),
         other => FrameRejection::internal(format!("processing failed: {other}")),
     }
 }
@@ -412,6 +421,36 @@ mod tests {
         assert_eq!((q.width(), q.height(), q.bins(), q.as_slice().len()), (160, 120, 1024, 160 * 120 * 2));
         let (f, _) = s.process(&gray(15, 500, w, h, &t45), now());
         assert_eq!(f.reference_sequence, 14);
+    }
+
+    #[test]
+    fn a_frame_past_its_cpu_deadline_or_cancelled_is_stopped_and_changes_no_state() {
+        use std::sync::Arc;
+        use std::sync::atomic::AtomicBool;
+
+        use crate::budget::{Budget, within};
+        let settings = PreprocessSettings { keyframe_threshold_px: 2.5, vessel_gain: 0.0, ..Default::default() };
+        let config = settings.pipeline_config(DEFAULT_MAX_FRAME_PIXELS).unwrap();
+        let mut s = PreprocessSession::new(config).unwrap();
+        let (w, h) = (160, 120);
+        let now = Instant::now;
+        let (t0, t4) = (texture(w, h, 0.0), texture(w, h, 4.0));
+        let (f, _) = s.process(&gray(10, 100, w, h, &t0), now());
+        assert!(f.is_keyframe);
+        // A deadline of zero: the flow stops at its first check.
+        let zero = Budget::new(Some(std::time::Duration::ZERO), Arc::new(AtomicBool::new(false)));
+        let (f, o) = within(zero, || s.process(&gray(11, 200, w, h, &t4), now()));
+        assert_eq!(o, Outcome::Rejected("cpu_deadline"));
+        let e = f.error.unwrap();
+        assert_eq!(e.kind, RejectKind::ResourceExhausted);
+        assert!(e.detail.contains("CPU deadline of 0 ms"), "{}", e.detail);
+        let gone = Budget::new(None, Arc::new(AtomicBool::new(true)));
+        let (_, o) = within(gone, || s.process(&gray(11, 200, w, h, &t4), now()));
+        assert_eq!(o, Outcome::Rejected("cancelled"));
+        // The same frame, sequence number and all, without a budget: a keyframe against frame 10.
+        let (f, o) = s.process(&gray(11, 200, w, h, &t4), now());
+        assert!(matches!(o, Outcome::Keyframe(_)), "{o:?}");
+        assert_eq!((f.keyframe_index, f.reference_sequence), (1, 10));
     }
 
     #[test]

@@ -13,6 +13,8 @@ pub const DEFAULT_RESPONSE_BUFFER: usize = 16;
 pub const DEFAULT_CPU_JOBS: usize = 0;
 /// Default time a `Track` stream may take to send its `start` message, milliseconds.
 pub const DEFAULT_START_TIMEOUT_MS: u64 = 10_000;
+/// Default cap on concurrent unary `Locate` calls (each one fit on the CPU pool).
+pub const DEFAULT_MAX_CONCURRENT_LOCATE: usize = 32;
 /// Default time a started `Track` stream may go without a message, milliseconds (0: no limit).
 pub const DEFAULT_IDLE_TIMEOUT_MS: u64 = capsule_service::stream::DEFAULT_IDLE_TIMEOUT_MS;
 /// Default workspace box (m), for clients that send none: the box over the default 8x8 array
@@ -111,6 +113,9 @@ pub struct Config {
     /// DEADLINE_EXCEEDED and frees its slot (0: no limit).
     #[arg(long, env = "MAGLOC_IDLE_TIMEOUT_MS", default_value_t = DEFAULT_IDLE_TIMEOUT_MS)]
     pub idle_timeout_ms: u64,
+    /// Concurrent unary `Locate` calls allowed; more get RESOURCE_EXHAUSTED at once.
+    #[arg(long, env = "MAGLOC_MAX_CONCURRENT_LOCATE", default_value_t = DEFAULT_MAX_CONCURRENT_LOCATE)]
+    pub max_concurrent_locate: usize,
     #[command(flatten)]
     pub solver: SolverDefaults,
 }
@@ -124,6 +129,7 @@ impl Default for Config {
             cpu_jobs: DEFAULT_CPU_JOBS,
             start_timeout_ms: DEFAULT_START_TIMEOUT_MS,
             idle_timeout_ms: DEFAULT_IDLE_TIMEOUT_MS,
+            max_concurrent_locate: DEFAULT_MAX_CONCURRENT_LOCATE,
             solver: SolverDefaults::default(),
         }
     }

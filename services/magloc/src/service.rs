@@ -7,7 +7,7 @@ use std::time::Duration;
 use capsule_proto::v1;
 use capsule_proto::v1::magnetic_localizer_server::MagneticLocalizer;
 use capsule_service::stream::{self, Responses, StreamError, StreamLimits, StreamSlots};
-use capsule_service::{CpuPool, Shutdown};
+use capsule_service::{CallLimit, CpuPool, Shutdown};
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status, Streaming};
 
@@ -25,6 +25,7 @@ pub struct MaglocService {
     limits: StreamLimits,
     metrics: MaglocMetrics,
     shutdown: Shutdown,
+    locate_calls: CallLimit,
 }
 
 impl MaglocService {
@@ -43,7 +44,8 @@ impl MaglocService {
             metrics.streams_refused.clone(),
             metrics.streams_active.clone(),
         );
-        Self { defaults: Arc::new(config.solver.clone()), pool, slots, limits, metrics, shutdown }
+        let locate_calls = CallLimit::new("Locate", "--max-concurrent-locate", config.max_concurrent_locate);
+        Self { defaults: Arc::new(config.solver.clone()), pool, slots, limits, metrics, shutdown, locate_calls }
     }
 }
 
@@ -144,6 +146,8 @@ impl MagneticLocalizer for MaglocService {
 
     async fn locate(&self, request: Request<v1::LocateRequest>) -> Result<Response<v1::MagneticPose>, Status> {
         self.metrics.locate_requests.inc();
+        // Held until the fit is answered or the call is cancelled (dropped with this future).
+        let _place = self.locate_calls.try_enter()?;
         let request = request.into_inner();
         let defaults = self.defaults.clone();
         let (result, timing) =

@@ -472,6 +472,46 @@ async fn locate_answers_and_rejects_bad_requests() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn locate_calls_beyond_the_cap_are_refused_at_once() {
+    // One fit at a time on one CPU job, one call at a time: a burst of 40 calls sent together
+    // overlaps, and all but the running one are refused instead of queueing.
+    let server = start(Config { max_concurrent_locate: 1, cpu_jobs: 1, ..Config::for_tests() }).await;
+    let rig = rig();
+    let (sample, _, _) = simulated(&rig, 42);
+    let request = v1::LocateRequest {
+        layout: Some(convert::layout_to_proto(&rig.array, "hall-8x8", Some(rig.background_t))),
+        coils: Some(convert::coils_to_proto(&rig.coils)),
+        magnet: Some(v1::MagnetDescription { moment_am2: rig.magnet.moment_am2(), fit_moment: false }),
+        options: None,
+        sample: Some(sample),
+        initial_guess: None,
+    };
+    let calls: Vec<_> = (0..40)
+        .map(|_| {
+            let mut client = server.client.clone();
+            let r = request.clone();
+            tokio::spawn(async move { client.locate(r).await })
+        })
+        .collect();
+    let (mut answered, mut refused) = (0, 0);
+    for c in calls {
+        match c.await.unwrap() {
+            Ok(_) => answered += 1,
+            Err(s) => {
+                assert_eq!(s.code(), Code::ResourceExhausted, "{s:?}");
+                assert!(s.message().contains("--max-concurrent-locate"), "{}", s.message());
+                refused += 1;
+            }
+        }
+    }
+    assert!(answered >= 1 && refused >= 1, "answered {answered}, refused {refused}");
+    // Every place came back: a call now is answered.
+    let mut client = server.client.clone();
+    assert!(client.locate(request).await.is_ok());
+    server.handle.shutdown_and_wait().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shutdown_ends_open_streams() {
     let mut server = start(Config::for_tests()).await;
     let rig = rig();

@@ -7,6 +7,9 @@ use capsule_service::ServerArgs;
 use capsule_vision::settings as vision;
 use capsule_vision::{FarnebackParams, FarnebackSettings, PreprocessSettings};
 
+/// Default per-frame CPU deadline, milliseconds: some 200x the ~10 ms of CPU a default frame
+/// costs (BENCHMARKS.md), so that only a pathological frame meets it.
+pub const DEFAULT_FRAME_CPU_DEADLINE_MS: u64 = 2_000;
 /// Default keyframe threshold on the mean flow magnitude, pixels (the paper's 20 px).
 pub const DEFAULT_KEYFRAME_THRESHOLD_PX: f64 = vision::DEFAULT_KEYFRAME_THRESHOLD_PX;
 /// Default network input width after reduction, pixels.
@@ -176,6 +179,10 @@ pub struct Config {
     /// then it ends with DEADLINE_EXCEEDED and frees its slot (0: no limit).
     #[arg(long, env = "PREPROCESS_IDLE_TIMEOUT_MS", default_value_t = DEFAULT_IDLE_TIMEOUT_MS)]
     pub idle_timeout_ms: u64,
+    /// CPU time one frame's work may take, milliseconds: past it the work stops and the frame is
+    /// answered in-band with RESOURCE_EXHAUSTED `cpu_deadline`, the stream unchanged (0: none).
+    #[arg(long, env = "PREPROCESS_FRAME_CPU_DEADLINE_MS", default_value_t = DEFAULT_FRAME_CPU_DEADLINE_MS)]
+    pub frame_cpu_deadline_ms: u64,
     #[command(flatten)]
     pub pipeline: PipelineDefaults,
 }
@@ -188,6 +195,7 @@ impl Default for Config {
             queue_depth: DEFAULT_QUEUE_DEPTH,
             cpu_jobs: DEFAULT_CPU_JOBS,
             idle_timeout_ms: DEFAULT_IDLE_TIMEOUT_MS,
+            frame_cpu_deadline_ms: DEFAULT_FRAME_CPU_DEADLINE_MS,
             pipeline: PipelineDefaults::default(),
         }
     }

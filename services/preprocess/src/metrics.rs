@@ -35,6 +35,8 @@ pub struct PreprocessMetrics {
     pub total: Histogram,
     /// Time a frame waited for a CPU permit.
     pub cpu_wait: Histogram,
+    /// Frames whose work was stopped because their stream was gone.
+    pub frames_cancelled: Counter,
 }
 
 impl PreprocessMetrics {
@@ -57,6 +59,10 @@ impl PreprocessMetrics {
             quantize: registry.histogram("quantize_seconds", "Time reducing and quantizing a keyframe's flow."),
             total: registry.histogram("frame_seconds", "Time from receipt of a frame to its result being queued."),
             cpu_wait: registry.histogram("cpu_wait_seconds", "Time a frame waited for a CPU permit."),
+            frames_cancelled: registry.counter(
+                "frames_cancelled_total",
+                "Frames whose work was stopped part-way because their stream was gone.",
+            ),
         }
     }
 

@@ -27,6 +27,7 @@ pub struct PreprocessService {
     metrics: PreprocessMetrics,
     shutdown: Shutdown,
     next_stream_id: Arc<AtomicU64>,
+    frame_cpu_deadline: Option<Duration>,
 }
 
 impl PreprocessService {
@@ -55,6 +56,8 @@ impl PreprocessService {
             metrics,
             shutdown,
             next_stream_id: Arc::new(AtomicU64::new(1)),
+            frame_cpu_deadline: (config.frame_cpu_deadline_ms > 0)
+                .then(|| Duration::from_millis(config.frame_cpu_deadline_ms)),
         }
     }
 
@@ -128,8 +131,15 @@ impl PreprocessService {
                 Some(s) => s,
                 None => self.session(None).await?,
             };
-            let job = self.pool.run_timed(move || {
-                let (features, outcome) = crate::session::answer(&mut current, &frame, arrived);
+            let deadline = self.frame_cpu_deadline;
+            let cancelled_frames = self.metrics.frames_cancelled.clone();
+            let job = self.pool.run_cancellable(move |gone| {
+                let budget = capsule_vision::budget::Budget::new(deadline, gone);
+                let (features, outcome) =
+                    capsule_vision::budget::within(budget, || crate::session::answer(&mut current, &frame, arrived));
+                if outcome == crate::session::Outcome::Rejected("cancelled") {
+                    cancelled_frames.inc();
+                }
                 (current, features, outcome)
             });
             let ((back, mut features, outcome), timing) = job.await.map_err(PreprocessError::from)?;

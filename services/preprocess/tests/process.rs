@@ -445,6 +445,63 @@ async fn protocol_violations_end_the_stream() {
     server.handle.shutdown_and_wait().await.unwrap();
 }
 
+async fn scrape(server: &Server) -> String {
+    let addr = server.handle.metrics_addr().unwrap();
+    let mut tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
+    tcp.write_all(b"GET /metrics HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n").await.unwrap();
+    let mut text = String::new();
+    tcp.read_to_string(&mut text).await.unwrap();
+    text
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_cancelled_stream_stops_its_frame_s_cpu_work() {
+    // A costly but admissible configuration (full-resolution flow, 100 iterations on 1080p: about
+    // 2.8e8 of the 4e8 pixel-iteration budget, a second or more of CPU) and no per-frame
+    // deadline: only the client's going away can stop the frame.
+    let mut server = start(Config { cpu_jobs: 1, frame_cpu_deadline_ms: 0, ..Config::for_tests() }).await;
+    let (w, h) = (1920, 1080);
+    let heavy = v1::PreprocessConfig {
+        vessel_gain: Some(0.0),
+        decision_reduction: Some(1),
+        flow_reduction: Some(1),
+        keyframe_threshold_px: Some(0.5),
+        farneback: Some(v1::FarnebackParams {
+            pyr_scale: 0.5,
+            levels: 3,
+            winsize: 15,
+            iterations: 100,
+            poly_n: 5,
+            poly_sigma: 1.1,
+            gaussian_window: false,
+        }),
+        ..Default::default()
+    };
+    let (tx, rx) = mpsc::channel(4);
+    let mut open = server.client.process(ReceiverStream::new(rx)).await.unwrap().into_inner();
+    tx.send(config(heavy)).await.unwrap();
+    tx.send(gray(0, w, h, 0)).await.unwrap();
+    let first = open.message().await.unwrap().unwrap();
+    assert!(first.is_keyframe && first.error.is_none(), "{first:?}");
+    tx.send(gray(1, w, h, 3)).await.unwrap();
+    // The frame's flow is running on the only CPU job; the client goes away.
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    drop((open, tx));
+    let mut text = String::new();
+    for _ in 0..600 {
+        text = scrape(&server).await;
+        if text.contains("preprocess_frames_cancelled_total 1") {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert!(text.contains("preprocess_frames_cancelled_total 1"), "the frame's work was not stopped: {text}");
+    // The CPU job is free: a new stream is answered.
+    let (answers, status) = run(&mut server.client, vec![gray(0, W, H, 0)]).await;
+    assert!(status.is_none() && answers.len() == 1, "{status:?}");
+    server.handle.shutdown_and_wait().await.unwrap();
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_idle_stream_ends_with_deadline_exceeded_and_frees_its_slot() {
     let config = Config { max_streams: 1, idle_timeout_ms: 200, ..Config::for_tests() };
