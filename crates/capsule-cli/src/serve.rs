@@ -165,6 +165,8 @@ async fn serve_all(args: AllArgs) -> anyhow::Result<()> {
         data_root: args.trainer_data_root.clone(),
         chunk_bytes: capsule_trainer_service::config::DEFAULT_CHUNK_BYTES,
         progress_buffer: capsule_trainer_service::config::DEFAULT_PROGRESS_BUFFER,
+        max_concurrent_list_models: capsule_trainer_service::config::DEFAULT_MAX_CONCURRENT_LIST_MODELS,
+        max_concurrent_get_model: capsule_trainer_service::config::DEFAULT_MAX_CONCURRENT_GET_MODEL,
     };
     let trainer = match capsule_trainer_service::serve(trainer_config, std::future::pending()).await {
         Ok(t) => t,

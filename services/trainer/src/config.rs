@@ -13,6 +13,10 @@ pub const DEFAULT_CHUNK_BYTES: usize = 256 * 1024;
 /// Default number of step reports buffered for a slow client before further step reports are
 /// dropped (epoch and final reports are never dropped).
 pub const DEFAULT_PROGRESS_BUFFER: usize = 64;
+/// Default cap on concurrent `ListModels` calls (each scans the registry directory).
+pub const DEFAULT_MAX_CONCURRENT_LIST_MODELS: usize = 16;
+/// Default cap on concurrent `GetModel` transfers (each reads and streams a whole bundle).
+pub const DEFAULT_MAX_CONCURRENT_GET_MODEL: usize = 4;
 
 /// Everything `capsule-trainer` is configured with.
 #[derive(Debug, Clone, PartialEq, clap::Parser)]
@@ -33,6 +37,13 @@ pub struct Config {
     /// Step reports buffered for a slow client before more are dropped.
     #[arg(long, env = "TRAINER_PROGRESS_BUFFER", default_value_t = DEFAULT_PROGRESS_BUFFER)]
     pub progress_buffer: usize,
+    /// Concurrent `ListModels` calls allowed; more get RESOURCE_EXHAUSTED at once.
+    #[arg(long, env = "TRAINER_MAX_CONCURRENT_LIST_MODELS", default_value_t = DEFAULT_MAX_CONCURRENT_LIST_MODELS)]
+    pub max_concurrent_list_models: usize,
+    /// Concurrent `GetModel` transfers allowed (a transfer holds its place until its last chunk
+    /// is sent or the client goes away); more get RESOURCE_EXHAUSTED at once.
+    #[arg(long, env = "TRAINER_MAX_CONCURRENT_GET_MODEL", default_value_t = DEFAULT_MAX_CONCURRENT_GET_MODEL)]
+    pub max_concurrent_get_model: usize,
 }
 
 impl Config {
@@ -44,6 +55,8 @@ impl Config {
             data_root,
             chunk_bytes: DEFAULT_CHUNK_BYTES,
             progress_buffer: DEFAULT_PROGRESS_BUFFER,
+            max_concurrent_list_models: DEFAULT_MAX_CONCURRENT_LIST_MODELS,
+            max_concurrent_get_model: DEFAULT_MAX_CONCURRENT_GET_MODEL,
         }
     }
 

@@ -15,7 +15,7 @@ use std::time::Instant;
 use capsule_model::{Manifest, Registry, Variant};
 use capsule_proto::v1;
 use capsule_proto::v1::trainer_server::Trainer;
-use capsule_service::Shutdown;
+use capsule_service::{CallLimit, Shutdown};
 use capsule_train::Progress;
 use tokio::sync::mpsc;
 use tokio_stream::Stream;
@@ -37,6 +37,8 @@ pub struct TrainerService {
     running: Arc<Mutex<Option<RunningJob>>>,
     metrics: TrainerMetrics,
     shutdown: Shutdown,
+    list_calls: CallLimit,
+    get_calls: CallLimit,
 }
 
 /// The training in progress, for the message refusing a second one.
@@ -59,6 +61,8 @@ impl TrainerService {
             running: Arc::new(Mutex::new(None)),
             metrics,
             shutdown,
+            list_calls: CallLimit::new("ListModels", "--max-concurrent-list-models", config.max_concurrent_list_models),
+            get_calls: CallLimit::new("GetModel", "--max-concurrent-get-model", config.max_concurrent_get_model),
         }
     }
 
@@ -194,6 +198,7 @@ impl Trainer for TrainerService {
         &self,
         _request: Request<v1::ListModelsRequest>,
     ) -> Result<Response<v1::ListModelsResponse>, Status> {
+        let _place = self.list_calls.try_enter()?;
         let dir = self.registry.clone();
         let models = tokio::task::spawn_blocking(move || -> Result<Vec<v1::ModelInfo>, TrainerError> {
             let registry = open_registry(&dir)?;
@@ -208,6 +213,8 @@ impl Trainer for TrainerService {
     }
 
     async fn get_model(&self, request: Request<v1::GetModelRequest>) -> Result<Response<Self::GetModelStream>, Status> {
+        // Held by the transfer until its last chunk is sent or the client goes away.
+        let place = self.get_calls.try_enter()?;
         let version = request.into_inner().version;
         let dir = self.registry.clone();
         let entry = tokio::task::spawn_blocking(move || -> Result<capsule_model::RegistryEntry, TrainerError> {
@@ -233,6 +240,7 @@ impl Trainer for TrainerService {
         let chunk = self.chunk_bytes;
         let (tx, rx) = mpsc::channel::<Result<v1::ModelChunk, Status>>(4);
         tokio::task::spawn_blocking(move || {
+            let _place = place;
             let mut info = Some(info);
             for name in files {
                 let path = entry.dir.join(&name);

@@ -119,6 +119,43 @@ async fn invalid_requests_name_what_is_wrong() {
     }
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_model_transfer_holds_its_place_until_it_ends() {
+    let root = temp_dir("get-cap");
+    let registry = root.join("models");
+    let weights = Weights::random(NetConfig::default_for(Variant::Fusion), Normalization::default(), 5).unwrap();
+    capsule_model::write_bundle(&registry, &weights, BundleMeta::default()).unwrap();
+    // Small chunks and one transfer at a time: a client that reads one chunk and stops holds
+    // the place (its transfer waits on the stream's buffer).
+    let config = capsule_trainer_service::Config {
+        chunk_bytes: 1024,
+        max_concurrent_get_model: 1,
+        ..capsule_trainer_service::Config::for_tests(registry.clone(), root.clone())
+    };
+    let handle = capsule_trainer_service::serve(config, std::future::pending()).await.unwrap();
+    let channel = Channel::from_shared(format!("http://{}", handle.local_addr())).unwrap().connect().await.unwrap();
+    let mut client = TrainerClient::new(channel);
+    let mut slow = client.get_model(v1::GetModelRequest { version: String::new() }).await.unwrap().into_inner();
+    assert!(slow.message().await.unwrap().is_some());
+    let e = client.get_model(v1::GetModelRequest { version: String::new() }).await.unwrap_err();
+    assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+    assert!(e.message().contains("--max-concurrent-get-model"), "{}", e.message());
+    // The slow client goes away: its place comes back.
+    drop(slow);
+    let mut answered = false;
+    for _ in 0..200 {
+        if let Ok(r) = client.get_model(v1::GetModelRequest { version: String::new() }).await {
+            let mut stream = r.into_inner();
+            while stream.message().await.unwrap().is_some() {}
+            answered = true;
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(25)).await;
+    }
+    assert!(answered, "the abandoned transfer kept its place");
+    handle.shutdown_and_wait().await.unwrap();
+}
+
 #[tokio::test]
 async fn registry_lists_and_streams_bundles() {
     let root = temp_dir("registry");
