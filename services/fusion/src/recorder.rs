@@ -10,6 +10,16 @@
 //! written as its timestamp. A file is never shared: `<session_id>.mcap` is created exclusively, and when it
 //! exists (an earlier or concurrent session with the same id) the name gets a suffix
 //! `<session_id>-1.mcap`, `-2`, ... .
+//!
+//! Durability policy: every flush (at most `flush_interval`, 1 s by default) hands the closed
+//! chunk to the operating system, which is what survives a crash or `kill -9` of the process
+//! (tested with a separate fusion process in `crates/capsule-cli/tests/faults.rs`); a finished
+//! recording is `fsync`ed with its directory entry, so it also survives a power loss. An
+//! unfinished recording is not `fsync`ed while it grows (that would put the disk's latency on
+//! the session's path): after a power loss mid-session, what the kernel had not written back
+//! yet is lost (on Linux at most `vm.dirty_expire_centisecs`, 30 s by default). A write that
+//! fails (disk full) stops the recording with an in-band error on the session, which goes on (the
+//! code path; a test on a really full filesystem is not written yet).
 
 use std::collections::BTreeMap;
 use std::fs::OpenOptions;
@@ -55,6 +65,18 @@ fn create_exclusive(dir: &Path, id: &str) -> Result<(std::fs::File, PathBuf), St
     Err(format!("{MAX_SUFFIX} recordings named {id} already exist in {}; choose another session_id", dir.display()))
 }
 
+/// `fsync` of a file and of the directory holding it (its new entry).
+fn sync(path: &Path) -> std::io::Result<()> {
+    std::fs::File::open(path)?.sync_all()?;
+    if let Some(dir) = path.parent() {
+        // A directory opened for reading can be synced on Unix; elsewhere this is a no-op error.
+        if let Ok(d) = std::fs::File::open(dir) {
+            let _ = d.sync_all();
+        }
+    }
+    Ok(())
+}
+
 /// The recording's header: the session's description and who wrote it.
 pub fn header(start: &v1::SessionStart, model_version: &str) -> SessionHeader {
     let mut metadata = BTreeMap::new();
@@ -92,6 +114,7 @@ impl Recorder {
         let (mut writer, path) = opened;
         let (tx, mut rx) = mpsc::channel::<RecordItem>(queue.max(1));
         let shown = path.display().to_string();
+        let sync_path = path.clone();
         let handle = tokio::runtime::Handle::current();
         let task = tokio::task::spawn_blocking(move || {
             let mut written = 0u64;
@@ -152,6 +175,9 @@ impl Recorder {
                 }
             }
             writer.finish().map_err(fail)?;
+            // A finished recording is made durable (file and its directory entry); see the module
+            // documentation for the policy.
+            sync(&sync_path).map_err(|e| format!("recording {shown}: cannot sync it to disk: {e}"))?;
             Ok(written)
         });
         Ok(Self { tx, path, task })
