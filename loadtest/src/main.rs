@@ -74,6 +74,11 @@ struct Args {
     /// Write the results as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Overload (--in-process): the cluster admits at most this many sessions (its
+    /// `--max-sessions`) while the steps open more; the rest must be refused RESOURCE_EXHAUSTED
+    /// at once, and the admitted ones keep their latency. Default: the largest step.
+    #[arg(long, requires = "in_process")]
+    admit: Option<usize>,
 }
 
 #[derive(Debug, Serialize)]
@@ -93,6 +98,13 @@ struct Step {
     max_send_lag_ms: f64,
     in_band_errors: usize,
     failed_sessions: Vec<String>,
+    /// Sessions refused RESOURCE_EXHAUSTED (the admission cap), and the slowest refusal.
+    refused: usize,
+    slowest_refusal_ms: Option<f64>,
+    /// This process's resident memory after the step and its peak so far, MiB (with
+    /// --in-process: the cluster and the clients together).
+    rss_mib: Option<f64>,
+    peak_rss_mib: Option<f64>,
     cpu_cores_busy: Option<f64>,
     load_average: Option<String>,
     sustained: bool,
@@ -107,6 +119,14 @@ fn process_cpu_seconds() -> Option<f64> {
     let utime: f64 = fields.get(11)?.parse().ok()?;
     let stime: f64 = fields.get(12)?.parse().ok()?;
     Some((utime + stime) / 100.0)
+}
+
+/// A `/proc/self/status` memory field (`VmRSS`, `VmHWM`), MiB.
+fn memory_mib(field: &str) -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with(field))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib / 1024.0)
 }
 
 fn load_average() -> Option<String> {
@@ -150,12 +170,25 @@ async fn run_step(
         tasks.push(tokio::spawn(async move {
             tokio::time::sleep(stagger).await;
             let options = StreamOptions { pacing: Pacing::RealTime { speed: 1.0 }, ..StreamOptions::default() };
-            client::stream_session(&mut fusion, start, inputs, &options, &mut |_: &ReceivedEstimate| {}).await
+            let asked = Instant::now();
+            let report =
+                client::stream_session(&mut fusion, start, inputs, &options, &mut |_: &ReceivedEstimate| {}).await;
+            (report, asked.elapsed())
         }));
     }
     let mut reports: Vec<StreamReport> = Vec::with_capacity(k);
+    let mut refused = 0;
+    let mut slowest_refusal: Option<Duration> = None;
     for t in tasks {
-        reports.push(t.await.context("a session task failed")?);
+        let (report, took) = t.await.context("a session task failed")?;
+        // Refused by the admission cap: not a failure of the service, and not in the latency.
+        if matches!(&report.status, Err(s) if s.code() == tonic::Code::ResourceExhausted) && report.poses().count() == 0
+        {
+            refused += 1;
+            slowest_refusal = Some(slowest_refusal.map_or(took, |d| d.max(took)));
+            continue;
+        }
+        reports.push(report);
     }
     let elapsed = began.elapsed().as_secs_f64();
     let cpu = cpu_before.zip(process_cpu_seconds()).map(|(a, b)| (b - a) / elapsed);
@@ -204,6 +237,10 @@ async fn run_step(
         max_send_lag_ms: ms(lag),
         in_band_errors: errors,
         failed_sessions: failed,
+        refused,
+        slowest_refusal_ms: slowest_refusal.map(ms),
+        rss_mib: memory_mib("VmRSS:"),
+        peak_rss_mib: memory_mib("VmHWM:"),
         cpu_cores_busy: cpu,
         load_average: load_average(),
         sustained,
@@ -216,8 +253,14 @@ fn fmt(v: Option<f64>) -> String {
 
 fn print_row(s: &Step) {
     println!(
-        "| {} | {:.1} | {:.1} | {} | {} | {} | {} | {} | {} | {:.0} | {} | {} | {} | {} |",
+        "| {} | {} | {} | {:.1} | {:.1} | {} | {} | {} | {} | {} | {} | {:.0} | {} | {} | {} | {} | {} |",
         s.sessions,
+        s.sessions - s.refused,
+        if s.refused == 0 {
+            "0".to_string()
+        } else {
+            format!("{} (slowest {} ms)", s.refused, fmt(s.slowest_refusal_ms))
+        },
         s.frames_per_second,
         s.poses_per_second,
         fmt(s.p50_ms),
@@ -231,6 +274,10 @@ fn print_row(s: &Step) {
         s.cpu_cores_busy.map_or_else(|| "-".into(), |c| format!("{c:.2}")),
         s.load_average.as_deref().unwrap_or("-"),
         if s.sustained { "yes" } else { "no" },
+        match (s.rss_mib, s.peak_rss_mib) {
+            (Some(now), Some(peak)) => format!("{now:.0} / {peak:.0}"),
+            _ => "-".into(),
+        },
     );
 }
 
@@ -276,7 +323,7 @@ async fn main() -> anyhow::Result<()> {
             dir
         };
         let config = ClusterConfig {
-            max_sessions: max_k,
+            max_sessions: args.admit.unwrap_or(max_k).max(1),
             estimate_every_frame: args.every_frame,
             ..ClusterConfig::loopback(models_dir, std::env::temp_dir().join("capsule-loadtest-recordings"))
         };
@@ -294,9 +341,9 @@ async fn main() -> anyhow::Result<()> {
     );
     println!();
     println!(
-        "| sessions | frames/s sent | poses/s | p50 | p99 | max | keyframe p50 | keyframe p99 | p99 from schedule | max send lag | errors | CPU cores busy | load avg | sustained |"
+        "| sessions | admitted | refused | frames/s sent | poses/s | p50 | p99 | max | keyframe p50 | keyframe p99 | p99 from schedule | max send lag | errors | CPU cores busy | load avg | sustained | RSS / peak MiB |"
     );
-    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
     let mut steps = Vec::new();
     let mut misses = 0;
     for &k in &args.sessions {
