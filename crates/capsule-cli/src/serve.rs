@@ -80,6 +80,16 @@ pub struct AllArgs {
     /// bearer token with the method's scope, on every service.
     #[arg(long, env = "CAPSULE_AUTH_TOKENS")]
     auth_tokens: Option<PathBuf>,
+    /// PEM file of an identity provider's public key(s): bearer tokens shaped like a JWT are
+    /// verified against them on every service (with or without --auth-tokens).
+    #[arg(long, env = "CAPSULE_AUTH_JWT_KEY")]
+    auth_jwt_key: Option<PathBuf>,
+    /// The `iss` every JWT must carry.
+    #[arg(long, env = "CAPSULE_AUTH_JWT_ISSUER", requires = "auth_jwt_key")]
+    auth_jwt_issuer: Option<String>,
+    /// An audience (`aud`) every JWT must list.
+    #[arg(long, env = "CAPSULE_AUTH_JWT_AUDIENCE", requires = "auth_jwt_key")]
+    auth_jwt_audience: Option<String>,
     /// Directory with `ca.pem`, `server.pem`, `server.key` (`capsule certs --out DIR`): every
     /// service speaks TLS; preprocess and magloc require fusion's client certificate (mutual
     /// TLS). Clients then connect with `https://` and `--ca DIR/ca.pem`.
@@ -147,6 +157,11 @@ async fn serve_all(args: AllArgs) -> anyhow::Result<()> {
         shutdown_grace_ms: capsule_service::DEFAULT_SHUTDOWN_GRACE_MS,
         estimate_every_frame: args.estimate_every_frame,
         auth_tokens: args.auth_tokens.clone(),
+        auth_jwt: args.auth_jwt_key.clone().map(|public_keys| capsule_service::jwt::JwtConfig {
+            public_keys,
+            issuer: args.auth_jwt_issuer.clone(),
+            audience: args.auth_jwt_audience.clone(),
+        }),
         tls_dir: args.tls_dir.clone(),
         insecure: args.insecure,
     };
@@ -156,6 +171,9 @@ async fn serve_all(args: AllArgs) -> anyhow::Result<()> {
             grpc_addr: SocketAddr::new(args.host, args.trainer_port),
             metrics_addr: args.metrics.then_some(SocketAddr::from(([127, 0, 0, 1], 0))),
             auth_tokens: args.auth_tokens.clone(),
+            auth_jwt_key: args.auth_jwt_key.clone(),
+            auth_jwt_issuer: args.auth_jwt_issuer.clone(),
+            auth_jwt_audience: args.auth_jwt_audience.clone(),
             tls_cert: args.tls_dir.as_ref().map(|d| d.join("server.pem")),
             tls_key: args.tls_dir.as_ref().map(|d| d.join("server.key")),
             insecure: args.insecure,

@@ -38,6 +38,9 @@ pub struct ClusterConfig {
     /// Token file every service checks bearer tokens against (`capsule_service::auth`); fusion
     /// passes each client's token on to preprocess and magloc. `None`: no authentication.
     pub auth_tokens: Option<PathBuf>,
+    /// JWTs of an identity provider every service accepts (`capsule_service::jwt`): the
+    /// provider's public key file, and the issuer and audience tokens must name.
+    pub auth_jwt: Option<capsule_service::jwt::JwtConfig>,
     /// Directory with `ca.pem`, `server.pem`, `server.key` (`capsule certs`): every service
     /// speaks TLS with that certificate; preprocess and magloc require a client certificate
     /// from that CA (mutual TLS), which fusion presents (the same certificate). `None`:
@@ -62,6 +65,7 @@ impl ClusterConfig {
             shutdown_grace_ms: 1_000,
             estimate_every_frame: false,
             auth_tokens: None,
+            auth_jwt: None,
             tls_dir: None,
             insecure: false,
         }
@@ -100,6 +104,9 @@ impl ClusterConfig {
             metrics_addr: metrics,
             shutdown_grace_ms: self.shutdown_grace_ms,
             auth_tokens: self.auth_tokens.clone(),
+            auth_jwt_key: self.auth_jwt.as_ref().map(|j| j.public_keys.clone()),
+            auth_jwt_issuer: self.auth_jwt.as_ref().and_then(|j| j.issuer.clone()),
+            auth_jwt_audience: self.auth_jwt.as_ref().and_then(|j| j.audience.clone()),
             ..ServerArgs::default()
         }
     }
