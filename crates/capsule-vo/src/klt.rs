@@ -1,0 +1,716 @@
+//! Pyramidal Lucas-Kanade in Bouguet's formulation, as OpenCV's `calcOpticalFlowPyrLK`
+//! (J.-Y. Bouguet, *Pyramidal implementation of the Lucas Kanade feature tracker*, 2000).
+//!
+//! What is reproduced from OpenCV: the pyramid (`pyrDown`: 5-tap binomial, reflect-101, sizes
+//! `(w + 1) / 2`, levels added while the next is larger than the window), Scharr derivatives
+//! per level, images sampled beyond their border by reflect-101 and derivatives as zero,
+//! bilinear sampling, the window's spatial gradient matrix computed once per point and level,
+//! the iteration (at most `max_iterations`, stop when the step is below `epsilon` or when two
+//! steps oscillate, then half a step back), the minimum-eigenvalue test on the gradient matrix
+//! in OpenCV's fixed-point scale (`minEigThreshold`), the bounds tests and the error: the mean
+//! absolute intensity difference over the window at level 0. What differs: arithmetic is `f32`
+//! throughout where OpenCV uses 14-bit weights and 5 fractional bits on 8-bit images; set
+//! [`LkParams::round_levels`] to round the pyramid's levels to integers as OpenCV's 8-bit
+//! `pyrDown` does.
+//!
+//! Speed: the pyramids (images and derivatives, padded so that windows are read without
+//! bounds tests) are built once per image and can serve as the previous and as the next image;
+//! the previous window (intensity and gradients) is sampled once per point and level into
+//! scratch buffers owned by the [`LkTracker`], and the iteration's inner loop runs over rows
+//! padded to 8 lanes. Nothing is allocated per pixel or per point.
+
+use capsule_vision::Plane;
+use nalgebra::Point2;
+
+use crate::corners::reflect101;
+use crate::error::{Result, VoError};
+
+/// Lanes of the inner loop: window rows are padded to a multiple of this.
+const LANES: usize = 8;
+
+/// OpenCV's fixed-point scale of the gradient matrix: Scharr derivatives are 32 times the
+/// gradient and the matrix is multiplied by 2^-20, so OpenCV's matrix is ours / 1024.
+const CV_MATRIX_SCALE: f64 = 1.0 / 1024.0;
+
+/// The parameters of the tracker (OpenCV's names and defaults).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct LkParams {
+    /// Window width, pixels (OpenCV `winSize`, default 21).
+    pub win_width: usize,
+    /// Window height, pixels (default 21).
+    pub win_height: usize,
+    /// Highest pyramid level, 0 = no pyramid (default 3); fewer are used if the image is small.
+    pub max_level: usize,
+    /// Iterations per level at most (`criteria.maxCount`, default 30).
+    pub max_iterations: usize,
+    /// Stop when the step is at most this, pixels (`criteria.epsilon`, default 0.01).
+    pub epsilon: f32,
+    /// Points whose gradient matrix has a smaller minimum eigenvalue (OpenCV's scale: divided
+    /// by the window area) are lost (default 1e-4).
+    pub min_eig_threshold: f32,
+    /// Forward-backward check: a point is kept if tracking it back lands within this many
+    /// pixels of where it started (default 1.0).
+    pub fb_threshold: f32,
+    /// Round every pyramid level above 0 to integers, as OpenCV's `pyrDown` does on 8-bit
+    /// images (default false).
+    pub round_levels: bool,
+}
+
+impl Default for LkParams {
+    fn default() -> Self {
+        Self {
+            win_width: 21,
+            win_height: 21,
+            max_level: 3,
+            max_iterations: 30,
+            epsilon: 0.01,
+            min_eig_threshold: 1e-4,
+            fb_threshold: 1.0,
+            round_levels: false,
+        }
+    }
+}
+
+impl LkParams {
+    /// Checks the ranges (OpenCV's: window sides > 2, iterations clamped to 100, epsilon to 10).
+    pub fn validate(&self) -> Result<()> {
+        let bad = |name: &'static str, reason: String| Err(VoError::InvalidParameter { name, reason });
+        if !(3..=255).contains(&self.win_width) {
+            return bad("win_width", format!("{} is not in 3..=255", self.win_width));
+        }
+        if !(3..=255).contains(&self.win_height) {
+            return bad("win_height", format!("{} is not in 3..=255", self.win_height));
+        }
+        if self.max_level > 16 {
+            return bad("max_level", format!("{} is above 16", self.max_level));
+        }
+        if !(1..=100).contains(&self.max_iterations) {
+            return bad("max_iterations", format!("{} is not in 1..=100", self.max_iterations));
+        }
+        if !(self.epsilon.is_finite() && (0.0..=10.0).contains(&self.epsilon)) {
+            return bad("epsilon", format!("{} is not in [0, 10]", self.epsilon));
+        }
+        if !(self.min_eig_threshold.is_finite() && self.min_eig_threshold >= 0.0) {
+            return bad("min_eig_threshold", format!("{} is not a finite value >= 0", self.min_eig_threshold));
+        }
+        if self.fb_threshold.is_nan() || self.fb_threshold <= 0.0 {
+            return bad("fb_threshold", format!("{} is not > 0", self.fb_threshold));
+        }
+        Ok(())
+    }
+
+    fn lane_width(&self) -> usize {
+        self.win_width.div_ceil(LANES) * LANES
+    }
+
+    /// Border every level is padded with: windows starting anywhere the bounds tests accept
+    /// are read (lane-padded, plus the bilinear neighbour) inside the buffer.
+    fn pad(&self) -> usize {
+        self.lane_width().max(self.win_height) + 2
+    }
+}
+
+/// One pyramid level: the image (reflect-101 border) and its Scharr derivatives (zero border),
+/// each `(width + 2 pad) x (height + 2 pad)`, row stride `width + 2 pad`.
+#[derive(Clone)]
+struct Level {
+    width: usize,
+    height: usize,
+    stride: usize,
+    pad: usize,
+    image: Vec<f32>,
+    dx: Vec<f32>,
+    dy: Vec<f32>,
+}
+
+impl Level {
+    /// Buffer index of the padded pixel `(x, y)`, which the caller's bounds tests keep inside.
+    fn index(&self, x: isize, y: isize) -> usize {
+        ((y + self.pad as isize) * self.stride as isize + x + self.pad as isize) as usize
+    }
+}
+
+/// An image pyramid with derivatives, for [`LkTracker::track`]; built once per frame, it
+/// serves as the previous and as the next image.
+#[derive(Clone)]
+pub struct Pyramid {
+    levels: Vec<Level>,
+    params_key: (usize, usize, usize, bool),
+}
+
+impl std::fmt::Debug for Pyramid {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Pyramid")
+            .field("levels", &self.levels.iter().map(|l| (l.width, l.height)).collect::<Vec<_>>())
+            .finish_non_exhaustive()
+    }
+}
+
+/// OpenCV's `pyrDown`: `[1 4 6 4 1] / 16` both ways, reflect-101, `((w + 1) / 2, (h + 1) / 2)`.
+fn pyr_down(src: &[f32], w: usize, h: usize, round: bool) -> (Vec<f32>, usize, usize) {
+    let (w2, h2) = (w.div_ceil(2), h.div_ceil(2));
+    // Horizontal pass on every source row, at the destination's columns.
+    let cols: Vec<[usize; 5]> = (0..w2)
+        .map(|x| {
+            let c = 2 * x as isize;
+            [reflect101(c - 2, w), reflect101(c - 1, w), reflect101(c, w), reflect101(c + 1, w), reflect101(c + 2, w)]
+        })
+        .collect();
+    let mut tmp = vec![0f32; w2 * h];
+    for y in 0..h {
+        let s = &src[y * w..][..w];
+        for (o, c) in tmp[y * w2..][..w2].iter_mut().zip(&cols) {
+            *o = s[c[0]] + 4.0 * s[c[1]] + 6.0 * s[c[2]] + 4.0 * s[c[3]] + s[c[4]];
+        }
+    }
+    let mut dst = vec![0f32; w2 * h2];
+    for y in 0..h2 {
+        let r = 2 * y as isize;
+        let rows =
+            [reflect101(r - 2, h), reflect101(r - 1, h), reflect101(r, h), reflect101(r + 1, h), reflect101(r + 2, h)];
+        let t = |k: usize| &tmp[rows[k] * w2..][..w2];
+        let (t0, t1, t2, t3, t4) = (t(0), t(1), t(2), t(3), t(4));
+        for (x, o) in dst[y * w2..][..w2].iter_mut().enumerate() {
+            let v = (t0[x] + 4.0 * t1[x] + 6.0 * t2[x] + 4.0 * t3[x] + t4[x]) * (1.0 / 256.0);
+            *o = if round { (v + 0.5).floor() } else { v };
+        }
+    }
+    (dst, w2, h2)
+}
+
+/// A padded level from an unpadded image: Scharr derivatives (divided by 32: the gradient),
+/// reflect-101 inside the derivative stencil as OpenCV's `calcSharrDeriv`.
+fn make_level(src: &[f32], w: usize, h: usize, pad: usize) -> Level {
+    let stride = w + 2 * pad;
+    let rows = h + 2 * pad;
+    let mut image = vec![0f32; stride * rows];
+    let xs: Vec<usize> = (0..stride).map(|x| reflect101(x as isize - pad as isize, w)).collect();
+    for (yy, row) in image.chunks_exact_mut(stride).enumerate() {
+        let s = &src[reflect101(yy as isize - pad as isize, h) * w..][..w];
+        for (o, &x) in row.iter_mut().zip(&xs) {
+            *o = s[x];
+        }
+    }
+    let mut dx = vec![0f32; stride * rows];
+    let mut dy = vec![0f32; stride * rows];
+    let xm: Vec<usize> = (0..w).map(|x| reflect101(x as isize - 1, w)).collect();
+    let xp: Vec<usize> = (0..w).map(|x| reflect101(x as isize + 1, w)).collect();
+    let mut smooth = vec![0f32; w];
+    let mut diff = vec![0f32; w];
+    for y in 0..h {
+        let r0 = &src[reflect101(y as isize - 1, h) * w..][..w];
+        let r1 = &src[y * w..][..w];
+        let r2 = &src[reflect101(y as isize + 1, h) * w..][..w];
+        for x in 0..w {
+            smooth[x] = 3.0 * (r0[x] + r2[x]) + 10.0 * r1[x];
+            diff[x] = r2[x] - r0[x];
+        }
+        let o = (y + pad) * stride + pad;
+        let (drow, erow) = (&mut dx[o..][..w], &mut dy[o..][..w]);
+        for x in 0..w {
+            let (a, b) = (xm[x], xp[x]);
+            drow[x] = (smooth[b] - smooth[a]) * (1.0 / 32.0);
+            erow[x] = (3.0 * (diff[a] + diff[b]) + 10.0 * diff[x]) * (1.0 / 32.0);
+        }
+    }
+    Level { width: w, height: h, stride, pad, image, dx, dy }
+}
+
+impl Pyramid {
+    /// Builds the pyramid of `image` for trackers with `params` (window size, levels).
+    pub fn new(image: &Plane, params: &LkParams) -> Result<Self> {
+        params.validate()?;
+        if image.data().iter().any(|v| !v.is_finite()) {
+            return Err(VoError::NonFinite("image"));
+        }
+        let pad = params.pad();
+        let (mut w, mut h) = (image.width(), image.height());
+        let mut levels = vec![make_level(image.data(), w, h, pad)];
+        let mut current: Vec<f32> = image.data().to_vec();
+        for _ in 0..params.max_level {
+            let (nw, nh) = (w.div_ceil(2), h.div_ceil(2));
+            // OpenCV stops when the next level would not exceed the window.
+            if nw <= params.win_width || nh <= params.win_height {
+                break;
+            }
+            let (next, nw, nh) = pyr_down(&current, w, h, params.round_levels);
+            levels.push(make_level(&next, nw, nh, pad));
+            current = next;
+            (w, h) = (nw, nh);
+        }
+        Ok(Self { levels, params_key: Self::key(params) })
+    }
+
+    fn key(p: &LkParams) -> (usize, usize, usize, bool) {
+        (p.win_width, p.win_height, p.max_level, p.round_levels)
+    }
+
+    /// Width and height of level 0.
+    pub fn size(&self) -> (usize, usize) {
+        (self.levels[0].width, self.levels[0].height)
+    }
+
+    /// Number of levels (1 + the highest level used).
+    pub fn level_count(&self) -> usize {
+        self.levels.len()
+    }
+}
+
+/// Why a point was (not) tracked.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum TrackStatus {
+    /// Tracked (and, with the check, confirmed by the backward track).
+    Tracked,
+    /// The window left the image (OpenCV's bounds tests).
+    OutOfImage,
+    /// The window's gradient matrix is (near) singular: too little texture.
+    LowTexture,
+    /// The input point is NaN or infinite.
+    NonFinite,
+    /// Tracked forward, but tracking back did not return within `fb_threshold`.
+    ForwardBackward,
+}
+
+/// One point's result.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Track {
+    /// The point in the next image (where the iteration ended, also when lost).
+    pub point: Point2<f32>,
+    /// Whether it was tracked.
+    pub status: TrackStatus,
+    /// Mean absolute intensity difference over the window at level 0 (OpenCV's `err`);
+    /// NaN when the point was lost before it could be computed.
+    pub error: f32,
+    /// Distance between the start and the backward track's end, pixels; NaN without the
+    /// forward-backward check or when a track was lost.
+    pub fb_distance: f32,
+}
+
+impl Track {
+    /// True if tracked.
+    pub fn ok(&self) -> bool {
+        self.status == TrackStatus::Tracked
+    }
+}
+
+/// The tracker: parameters and the window buffers it reuses across points and calls.
+#[derive(Debug, Clone)]
+pub struct LkTracker {
+    params: LkParams,
+    lane_width: usize,
+    win_i: Vec<f32>,
+    win_dx: Vec<f32>,
+    win_dy: Vec<f32>,
+}
+
+impl LkTracker {
+    /// A tracker with checked parameters.
+    pub fn new(params: LkParams) -> Result<Self> {
+        params.validate()?;
+        let lane_width = params.lane_width();
+        let n = lane_width * params.win_height;
+        Ok(Self { params, lane_width, win_i: vec![0.0; n], win_dx: vec![0.0; n], win_dy: vec![0.0; n] })
+    }
+
+    /// The parameters.
+    pub fn params(&self) -> &LkParams {
+        &self.params
+    }
+
+    /// Builds a pyramid for this tracker's parameters.
+    pub fn pyramid(&self, image: &Plane) -> Result<Pyramid> {
+        Pyramid::new(image, &self.params)
+    }
+
+    fn check(&self, prev: &Pyramid, next: &Pyramid) -> Result<()> {
+        let key = Pyramid::key(&self.params);
+        if prev.params_key != key || next.params_key != key {
+            return Err(VoError::InvalidParameter {
+                name: "pyramid",
+                reason: "built with other window or level parameters than the tracker's".into(),
+            });
+        }
+        let (a, b) = (prev.size(), next.size());
+        if a != b {
+            return Err(VoError::SizeMismatch { a_width: a.0, a_height: a.1, b_width: b.0, b_height: b.1 });
+        }
+        Ok(())
+    }
+
+    /// Tracks `points` from `prev` to `next` (OpenCV's `calcOpticalFlowPyrLK` without flags;
+    /// with `initial`, its `OPTFLOW_USE_INITIAL_FLOW`). One result per point, in order; an
+    /// empty input gives an empty output.
+    pub fn track(
+        &mut self,
+        prev: &Pyramid,
+        next: &Pyramid,
+        points: &[Point2<f32>],
+        initial: Option<&[Point2<f32>]>,
+    ) -> Result<Vec<Track>> {
+        self.check(prev, next)?;
+        if let Some(init) = initial
+            && init.len() != points.len()
+        {
+            return Err(VoError::LengthMismatch { what: "points and initial guesses", a: points.len(), b: init.len() });
+        }
+        let levels = prev.levels.len().min(next.levels.len());
+        Ok(points
+            .iter()
+            .enumerate()
+            .map(|(i, p)| self.track_point(prev, next, levels, *p, initial.map(|g| g[i])))
+            .collect())
+    }
+
+    /// Tracks forward, then each tracked point back from where it landed (no initial guess);
+    /// a point is [`TrackStatus::Tracked`] only if it comes back within `fb_threshold`.
+    pub fn track_checked(&mut self, prev: &Pyramid, next: &Pyramid, points: &[Point2<f32>]) -> Result<Vec<Track>> {
+        let mut forward = self.track(prev, next, points, None)?;
+        let levels = prev.levels.len().min(next.levels.len());
+        let threshold = self.params.fb_threshold;
+        for (t, p) in forward.iter_mut().zip(points) {
+            if !t.ok() {
+                continue;
+            }
+            let back = self.track_point(next, prev, levels, t.point, None);
+            if !back.ok() {
+                t.status = TrackStatus::ForwardBackward;
+                continue;
+            }
+            t.fb_distance = (back.point - p).norm();
+            if t.fb_distance.is_nan() || t.fb_distance > threshold {
+                t.status = TrackStatus::ForwardBackward;
+            }
+        }
+        Ok(forward)
+    }
+
+    fn track_point(
+        &mut self,
+        prev: &Pyramid,
+        next: &Pyramid,
+        levels: usize,
+        point: Point2<f32>,
+        initial: Option<Point2<f32>>,
+    ) -> Track {
+        let lost = |point, status| Track { point, status, error: f32::NAN, fb_distance: f32::NAN };
+        if !(point.x.is_finite() && point.y.is_finite())
+            || initial.is_some_and(|g| !(g.x.is_finite() && g.y.is_finite()))
+        {
+            return lost(point, TrackStatus::NonFinite);
+        }
+        let p = self.params;
+        let (ww, wh) = (p.win_width, p.win_height);
+        let half = Point2::new((ww as f32 - 1.0) * 0.5, (wh as f32 - 1.0) * 0.5).coords;
+        let area = (ww * wh) as f64;
+        let eps2 = p.epsilon * p.epsilon;
+        let top = levels - 1;
+        let mut next_pt = Point2::origin();
+        let mut status = TrackStatus::Tracked;
+        for level in (0..levels).rev() {
+            let scale = 1.0 / (1u32 << level) as f32;
+            let prev_pt = point * scale;
+            next_pt = if level == top {
+                initial.map_or(prev_pt, |g| g * scale)
+            } else {
+                // The previous (coarser) level's result.
+                next_pt * 2.0
+            };
+            let li = &prev.levels[level];
+            let lj = &next.levels[level];
+            // The previous window, sampled once for the level.
+            let start = prev_pt - half;
+            let (ix, iy) = (start.x.floor(), start.y.floor());
+            if ix < -(ww as f32) || ix >= li.width as f32 || iy < -(wh as f32) || iy >= li.height as f32 {
+                if level == 0 {
+                    status = TrackStatus::OutOfImage;
+                }
+                continue;
+            }
+            let (a, b) = (start.x - ix, start.y - iy);
+            let (w00, w01, w10, w11) = ((1.0 - a) * (1.0 - b), a * (1.0 - b), (1.0 - a) * b, a * b);
+            let base = li.index(ix as isize, iy as isize);
+            let (mut a11, mut a12, mut a22) = (0f64, 0f64, 0f64);
+            let lw = self.lane_width;
+            for r in 0..wh {
+                let o = base + r * li.stride;
+                let (i0, i1) = (&li.image[o..o + ww + 1], &li.image[o + li.stride..o + li.stride + ww + 1]);
+                let (x0, x1) = (&li.dx[o..o + ww + 1], &li.dx[o + li.stride..o + li.stride + ww + 1]);
+                let (y0, y1) = (&li.dy[o..o + ww + 1], &li.dy[o + li.stride..o + li.stride + ww + 1]);
+                let wi = &mut self.win_i[r * lw..(r + 1) * lw];
+                let wx = &mut self.win_dx[r * lw..(r + 1) * lw];
+                let wy = &mut self.win_dy[r * lw..(r + 1) * lw];
+                let (mut s11, mut s12, mut s22) = (0f32, 0f32, 0f32);
+                for c in 0..ww {
+                    let bil = |s0: &[f32], s1: &[f32]| w00 * s0[c] + w01 * s0[c + 1] + w10 * s1[c] + w11 * s1[c + 1];
+                    let gx = bil(x0, x1);
+                    let gy = bil(y0, y1);
+                    wi[c] = bil(i0, i1);
+                    wx[c] = gx;
+                    wy[c] = gy;
+                    s11 += gx * gx;
+                    s12 += gx * gy;
+                    s22 += gy * gy;
+                }
+                for c in ww..lw {
+                    wi[c] = 0.0;
+                    wx[c] = 0.0;
+                    wy[c] = 0.0;
+                }
+                a11 += f64::from(s11);
+                a12 += f64::from(s12);
+                a22 += f64::from(s22);
+            }
+            let det = a11 * a22 - a12 * a12;
+            let min_eig = (a22 + a11 - ((a11 - a22) * (a11 - a22) + 4.0 * a12 * a12).sqrt()) / (2.0 * area);
+            if min_eig * CV_MATRIX_SCALE < f64::from(p.min_eig_threshold)
+                || det * CV_MATRIX_SCALE * CV_MATRIX_SCALE < f64::from(f32::EPSILON)
+            {
+                if level == 0 {
+                    status = TrackStatus::LowTexture;
+                }
+                continue;
+            }
+            let inv = 1.0 / det;
+            let mut pos = next_pt - half;
+            let mut prev_delta = nalgebra::Vector2::<f32>::zeros();
+            for j in 0..p.max_iterations {
+                let (jx, jy) = (pos.x.floor(), pos.y.floor());
+                if jx < -(ww as f32) || jx >= lj.width as f32 || jy < -(wh as f32) || jy >= lj.height as f32 {
+                    if level == 0 {
+                        status = TrackStatus::OutOfImage;
+                    }
+                    break;
+                }
+                let (b1, b2) = self.mismatch(lj, jx as isize, jy as isize, pos.x - jx, pos.y - jy);
+                let delta =
+                    nalgebra::Vector2::new(((a12 * b2 - a22 * b1) * inv) as f32, ((a12 * b1 - a11 * b2) * inv) as f32);
+                pos += delta;
+                next_pt = pos + half;
+                if delta.norm_squared() <= eps2 {
+                    break;
+                }
+                if j > 0 && (delta.x + prev_delta.x).abs() < 0.01 && (delta.y + prev_delta.y).abs() < 0.01 {
+                    next_pt -= delta * 0.5;
+                    break;
+                }
+                prev_delta = delta;
+            }
+        }
+        if status != TrackStatus::Tracked {
+            return lost(next_pt, status);
+        }
+        let start = next_pt - half;
+        let lj = &next.levels[0];
+        let (jx, jy) = (start.x.floor(), start.y.floor());
+        if jx < -(ww as f32) || jx >= lj.width as f32 || jy < -(wh as f32) || jy >= lj.height as f32 {
+            return lost(next_pt, TrackStatus::OutOfImage);
+        }
+        let error = self.window_error(lj, jx as isize, jy as isize, start.x - jx, start.y - jy);
+        Track { point: next_pt, status, error, fb_distance: f32::NAN }
+    }
+
+    /// `sum (J - I) grad I` over the window at the sub-pixel position `(jx + a, jy + b)`.
+    fn mismatch(&self, lj: &Level, jx: isize, jy: isize, a: f32, b: f32) -> (f64, f64) {
+        let (w00, w01, w10, w11) = ((1.0 - a) * (1.0 - b), a * (1.0 - b), (1.0 - a) * b, a * b);
+        let lw = self.lane_width;
+        let base = lj.index(jx, jy);
+        let mut acc1 = [0f32; LANES];
+        let mut acc2 = [0f32; LANES];
+        for r in 0..self.params.win_height {
+            let o = base + r * lj.stride;
+            let row0 = &lj.image[o..o + lw + 1];
+            let row1 = &lj.image[o + lj.stride..o + lj.stride + lw + 1];
+            let wi = &self.win_i[r * lw..(r + 1) * lw];
+            let wx = &self.win_dx[r * lw..(r + 1) * lw];
+            let wy = &self.win_dy[r * lw..(r + 1) * lw];
+            for k in 0..lw / LANES {
+                let c = k * LANES;
+                let (Ok(j0), Ok(j1)) = (
+                    <&[f32; LANES + 1]>::try_from(&row0[c..c + LANES + 1]),
+                    <&[f32; LANES + 1]>::try_from(&row1[c..c + LANES + 1]),
+                ) else {
+                    continue;
+                };
+                let (Ok(i), Ok(gx), Ok(gy)) = (
+                    <&[f32; LANES]>::try_from(&wi[c..c + LANES]),
+                    <&[f32; LANES]>::try_from(&wx[c..c + LANES]),
+                    <&[f32; LANES]>::try_from(&wy[c..c + LANES]),
+                ) else {
+                    continue;
+                };
+                for l in 0..LANES {
+                    let d = w00 * j0[l] + w01 * j0[l + 1] + w10 * j1[l] + w11 * j1[l + 1] - i[l];
+                    acc1[l] += d * gx[l];
+                    acc2[l] += d * gy[l];
+                }
+            }
+        }
+        (acc1.iter().map(|&v| f64::from(v)).sum(), acc2.iter().map(|&v| f64::from(v)).sum())
+    }
+
+    /// Mean `|J - I|` over the window (its real width, not the lane padding).
+    fn window_error(&self, lj: &Level, jx: isize, jy: isize, a: f32, b: f32) -> f32 {
+        let (w00, w01, w10, w11) = ((1.0 - a) * (1.0 - b), a * (1.0 - b), (1.0 - a) * b, a * b);
+        let (ww, wh, lw) = (self.params.win_width, self.params.win_height, self.lane_width);
+        let base = lj.index(jx, jy);
+        let mut sum = 0f64;
+        for r in 0..wh {
+            let o = base + r * lj.stride;
+            let row0 = &lj.image[o..o + ww + 1];
+            let row1 = &lj.image[o + lj.stride..o + lj.stride + ww + 1];
+            let wi = &self.win_i[r * lw..r * lw + ww];
+            let s: f32 = (0..ww)
+                .map(|c| (w00 * row0[c] + w01 * row0[c + 1] + w10 * row1[c] + w11 * row1[c + 1] - wi[c]).abs())
+                .sum();
+            sum += f64::from(s);
+        }
+        (sum / (ww * wh) as f64) as f32
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    /// A smooth textured image: sums of sines, evaluated at `(x - dx, y - dy)` so that the
+    /// content moves by `(dx, dy)`.
+    fn texture(w: usize, h: usize, dx: f32, dy: f32) -> Plane {
+        let mut d = Vec::with_capacity(w * h);
+        for y in 0..h {
+            for x in 0..w {
+                let (u, v) = (x as f32 - dx, y as f32 - dy);
+                let s = (u * 0.21).sin() * (v * 0.17).cos()
+                    + 0.6 * (u * 0.05 + v * 0.09).sin()
+                    + 0.4 * ((u - v) * 0.13).cos();
+                d.push(128.0 + 50.0 * s);
+            }
+        }
+        Plane::from_vec(w, h, d).unwrap()
+    }
+
+    fn grid_points(w: usize, h: usize, step: usize, margin: usize) -> Vec<Point2<f32>> {
+        let mut v = Vec::new();
+        for y in (margin..h - margin).step_by(step) {
+            for x in (margin..w - margin).step_by(step) {
+                v.push(Point2::new(x as f32, y as f32));
+            }
+        }
+        v
+    }
+
+    #[test]
+    fn pyramid_levels_follow_opencv_sizes() {
+        let p = Pyramid::new(&texture(584, 388, 0.0, 0.0), &LkParams::default()).unwrap();
+        let sizes: Vec<_> = p.levels.iter().map(|l| (l.width, l.height)).collect();
+        assert_eq!(sizes, vec![(584, 388), (292, 194), (146, 97), (73, 49)]);
+        // The next level must be larger than the window: 60x50 -> 30x25 yes, -> 15x13 no.
+        let p = Pyramid::new(&texture(60, 50, 0.0, 0.0), &LkParams::default()).unwrap();
+        assert_eq!(p.level_count(), 2);
+        // Tiny images still give a level 0.
+        let p = Pyramid::new(&Plane::filled(1, 1, 3.0).unwrap(), &LkParams::default()).unwrap();
+        assert_eq!(p.level_count(), 1);
+    }
+
+    #[test]
+    fn pyr_down_of_a_constant_is_the_constant_and_rounds_when_asked() {
+        let (d, w, h) = pyr_down(&[7.0; 35], 7, 5, false);
+        assert_eq!((w, h), (4, 3));
+        assert!(d.iter().all(|&v| (v - 7.0).abs() < 1e-5));
+        let src: Vec<f32> = (0..64).map(|i| (i % 8) as f32 * 1.3).collect();
+        let (r, _, _) = pyr_down(&src, 8, 8, true);
+        assert!(r.iter().all(|v| v.fract() == 0.0), "{r:?}");
+    }
+
+    #[test]
+    fn scharr_derivatives_of_a_ramp_are_its_slope() {
+        let (w, h) = (12, 9);
+        let ramp: Vec<f32> = (0..w * h).map(|i| 2.0 * (i % w) as f32 + 0.5 * (i / w) as f32).collect();
+        let l = make_level(&ramp, w, h, 4);
+        let i = l.index(5, 4);
+        assert!((l.dx[i] - 2.0).abs() < 1e-5 && (l.dy[i] - 0.5).abs() < 1e-5, "{} {}", l.dx[i], l.dy[i]);
+        // Outside the image the derivatives are zero and the image reflects.
+        assert_eq!(l.dx[l.index(-1, 4)], 0.0);
+        assert_eq!(l.image[l.index(-1, 4)], ramp[4 * w + 1]);
+    }
+
+    #[test]
+    fn recovers_known_subpixel_and_large_shifts() {
+        let (w, h) = (160, 120);
+        let prev = texture(w, h, 0.0, 0.0);
+        let mut tracker = LkTracker::new(LkParams::default()).unwrap();
+        let pp = tracker.pyramid(&prev).unwrap();
+        for (dx, dy) in [(0.3f32, -0.45f32), (2.7, 1.2), (9.5, -7.25)] {
+            let next = texture(w, h, dx, dy);
+            let pn = tracker.pyramid(&next).unwrap();
+            let pts = grid_points(w, h, 12, 24);
+            let tracks = tracker.track_checked(&pp, &pn, &pts).unwrap();
+            let mut errs: Vec<f32> = tracks
+                .iter()
+                .zip(&pts)
+                .filter(|(t, _)| t.ok())
+                .map(|(t, p)| ((t.point.x - p.x - dx).powi(2) + (t.point.y - p.y - dy).powi(2)).sqrt())
+                .collect();
+            assert!(errs.len() * 10 >= pts.len() * 9, "{} of {} tracked for ({dx}, {dy})", errs.len(), pts.len());
+            errs.sort_by(f32::total_cmp);
+            let median = errs[errs.len() / 2];
+            assert!(median < 0.02, "median end-point error {median} for ({dx}, {dy})");
+            assert!(tracks.iter().filter(|t| t.ok()).all(|t| t.error < 2.0 && t.fb_distance < 1.0));
+        }
+    }
+
+    #[test]
+    fn flat_images_lose_points_and_bad_input_is_typed() {
+        let flat = Plane::filled(80, 60, 100.0).unwrap();
+        let mut tracker = LkTracker::new(LkParams::default()).unwrap();
+        let p = tracker.pyramid(&flat).unwrap();
+        let t = tracker.track(&p, &p, &[Point2::new(40.0, 30.0)], None).unwrap();
+        assert_eq!(t[0].status, TrackStatus::LowTexture);
+        // Far outside, NaN, empty.
+        let tex = tracker.pyramid(&texture(80, 60, 0.0, 0.0)).unwrap();
+        let t = tracker
+            .track(&tex, &tex, &[Point2::new(-500.0, 10.0), Point2::new(f32::NAN, 1.0), Point2::new(40.0, 30.0)], None)
+            .unwrap();
+        assert_eq!(t[0].status, TrackStatus::OutOfImage);
+        assert_eq!(t[1].status, TrackStatus::NonFinite);
+        assert_eq!(t[2].status, TrackStatus::Tracked);
+        assert!((t[2].point - Point2::new(40.0, 30.0)).norm() < 1e-3);
+        assert!(tracker.track(&tex, &tex, &[], None).unwrap().is_empty());
+        // Mismatched sizes, initial guesses or parameters.
+        let other = tracker.pyramid(&texture(81, 60, 0.0, 0.0)).unwrap();
+        assert!(matches!(tracker.track(&tex, &other, &[], None), Err(VoError::SizeMismatch { .. })));
+        assert!(tracker.track(&tex, &tex, &[Point2::new(1.0, 1.0)], Some(&[])).is_err());
+        let small = Pyramid::new(&texture(80, 60, 0.0, 0.0), &LkParams { win_width: 9, ..Default::default() }).unwrap();
+        assert!(tracker.track(&small, &tex, &[], None).is_err());
+        assert!(LkTracker::new(LkParams { win_width: 2, ..Default::default() }).is_err());
+        assert!(LkTracker::new(LkParams { fb_threshold: f32::NAN, ..Default::default() }).is_err());
+        let mut nan = texture(10, 10, 0.0, 0.0);
+        nan.data_mut()[3] = f32::INFINITY;
+        assert!(tracker.pyramid(&nan).is_err());
+    }
+
+    #[test]
+    fn forward_backward_check_rejects_an_occluded_point() {
+        // Around the first point the next image is flat (the view occluded by a smooth
+        // surface): the forward track ends somewhere, the backward one cannot start there.
+        let (w, h) = (120, 100);
+        let prev = texture(w, h, 0.0, 0.0);
+        let mut next = texture(w, h, 1.0, 0.5);
+        for y in 20..80 {
+            for x in 30..90 {
+                next.data_mut()[y * w + x] = 90.0;
+            }
+        }
+        let mut tracker = LkTracker::new(LkParams { max_level: 0, ..Default::default() }).unwrap();
+        let (pp, pn) = (tracker.pyramid(&prev).unwrap(), tracker.pyramid(&next).unwrap());
+        let pts = [Point2::new(60.0, 50.0), Point2::new(105.0, 88.0)];
+        let t = tracker.track_checked(&pp, &pn, &pts).unwrap();
+        assert_eq!(t[0].status, TrackStatus::ForwardBackward, "{:?}", t[0]);
+        assert_eq!(t[1].status, TrackStatus::Tracked, "{:?}", t[1]);
+        assert!((t[1].point - Point2::new(106.0, 88.5)).norm() < 0.05, "{:?}", t[1]);
+        // The same data with a threshold below the backward track's distance.
+        let mut strict = LkTracker::new(LkParams { max_level: 0, fb_threshold: 1e-7, ..Default::default() }).unwrap();
+        let t = strict.track_checked(&pp, &pn, &pts[1..]).unwrap();
+        assert!(t[0].status == TrackStatus::ForwardBackward || t[0].fb_distance <= 1e-7, "{:?}", t[0]);
+    }
+}
