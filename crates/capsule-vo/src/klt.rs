@@ -136,6 +136,9 @@ impl Level {
 pub struct Pyramid {
     levels: Vec<Level>,
     params_key: (usize, usize, usize, bool),
+    /// The unpadded levels above 0 and the downsampling's intermediate, kept for reuse.
+    down: Vec<Vec<f32>>,
+    tmp: Vec<f32>,
 }
 
 impl std::fmt::Debug for Pyramid {
@@ -147,7 +150,7 @@ impl std::fmt::Debug for Pyramid {
 }
 
 /// OpenCV's `pyrDown`: `[1 4 6 4 1] / 16` both ways, reflect-101, `((w + 1) / 2, (h + 1) / 2)`.
-fn pyr_down(src: &[f32], w: usize, h: usize, round: bool) -> (Vec<f32>, usize, usize) {
+fn pyr_down(src: &[f32], w: usize, h: usize, round: bool, tmp: &mut Vec<f32>, dst: &mut Vec<f32>) -> (usize, usize) {
     let (w2, h2) = (w.div_ceil(2), h.div_ceil(2));
     // Horizontal pass on every source row, at the destination's columns.
     let cols: Vec<[usize; 5]> = (0..w2)
@@ -156,89 +159,183 @@ fn pyr_down(src: &[f32], w: usize, h: usize, round: bool) -> (Vec<f32>, usize, u
             [reflect101(c - 2, w), reflect101(c - 1, w), reflect101(c, w), reflect101(c + 1, w), reflect101(c + 2, w)]
         })
         .collect();
-    let mut tmp = vec![0f32; w2 * h];
+    // Destination columns whose 5 taps are all inside: x in 1..interior_end.
+    let interior_end = if w >= 3 { (w - 3) / 2 + 1 } else { 0 };
+    tmp.resize(w2 * h, 0.0);
     for y in 0..h {
         let s = &src[y * w..][..w];
-        for (o, c) in tmp[y * w2..][..w2].iter_mut().zip(&cols) {
-            *o = s[c[0]] + 4.0 * s[c[1]] + 6.0 * s[c[2]] + 4.0 * s[c[3]] + s[c[4]];
+        let t = &mut tmp[y * w2..][..w2];
+        for (x, c) in cols.iter().enumerate() {
+            if x == 0 || x >= interior_end {
+                t[x] = s[c[0]] + 4.0 * s[c[1]] + 6.0 * s[c[2]] + 4.0 * s[c[3]] + s[c[4]];
+            }
+        }
+        if interior_end > 1 {
+            for (o, q) in t[1..interior_end].iter_mut().zip(s.windows(5).step_by(2)) {
+                *o = q[0] + 4.0 * (q[1] + q[3]) + 6.0 * q[2] + q[4];
+            }
         }
     }
-    let mut dst = vec![0f32; w2 * h2];
+    dst.resize(w2 * h2, 0.0);
     for y in 0..h2 {
         let r = 2 * y as isize;
         let rows =
             [reflect101(r - 2, h), reflect101(r - 1, h), reflect101(r, h), reflect101(r + 1, h), reflect101(r + 2, h)];
         let t = |k: usize| &tmp[rows[k] * w2..][..w2];
         let (t0, t1, t2, t3, t4) = (t(0), t(1), t(2), t(3), t(4));
-        for (x, o) in dst[y * w2..][..w2].iter_mut().enumerate() {
-            let v = (t0[x] + 4.0 * t1[x] + 6.0 * t2[x] + 4.0 * t3[x] + t4[x]) * (1.0 / 256.0);
-            *o = if round { (v + 0.5).floor() } else { v };
+        let d = &mut dst[y * w2..][..w2];
+        for ((o, (&a, &b)), ((&c, &e), &f)) in d.iter_mut().zip(t0.iter().zip(t1)).zip(t2.iter().zip(t3).zip(t4)) {
+            *o = (a + f + 4.0 * (b + e) + 6.0 * c) * (1.0 / 256.0);
+        }
+        if round {
+            for o in d.iter_mut() {
+                *o = (*o + 0.5).floor();
+            }
         }
     }
-    (dst, w2, h2)
+    (w2, h2)
 }
 
 /// A padded level from an unpadded image: Scharr derivatives (divided by 32: the gradient),
 /// reflect-101 inside the derivative stencil as OpenCV's `calcSharrDeriv`.
+#[cfg(test)]
 fn make_level(src: &[f32], w: usize, h: usize, pad: usize) -> Level {
+    let mut level = Level { width: 0, height: 0, stride: 0, pad: 0, image: Vec::new(), dx: Vec::new(), dy: Vec::new() };
+    make_level_into(src, w, h, pad, &mut level);
+    level
+}
+
+/// [`make_level`] into `level`'s buffers (no allocation when the size is unchanged: the
+/// derivatives' zero border is left as it is).
+fn make_level_into(src: &[f32], w: usize, h: usize, pad: usize, level: &mut Level) {
     let stride = w + 2 * pad;
     let rows = h + 2 * pad;
-    let mut image = vec![0f32; stride * rows];
-    let xs: Vec<usize> = (0..stride).map(|x| reflect101(x as isize - pad as isize, w)).collect();
-    for (yy, row) in image.chunks_exact_mut(stride).enumerate() {
-        let s = &src[reflect101(yy as isize - pad as isize, h) * w..][..w];
-        for (o, &x) in row.iter_mut().zip(&xs) {
+    if (level.width, level.height, level.pad) != (w, h, pad) {
+        *level = Level {
+            width: w,
+            height: h,
+            stride,
+            pad,
+            image: vec![0f32; stride * rows],
+            dx: vec![0f32; stride * rows],
+            dy: vec![0f32; stride * rows],
+        };
+    }
+    let Level { image, dx, dy, .. } = level;
+    // Border columns reflected (the interior is a straight copy), then border rows copied.
+    let left: Vec<usize> = (0..pad).map(|x| reflect101(x as isize - pad as isize, w)).collect();
+    let right: Vec<usize> = (0..pad).map(|x| reflect101((w + x) as isize, w)).collect();
+    for y in 0..h {
+        let s = &src[y * w..][..w];
+        let row = &mut image[(y + pad) * stride..][..stride];
+        row[pad..pad + w].copy_from_slice(s);
+        for (o, &x) in row[..pad].iter_mut().zip(&left) {
+            *o = s[x];
+        }
+        for (o, &x) in row[pad + w..].iter_mut().zip(&right) {
             *o = s[x];
         }
     }
-    let mut dx = vec![0f32; stride * rows];
-    let mut dy = vec![0f32; stride * rows];
-    let xm: Vec<usize> = (0..w).map(|x| reflect101(x as isize - 1, w)).collect();
-    let xp: Vec<usize> = (0..w).map(|x| reflect101(x as isize + 1, w)).collect();
+    for yy in (0..pad).chain(pad + h..rows) {
+        let from = reflect101(yy as isize - pad as isize, h) + pad;
+        image.copy_within(from * stride..(from + 1) * stride, yy * stride);
+    }
     let mut smooth = vec![0f32; w];
     let mut diff = vec![0f32; w];
+    const S: f32 = 1.0 / 32.0;
     for y in 0..h {
         let r0 = &src[reflect101(y as isize - 1, h) * w..][..w];
         let r1 = &src[y * w..][..w];
         let r2 = &src[reflect101(y as isize + 1, h) * w..][..w];
-        for x in 0..w {
-            smooth[x] = 3.0 * (r0[x] + r2[x]) + 10.0 * r1[x];
-            diff[x] = r2[x] - r0[x];
+        for (((o, &a), &b), &c) in smooth.iter_mut().zip(r0).zip(r1).zip(r2) {
+            *o = 3.0 * (a + c) + 10.0 * b;
+        }
+        for ((o, &a), &c) in diff.iter_mut().zip(r0).zip(r2) {
+            *o = c - a;
         }
         let o = (y + pad) * stride + pad;
         let (drow, erow) = (&mut dx[o..][..w], &mut dy[o..][..w]);
-        for x in 0..w {
-            let (a, b) = (xm[x], xp[x]);
-            drow[x] = (smooth[b] - smooth[a]) * (1.0 / 32.0);
-            erow[x] = (3.0 * (diff[a] + diff[b]) + 10.0 * diff[x]) * (1.0 / 32.0);
+        if w >= 3 {
+            for (((d, &a), &b), ((e, &p), (&q, &r))) in drow[1..w - 1]
+                .iter_mut()
+                .zip(&smooth[..w - 2])
+                .zip(&smooth[2..])
+                .zip(erow[1..w - 1].iter_mut().zip(&diff[..w - 2]).zip(diff[1..w - 1].iter().zip(&diff[2..])))
+            {
+                *d = (b - a) * S;
+                *e = (3.0 * (p + r) + 10.0 * q) * S;
+            }
+        }
+        for x in [0, w - 1] {
+            let (a, b) = (reflect101(x as isize - 1, w), reflect101(x as isize + 1, w));
+            drow[x] = (smooth[b] - smooth[a]) * S;
+            erow[x] = (3.0 * (diff[a] + diff[b]) + 10.0 * diff[x]) * S;
         }
     }
-    Level { width: w, height: h, stride, pad, image, dx, dy }
+}
+
+/// `out[c] = w00 r0[c] + w01 r0[c + 1] + w10 r1[c] + w11 r1[c + 1]` (rows of `out.len() + 1`).
+#[inline]
+fn bilinear_row(r0: &[f32], r1: &[f32], w: [f32; 4], out: &mut [f32]) {
+    let n = out.len();
+    let (a, b, c, d) = (&r0[..n], &r0[1..=n], &r1[..n], &r1[1..=n]);
+    for ((o, (&p, &q)), (&r, &t)) in out.iter_mut().zip(a.iter().zip(b)).zip(c.iter().zip(d)) {
+        *o = w[0] * p + w[1] * q + w[2] * r + w[3] * t;
+    }
+}
+
+fn weights(a: f32, b: f32) -> [f32; 4] {
+    [(1.0 - a) * (1.0 - b), a * (1.0 - b), (1.0 - a) * b, a * b]
 }
 
 impl Pyramid {
     /// Builds the pyramid of `image` for trackers with `params` (window size, levels).
     pub fn new(image: &Plane, params: &LkParams) -> Result<Self> {
+        let mut p = Self { levels: Vec::new(), params_key: Self::key(params), down: Vec::new(), tmp: Vec::new() };
+        p.rebuild(image, params)?;
+        Ok(p)
+    }
+
+    /// Rebuilds the pyramid for another image in place, reusing the buffers (no allocation
+    /// when the image size and the parameters are unchanged): a sequence can recycle the
+    /// pyramid of the frame it no longer needs.
+    pub fn rebuild(&mut self, image: &Plane, params: &LkParams) -> Result<()> {
         params.validate()?;
         if image.data().iter().any(|v| !v.is_finite()) {
             return Err(VoError::NonFinite("image"));
         }
+        self.params_key = Self::key(params);
         let pad = params.pad();
         let (mut w, mut h) = (image.width(), image.height());
-        let mut levels = vec![make_level(image.data(), w, h, pad)];
-        let mut current: Vec<f32> = image.data().to_vec();
+        let mut count = 1;
         for _ in 0..params.max_level {
-            let (nw, nh) = (w.div_ceil(2), h.div_ceil(2));
+            (w, h) = (w.div_ceil(2), h.div_ceil(2));
             // OpenCV stops when the next level would not exceed the window.
-            if nw <= params.win_width || nh <= params.win_height {
+            if w <= params.win_width || h <= params.win_height {
                 break;
             }
-            let (next, nw, nh) = pyr_down(&current, w, h, params.round_levels);
-            levels.push(make_level(&next, nw, nh, pad));
-            current = next;
+            count += 1;
+        }
+        self.levels.resize_with(count, || Level {
+            width: 0,
+            height: 0,
+            stride: 0,
+            pad: 0,
+            image: Vec::new(),
+            dx: Vec::new(),
+            dy: Vec::new(),
+        });
+        self.down.resize_with(count - 1, Vec::new);
+        let (mut w, mut h) = (image.width(), image.height());
+        make_level_into(image.data(), w, h, pad, &mut self.levels[0]);
+        for k in 1..count {
+            let (done, rest) = self.down.split_at_mut(k - 1);
+            let src: &[f32] = if k == 1 { image.data() } else { &done[k - 2] };
+            let (nw, nh) = pyr_down(src, w, h, params.round_levels, &mut self.tmp, &mut rest[0]);
+            make_level_into(&rest[0], nw, nh, pad, &mut self.levels[k]);
             (w, h) = (nw, nh);
         }
-        Ok(Self { levels, params_key: Self::key(params) })
+        Ok(())
     }
 
     fn key(p: &LkParams) -> (usize, usize, usize, bool) {
@@ -301,6 +398,7 @@ pub struct LkTracker {
     win_i: Vec<f32>,
     win_dx: Vec<f32>,
     win_dy: Vec<f32>,
+    win_j: Vec<f32>,
 }
 
 impl LkTracker {
@@ -309,7 +407,14 @@ impl LkTracker {
         params.validate()?;
         let lane_width = params.lane_width();
         let n = lane_width * params.win_height;
-        Ok(Self { params, lane_width, win_i: vec![0.0; n], win_dx: vec![0.0; n], win_dy: vec![0.0; n] })
+        Ok(Self {
+            params,
+            lane_width,
+            win_i: vec![0.0; n],
+            win_dx: vec![0.0; n],
+            win_dy: vec![0.0; n],
+            win_j: vec![0.0; n],
+        })
     }
 
     /// The parameters.
@@ -354,11 +459,28 @@ impl LkTracker {
             return Err(VoError::LengthMismatch { what: "points and initial guesses", a: points.len(), b: init.len() });
         }
         let levels = prev.levels.len().min(next.levels.len());
-        Ok(points
-            .iter()
-            .enumerate()
-            .map(|(i, p)| self.track_point(prev, next, levels, *p, initial.map(|g| g[i])))
-            .collect())
+        // Points are tracked in raster order of 8-row bands (results go back to the caller's
+        // order): consecutive windows then share cache lines, which matters more than the
+        // arithmetic once the level-0 buffers exceed the cache (detectors return points by
+        // strength, scattered over the image).
+        let mut order: Vec<usize> = (0..points.len()).collect();
+        let key = |p: &Point2<f32>| {
+            if p.x.is_finite() && p.y.is_finite() { ((p.y / 8.0).floor() as i64, p.x as i64) } else { (i64::MAX, 0) }
+        };
+        order.sort_by_key(|&i| key(&points[i]));
+        let mut out = vec![
+            Track {
+                point: Point2::origin(),
+                status: TrackStatus::NonFinite,
+                error: f32::NAN,
+                fb_distance: f32::NAN
+            };
+            points.len()
+        ];
+        for i in order {
+            out[i] = self.track_point(prev, next, levels, points[i], initial.map(|g| g[i]));
+        }
+        Ok(out)
     }
 
     /// Tracks forward, then each tracked point back from where it landed (no initial guess);
@@ -367,10 +489,10 @@ impl LkTracker {
         let mut forward = self.track(prev, next, points, None)?;
         let levels = prev.levels.len().min(next.levels.len());
         let threshold = self.params.fb_threshold;
-        for (t, p) in forward.iter_mut().zip(points) {
-            if !t.ok() {
-                continue;
-            }
+        let mut order: Vec<usize> = (0..points.len()).filter(|&i| forward[i].ok()).collect();
+        order.sort_by_key(|&i| ((forward[i].point.y / 8.0).floor() as i64, forward[i].point.x as i64));
+        for i in order {
+            let (t, p) = (&mut forward[i], &points[i]);
             let back = self.track_point(next, prev, levels, t.point, None);
             if !back.ok() {
                 t.status = TrackStatus::ForwardBackward;
@@ -426,40 +548,33 @@ impl LkTracker {
                 }
                 continue;
             }
-            let (a, b) = (start.x - ix, start.y - iy);
-            let (w00, w01, w10, w11) = ((1.0 - a) * (1.0 - b), a * (1.0 - b), (1.0 - a) * b, a * b);
+            let wts = weights(start.x - ix, start.y - iy);
             let base = li.index(ix as isize, iy as isize);
-            let (mut a11, mut a12, mut a22) = (0f64, 0f64, 0f64);
             let lw = self.lane_width;
             for r in 0..wh {
                 let o = base + r * li.stride;
-                let (i0, i1) = (&li.image[o..o + ww + 1], &li.image[o + li.stride..o + li.stride + ww + 1]);
-                let (x0, x1) = (&li.dx[o..o + ww + 1], &li.dx[o + li.stride..o + li.stride + ww + 1]);
-                let (y0, y1) = (&li.dy[o..o + ww + 1], &li.dy[o + li.stride..o + li.stride + ww + 1]);
-                let wi = &mut self.win_i[r * lw..(r + 1) * lw];
-                let wx = &mut self.win_dx[r * lw..(r + 1) * lw];
-                let wy = &mut self.win_dy[r * lw..(r + 1) * lw];
-                let (mut s11, mut s12, mut s22) = (0f32, 0f32, 0f32);
-                for c in 0..ww {
-                    let bil = |s0: &[f32], s1: &[f32]| w00 * s0[c] + w01 * s0[c + 1] + w10 * s1[c] + w11 * s1[c + 1];
-                    let gx = bil(x0, x1);
-                    let gy = bil(y0, y1);
-                    wi[c] = bil(i0, i1);
-                    wx[c] = gx;
-                    wy[c] = gy;
-                    s11 += gx * gx;
-                    s12 += gx * gy;
-                    s22 += gy * gy;
+                let o1 = o + li.stride;
+                let out = r * lw..(r + 1) * lw;
+                bilinear_row(&li.image[o..=o + lw], &li.image[o1..=o1 + lw], wts, &mut self.win_i[out.clone()]);
+                bilinear_row(&li.dx[o..=o + lw], &li.dx[o1..=o1 + lw], wts, &mut self.win_dx[out.clone()]);
+                bilinear_row(&li.dy[o..=o + lw], &li.dy[o1..=o1 + lw], wts, &mut self.win_dy[out]);
+                // The lane padding contributes nothing.
+                for c in r * lw + ww..(r + 1) * lw {
+                    self.win_i[c] = 0.0;
+                    self.win_dx[c] = 0.0;
+                    self.win_dy[c] = 0.0;
                 }
-                for c in ww..lw {
-                    wi[c] = 0.0;
-                    wx[c] = 0.0;
-                    wy[c] = 0.0;
-                }
-                a11 += f64::from(s11);
-                a12 += f64::from(s12);
-                a22 += f64::from(s22);
             }
+            let (mut s11, mut s12, mut s22) = ([0f32; LANES], [0f32; LANES], [0f32; LANES]);
+            for (gx, gy) in self.win_dx.chunks_exact(LANES).zip(self.win_dy.chunks_exact(LANES)) {
+                for l in 0..LANES {
+                    s11[l] += gx[l] * gx[l];
+                    s12[l] += gx[l] * gy[l];
+                    s22[l] += gy[l] * gy[l];
+                }
+            }
+            let sum = |v: [f32; LANES]| v.iter().map(|&x| f64::from(x)).sum::<f64>();
+            let (a11, a12, a22) = (sum(s11), sum(s12), sum(s22));
             let det = a11 * a22 - a12 * a12;
             let min_eig = (a22 + a11 - ((a11 - a22) * (a11 - a22) + 4.0 * a12 * a12).sqrt()) / (2.0 * area);
             if min_eig * CV_MATRIX_SCALE < f64::from(p.min_eig_threshold)
@@ -510,39 +625,28 @@ impl LkTracker {
     }
 
     /// `sum (J - I) grad I` over the window at the sub-pixel position `(jx + a, jy + b)`.
-    fn mismatch(&self, lj: &Level, jx: isize, jy: isize, a: f32, b: f32) -> (f64, f64) {
-        let (w00, w01, w10, w11) = ((1.0 - a) * (1.0 - b), a * (1.0 - b), (1.0 - a) * b, a * b);
+    fn mismatch(&mut self, lj: &Level, jx: isize, jy: isize, a: f32, b: f32) -> (f64, f64) {
+        let wts = weights(a, b);
         let lw = self.lane_width;
         let base = lj.index(jx, jy);
-        let mut acc1 = [0f32; LANES];
-        let mut acc2 = [0f32; LANES];
         for r in 0..self.params.win_height {
             let o = base + r * lj.stride;
-            let row0 = &lj.image[o..o + lw + 1];
-            let row1 = &lj.image[o + lj.stride..o + lj.stride + lw + 1];
-            let wi = &self.win_i[r * lw..(r + 1) * lw];
-            let wx = &self.win_dx[r * lw..(r + 1) * lw];
-            let wy = &self.win_dy[r * lw..(r + 1) * lw];
-            for k in 0..lw / LANES {
-                let c = k * LANES;
-                let (Ok(j0), Ok(j1)) = (
-                    <&[f32; LANES + 1]>::try_from(&row0[c..c + LANES + 1]),
-                    <&[f32; LANES + 1]>::try_from(&row1[c..c + LANES + 1]),
-                ) else {
-                    continue;
-                };
-                let (Ok(i), Ok(gx), Ok(gy)) = (
-                    <&[f32; LANES]>::try_from(&wi[c..c + LANES]),
-                    <&[f32; LANES]>::try_from(&wx[c..c + LANES]),
-                    <&[f32; LANES]>::try_from(&wy[c..c + LANES]),
-                ) else {
-                    continue;
-                };
-                for l in 0..LANES {
-                    let d = w00 * j0[l] + w01 * j0[l + 1] + w10 * j1[l] + w11 * j1[l + 1] - i[l];
-                    acc1[l] += d * gx[l];
-                    acc2[l] += d * gy[l];
-                }
+            let o1 = o + lj.stride;
+            bilinear_row(&lj.image[o..=o + lw], &lj.image[o1..=o1 + lw], wts, &mut self.win_j[r * lw..(r + 1) * lw]);
+        }
+        let mut acc1 = [0f32; LANES];
+        let mut acc2 = [0f32; LANES];
+        for (((j, i), gx), gy) in self
+            .win_j
+            .chunks_exact(LANES)
+            .zip(self.win_i.chunks_exact(LANES))
+            .zip(self.win_dx.chunks_exact(LANES))
+            .zip(self.win_dy.chunks_exact(LANES))
+        {
+            for l in 0..LANES {
+                let d = j[l] - i[l];
+                acc1[l] += d * gx[l];
+                acc2[l] += d * gy[l];
             }
         }
         (acc1.iter().map(|&v| f64::from(v)).sum(), acc2.iter().map(|&v| f64::from(v)).sum())
@@ -550,7 +654,7 @@ impl LkTracker {
 
     /// Mean `|J - I|` over the window (its real width, not the lane padding).
     fn window_error(&self, lj: &Level, jx: isize, jy: isize, a: f32, b: f32) -> f32 {
-        let (w00, w01, w10, w11) = ((1.0 - a) * (1.0 - b), a * (1.0 - b), (1.0 - a) * b, a * b);
+        let [w00, w01, w10, w11] = weights(a, b);
         let (ww, wh, lw) = (self.params.win_width, self.params.win_height, self.lane_width);
         let base = lj.index(jx, jy);
         let mut sum = 0f64;
@@ -607,6 +711,18 @@ mod tests {
         // The next level must be larger than the window: 60x50 -> 30x25 yes, -> 15x13 no.
         let p = Pyramid::new(&texture(60, 50, 0.0, 0.0), &LkParams::default()).unwrap();
         assert_eq!(p.level_count(), 2);
+        // Rebuilding in place gives what a fresh build gives, also across sizes.
+        let params = LkParams::default();
+        let mut q = Pyramid::new(&texture(200, 150, 3.0, 1.0), &params).unwrap();
+        for (w, h) in [(584, 388), (200, 150)] {
+            let img = texture(w, h, 0.5, 0.25);
+            q.rebuild(&img, &params).unwrap();
+            let fresh = Pyramid::new(&img, &params).unwrap();
+            assert_eq!(q.level_count(), fresh.level_count());
+            for (a, b) in q.levels.iter().zip(&fresh.levels) {
+                assert!(a.image == b.image && a.dx == b.dx && a.dy == b.dy);
+            }
+        }
         // Tiny images still give a level 0.
         let p = Pyramid::new(&Plane::filled(1, 1, 3.0).unwrap(), &LkParams::default()).unwrap();
         assert_eq!(p.level_count(), 1);
@@ -614,11 +730,12 @@ mod tests {
 
     #[test]
     fn pyr_down_of_a_constant_is_the_constant_and_rounds_when_asked() {
-        let (d, w, h) = pyr_down(&[7.0; 35], 7, 5, false);
+        let (mut tmp, mut d, mut r) = (Vec::new(), Vec::new(), Vec::new());
+        let (w, h) = pyr_down(&[7.0; 35], 7, 5, false, &mut tmp, &mut d);
         assert_eq!((w, h), (4, 3));
         assert!(d.iter().all(|&v| (v - 7.0).abs() < 1e-5));
         let src: Vec<f32> = (0..64).map(|i| (i % 8) as f32 * 1.3).collect();
-        let (r, _, _) = pyr_down(&src, 8, 8, true);
+        pyr_down(&src, 8, 8, true, &mut tmp, &mut r);
         assert!(r.iter().all(|v| v.fract() == 0.0), "{r:?}");
     }
 
