@@ -20,7 +20,10 @@ mod rng;
 pub mod vo;
 
 pub use corners::{CornerParams, good_features_to_track, good_features_to_track_excluding, min_eigen_map};
-
+pub use epipolar::{
+    Intrinsics, RansacParams, RecoveredPose, RelativePose, essential_eight_point, estimate_relative_pose,
+    ransac_essential, recover_pose, sampson_distance_sq,
+};
 pub use error::{Result, VoError};
 pub use klt::{LkParams, LkTracker, Pyramid, Track, TrackStatus};
 pub use rng::XorShift64;
