@@ -69,6 +69,10 @@ pub struct RansacParams {
     /// sample of noisy points is too unsteady; on the synthetic test scenes with 0.5 px noise
     /// and 30 % outliers, 8 left 2 of 30 scenes about 22 degrees off, 12 none above 1.3).
     pub sample_size: usize,
+    /// Triangulated points count as in front only closer than this many baselines
+    /// (OpenCV's `recoverPose` distance threshold, default 50). Slow motion in front of a
+    /// near wall puts most points beyond 50 baselines: the VO raises it.
+    pub max_depth_baselines: f64,
     /// Refit the best model on all its inliers (least-squares 8-point, kept if it has at
     /// least as many inliers), then refine the pose by Levenberg-Marquardt on the inliers'
     /// Sampson error (kept if it keeps at least as many inliers in front; default true).
@@ -77,7 +81,15 @@ pub struct RansacParams {
 
 impl Default for RansacParams {
     fn default() -> Self {
-        Self { threshold_px: 1.0, confidence: 0.999, max_iterations: 2000, seed: 1, sample_size: 12, refine: true }
+        Self {
+            threshold_px: 1.0,
+            confidence: 0.999,
+            max_iterations: 2000,
+            seed: 1,
+            sample_size: 12,
+            max_depth_baselines: 50.0,
+            refine: true,
+        }
     }
 }
 
@@ -100,6 +112,12 @@ impl RansacParams {
             return Err(VoError::InvalidParameter {
                 name: "sample_size",
                 reason: format!("{} is not in 8..=64", self.sample_size),
+            });
+        }
+        if self.max_depth_baselines.is_nan() || self.max_depth_baselines <= 0.0 {
+            return Err(VoError::InvalidParameter {
+                name: "max_depth_baselines",
+                reason: format!("{} is not > 0", self.max_depth_baselines),
             });
         }
         if self.max_iterations == 0 {
@@ -410,13 +428,14 @@ pub type RecoveredPose = (Rotation3<f64>, Unit<Vector3<f64>>, Vec<bool>);
 
 /// The pose in `E`: of the four decompositions `(U W V^T | U W^T V^T, +-u3)` the one with the
 /// most of the `mask`ed correspondences in front of both cameras, closer than
-/// `50 |t|` (OpenCV's `recoverPose` distance threshold). Returns the rotation, the unit
+/// `max_depth |t|` (OpenCV's `recoverPose` uses 50). Returns the rotation, the unit
 /// translation, and the mask of the masked correspondences in front.
 pub fn recover_pose(
     e: &Matrix3<f64>,
     x1: &[Vector2<f64>],
     x2: &[Vector2<f64>],
     mask: &[bool],
+    max_depth: f64,
 ) -> Result<RecoveredPose> {
     if x1.len() != x2.len() || x1.len() != mask.len() {
         return Err(VoError::LengthMismatch { what: "recover_pose inputs", a: x1.len(), b: x2.len().min(mask.len()) });
@@ -436,11 +455,11 @@ pub fn recover_pose(
     let r2 = u * w.transpose() * vt;
     let t: Vector3<f64> = u.column(2).into();
     let candidates = [(r1, t), (r1, -t), (r2, t), (r2, -t)];
-    const DISTANCE: f64 = 50.0;
+    let distance = max_depth;
     let good = |r: &Matrix3<f64>, t: &Vector3<f64>, i: usize| {
         mask[i]
             && depths(r, t, &x1[i], &x2[i])
-                .is_some_and(|(z1, z2)| z1 > 0.0 && z2 > 0.0 && z1 < DISTANCE && z2 < DISTANCE)
+                .is_some_and(|(z1, z2)| z1 > 0.0 && z2 > 0.0 && z1 < distance && z2 < distance)
     };
     let counts: Vec<usize> = candidates.iter().map(|(r, t)| (0..x1.len()).filter(|&i| good(r, t, i)).count()).collect();
     let (k, _) = counts.iter().enumerate().fold((0, 0), |b, (i, &c)| if c > b.1 { (i, c) } else { b });
@@ -591,7 +610,8 @@ pub fn estimate_relative_pose(
     let focal = 0.5 * (intrinsics.fx + intrinsics.fy);
     let threshold = params.threshold_px / focal;
     let (mut essential, mut mask, iterations) = ransac_essential(&x1, &x2, threshold, params)?;
-    let (mut rotation, mut translation, mut inliers) = recover_pose(&essential, &x1, &x2, &mask)?;
+    let (mut rotation, mut translation, mut inliers) =
+        recover_pose(&essential, &x1, &x2, &mask, params.max_depth_baselines)?;
     if params.refine {
         // Geometric refinement on the inliers in front, repeated while the set changes.
         // Accepted while the MSAC score over all correspondences improves.
@@ -620,7 +640,7 @@ pub fn estimate_relative_pose(
             if cost >= current {
                 break;
             }
-            let Ok((rr, tt, ii)) = recover_pose(&e, &x1, &x2, &m) else { break };
+            let Ok((rr, tt, ii)) = recover_pose(&e, &x1, &x2, &m, params.max_depth_baselines) else { break };
             let front = |v: &[bool]| v.iter().filter(|&&b| b).count();
             if front(&ii) * 20 < front(&inliers) * 19 {
                 // The refinement moved to a pose that puts points behind the cameras.
@@ -700,7 +720,7 @@ mod tests {
             // f32 pixels: residuals at the 1e-6 level.
             assert!(sampson_distance_sq(&e, p, q).sqrt() < 1e-5);
         }
-        let (rr, tt, mask) = recover_pose(&e, &x1, &x2, &vec![true; x1.len()]).unwrap();
+        let (rr, tt, mask) = recover_pose(&e, &x1, &x2, &vec![true; x1.len()], 50.0).unwrap();
         assert!(mask.iter().all(|&m| m));
         assert!((rr.inverse() * r).angle() < 1e-4);
         assert!(tt.angle(&Unit::new_normalize(t)) < 1e-3);

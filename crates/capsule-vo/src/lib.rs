@@ -27,4 +27,4 @@ pub use epipolar::{
 pub use error::{Result, VoError};
 pub use klt::{LkParams, LkTracker, Pyramid, Track, TrackStatus};
 pub use rng::XorShift64;
-pub use vo::{GeometricVo, StepOutcome, VoConfig, VoKeyframe, VoStep, VoTrajectory, rotation_error_deg};
+pub use vo::{GeometricVo, StepOutcome, Undistort, VoConfig, VoKeyframe, VoStep, VoTrajectory, rotation_error_deg};

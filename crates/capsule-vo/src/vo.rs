@@ -31,7 +31,9 @@ pub struct VoConfig {
     pub corners: CornerParams,
     /// The tracker (OpenCV's defaults, forward-backward threshold 1 px).
     pub lk: LkParams,
-    /// RANSAC on the essential matrix (defaults, threshold 1 px).
+    /// RANSAC on the essential matrix (defaults, threshold 1 px, but points up to 10^4
+    /// baselines away count as in front: keyframes a millimetre apart see a wall centimetres
+    /// away).
     pub ransac: RansacParams,
     /// Re-detect corners at a keyframe when fewer tracks than this survive; a keyframe is
     /// forced when fewer remain (default 100).
@@ -48,7 +50,7 @@ impl Default for VoConfig {
         Self {
             corners: CornerParams { max_corners: 400, quality_level: 0.01, min_distance: 8.0, block_size: 3 },
             lk: LkParams::default(),
-            ransac: RansacParams::default(),
+            ransac: RansacParams { max_depth_baselines: 1e4, ..RansacParams::default() },
             min_tracks: 100,
             keyframe_parallax_px: 12.0,
             min_inliers: 15,
@@ -145,7 +147,11 @@ pub struct GeometricVo {
     previous: Option<Pyramid>,
     spare: Option<Pyramid>,
     last_time_s: Option<f64>,
+    undistort: Option<Undistort>,
 }
+
+/// Maps a tracked (distorted) pixel to its undistorted pixel under the VO's intrinsics.
+pub type Undistort = Box<dyn Fn(Point2<f32>) -> Point2<f32> + Send + Sync>;
 
 impl std::fmt::Debug for GeometricVo {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -178,7 +184,15 @@ impl GeometricVo {
             previous: None,
             spare: None,
             last_time_s: None,
+            undistort: None,
         })
+    }
+
+    /// Tracks are undistorted by `f` before the pose is estimated (tracking itself runs on the
+    /// raw frames).
+    pub fn with_undistortion(mut self, f: Undistort) -> Self {
+        self.undistort = Some(f);
+        self
     }
 
     /// The configuration.
@@ -239,7 +253,16 @@ impl GeometricVo {
         let estimate = if tracked < self.config.min_inliers {
             Err(VoError::TooFewPoints { what: "tracks", got: tracked, need: self.config.min_inliers })
         } else {
-            estimate_relative_pose(&self.intrinsics, &state.at_keyframe, &state.current, &self.config.ransac)
+            match &self.undistort {
+                Some(f) => {
+                    let a: Vec<Point2<f32>> = state.at_keyframe.iter().map(|p| f(*p)).collect();
+                    let b: Vec<Point2<f32>> = state.current.iter().map(|p| f(*p)).collect();
+                    estimate_relative_pose(&self.intrinsics, &a, &b, &self.config.ransac)
+                }
+                None => {
+                    estimate_relative_pose(&self.intrinsics, &state.at_keyframe, &state.current, &self.config.ransac)
+                }
+            }
         };
         let pose = match estimate {
             Ok(p) if p.cheirality_inliers >= self.config.min_inliers => p,

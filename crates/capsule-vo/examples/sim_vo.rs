@@ -1,0 +1,142 @@
+//! The geometric VO on one capsule-sim session, rendered in process (no MCAP), scaled by the
+//! ground truth's travelled distance between keyframes, against the ground truth.
+//!
+//! ```text
+//! cargo run --release -p capsule-vo --example sim_vo -j 1 -- [STOMACH CAMERA TRAJECTORY SECONDS [SEED]]
+//! ```
+//!
+//! Defaults: stomach 4, camera 1, trajectory 4, 10 s, seed 1 (the session `capsule simulate
+//! --stomach 4 --camera 1 --trajectory 4 --seconds 10` renders). Frames are the renderer's
+//! RGB before JPEG, converted to grey; tracks are undistorted with the camera's model before
+//! the pose is estimated. Printed: keyframes, losses, per-step errors, ATE (RMSE of keyframe
+//! positions, no alignment: the trajectory starts, and restarts after a loss, at the true
+//! pose) and the end drift. The travelled distance is the reference's by construction (each
+//! step's norm is the truth's), so its error is 0 and not reported.
+
+use std::time::Instant;
+
+use capsule_sim::{CameraSpec, Session, SessionSpec};
+use capsule_vision::{RawFormat, from_raw};
+use capsule_vo::{GeometricVo, Intrinsics, StepOutcome, VoConfig, VoTrajectory, rotation_error_deg};
+use nalgebra::{Point2, Unit, Vector2};
+
+fn main() {
+    if let Err(e) = run() {
+        eprintln!("sim_vo: {e}");
+        std::process::exit(1);
+    }
+}
+
+fn run() -> Result<(), Box<dyn std::error::Error>> {
+    let a: Vec<String> = std::env::args().skip(1).collect();
+    let num = |i: usize, d: f64| a.get(i).map_or(Ok(d), |s| s.parse::<f64>());
+    let spec = SessionSpec {
+        stomach: num(0, 4.0)? as u32,
+        camera: num(1, 1.0)? as u32,
+        trajectory: num(2, 4.0)? as u32,
+        seconds: num(3, 10.0)?,
+        seed: num(4, 1.0)? as u64,
+        frame_rate_hz: None,
+        hall_rate_hz: 100.0,
+    };
+    let session = Session::new(spec.clone())?;
+    let cam: CameraSpec = session.camera().clone();
+    let k = Intrinsics { fx: cam.fx, fy: cam.fy, cx: cam.cx, cy: cam.cy };
+    let undistort_cam = cam.clone();
+    let mut vo = GeometricVo::new(k, VoConfig::default())?.with_undistortion(Box::new(move |p: Point2<f32>| {
+        let d = Vector2::new((f64::from(p.x) - k.cx) / k.fx, (f64::from(p.y) - k.cy) / k.fy);
+        let u = undistort_cam.undistort(d);
+        Point2::new((u.x * k.fx + k.cx) as f32, (u.y * k.fy + k.cy) as f32)
+    }));
+    let n = session.frame_count();
+    let (w, h) = (cam.width as usize, cam.height as usize);
+    let truth = |i: u64| session.camera_pose_at(session.frame_time_ns(i));
+    let time_of = |i: u64| session.frame_time_ns(i) as f64 * 1e-9;
+    let index_of = |t: f64| ((t * session.frame_rate_hz()).round() as u64).min(n.saturating_sub(1));
+    let mut traj = VoTrajectory::new();
+    let (mut keyframes, mut lost, mut frames_ms) = (0usize, 0usize, Vec::new());
+    let (mut rot_errs, mut dir_errs, mut inliers) = (Vec::new(), Vec::new(), Vec::new());
+    let mut render_ms = 0.0;
+    for i in 0..n {
+        let t0 = Instant::now();
+        let rgb = session.frame_rgb(i);
+        let grey = from_raw(&rgb, w, h, RawFormat::Rgb8)?;
+        render_ms += t0.elapsed().as_secs_f64() * 1e3;
+        let t1 = Instant::now();
+        let outcome = vo.push_frame(time_of(i), &grey)?;
+        frames_ms.push(t1.elapsed().as_secs_f64() * 1e3);
+        match outcome {
+            StepOutcome::Started { corners } => {
+                println!("frame {i}: start, {corners} corners");
+                traj.restart(time_of(i), truth(i))?;
+            }
+            StepOutcome::Lost { reason, corners } => {
+                println!("frame {i}: lost ({reason}), restart with {corners} corners");
+                lost += 1;
+                traj.restart(time_of(i), truth(i))?;
+            }
+            StepOutcome::Keyframe(step) => {
+                let from = truth(index_of(step.from_time_s));
+                let inc = from.inverse() * truth(i);
+                let norm = inc.translation.vector.norm();
+                traj.push(&step, norm)?;
+                keyframes += 1;
+                let rot = rotation_error_deg(&step.rotation, &inc.rotation);
+                let dir = if norm > 1e-9 {
+                    step.direction.angle(&Unit::new_normalize(inc.translation.vector)).to_degrees()
+                } else {
+                    f64::NAN
+                };
+                rot_errs.push(rot);
+                if dir.is_finite() {
+                    dir_errs.push(dir);
+                }
+                inliers.push(step.inliers as f64);
+                println!(
+                    "frame {i}: keyframe, {} tracks, {} inliers, parallax {:.1} px, step {:.2} mm, rotation error {rot:.3} deg, direction error {dir:.2} deg",
+                    step.tracked,
+                    step.inliers,
+                    step.parallax_px,
+                    norm * 1e3
+                );
+            }
+            StepOutcome::Tracking { .. } => {}
+        }
+    }
+    let kfs = traj.keyframes();
+    let sq: Vec<f64> = kfs
+        .iter()
+        .map(|kf| (kf.pose.translation.vector - truth(index_of(kf.time_s)).translation.vector).norm_squared())
+        .collect();
+    let ate = (sq.iter().sum::<f64>() / sq.len().max(1) as f64).sqrt();
+    let path: f64 = (1..n).map(|i| (truth(i).translation.vector - truth(i - 1).translation.vector).norm()).sum();
+    let last = kfs.last().ok_or("no keyframe")?;
+    let end = (last.pose.translation.vector - truth(index_of(last.time_s)).translation.vector).norm();
+    let stats = |v: &[f64]| {
+        let m = v.iter().sum::<f64>() / v.len().max(1) as f64;
+        let s = (v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / v.len().max(1) as f64).sqrt();
+        (m, s)
+    };
+    let (rm, rs) = stats(&rot_errs);
+    let (dm, ds) = stats(&dir_errs);
+    let (im, _) = stats(&inliers);
+    frames_ms.sort_by(f64::total_cmp);
+    println!(
+        "session stomach {} camera {} trajectory {} {} s seed {}: {n} frames {w}x{h}, {keyframes} keyframes, {lost} losses, mean inliers {im:.0}",
+        spec.stomach, spec.camera, spec.trajectory, spec.seconds, spec.seed
+    );
+    println!(
+        "per step: rotation error {rm:.3} +- {rs:.3} deg, translation direction error {dm:.2} +- {ds:.2} deg; ATE (keyframes, no alignment) {:.2} mm; end drift {:.2} mm over a {:.1} mm path ({:.1} %)",
+        ate * 1e3,
+        end * 1e3,
+        path * 1e3,
+        100.0 * end / path.max(1e-12)
+    );
+    println!(
+        "time per frame: VO median {:.2} ms, p90 {:.2} ms (rendering {:.1} ms a frame, not included)",
+        frames_ms[frames_ms.len() / 2],
+        frames_ms[frames_ms.len() * 9 / 10],
+        render_ms / n.max(1) as f64
+    );
+    Ok(())
+}
