@@ -288,6 +288,20 @@ fn weights(a: f32, b: f32) -> [f32; 4] {
     [(1.0 - a) * (1.0 - b), a * (1.0 - b), (1.0 - a) * b, a * b]
 }
 
+/// True if no value is NaN or infinite (`v * 0` is 0 for finite values, NaN otherwise; lanes
+/// so that the loop vectorizes).
+fn all_finite(data: &[f32]) -> bool {
+    let mut acc = [0f32; LANES];
+    let chunks = data.chunks_exact(LANES);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for l in 0..LANES {
+            acc[l] += c[l] * 0.0;
+        }
+    }
+    acc.iter().chain(rest).all(|v| (v * 0.0) == 0.0)
+}
+
 impl Pyramid {
     /// Builds the pyramid of `image` for trackers with `params` (window size, levels).
     pub fn new(image: &Plane, params: &LkParams) -> Result<Self> {
@@ -301,7 +315,7 @@ impl Pyramid {
     /// pyramid of the frame it no longer needs.
     pub fn rebuild(&mut self, image: &Plane, params: &LkParams) -> Result<()> {
         params.validate()?;
-        if image.data().iter().any(|v| !v.is_finite()) {
+        if !all_finite(image.data()) {
             return Err(VoError::NonFinite("image"));
         }
         self.params_key = Self::key(params);
