@@ -105,7 +105,7 @@ def main():
               f"p90 {np.percentile(diffs, 90):.4f} max {diffs.max():.4f} px; |err| difference median "
               f"{np.median(errd):.4f}; fb-checked kept {kept}")
         print(f"    time ms (median, min): ours {times['track'][0]:.3f} {times['track'][1]:.3f} "
-              f"(pyramids rebuilt in place {times['track_reused'][0]:.3f} {times['track_reused'][1]:.3f}, one pyramid {times['pyramid'][0]:.3f}, with fb check {times['checked'][0]:.3f}), OpenCV "
+              f"(pyramids rebuilt in place {times['track_reused'][0]:.3f} {times['track_reused'][1]:.3f}, one image pyramid (derivatives on first use) {times['pyramid'][0]:.3f}, with fb check {times['checked'][0]:.3f}), OpenCV "
               f"{cv_ms:.3f} {cv_min:.3f}: ratio {ratio:.2f}x, reused {ratio_reused:.2f}x")
         cv_c_ms, _ = timed(runs, lambda: cv2.goodFeaturesToTrack(prev, maxCorners=1000, qualityLevel=0.01,
                                                                   minDistance=7, blockSize=3))

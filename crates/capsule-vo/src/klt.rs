@@ -13,11 +13,14 @@
 //! [`LkParams::round_levels`] to round the pyramid's levels to integers as OpenCV's 8-bit
 //! `pyrDown` does.
 //!
-//! Speed: the pyramids (images and derivatives, padded so that windows are read without
-//! bounds tests) are built once per image and can serve as the previous and as the next image;
+//! Speed: the pyramids (images padded so that windows are read without bounds tests; the
+//! derivatives computed on a level's first use as the previous image) are built once per
+//! image, rebuilt in place for the next one, and serve as the previous and as the next image;
 //! the previous window (intensity and gradients) is sampled once per point and level into
 //! scratch buffers owned by the [`LkTracker`], and the iteration's inner loop runs over rows
 //! padded to 8 lanes. Nothing is allocated per pixel or per point.
+
+use std::sync::{Mutex, OnceLock};
 
 use capsule_vision::Plane;
 use nalgebra::Point2;
@@ -110,17 +113,102 @@ impl LkParams {
     }
 }
 
-/// One pyramid level: the image (reflect-101 border) and its Scharr derivatives (zero border),
-/// each `(width + 2 pad) x (height + 2 pad)`, row stride `width + 2 pad`.
-#[derive(Clone)]
+/// One pyramid level: the image (reflect-101 border), each `(width + 2 pad) x (height + 2 pad)`,
+/// row stride `width + 2 pad`, and its Scharr derivatives (zero border), computed the first
+/// time the level serves as the previous image (a frame tracked into but never from costs
+/// none), into the buffers of the frame this level held before when the size is unchanged.
 struct Level {
     width: usize,
     height: usize,
     stride: usize,
     pad: usize,
     image: Vec<f32>,
+    derivs: OnceLock<Derivs>,
+    spare: Mutex<Option<Derivs>>,
+}
+
+/// Scharr derivatives of a level, padded like it (zero border).
+#[derive(Clone)]
+struct Derivs {
     dx: Vec<f32>,
     dy: Vec<f32>,
+}
+
+impl Clone for Level {
+    fn clone(&self) -> Self {
+        Self {
+            width: self.width,
+            height: self.height,
+            stride: self.stride,
+            pad: self.pad,
+            image: self.image.clone(),
+            derivs: self.derivs.clone(),
+            spare: Mutex::new(None),
+        }
+    }
+}
+
+impl Level {
+    fn empty() -> Self {
+        Self {
+            width: 0,
+            height: 0,
+            stride: 0,
+            pad: 0,
+            image: Vec::new(),
+            derivs: OnceLock::new(),
+            spare: Mutex::new(None),
+        }
+    }
+
+    /// The derivatives, computed on first use.
+    fn derivs(&self) -> &Derivs {
+        self.derivs.get_or_init(|| {
+            let n = self.image.len();
+            let reuse = self.spare.lock().ok().and_then(|mut g| g.take()).filter(|d| d.dx.len() == n);
+            let mut d = reuse.unwrap_or_else(|| Derivs { dx: vec![0f32; n], dy: vec![0f32; n] });
+            scharr(&self.image, self.width, self.height, self.pad, &mut d);
+            d
+        })
+    }
+}
+
+/// Scharr derivatives (divided by 32: the gradient) of a padded level's interior, reflect-101
+/// inside the stencil as OpenCV's `calcSharrDeriv` (the padded rows above and below are the
+/// reflected ones already).
+fn scharr(image: &[f32], w: usize, h: usize, pad: usize, out: &mut Derivs) {
+    let stride = w + 2 * pad;
+    let mut smooth = vec![0f32; w];
+    let mut diff = vec![0f32; w];
+    const S: f32 = 1.0 / 32.0;
+    let row = |y: usize| &image[y * stride + pad..][..w];
+    for y in 0..h {
+        let (r0, r1, r2) = (row(y + pad - 1), row(y + pad), row(y + pad + 1));
+        for (((o, &a), &b), &c) in smooth.iter_mut().zip(r0).zip(r1).zip(r2) {
+            *o = 3.0 * (a + c) + 10.0 * b;
+        }
+        for ((o, &a), &c) in diff.iter_mut().zip(r0).zip(r2) {
+            *o = c - a;
+        }
+        let o = (y + pad) * stride + pad;
+        let (drow, erow) = (&mut out.dx[o..][..w], &mut out.dy[o..][..w]);
+        if w >= 3 {
+            for (((d, &a), &b), ((e, &p), (&q, &r))) in drow[1..w - 1]
+                .iter_mut()
+                .zip(&smooth[..w - 2])
+                .zip(&smooth[2..])
+                .zip(erow[1..w - 1].iter_mut().zip(&diff[..w - 2]).zip(diff[1..w - 1].iter().zip(&diff[2..])))
+            {
+                *d = (b - a) * S;
+                *e = (3.0 * (p + r) + 10.0 * q) * S;
+            }
+        }
+        for x in [0, w - 1] {
+            let (a, b) = (reflect101(x as isize - 1, w), reflect101(x as isize + 1, w));
+            drow[x] = (smooth[b] - smooth[a]) * S;
+            erow[x] = (3.0 * (diff[a] + diff[b]) + 10.0 * diff[x]) * S;
+        }
+    }
 }
 
 impl Level {
@@ -196,32 +284,29 @@ fn pyr_down(src: &[f32], w: usize, h: usize, round: bool, tmp: &mut Vec<f32>, ds
     (w2, h2)
 }
 
-/// A padded level from an unpadded image: Scharr derivatives (divided by 32: the gradient),
-/// reflect-101 inside the derivative stencil as OpenCV's `calcSharrDeriv`.
+/// A padded level from an unpadded image.
 #[cfg(test)]
 fn make_level(src: &[f32], w: usize, h: usize, pad: usize) -> Level {
-    let mut level = Level { width: 0, height: 0, stride: 0, pad: 0, image: Vec::new(), dx: Vec::new(), dy: Vec::new() };
+    let mut level = Level::empty();
     make_level_into(src, w, h, pad, &mut level);
     level
 }
 
-/// [`make_level`] into `level`'s buffers (no allocation when the size is unchanged: the
-/// derivatives' zero border is left as it is).
+/// [`make_level`] into `level`'s buffers (no allocation when the size is unchanged; the
+/// previous derivatives become the spare buffers of the next).
 fn make_level_into(src: &[f32], w: usize, h: usize, pad: usize, level: &mut Level) {
     let stride = w + 2 * pad;
     let rows = h + 2 * pad;
     if (level.width, level.height, level.pad) != (w, h, pad) {
-        *level = Level {
-            width: w,
-            height: h,
-            stride,
-            pad,
-            image: vec![0f32; stride * rows],
-            dx: vec![0f32; stride * rows],
-            dy: vec![0f32; stride * rows],
-        };
+        *level = Level::empty();
+        (level.width, level.height, level.stride, level.pad) = (w, h, stride, pad);
+        level.image = vec![0f32; stride * rows];
+    } else if let Some(d) = level.derivs.take()
+        && let Ok(spare) = level.spare.get_mut()
+    {
+        *spare = Some(d);
     }
-    let Level { image, dx, dy, .. } = level;
+    let image = &mut level.image;
     // Border columns reflected (the interior is a straight copy), then border rows copied.
     let left: Vec<usize> = (0..pad).map(|x| reflect101(x as isize - pad as isize, w)).collect();
     let right: Vec<usize> = (0..pad).map(|x| reflect101((w + x) as isize, w)).collect();
@@ -239,38 +324,6 @@ fn make_level_into(src: &[f32], w: usize, h: usize, pad: usize, level: &mut Leve
     for yy in (0..pad).chain(pad + h..rows) {
         let from = reflect101(yy as isize - pad as isize, h) + pad;
         image.copy_within(from * stride..(from + 1) * stride, yy * stride);
-    }
-    let mut smooth = vec![0f32; w];
-    let mut diff = vec![0f32; w];
-    const S: f32 = 1.0 / 32.0;
-    for y in 0..h {
-        let r0 = &src[reflect101(y as isize - 1, h) * w..][..w];
-        let r1 = &src[y * w..][..w];
-        let r2 = &src[reflect101(y as isize + 1, h) * w..][..w];
-        for (((o, &a), &b), &c) in smooth.iter_mut().zip(r0).zip(r1).zip(r2) {
-            *o = 3.0 * (a + c) + 10.0 * b;
-        }
-        for ((o, &a), &c) in diff.iter_mut().zip(r0).zip(r2) {
-            *o = c - a;
-        }
-        let o = (y + pad) * stride + pad;
-        let (drow, erow) = (&mut dx[o..][..w], &mut dy[o..][..w]);
-        if w >= 3 {
-            for (((d, &a), &b), ((e, &p), (&q, &r))) in drow[1..w - 1]
-                .iter_mut()
-                .zip(&smooth[..w - 2])
-                .zip(&smooth[2..])
-                .zip(erow[1..w - 1].iter_mut().zip(&diff[..w - 2]).zip(diff[1..w - 1].iter().zip(&diff[2..])))
-            {
-                *d = (b - a) * S;
-                *e = (3.0 * (p + r) + 10.0 * q) * S;
-            }
-        }
-        for x in [0, w - 1] {
-            let (a, b) = (reflect101(x as isize - 1, w), reflect101(x as isize + 1, w));
-            drow[x] = (smooth[b] - smooth[a]) * S;
-            erow[x] = (3.0 * (diff[a] + diff[b]) + 10.0 * diff[x]) * S;
-        }
     }
 }
 
@@ -330,15 +383,7 @@ impl Pyramid {
             }
             count += 1;
         }
-        self.levels.resize_with(count, || Level {
-            width: 0,
-            height: 0,
-            stride: 0,
-            pad: 0,
-            image: Vec::new(),
-            dx: Vec::new(),
-            dy: Vec::new(),
-        });
+        self.levels.resize_with(count, Level::empty);
         self.down.resize_with(count - 1, Vec::new);
         let (mut w, mut h) = (image.width(), image.height());
         make_level_into(image.data(), w, h, pad, &mut self.levels[0]);
@@ -565,13 +610,14 @@ impl LkTracker {
             let wts = weights(start.x - ix, start.y - iy);
             let base = li.index(ix as isize, iy as isize);
             let lw = self.lane_width;
+            let d = li.derivs();
             for r in 0..wh {
                 let o = base + r * li.stride;
                 let o1 = o + li.stride;
                 let out = r * lw..(r + 1) * lw;
                 bilinear_row(&li.image[o..=o + lw], &li.image[o1..=o1 + lw], wts, &mut self.win_i[out.clone()]);
-                bilinear_row(&li.dx[o..=o + lw], &li.dx[o1..=o1 + lw], wts, &mut self.win_dx[out.clone()]);
-                bilinear_row(&li.dy[o..=o + lw], &li.dy[o1..=o1 + lw], wts, &mut self.win_dy[out]);
+                bilinear_row(&d.dx[o..=o + lw], &d.dx[o1..=o1 + lw], wts, &mut self.win_dx[out.clone()]);
+                bilinear_row(&d.dy[o..=o + lw], &d.dy[o1..=o1 + lw], wts, &mut self.win_dy[out]);
                 // The lane padding contributes nothing.
                 for c in r * lw + ww..(r + 1) * lw {
                     self.win_i[c] = 0.0;
@@ -734,7 +780,8 @@ mod tests {
             let fresh = Pyramid::new(&img, &params).unwrap();
             assert_eq!(q.level_count(), fresh.level_count());
             for (a, b) in q.levels.iter().zip(&fresh.levels) {
-                assert!(a.image == b.image && a.dx == b.dx && a.dy == b.dy);
+                let (da, db) = (a.derivs(), b.derivs());
+                assert!(a.image == b.image && da.dx == db.dx && da.dy == db.dy);
             }
         }
         // Tiny images still give a level 0.
@@ -759,9 +806,10 @@ mod tests {
         let ramp: Vec<f32> = (0..w * h).map(|i| 2.0 * (i % w) as f32 + 0.5 * (i / w) as f32).collect();
         let l = make_level(&ramp, w, h, 4);
         let i = l.index(5, 4);
-        assert!((l.dx[i] - 2.0).abs() < 1e-5 && (l.dy[i] - 0.5).abs() < 1e-5, "{} {}", l.dx[i], l.dy[i]);
+        let d = l.derivs();
+        assert!((d.dx[i] - 2.0).abs() < 1e-5 && (d.dy[i] - 0.5).abs() < 1e-5, "{} {}", d.dx[i], d.dy[i]);
         // Outside the image the derivatives are zero and the image reflects.
-        assert_eq!(l.dx[l.index(-1, 4)], 0.0);
+        assert_eq!(d.dx[l.index(-1, 4)], 0.0);
         assert_eq!(l.image[l.index(-1, 4)], ramp[4 * w + 1]);
     }
 
