@@ -109,8 +109,11 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
         .map(|kf| (kf.pose.translation.vector - truth(index_of(kf.time_s)).translation.vector).norm_squared())
         .collect();
     let ate = (sq.iter().sum::<f64>() / sq.len().max(1) as f64).sqrt();
-    let path: f64 = (1..n).map(|i| (truth(i).translation.vector - truth(i - 1).translation.vector).norm()).sum();
     let last = kfs.last().ok_or("no keyframe")?;
+    // The true path up to the last keyframe.
+    let path: f64 = (1..=index_of(last.time_s))
+        .map(|i| (truth(i).translation.vector - truth(i - 1).translation.vector).norm())
+        .sum();
     let end = (last.pose.translation.vector - truth(index_of(last.time_s)).translation.vector).norm();
     let stats = |v: &[f64]| {
         let m = v.iter().sum::<f64>() / v.len().max(1) as f64;
@@ -126,8 +129,9 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
         spec.stomach, spec.camera, spec.trajectory, spec.seconds, spec.seed
     );
     println!(
-        "per step: rotation error {rm:.3} +- {rs:.3} deg, translation direction error {dm:.2} +- {ds:.2} deg; ATE (keyframes, no alignment) {:.2} mm; end drift {:.2} mm over a {:.1} mm path ({:.1} %)",
+        "per step: rotation error {rm:.3} +- {rs:.3} deg, translation direction error {dm:.2} +- {ds:.2} deg; ATE (keyframes, no alignment) {:.2} mm; drift at the last keyframe ({:.2} s) {:.2} mm over a {:.1} mm path ({:.1} %)",
         ate * 1e3,
+        last.time_s,
         end * 1e3,
         path * 1e3,
         100.0 * end / path.max(1e-12)
