@@ -855,6 +855,15 @@ mod tests {
         assert_eq!(t[2].status, TrackStatus::Tracked);
         assert!((t[2].point - Point2::new(40.0, 30.0)).norm() < 1e-3);
         assert!(tracker.track(&tex, &tex, &[], None).unwrap().is_empty());
+        // Images smaller than the window, points anywhere: results, not panics.
+        for (w, h) in [(1, 1), (2, 2), (3, 30), (40, 4)] {
+            let img = texture(w, h, 0.0, 0.0);
+            let p = tracker.pyramid(&img).unwrap();
+            let pts = [Point2::new(0.0, 0.0), Point2::new(w as f32 - 0.5, h as f32 - 0.5), Point2::new(1e9, -1e9)];
+            let t = tracker.track_checked(&p, &p, &pts).unwrap();
+            assert_eq!(t.len(), 3);
+            assert_eq!(t[2].status, TrackStatus::OutOfImage);
+        }
         // Mismatched sizes, initial guesses or parameters.
         let other = tracker.pyramid(&texture(81, 60, 0.0, 0.0)).unwrap();
         assert!(matches!(tracker.track(&tex, &other, &[], None), Err(VoError::SizeMismatch { .. })));

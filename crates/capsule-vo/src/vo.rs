@@ -498,6 +498,13 @@ mod tests {
         let mut nan = other.clone();
         nan.data_mut()[5] = f32::NAN;
         assert!(vo.push_frame(0.3, &nan).is_err());
+        // Frames of any size, down to one pixel, give outcomes, not panics.
+        for (w, h) in [(1, 1), (2, 3), (5, 40), (30, 2)] {
+            let mut vo = GeometricVo::new(K, VoConfig::default()).unwrap();
+            let f = Plane::filled(w, h, 10.0).unwrap();
+            assert!(matches!(vo.push_frame(0.0, &f).unwrap(), StepOutcome::Started { .. }));
+            assert!(matches!(vo.push_frame(0.1, &f).unwrap(), StepOutcome::Lost { .. }));
+        }
         // Trajectories check their input.
         let mut traj = VoTrajectory::new();
         let step = VoStep {
