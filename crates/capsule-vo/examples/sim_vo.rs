@@ -43,11 +43,16 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
     let cam: CameraSpec = session.camera().clone();
     let k = Intrinsics { fx: cam.fx, fy: cam.fy, cx: cam.cx, cy: cam.cy };
     let undistort_cam = cam.clone();
-    let mut vo = GeometricVo::new(k, VoConfig::default())?.with_undistortion(Box::new(move |p: Point2<f32>| {
+    let undistort = move |p: Point2<f32>| {
         let d = Vector2::new((f64::from(p.x) - k.cx) / k.fx, (f64::from(p.y) - k.cy) / k.fy);
-        let u = undistort_cam.undistort(d);
+        undistort_cam.undistort(d)
+    };
+    let u2 = undistort.clone();
+    let mut vo = GeometricVo::new(k, VoConfig::default())?.with_undistortion(Box::new(move |p: Point2<f32>| {
+        let u = u2(p);
         Point2::new((u.x * k.fx + k.cx) as f32, (u.y * k.fy + k.cy) as f32)
     }));
+    let verbose = std::env::var_os("SIM_VO_SAMPSON").is_some();
     let n = session.frame_count();
     let (w, h) = (cam.width as usize, cam.height as usize);
     let truth = |i: u64| session.camera_pose_at(session.frame_time_ns(i));
@@ -92,6 +97,29 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
                     dir_errs.push(dir);
                 }
                 inliers.push(step.inliers as f64);
+                if verbose {
+                    // RMS Sampson distance (px) of the step's inliers under the estimate and under the truth.
+                    let rms = |e: &nalgebra::Matrix3<f64>| {
+                        let s: f64 = step
+                            .inlier_pairs
+                            .iter()
+                            .map(|(a, b)| capsule_vo::sampson_distance_sq(e, &undistort(*a), &undistort(*b)))
+                            .sum();
+                        (s / step.inlier_pairs.len().max(1) as f64).sqrt() * k.fx
+                    };
+                    let essential = |iso: &nalgebra::Isometry3<f64>| {
+                        // X_later = R X_earlier + t from T_earlier_later.
+                        let inv = iso.inverse();
+                        let t = inv.translation.vector;
+                        let tx = nalgebra::Matrix3::new(0.0, -t.z, t.y, t.z, 0.0, -t.x, -t.y, t.x, 0.0);
+                        tx * inv.rotation.to_rotation_matrix().into_inner()
+                    };
+                    println!(
+                        "    Sampson RMS of the inliers: estimate {:.3} px, truth {:.3} px",
+                        rms(&essential(&step.increment(1.0))),
+                        rms(&essential(&inc))
+                    );
+                }
                 println!(
                     "frame {i}: keyframe, {} tracks, {} inliers, parallax {:.1} px, step {:.2} mm, rotation error {rot:.3} deg, direction error {dir:.2} deg",
                     step.tracked,

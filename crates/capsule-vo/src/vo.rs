@@ -94,6 +94,9 @@ pub struct VoStep {
     pub inliers: usize,
     /// Median track displacement, pixels.
     pub parallax_px: f32,
+    /// The inliers' positions (as tracked, before undistortion) in the earlier and in the
+    /// later keyframe: the correspondences behind the step.
+    pub inlier_pairs: Vec<(Point2<f32>, Point2<f32>)>,
 }
 
 impl VoStep {
@@ -276,6 +279,14 @@ impl GeometricVo {
                 return Ok(StepOutcome::Lost { reason: e.to_string(), corners });
             }
         };
+        let inlier_pairs: Vec<(Point2<f32>, Point2<f32>)> = state
+            .at_keyframe
+            .iter()
+            .zip(&state.current)
+            .zip(&pose.inliers)
+            .filter(|(_, m)| **m)
+            .map(|((a, b), _)| (*a, *b))
+            .collect();
         let iso = pose.second_in_first(1.0);
         let step = VoStep {
             from_time_s: state.time_s,
@@ -285,6 +296,7 @@ impl GeometricVo {
             tracked,
             inliers: pose.cheirality_inliers,
             parallax_px: parallax,
+            inlier_pairs,
         };
         // The inliers carry over into the new keyframe; corners are added if too few.
         let survivors: Vec<Point2<f32>> =
@@ -465,7 +477,7 @@ mod tests {
                         rot < 1.0 && dir < 10.0,
                         "step to {time}: rotation {rot} deg, direction {dir} deg, {step:?}"
                     );
-                    assert!(!kf.restart && step.inliers >= 15);
+                    assert!(!kf.restart && step.inliers >= 15 && step.inlier_pairs.len() == step.inliers);
                 }
                 StepOutcome::Tracking { .. } => {}
                 StepOutcome::Lost { reason, .. } => panic!("lost at {time}: {reason}"),
@@ -515,6 +527,7 @@ mod tests {
             tracked: 10,
             inliers: 10,
             parallax_px: 1.0,
+            inlier_pairs: Vec::new(),
         };
         assert!(traj.push(&step, 1.0).is_err());
         traj.restart(0.0, Isometry3::identity()).unwrap();
