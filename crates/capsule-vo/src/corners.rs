@@ -94,16 +94,37 @@ pub fn min_eigen_map(image: &Plane, block_size: usize) -> Result<Vec<f32>> {
         let r0 = &src[reflect101(y as isize - 1, h) * w..][..w];
         let r1 = &src[y * w..][..w];
         let r2 = &src[reflect101(y as isize + 1, h) * w..][..w];
-        for x in 0..w {
-            let (a, b) = (xm[x], xp[x]);
-            // Sobel x: [-1 0 1] across, [1 2 1] down; Sobel y: the transpose.
+        let (oxx, oxy, oyy) = (&mut cxx[y * w..][..w], &mut cxy[y * w..][..w], &mut cyy[y * w..][..w]);
+        let mut put = |x: usize, dx: f32, dy: f32| {
+            let (dx, dy) = (dx * scale, dy * scale);
+            oxx[x] = dx * dx;
+            oxy[x] = dx * dy;
+            oyy[x] = dy * dy;
+        };
+        // Sobel x: [-1 0 1] across, [1 2 1] down; Sobel y: the transpose.
+        let sobel = |x: usize, a: usize, b: usize| {
             let dx = (r0[b] - r0[a]) + 2.0 * (r1[b] - r1[a]) + (r2[b] - r2[a]);
             let dy = (r2[a] + 2.0 * r2[x] + r2[b]) - (r0[a] + 2.0 * r0[x] + r0[b]);
-            let (dx, dy) = (dx * scale, dy * scale);
-            let i = y * w + x;
-            cxx[i] = dx * dx;
-            cxy[i] = dx * dy;
-            cyy[i] = dy * dy;
+            (dx, dy)
+        };
+        for x in [0, w - 1] {
+            let (dx, dy) = sobel(x, xm[x], xp[x]);
+            put(x, dx, dy);
+        }
+        if w >= 3 {
+            // The interior without index tables, so that the loop vectorizes.
+            let n = w - 2;
+            let (a0, b0, c0) = (&r0[..n], &r0[1..=n], &r0[2..]);
+            let (a1, c1) = (&r1[..n], &r1[2..]);
+            let (a2, b2, c2) = (&r2[..n], &r2[1..=n], &r2[2..]);
+            let (oxx, oxy, oyy) = (&mut cxx[y * w + 1..][..n], &mut cxy[y * w + 1..][..n], &mut cyy[y * w + 1..][..n]);
+            for i in 0..n {
+                let dx = ((c0[i] - a0[i]) + 2.0 * (c1[i] - a1[i]) + (c2[i] - a2[i])) * scale;
+                let dy = ((a2[i] + 2.0 * b2[i] + c2[i]) - (a0[i] + 2.0 * b0[i] + c0[i])) * scale;
+                oxx[i] = dx * dx;
+                oxy[i] = dx * dy;
+                oyy[i] = dy * dy;
+            }
         }
     }
     let sxx = box_sum(&cxx, w, h, block_size);
@@ -125,14 +146,24 @@ pub fn min_eigen_map(image: &Plane, block_size: usize) -> Result<Vec<f32>> {
 /// `boxFilter(normalize = false)`): rows then columns.
 fn box_sum(src: &[f32], w: usize, h: usize, k: usize) -> Vec<f32> {
     let anchor = (k / 2) as isize;
-    let cols: Vec<Vec<usize>> =
-        (0..w).map(|x| (0..k).map(|j| reflect101(x as isize + j as isize - anchor, w)).collect()).collect();
     let mut rows = vec![0f32; w * h];
+    // Columns whose k taps are all inside, x in [anchor, w - k + anchor]: plain sums of
+    // shifted slices; the others through reflect-101.
+    let inner = if w >= k { anchor as usize..(w - k + anchor as usize + 1) } else { 0..0 };
     for y in 0..h {
         let s = &src[y * w..][..w];
         let d = &mut rows[y * w..][..w];
-        for (x, o) in d.iter_mut().enumerate() {
-            *o = cols[x].iter().map(|&c| s[c]).sum();
+        for x in (0..w).filter(|x| !inner.contains(x)) {
+            d[x] = (0..k).map(|j| s[reflect101(x as isize + j as isize - anchor, w)]).sum();
+        }
+        if !inner.is_empty() {
+            let out = &mut d[inner.clone()];
+            let m = out.len();
+            for j in 0..k {
+                for (o, &v) in out.iter_mut().zip(&s[j..j + m]) {
+                    *o += v;
+                }
+            }
         }
     }
     let mut out = vec![0f32; w * h];
