@@ -77,6 +77,7 @@ def main():
         ours_corners = []
         times = {}
         kept = ""
+        pose = ""
         for line in out.splitlines():
             f = line.split()
             if f[0] == "pt":
@@ -87,6 +88,8 @@ def main():
                 times[f[1]] = (float(f[2]), float(f[3]))
             elif f[0] == "checked_kept":
                 kept = " ".join(f[1:])
+            elif f[0] == "pose_inliers":
+                pose = " ".join(f[1:])
         p1 = p1.reshape(-1, 2)
         st = st.reshape(-1)
         err = err.reshape(-1)
@@ -103,7 +106,7 @@ def main():
         print(f"{name} {prev.shape[1]}x{prev.shape[0]}: {len(pts)} points, both tracked {len(both)}, "
               f"status agrees {agree}/{len(pts)}; end-point difference median {np.median(diffs):.4f} "
               f"p90 {np.percentile(diffs, 90):.4f} max {diffs.max():.4f} px; |err| difference median "
-              f"{np.median(errd):.4f}; fb-checked kept {kept}")
+              f"{np.median(errd):.4f}; fb-checked kept {kept}; pose inliers (ours, guessed pinhole) {pose}")
         print(f"    time ms (median, min): ours {times['track'][0]:.3f} {times['track'][1]:.3f} "
               f"(pyramids rebuilt in place {times['track_reused'][0]:.3f} {times['track_reused'][1]:.3f}, one image pyramid (derivatives on first use) {times['pyramid'][0]:.3f}, with fb check {times['checked'][0]:.3f}), OpenCV "
               f"{cv_ms:.3f} {cv_min:.3f}: ratio {ratio:.2f}x, reused {ratio_reused:.2f}x")

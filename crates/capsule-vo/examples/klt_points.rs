@@ -9,7 +9,7 @@
 //!
 //! POINTS.txt: one `x y` a line. Output lines: `pt i x y status err`, `corner x y` (with
 //! `--corners N`: our Shi-Tomasi corners of PREV, max N, quality 0.01, min distance 7, block
-//! 3), and `time_ms track median min` (pyramids of both images plus the forward track, as one
+//! 3), and `pose_inliers N ransac M of K` (the essential matrix of the forward-backward-checked tracks with a guessed pinhole: focal length = width, centre principal point), `time_ms track median min` (pyramids of both images plus the forward track, as one
 //! `calcOpticalFlowPyrLK` call), `time_ms track_reused ...` (the same with both pyramids rebuilt in place), `time_ms pyramid ...`, `time_ms checked ...` (with the
 //! forward-backward check), `time_ms corners ...`.
 
@@ -79,6 +79,22 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
     let checked = tracker.track_checked(&pp, &pn, &points)?;
     let kept = checked.iter().filter(|t| t.ok()).count();
     println!("checked_kept {kept} of {}", points.len());
+    // The epipolar geometry of the checked tracks, with a guessed pinhole (focal length = the
+    // image width, principal point at the centre): the inlier count on real frames.
+    let (a, b): (Vec<_>, Vec<_>) =
+        points.iter().zip(&checked).filter(|(_, t)| t.ok()).map(|(p, t)| (*p, t.point)).unzip();
+    let (w, h) = (prev.width() as f64, prev.height() as f64);
+    let k = capsule_vo::Intrinsics { fx: w, fy: w, cx: (w - 1.0) / 2.0, cy: (h - 1.0) / 2.0 };
+    match capsule_vo::estimate_relative_pose(&k, &a, &b, &capsule_vo::RansacParams::default()) {
+        Ok(p) => println!(
+            "pose_inliers {} ransac {} of {} (iterations {})",
+            p.cheirality_inliers,
+            p.ransac_inliers,
+            a.len(),
+            p.iterations
+        ),
+        Err(e) => println!("pose_inliers none: {e}"),
+    }
     let cparams = CornerParams { max_corners: corners.unwrap_or(1000), ..CornerParams::default() };
     if corners.is_some() {
         for c in good_features_to_track(&prev, &cparams)? {
