@@ -2,8 +2,11 @@
 //! ground truth's travelled distance between keyframes, against the ground truth.
 //!
 //! ```text
-//! cargo run --release -p capsule-vo --example sim_vo -j 1 -- [STOMACH CAMERA TRAJECTORY SECONDS [SEED]]
+//! cargo run --release -p capsule-vo --example sim_vo -j 1 -- [STOMACH CAMERA TRAJECTORY SECONDS [SEED]] [--gain-bias]
 //! ```
+//!
+//! `--gain-bias`: the tracker with the brightness compensation `LkParams::gain_bias` (the
+//! VO's default configuration tracks as OpenCV does).
 //!
 //! Defaults: stomach 4, camera 1, trajectory 4, 10 s, seed 1 (the session `capsule simulate
 //! --stomach 4 --camera 1 --trajectory 4 --seconds 10` renders). Frames are the renderer's
@@ -28,7 +31,9 @@ fn main() {
 }
 
 fn run() -> Result<(), Box<dyn std::error::Error>> {
-    let a: Vec<String> = std::env::args().skip(1).collect();
+    let all: Vec<String> = std::env::args().skip(1).collect();
+    let gain_bias = all.iter().any(|s| s == "--gain-bias");
+    let a: Vec<String> = all.into_iter().filter(|s| !s.starts_with("--")).collect();
     let num = |i: usize, d: f64| a.get(i).map_or(Ok(d), |s| s.parse::<f64>());
     let spec = SessionSpec {
         stomach: num(0, 4.0)? as u32,
@@ -48,7 +53,9 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
         undistort_cam.undistort(d)
     };
     let u2 = undistort.clone();
-    let mut vo = GeometricVo::new(k, VoConfig::default())?.with_undistortion(Box::new(move |p: Point2<f32>| {
+    let mut config = VoConfig::default();
+    config.lk.gain_bias = gain_bias;
+    let mut vo = GeometricVo::new(k, config)?.with_undistortion(Box::new(move |p: Point2<f32>| {
         let u = u2(p);
         Point2::new((u.x * k.fx + k.cx) as f32, (u.y * k.fy + k.cy) as f32)
     }));
@@ -153,8 +160,13 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
     let (im, _) = stats(&inliers);
     frames_ms.sort_by(f64::total_cmp);
     println!(
-        "session stomach {} camera {} trajectory {} {} s seed {}: {n} frames {w}x{h}, {keyframes} keyframes, {lost} losses, mean inliers {im:.0}",
-        spec.stomach, spec.camera, spec.trajectory, spec.seconds, spec.seed
+        "session stomach {} camera {} trajectory {} {} s seed {}{}: {n} frames {w}x{h}, {keyframes} keyframes, {lost} losses, mean inliers {im:.0}",
+        spec.stomach,
+        spec.camera,
+        spec.trajectory,
+        spec.seconds,
+        spec.seed,
+        if gain_bias { " (gain-bias LK)" } else { "" }
     );
     println!(
         "per step: rotation error {rm:.3} +- {rs:.3} deg, translation direction error {dm:.2} +- {ds:.2} deg; ATE (keyframes, no alignment) {:.2} mm; drift at the last keyframe ({:.2} s) {:.2} mm over a {:.1} mm path ({:.1} %)",

@@ -57,6 +57,11 @@ pub struct LkParams {
     /// Round every pyramid level above 0 to integers, as OpenCV's `pyrDown` does on 8-bit
     /// images (default false).
     pub round_levels: bool,
+    /// Compensate an affine brightness change between the two windows (not in OpenCV): the
+    /// mismatch is taken between the zero-mean windows, the new one scaled to the old one's
+    /// contrast. For a light source that moves with the camera (a capsule's LEDs), where a
+    /// patch brightens as the camera approaches it (default false: OpenCV's behaviour).
+    pub gain_bias: bool,
 }
 
 impl Default for LkParams {
@@ -70,6 +75,7 @@ impl Default for LkParams {
             min_eig_threshold: 1e-4,
             fb_threshold: 1.0,
             round_levels: false,
+            gain_bias: false,
         }
     }
 }
@@ -458,6 +464,8 @@ pub struct LkTracker {
     win_dx: Vec<f32>,
     win_dy: Vec<f32>,
     win_j: Vec<f32>,
+    /// Mean and standard deviation of the previous window (for `gain_bias`).
+    i_stats: (f32, f32),
 }
 
 impl LkTracker {
@@ -473,6 +481,7 @@ impl LkTracker {
             win_dx: vec![0.0; n],
             win_dy: vec![0.0; n],
             win_j: vec![0.0; n],
+            i_stats: (0.0, 1.0),
         })
     }
 
@@ -635,6 +644,13 @@ impl LkTracker {
             }
             let sum = |v: [f32; LANES]| v.iter().map(|&x| f64::from(x)).sum::<f64>();
             let (a11, a12, a22) = (sum(s11), sum(s12), sum(s22));
+            if p.gain_bias {
+                // The padding columns are zero: sums over the whole buffer are the window's.
+                let n = area;
+                let m = self.win_i.iter().map(|&v| f64::from(v)).sum::<f64>() / n;
+                let q = self.win_i.iter().map(|&v| f64::from(v) * f64::from(v)).sum::<f64>() / n;
+                self.i_stats = (m as f32, (q - m * m).max(0.0).sqrt() as f32);
+            }
             let det = a11 * a22 - a12 * a12;
             let min_eig = (a22 + a11 - ((a11 - a22) * (a11 - a22) + 4.0 * a12 * a12).sqrt()) / (2.0 * area);
             if min_eig * CV_MATRIX_SCALE < f64::from(p.min_eig_threshold)
@@ -694,6 +710,25 @@ impl LkTracker {
             let o1 = o + lj.stride;
             bilinear_row(&lj.image[o..=o + lw], &lj.image[o1..=o1 + lw], wts, &mut self.win_j[r * lw..(r + 1) * lw]);
         }
+        // Brightness model: J ~ gain (I - mean_I) + mean_J, or J ~ I.
+        let (gain, offset) = if self.params.gain_bias {
+            let (ww, wh) = (self.params.win_width, self.params.win_height);
+            let (mut s1, mut s2) = (0f64, 0f64);
+            for r in 0..wh {
+                for &v in &self.win_j[r * lw..r * lw + ww] {
+                    s1 += f64::from(v);
+                    s2 += f64::from(v) * f64::from(v);
+                }
+            }
+            let n = (ww * wh) as f64;
+            let (mj, vj) = (s1 / n, (s2 / n - (s1 / n) * (s1 / n)).max(0.0));
+            let (mi, si) = self.i_stats;
+            let g = if vj.sqrt() > 1e-3 && si > 1e-3 { f64::from(si) / vj.sqrt() } else { 1.0 };
+            // d = g (J - mj) - (I - mi) = g J - I + (mi - g mj)
+            (g as f32, (f64::from(mi) - g * mj) as f32)
+        } else {
+            (1.0, 0.0)
+        };
         let mut acc1 = [0f32; LANES];
         let mut acc2 = [0f32; LANES];
         for (((j, i), gx), gy) in self
@@ -704,7 +739,7 @@ impl LkTracker {
             .zip(self.win_dy.chunks_exact(LANES))
         {
             for l in 0..LANES {
-                let d = j[l] - i[l];
+                let d = gain * j[l] - i[l] + offset;
                 acc1[l] += d * gx[l];
                 acc2[l] += d * gy[l];
             }
@@ -836,6 +871,37 @@ mod tests {
             assert!(median < 0.02, "median end-point error {median} for ({dx}, {dy})");
             assert!(tracks.iter().filter(|t| t.ok()).all(|t| t.error < 2.0 && t.fb_distance < 1.0));
         }
+    }
+
+    #[test]
+    fn gain_bias_tracks_through_a_brightness_change_that_biases_plain_lk() {
+        let (w, h) = (160, 120);
+        let prev = texture(w, h, 0.0, 0.0);
+        let moved = texture(w, h, 1.3, -0.7);
+        let pts = grid_points(w, h, 16, 24);
+        // The next frame moved by (1.3, -0.7) and lit 40 % brighter, uniformly or with a ramp
+        // across the image (not affine within a window).
+        let median_error = |ramp: f32, gain_bias: bool| {
+            let lit: Vec<f32> =
+                moved.data().iter().enumerate().map(|(i, &v)| v * (1.4 + ramp * (i % w) as f32) - 30.0).collect();
+            let next = Plane::from_vec(w, h, lit).unwrap();
+            let mut t = LkTracker::new(LkParams { gain_bias, ..Default::default() }).unwrap();
+            let (a, b) = (t.pyramid(&prev).unwrap(), t.pyramid(&next).unwrap());
+            let r = t.track(&a, &b, &pts, None).unwrap();
+            let mut e: Vec<f32> = r
+                .iter()
+                .zip(&pts)
+                .filter(|(t, _)| t.ok())
+                .map(|(t, p)| ((t.point.x - p.x - 1.3).powi(2) + (t.point.y - p.y + 0.7).powi(2)).sqrt())
+                .collect();
+            assert!(e.len() * 10 >= pts.len() * 9);
+            e.sort_by(f32::total_cmp);
+            e[e.len() / 2]
+        };
+        // Measured: plain 2.18 px, compensated 0.098 px with the ramp.
+        let (plain, uniform, ramp) = (median_error(0.002, false), median_error(0.0, true), median_error(0.002, true));
+        assert!(uniform < 0.02, "uniform gain: {uniform}");
+        assert!(ramp < 0.15 && plain > 10.0 * ramp, "ramp: plain {plain}, compensated {ramp}");
     }
 
     #[test]

@@ -29,7 +29,8 @@ use crate::klt::{LkParams, LkTracker, Pyramid};
 pub struct VoConfig {
     /// Corner detection (default: at most 400 corners, quality 0.01, 8 px apart).
     pub corners: CornerParams,
-    /// The tracker (OpenCV's defaults, forward-backward threshold 1 px).
+    /// The tracker (OpenCV's defaults, forward-backward threshold 1 px; `gain_bias` off: on
+    /// three simulated sessions it helped one and hurt another, BENCHMARKS.md).
     pub lk: LkParams,
     /// RANSAC on the essential matrix (defaults, threshold 1 px, but points up to 10^4
     /// baselines away count as in front: keyframes a millimetre apart see a wall centimetres
