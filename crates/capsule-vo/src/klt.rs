@@ -738,10 +738,18 @@ impl LkTracker {
             .zip(self.win_dx.chunks_exact(LANES))
             .zip(self.win_dy.chunks_exact(LANES))
         {
-            for l in 0..LANES {
-                let d = gain * j[l] - i[l] + offset;
-                acc1[l] += d * gx[l];
-                acc2[l] += d * gy[l];
+            if self.params.gain_bias {
+                for l in 0..LANES {
+                    let d = gain * j[l] - i[l] + offset;
+                    acc1[l] += d * gx[l];
+                    acc2[l] += d * gy[l];
+                }
+            } else {
+                for l in 0..LANES {
+                    let d = j[l] - i[l];
+                    acc1[l] += d * gx[l];
+                    acc2[l] += d * gy[l];
+                }
             }
         }
         (acc1.iter().map(|&v| f64::from(v)).sum(), acc2.iter().map(|&v| f64::from(v)).sum())
