@@ -128,11 +128,13 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
                     );
                 }
                 println!(
-                    "frame {i}: keyframe, {} tracks, {} inliers, parallax {:.1} px, step {:.2} mm, rotation error {rot:.3} deg, direction error {dir:.2} deg",
+                    "frame {i}: keyframe, {} tracks, {} inliers, parallax {:.1} px, step {:.2} mm, rotation error {rot:.3} deg (sigma {:.3}), direction error {dir:.2} deg (sigma {:.2})",
                     step.tracked,
                     step.inliers,
                     step.parallax_px,
-                    norm * 1e3
+                    norm * 1e3,
+                    step.rotation_sigma_deg,
+                    step.direction_sigma_deg
                 );
             }
             StepOutcome::Tracking { .. } => {}

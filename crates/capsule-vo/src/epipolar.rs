@@ -145,6 +145,12 @@ pub struct RelativePose {
     pub cheirality_inliers: usize,
     /// RANSAC iterations run.
     pub iterations: usize,
+    /// First-order standard deviations (degrees, worst axis) of the rotation and of the
+    /// translation direction from the inliers' Sampson residuals; NaN when undetermined. A
+    /// large direction sigma flags a step whose translation the data hardly constrain.
+    pub rotation_sigma_deg: f64,
+    /// See `rotation_sigma_deg`.
+    pub direction_sigma_deg: f64,
 }
 
 impl RelativePose {
@@ -510,12 +516,7 @@ fn refine_pose(
     mask: &[bool],
     c: f64,
 ) -> (Matrix3<f64>, Vector3<f64>) {
-    let apply = |r: &Matrix3<f64>, t: &Vector3<f64>, d: &SVector<f64, 5>| {
-        let (b1, b2) = tangent_basis(t);
-        let rn = Rotation3::from_scaled_axis(Vector3::new(d[0], d[1], d[2])).into_inner() * r;
-        let tn = (t + b1 * d[3] + b2 * d[4]).normalize();
-        (rn, tn)
-    };
+    let apply = perturb;
     let c2 = c * c;
     let robust = |res: &[f64]| res.iter().map(|v| (v * v / c2).ln_1p()).sum::<f64>();
     let (mut r, mut t) = (*r, *t);
@@ -582,6 +583,61 @@ fn refine_pose(
     // Re-orthonormalize against drift.
     let r = Rotation3::from_matrix(&r).into_inner();
     (r, t)
+}
+
+/// The pose moved by `d`: a rotation increment on the left (`d[0..3]`) and the translation
+/// direction along its tangent plane (`d[3..5]`).
+fn perturb(r: &Matrix3<f64>, t: &Vector3<f64>, d: &SVector<f64, 5>) -> (Matrix3<f64>, Vector3<f64>) {
+    let (b1, b2) = tangent_basis(t);
+    let rn = Rotation3::from_scaled_axis(Vector3::new(d[0], d[1], d[2])).into_inner() * r;
+    let tn = (t + b1 * d[3] + b2 * d[4]).normalize();
+    (rn, tn)
+}
+
+/// First-order standard deviations (degrees) of the rotation and of the translation
+/// direction, the worst axis of each: `sigma^2 (J^T J)^-1` of the masked correspondences'
+/// Sampson residuals, `sigma^2` their mean square (5 degrees of freedom removed). `None` with
+/// fewer than 6 correspondences or a singular `J^T J` (the direction is then undetermined).
+fn pose_uncertainty(
+    r: &Matrix3<f64>,
+    t: &Vector3<f64>,
+    x1: &[Vector2<f64>],
+    x2: &[Vector2<f64>],
+    mask: &[bool],
+) -> Option<(f64, f64)> {
+    let mut res = Vec::new();
+    sampson_residuals(r, t, x1, x2, mask, &mut res);
+    let m = res.len();
+    if m < 6 {
+        return None;
+    }
+    let sigma2 = res.iter().map(|v| v * v).sum::<f64>() / (m - 5) as f64;
+    let (mut plus, mut minus) = (Vec::new(), Vec::new());
+    let mut jtj = SMatrix::<f64, 5, 5>::zeros();
+    let mut cols = vec![SVector::<f64, 5>::zeros(); m];
+    const H: f64 = 1e-7;
+    for k in 0..5 {
+        let mut d = SVector::<f64, 5>::zeros();
+        d[k] = H;
+        let (rp, tp) = perturb(r, t, &d);
+        sampson_residuals(&rp, &tp, x1, x2, mask, &mut plus);
+        d[k] = -H;
+        let (rm, tm) = perturb(r, t, &d);
+        sampson_residuals(&rm, &tm, x1, x2, mask, &mut minus);
+        for (j, (p, q)) in cols.iter_mut().zip(plus.iter().zip(&minus)) {
+            j[k] = (p - q) / (2.0 * H);
+        }
+    }
+    for j in &cols {
+        jtj += j * j.transpose();
+    }
+    let cov = jtj.try_inverse()? * sigma2;
+    let worst = |block: nalgebra::DMatrix<f64>| {
+        block.symmetric_eigen().eigenvalues.iter().fold(0.0f64, |a, &v| a.max(v)).sqrt().to_degrees()
+    };
+    let rot = worst(cov.view((0, 0), (3, 3)).into_owned().resize(3, 3, 0.0));
+    let dir = worst(cov.view((3, 3), (2, 2)).into_owned().resize(2, 2, 0.0));
+    (rot.is_finite() && dir.is_finite()).then_some((rot, dir))
 }
 
 /// Two unit vectors orthogonal to `t` and to each other.
@@ -657,7 +713,20 @@ pub fn estimate_relative_pose(
     }
     let ransac_inliers = mask.iter().filter(|&&m| m).count();
     let cheirality_inliers = inliers.iter().filter(|&&m| m).count();
-    Ok(RelativePose { rotation, translation, essential, inliers, ransac_inliers, cheirality_inliers, iterations })
+    let (rotation_sigma_deg, direction_sigma_deg) =
+        pose_uncertainty(rotation.matrix(), &translation.into_inner(), &x1, &x2, &inliers)
+            .unwrap_or((f64::NAN, f64::NAN));
+    Ok(RelativePose {
+        rotation,
+        translation,
+        essential,
+        inliers,
+        ransac_inliers,
+        cheirality_inliers,
+        iterations,
+        rotation_sigma_deg,
+        direction_sigma_deg,
+    })
 }
 
 #[cfg(test)]

@@ -95,6 +95,11 @@ pub struct VoStep {
     pub inliers: usize,
     /// Median track displacement, pixels.
     pub parallax_px: f32,
+    /// First-order standard deviation of the rotation, degrees (worst axis; NaN: unknown).
+    pub rotation_sigma_deg: f64,
+    /// First-order standard deviation of the translation direction, degrees (worst axis;
+    /// large when the data hardly constrain the translation, NaN: unknown).
+    pub direction_sigma_deg: f64,
     /// The inliers' positions (as tracked, before undistortion) in the earlier and in the
     /// later keyframe: the correspondences behind the step.
     pub inlier_pairs: Vec<(Point2<f32>, Point2<f32>)>,
@@ -297,6 +302,8 @@ impl GeometricVo {
             tracked,
             inliers: pose.cheirality_inliers,
             parallax_px: parallax,
+            rotation_sigma_deg: pose.rotation_sigma_deg,
+            direction_sigma_deg: pose.direction_sigma_deg,
             inlier_pairs,
         };
         // The inliers carry over into the new keyframe; corners are added if too few.
@@ -528,6 +535,8 @@ mod tests {
             tracked: 10,
             inliers: 10,
             parallax_px: 1.0,
+            rotation_sigma_deg: f64::NAN,
+            direction_sigma_deg: f64::NAN,
             inlier_pairs: Vec::new(),
         };
         assert!(traj.push(&step, 1.0).is_err());
