@@ -836,6 +836,9 @@ mod tests {
             assert!(kept_outliers * 20 <= inliers, "seed {seed}: {kept_outliers} outliers kept");
             assert!(kept_inliers * 10 >= inliers * 8, "seed {seed}: {kept_inliers} of {inliers} inliers kept");
             assert!(pose.iterations <= RansacParams::default().max_iterations);
+            // First-order sigmas exist and are of the size of this noise.
+            assert!(pose.direction_sigma_deg > 0.0 && pose.direction_sigma_deg < 5.0, "{}", pose.direction_sigma_deg);
+            assert!(pose.rotation_sigma_deg > 0.0 && pose.rotation_sigma_deg < 1.0, "{}", pose.rotation_sigma_deg);
             // The same seed gives the same answer.
             let again = estimate_relative_pose(&K, a, b, &RansacParams::default()).unwrap();
             assert_eq!(&again, pose);
