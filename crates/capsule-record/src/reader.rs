@@ -19,6 +19,96 @@ use crate::*;
 /// Largest record the reader accepts (a 4K RGB frame is 25 MB): bounds memory on corrupt input.
 const RECORD_LIMIT: usize = 64 << 20;
 
+/// Most bytes read from the source at once. mcap asks for a whole record's bytes; reading them
+/// in steps grows its buffer as they arrive, so a corrupt length costs what the file holds, not
+/// what the length claims (up to [`RECORD_LIMIT`]).
+const READ_STEP: usize = 1 << 20;
+
+/// Checks every length prefix inside a record the reader parses against the bytes the record
+/// holds. mcap's parser (0.26) reserves a string's or a byte field's declared length before it
+/// reads it, so one corrupt prefix in a record of a few bytes would allocate up to 4 GiB (found
+/// by fuzzing, `crates/capsule-fuzz`). `Ok(false)`: a record the reader does not use (header,
+/// footer, indexes, statistics), skipped unparsed.
+fn check_lengths(opcode: u8, data: &[u8]) -> Result<bool, String> {
+    use mcap::records::op;
+    struct Fields<'a> {
+        rest: &'a [u8],
+        what: &'static str,
+    }
+    impl Fields<'_> {
+        fn skip(&mut self, n: usize) -> Result<(), String> {
+            if n > self.rest.len() {
+                return Err(format!(
+                    "a {} record declares a field of {n} bytes, but only {} bytes of it remain",
+                    self.what,
+                    self.rest.len()
+                ));
+            }
+            self.rest = &self.rest[n..];
+            Ok(())
+        }
+        fn prefixed(&mut self, width: usize) -> Result<(), String> {
+            let Some(prefix) = self.rest.get(..width) else { return self.skip(width) };
+            let mut le = [0u8; 8];
+            le[..width].copy_from_slice(prefix);
+            self.skip(width)?;
+            self.skip(usize::try_from(u64::from_le_bytes(le)).unwrap_or(usize::MAX))
+        }
+        /// A string (u32 length, bytes).
+        fn string(&mut self) -> Result<(), String> {
+            self.prefixed(4)
+        }
+        /// A string-to-string map (u32 byte length, then key and value strings).
+        fn map(&mut self) -> Result<(), String> {
+            let Some(&[a, b, c, d]) = self.rest.get(..4) else { return self.skip(4) };
+            self.skip(4)?;
+            let len = usize::try_from(u32::from_le_bytes([a, b, c, d])).unwrap_or(usize::MAX);
+            let whole = self.rest;
+            self.skip(len)?;
+            let mut entries = Fields { rest: &whole[..len], what: self.what };
+            while !entries.rest.is_empty() {
+                entries.string()?;
+                entries.string()?;
+            }
+            Ok(())
+        }
+    }
+    let what = match opcode {
+        op::SCHEMA => "schema",
+        op::CHANNEL => "channel",
+        op::MESSAGE => return Ok(true),
+        op::ATTACHMENT => "attachment",
+        op::METADATA => "metadata",
+        _ => return Ok(false),
+    };
+    let mut f = Fields { rest: data, what };
+    match opcode {
+        op::SCHEMA => {
+            f.skip(2)?;
+            f.string()?;
+            f.string()?;
+            f.prefixed(4)?;
+        }
+        op::CHANNEL => {
+            f.skip(4)?;
+            f.string()?;
+            f.string()?;
+            f.map()?;
+        }
+        op::ATTACHMENT => {
+            f.skip(16)?;
+            f.string()?;
+            f.string()?;
+            f.prefixed(8)?;
+        }
+        _ => {
+            f.string()?;
+            f.map()?;
+        }
+    }
+    Ok(true)
+}
+
 /// One message of a session, in file (= timestamp) order.
 #[derive(Debug, Clone, PartialEq)]
 pub enum SessionEvent {
@@ -195,12 +285,17 @@ impl<R: Read> SessionReader<R> {
             };
             match event {
                 LinearReadEvent::ReadRequest(need) => {
-                    let buf = self.reader.insert(need.clamp(4096, RECORD_LIMIT));
+                    let buf = self.reader.insert(need.clamp(4096, READ_STEP));
                     let n =
                         self.source.read(buf).map_err(|source| RecordError::Io { path: self.path.clone(), source })?;
                     self.reader.notify_read(n);
                 }
                 LinearReadEvent::Record { opcode, data } => {
+                    let used = check_lengths(opcode, data)
+                        .map_err(|detail| RecordError::Corrupt { messages: self.messages, detail })?;
+                    if !used {
+                        continue;
+                    }
                     let record = mcap::parse_record(opcode, data)
                         .map_err(|e| RecordError::Corrupt { messages: self.messages, detail: e.to_string() })?
                         .into_owned();
