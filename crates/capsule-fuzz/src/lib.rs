@@ -33,3 +33,23 @@ pub const TARGETS: [(&str, Target); 5] = [
     ("tum", targets::tum),
     ("tokens", targets::tokens),
 ];
+
+/// Dependencies whose panics the project's decoders catch and turn into errors (mcap 0.26 on
+/// inconsistent chunk lengths, in `capsule-record`'s reader; zune-jpeg 0.5 on some corrupt
+/// JPEGs, in `capsule_vision::decode`), by the path of their sources.
+pub const GUARDED_PANICS: [&str; 2] = ["/mcap-", "/zune-jpeg-"];
+
+/// For libFuzzer runs: libfuzzer-sys aborts on every panic, caught or not. This hook lets the
+/// panics of [`GUARDED_PANICS`] unwind quietly to the catch that handles them; any other panic
+/// is printed and aborts at once (and a guarded one that is not caught still aborts, at
+/// libFuzzer's entry point).
+pub fn install_libfuzzer_panic_hook() {
+    let default_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let guarded = info.location().is_some_and(|l| GUARDED_PANICS.iter().any(|g| l.file().contains(g)));
+        if !guarded {
+            default_hook(info);
+            std::process::abort();
+        }
+    }));
+}

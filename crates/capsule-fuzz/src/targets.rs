@@ -28,8 +28,11 @@ pub const MAX_FUZZ_ITERATIONS: u32 = 20;
 /// tests under the counting allocator; libFuzzer runs use `-malloc_limit_mb`).
 pub fn allocation_budget(target: &str, len: usize) -> usize {
     let base = match target {
-        // Decoding a frame of FRAME_MAX_PIXELS: the decoder's buffers and the grey plane.
-        "frame" | "wire" | "mcap" => 16 << 20,
+        // Decoding a frame of FRAME_MAX_PIXELS: the decoder's buffers and the grey plane. Not
+        // tighter: zune-jpeg allocates 46 MB on a corrupt 684-byte JPEG of 17x9 pixels
+        // (`tests/data/fuzz/frame/found-jpeg-idct-panic`, before it panics), so the bound it
+        // keeps is this one.
+        "frame" | "wire" | "mcap" => 64 << 20,
         _ => 1 << 20,
     };
     base + 64 * len
@@ -130,9 +133,13 @@ fn preprocess_config(c: &v1::PreprocessConfig) -> bool {
         let _ = s.pipeline_config(DEFAULT_MAX_FRAME_PIXELS);
     }
     let Ok(settings) = vision::settings_over(&PreprocessSettings::default(), Some(c)) else { return false };
+    // As the preprocessing service starts a stream: the settings' checks, then the pipeline's
+    // own (a singular polynomial basis, say: an error too, named, not a panic).
     let Ok(config) = settings.pipeline_config(DEFAULT_MAX_FRAME_PIXELS) else { return false };
-    // An accepted configuration starts a stream, and reads back as itself.
-    assert!(PreprocessSession::new(config).is_ok(), "an accepted configuration does not start a session: {c:?}");
+    if PreprocessSession::new(config).is_err() {
+        return false;
+    }
+    // An accepted configuration reads back as itself.
     let back = vision::settings_from_proto(&vision::settings_to_proto(&settings));
     assert!(back.is_ok_and(|b| b == settings), "accepted settings do not round-trip: {settings:?}");
     true

@@ -566,8 +566,9 @@ pub fn localizer_config(
 pub fn initial_guess(guess: &InitialGuess, strength: f64) -> Result<MagnetPose, String> {
     let position = guess.position_m.ok_or("initial_guess.position_m is missing")?;
     let axis = guess.axis.ok_or("initial_guess.axis is missing")?;
-    if !finite(&position) || !finite(&axis) || axis.norm() < 1e-9 {
-        return Err("initial_guess: position and axis must be finite, the axis non-zero".into());
+    // A finite axis whose norm overflows (components near 1e200) would normalize to zero.
+    if !finite(&position) || !finite(&axis) || !(axis.norm() >= 1e-9 && axis.norm().is_finite()) {
+        return Err("initial_guess: position and axis must be finite, the axis non-zero and its norm finite".into());
     }
     let strength = if guess.moment_am2.is_finite() && guess.moment_am2 > 0.0 { guess.moment_am2 } else { strength };
     Ok(MagnetPose { position, axis: Unit::new_normalize(axis), strength })

@@ -27,7 +27,8 @@ const READ_STEP: usize = 1 << 20;
 /// Checks every length prefix inside a record the reader parses against the bytes the record
 /// holds. mcap's parser (0.26) reserves a string's or a byte field's declared length before it
 /// reads it, so one corrupt prefix in a record of a few bytes would allocate up to 4 GiB (found
-/// by fuzzing, `crates/capsule-fuzz`). `Ok(false)`: a record the reader does not use (header,
+/// by fuzzing, `crates/capsule-fuzz`), and its attachment parsing panics on a record too short
+/// for its CRC. `Ok(false)`: a record the reader does not use (header,
 /// footer, indexes, statistics), skipped unparsed.
 fn check_lengths(opcode: u8, data: &[u8]) -> Result<bool, String> {
     use mcap::records::op;
@@ -100,6 +101,8 @@ fn check_lengths(opcode: u8, data: &[u8]) -> Result<bool, String> {
             f.string()?;
             f.string()?;
             f.prefixed(8)?;
+            // The CRC: mcap slices the data before it without checking it fits, and panics.
+            f.skip(4)?;
         }
         _ => {
             f.string()?;

@@ -230,7 +230,12 @@ pub fn decode(bytes: &[u8]) -> Result<Plane> {
     if bytes.starts_with(&JPEG_SOI) {
         check_jpeg_complete(bytes)?;
     }
-    let img = image::load_from_memory(bytes).map_err(|e| VisionError::Decode(e.to_string()))?;
+    // zune-jpeg (0.5, through `image`) panics on some corrupt JPEGs (an unwrap in its AVX2
+    // IDCT, found by fuzzing, `crates/capsule-fuzz`): the bytes come from outside the process,
+    // so the decoder's failure is the image's decode error. The decoder holds no state of ours.
+    let img = std::panic::catch_unwind(|| image::load_from_memory(bytes))
+        .map_err(|_| VisionError::Decode("the image decoder failed on the data (corrupt image)".into()))?
+        .map_err(|e| VisionError::Decode(e.to_string()))?;
     let (w, h) = (img.width() as usize, img.height() as usize);
     checked_area(w, h)?;
     match img {

@@ -262,11 +262,12 @@ pub fn ok_fit(m: &v1::MagneticPose) -> Option<(Vector3<f64>, Unit<Vector3<f64>>)
 }
 
 /// Position and axis of a magnetic pose (whatever its status), if both are present and finite
-/// and the axis is not zero.
+/// and the axis is not zero (nor so long that its norm overflows: divided by an infinite norm
+/// it would be the zero vector).
 pub fn fit_position_axis(m: &v1::MagneticPose) -> Option<(Vector3<f64>, Unit<Vector3<f64>>)> {
     let p = vector(m.position_m.as_ref()?);
     let a = vector(m.axis.as_ref()?);
-    if !p.iter().chain(a.iter()).all(|v| v.is_finite()) {
+    if !p.iter().chain(a.iter()).all(|v| v.is_finite()) || !a.norm().is_finite() {
         return None;
     }
     Some((p, Unit::try_new(a, 1e-9)?))
