@@ -567,7 +567,8 @@ pub fn initial_guess(guess: &InitialGuess, strength: f64) -> Result<MagnetPose, 
     let position = guess.position_m.ok_or("initial_guess.position_m is missing")?;
     let axis = guess.axis.ok_or("initial_guess.axis is missing")?;
     // A finite axis whose norm overflows (components near 1e200) would normalize to zero.
-    if !finite(&position) || !finite(&axis) || !(axis.norm() >= 1e-9 && axis.norm().is_finite()) {
+    let norm = axis.norm();
+    if !(finite(&position) && finite(&axis) && norm >= 1e-9 && norm.is_finite()) {
         return Err("initial_guess: position and axis must be finite, the axis non-zero and its norm finite".into());
     }
     let strength = if guess.moment_am2.is_finite() && guess.moment_am2 > 0.0 { guess.moment_am2 } else { strength };
