@@ -131,7 +131,8 @@ pub fn token_hash_line(token: &str) -> String {
 
 fn parse_hash(field: &str) -> Option<[u8; 32]> {
     let hex = field.strip_prefix("sha256:")?;
-    if hex.len() != 64 || !hex.is_ascii() {
+    // Hex digits only: `from_str_radix` alone would take "+a" as 0x0a.
+    if hex.len() != 64 || !hex.bytes().all(|b| b.is_ascii_hexdigit()) {
         return None;
     }
     let mut out = [0u8; 32];
@@ -404,6 +405,7 @@ mod tests {
             ("a fly sha256:00", "unknown scope \"fly\""),
             ("a stream sha256:00", "64 hex digits"),
             ("a stream 1234", "64 hex digits"),
+            (format!("a stream sha256:{}", "+a".repeat(32)).as_str(), "64 hex digits"),
             ("bad/name stream sha256:0000000000000000000000000000000000000000000000000000000000000000", "identity"),
         ] {
             let e = Tokens::parse(text).unwrap_err();
