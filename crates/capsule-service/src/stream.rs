@@ -380,13 +380,49 @@ impl StreamSlot {
     /// any) is sent as the final status (waiting at most [`FINAL_STATUS_WAIT`] for room), then
     /// the stream closes. The slot is free before the client can see the end of the stream, so
     /// it may open the next one at once. `body` must not hand its [`Responses`] to tasks that
-    /// outlive it.
+    /// outlive it. When the client goes away (the response stream is dropped), `body` is
+    /// dropped at once, wherever it is waiting (see [`StreamSlot::serve_to_end`] for a body
+    /// with cleanup of its own).
     pub fn serve<T, F, Fut>(
         self,
         buffer: usize,
         shutdown: Shutdown,
         span: tracing::Span,
         body: F,
+    ) -> ReceiverStream<Result<T, Status>>
+    where
+        T: Send + 'static,
+        F: FnOnce(Responses<T>) -> Fut,
+        Fut: Future<Output = Result<(), Status>> + Send + 'static,
+    {
+        self.serve_with(buffer, shutdown, span, body, true)
+    }
+
+    /// As [`StreamSlot::serve`], but a client that goes away does not drop `body`: for a body
+    /// that notices it itself (its input fails, its sends fail) and has cleanup to do then
+    /// (fusion finishes the session's recording and its gauges).
+    pub fn serve_to_end<T, F, Fut>(
+        self,
+        buffer: usize,
+        shutdown: Shutdown,
+        span: tracing::Span,
+        body: F,
+    ) -> ReceiverStream<Result<T, Status>>
+    where
+        T: Send + 'static,
+        F: FnOnce(Responses<T>) -> Fut,
+        Fut: Future<Output = Result<(), Status>> + Send + 'static,
+    {
+        self.serve_with(buffer, shutdown, span, body, false)
+    }
+
+    fn serve_with<T, F, Fut>(
+        self,
+        buffer: usize,
+        shutdown: Shutdown,
+        span: tracing::Span,
+        body: F,
+        drop_when_gone: bool,
     ) -> ReceiverStream<Result<T, Status>>
     where
         T: Send + 'static,
@@ -400,9 +436,16 @@ impl StreamSlot {
                 // A client that is gone (cancelled, reset, its connection closed) drops the
                 // response stream: the work is dropped with it at once (its CPU job told, its
                 // downstream streams closed), not when it next tries to answer.
+                let gone = async {
+                    if drop_when_gone {
+                        tx.closed().await;
+                    } else {
+                        std::future::pending::<()>().await;
+                    }
+                };
                 let result = tokio::select! {
                     r = run => r,
-                    () = tx.closed() => {
+                    () = gone => {
                         tracing::debug!("the client is gone: the stream's work is dropped");
                         Ok(())
                     }

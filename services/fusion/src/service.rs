@@ -213,10 +213,11 @@ impl Fusion for FusionService {
         inner.metrics.sessions.inc();
         let span = tracing::info_span!("localize", session_id = %opened.setup.session_id, number, %peer, model = opened.model.version());
         let me = inner.clone();
-        let responses = slot.serve(inner.config.response_queue, inner.shutdown.clone(), span, move |out| async move {
-            tracing::info!("session started");
-            me.run_session(opened, inbound, out).await
-        });
+        let responses =
+            slot.serve_to_end(inner.config.response_queue, inner.shutdown.clone(), span, move |out| async move {
+                tracing::info!("session started");
+                me.run_session(opened, inbound, out).await
+            });
         Ok(Response::new(responses))
     }
 
