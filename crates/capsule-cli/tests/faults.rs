@@ -16,6 +16,14 @@ use std::time::{Duration, Instant};
 
 use capsule_record::{SessionEvent, SessionReader};
 
+/// The fault tests run one at a time (each starts three services and paces a session in real
+/// time: side by side on two cores they would measure each other).
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("capsule-faults-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -147,6 +155,7 @@ fn finish(child: Child, limit: Duration) -> (bool, String, Duration) {
 
 #[test]
 fn kill_9_of_a_downstream_ends_the_session_naming_it_and_fusion_serves_on_after_its_restart() {
+    let _serial = serial();
     let dir = scratch("kill-downstream");
     let session = session_file(&dir, 8);
     for (victim, named) in [("preprocess", "preprocessing service"), ("magloc", "magnetic localizer")] {
@@ -188,6 +197,7 @@ fn kill_9_of_a_downstream_ends_the_session_naming_it_and_fusion_serves_on_after_
 
 #[test]
 fn kill_9_of_fusion_loses_at_most_about_a_second_of_the_recording() {
+    let _serial = serial();
     let dir = scratch("kill-fusion");
     let session = session_file(&dir, 8);
     let data = dir.join("data");
@@ -291,6 +301,7 @@ fn pump(mut from: std::net::TcpStream, mut to: std::net::TcpStream, mode: &Atomi
 
 #[test]
 fn a_blackholed_downstream_ends_the_session_within_the_keepalive_and_a_slow_one_only_slows_it() {
+    let _serial = serial();
     let dir = scratch("blackhole");
     let session = session_file(&dir, 6);
     let (pp, mp, fp) = (free_port(), free_port(), free_port());
@@ -319,4 +330,47 @@ fn a_blackholed_downstream_ends_the_session_within_the_keepalive_and_a_slow_one_
     assert!(ended_after < Duration::from_secs(10), "ended {ended_after:?} after the blackhole: {text}");
     println!("blackholed preprocess: the session ended {ended_after:?} later: {}", text.lines().last().unwrap_or(""));
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Whether this process runs as root (mounting a small filesystem needs it).
+fn is_root() -> bool {
+    Command::new("id").arg("-u").output().is_ok_and(|o| String::from_utf8_lossy(&o.stdout).trim() == "0")
+}
+
+#[test]
+fn a_full_disk_stops_the_recording_in_band_and_the_session_goes_on() {
+    let _serial = serial();
+    if !is_root() {
+        // The only unprivileged way to a full disk would be filling the machine's own.
+        eprintln!("SKIPPED: mounting a 256 KiB tmpfs as the data directory needs root");
+        return;
+    }
+    let dir = scratch("disk-full");
+    let session = session_file(&dir, 4);
+    let data = dir.join("small");
+    std::fs::create_dir_all(&data).unwrap();
+    let mounted = Command::new("mount").args(["-t", "tmpfs", "-o", "size=256k", "tmpfs"]).arg(&data).status().unwrap();
+    assert!(mounted.success(), "cannot mount a tmpfs on {}", data.display());
+    struct Unmount(PathBuf);
+    impl Drop for Unmount {
+        fn drop(&mut self) {
+            let _ = Command::new("umount").arg(&self.0).status();
+        }
+    }
+    let _unmount = Unmount(data.clone());
+    let (pp, mp, fp) = (free_port(), free_port(), free_port());
+    let _preprocess = Service::start(&dir, "preprocess", pp, &[]);
+    let _magloc = Service::start(&dir, "magloc", mp, &[]);
+    let fusion = Service::start(&dir, "fusion", fp, &fusion_args(pp, mp, &data));
+    // 4 s of 640x480 JPEG frames are several MiB: the 256 KiB filesystem fills within the first
+    // second of the recording.
+    let (ok, text, _) = finish(stream(fp, &session, &["--record", "--session-id", "full"]), Duration::from_secs(120));
+    assert!(ok, "a full disk must not fail the session: {text}");
+    assert!(text.contains("stopped") && text.contains("goes on unrecorded"), "the in-band error: {text}");
+    // The service log says why (the client is told where to look, not the host's paths' state).
+    let log = fusion.log_text();
+    assert!(log.contains("No space left") || log.contains("os error 28"), "the log says why: {log}");
+    let summary = text.lines().find(|l| l.starts_with("sent ")).unwrap_or("");
+    let why = log.lines().find(|l| l.contains("No space left") || l.contains("os error 28")).unwrap_or("");
+    println!("full disk: {summary}\n  log: {why}");
 }

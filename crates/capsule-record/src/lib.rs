@@ -91,6 +91,15 @@ pub enum RecordError {
 
 impl From<mcap::McapError> for RecordError {
     fn from(e: mcap::McapError) -> Self {
-        RecordError::Mcap(e.to_string())
+        // With its causes: mcap's I/O error hides the operating system's reason ("No space
+        // left on device") in its source.
+        let mut text = e.to_string();
+        let mut cause = std::error::Error::source(&e);
+        while let Some(c) = cause {
+            text.push_str(": ");
+            text.push_str(&c.to_string());
+            cause = c.source();
+        }
+        RecordError::Mcap(text)
     }
 }

@@ -18,8 +18,9 @@
 //! unfinished recording is not `fsync`ed while it grows (that would put the disk's latency on
 //! the session's path): after a power loss mid-session, what the kernel had not written back
 //! yet is lost (on Linux at most `vm.dirty_expire_centisecs`, 30 s by default). A write that
-//! fails (disk full) stops the recording with an in-band error on the session, which goes on (the
-//! code path; a test on a really full filesystem is not written yet).
+//! fails (disk full) stops the recording with an in-band error on the session, which goes on, and
+//! the service log names the operating system's reason (tested on a 256 KiB tmpfs in
+//! `crates/capsule-cli/tests/faults.rs`).
 
 use std::collections::BTreeMap;
 use std::fs::OpenOptions;
