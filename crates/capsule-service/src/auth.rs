@@ -219,15 +219,13 @@ pub struct Credentials {
 }
 
 impl Credentials {
-    /// Reads the configured files; `None` when neither is configured (no authentication).
-    pub fn load(tokens: Option<&Path>, jwt: Option<&crate::jwt::JwtConfig>) -> Result<Option<Self>, String> {
-        if tokens.is_none() && jwt.is_none() {
-            return Ok(None);
-        }
-        Ok(Some(Self {
+    /// Reads the configured files (a server with neither has no authentication, and no
+    /// `Credentials`).
+    pub fn load(tokens: Option<&Path>, jwt: Option<&crate::jwt::JwtConfig>) -> Result<Self, String> {
+        Ok(Self {
             tokens: tokens.map(Tokens::load).transpose()?,
             jwt: jwt.map(crate::jwt::JwtVerifier::load).transpose()?,
-        }))
+        })
     }
 
     /// Decides a call to `path` with the `authorization` header value `header`.

@@ -19,7 +19,9 @@ pub struct CallLimit {
 
 /// A running call's place under its [`CallLimit`]; dropping it frees the place.
 #[derive(Debug)]
-pub struct CallPermit(#[allow(dead_code)] OwnedSemaphorePermit);
+pub struct CallPermit {
+    _place: OwnedSemaphorePermit,
+}
 
 impl CallLimit {
     /// At most `max` (at least 1) concurrent `name` calls; `flag` is the option that sets it,
@@ -41,7 +43,7 @@ impl CallLimit {
 
     /// A place for one call, or `RESOURCE_EXHAUSTED` naming the cap.
     pub fn try_enter(&self) -> Result<CallPermit, tonic::Status> {
-        self.permits.clone().try_acquire_owned().map(CallPermit).map_err(|_| {
+        self.permits.clone().try_acquire_owned().map(|place| CallPermit { _place: place }).map_err(|_| {
             tonic::Status::resource_exhausted(format!(
                 "{} {} calls are already running on this server, its limit ({}): retry after a short backoff, or \
                  ask the operator to raise it",

@@ -86,12 +86,13 @@ impl<T: Send + Sync + 'static> Reloadable<T> {
         stop: S,
     ) -> Result<Self, String>
     where
-        F: Fn() -> Result<T, String> + Send + 'static,
+        F: Fn() -> Result<T, String> + Send + Sync + 'static,
         S: std::future::Future<Output = ()> + Send + 'static,
     {
         let mut seen = fingerprint(&paths);
         let this = Self::fixed(build()?);
         let Some(interval) = interval else { return Ok(this) };
+        let build = Arc::new(build);
         let handle = this.clone();
         tokio::spawn(async move {
             tokio::pin!(stop);
@@ -109,7 +110,10 @@ impl<T: Send + Sync + 'static> Reloadable<T> {
                     continue;
                 }
                 seen = now;
-                match build() {
+                // Reading and parsing files (a TLS configuration, a token file) is blocking work.
+                let rebuild = build.clone();
+                let Ok(built) = tokio::task::spawn_blocking(move || rebuild()).await else { continue };
+                match built {
                     Ok(value) => {
                         handle.set(value);
                         tracing::info!(what, "reloaded: the changed files are in force");

@@ -130,10 +130,7 @@ impl GrpcServer {
             None
         } else {
             let token_file = args.auth_tokens.clone();
-            let build = move || {
-                crate::auth::Credentials::load(token_file.as_deref(), jwt.as_ref())
-                    .and_then(|c| c.ok_or_else(|| "no credentials configured".to_string()))
-            };
+            let build = move || crate::auth::Credentials::load(token_file.as_deref(), jwt.as_ref());
             let creds = Reloadable::watch("credentials", auth_files, reload_every, build, stop_wait())
                 .map_err(ServiceError::Config)?;
             tracing::info!(credentials = ?creds.get(), "bearer-token authentication on");

@@ -187,14 +187,12 @@ pub fn is_loopback(addr: &SocketAddr) -> bool {
 impl ServerArgs {
     /// The server's TLS files (`None`: plaintext), after the transport rules: a certificate
     /// needs its key (and the other way round), a client CA needs a certificate, and plaintext on
-    /// an address other than loopback needs `--insecure`. The files are read once to check them.
+    /// an address other than loopback needs `--insecure`. The files themselves are read by
+    /// [`ServerTlsFiles::build`] (once at start, then on every change).
     pub fn server_tls(&self) -> Result<Option<ServerTlsFiles>, String> {
         match (&self.tls_cert, &self.tls_key) {
             (Some(cert), Some(key)) => {
-                let files =
-                    ServerTlsFiles { cert: cert.clone(), key: key.clone(), client_ca: self.tls_client_ca.clone() };
-                files.build()?;
-                Ok(Some(files))
+                Ok(Some(ServerTlsFiles { cert: cert.clone(), key: key.clone(), client_ca: self.tls_client_ca.clone() }))
             }
             (Some(_), None) | (None, Some(_)) => {
                 Err("--tls-cert and --tls-key go together: give both (PEM files) or neither".into())
@@ -418,9 +416,10 @@ mod tests {
             tls_client_ca: Some(dir.join("ca.pem")),
             ..ServerArgs::default()
         };
-        assert!(args.server_tls().unwrap().is_some());
+        assert!(args.server_tls().unwrap().unwrap().build().is_ok());
         let bad = ServerArgs { tls_key: Some(dir.join("server.pem")), ..args };
-        assert!(bad.server_tls().unwrap_err().contains("is not PEM"), "a certificate given as the key");
+        let e = bad.server_tls().unwrap().unwrap().build().unwrap_err();
+        assert!(e.contains("is not PEM"), "a certificate given as the key: {e}");
         #[cfg(unix)]
         {
             use std::os::unix::fs::PermissionsExt as _;
