@@ -9,7 +9,9 @@
 //!   carries the roll about the magnet axis;
 //! - [`OdometryEkf`]: that EKF driven by an odometry's keyframe poses (their increments, with
 //!   the noise model [`VoNoise`]): what `capsule eval`'s `ekf-*` methods and the fusion
-//!   service's `+ekf` models run.
+//!   service's `+ekf` models run;
+//! - [`ScaledVoEkf`]: that EKF driven by a monocular VO's steps (rotation and direction), each
+//!   step's length from a [`MagneticKalman`] on the same fits: `capsule eval`'s `ekf-vo`.
 //!
 //! Inputs are validated domain types ([`MagneticFix`], [`VoIncrement`]); every refusal is a
 //! [`FilterError`], never a panic. Units SI, poses body -> world (`capsule-geometry`).
@@ -52,6 +54,7 @@ mod kalman;
 mod linalg;
 mod odometry;
 mod pose;
+mod scaled_vo;
 
 pub use ekf::{DEFAULT_EKF_ACCEL_PSD, DEFAULT_EKF_ANGULAR_ACCEL_PSD, EKF_DIM, EkfConfig, EkfState, VisualMagneticEkf};
 pub use error::{FilterError, Result};
@@ -63,6 +66,7 @@ pub use kalman::{
 pub use linalg::chi2_999;
 pub use odometry::{DEFAULT_VO_NOISE, OdometryEkf, VoNoise};
 pub use pose::camera_pose_from_magnet;
+pub use scaled_vo::{ScaledVoEkf, StepUse};
 
 #[cfg(test)]
 mod tests;

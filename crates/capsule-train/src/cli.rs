@@ -15,6 +15,7 @@ use crate::eval::{
     tune_vo,
 };
 use crate::train::{self, InitialPose, Progress, Selection, TrainConfig};
+use crate::vo::DEFAULT_CLASSICAL_VO_NOISE;
 
 /// Network variant.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -299,8 +300,23 @@ pub struct EvalArgs {
     /// Sigma scale of flagged magnetic fits in both filters (default: the filters' own).
     #[arg(long)]
     pub flagged_sigma_scale: Option<f64>,
-    /// Grid-search the EKF VO noise for the DVO bundle's increments instead of evaluating
-    /// (validation split only); prints the best trials.
+    /// Skip the classical VO (`vo (geometric)` and `ekf-vo`: it decodes and tracks every frame).
+    #[arg(long)]
+    pub no_classical_vo: bool,
+    /// ekf-vo noise: constant translation sigma per axis, millimetres.
+    #[arg(long, default_value_t = DEFAULT_CLASSICAL_VO_NOISE.translation_m * 1e3)]
+    pub classical_vo_sigma_translation_mm: f64,
+    /// ekf-vo noise: translation sigma per axis proportional to the increment's length.
+    #[arg(long, default_value_t = DEFAULT_CLASSICAL_VO_NOISE.translation_rel)]
+    pub classical_vo_sigma_translation_rel: f64,
+    /// ekf-vo noise: constant rotation sigma per axis, degrees.
+    #[arg(long, default_value_t = DEFAULT_CLASSICAL_VO_NOISE.rotation_deg)]
+    pub classical_vo_sigma_rotation_deg: f64,
+    /// ekf-vo noise: rotation sigma per axis proportional to the increment's angle.
+    #[arg(long, default_value_t = DEFAULT_CLASSICAL_VO_NOISE.rotation_rel)]
+    pub classical_vo_sigma_rotation_rel: f64,
+    /// Grid-search the EKF VO noise for the DVO bundle's increments and for the classical VO's
+    /// instead of evaluating (validation split only); prints the best trials.
     #[arg(long)]
     pub tune_vo: bool,
     /// Draw the error against path length of every method as a PNG here (`capsule` binary).
@@ -329,13 +345,27 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<Option<EvalReport>> {
             rotation_rel: args.vo_sigma_rotation_rel,
         },
         flagged_sigma_scale: args.flagged_sigma_scale,
+        classical_vo: (!args.no_classical_vo).then(capsule_vo::VoConfig::default),
+        classical_vo_noise: VoNoise {
+            translation_m: args.classical_vo_sigma_translation_mm * 1e-3,
+            translation_rel: args.classical_vo_sigma_translation_rel,
+            rotation_deg: args.classical_vo_sigma_rotation_deg,
+            rotation_rel: args.classical_vo_sigma_rotation_rel,
+        },
     };
     if args.tune_vo {
-        let trials = tune_vo(&config, &|name| eprintln!("features: {name}"))?;
-        println!("VO noise grid on the {} split, best first (score = trans mm + rot deg / 10):", config.split);
-        print!("{}", format_trials(&trials, 15));
+        let tuning = tune_vo(&config, &|name| eprintln!("features: {name}"))?;
+        for (what, trials) in [("DVO bundle", &tuning.dvo), ("classical VO (ekf-vo)", &tuning.classical)] {
+            if let Some(trials) = trials {
+                println!(
+                    "{what}: VO noise grid on the {} split, best first (score = trans mm + rot deg / 10):",
+                    config.split
+                );
+                print!("{}", format_trials(trials, 15));
+            }
+        }
         if let Some(path) = &args.json {
-            std::fs::write(path, serde_json::to_string_pretty(&trials)?)
+            std::fs::write(path, serde_json::to_string_pretty(&tuning)?)
                 .with_context(|| format!("cannot write {}", path.display()))?;
         }
         return Ok(None);

@@ -27,7 +27,10 @@
 //!   runs it) with the VO noise model [`VoNoise`] (tuned on the validation split,
 //!   [`tune_vo_noise`]);
 //! - `ekf-fusion`: the same with the fusion bundle's increments, which are **not independent**
-//!   of the magnetic input (the network saw the fits).
+//!   of the magnetic input (the network saw the fits);
+//! - `vo (geometric)` and `ekf-vo`: the classical VO of capsule-vo over the recorded frames
+//!   (the paper's EVO), scaled by the magnetic Kalman filter, alone and as the EKF's visual
+//!   input ([`crate::vo`]), when [`EvalConfig::classical_vo`] is set.
 
 use std::path::{Path, PathBuf};
 
@@ -61,6 +64,8 @@ pub const MAGNETIC_ONLY: &str = "magnetic-only";
 pub const MAGNETIC_KALMAN: &str = "magnetic-kalman";
 pub const EKF_DVO: &str = "ekf-dvo";
 pub const EKF_FUSION: &str = "ekf-fusion (not independent)";
+pub const VO_GEOMETRIC: &str = "vo (geometric, magnetic scale)";
+pub const EKF_VO: &str = "ekf-vo";
 
 /// What to evaluate.
 #[derive(Debug, Clone, PartialEq)]
@@ -81,6 +86,11 @@ pub struct EvalConfig {
     pub vo_noise: VoNoise,
     /// Sigma scale of flagged fits in both filters (`None`: the filters' default).
     pub flagged_sigma_scale: Option<f64>,
+    /// The classical VO's configuration (`None`: its two methods are skipped; they decode
+    /// every frame, about 20 ms a frame).
+    pub classical_vo: Option<capsule_vo::VoConfig>,
+    /// The noise `ekf-vo` tells the EKF for the classical VO's increments.
+    pub classical_vo_noise: VoNoise,
 }
 
 /// Errors of one method on one session.
@@ -126,6 +136,8 @@ pub struct EvalReport {
     pub methods: Vec<MethodScore>,
     /// The VO noise the EKF baselines were told.
     pub vo_noise: VoNoise,
+    /// The noise `ekf-vo` was told for the classical VO (when it ran).
+    pub classical_vo_noise: Option<VoNoise>,
     /// Remarks (a baseline skipped and why, what the tilt and roll mean).
     pub notes: Vec<String>,
 }
@@ -139,13 +151,13 @@ fn filter_err(session: &str) -> impl Fn(capsule_filter::FilterError) -> TrainErr
 }
 
 /// Seconds of `ts` after `t0` (negative before).
-fn seconds_since(ts: u64, t0: u64) -> f64 {
+pub(crate) fn seconds_since(ts: u64, t0: u64) -> f64 {
     (i128::from(ts) - i128::from(t0)) as f64 * 1e-9
 }
 
 /// The filters' fix of a cached fit at `time_s`: `None` when the fit has no pose or no finite
 /// covariance (diverged, no signal, refused sample) or the filter crate refuses it.
-fn filter_fix(m: &crate::features::MagneticFix, time_s: f64) -> Option<capsule_filter::MagneticFix> {
+pub(crate) fn filter_fix(m: &crate::features::MagneticFix, time_s: f64) -> Option<capsule_filter::MagneticFix> {
     let quality = match m.status {
         FitKind::Ok => FixQuality::Ok,
         FitKind::HighResidual => FixQuality::Flagged(FlagReason::HighResidual),
@@ -274,39 +286,77 @@ pub fn tune_vo_noise(
     config: EkfConfig,
 ) -> Result<Vec<VoTrial>, TrainError> {
     let (ta, tr, ra, rr) = VO_TUNING_GRID;
+    search(&grid_of(&ta, &tr, &ra, &rr), |noise| {
+        let mut estimates = Vec::with_capacity(sessions.len());
+        for ((s, initial), (start, poses)) in sessions.iter().zip(initials).zip(vo) {
+            estimates.push(ekf_track(s, initial, config, Some((start, poses)), noise)?);
+        }
+        trial_of(noise, sessions, &estimates)
+    })
+}
+
+/// The same search for `ekf-vo`'s classical-VO noise over the grid
+/// [`crate::vo::CLASSICAL_VO_TUNING_GRID`].
+pub fn tune_classical_vo_noise(
+    sessions: &[Prepared],
+    initials: &[Pose],
+    runs: &[crate::vo::SessionVo],
+    filters: FilterSettings,
+) -> Result<Vec<VoTrial>, TrainError> {
+    let (ta, tr, ra, rr) = crate::vo::CLASSICAL_VO_TUNING_GRID;
+    search(&grid_of(&ta, &tr, &ra, &rr), |noise| {
+        let mut estimates = Vec::with_capacity(sessions.len());
+        for ((s, initial), run) in sessions.iter().zip(initials).zip(runs) {
+            estimates.push(crate::vo::vo_estimates(s, run, initial, filters.kalman, filters.ekf, noise)?.1);
+        }
+        trial_of(noise, sessions, &estimates)
+    })
+}
+
+fn grid_of(ta: &[f64], tr: &[f64], ra: &[f64], rr: &[f64]) -> Vec<VoNoise> {
     let mut grid = Vec::new();
-    for &translation_m in &ta {
-        for &translation_rel in &tr {
-            for &rotation_deg in &ra {
-                for &rotation_rel in &rr {
+    for &translation_m in ta {
+        for &translation_rel in tr {
+            for &rotation_deg in ra {
+                for &rotation_rel in rr {
                     grid.push(VoNoise { translation_m, translation_rel, rotation_deg, rotation_rel });
                 }
             }
         }
     }
-    let trial = |noise: &VoNoise| -> Result<VoTrial, TrainError> {
-        let (mut t_all, mut r_all) = (Vec::new(), Vec::new());
-        for ((s, initial), (start, poses)) in sessions.iter().zip(initials).zip(vo) {
-            let estimate = ekf_track(s, initial, config, Some((start, poses)), noise)?;
-            let truth: Vec<Pose> = s.features.keyframes[1..].iter().map(|k| k.truth).collect();
-            t_all.extend(
-                absolute_errors(&truth, &estimate, PoseRelation::TranslationPart, Alignment::None)
-                    .map_err(|e| TrainError::Internal(e.to_string()))?,
-            );
-            r_all.extend(
-                absolute_errors(&truth, &estimate, PoseRelation::RotationAngleDeg, Alignment::None)
-                    .map_err(|e| TrainError::Internal(e.to_string()))?,
-            );
-        }
-        let t = rmse(&t_all);
-        let r = rmse(&r_all);
-        Ok(VoTrial { noise: *noise, ate_translation_m: t, ate_rotation_deg: r, score: t * 1e3 + r / 10.0 })
-    };
+    grid
+}
+
+/// One trial's score: every session's estimate at its keyframes after the first.
+fn trial_of(noise: &VoNoise, sessions: &[Prepared], estimates: &[Vec<Pose>]) -> Result<VoTrial, TrainError> {
+    let (mut t_all, mut r_all) = (Vec::new(), Vec::new());
+    for (s, estimate) in sessions.iter().zip(estimates) {
+        let truth: Vec<Pose> = s.features.keyframes[1..].iter().map(|k| k.truth).collect();
+        t_all.extend(
+            absolute_errors(&truth, estimate, PoseRelation::TranslationPart, Alignment::None)
+                .map_err(|e| TrainError::Internal(e.to_string()))?,
+        );
+        r_all.extend(
+            absolute_errors(&truth, estimate, PoseRelation::RotationAngleDeg, Alignment::None)
+                .map_err(|e| TrainError::Internal(e.to_string()))?,
+        );
+    }
+    let t = rmse(&t_all);
+    let r = rmse(&r_all);
+    Ok(VoTrial { noise: *noise, ate_translation_m: t, ate_rotation_deg: r, score: t * 1e3 + r / 10.0 })
+}
+
+/// Runs `trial` over `grid` on two threads; trials sorted best first.
+fn search(
+    grid: &[VoNoise],
+    trial: impl Fn(&VoNoise) -> Result<VoTrial, TrainError> + Sync,
+) -> Result<Vec<VoTrial>, TrainError> {
+    let trial = &trial;
     let results: Vec<Result<VoTrial, TrainError>> = std::thread::scope(|scope| {
         let half = grid.len().div_ceil(2);
         let handles: Vec<_> = grid
             .chunks(half.max(1))
-            .map(|chunk| scope.spawn(move || chunk.iter().map(&trial).collect::<Vec<_>>()))
+            .map(|chunk| scope.spawn(move || chunk.iter().map(trial).collect::<Vec<_>>()))
             .collect();
         handles
             .into_iter()
@@ -318,6 +368,38 @@ pub fn tune_vo_noise(
     let mut trials: Vec<VoTrial> = results.into_iter().collect::<Result<_, _>>()?;
     trials.sort_by(|a, b| a.score.total_cmp(&b.score));
     Ok(trials)
+}
+
+/// The classical VO over every session file, on up to `threads` threads (a session each).
+pub fn run_classical_vo(
+    paths: &[PathBuf],
+    vo: &capsule_vo::VoConfig,
+    session_seconds: Option<f64>,
+    threads: usize,
+    on_done: &(dyn Fn(&Path, &crate::vo::SessionVo) + Sync),
+) -> Result<Vec<crate::vo::SessionVo>, TrainError> {
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let results: std::sync::Mutex<Vec<Option<Result<crate::vo::SessionVo, TrainError>>>> =
+        std::sync::Mutex::new((0..paths.len()).map(|_| None).collect());
+    std::thread::scope(|scope| {
+        for _ in 0..threads.clamp(1, paths.len().max(1)) {
+            scope.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                    let Some(path) = paths.get(i) else { break };
+                    let r = crate::vo::run_vo(path, vo, session_seconds);
+                    if let Ok(run) = &r {
+                        on_done(path, run);
+                    }
+                    if let Ok(mut all) = results.lock() {
+                        all[i] = Some(r);
+                    }
+                }
+            });
+        }
+    });
+    let all = results.into_inner().map_err(|_| TrainError::Internal("a VO thread panicked".into()))?;
+    all.into_iter().map(|r| r.unwrap_or_else(|| Err(TrainError::Internal("a VO thread stopped".into())))).collect()
 }
 
 fn rmse(v: &[f64]) -> f64 {
@@ -419,8 +501,11 @@ fn by_length(truth: &[Pose], estimate: &[Pose], lengths: &[f64], sums: &mut [(f6
     }
 }
 
+/// The bundles, the split's prepared sessions and their recordings' paths.
+type Loaded = (Vec<Model>, Vec<Prepared>, Vec<PathBuf>);
+
 /// The bundles and the split's prepared sessions of `config`.
-fn load(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Result<(Vec<Model>, Vec<Prepared>), TrainError> {
+fn load(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Result<Loaded, TrainError> {
     if config.bundles.is_empty() {
         return Err(TrainError::Config { field: "bundles".into(), reason: "give at least one bundle".into() });
     }
@@ -467,15 +552,17 @@ fn load(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Result<(Vec<
         keyframe_threshold_px: config.keyframe_threshold_px,
         session_seconds: config.session_seconds,
     };
-    let sessions: Vec<Prepared> = load_sessions(&dataset, &entries, &features, &|name, _| on_session(name))?
-        .into_iter()
-        .filter(|s| s.keyframes.len() >= 2)
-        .map(Prepared::new)
-        .collect();
+    let (sessions, paths): (Vec<Prepared>, Vec<PathBuf>) =
+        load_sessions(&dataset, &entries, &features, &|name, _| on_session(name))?
+            .into_iter()
+            .zip(&entries)
+            .filter(|(s, _)| s.keyframes.len() >= 2)
+            .map(|(s, e)| (Prepared::new(s), dataset.path_of(e)))
+            .unzip();
     if sessions.is_empty() {
         return Err(TrainError::Dataset(format!("no {} session has two keyframes", config.split)));
     }
-    Ok((models, sessions))
+    Ok((models, sessions, paths))
 }
 
 /// The policy's pose of a bundle at keyframe 0, as [`run_bundle`] starts it.
@@ -488,33 +575,67 @@ fn filter_start(s: &Prepared, config: &EvalConfig) -> Pose {
     config.initial_pose.unwrap_or(InitialPose::Magnetic).pose(&s.features, 0)
 }
 
-/// `capsule eval --tune-vo`: the grid of [`tune_vo_noise`] for the first DVO bundle's increments,
-/// on the validation split only (tuning on the test split would report a fitted figure).
-pub fn tune_vo(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Result<Vec<VoTrial>, TrainError> {
+/// What `capsule eval --tune-vo` found: the grid for the DVO bundle's increments (when a DVO
+/// bundle is given) and for the classical VO's (when configured).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct VoTuning {
+    pub dvo: Option<Vec<VoTrial>>,
+    pub classical: Option<Vec<VoTrial>>,
+}
+
+/// `capsule eval --tune-vo`: the grids of [`tune_vo_noise`] for the first DVO bundle's
+/// increments and of [`tune_classical_vo_noise`] for the classical VO, on the validation split
+/// only (tuning on the test split would report a fitted figure).
+pub fn tune_vo(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Result<VoTuning, TrainError> {
     if config.split != Split::Validation {
         return Err(TrainError::Config {
             field: "split".into(),
             reason: format!("VO noise is tuned on the validation split only, not {}", config.split),
         });
     }
-    let (models, sessions) = load(config, on_session)?;
-    let dvo = models
-        .iter()
-        .find(|m| m.variant() == Variant::Dvo)
-        .ok_or_else(|| TrainError::Config { field: "bundles".into(), reason: "tuning needs a DVO bundle".into() })?;
-    let mut vo = Vec::with_capacity(sessions.len());
-    for s in &sessions {
-        let start = bundle_start(dvo, s, config);
-        vo.push((start, run_bundle(dvo, s, config.initial_pose.unwrap_or(InitialPose::default_for(Variant::Dvo)))?));
-    }
+    let (models, sessions, paths) = load(config, on_session)?;
+    let filters = FilterSettings::new(config.flagged_sigma_scale);
     let initials: Vec<Pose> = sessions.iter().map(|s| filter_start(s, config)).collect();
-    tune_vo_noise(&sessions, &initials, &vo, FilterSettings::new(config.flagged_sigma_scale).ekf)
+    let dvo = match models.iter().find(|m| m.variant() == Variant::Dvo) {
+        None => None,
+        Some(dvo) => {
+            let mut vo = Vec::with_capacity(sessions.len());
+            for s in &sessions {
+                let start = bundle_start(dvo, s, config);
+                let policy = config.initial_pose.unwrap_or(InitialPose::default_for(Variant::Dvo));
+                vo.push((start, run_bundle(dvo, s, policy)?));
+            }
+            Some(tune_vo_noise(&sessions, &initials, &vo, filters.ekf)?)
+        }
+    };
+    let classical = match &config.classical_vo {
+        None => None,
+        Some(vc) => {
+            let runs = run_classical_vo(&paths, vc, config.session_seconds, config.feature_threads, &|p, _| {
+                on_session(&format!("classical VO: {}", p.display()))
+            })?;
+            Some(tune_classical_vo_noise(&sessions, &initials, &runs, filters)?)
+        }
+    };
+    if dvo.is_none() && classical.is_none() {
+        return Err(TrainError::Config {
+            field: "bundles".into(),
+            reason: "tuning needs a DVO bundle or the classical VO".into(),
+        });
+    }
+    Ok(VoTuning { dvo, classical })
 }
 
 /// Evaluates `config.bundles` and the baselines on a split.
 pub fn evaluate(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Result<EvalReport, TrainError> {
-    let (models, sessions) = load(config, on_session)?;
+    let (models, sessions, paths) = load(config, on_session)?;
     let filters = FilterSettings::new(config.flagged_sigma_scale);
+    let classical = match &config.classical_vo {
+        None => None,
+        Some(vc) => Some(run_classical_vo(&paths, vc, config.session_seconds, config.feature_threads, &|p, _| {
+            on_session(&format!("classical VO: {}", p.display()))
+        })?),
+    };
     let dvo = models.iter().position(|m| m.variant() == Variant::Dvo);
     let fusion = models.iter().position(|m| m.variant() == Variant::Fusion);
     let mut notes = vec![TILT_ROLL_NOTE.to_owned()];
@@ -533,6 +654,21 @@ pub fn evaluate(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Resu
              also weighs (the network saw them), so the EKF over-trusts them"
         ));
     }
+    if let Some(runs) = &classical {
+        names.push(VO_GEOMETRIC.to_owned());
+        names.push(EKF_VO.to_owned());
+        let (frames, steps, losses, secs) = runs
+            .iter()
+            .fold((0, 0, 0, 0.0), |(f, st, l, t), r| (f + r.frames, st + r.steps, l + r.losses, t + r.vo_seconds));
+        notes.push(format!(
+            "classical VO (capsule-vo, full-size frames): {frames} frames, {steps} keyframe steps, {losses} losses, \
+             {:.1} ms a frame; its translation's scale is the magnetic Kalman filter's travelled distance, so only \
+             its rotation and direction are the frames' own",
+            1e3 * secs / frames.max(1) as f64
+        ));
+    } else {
+        notes.push(format!("{VO_GEOMETRIC} and {EKF_VO} skipped (classical VO off)"));
+    }
     let methods = names.len();
     let mut scores = Vec::new();
     let mut all_trans: Vec<Vec<f64>> = vec![Vec::new(); methods];
@@ -540,7 +676,7 @@ pub fn evaluate(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Resu
     let mut all_tilt: Vec<Vec<f64>> = vec![Vec::new(); methods];
     let mut all_roll: Vec<Vec<f64>> = vec![Vec::new(); methods];
     let mut sums: Vec<Vec<(f64, f64, usize)>> = vec![vec![(0.0, 0.0, 0); config.path_lengths_m.len()]; methods];
-    for s in &sessions {
+    for (si, s) in sessions.iter().enumerate() {
         let truth: Vec<Pose> = s.features.keyframes[1..].iter().map(|k| k.truth).collect();
         let mut estimates: Vec<Vec<Pose>> = Vec::with_capacity(methods);
         for m in &models {
@@ -555,6 +691,13 @@ pub fn evaluate(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Resu
             let vo = (&vo_start, estimates[bundle].as_slice());
             let e = ekf_track(s, &start, filters.ekf, Some(vo), &config.vo_noise)?;
             estimates.push(e);
+        }
+        if let Some(runs) = &classical {
+            let run = &runs[si];
+            let (vo, ekf) =
+                crate::vo::vo_estimates(s, run, &start, filters.kalman, filters.ekf, &config.classical_vo_noise)?;
+            estimates.push(vo);
+            estimates.push(ekf);
         }
         let axis = magnet_axis(&s.features);
         for ((mi, name), estimate) in names.iter().enumerate().zip(&estimates) {
@@ -605,7 +748,14 @@ pub fn evaluate(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Resu
                 .collect(),
         })
         .collect();
-    Ok(EvalReport { split: config.split, sessions: scores, methods, vo_noise: config.vo_noise, notes })
+    Ok(EvalReport {
+        split: config.split,
+        sessions: scores,
+        methods,
+        vo_noise: config.vo_noise,
+        classical_vo_noise: classical.is_some().then_some(config.classical_vo_noise),
+        notes,
+    })
 }
 
 /// The report as the tables `capsule eval` prints.
@@ -622,6 +772,16 @@ pub fn format_report(report: &EvalReport) -> String {
         v.rotation_deg,
         v.rotation_rel
     );
+    if let Some(v) = &report.classical_vo_noise {
+        let _ = writeln!(
+            out,
+            "EKF classical-VO noise per axis: translation {:.2} mm + {:.2} x |t|, rotation {:.2} deg + {:.2} x angle",
+            v.translation_m * 1e3,
+            v.translation_rel,
+            v.rotation_deg,
+            v.rotation_rel
+        );
+    }
     let _ = writeln!(out, "\nper session (ATE, no alignment):");
     let _ = writeln!(
         out,

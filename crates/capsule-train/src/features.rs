@@ -859,7 +859,7 @@ pub fn pose_from_array(v: &[f64]) -> Option<Pose> {
 
 /// Whether `event` lies beyond `limit_ns` after the first timed event (`first_ns`, set on the
 /// first call): how a `--seconds` limit cuts a session, the same for extraction and cache upgrade.
-fn beyond_limit(event: &SessionEvent, limit_ns: Option<u64>, first_ns: &mut Option<u64>) -> bool {
+pub(crate) fn beyond_limit(event: &SessionEvent, limit_ns: Option<u64>, first_ns: &mut Option<u64>) -> bool {
     let ts = match event {
         SessionEvent::Frame(f) => Some(f.timestamp_ns),
         SessionEvent::Hall(h) => Some(h.timestamp_ns),

@@ -22,6 +22,7 @@ mod rng;
 mod run;
 pub mod synthetic;
 pub mod train;
+pub mod vo;
 
 pub use dataset::{Dataset, SessionEntry, Split};
 pub use features::{FeatureConfig, SessionFeatures};

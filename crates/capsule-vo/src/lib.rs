@@ -13,6 +13,7 @@
 //! Images are `capsule_vision::Plane`s (grey `f32`, the 0..255 scale of 8-bit input).
 
 pub mod corners;
+pub mod distortion;
 pub mod epipolar;
 mod error;
 pub mod klt;
@@ -20,6 +21,7 @@ mod rng;
 pub mod vo;
 
 pub use corners::{CornerParams, good_features_to_track, good_features_to_track_excluding, min_eigen_map};
+pub use distortion::BrownConrady;
 pub use epipolar::{
     Intrinsics, RansacParams, RecoveredPose, RelativePose, essential_eight_point, estimate_relative_pose,
     ransac_essential, recover_pose, sampson_distance_sq,
