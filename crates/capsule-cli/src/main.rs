@@ -14,6 +14,7 @@ mod stream;
 mod token;
 mod traj;
 mod vision;
+mod vo;
 
 /// Capsule endoscope localization: tools for trajectories, sessions and the service cluster.
 #[derive(Debug, Parser)]
@@ -65,6 +66,9 @@ enum Command {
     /// Evaluate model bundles on a data set split: ATE per session and overall, against
     /// magnetic-only, and the error against path length.
     Eval(capsule_train::cli::EvalArgs),
+    /// Classical visual odometry over a recording (corners, KLT, RANSAC essential matrix), its
+    /// steps scaled by the magnetic filter, alone or fused with the magnetic fits (EKF), as TUM.
+    Vo(vo::VoArgs),
     /// Fill the feature cache (preprocessing and magnetic fits) of session files, as training
     /// does first.
     Features(capsule_train::cli::FeaturesArgs),
@@ -95,6 +99,7 @@ fn main() -> ExitCode {
             (Some(path), Some(report)) => plot::write_length_plot(path, &report),
             _ => Ok(()),
         }),
+        Command::Vo(args) => vo::run(args),
         Command::Features(args) => capsule_train::cli::run_features(&args),
     };
     match result {

@@ -157,7 +157,7 @@ pub(crate) fn seconds_since(ts: u64, t0: u64) -> f64 {
 
 /// The filters' fix of a cached fit at `time_s`: `None` when the fit has no pose or no finite
 /// covariance (diverged, no signal, refused sample) or the filter crate refuses it.
-pub(crate) fn filter_fix(m: &crate::features::MagneticFix, time_s: f64) -> Option<capsule_filter::MagneticFix> {
+pub fn filter_fix(m: &crate::features::MagneticFix, time_s: f64) -> Option<capsule_filter::MagneticFix> {
     let quality = match m.status {
         FitKind::Ok => FixQuality::Ok,
         FitKind::HighResidual => FixQuality::Flagged(FlagReason::HighResidual),

@@ -26,6 +26,7 @@ use capsule_geometry::Pose;
 use capsule_record::{SessionEvent, SessionReader};
 use capsule_vision::settings::DEFAULT_MAX_FRAME_PIXELS;
 use capsule_vo::{BrownConrady, GeometricVo, Intrinsics, StepOutcome, VoConfig, VoStep};
+use nalgebra::Vector3;
 
 use crate::TrainError;
 use crate::eval::{filter_fix, seconds_since};
@@ -205,4 +206,83 @@ pub fn vo_estimates(
         vo_poses.push(filter.vo_pose());
     }
     Ok((vo_poses, ekf_poses))
+}
+
+/// `capsule vo`'s result: at every keyframe of the VO (its starts and steps), the scaled VO's
+/// pose and the EKF's, and the ground truth when the recording has it.
+#[derive(Debug, Clone)]
+pub struct VoTrack {
+    /// `(timestamp_ns, vo (geometric) pose, ekf-vo pose, truth)`.
+    pub poses: Vec<(u64, Pose, Pose, Option<Pose>)>,
+    pub run: SessionVo,
+    /// Where the estimates started: `"truth"` or `"magnetic"`.
+    pub initial: &'static str,
+}
+
+/// The classical VO and `ekf-vo` over a whole recording, without the network's features (no
+/// ground truth needed): the Hall samples through the magnetic localizer's defaults, the frames
+/// through [`run_vo`], both into [`ScaledVoEkf`] in time order, started at the recorded ground
+/// truth of the first frame when `from_truth` and the recording has it, else at the first
+/// valid fit (roll as the localizer reports it: unobservable).
+pub fn vo_track(path: &Path, config: &VoConfig, noise: &VoNoise, from_truth: bool) -> Result<VoTrack, TrainError> {
+    let session_err = |m: String| TrainError::Session { path: path.display().to_string(), reason: m };
+    let reader = SessionReader::open(path).map_err(|e| session_err(e.to_string()))?;
+    let camera_from_magnet = reader
+        .header()
+        .camera
+        .camera_from_magnet
+        .as_ref()
+        .and_then(capsule_record::pose_from_proto)
+        .ok_or_else(|| session_err("the camera description has no valid camera_from_magnet (hand-eye)".into()))?;
+    let mut truth = std::collections::HashMap::new();
+    for event in reader {
+        if let SessionEvent::CameraTruth { timestamp_ns, pose } = event.map_err(|e| session_err(e.to_string()))? {
+            truth.insert(timestamp_ns, pose);
+        }
+    }
+    let fits = crate::features::extract_magnetic(path, &crate::features::FeatureConfig::new(80, 60))?;
+    let run = run_vo(path, config, None)?;
+    let Some(t0) = run.events.first().map(VoEvent::timestamp_ns) else {
+        return Err(session_err("no frame could be decoded: the VO has nothing to track".into()));
+    };
+    let from_fit = || {
+        fits.iter().find(|m| m.valid).and_then(|m| {
+            capsule_geometry::camera_from_fit(
+                &Vector3::from(m.position),
+                &Vector3::from(m.axis),
+                &camera_from_magnet,
+                None,
+            )
+        })
+    };
+    let (initial, initial_name) = match (from_truth, truth.get(&t0)) {
+        (true, Some(p)) => (*p, "truth"),
+        _ => (from_fit().ok_or_else(|| session_err("no valid magnetic fit to start from".into()))?, "magnetic"),
+    };
+    let err = |e: capsule_filter::FilterError| session_err(format!("filter: {e}"));
+    let mut filter =
+        ScaledVoEkf::new(KalmanConfig::default(), EkfConfig::default(), *noise, camera_from_magnet, 0.0, &initial)
+            .map_err(err)?;
+    let mut next_fit = fits.partition_point(|m| m.timestamp_ns < t0);
+    let mut poses = Vec::with_capacity(run.events.len());
+    for event in &run.events {
+        let tv = event.timestamp_ns();
+        while let Some(m) = fits.get(next_fit).filter(|m| m.timestamp_ns <= tv) {
+            next_fit += 1;
+            if let Some(fix) = filter_fix(m, seconds_since(m.timestamp_ns, t0)) {
+                let _ = filter.update_fix(&fix);
+            }
+        }
+        match event {
+            VoEvent::Start { timestamp_ns } => filter.vo_start(seconds_since(*timestamp_ns, t0)).map_err(err)?,
+            VoEvent::Step { from_ns, to_ns, step } => {
+                let _ = filter
+                    .vo_step(seconds_since(*from_ns, t0), seconds_since(*to_ns, t0), &step.rotation, &step.direction)
+                    .map_err(err)?;
+            }
+        }
+        let ekf = filter.pose_at(seconds_since(tv, t0)).map_err(err)?;
+        poses.push((tv, filter.vo_pose(), ekf, truth.get(&tv).copied()));
+    }
+    Ok(VoTrack { poses, run, initial: initial_name })
 }
