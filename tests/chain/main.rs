@@ -33,7 +33,7 @@ async fn a_simulated_session_gets_a_pose_for_every_keyframe() {
     session_through_the_chain(clip_async().await, Model::Network, false).await;
 }
 
-/// The served default (a session naming no model gets the magnetic Kalman filter) beats the raw
+/// The served default (a session naming no model gets `ekf-vo`) beats the raw
 /// latest fit on the 3 s clip of the fastest trajectory, through the whole chain: keyframes
 /// answered, sources, and translation ATE at most 0.8x magnetic-only's.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -48,6 +48,22 @@ async fn the_served_default_beats_magnetic_only_on_the_fastest_clip() {
 async fn the_ekf_over_the_trained_network_beats_magnetic_only_on_the_fastest_clip() {
     assert!(models().trained, "needs the trained bundles in models/");
     session_through_the_chain(clip_async().await, Model::NetworkEkf, true).await;
+}
+
+/// `ekf-vo` through the whole chain (the preprocessing service runs the classical VO on the
+/// frames, fusion weighs its steps with every fit): translation ATE at most 0.8x magnetic-only's
+/// on the clip of the fastest trajectory, and a lower rotation error than the magnetic Kalman
+/// filter's (the clip's capsule turns about its own axis, which the fits cannot see).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_classical_vo_ekf_beats_magnetic_only_and_the_kalman_filter_on_the_fastest_clip() {
+    let vo = session_through_the_chain(clip_async().await, Model::ClassicalVo, true).await;
+    let kalman = session_through_the_chain(clip_async().await, Model::Kalman, true).await;
+    assert!(
+        vo.rotation_rmse_deg < kalman.rotation_rmse_deg,
+        "ekf-vo rotation {:.2} deg vs magnetic-kalman {:.2} deg",
+        vo.rotation_rmse_deg,
+        kalman.rotation_rmse_deg
+    );
 }
 
 /// The accuracy target of issues 6 and 7: the trained fusion model beats magnetic-only on a
@@ -79,10 +95,14 @@ async fn the_trained_fusion_model_beats_magnetic_only_on_the_demo_session() {
 enum Model {
     /// The committed (or random-weights) fusion bundle, by name.
     Network,
-    /// No name: the service's default, `magnetic-kalman`.
+    /// No name: the service's default, `ekf-vo`.
     ServedDefault,
+    /// The magnetic Kalman filter, `magnetic-kalman`.
+    Kalman,
     /// The EKF over the fusion bundle, `<bundle>+ekf`.
     NetworkEkf,
+    /// The classical VO (run by the preprocessing service) in the EKF with the fits, `ekf-vo`.
+    ClassicalVo,
 }
 
 /// Streams the clip; checks a pose for every keyframe, sources and latencies, the magnetic
@@ -92,7 +112,7 @@ async fn session_through_the_chain(
     clip: &'static capsule_cluster::RecordedSession,
     model: Model,
     assert_accuracy: bool,
-) {
+) -> eval::Ate {
     let m = models();
     let cluster = cluster(|_| {}).await;
     let expected = preprocess_keyframes(&cluster, clip.frames().cloned().collect()).await;
@@ -104,6 +124,8 @@ async fn session_through_the_chain(
         Model::Network => m.bundles.fusion.as_str(),
         Model::NetworkEkf => ekf.as_str(),
         Model::ServedDefault => "",
+        Model::Kalman => "magnetic-kalman",
+        Model::ClassicalVo => "ekf-vo",
     };
     let report = client::stream_session(
         &mut fusion,
@@ -124,7 +146,8 @@ async fn session_through_the_chain(
     assert_eq!(keyframes.iter().map(|e| e.sequence).collect::<Vec<_>>(), expected, "one pose per keyframe, in order");
     let (version, source) = match model {
         Model::Network => (m.bundles.fusion.as_str(), v1::PoseSource::Fused),
-        Model::ServedDefault => ("magnetic-kalman", v1::PoseSource::MagneticOnly),
+        Model::ServedDefault | Model::ClassicalVo => ("ekf-vo", v1::PoseSource::Fused),
+        Model::Kalman => ("magnetic-kalman", v1::PoseSource::MagneticOnly),
         Model::NetworkEkf => (ekf.as_str(), v1::PoseSource::Fused),
     };
     for e in &keyframes {
@@ -173,6 +196,7 @@ async fn session_through_the_chain(
         );
     }
     cluster.shutdown_and_wait().await.unwrap();
+    fused_ate
 }
 
 /// The clip with its sequence numbers doubled (odd numbers free for injected messages).

@@ -150,6 +150,8 @@ fn row(name: &str, version: Option<&str>, ate: Option<Ate>, split: Option<(f64, 
 fn estimate_name(version: &str) -> String {
     if version == "magnetic-kalman" {
         "magnetic Kalman filter".into()
+    } else if version == "ekf-vo" {
+        "classical VO + magnetic EKF".into()
     } else if version.ends_with("+ekf") {
         "EKF: fits + fused network's motion".into()
     } else if version.starts_with("dvo-") {
@@ -273,18 +275,6 @@ pub fn run(args: DemoArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Result<
     let mcap = args.out.join("session.mcap");
     let fused_estimates: Vec<v1::PoseEstimate> = fused.estimates.iter().map(|e| e.estimate.clone()).collect();
     session.write(&mcap, &fused_estimates)?;
-    // The classical VO fused with the fits (`capsule vo`), offline over the recording just
-    // written: the service does not serve it yet.
-    eprintln!("      classical VO + magnetic EKF over {} (offline)", mcap.display());
-    let classical = capsule_train::vo::vo_track(
-        &mcap,
-        &capsule_vo::VoConfig::default(),
-        &capsule_train::vo::DEFAULT_CLASSICAL_VO_NOISE,
-        true,
-    )
-    .context("the classical VO over the demo session")?;
-    let ekf_vo_poses: Vec<(u64, Pose)> = classical.poses.iter().map(|(t, _, ekf, _)| (*t, *ekf)).collect();
-    let ekf_vo_ate = eval::ate(&ekf_vo_poses, truth_at);
     let truth_poses: Vec<(u64, Pose)> =
         session.frames().filter_map(|f| Some((f.timestamp_ns, session.truth_at(f.timestamp_ns)?))).collect();
     for (name, poses) in [
@@ -293,7 +283,6 @@ pub fn run(args: DemoArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Result<
         ("magnetic.tum", &magnetic_poses),
         ("dvo.tum", &dvo_poses),
         ("default.tum", &default_poses),
-        ("ekf-vo.tum", &ekf_vo_poses),
     ] {
         if !poses.is_empty() {
             write_poses_tum(&args.out.join(name), poses)?;
@@ -344,13 +333,6 @@ pub fn run(args: DemoArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Result<
     }
     rows.push(row("magnetic only (latest fit)", None, magnetic_ate, split(&magnetic_poses), magnetic_poses.len()));
     rows.push(row("DVO (vision only)", Some(&dvo_version), dvo_ate, split(&dvo_poses), dvo_poses.len()));
-    rows.push(row(
-        "ekf-vo: classical VO + magnetic EKF (offline, at the VO's keyframes; not served yet)",
-        None,
-        ekf_vo_ate,
-        split(&ekf_vo_poses),
-        ekf_vo_poses.len(),
-    ));
     let summary = Summary {
         session: session_id.clone(),
         frames: frame_count,
@@ -397,14 +379,13 @@ pub fn run(args: DemoArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Result<
     }
     println!(
         "tilt: the magnet axis' direction, which every 5-DoF magnetic fit observes; roll: the turn about it, which \
-         magnetics cannot observe (here carried from the initial pose by continuity, and by vision in the networks)."
+         magnetics cannot observe (here carried from the initial pose by continuity, and by vision in ekf-vo and the networks)."
     );
     println!(
-        "The service serves {default_version} by default: the most accurate method it can serve (models/README.md); \
-         the fusion network does not beat it yet. ekf-vo (the classical VO's rotation and direction with the fits, \
-         `capsule vo`) is more accurate still on the test split, in rotation above all, but runs offline only so \
-         far. Ask for a served model by name with `model_version`, or change the default with \
-         `capsule serve --default-model`."
+        "The service serves {default_version} by default: the most accurate method measured on the held-out \
+         sessions (models/README.md; ekf-vo: the classical VO's rotation and direction weighed with the fits); the \
+         fusion network does not beat it yet. Ask for a model by name with `model_version`, or change the default \
+         with `capsule serve --default-model`."
     );
     println!();
     println!(
@@ -442,7 +423,7 @@ pub fn run(args: DemoArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Result<
         println!("  {}", e.message);
     }
     println!(
-        "wrote {} (Foxglove / mcap CLI), {}, groundtruth/default/fused/magnetic/dvo/ekf-vo .tum, {} in {:.0} s",
+        "wrote {} (Foxglove / mcap CLI), {}, groundtruth/default/fused/magnetic/dvo .tum, {} in {:.0} s",
         mcap.display(),
         plot.display(),
         summary_path.display(),

@@ -28,7 +28,8 @@ fn demo_runs_the_whole_chain_and_writes_its_outputs() {
     let stderr = String::from_utf8_lossy(&run.stderr);
     assert!(run.status.success(), "stdout:\n{stdout}\nstderr:\n{stderr}");
     for row in [
-        "| served default: magnetic Kalman filter | magnetic-kalman |",
+        "| served default: classical VO + magnetic EKF | ekf-vo |",
+        "| magnetic Kalman filter | magnetic-kalman |",
         "| fused network |",
         "| EKF: fits + fused network's motion |",
         "| magnetic only (latest fit) |",

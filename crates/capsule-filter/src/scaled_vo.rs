@@ -18,6 +18,14 @@ use crate::input::{MagneticFix, check_pose, finite_time};
 use crate::kalman::UpdateOutcome;
 use crate::{EkfConfig, KalmanConfig, MagneticKalman, OdometryEkf, VoNoise};
 
+/// The noise `ekf-vo` (`capsule eval`, `capsule vo`, the fusion service's `ekf-vo` model) tells
+/// the EKF for a classical-VO increment, per axis: rotation 0.01 deg plus 0.3 x the step's
+/// angle, translation 0.3 mm + 1 x its norm (the norm is the magnetic Kalman filter's, not the
+/// frames'). The best of `capsule_train::vo::CLASSICAL_VO_TUNING_GRID` on the validation split
+/// of `sim20` (`capsule eval --tune-vo --split validation`, models/README.md).
+pub const DEFAULT_CLASSICAL_VO_NOISE: VoNoise =
+    VoNoise { translation_m: 3e-4, translation_rel: 1.0, rotation_deg: 0.01, rotation_rel: 0.3 };
+
 /// Tolerance when matching a step's start to the last keyframe's time, seconds.
 const STEP_TIME_TOLERANCE_S: f64 = 1e-6;
 

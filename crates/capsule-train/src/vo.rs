@@ -33,12 +33,9 @@ use crate::eval::{filter_fix, seconds_since};
 use crate::features::beyond_limit;
 use crate::train::Prepared;
 
-/// The noise `ekf-vo` tells the EKF for a classical-VO increment, per axis: rotation 0.01 deg
-/// plus 0.3 x the step's angle, translation 0.3 mm + 1 x its norm (the norm is the magnetic Kalman
-/// filter's, not the frames'). The best of [`CLASSICAL_VO_TUNING_GRID`] on the validation split
-/// of `sim20` (`capsule eval --tune-vo --split validation`, models/README.md).
-pub const DEFAULT_CLASSICAL_VO_NOISE: VoNoise =
-    VoNoise { translation_m: 3e-4, translation_rel: 1.0, rotation_deg: 0.01, rotation_rel: 0.3 };
+/// The noise `ekf-vo` tells the EKF for a classical-VO increment (capsule-filter's, one
+/// definition for the evaluation and the fusion service).
+pub use capsule_filter::DEFAULT_CLASSICAL_VO_NOISE;
 
 /// The grid `--tune-vo` searches for the classical VO's noise (every combination).
 pub const CLASSICAL_VO_TUNING_GRID: ([f64; 3], [f64; 2], [f64; 4], [f64; 3]) =

@@ -285,6 +285,13 @@ impl Pipeline {
     /// Decodes and processes one frame. A bad frame (undecodable, wrong size, zero size, too
     /// large, or not the stream's size) is an error and leaves the state unchanged.
     pub fn process(&mut self, frame: FrameBytes<'_>) -> Result<FrameResult> {
+        self.process_visit(frame, &mut |_| {})
+    }
+
+    /// [`Self::process`], then `visit` on the decoded grey frame when it was accepted (a
+    /// consumer of the full frame beside the pipeline, such as a visual odometry, without a
+    /// second decode).
+    pub fn process_visit(&mut self, frame: FrameBytes<'_>, visit: &mut dyn FnMut(&Plane)) -> Result<FrameResult> {
         let t = Instant::now();
         // Refuse oversized frames before decoding them.
         let (width, height) = match frame {
@@ -297,6 +304,7 @@ impl Pipeline {
         let decode = t.elapsed();
         let mut result = self.process_gray(&gray)?;
         result.timings.decode = decode;
+        visit(&gray);
         Ok(result)
     }
 

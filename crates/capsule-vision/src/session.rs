@@ -6,7 +6,7 @@
 use std::time::{Duration, Instant};
 
 use crate::error::VisionError;
-use crate::image::{FrameBytes, RawFormat, encoded_dimensions};
+use crate::image::{FrameBytes, Plane, RawFormat, encoded_dimensions};
 use crate::pipeline::{FrameOutcome, Pipeline, PipelineConfig, StageTimings};
 use crate::quantize::QuantizedFlow;
 
@@ -273,6 +273,17 @@ impl PreprocessSession {
     /// frame arrived; `total` is measured from it up to the return. A rejected frame changes no
     /// state: neither the order reference (sequence, timestamp) nor the reference keyframe.
     pub fn process(&mut self, frame: &Frame<'_>, received: Instant) -> (FrameAnswer, Outcome) {
+        self.process_visit(frame, received, &mut |_| {})
+    }
+
+    /// [`Self::process`], calling `visit` with the decoded grey frame of an accepted frame
+    /// (before the answer's `total` is taken, so its time counts).
+    pub fn process_visit(
+        &mut self,
+        frame: &Frame<'_>,
+        received: Instant,
+        visit: &mut dyn FnMut(&Plane),
+    ) -> (FrameAnswer, Outcome) {
         let (seq, ts) = (frame.sequence, frame.timestamp_ns);
         let mut answer = FrameAnswer {
             sequence: seq,
@@ -319,7 +330,7 @@ impl PreprocessSession {
             Ok(b) => b,
             Err(e) => return reject(answer, e),
         };
-        let result = match self.pipeline.process(bytes) {
+        let result = match self.pipeline.process_visit(bytes, visit) {
             Ok(r) => r,
             Err(e) => return reject(answer, rejection(&e)),
         };

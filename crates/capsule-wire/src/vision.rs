@@ -70,6 +70,7 @@ pub fn features_to_proto(a: &FrameAnswer) -> v1::FrameFeatures {
         flow: a.flow.as_ref().map(quantized_to_proto),
         latency: Some(latency),
         error: a.error.as_ref().map(|e| in_band(e, a.sequence)),
+        vo_events: Vec::new(),
     }
 }
 
@@ -225,6 +226,8 @@ pub fn settings_to_proto(s: &PreprocessSettings) -> v1::PreprocessConfig {
         } as i32,
         flow_reduction: Some(s.flow_reduction),
         decision_reduction: Some(s.decision_reduction),
+        classical_vo: false,
+        camera: None,
     }
 }
 

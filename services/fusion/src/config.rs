@@ -40,7 +40,7 @@ impl DownstreamTlsArgs {
 
 /// What a session naming no model gets (`--default-model`): the built-in magnetic Kalman filter,
 /// the most accurate method measured (models/README.md).
-pub const DEFAULT_MODEL: &str = crate::filter::MAGNETIC_KALMAN;
+pub const DEFAULT_MODEL: &str = crate::filter::CLASSICAL_VO;
 /// The `--default-model` value that picks the newest network bundle.
 pub const NEWEST_MODEL: &str = "newest";
 /// The `--default-model` value that picks the EKF over the newest network bundle
@@ -105,11 +105,14 @@ pub struct Config {
     /// what a session naming none gets).
     #[arg(long, env = "FUSION_MODELS_DIR", default_value = DEFAULT_MODELS_DIR)]
     pub models_dir: PathBuf,
-    /// The model a session gets when its start names none: a bundle version, `magnetic-kalman`
-    /// (the built-in Kalman filter over the magnetic fits), or `newest` (the newest fusion
-    /// bundle, else the newest DVO bundle, else `magnetic-kalman`). The default is
-    /// `magnetic-kalman`: on the test split it is the most accurate method in translation and in
-    /// the observable tilt (models/README.md), ahead of the committed fusion network.
+    /// The model a session gets when its start names none: a bundle version, `ekf-vo` (the
+    /// classical VO, run by the preprocessing service, in an EKF with the magnetic fits),
+    /// `magnetic-kalman` (the built-in Kalman filter over the fits, no vision), `<bundle>+ekf`,
+    /// or `newest` (the newest fusion bundle, else the newest DVO bundle, else
+    /// `magnetic-kalman`). The default is `ekf-vo`: on the held-out sessions of both magnetic
+    /// worlds it is the most accurate method in translation and rotation (models/README.md),
+    /// ahead of the Kalman filter and the committed fusion network; it costs the preprocessing
+    /// service the VO's time per frame (BENCHMARKS.md).
     #[arg(long, env = "FUSION_DEFAULT_MODEL", default_value = DEFAULT_MODEL)]
     pub default_model: String,
     /// Directory recorded sessions are written to, as `<session_id>.mcap`.

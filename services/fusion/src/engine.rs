@@ -20,7 +20,7 @@ use capsule_service::CpuPool;
 use tokio::sync::{Mutex, mpsc, oneshot};
 
 use crate::error::FusionError;
-use crate::filter::{EKF_SUFFIX, Estimator, MAGNETIC_KALMAN, ekf_version};
+use crate::filter::{CLASSICAL_VO, EKF_SUFFIX, Estimator, MAGNETIC_KALMAN, ekf_version};
 use crate::metrics::FusionMetrics;
 use crate::session::{Step, StepDone};
 
@@ -151,9 +151,9 @@ impl Models {
         let by_version: BTreeMap<String, Model> = models
             .into_iter()
             .filter(|m| {
-                let builtin = m.version() == MAGNETIC_KALMAN;
+                let builtin = m.version() == MAGNETIC_KALMAN || m.version() == CLASSICAL_VO;
                 if builtin {
-                    tracing::warn!("model bundle {MAGNETIC_KALMAN} skipped: the name is the built-in filter's");
+                    tracing::warn!("model bundle {} skipped: the name is a built-in filter's", m.version());
                 }
                 !builtin
             })
@@ -205,7 +205,9 @@ impl Models {
         }
         match (self.default.strip_suffix(EKF_SUFFIX), &self.newest_network) {
             (Some(bundle), _) => self.get(bundle),
-            (None, Some(network)) if self.default == MAGNETIC_KALMAN => self.get(network),
+            (None, Some(network)) if self.default == MAGNETIC_KALMAN || self.default == CLASSICAL_VO => {
+                self.get(network)
+            }
             _ => self.get(""),
         }
     }
@@ -215,6 +217,9 @@ impl Models {
         let version = if version.is_empty() { self.default.as_str() } else { version };
         if version == MAGNETIC_KALMAN {
             return Ok(Estimator::MagneticKalman);
+        }
+        if version == CLASSICAL_VO {
+            return Ok(Estimator::ClassicalVo);
         }
         if let Some(model) = version.strip_suffix(EKF_SUFFIX).and_then(|bundle| self.by_version.get(bundle)) {
             return Ok(Estimator::OdometryEkf { model: model.clone(), version: version.to_string() });
@@ -235,7 +240,7 @@ impl Models {
             .by_version
             .keys()
             .flat_map(|b| [b.clone(), ekf_version(b)])
-            .chain([MAGNETIC_KALMAN.to_string()])
+            .chain([MAGNETIC_KALMAN.to_string(), CLASSICAL_VO.to_string()])
             .collect();
         v.sort();
         v

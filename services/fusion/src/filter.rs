@@ -4,16 +4,24 @@
 //! times more accurate in translation than the raw latest fit or the fusion network.
 //! `<bundle>+ekf` runs a network bundle as usual and feeds its keyframe poses, as visual
 //! odometry, with every fit to capsule-filter's `OdometryEkf` (the `ekf-*` methods of
-//! `capsule eval`): the estimate is the EKF's.
+//! `capsule eval`): the estimate is the EKF's. `ekf-vo` asks the preprocessing service to run
+//! the classical VO on the frames (`PreprocessConfig.classical_vo`) and weighs its steps with
+//! every fit in capsule-filter's `ScaledVoEkf` (`capsule eval`'s `ekf-vo`, `capsule vo`): the
+//! most accurate method measured (models/README.md).
 
-use capsule_filter::{EkfConfig, KalmanConfig, MagneticKalman, OdometryEkf, VoNoise};
+use capsule_filter::{
+    DEFAULT_CLASSICAL_VO_NOISE, EkfConfig, KalmanConfig, MagneticKalman, OdometryEkf, ScaledVoEkf, VoNoise,
+};
 use capsule_geometry::Pose;
 use capsule_proto::v1;
+use nalgebra::{Unit, UnitQuaternion, Vector3};
 
 use capsule_wire::magnetics::{magnetic_fix, magnetic_fix_at};
 
 /// The version name of the magnetic Kalman filter.
 pub const MAGNETIC_KALMAN: &str = "magnetic-kalman";
+/// The version name of the classical VO + magnetic EKF.
+pub const CLASSICAL_VO: &str = "ekf-vo";
 
 /// What a session runs: a loaded network bundle or a built-in filter.
 #[derive(Debug, Clone)]
@@ -24,6 +32,8 @@ pub enum Estimator {
     MagneticKalman,
     /// `<bundle>+ekf`: the bundle's poses as odometry in the EKF with the fits.
     OdometryEkf { model: capsule_model::Model, version: String },
+    /// `ekf-vo`: the classical VO's steps (from the preprocessing service) in the EKF with the fits.
+    ClassicalVo,
 }
 
 /// What names the EKF over a bundle: `<bundle version>+ekf`.
@@ -41,6 +51,7 @@ impl Estimator {
             Self::Network(m) => m.version(),
             Self::MagneticKalman => MAGNETIC_KALMAN,
             Self::OdometryEkf { version, .. } => version,
+            Self::ClassicalVo => CLASSICAL_VO,
         }
     }
 }
@@ -154,6 +165,103 @@ impl OdometryTrack {
         let filter = self.filter.as_mut().ok_or("the filter has not started")?;
         let pose = if reset { filter.restart_odometry(t, odometry) } else { filter.keyframe(t, Some(odometry)) }
             .map_err(|e| e.to_string())?;
+        self.last_s = t;
+        Ok(pose)
+    }
+}
+
+/// One session's `ekf-vo` filter: the fits and the classical VO's events into
+/// `capsule_filter::ScaledVoEkf`. Times are seconds since the filter's start.
+#[derive(Debug, Clone)]
+pub struct VoTrack {
+    hand_eye: Pose,
+    filter: Option<ScaledVoEkf>,
+    t0_ns: u64,
+    /// Time of the latest input applied, seconds (older ones are skipped).
+    last_s: f64,
+}
+
+impl VoTrack {
+    /// A filter for a session with the hand-eye calibration `hand_eye` (not started yet).
+    pub fn new(hand_eye: Pose) -> Self {
+        Self { hand_eye, filter: None, t0_ns: 0, last_s: 0.0 }
+    }
+
+    /// Whether the filter has started.
+    pub fn started(&self) -> bool {
+        self.filter.is_some()
+    }
+
+    fn seconds(&self, t_ns: u64) -> f64 {
+        (i128::from(t_ns) - i128::from(self.t0_ns)) as f64 * 1e-9
+    }
+
+    /// Starts at `camera` at `t_ns`. An unusable pose is an error sentence.
+    pub fn start(&mut self, camera: &Pose, t_ns: u64) -> Result<(), String> {
+        let f = ScaledVoEkf::new(
+            KalmanConfig::default(),
+            EkfConfig::default(),
+            DEFAULT_CLASSICAL_VO_NOISE,
+            self.hand_eye,
+            0.0,
+            camera,
+        )
+        .map_err(|e| e.to_string())?;
+        self.filter = Some(f);
+        self.t0_ns = t_ns;
+        self.last_s = 0.0;
+        Ok(())
+    }
+
+    /// Weighs one magnetic pose (skipped before the start, when unusable, or when older than
+    /// the filter).
+    pub fn apply(&mut self, m: &v1::MagneticPose) {
+        let t = self.seconds(m.timestamp_ns);
+        let Some(filter) = self.filter.as_mut() else { return };
+        if t < self.last_s {
+            return;
+        }
+        let Some(fix) = magnetic_fix_at(m, t) else { return };
+        match filter.update_fix(&fix) {
+            Ok(_) => self.last_s = t,
+            Err(e) => tracing::debug!(sequence = m.sequence, error = %e, "magnetic fix not applied"),
+        }
+    }
+
+    /// Weighs one event of the classical VO (skipped before the start or when older than the
+    /// filter; a step that cannot be used restarts the VO's chain).
+    pub fn vo_event(&mut self, e: &v1::VoEvent) {
+        let (t, from) = (self.seconds(e.timestamp_ns), self.seconds(e.from_timestamp_ns));
+        let Some(filter) = self.filter.as_mut() else { return };
+        if t < self.last_s {
+            return;
+        }
+        let step = (!e.restart)
+            .then(|| {
+                let q = e.rotation.as_ref()?;
+                let d = e.direction.as_ref()?;
+                let q = nalgebra::Quaternion::new(q.w, q.x, q.y, q.z);
+                let d = Vector3::new(d.x, d.y, d.z);
+                let finite = q.coords.iter().chain(d.iter()).all(|v| v.is_finite());
+                (finite && q.norm() > 0.5 && d.norm() > 0.5)
+                    .then(|| (UnitQuaternion::from_quaternion(q), Unit::new_normalize(d)))
+            })
+            .flatten();
+        let result = match step {
+            Some((rotation, direction)) => filter.vo_step(from, t, &rotation, &direction).map(|_| ()),
+            None => filter.vo_start(t),
+        };
+        match result {
+            Ok(()) => self.last_s = t,
+            Err(err) => tracing::debug!(timestamp_ns = e.timestamp_ns, error = %err, "VO event not applied"),
+        }
+    }
+
+    /// The camera pose at `t_ns` (the filter predicted there).
+    pub fn pose_at(&mut self, t_ns: u64) -> Result<Pose, String> {
+        let t = self.seconds(t_ns).max(self.last_s);
+        let filter = self.filter.as_mut().ok_or("the filter has not started")?;
+        let pose = filter.pose_at(t).map_err(|e| e.to_string())?;
         self.last_s = t;
         Ok(pose)
     }

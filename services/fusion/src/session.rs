@@ -28,7 +28,7 @@ use nalgebra::{Quaternion, Translation3, UnitQuaternion};
 
 use crate::convert::SessionSetup;
 use crate::error::InBand;
-use crate::filter::{Estimator, KalmanTrack, OdometryTrack};
+use crate::filter::{Estimator, KalmanTrack, OdometryTrack, VoTrack};
 
 /// Model work for one session: magnetic steps in order, then (optionally) one core step.
 #[derive(Debug)]
@@ -77,7 +77,7 @@ enum Then {
     /// No usable flow: the magnetic pose through the hand-eye calibration.
     MagneticOnly { pose: Pose, magnetic: v1::MagneticPose },
     /// A built-in filter's estimate (`magnetic-kalman`), with the latest valid fit it weighed.
-    Filtered { pose: Pose, magnetic: Option<v1::MagneticPose> },
+    Filtered { pose: Pose, magnetic: Option<v1::MagneticPose>, source: v1::PoseSource },
     /// No estimate: an in-band error.
     Error(InBand),
 }
@@ -104,6 +104,8 @@ pub struct SessionCore {
     kalman: Option<KalmanTrack>,
     /// The EKF over the network's poses and the fits, for a `<bundle>+ekf` session.
     odometry: Option<OdometryTrack>,
+    /// The EKF over the classical VO's steps and the fits, for an `ekf-vo` session.
+    vo: Option<VoTrack>,
     setup: Arc<SessionSetup>,
     magnetic_timeout_ns: u64,
     max_pending: usize,
@@ -152,18 +154,20 @@ impl SessionCore {
     /// calibration (a magnetic stream); without it every keyframe gets an in-band error.
     pub fn new(estimator: Estimator, setup: Arc<SessionSetup>, magnetic_timeout: Duration, max_pending: usize) -> Self {
         let version = estimator.version().to_string();
-        let (model, kalman, odometry) = match estimator {
-            Estimator::Network(m) => (Some(m), None, None),
-            Estimator::MagneticKalman => (None, setup.camera_from_magnet.map(KalmanTrack::new), None),
+        let (model, kalman, odometry, vo) = match estimator {
+            Estimator::Network(m) => (Some(m), None, None, None),
+            Estimator::MagneticKalman => (None, setup.camera_from_magnet.map(KalmanTrack::new), None, None),
             Estimator::OdometryEkf { model, .. } => {
-                (Some(model), None, setup.camera_from_magnet.map(OdometryTrack::new))
+                (Some(model), None, setup.camera_from_magnet.map(OdometryTrack::new), None)
             }
+            Estimator::ClassicalVo => (None, None, None, setup.camera_from_magnet.map(VoTrack::new)),
         };
         Self {
             model,
             version,
             kalman,
             odometry,
+            vo,
             setup,
             magnetic_timeout_ns: u64::try_from(magnetic_timeout.as_nanos()).unwrap_or(u64::MAX),
             max_pending: max_pending.max(2),
@@ -226,7 +230,7 @@ impl SessionCore {
             // Nothing to step yet; keep the newest.
             self.pending.pop_front();
         }
-        if self.kalman.is_some() && self.initialized && self.pending.len() > self.max_pending {
+        if (self.kalman.is_some() || self.vo.is_some()) && self.initialized && self.pending.len() > self.max_pending {
             // The filter needs no batcher: apply the oldest now.
             let n = self.pending.len() - self.max_pending / 2;
             self.kalman_apply(None, n);
@@ -321,8 +325,8 @@ impl SessionCore {
             timestamp_ns: t,
             latency,
         };
-        if self.kalman.is_some() {
-            let (then, latency) = self.kalman_keyframe(seq, t, latency);
+        if self.kalman.is_some() || self.vo.is_some() {
+            let (then, latency) = self.kalman_keyframe(seq, t, &features.vo_events, latency);
             return work(None, then, latency);
         }
         let Some(model) = self.model.clone() else {
@@ -436,7 +440,7 @@ impl SessionCore {
     }
 
     /// Applies the pending poses at or before `until_ns` (all for `None`, at most `limit`) to
-    /// the Kalman filter, in order; updates the latest valid fit.
+    /// the session's filter (`magnetic-kalman` or `ekf-vo`), in order; updates the latest valid fit.
     fn kalman_apply(&mut self, until_ns: Option<u64>, limit: usize) {
         let mut applied = 0;
         while let Some(front) = self.pending.front() {
@@ -448,19 +452,43 @@ impl SessionCore {
             if let Some(k) = self.kalman.as_mut() {
                 k.apply(&m);
             }
+            if let Some(v) = self.vo.as_mut() {
+                v.apply(&m);
+            }
             if is_ok(&m) {
                 self.latest_valid = Some(m);
             }
         }
     }
 
-    /// A `magnetic-kalman` keyframe: the filter started (at `initial_pose`, else the first valid
-    /// fit with roll 0), the fits up to the keyframe weighed, its camera pose predicted to it.
-    fn kalman_keyframe(&mut self, seq: u64, t: u64, mut latency: v1::StageLatency) -> (Then, v1::StageLatency) {
+    /// The classical VO's events of a keyframe, each after the fits at or before it (`ekf-vo`).
+    fn vo_events_apply(&mut self, events: &[v1::VoEvent]) {
+        if self.vo.is_none() {
+            return;
+        }
+        for e in events {
+            self.kalman_apply(Some(e.timestamp_ns), usize::MAX);
+            if let Some(v) = self.vo.as_mut() {
+                v.vo_event(e);
+            }
+        }
+    }
+
+    /// A `magnetic-kalman` or `ekf-vo` keyframe: the filter started (at `initial_pose`, else the
+    /// first valid fit with roll 0), the fits up to the keyframe weighed (for `ekf-vo` in time
+    /// order with the classical VO's events the keyframe carries), its camera pose predicted to it.
+    fn kalman_keyframe(
+        &mut self,
+        seq: u64,
+        t: u64,
+        vo_events: &[v1::VoEvent],
+        mut latency: v1::StageLatency,
+    ) -> (Then, v1::StageLatency) {
         let error = |code: v1::ErrorCode, reason: &'static str, message: String| {
             Then::Error(InBand { code, reason, message, sequence: seq, timestamp_ns: t })
         };
-        let started = self.kalman.as_ref().is_some_and(KalmanTrack::started);
+        let started =
+            self.kalman.as_ref().is_some_and(KalmanTrack::started) || self.vo.as_ref().is_some_and(VoTrack::started);
         if !started {
             let from = match (&self.setup.initial_pose, &self.setup.camera_from_magnet, &self.first_valid) {
                 (Some(p), _, _) => {
@@ -479,24 +507,37 @@ impl SessionCore {
                 );
                 return (error(v1::ErrorCode::FailedPrecondition, "no_initial_pose", message), latency);
             };
-            let Some(k) = self.kalman.as_mut() else {
-                return (error(v1::ErrorCode::Internal, "other", format!("frame {seq}: no filter")), latency);
+            let result = match (self.kalman.as_mut(), self.vo.as_mut()) {
+                (Some(k), _) => k.start(&pose, since_ns as f64 * 1e-9),
+                (None, Some(v)) => v.start(&pose, since_ns),
+                (None, None) => {
+                    return (error(v1::ErrorCode::Internal, "other", format!("frame {seq}: no filter")), latency);
+                }
             };
-            if let Err(why) = k.start(&pose, since_ns as f64 * 1e-9) {
+            if let Err(why) = result {
                 let message = format!("frame {seq}: the initial pose is unusable: {why}");
                 return (error(v1::ErrorCode::InvalidArgument, "no_initial_pose", message), latency);
             }
             self.initialized = true;
+            self.vo_events_apply(vo_events);
             self.kalman_apply(Some(t), usize::MAX);
             return (Then::Initial { pose, magnetic }, latency);
         }
+        self.vo_events_apply(vo_events);
         self.kalman_apply(Some(t), usize::MAX);
         let used = self.recent_valid(t).cloned();
         if let Some(m) = &used {
             latency.magnetic_ns = m.fit_latency_ns;
         }
+        if let Some(v) = self.vo.as_mut() {
+            return match v.pose_at(t) {
+                // Vision (the classical VO) and the fits together.
+                Ok(pose) => (Then::Filtered { pose, magnetic: used, source: v1::PoseSource::Fused }, latency),
+                Err(why) => (Then::Error(self.filter_failed(seq, t, &why)), latency),
+            };
+        }
         match self.kalman.as_ref().and_then(|k| k.camera_at(t as f64 * 1e-9)) {
-            Some(pose) => (Then::Filtered { pose, magnetic: used }, latency),
+            Some(pose) => (Then::Filtered { pose, magnetic: used, source: v1::PoseSource::MagneticOnly }, latency),
             None => {
                 let message = format!("frame {seq}: the magnetic filter has no finite estimate");
                 (error(v1::ErrorCode::Internal, "other", message), latency)
@@ -560,7 +601,7 @@ impl SessionCore {
                 };
                 (pose, v1::PoseSource::MagneticOnly, Some(magnetic))
             }
-            Then::Filtered { pose, magnetic } => (pose, v1::PoseSource::MagneticOnly, magnetic),
+            Then::Filtered { pose, magnetic, source } => (pose, source, magnetic),
             Then::Core => {
                 let pose = self.state.as_ref().and_then(|s| pose_from_values(&s.pose));
                 let Some(pose) = pose else {

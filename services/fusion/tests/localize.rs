@@ -30,7 +30,8 @@ fn expected_keyframes(frames: &[v1::Frame]) -> Vec<u64> {
         ..Default::default()
     };
     let pipeline = capsule_preprocess_service::convert::pipeline_config(&defaults, Some(&config)).unwrap();
-    let mut session = capsule_preprocess_service::PreprocessSession::new(pipeline).unwrap();
+    let session = capsule_preprocess_service::PreprocessSession::new(pipeline).unwrap();
+    let mut session = capsule_preprocess_service::session::StreamCore::new(session, Some(&config)).unwrap();
     frames
         .iter()
         .filter_map(|f| {
@@ -878,8 +879,8 @@ async fn a_service_without_a_loadable_bundle_serves_the_magnetic_kalman_filter()
     let empty = scratch("no-models");
     let mut chain = start_chain_loading(|c| c.fusion.models_dir = empty.clone(), true).await;
     let info = chain.client.get_info(v1::GetInfoRequest {}).await.unwrap().into_inner();
-    assert_eq!(info.model_versions, vec!["magnetic-kalman".to_string()]);
-    assert_eq!(info.default_model_version, "magnetic-kalman");
+    assert_eq!(info.model_versions, vec!["magnetic-kalman".to_string(), "ekf-vo".to_string()]);
+    assert_eq!(info.default_model_version, "ekf-vo");
     let (mut start, inputs, _) = simulated_inputs(1.0);
     start.record = false;
     let mut messages = vec![start_input(start)];
@@ -887,7 +888,7 @@ async fn a_service_without_a_loadable_bundle_serves_the_magnetic_kalman_filter()
     let mut stream = chain.client.localize(tokio_stream::iter(messages)).await.unwrap().into_inner();
     let estimates = collect(&mut stream).await.unwrap();
     assert!(estimates.len() >= 2, "{estimates:?}");
-    assert!(estimates.iter().all(|e| e.error.is_none() && e.model_version == "magnetic-kalman"), "{estimates:?}");
+    assert!(estimates.iter().all(|e| e.error.is_none() && e.model_version == "ekf-vo"), "{estimates:?}");
     // A network version this replica does not have is refused at the start.
     let (mut start, _, _) = simulated_inputs(0.2);
     start.model_version = "no-such-model".into();
@@ -902,13 +903,14 @@ async fn a_service_without_a_loadable_bundle_serves_the_magnetic_kalman_filter()
     assert_eq!(models.clone().with_default("newest").unwrap().default_version(), fusion_version.as_str());
     assert_eq!(models.clone().with_default(fusion_version).unwrap().default_version(), fusion_version.as_str());
     assert!(models.clone().with_default("nope").unwrap_err().contains("not served"));
-    // The shipped default: the filter, whatever bundles are loaded.
+    assert_eq!(models.clone().with_default("magnetic-kalman").unwrap().default_version(), "magnetic-kalman");
+    // The shipped default: the classical VO + magnetic EKF, whatever bundles are loaded.
     let default = capsule_fusion_service::Config::default().default_model;
-    assert_eq!(default, "magnetic-kalman");
+    assert_eq!(default, "ekf-vo");
     let models = models.with_default(&default).unwrap();
-    assert_eq!(models.default_version(), "magnetic-kalman");
-    // A session naming no model gets the filter when it streams Hall samples, and the newest
-    // network (vision then carries it) when it has no magnetic stream to filter.
-    assert_eq!(models.default_for(true).unwrap().version(), "magnetic-kalman");
+    assert_eq!(models.default_version(), "ekf-vo");
+    // A session naming no model gets it when it streams Hall samples, and the newest network
+    // (vision then carries it) when it has no magnetic stream to filter.
+    assert_eq!(models.default_for(true).unwrap().version(), "ekf-vo");
     assert_eq!(models.default_for(false).unwrap().version(), fusion_version.as_str());
 }

@@ -15,7 +15,7 @@ use crate::config::{Config, PipelineDefaults};
 use crate::convert;
 use crate::error::{PreprocessError, SERVICE};
 use crate::metrics::PreprocessMetrics;
-use crate::session::PreprocessSession;
+use crate::session::{PreprocessSession, StreamCore};
 
 /// The service state shared by every call.
 #[derive(Debug, Clone)]
@@ -62,12 +62,16 @@ impl PreprocessService {
     }
 
     /// Builds a stream's session from its config (or the defaults) on the CPU pool.
-    async fn session(&self, config: Option<v1::PreprocessConfig>) -> Result<PreprocessSession, PreprocessError> {
+    async fn session(&self, config: Option<v1::PreprocessConfig>) -> Result<StreamCore, PreprocessError> {
         let defaults = self.defaults.clone();
         let given = config.is_some();
         let built = self
             .pool
-            .run(move || convert::pipeline_config(&defaults, config.as_ref()).and_then(PreprocessSession::new))
+            .run(move || {
+                convert::pipeline_config(&defaults, config.as_ref())
+                    .and_then(PreprocessSession::new)
+                    .and_then(|session| StreamCore::new(session, config.as_ref()))
+            })
             .await?;
         built.map_err(|m| {
             if given {
@@ -87,7 +91,7 @@ impl PreprocessService {
         mut inbound: Streaming<v1::PreprocessInput>,
         out: Responses<v1::FrameFeatures>,
     ) -> Result<(), Status> {
-        let mut session: Option<PreprocessSession> = None;
+        let mut session: Option<StreamCore> = None;
         let mut received: u64 = 0;
         let mut frames: u64 = 0;
         loop {

@@ -1,19 +1,149 @@
 //! The synchronous core of a `Process` stream is the vision crate's
 //! [`capsule_vision::PreprocessSession`] (domain frames in, domain answers out; the trainer runs
-//! the same one); [`answer`] is this service's wire side of it. Runs on the CPU pool.
+//! the same one), with, when the stream's config asks for it (`classical_vo`), capsule-vo's
+//! [`GeometricVo`] on the same decoded frames ([`VoStream`]); [`answer`] is this service's
+//! wire side of it. Runs on the CPU pool.
 
 use std::time::Instant;
 
 use capsule_proto::v1;
+use capsule_vision::Plane;
 pub use capsule_vision::PreprocessSession;
 pub use capsule_vision::session::Outcome;
+use capsule_vo::{BrownConrady, GeometricVo, Intrinsics, StepOutcome, VoConfig};
 
-/// Answers one wire frame: its features, or an in-band error. Never fails. `received` is when
-/// the frame arrived; `latency.total_ns` is measured from it up to the return (the caller may
-/// refresh it just before sending).
-pub fn answer(session: &mut PreprocessSession, frame: &v1::Frame, received: Instant) -> (v1::FrameFeatures, Outcome) {
-    let (answer, outcome) = session.process(&capsule_wire::vision::frame(frame), received);
-    (capsule_wire::vision::features_to_proto(&answer), outcome)
+/// Most VO events one keyframe carries; when more accumulate between keyframes the oldest are
+/// dropped and the first kept becomes a restart (so no step is chained across the gap).
+pub const MAX_VO_EVENTS: usize = 64;
+
+/// One stream's state: the preprocessing and, if asked for, the classical VO.
+#[derive(Debug)]
+pub struct StreamCore {
+    pub session: PreprocessSession,
+    pub vo: Option<VoStream>,
+}
+
+/// The classical VO of one stream and its events since the last keyframe answer.
+pub struct VoStream {
+    intrinsics: Intrinsics,
+    distortion: BrownConrady,
+    vo: GeometricVo,
+    /// The first frame's timestamp (the VO's clock starts there).
+    t0_ns: Option<u64>,
+    /// The VO's current keyframe.
+    keyframe_ns: u64,
+    pending: Vec<v1::VoEvent>,
+    /// VO failures (its state restarted), for the logs.
+    pub failures: u64,
+}
+
+impl std::fmt::Debug for VoStream {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("VoStream").field("intrinsics", &self.intrinsics).field("pending", &self.pending.len()).finish()
+    }
+}
+
+fn build_vo(intrinsics: Intrinsics, distortion: &BrownConrady) -> Result<GeometricVo, String> {
+    let mut vo = GeometricVo::new(intrinsics, VoConfig::default()).map_err(|e| e.to_string())?;
+    if let Some(f) = distortion.undistorter(intrinsics).map_err(|e| e.to_string())? {
+        vo = vo.with_undistortion(f);
+    }
+    Ok(vo)
+}
+
+impl VoStream {
+    /// A VO for frames of `camera`. Errors are sentences naming the field.
+    pub fn new(camera: Option<&v1::CameraDescription>) -> Result<Self, String> {
+        let c = camera.ok_or("classical_vo needs camera (its intrinsics fx_px, fy_px, cx_px, cy_px)")?;
+        let intrinsics = Intrinsics { fx: c.fx_px, fy: c.fy_px, cx: c.cx_px, cy: c.cy_px };
+        let distortion = BrownConrady { k1: c.k1, k2: c.k2, p1: c.p1, p2: c.p2, k3: c.k3 };
+        let vo = build_vo(intrinsics, &distortion).map_err(|e| format!("camera: {e}"))?;
+        Ok(Self { intrinsics, distortion, vo, t0_ns: None, keyframe_ns: 0, pending: Vec::new(), failures: 0 })
+    }
+
+    /// One accepted frame at `timestamp_ns`.
+    pub fn push(&mut self, timestamp_ns: u64, frame: &Plane) {
+        let t0 = *self.t0_ns.get_or_insert(timestamp_ns);
+        let time_s = timestamp_ns.saturating_sub(t0) as f64 * 1e-9;
+        let outcome = match self.vo.push_frame(time_s, frame) {
+            Ok(o) => o,
+            Err(e) => {
+                // The VO refused this frame (a size it cannot track, say): restart it; the next
+                // accepted frame starts it again and is reported as a restart.
+                self.failures += 1;
+                tracing::debug!(timestamp_ns, error = %e, "classical VO restarted");
+                match build_vo(self.intrinsics, &self.distortion) {
+                    Ok(vo) => self.vo = vo,
+                    Err(why) => tracing::warn!(error = %why, "classical VO could not be rebuilt"),
+                }
+                return;
+            }
+        };
+        let event = match outcome {
+            StepOutcome::Tracking { .. } => return,
+            StepOutcome::Started { .. } | StepOutcome::Lost { .. } => {
+                v1::VoEvent { timestamp_ns, restart: true, ..Default::default() }
+            }
+            StepOutcome::Keyframe(step) => {
+                let q = step.rotation.quaternion();
+                let d = step.direction.into_inner();
+                v1::VoEvent {
+                    timestamp_ns,
+                    restart: false,
+                    from_timestamp_ns: self.keyframe_ns,
+                    rotation: Some(v1::Quaternion { w: q.w, x: q.i, y: q.j, z: q.k }),
+                    direction: Some(v1::Vector3 { x: d.x, y: d.y, z: d.z }),
+                    inliers: u32::try_from(step.inliers).unwrap_or(u32::MAX),
+                }
+            }
+        };
+        self.keyframe_ns = timestamp_ns;
+        self.pending.push(event);
+        if self.pending.len() > MAX_VO_EVENTS {
+            let drop = self.pending.len() - MAX_VO_EVENTS;
+            self.pending.drain(..drop);
+            let first = &mut self.pending[0];
+            *first = v1::VoEvent { timestamp_ns: first.timestamp_ns, restart: true, ..Default::default() };
+        }
+    }
+
+    /// The events since the last call, oldest first.
+    pub fn take(&mut self) -> Vec<v1::VoEvent> {
+        std::mem::take(&mut self.pending)
+    }
+}
+
+impl StreamCore {
+    /// A stream with `session` and the VO `config` asks for.
+    pub fn new(session: PreprocessSession, config: Option<&v1::PreprocessConfig>) -> Result<Self, String> {
+        let vo = match config {
+            Some(c) if c.classical_vo => Some(VoStream::new(c.camera.as_ref())?),
+            _ => None,
+        };
+        Ok(Self { session, vo })
+    }
+}
+
+/// Answers one wire frame: its features (on a keyframe with the VO's events since the last),
+/// or an in-band error. Never fails. `received` is when the frame arrived;
+/// `latency.total_ns` is measured from it up to the return (the caller may refresh it just
+/// before sending).
+pub fn answer(core: &mut StreamCore, frame: &v1::Frame, received: Instant) -> (v1::FrameFeatures, Outcome) {
+    let StreamCore { session, vo } = core;
+    let ts = frame.timestamp_ns;
+    let mut visit = |plane: &Plane| {
+        if let Some(vo) = vo.as_mut() {
+            vo.push(ts, plane);
+        }
+    };
+    let (answer, outcome) = session.process_visit(&capsule_wire::vision::frame(frame), received, &mut visit);
+    let mut features = capsule_wire::vision::features_to_proto(&answer);
+    if features.is_keyframe
+        && let Some(vo) = vo.as_mut()
+    {
+        features.vo_events = vo.take();
+    }
+    (features, outcome)
 }
 
 #[cfg(test)]
@@ -43,11 +173,70 @@ mod tests {
         }
     }
 
+    fn camera(w: u32, h: u32) -> v1::CameraDescription {
+        v1::CameraDescription {
+            width: w,
+            height: h,
+            fx_px: 120.0,
+            fy_px: 120.0,
+            cx_px: f64::from(w) / 2.0,
+            cy_px: f64::from(h) / 2.0,
+            ..Default::default()
+        }
+    }
+
+    /// With `classical_vo` the VO runs on the decoded frames; keyframes carry its events
+    /// (the first its start), other frames none; without a camera the config is refused.
+    #[test]
+    fn the_classical_vo_reports_on_keyframes() {
+        let defaults = PipelineDefaults { keyframe_threshold_px: 2.5, vessel_gain: 0.0, ..PipelineDefaults::default() };
+        let (w, h) = (160, 120);
+        let wire = v1::PreprocessConfig { classical_vo: true, camera: Some(camera(w, h)), ..Default::default() };
+        let session = PreprocessSession::new(convert::pipeline_config(&defaults, Some(&wire)).unwrap()).unwrap();
+        let mut s = StreamCore::new(session, Some(&wire)).unwrap();
+        assert!(s.vo.is_some());
+        let (f, _) = answer(&mut s, &gray(1, 0, w, h, texture(w, h, 0.0)), Instant::now());
+        assert!(f.is_keyframe);
+        assert_eq!(f.vo_events.len(), 1, "{:?}", f.vo_events);
+        assert!(f.vo_events[0].restart && f.vo_events[0].timestamp_ns == 0);
+        let mut events = 0;
+        for i in 1..12u64 {
+            let (f, _) = answer(&mut s, &gray(1 + i, i * 33, w, h, texture(w, h, i as f32 * 0.7)), Instant::now());
+            assert!(f.is_keyframe || f.vo_events.is_empty(), "a non-keyframe carries no VO events");
+            events += f.vo_events.len();
+            for e in &f.vo_events {
+                assert!(e.timestamp_ns <= f.timestamp_ns);
+            }
+        }
+        // The VO keeps its own events until a keyframe takes them: none is lost.
+        let pending = s.vo.as_mut().unwrap().take().len();
+        assert!(events + pending <= 11, "{events} + {pending}");
+        let refused = StreamCore::new(
+            PreprocessSession::new(convert::pipeline_config(&defaults, None).unwrap()).unwrap(),
+            Some(&v1::PreprocessConfig { classical_vo: true, ..Default::default() }),
+        );
+        assert!(refused.unwrap_err().contains("camera"));
+    }
+
+    #[test]
+    fn vo_events_between_keyframes_are_bounded() {
+        let mut vo = VoStream::new(Some(&camera(160, 120))).unwrap();
+        let plane = capsule_vision::Plane::filled(160, 120, 0.0).unwrap();
+        // A flat frame: every push is a (re)start, one event each.
+        for i in 0..(MAX_VO_EVENTS as u64 + 10) {
+            vo.push(i * 1000, &plane);
+        }
+        let events = vo.take();
+        assert!(events.len() <= MAX_VO_EVENTS, "{}", events.len());
+        assert!(events[0].restart);
+        assert!(vo.take().is_empty());
+    }
+
     #[test]
     fn keyframes_references_and_rejections() {
         let defaults = PipelineDefaults { keyframe_threshold_px: 2.5, vessel_gain: 0.0, ..PipelineDefaults::default() };
         let config = convert::pipeline_config(&defaults, None).unwrap();
-        let mut s = PreprocessSession::new(config).unwrap();
+        let mut s = StreamCore { session: PreprocessSession::new(config).unwrap(), vo: None };
         let (w, h) = (160, 120);
         let now = Instant::now;
         let (f, o) = answer(&mut s, &gray(10, 100, w, h, texture(w, h, 0.0)), now());

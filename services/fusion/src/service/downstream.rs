@@ -187,6 +187,20 @@ impl Inner {
                 }
                 self.models.newest_network().map(preprocess_config_for).unwrap_or_default()
             }
+            // The same keyframes, and the classical VO on the frames of the session's camera.
+            Estimator::ClassicalVo => {
+                if setup.camera_from_magnet.is_none() {
+                    return Err(FusionError::InvalidStart(format!(
+                        "invalid start: model {} weighs magnetic fits with the classical VO's steps: the start needs \
+                         a sensor_layout, a magnet and camera.camera_from_magnet",
+                        model.version()
+                    )));
+                }
+                let mut config = self.models.newest_network().map(preprocess_config_for).unwrap_or_default();
+                config.classical_vo = true;
+                config.camera = Some(setup.camera.clone());
+                config
+            }
         };
         let d = &self.downstream;
         let credential = d.credential.clone().or(client_credential);
