@@ -77,8 +77,14 @@ impl ScaledVoEkf {
     /// Weighs one fix in both filters. A fix either filter refuses leaves that filter as it was
     /// (the EKF's outcome is returned).
     pub fn update_fix(&mut self, fix: &MagneticFix) -> Result<UpdateOutcome> {
-        // The reference's refusal (gated, out of order) changes nothing it holds.
-        let _ = self.kalman.update(fix);
+        // The reference's refusal (gated, out of order) changes nothing it holds. A restart
+        // (it lost the fits and jumped to this one) breaks the reference: the step spanning the
+        // jump must not take the jump as its length.
+        if let Ok(UpdateOutcome::Restarted) = self.kalman.update(fix)
+            && let Some(last) = self.last.as_mut()
+        {
+            last.2 = None;
+        }
         self.ekf.update_fix(fix)
     }
 
@@ -117,6 +123,9 @@ impl ScaledVoEkf {
         if !finite {
             return Err(FilterError::NonFinite("visual odometry step"));
         }
+        if (rotation.coords.norm() - 1.0).abs() > 1e-6 || (direction.norm() - 1.0).abs() > 1e-6 {
+            return Err(FilterError::Degenerate("visual odometry step: rotation or direction not of unit norm"));
+        }
         let Some((last_s, last_pose, last_reference)) = self.last else {
             self.vo_start(to_s)?;
             return Ok(StepUse::Restarted);
@@ -126,9 +135,11 @@ impl ScaledVoEkf {
             return Ok(StepUse::Restarted);
         }
         let reference = self.reference_at(to_s)?;
-        let norm_m = match (last_reference, reference) {
-            (Some(a), Some(b)) => (b - a).norm(),
-            _ => 0.0,
+        let Some(norm_m) = last_reference.zip(reference).map(|(a, b)| (b - a).norm()) else {
+            // No length for this step (the reference restarted or has no estimate): the chain
+            // restarts here rather than tell the EKF the camera did not move.
+            self.vo_start(to_s)?;
+            return Ok(StepUse::Restarted);
         };
         let increment = Pose::from_parts(Translation3::from(direction.into_inner() * norm_m), *rotation);
         let pose = last_pose * increment;

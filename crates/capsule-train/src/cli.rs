@@ -303,6 +303,9 @@ pub struct EvalArgs {
     /// Skip the classical VO (`vo (geometric)` and `ekf-vo`: it decodes and tracks every frame).
     #[arg(long)]
     pub no_classical_vo: bool,
+    /// Classical VO: integer reduction of the frames before tracking (default: capsule-vo's).
+    #[arg(long)]
+    pub classical_vo_reduction: Option<u32>,
     /// ekf-vo noise: constant translation sigma per axis, millimetres.
     #[arg(long, default_value_t = DEFAULT_CLASSICAL_VO_NOISE.translation_m * 1e3)]
     pub classical_vo_sigma_translation_mm: f64,
@@ -345,7 +348,13 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<Option<EvalReport>> {
             rotation_rel: args.vo_sigma_rotation_rel,
         },
         flagged_sigma_scale: args.flagged_sigma_scale,
-        classical_vo: (!args.no_classical_vo).then(capsule_vo::VoConfig::default),
+        classical_vo: (!args.no_classical_vo).then(|| {
+            let mut vo = capsule_vo::VoConfig::default();
+            if let Some(r) = args.classical_vo_reduction {
+                vo.input_reduction = r;
+            }
+            vo
+        }),
         classical_vo_noise: VoNoise {
             translation_m: args.classical_vo_sigma_translation_mm * 1e-3,
             translation_rel: args.classical_vo_sigma_translation_rel,

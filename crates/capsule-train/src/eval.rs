@@ -661,9 +661,10 @@ pub fn evaluate(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Resu
             .iter()
             .fold((0, 0, 0, 0.0), |(f, st, l, t), r| (f + r.frames, st + r.steps, l + r.losses, t + r.vo_seconds));
         notes.push(format!(
-            "classical VO (capsule-vo, full-size frames): {frames} frames, {steps} keyframe steps, {losses} losses, \
+            "classical VO (capsule-vo, frames reduced {}x): {frames} frames, {steps} keyframe steps, {losses} losses, \
              {:.1} ms a frame; its translation's scale is the magnetic Kalman filter's travelled distance, so only \
              its rotation and direction are the frames' own",
+            config.classical_vo.map_or(1, |c| c.input_reduction),
             1e3 * secs / frames.max(1) as f64
         ));
     } else {

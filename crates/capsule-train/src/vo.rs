@@ -90,10 +90,15 @@ pub fn run_vo(path: &Path, config: &VoConfig, session_seconds: Option<f64>) -> R
     let reader = SessionReader::open(path).map_err(|e| session_err(e.to_string()))?;
     let (intrinsics, distortion) = camera_of(reader.header());
     let vo_err = |e: capsule_vo::VoError| session_err(format!("visual odometry: {e}"));
-    let mut vo = GeometricVo::new(intrinsics, *config).map_err(vo_err)?;
-    if let Some(f) = distortion.undistorter(intrinsics).map_err(vo_err)? {
-        vo = vo.with_undistortion(f);
-    }
+    let build = || -> Result<GeometricVo, TrainError> {
+        let mut vo = GeometricVo::new(intrinsics, *config).map_err(vo_err)?;
+        if let Some(f) = distortion.undistorter(intrinsics).map_err(vo_err)? {
+            vo = vo.with_undistortion(f);
+        }
+        Ok(vo)
+    };
+    let mut vo = build()?;
+    let mut last_ts: Option<u64> = None;
     let limit_ns = session_seconds.map(|s| (s * 1e9) as u64);
     let mut first_ns: Option<u64> = None;
     let mut t0: Option<u64> = None;
@@ -115,15 +120,23 @@ pub fn run_vo(path: &Path, config: &VoConfig, session_seconds: Option<f64>) -> R
         };
         let ts = frame.timestamp_ns;
         let start = *t0.get_or_insert(ts);
-        if ts < start {
-            // Out of order: the VO needs non-decreasing times; skip it as a bad frame.
+        if last_ts.is_some_and(|last| ts < last) {
+            // Out of order: the VO needs non-decreasing times; skipped as a bad frame (as the
+            // preprocessing service rejects it).
             out.undecodable += 1;
             continue;
         }
+        last_ts = Some(ts);
         out.frames += 1;
         let clock = Instant::now();
-        let outcome = vo.push_frame(seconds_since(ts, start), &plane).map_err(vo_err)?;
+        let pushed = vo.push_frame(seconds_since(ts, start), &plane);
         out.vo_seconds += clock.elapsed().as_secs_f64();
+        let Ok(outcome) = pushed else {
+            // The VO refused the frame (as the service does: rebuilt, the next frame restarts it).
+            out.losses += 1;
+            vo = build()?;
+            continue;
+        };
         match outcome {
             StepOutcome::Started { .. } => {
                 out.events.push(VoEvent::Start { timestamp_ns: ts });
@@ -192,10 +205,11 @@ pub fn vo_estimates(
                 VoEvent::Start { timestamp_ns } => filter.vo_start(seconds_since(*timestamp_ns, t0)).map_err(err)?,
                 VoEvent::Step { from_ns, to_ns, step } => {
                     // A step from before keyframe 0 restarts (the filter only knows later times).
-                    let from = seconds_since(*from_ns, t0);
-                    let _ = filter
-                        .vo_step(from, seconds_since(*to_ns, t0), &step.rotation, &step.direction)
-                        .map_err(err)?;
+                    let (from, to) = (seconds_since(*from_ns, t0), seconds_since(*to_ns, t0));
+                    // A step the filter refuses restarts the chain, as the fusion service does.
+                    if filter.vo_step(from, to, &step.rotation, &step.direction).is_err() {
+                        filter.vo_start(to).map_err(err)?;
+                    }
                 }
             }
         }
@@ -273,9 +287,10 @@ pub fn vo_track(path: &Path, config: &VoConfig, noise: &VoNoise, from_truth: boo
         match event {
             VoEvent::Start { timestamp_ns } => filter.vo_start(seconds_since(*timestamp_ns, t0)).map_err(err)?,
             VoEvent::Step { from_ns, to_ns, step } => {
-                let _ = filter
-                    .vo_step(seconds_since(*from_ns, t0), seconds_since(*to_ns, t0), &step.rotation, &step.direction)
-                    .map_err(err)?;
+                let (from, to) = (seconds_since(*from_ns, t0), seconds_since(*to_ns, t0));
+                if filter.vo_step(from, to, &step.rotation, &step.direction).is_err() {
+                    filter.vo_start(to).map_err(err)?;
+                }
             }
         }
         let ekf = filter.pose_at(seconds_since(tv, t0)).map_err(err)?;

@@ -44,6 +44,12 @@ pub struct VoConfig {
     pub keyframe_parallax_px: f32,
     /// A step needs this many inliers in front of both cameras (default 15).
     pub min_inliers: usize,
+    /// Integer reduction of the frames before tracking (area average; 1: full resolution,
+    /// default). Tracks are mapped back to full-resolution pixels before undistortion and the
+    /// epipolar geometry (the intrinsics stay the full frame's), and the parallax rule and
+    /// the RANSAC threshold are in full-resolution pixels; corner spacing and the tracker's
+    /// window are in reduced pixels. 2 costs about a quarter of the tracking time.
+    pub input_reduction: u32,
 }
 
 impl Default for VoConfig {
@@ -55,6 +61,7 @@ impl Default for VoConfig {
             min_tracks: 100,
             keyframe_parallax_px: 12.0,
             min_inliers: 15,
+            input_reduction: 1,
         }
     }
 }
@@ -69,6 +76,12 @@ impl VoConfig {
             return Err(VoError::InvalidParameter {
                 name: "keyframe_parallax_px",
                 reason: format!("{} is not a finite value > 0", self.keyframe_parallax_px),
+            });
+        }
+        if !(1..=8).contains(&self.input_reduction) {
+            return Err(VoError::InvalidParameter {
+                name: "input_reduction",
+                reason: format!("{} is not in 1..=8", self.input_reduction),
             });
         }
         if self.min_inliers < 8 {
@@ -100,8 +113,8 @@ pub struct VoStep {
     /// First-order standard deviation of the translation direction, degrees (worst axis;
     /// large when the data hardly constrain the translation, NaN: unknown).
     pub direction_sigma_deg: f64,
-    /// The inliers' positions (as tracked, before undistortion) in the earlier and in the
-    /// later keyframe: the correspondences behind the step.
+    /// The inliers' positions (as tracked, before undistortion, in full-resolution pixels) in
+    /// the earlier and in the later keyframe: the correspondences behind the step.
     pub inlier_pairs: Vec<(Point2<f32>, Point2<f32>)>,
 }
 
@@ -171,6 +184,15 @@ impl std::fmt::Debug for GeometricVo {
     }
 }
 
+/// A pixel of a frame reduced `r` times in the full frame (pixel centres aligned).
+fn to_full(p: &Point2<f32>, r: usize) -> Point2<f32> {
+    if r == 1 {
+        return *p;
+    }
+    let r = r as f32;
+    Point2::new((p.x + 0.5) * r - 0.5, (p.y + 0.5) * r - 0.5)
+}
+
 fn median(mut v: Vec<f32>) -> f32 {
     if v.is_empty() {
         return 0.0;
@@ -220,6 +242,18 @@ impl GeometricVo {
         if !time_s.is_finite() {
             return Err(VoError::NonFinite("frame time"));
         }
+        // The caller's CPU budget (capsule_vision::budget: a frame deadline, a cancelled
+        // stream), checked here and after tracking; no budget set: never stops.
+        capsule_vision::budget::check()?;
+        let r = self.config.input_reduction.max(1) as usize;
+        let reduced;
+        let frame = if r > 1 {
+            let (w, h) = ((frame.width() / r).max(1), (frame.height() / r).max(1));
+            reduced = capsule_vision::resize::resize_area(frame, w, h)?;
+            &reduced
+        } else {
+            frame
+        };
         if let Some(previous_s) = self.last_time_s
             && time_s < previous_s
         {
@@ -242,6 +276,7 @@ impl GeometricVo {
             return Ok(StepOutcome::Lost { reason: "the frame size changed".into(), corners });
         }
         let tracks = self.tracker.track_checked(previous, &pyramid, &state.current)?;
+        capsule_vision::budget::check()?;
         let mut kept_kf = Vec::with_capacity(tracks.len());
         let mut kept_cur = Vec::with_capacity(tracks.len());
         for (t, k) in tracks.iter().zip(&state.at_keyframe) {
@@ -252,7 +287,9 @@ impl GeometricVo {
         }
         state.at_keyframe = kept_kf;
         state.current = kept_cur;
-        let parallax = median(state.at_keyframe.iter().zip(&state.current).map(|(a, b)| (b - a).norm()).collect());
+        // In full-resolution pixels.
+        let parallax =
+            median(state.at_keyframe.iter().zip(&state.current).map(|(a, b)| (b - a).norm()).collect()) * r as f32;
         let tracked = state.current.len();
         let keyframe = parallax >= self.config.keyframe_parallax_px || tracked < self.config.min_tracks;
         if !keyframe {
@@ -262,16 +299,17 @@ impl GeometricVo {
         let estimate = if tracked < self.config.min_inliers {
             Err(VoError::TooFewPoints { what: "tracks", got: tracked, need: self.config.min_inliers })
         } else {
-            match &self.undistort {
-                Some(f) => {
-                    let a: Vec<Point2<f32>> = state.at_keyframe.iter().map(|p| f(*p)).collect();
-                    let b: Vec<Point2<f32>> = state.current.iter().map(|p| f(*p)).collect();
-                    estimate_relative_pose(&self.intrinsics, &a, &b, &self.config.ransac)
-                }
-                None => {
-                    estimate_relative_pose(&self.intrinsics, &state.at_keyframe, &state.current, &self.config.ransac)
-                }
-            }
+            // Tracked (reduced) pixels to the full frame's, then undistorted.
+            let full = |p: &Point2<f32>| to_full(p, r);
+            let map = |p: &Point2<f32>| match &self.undistort {
+                Some(f) => f(full(p)),
+                None => full(p),
+            };
+            let a: Vec<Point2<f32>> = state.at_keyframe.iter().map(map).collect();
+            let b: Vec<Point2<f32>> = state.current.iter().map(map).collect();
+            let mut ransac = self.config.ransac;
+            ransac.threshold_px *= r as f64;
+            estimate_relative_pose(&self.intrinsics, &a, &b, &ransac)
         };
         let pose = match estimate {
             Ok(p) if p.cheirality_inliers >= self.config.min_inliers => p,
@@ -291,7 +329,7 @@ impl GeometricVo {
             .zip(&state.current)
             .zip(&pose.inliers)
             .filter(|(_, m)| **m)
-            .map(|((a, b), _)| (*a, *b))
+            .map(|((a, b), _)| (to_full(a, r), to_full(b, r)))
             .collect();
         let iso = pose.second_in_first(1.0);
         let step = VoStep {

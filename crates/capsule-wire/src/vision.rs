@@ -374,6 +374,8 @@ mod tests {
             vessel_resolution: v1::VesselResolution::Flow as i32,
             flow_reduction: Some(4),
             decision_reduction: Some(4),
+            classical_vo: false,
+            camera: None,
         }
     }
 

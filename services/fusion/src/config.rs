@@ -38,8 +38,9 @@ impl DownstreamTlsArgs {
     }
 }
 
-/// What a session naming no model gets (`--default-model`): the built-in magnetic Kalman filter,
-/// the most accurate method measured (models/README.md).
+/// What a session naming no model gets (`--default-model`): the built-in `ekf-vo` (classical VO
+/// and magnetic EKF), the lowest translation and rotation ATE measured on the ideal world's test
+/// split (models/README.md, which also says where it loses).
 pub const DEFAULT_MODEL: &str = crate::filter::CLASSICAL_VO;
 /// The `--default-model` value that picks the newest network bundle.
 pub const NEWEST_MODEL: &str = "newest";
@@ -109,10 +110,10 @@ pub struct Config {
     /// classical VO, run by the preprocessing service, in an EKF with the magnetic fits),
     /// `magnetic-kalman` (the built-in Kalman filter over the fits, no vision), `<bundle>+ekf`,
     /// or `newest` (the newest fusion bundle, else the newest DVO bundle, else
-    /// `magnetic-kalman`). The default is `ekf-vo`: on the held-out sessions of both magnetic
-    /// worlds it is the most accurate method in translation and rotation (models/README.md),
-    /// ahead of the Kalman filter and the committed fusion network; it costs the preprocessing
-    /// service the VO's time per frame (BENCHMARKS.md).
+    /// `magnetic-kalman`). The default is `ekf-vo`: on the ideal world's held-out sessions the
+    /// lowest translation and rotation ATE measured, in the clinical world below the Kalman
+    /// filter in both (models/README.md, with the sessions where it loses); it costs the
+    /// preprocessing service the VO's time per frame (BENCHMARKS.md).
     #[arg(long, env = "FUSION_DEFAULT_MODEL", default_value = DEFAULT_MODEL)]
     pub default_model: String,
     /// Directory recorded sessions are written to, as `<session_id>.mcap`.

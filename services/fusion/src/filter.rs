@@ -7,10 +7,10 @@
 //! `capsule eval`): the estimate is the EKF's. `ekf-vo` asks the preprocessing service to run
 //! the classical VO on the frames (`PreprocessConfig.classical_vo`) and weighs its steps with
 //! every fit in capsule-filter's `ScaledVoEkf` (`capsule eval`'s `ekf-vo`, `capsule vo`): the
-//! most accurate method measured (models/README.md).
+//! lowest translation and rotation ATE on the ideal world's test split (models/README.md).
 
 use capsule_filter::{
-    DEFAULT_CLASSICAL_VO_NOISE, EkfConfig, KalmanConfig, MagneticKalman, OdometryEkf, ScaledVoEkf, VoNoise,
+    DEFAULT_CLASSICAL_VO_NOISE, EkfConfig, KalmanConfig, MagneticKalman, OdometryEkf, ScaledVoEkf, StepUse, VoNoise,
 };
 use capsule_geometry::Pose;
 use capsule_proto::v1;
@@ -170,6 +170,14 @@ impl OdometryTrack {
     }
 }
 
+/// Most VO events a keyframe may bring that fusion weighs (the preprocessing service sends at
+/// most this many; a longer list keeps its newest, the first of them as a restart).
+pub const MAX_VO_EVENTS_PER_KEYFRAME: usize = 64;
+
+/// A VO step used within this many seconds makes an `ekf-vo` estimate `FUSED`; without one
+/// the estimate is the fits' alone and says `MAGNETIC_ONLY`.
+pub const VO_RECENT_S: f64 = 2.0;
+
 /// One session's `ekf-vo` filter: the fits and the classical VO's events into
 /// `capsule_filter::ScaledVoEkf`. Times are seconds since the filter's start.
 #[derive(Debug, Clone)]
@@ -179,17 +187,27 @@ pub struct VoTrack {
     t0_ns: u64,
     /// Time of the latest input applied, seconds (older ones are skipped).
     last_s: f64,
+    /// When a VO step was last used (scaled, chained and weighed).
+    last_step_s: Option<f64>,
+    /// VO events not applied (older than the filter, unusable values, refused): for the logs.
+    pub skipped_events: u64,
 }
 
 impl VoTrack {
     /// A filter for a session with the hand-eye calibration `hand_eye` (not started yet).
     pub fn new(hand_eye: Pose) -> Self {
-        Self { hand_eye, filter: None, t0_ns: 0, last_s: 0.0 }
+        Self { hand_eye, filter: None, t0_ns: 0, last_s: 0.0, last_step_s: None, skipped_events: 0 }
     }
 
     /// Whether the filter has started.
     pub fn started(&self) -> bool {
         self.filter.is_some()
+    }
+
+    /// Whether a VO step was used within [`VO_RECENT_S`] before `t_ns`.
+    pub fn vision_recent(&self, t_ns: u64) -> bool {
+        let t = self.seconds(t_ns);
+        self.last_step_s.is_some_and(|s| t - s <= VO_RECENT_S)
     }
 
     fn seconds(&self, t_ns: u64) -> f64 {
@@ -234,6 +252,7 @@ impl VoTrack {
         let (t, from) = (self.seconds(e.timestamp_ns), self.seconds(e.from_timestamp_ns));
         let Some(filter) = self.filter.as_mut() else { return };
         if t < self.last_s {
+            self.skipped_events += 1;
             return;
         }
         let step = (!e.restart)
@@ -242,18 +261,30 @@ impl VoTrack {
                 let d = e.direction.as_ref()?;
                 let q = nalgebra::Quaternion::new(q.w, q.x, q.y, q.z);
                 let d = Vector3::new(d.x, d.y, d.z);
-                let finite = q.coords.iter().chain(d.iter()).all(|v| v.is_finite());
-                (finite && q.norm() > 0.5 && d.norm() > 0.5)
-                    .then(|| (UnitQuaternion::from_quaternion(q), Unit::new_normalize(d)))
+                // The preprocessing service sends unit values; anything else (NaN, huge, zero,
+                // a stray scale) is refused and the VO's chain restarts here.
+                let unit = |n: f64| n.is_finite() && (n - 1.0).abs() < 1e-3;
+                (unit(q.norm()) && unit(d.norm())).then(|| (UnitQuaternion::from_quaternion(q), Unit::new_normalize(d)))
             })
             .flatten();
+        if step.is_none() && !e.restart {
+            self.skipped_events += 1;
+        }
         let result = match step {
-            Some((rotation, direction)) => filter.vo_step(from, t, &rotation, &direction).map(|_| ()),
-            None => filter.vo_start(t),
+            Some((rotation, direction)) => filter.vo_step(from, t, &rotation, &direction),
+            None => filter.vo_start(t).map(|()| StepUse::Restarted),
         };
         match result {
-            Ok(()) => self.last_s = t,
-            Err(err) => tracing::debug!(timestamp_ns = e.timestamp_ns, error = %err, "VO event not applied"),
+            Ok(used) => {
+                self.last_s = t;
+                if matches!(used, StepUse::Used { .. }) {
+                    self.last_step_s = Some(t);
+                }
+            }
+            Err(err) => {
+                self.skipped_events += 1;
+                tracing::debug!(timestamp_ns = e.timestamp_ns, error = %err, "VO event not applied");
+            }
         }
     }
 

@@ -11,7 +11,7 @@
 //! | [`convert`] | wire <-> validated domain types: the `start`, poses, magnetic poses through the hand-eye calibration, flows into the network's input |
 //! | [`error`] | [`FusionError`] and its one `tonic::Status` mapping; in-band [`error::InBand`] |
 //! | [`session`] | the synchronous core of a session: magnetic poses and keyframes in, model [`session::Step`]s and estimates out; the pose-source rules |
-//! | [`filter`] | the built-in estimators served as models (`magnetic-kalman`: capsule-filter's `MagneticKalman` over the fits) |
+//! | [`filter`] | the built-in estimators served as models (`ekf-vo`, the default: capsule-filter's `ScaledVoEkf` over the fits and the classical VO's steps; `magnetic-kalman`: capsule-filter's `MagneticKalman` over the fits; `<bundle>+ekf`) |
 //! | [`engine`] | the model bundles served ([`engine::Models`]) and the batcher running steps on the CPU pool ([`engine::Engine`]) |
 //! | [`recorder`] | the session's MCAP recording, flushed at least every second |
 //! | [`service`] | the tonic service: session cap, downstream streams, reader and joiner, backpressure |

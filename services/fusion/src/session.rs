@@ -28,7 +28,7 @@ use nalgebra::{Quaternion, Translation3, UnitQuaternion};
 
 use crate::convert::SessionSetup;
 use crate::error::InBand;
-use crate::filter::{Estimator, KalmanTrack, OdometryTrack, VoTrack};
+use crate::filter::{Estimator, KalmanTrack, MAX_VO_EVENTS_PER_KEYFRAME, OdometryTrack, VoTrack};
 
 /// Model work for one session: magnetic steps in order, then (optionally) one core step.
 #[derive(Debug)]
@@ -466,8 +466,17 @@ impl SessionCore {
         if self.vo.is_none() {
             return;
         }
-        for e in events {
+        // Bounded whatever the preprocessing service sends: the newest, the first as a restart.
+        let skip = events.len().saturating_sub(MAX_VO_EVENTS_PER_KEYFRAME);
+        for (i, e) in events[skip..].iter().enumerate() {
             self.kalman_apply(Some(e.timestamp_ns), usize::MAX);
+            let restart;
+            let e = if i == 0 && skip > 0 {
+                restart = v1::VoEvent { timestamp_ns: e.timestamp_ns, restart: true, ..Default::default() };
+                &restart
+            } else {
+                e
+            };
             if let Some(v) = self.vo.as_mut() {
                 v.vo_event(e);
             }
@@ -530,9 +539,11 @@ impl SessionCore {
             latency.magnetic_ns = m.fit_latency_ns;
         }
         if let Some(v) = self.vo.as_mut() {
+            // FUSED while the VO's steps are being weighed; the fits' alone otherwise (no
+            // events: a VO that stays lost, or a preprocessing replica without it).
+            let source = if v.vision_recent(t) { v1::PoseSource::Fused } else { v1::PoseSource::MagneticOnly };
             return match v.pose_at(t) {
-                // Vision (the classical VO) and the fits together.
-                Ok(pose) => (Then::Filtered { pose, magnetic: used, source: v1::PoseSource::Fused }, latency),
+                Ok(pose) => (Then::Filtered { pose, magnetic: used, source }, latency),
                 Err(why) => (Then::Error(self.filter_failed(seq, t, &why)), latency),
             };
         }
@@ -742,6 +753,77 @@ mod tests {
             StepDone { state: s.state, error, ran: Duration::from_micros(5) }
         });
         core.end_keyframe(work, done)
+    }
+
+    fn vo_restart(ts_ms: u64) -> v1::VoEvent {
+        v1::VoEvent { timestamp_ns: ts_ms * 1_000_000, restart: true, ..Default::default() }
+    }
+
+    /// A VO step turning the camera by `angle` rad about its own z axis, moving along x.
+    fn vo_step(from_ms: u64, to_ms: u64, angle: f64) -> v1::VoEvent {
+        let q = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), angle);
+        v1::VoEvent {
+            timestamp_ns: to_ms * 1_000_000,
+            restart: false,
+            from_timestamp_ns: from_ms * 1_000_000,
+            rotation: Some(v1::Quaternion { w: q.w, x: q.i, y: q.j, z: q.k }),
+            direction: Some(v1::Vector3 { x: 1.0, y: 0.0, z: 0.0 }),
+            inliers: 100,
+        }
+    }
+
+    fn roll_of(e: &v1::PoseEstimate) -> f64 {
+        pose_from_proto_est(e).rotation.euler_angles().2
+    }
+
+    fn pose_from_proto_est(e: &v1::PoseEstimate) -> Pose {
+        capsule_wire::geometry::pose_from_proto(e.pose.as_ref().unwrap()).unwrap()
+    }
+
+    /// `ekf-vo`: the keyframes' VO events are weighed in order (the roll follows the VO's turn,
+    /// which no fit shows), unusable values are skipped and restart the chain, and without a
+    /// usable step for 2 s the estimate says it is the fits' alone.
+    #[test]
+    fn ekf_vo_weighs_the_vo_events_and_says_when_vision_is_missing() {
+        let start = Pose::from_parts(Translation3::new(0.01, 0.0, 0.072), UnitQuaternion::identity());
+        let mut core = SessionCore::new(Estimator::ClassicalVo, setup(Some(start)), Duration::from_millis(100), 64);
+        assert_eq!(core.model_version(), "ekf-vo");
+        let mut k0 = keyframe(0, 0, 1024);
+        k0.vo_events = vec![vo_restart(0)];
+        let e = step(&mut core, &k0).unwrap();
+        assert_eq!(e.source, v1::PoseSource::Initial as i32);
+        let mut last = e;
+        for k in 1..=10u64 {
+            let mut kf = keyframe(k, k * 100, 1024);
+            kf.vo_events = vec![vo_step((k - 1) * 100, k * 100, 0.05)];
+            last = step(&mut core, &kf).unwrap();
+            assert_eq!(last.source, v1::PoseSource::Fused as i32, "keyframe {k}");
+            assert_eq!(last.model_version, "ekf-vo");
+        }
+        let roll = roll_of(&last);
+        assert!((0.35..0.55).contains(&roll), "roll {roll} rad, the VO's 0.5");
+        // Non-unit values (a huge quaternion, a zero direction) are skipped: no step is chained
+        // (the roll goes on at the filter's rate only: 0.1 rad over the 200 ms to this keyframe).
+        let mut bad = vo_step(1000, 1100, 0.05);
+        bad.rotation = Some(v1::Quaternion { w: 1e200, x: 1e200, y: 0.0, z: 0.0 });
+        let mut zero = vo_step(1100, 1200, 0.05);
+        zero.direction = Some(v1::Vector3 { x: 0.0, y: 0.0, z: 0.0 });
+        let mut kf = keyframe(11, 1200, 1024);
+        kf.vo_events = vec![bad, zero];
+        let e = step(&mut core, &kf).unwrap();
+        assert!((roll_of(&e) - roll - 0.1).abs() < 0.03, "{} vs {roll}", roll_of(&e));
+        assert_eq!(core.vo.as_ref().unwrap().skipped_events, 2);
+        // Keyframes without events: after 2 s without a usable step, the fits' alone.
+        let quiet = step(&mut core, &keyframe(12, 3200, 1024)).unwrap();
+        assert_eq!(quiet.source, v1::PoseSource::MagneticOnly as i32);
+        // A step from the last restart chains again.
+        let mut kf = keyframe(13, 3300, 1024);
+        kf.vo_events = vec![vo_step(1200, 3300, 0.05)];
+        assert_eq!(step(&mut core, &kf).unwrap().source, v1::PoseSource::Fused as i32);
+        // An overlong list is cut to its newest MAX_VO_EVENTS_PER_KEYFRAME, the first a restart.
+        let mut kf = keyframe(14, 3400 + 200, 1024);
+        kf.vo_events = (0..200u64).map(|i| vo_step(3300 + i, 3301 + i, 0.0)).collect();
+        assert!(step(&mut core, &kf).is_ok());
     }
 
     #[test]

@@ -208,7 +208,7 @@ mod tests {
                 assert!(e.timestamp_ns <= f.timestamp_ns);
             }
         }
-        // The VO keeps its own events until a keyframe takes them: none is lost.
+        // At most one event per frame (the rest are the VO's own until a keyframe takes them).
         let pending = s.vo.as_mut().unwrap().take().len();
         assert!(events + pending <= 11, "{events} + {pending}");
         let refused = StreamCore::new(
@@ -216,6 +216,81 @@ mod tests {
             Some(&v1::PreprocessConfig { classical_vo: true, ..Default::default() }),
         );
         assert!(refused.unwrap_err().contains("camera"));
+    }
+
+    /// On rendered capsule frames (JPEG, a moving camera) the VO's steps come through: unit
+    /// rotations and directions, each starting at the previous event, every event on the next
+    /// keyframe at or after it, none lost.
+    #[test]
+    fn the_classical_vo_steps_reach_the_keyframes_in_order() {
+        use capsule_sim::{Session, SessionSpec, SimEvent};
+        let spec = SessionSpec { stomach: 4, camera: 1, trajectory: 6, seconds: 2.0, seed: 3, ..Default::default() };
+        let sim = Session::new(spec).unwrap();
+        let c = sim.camera().clone();
+        let camera = v1::CameraDescription {
+            width: c.width,
+            height: c.height,
+            fx_px: c.fx,
+            fy_px: c.fy,
+            cx_px: c.cx,
+            cy_px: c.cy,
+            k1: c.k1,
+            k2: c.k2,
+            p1: c.p1,
+            p2: c.p2,
+            k3: c.k3,
+            ..Default::default()
+        };
+        let defaults = PipelineDefaults::default();
+        let wire = v1::PreprocessConfig {
+            classical_vo: true,
+            camera: Some(camera),
+            keyframe_threshold_px: Some(8.0),
+            ..Default::default()
+        };
+        let session = PreprocessSession::new(convert::pipeline_config(&defaults, Some(&wire)).unwrap()).unwrap();
+        let mut s = StreamCore::new(session, Some(&wire)).unwrap();
+        let mut events: Vec<v1::VoEvent> = Vec::new();
+        let mut last_keyframe_ts = 0;
+        for event in sim.events(2) {
+            let SimEvent::Frame(f) = event.unwrap() else { continue };
+            let frame = v1::Frame {
+                sequence: f.index + 1,
+                timestamp_ns: f.timestamp_ns,
+                encoding: v1::FrameEncoding::Jpeg as i32,
+                width: c.width,
+                height: c.height,
+                data: f.jpeg,
+            };
+            let (features, _) = answer(&mut s, &frame, Instant::now());
+            assert!(features.error.is_none(), "{:?}", features.error);
+            if features.is_keyframe {
+                for e in &features.vo_events {
+                    let in_window = e.timestamp_ns <= features.timestamp_ns && e.timestamp_ns > last_keyframe_ts;
+                    assert!(in_window || events.is_empty(), "event {} outside its keyframe's window", e.timestamp_ns);
+                }
+                last_keyframe_ts = features.timestamp_ns;
+                events.extend(features.vo_events);
+            } else {
+                assert!(features.vo_events.is_empty());
+            }
+        }
+        let steps: Vec<&v1::VoEvent> = events.iter().filter(|e| !e.restart).collect();
+        assert!(events[0].restart, "the first event is the VO's start");
+        assert!(steps.len() >= 3, "{} steps in {} events", steps.len(), events.len());
+        for pair in events.windows(2) {
+            assert!(pair[1].timestamp_ns > pair[0].timestamp_ns);
+            if !pair[1].restart {
+                assert_eq!(pair[1].from_timestamp_ns, pair[0].timestamp_ns, "a step starts at the previous event");
+            }
+        }
+        for e in steps {
+            let q = e.rotation.unwrap();
+            let d = e.direction.unwrap();
+            assert!(((q.w * q.w + q.x * q.x + q.y * q.y + q.z * q.z).sqrt() - 1.0).abs() < 1e-9);
+            assert!(((d.x * d.x + d.y * d.y + d.z * d.z).sqrt() - 1.0).abs() < 1e-9);
+            assert!(e.inliers >= 15);
+        }
     }
 
     #[test]
@@ -227,8 +302,9 @@ mod tests {
             vo.push(i * 1000, &plane);
         }
         let events = vo.take();
-        assert!(events.len() <= MAX_VO_EVENTS, "{}", events.len());
+        assert_eq!(events.len(), MAX_VO_EVENTS);
         assert!(events[0].restart);
+        assert_eq!(events[0].timestamp_ns, 10 * 1000, "the oldest 10 dropped");
         assert!(vo.take().is_empty());
     }
 
