@@ -128,7 +128,7 @@ impl Models {
             tracing::warn!(
                 dir = %dir.display(),
                 failures = %failures.join("; "),
-                "no loadable model bundle: serving the built-in {MAGNETIC_KALMAN} filter only"
+                "no loadable model bundle: serving the built-in {MAGNETIC_KALMAN} and {CLASSICAL_VO} filters only"
             );
         }
         Self::from_models(models)

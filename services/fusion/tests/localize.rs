@@ -157,9 +157,10 @@ async fn a_simulated_session_gets_one_fused_estimate_per_keyframe_and_is_recorde
     // GetInfo and metrics.
     let info = chain.client.get_info(v1::GetInfoRequest {}).await.unwrap().into_inner();
     assert_eq!(&info.default_model_version, fusion_version);
-    // Two bundles, the EKF over each, the Kalman filter.
-    assert_eq!(info.model_versions.len(), 5, "{:?}", info.model_versions);
+    // Two bundles, the EKF over each, the Kalman filter, the classical VO's EKF.
+    assert_eq!(info.model_versions.len(), 6, "{:?}", info.model_versions);
     assert!(info.model_versions.iter().any(|v| v == "magnetic-kalman"), "{:?}", info.model_versions);
+    assert!(info.model_versions.iter().any(|v| v == "ekf-vo"), "{:?}", info.model_versions);
     assert!(info.model_versions.contains(&format!("{fusion_version}+ekf")), "{:?}", info.model_versions);
     assert_eq!(info.max_sessions, capsule_fusion_service::config::DEFAULT_MAX_SESSIONS as u32);
     let text = metrics_text(&chain.fusion).await;
@@ -875,12 +876,13 @@ async fn the_ekf_over_a_bundle_is_served_under_its_own_name() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_service_without_a_loadable_bundle_serves_the_magnetic_kalman_filter() {
+async fn a_service_without_a_loadable_bundle_serves_the_built_in_filters() {
     let empty = scratch("no-models");
     let mut chain = start_chain_loading(|c| c.fusion.models_dir = empty.clone(), true).await;
     let info = chain.client.get_info(v1::GetInfoRequest {}).await.unwrap().into_inner();
-    assert_eq!(info.model_versions, vec!["magnetic-kalman".to_string(), "ekf-vo".to_string()]);
-    assert_eq!(info.default_model_version, "ekf-vo");
+    assert_eq!(info.model_versions, vec!["ekf-vo".to_string(), "magnetic-kalman".to_string()]);
+    // The test chain asks for `newest`: with no bundle, the Kalman filter.
+    assert_eq!(info.default_model_version, "magnetic-kalman");
     let (mut start, inputs, _) = simulated_inputs(1.0);
     start.record = false;
     let mut messages = vec![start_input(start)];
@@ -888,7 +890,7 @@ async fn a_service_without_a_loadable_bundle_serves_the_magnetic_kalman_filter()
     let mut stream = chain.client.localize(tokio_stream::iter(messages)).await.unwrap().into_inner();
     let estimates = collect(&mut stream).await.unwrap();
     assert!(estimates.len() >= 2, "{estimates:?}");
-    assert!(estimates.iter().all(|e| e.error.is_none() && e.model_version == "ekf-vo"), "{estimates:?}");
+    assert!(estimates.iter().all(|e| e.error.is_none() && e.model_version == "magnetic-kalman"), "{estimates:?}");
     // A network version this replica does not have is refused at the start.
     let (mut start, _, _) = simulated_inputs(0.2);
     start.model_version = "no-such-model".into();
