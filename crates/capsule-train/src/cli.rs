@@ -306,6 +306,12 @@ pub struct EvalArgs {
     /// Classical VO: integer reduction of the frames before tracking (default: capsule-vo's).
     #[arg(long)]
     pub classical_vo_reduction: Option<u32>,
+    /// Classical VO: track every N-th frame only (default: capsule-vo's).
+    #[arg(long)]
+    pub classical_vo_stride: Option<u32>,
+    /// Classical VO: most corners tracked (default: capsule-vo's).
+    #[arg(long)]
+    pub classical_vo_corners: Option<usize>,
     /// ekf-vo noise: constant translation sigma per axis, millimetres.
     #[arg(long, default_value_t = DEFAULT_CLASSICAL_VO_NOISE.translation_m * 1e3)]
     pub classical_vo_sigma_translation_mm: f64,
@@ -352,6 +358,12 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<Option<EvalReport>> {
             let mut vo = capsule_vo::VoConfig::default();
             if let Some(r) = args.classical_vo_reduction {
                 vo.input_reduction = r;
+            }
+            if let Some(n) = args.classical_vo_stride {
+                vo.frame_stride = n;
+            }
+            if let Some(n) = args.classical_vo_corners {
+                vo.corners.max_corners = n;
             }
             vo
         }),

@@ -153,7 +153,7 @@ pub fn run_vo(path: &Path, config: &VoConfig, session_seconds: Option<f64>) -> R
                 out.events.push(VoEvent::Step { from_ns: keyframe_ns, to_ns: ts, step });
                 keyframe_ns = ts;
             }
-            StepOutcome::Tracking { .. } => {}
+            StepOutcome::Tracking { .. } | StepOutcome::Skipped => {}
         }
     }
     Ok(out)

@@ -137,7 +137,7 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
                     step.direction_sigma_deg
                 );
             }
-            StepOutcome::Tracking { .. } => {}
+            StepOutcome::Tracking { .. } | StepOutcome::Skipped => {}
         }
     }
     let kfs = traj.keyframes();

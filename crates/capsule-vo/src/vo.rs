@@ -50,6 +50,10 @@ pub struct VoConfig {
     /// the RANSAC threshold are in full-resolution pixels; corner spacing and the tracker's
     /// window are in reduced pixels. 2 costs about a quarter of the tracking time.
     pub input_reduction: u32,
+    /// Track every `frame_stride`-th frame only (1: every frame). The others are answered
+    /// [`StepOutcome::Skipped`] at no cost; the tracker then bridges `frame_stride` frames'
+    /// motion (its pyramid handles tens of pixels).
+    pub frame_stride: u32,
 }
 
 impl Default for VoConfig {
@@ -62,6 +66,7 @@ impl Default for VoConfig {
             keyframe_parallax_px: 12.0,
             min_inliers: 15,
             input_reduction: 1,
+            frame_stride: 1,
         }
     }
 }
@@ -76,6 +81,12 @@ impl VoConfig {
             return Err(VoError::InvalidParameter {
                 name: "keyframe_parallax_px",
                 reason: format!("{} is not a finite value > 0", self.keyframe_parallax_px),
+            });
+        }
+        if !(1..=10).contains(&self.frame_stride) {
+            return Err(VoError::InvalidParameter {
+                name: "frame_stride",
+                reason: format!("{} is not in 1..=10", self.frame_stride),
             });
         }
         if !(1..=8).contains(&self.input_reduction) {
@@ -134,6 +145,8 @@ pub enum StepOutcome {
         /// Corners detected.
         corners: usize,
     },
+    /// Not looked at (`VoConfig::frame_stride`).
+    Skipped,
     /// Tracked, not a keyframe.
     Tracking {
         /// Tracks alive since the keyframe.
@@ -169,6 +182,8 @@ pub struct GeometricVo {
     previous: Option<Pyramid>,
     spare: Option<Pyramid>,
     last_time_s: Option<f64>,
+    /// Frames given since the VO (re)started, for the stride.
+    frames_since_start: u64,
     undistort: Option<Undistort>,
 }
 
@@ -215,6 +230,7 @@ impl GeometricVo {
             previous: None,
             spare: None,
             last_time_s: None,
+            frames_since_start: 0,
             undistort: None,
         })
     }
@@ -245,6 +261,18 @@ impl GeometricVo {
         // The caller's CPU budget (capsule_vision::budget: a frame deadline, a cancelled
         // stream), checked here and after tracking; no budget set: never stops.
         capsule_vision::budget::check()?;
+        if let Some(previous_s) = self.last_time_s
+            && time_s < previous_s
+        {
+            return Err(VoError::TimeOrder { time_s, previous_s });
+        }
+        if self.state.is_some() && self.previous.is_some() {
+            self.frames_since_start += 1;
+            if !self.frames_since_start.is_multiple_of(u64::from(self.config.frame_stride.max(1))) {
+                self.last_time_s = Some(time_s);
+                return Ok(StepOutcome::Skipped);
+            }
+        }
         let r = self.config.input_reduction.max(1) as usize;
         let reduced;
         let frame = if r > 1 {
@@ -254,11 +282,6 @@ impl GeometricVo {
         } else {
             frame
         };
-        if let Some(previous_s) = self.last_time_s
-            && time_s < previous_s
-        {
-            return Err(VoError::TimeOrder { time_s, previous_s });
-        }
         let pyramid = match self.spare.take() {
             Some(mut p) => {
                 p.rebuild(frame, &self.config.lk)?;
@@ -354,6 +377,10 @@ impl GeometricVo {
     /// Makes `frame` the keyframe with `survivors` as tracks, topped up with new corners when
     /// fewer than `min_tracks`. Returns the number of tracks.
     fn start(&mut self, time_s: f64, frame: &Plane, pyramid: Pyramid, survivors: &[Point2<f32>]) -> Result<usize> {
+        if survivors.is_empty() {
+            // A (re)start: the stride counts from here.
+            self.frames_since_start = 0;
+        }
         let mut points = survivors.to_vec();
         if points.len() < self.config.min_tracks {
             let fresh = good_features_to_track_excluding(frame, &self.config.corners, &points)?;
@@ -525,7 +552,7 @@ mod tests {
                     );
                     assert!(!kf.restart && step.inliers >= 15 && step.inlier_pairs.len() == step.inliers);
                 }
-                StepOutcome::Tracking { .. } => {}
+                StepOutcome::Tracking { .. } | StepOutcome::Skipped => {}
                 StepOutcome::Lost { reason, .. } => panic!("lost at {time}: {reason}"),
             }
         }
@@ -538,6 +565,39 @@ mod tests {
         eprintln!("end: {steps} keyframes, position error {err:.4} over a path of {path:.3}, rotation {rot:.2} deg");
         assert!(err < 0.1 * path, "end error {err} over a path of {path}");
         assert!(rot < 4.0, "end rotation error {rot} deg");
+    }
+
+    /// With a stride of 2 every other frame is skipped, the tube is still tracked (the tracker
+    /// bridges two frames' motion), and a reduced input tracks it too; bad values are refused.
+    #[test]
+    fn a_frame_stride_and_a_reduced_input_still_track() {
+        for config in [
+            VoConfig { min_tracks: 60, keyframe_parallax_px: 6.0, frame_stride: 2, ..VoConfig::default() },
+            VoConfig { min_tracks: 30, keyframe_parallax_px: 6.0, input_reduction: 2, ..VoConfig::default() },
+        ] {
+            let mut vo = GeometricVo::new(K, config).unwrap();
+            let (mut skipped, mut steps) = (0, 0);
+            for k in 0..40 {
+                match vo.push_frame(k as f64 / 10.0, &render(&truth(k))).unwrap() {
+                    StepOutcome::Skipped => skipped += 1,
+                    StepOutcome::Keyframe(step) => {
+                        steps += 1;
+                        let inc = truth(0).inverse() * truth(1);
+                        assert!(step.inliers >= 15 && step.rotation.angle() < 0.2 + 10.0 * inc.rotation.angle());
+                    }
+                    StepOutcome::Lost { reason, .. } => panic!("lost at frame {k}: {reason} ({config:?})"),
+                    _ => {}
+                }
+            }
+            if config.frame_stride == 2 {
+                assert_eq!(skipped, 20, "frames 1, 3, ..., 39");
+            } else {
+                assert_eq!(skipped, 0);
+            }
+            assert!(steps >= 2, "{steps} steps with {config:?}");
+        }
+        assert!(GeometricVo::new(K, VoConfig { frame_stride: 0, ..VoConfig::default() }).is_err());
+        assert!(GeometricVo::new(K, VoConfig { input_reduction: 9, ..VoConfig::default() }).is_err());
     }
 
     #[test]

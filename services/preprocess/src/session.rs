@@ -80,7 +80,7 @@ impl VoStream {
             }
         };
         let event = match outcome {
-            StepOutcome::Tracking { .. } => return,
+            StepOutcome::Tracking { .. } | StepOutcome::Skipped => return,
             StepOutcome::Started { .. } | StepOutcome::Lost { .. } => {
                 v1::VoEvent { timestamp_ns, restart: true, ..Default::default() }
             }
