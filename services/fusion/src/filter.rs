@@ -110,6 +110,24 @@ impl KalmanTrack {
     }
 }
 
+/// Weighs the magnetic pose `m` at `t` seconds with `update` unless it is older than `last_s`
+/// or unusable; `last_s` moves to `t` when the filter took it.
+fn weigh_fix(
+    m: &v1::MagneticPose,
+    t: f64,
+    last_s: &mut f64,
+    update: impl FnOnce(&capsule_filter::MagneticFix) -> capsule_filter::Result<()>,
+) {
+    if t < *last_s {
+        return;
+    }
+    let Some(fix) = magnetic_fix_at(m, t) else { return };
+    match update(&fix) {
+        Ok(()) => *last_s = t,
+        Err(e) => tracing::debug!(sequence = m.sequence, error = %e, "magnetic fix not applied"),
+    }
+}
+
 /// One session's EKF over its fits and its network's keyframe poses. Times are seconds since
 /// the session's first keyframe.
 #[derive(Debug, Clone)]
@@ -148,14 +166,7 @@ impl OdometryTrack {
     pub fn apply(&mut self, m: &v1::MagneticPose) {
         let t = self.seconds(m.timestamp_ns);
         let Some(filter) = self.filter.as_mut() else { return };
-        if t < self.last_s {
-            return;
-        }
-        let Some(fix) = magnetic_fix_at(m, t) else { return };
-        match filter.update_fix(&fix) {
-            Ok(_) => self.last_s = t,
-            Err(e) => tracing::debug!(sequence = m.sequence, error = %e, "magnetic fix not applied"),
-        }
+        weigh_fix(m, t, &mut self.last_s, |fix| filter.update_fix(fix).map(|_| ()));
     }
 
     /// A keyframe at `t_ns` whose network pose is `odometry` (`reset`: the network's pose was
@@ -236,14 +247,7 @@ impl VoTrack {
     pub fn apply(&mut self, m: &v1::MagneticPose) {
         let t = self.seconds(m.timestamp_ns);
         let Some(filter) = self.filter.as_mut() else { return };
-        if t < self.last_s {
-            return;
-        }
-        let Some(fix) = magnetic_fix_at(m, t) else { return };
-        match filter.update_fix(&fix) {
-            Ok(_) => self.last_s = t,
-            Err(e) => tracing::debug!(sequence = m.sequence, error = %e, "magnetic fix not applied"),
-        }
+        weigh_fix(m, t, &mut self.last_s, |fix| filter.update_fix(fix).map(|_| ()));
     }
 
     /// Weighs one event of the classical VO (skipped before the start or when older than the
