@@ -34,18 +34,20 @@
 
 use std::path::{Path, PathBuf};
 
-use capsule_filter::{EkfConfig, FixQuality, FlagReason, KalmanConfig, MagneticKalman, OdometryEkf};
+use capsule_filter::{EkfConfig, KalmanConfig, MagneticKalman, OdometryEkf};
 use capsule_geometry::{
     Alignment, ErrorStats, Pose, PoseRelation, absolute_errors, rotation_angle, tilt_roll_errors_deg,
 };
 use capsule_model::Variant;
 use capsule_model::runtime::{Flow, MagneticInput, Model};
-use nalgebra::{Matrix5, Unit, Vector3};
+use nalgebra::{Unit, Vector3};
 use serde::Serialize;
 
 use crate::TrainError;
 use crate::dataset::{Dataset, Split};
-use crate::features::{FeatureConfig, FitKind, SessionFeatures, load_sessions, pose_from_array, pose_to_array};
+use crate::features::{
+    FeatureConfig, SessionFeatures, filter_fix, load_sessions, pose_from_array, pose_to_array, seconds_since,
+};
 use crate::train::{InitialPose, Prepared};
 
 /// Path lengths of the relative errors by default, metres.
@@ -148,36 +150,6 @@ roll = turn about that axis, which magnetics cannot observe (only the initial po
 
 fn filter_err(session: &str) -> impl Fn(capsule_filter::FilterError) -> TrainError + '_ {
     move |e| TrainError::Internal(format!("{session}: filter: {e}"))
-}
-
-/// Seconds of `ts` after `t0` (negative before).
-pub(crate) fn seconds_since(ts: u64, t0: u64) -> f64 {
-    (i128::from(ts) - i128::from(t0)) as f64 * 1e-9
-}
-
-/// The filters' fix of a cached fit at `time_s`: `None` when the fit has no pose or no finite
-/// covariance (diverged, no signal, refused sample) or the filter crate refuses it.
-pub fn filter_fix(m: &crate::features::MagneticFix, time_s: f64) -> Option<capsule_filter::MagneticFix> {
-    let quality = match m.status {
-        FitKind::Ok => FixQuality::Ok,
-        FitKind::HighResidual => FixQuality::Flagged(FlagReason::HighResidual),
-        FitKind::Ambiguous => FixQuality::Flagged(FlagReason::Ambiguous),
-        FitKind::IllConditioned => FixQuality::Flagged(FlagReason::IllConditioned),
-        FitKind::OutOfWorkspace => FixQuality::Flagged(FlagReason::OutOfWorkspace),
-        FitKind::Diverged | FitKind::NoSignal | FitKind::Rejected => return None,
-    };
-    let u = m.uncertainty.as_ref()?;
-    let covariance = Matrix5::from_row_slice(&u.covariance);
-    let [ta, tb] = u.tangent_basis;
-    capsule_filter::MagneticFix::new(
-        time_s,
-        Vector3::from(m.position),
-        Vector3::from(m.axis),
-        [Vector3::from(ta), Vector3::from(tb)],
-        covariance,
-        quality,
-    )
-    .ok()
 }
 
 /// Filter settings of the baselines.

@@ -24,13 +24,14 @@ use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
+use capsule_filter::{FixQuality, FlagReason};
 use capsule_geometry::Pose;
 use capsule_magnetics::{FitStatus, SolverSettings, TrackSession};
 use capsule_model::PreprocessRecord;
 use capsule_record::{SessionEvent, SessionReader, pose_from_proto};
 use capsule_vision::settings::DEFAULT_MAX_FRAME_PIXELS;
 use capsule_vision::{PipelineConfig, PreprocessSession, PreprocessSettings};
-use nalgebra::{Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Matrix5, Translation3, UnitQuaternion, Vector3};
 use sha2::{Digest, Sha256};
 
 use crate::TrainError;
@@ -476,6 +477,36 @@ pub fn extract_magnetic(path: &Path, config: &FeatureConfig) -> Result<Vec<Magne
     }
     magnetic.sort_by_key(|m: &MagneticFix| m.timestamp_ns);
     Ok(magnetic)
+}
+
+/// Seconds of `ts` after `t0` (negative before).
+pub fn seconds_since(ts: u64, t0: u64) -> f64 {
+    (i128::from(ts) - i128::from(t0)) as f64 * 1e-9
+}
+
+/// The filters' fix of a cached fit at `time_s`: `None` when the fit has no pose or no finite
+/// covariance (diverged, no signal, refused sample) or the filter crate refuses it.
+pub fn filter_fix(m: &MagneticFix, time_s: f64) -> Option<capsule_filter::MagneticFix> {
+    let quality = match m.status {
+        FitKind::Ok => FixQuality::Ok,
+        FitKind::HighResidual => FixQuality::Flagged(FlagReason::HighResidual),
+        FitKind::Ambiguous => FixQuality::Flagged(FlagReason::Ambiguous),
+        FitKind::IllConditioned => FixQuality::Flagged(FlagReason::IllConditioned),
+        FitKind::OutOfWorkspace => FixQuality::Flagged(FlagReason::OutOfWorkspace),
+        FitKind::Diverged | FitKind::NoSignal | FitKind::Rejected => return None,
+    };
+    let u = m.uncertainty.as_ref()?;
+    let covariance = Matrix5::from_row_slice(&u.covariance);
+    let [ta, tb] = u.tangent_basis;
+    capsule_filter::MagneticFix::new(
+        time_s,
+        Vector3::from(m.position),
+        Vector3::from(m.axis),
+        [Vector3::from(ta), Vector3::from(tb)],
+        covariance,
+        quality,
+    )
+    .ok()
 }
 
 /// What a cache file is valid for.

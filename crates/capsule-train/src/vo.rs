@@ -29,8 +29,7 @@ use capsule_vo::{BrownConrady, GeometricVo, Intrinsics, StepOutcome, VoConfig, V
 use nalgebra::Vector3;
 
 use crate::TrainError;
-use crate::eval::{filter_fix, seconds_since};
-use crate::features::beyond_limit;
+use crate::features::{beyond_limit, filter_fix, seconds_since};
 use crate::train::Prepared;
 
 /// The noise `ekf-vo` tells the EKF for a classical-VO increment (capsule-filter's, one
