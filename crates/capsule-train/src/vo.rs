@@ -29,7 +29,7 @@ use capsule_vo::{BrownConrady, GeometricVo, Intrinsics, StepOutcome, VoConfig, V
 use nalgebra::Vector3;
 
 use crate::TrainError;
-use crate::features::{beyond_limit, filter_fix, seconds_since};
+use crate::features::{MagneticFix, beyond_limit, filter_fix, seconds_since};
 use crate::train::Prepared;
 
 /// The noise `ekf-vo` tells the EKF for a classical-VO increment (capsule-filter's, one
@@ -174,48 +174,70 @@ pub fn vo_estimates(
     let t0 = f.keyframes[0].timestamp_ns;
     let mut filter =
         ScaledVoEkf::new(kalman_config, ekf_config, *noise, f.camera_from_magnet, 0.0, initial).map_err(err)?;
-    let mut next_fit = f.magnetic.partition_point(|m| m.timestamp_ns <= t0);
-    let mut next_vo = vo.events.partition_point(|e| e.timestamp_ns() < t0);
+    // The fits after keyframe 0 (the Kalman baseline's rule), the VO's events from it.
+    let mut feed = Feed {
+        fits: &f.magnetic,
+        events: &vo.events,
+        next_fit: f.magnetic.partition_point(|m| m.timestamp_ns <= t0),
+        next_event: vo.events.partition_point(|e| e.timestamp_ns() < t0),
+        t0,
+    };
     let mut vo_poses = Vec::with_capacity(s.keyframes());
     let mut ekf_poses = Vec::with_capacity(s.keyframes());
     for k in 1..s.keyframes() {
         let tk = f.keyframes[k].timestamp_ns;
+        feed.until(&mut filter, tk).map_err(err)?;
+        ekf_poses.push(filter.pose_at(seconds_since(tk, t0)).map_err(err)?);
+        vo_poses.push(filter.vo_pose());
+    }
+    Ok((vo_poses, ekf_poses))
+}
+
+/// The fits and the VO's events of a session going into a [`ScaledVoEkf`] in time order (fits
+/// first at equal times), from the indices given, on a clock starting at `t0` (ns).
+struct Feed<'a> {
+    fits: &'a [MagneticFix],
+    events: &'a [VoEvent],
+    next_fit: usize,
+    next_event: usize,
+    t0: u64,
+}
+
+impl Feed<'_> {
+    /// Everything up to `until_ns`. A fit the filter refuses leaves it as it was; a step it
+    /// refuses restarts the VO's chain there, as the fusion service does.
+    fn until(&mut self, filter: &mut ScaledVoEkf, until_ns: u64) -> capsule_filter::Result<()> {
         loop {
-            let fit_ts = f.magnetic.get(next_fit).map(|m| m.timestamp_ns).filter(|&t| t <= tk);
-            let vo_ts = vo.events.get(next_vo).map(VoEvent::timestamp_ns).filter(|&t| t <= tk);
-            let fit_first = match (fit_ts, vo_ts) {
-                (None, None) => break,
+            let fit_ts = self.fits.get(self.next_fit).map(|m| m.timestamp_ns).filter(|&t| t <= until_ns);
+            let event_ts = self.events.get(self.next_event).map(VoEvent::timestamp_ns).filter(|&t| t <= until_ns);
+            let fit_first = match (fit_ts, event_ts) {
+                (None, None) => return Ok(()),
                 (Some(tf), Some(tv)) => tf <= tv,
                 (Some(_), None) => true,
                 (None, Some(_)) => false,
             };
             if fit_first {
-                let m = &f.magnetic[next_fit];
-                next_fit += 1;
-                if let Some(fix) = filter_fix(m, seconds_since(m.timestamp_ns, t0)) {
-                    // A refused update leaves the filter as it was: go on with the next fit.
+                let m = &self.fits[self.next_fit];
+                self.next_fit += 1;
+                if let Some(fix) = filter_fix(m, seconds_since(m.timestamp_ns, self.t0)) {
                     let _ = filter.update_fix(&fix);
                 }
                 continue;
             }
-            let event = &vo.events[next_vo];
-            next_vo += 1;
+            let event = &self.events[self.next_event];
+            self.next_event += 1;
             match event {
-                VoEvent::Start { timestamp_ns } => filter.vo_start(seconds_since(*timestamp_ns, t0)).map_err(err)?,
+                VoEvent::Start { timestamp_ns } => filter.vo_start(seconds_since(*timestamp_ns, self.t0))?,
                 VoEvent::Step { from_ns, to_ns, step } => {
-                    // A step from before keyframe 0 restarts (the filter only knows later times).
-                    let (from, to) = (seconds_since(*from_ns, t0), seconds_since(*to_ns, t0));
-                    // A step the filter refuses restarts the chain, as the fusion service does.
+                    // A step from before the start restarts (the filter only knows later times).
+                    let (from, to) = (seconds_since(*from_ns, self.t0), seconds_since(*to_ns, self.t0));
                     if filter.vo_step(from, to, &step.rotation, &step.direction).is_err() {
-                        filter.vo_start(to).map_err(err)?;
+                        filter.vo_start(to)?;
                     }
                 }
             }
         }
-        ekf_poses.push(filter.pose_at(seconds_since(tk, t0)).map_err(err)?);
-        vo_poses.push(filter.vo_pose());
     }
-    Ok((vo_poses, ekf_poses))
 }
 
 /// `capsule vo`'s result: at every keyframe of the VO (its starts and steps), the scaled VO's
@@ -273,25 +295,18 @@ pub fn vo_track(path: &Path, config: &VoConfig, noise: &VoNoise, from_truth: boo
     let mut filter =
         ScaledVoEkf::new(KalmanConfig::default(), EkfConfig::default(), *noise, camera_from_magnet, 0.0, &initial)
             .map_err(err)?;
-    let mut next_fit = fits.partition_point(|m| m.timestamp_ns < t0);
+    // Every fit from the first frame on (as the fusion service weighs them), every VO event.
+    let mut feed = Feed {
+        fits: &fits,
+        events: &run.events,
+        next_fit: fits.partition_point(|m| m.timestamp_ns < t0),
+        next_event: 0,
+        t0,
+    };
     let mut poses = Vec::with_capacity(run.events.len());
     for event in &run.events {
         let tv = event.timestamp_ns();
-        while let Some(m) = fits.get(next_fit).filter(|m| m.timestamp_ns <= tv) {
-            next_fit += 1;
-            if let Some(fix) = filter_fix(m, seconds_since(m.timestamp_ns, t0)) {
-                let _ = filter.update_fix(&fix);
-            }
-        }
-        match event {
-            VoEvent::Start { timestamp_ns } => filter.vo_start(seconds_since(*timestamp_ns, t0)).map_err(err)?,
-            VoEvent::Step { from_ns, to_ns, step } => {
-                let (from, to) = (seconds_since(*from_ns, t0), seconds_since(*to_ns, t0));
-                if filter.vo_step(from, to, &step.rotation, &step.direction).is_err() {
-                    filter.vo_start(to).map_err(err)?;
-                }
-            }
-        }
+        feed.until(&mut filter, tv).map_err(err)?;
         let ekf = filter.pose_at(seconds_since(tv, t0)).map_err(err)?;
         poses.push((tv, filter.vo_pose(), ekf, truth.get(&tv).copied()));
     }
