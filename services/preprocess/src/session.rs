@@ -33,8 +33,6 @@ pub struct VoStream {
     /// The VO's current keyframe.
     keyframe_ns: u64,
     pending: Vec<v1::VoEvent>,
-    /// VO failures (its state restarted), for the logs.
-    pub failures: u64,
 }
 
 impl std::fmt::Debug for VoStream {
@@ -58,7 +56,7 @@ impl VoStream {
         let intrinsics = Intrinsics { fx: c.fx_px, fy: c.fy_px, cx: c.cx_px, cy: c.cy_px };
         let distortion = BrownConrady { k1: c.k1, k2: c.k2, p1: c.p1, p2: c.p2, k3: c.k3 };
         let vo = build_vo(intrinsics, &distortion).map_err(|e| format!("camera: {e}"))?;
-        Ok(Self { intrinsics, distortion, vo, t0_ns: None, keyframe_ns: 0, pending: Vec::new(), failures: 0 })
+        Ok(Self { intrinsics, distortion, vo, t0_ns: None, keyframe_ns: 0, pending: Vec::new() })
     }
 
     /// One accepted frame at `timestamp_ns`.
@@ -70,7 +68,6 @@ impl VoStream {
             Err(e) => {
                 // The VO refused this frame (a size it cannot track, say): restart it; the next
                 // accepted frame starts it again and is reported as a restart.
-                self.failures += 1;
                 tracing::debug!(timestamp_ns, error = %e, "classical VO restarted");
                 match build_vo(self.intrinsics, &self.distortion) {
                     Ok(vo) => self.vo = vo,
