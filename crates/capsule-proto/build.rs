@@ -12,6 +12,7 @@ const PROTO_FILES: &[&str] = &[
     "capsule/v1/magloc.proto",
     "capsule/v1/fusion.proto",
     "capsule/v1/trainer.proto",
+    "capsule/v1/sessions.proto",
 ];
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {

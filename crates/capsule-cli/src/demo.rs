@@ -430,6 +430,10 @@ pub fn run(args: DemoArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Result<
         started.elapsed().as_secs_f64()
     );
     println!("compare yourself: capsule traj ape {0}/groundtruth.tum {0}/fused.tum", args.out.display());
+    println!(
+        "the demo's sessions are in the session store: capsule sessions --db {} list",
+        capsule_store::Store::default_url(&args.out.join("recordings"))
+    );
     Ok(())
 }
 

@@ -9,6 +9,7 @@ mod demo;
 mod locate;
 mod plot;
 mod serve;
+mod sessions;
 mod sim;
 mod stream;
 mod token;
@@ -54,6 +55,9 @@ enum Command {
     Serve(Box<serve::ServeArgs>),
     /// Stream a session file to a running Fusion service and write the returned trajectory.
     Stream(stream::StreamArgs),
+    /// The session store: list, show, export (TUM, CSV, FHIR R4, MCAP), watch a running
+    /// session, delete, and the audit trail; from a fusion service or the database itself.
+    Sessions(sessions::SessionsArgs),
     /// Bearer tokens for services started with `--auth-tokens`.
     #[command(subcommand)]
     Token(token::TokenCommand),
@@ -92,6 +96,7 @@ fn main() -> ExitCode {
         Command::Demo(args) => runtime().and_then(|rt| demo::run(args, &rt)),
         Command::Serve(args) => runtime().and_then(|rt| serve::run(*args, &rt)),
         Command::Stream(args) => runtime().and_then(|rt| stream::run(args, &rt)),
+        Command::Sessions(args) => runtime().and_then(|rt| sessions::run(args, &rt)),
         Command::Token(cmd) => token::run(cmd),
         Command::Certs(args) => certs::run(args),
         Command::Train(args) => capsule_train::cli::run(&args),

@@ -42,6 +42,13 @@ pub struct StreamArgs {
     /// Ask the service to record the session in its data directory.
     #[arg(long)]
     record: bool,
+    /// The patient this session belongs to, as the hospital identifies them (stored with the
+    /// session for `capsule sessions`, never logged).
+    #[arg(long, env = "CAPSULE_PATIENT_ID")]
+    patient_id: Option<String>,
+    /// The procedure (examination) identifier.
+    #[arg(long, env = "CAPSULE_PROCEDURE_ID")]
+    procedure_id: Option<String>,
     /// Send the file's ground-truth pose at the first frame as the initial pose (else the
     /// service starts from the first magnetic fit).
     #[arg(long)]
@@ -161,7 +168,9 @@ pub fn run(args: StreamArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Resul
         None
     };
     let recorded = session::RecordedSession { header, ..Default::default() };
-    let start = recorded.start_message(&session_id, &args.model_version, initial.as_ref(), args.record);
+    let mut start = recorded.start_message(&session_id, &args.model_version, initial.as_ref(), args.record);
+    start.patient_id = args.patient_id.clone().unwrap_or_default();
+    start.procedure_id = args.procedure_id.clone().unwrap_or_default();
     // The magnet's axis in the camera frame, to split the rotation error into what magnetic fits
     // observe and what they cannot.
     let magnet_axis = start

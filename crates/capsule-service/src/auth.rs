@@ -34,11 +34,12 @@ use crate::reload::Reloadable;
 pub enum Scope {
     /// Stream sessions: `Fusion.Localize`, `Preprocess.Process`, `MagneticLocalizer.*`.
     Stream,
-    /// Read: `Fusion.GetInfo`, `Trainer.ListModels` / `GetModel`, server reflection.
+    /// Read: `Fusion.GetInfo`, `Sessions.ListSessions` / `GetSession` / `WatchSession` /
+    /// `ExportSession`, `Trainer.ListModels` / `GetModel`, server reflection.
     Read,
     /// Train and publish models: `Trainer.Train`.
     Train,
-    /// Everything, including calls no other scope names.
+    /// Everything, including calls no other scope names (`Sessions.DeleteSession`, `ListAudit`).
     Admin,
 }
 
@@ -77,6 +78,7 @@ pub fn required_scope(path: &str) -> Option<Scope> {
         ("grpc.reflection.v1.ServerReflection" | "grpc.reflection.v1alpha.ServerReflection", _) => Some(Scope::Read),
         ("capsule.v1.Fusion", "Localize") => Some(Scope::Stream),
         ("capsule.v1.Fusion", "GetInfo") => Some(Scope::Read),
+        ("capsule.v1.Sessions", "ListSessions" | "GetSession" | "WatchSession" | "ExportSession") => Some(Scope::Read),
         ("capsule.v1.Preprocess" | "capsule.v1.MagneticLocalizer", _) => Some(Scope::Stream),
         ("capsule.v1.Trainer", "Train") => Some(Scope::Train),
         ("capsule.v1.Trainer", "ListModels" | "GetModel") => Some(Scope::Read),

@@ -86,6 +86,11 @@ pub const DEFAULT_DOWNSTREAM_HEALTH_MS: u64 = 1_000;
 /// this much of it.
 pub const DEFAULT_RECORD_FLUSH_MS: u64 = 1_000;
 
+/// `--store-url` value that turns the session store off.
+pub const STORE_NONE: &str = "none";
+/// Default per-subscriber buffer of `Sessions.WatchSession`, estimates.
+pub const DEFAULT_WATCH_BUFFER: usize = 256;
+
 /// Everything `capsule-fusion` is configured with.
 #[derive(Debug, Clone, PartialEq, clap::Parser)]
 #[command(
@@ -188,6 +193,32 @@ pub struct Config {
     /// the estimate), so a client gets a pose at the camera's rate.
     #[arg(long, env = "FUSION_ESTIMATE_EVERY_FRAME", default_value_t = false)]
     pub estimate_every_frame: bool,
+    /// The session store `capsule.v1.Sessions` serves (every session, its estimates, the audit
+    /// trail): `sqlite://PATH`, `postgres://USER@HOST/DB` (several replicas sharing one), or
+    /// `none`. Empty: `sqlite://<data-dir>/sessions.db`.
+    #[arg(long, env = "FUSION_STORE_URL", default_value = "")]
+    pub store_url: String,
+    /// Store writes held in memory while the database is slow or down; past it, estimates are
+    /// dropped (counted in `fusion_store_dropped_writes`), starts and ends kept.
+    #[arg(long, env = "FUSION_STORE_SPOOL", default_value_t = capsule_store::journal::DEFAULT_SPOOL)]
+    pub store_spool: usize,
+    /// Estimates buffered per `WatchSession` subscriber; one falling further behind is ended
+    /// with DATA_LOSS (the session never waits for it).
+    #[arg(long, env = "FUSION_WATCH_BUFFER", default_value_t = DEFAULT_WATCH_BUFFER)]
+    pub watch_buffer: usize,
+    /// Ended sessions older than this many days are deleted with their recordings, hourly
+    /// (0: kept until deleted).
+    #[arg(long, env = "FUSION_RETENTION_DAYS", default_value_t = 0)]
+    pub retention_days: u32,
+    /// The identifier system of the patient ids clients send, for the FHIR export.
+    #[arg(long, env = "FUSION_FHIR_PATIENT_SYSTEM", default_value = capsule_store::export::DEFAULT_PATIENT_SYSTEM)]
+    pub fhir_patient_system: String,
+    /// The identifier system of the procedure ids clients send, for the FHIR export.
+    #[arg(long, env = "FUSION_FHIR_PROCEDURE_SYSTEM", default_value = capsule_store::export::DEFAULT_PROCEDURE_SYSTEM)]
+    pub fhir_procedure_system: String,
+    /// This replica's name in the store (default: the host name and the process id).
+    #[arg(long, env = "FUSION_REPLICA", default_value = "")]
+    pub replica: String,
 }
 
 impl Default for Config {
@@ -218,11 +249,50 @@ impl Default for Config {
             max_pending_magnetic: DEFAULT_MAX_PENDING_MAGNETIC,
             record_flush_ms: DEFAULT_RECORD_FLUSH_MS,
             estimate_every_frame: false,
+            store_url: String::new(),
+            store_spool: capsule_store::journal::DEFAULT_SPOOL,
+            watch_buffer: DEFAULT_WATCH_BUFFER,
+            retention_days: 0,
+            fhir_patient_system: capsule_store::export::DEFAULT_PATIENT_SYSTEM.into(),
+            fhir_procedure_system: capsule_store::export::DEFAULT_PROCEDURE_SYSTEM.into(),
+            replica: String::new(),
         }
     }
 }
 
 impl Config {
+    /// The session store's settings; `None` with `--store-url none`.
+    pub fn catalog(&self) -> Option<crate::catalog::CatalogConfig> {
+        if self.store_url == STORE_NONE {
+            return None;
+        }
+        let url = if self.store_url.is_empty() {
+            capsule_store::Store::default_url(&self.data_dir)
+        } else {
+            self.store_url.clone()
+        };
+        let replica = if self.replica.is_empty() {
+            let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+                .map(|h| h.trim().to_string())
+                .unwrap_or_else(|_| "fusion".into());
+            format!("{host}:{}", std::process::id())
+        } else {
+            self.replica.clone()
+        };
+        Some(crate::catalog::CatalogConfig {
+            url,
+            journal: capsule_store::JournalConfig { spool: self.store_spool, ..Default::default() },
+            watch_buffer: self.watch_buffer,
+            retention: (self.retention_days > 0).then(|| Duration::from_secs(u64::from(self.retention_days) * 86_400)),
+            fhir: capsule_store::export::FhirSystems {
+                patient: self.fhir_patient_system.clone(),
+                procedure: self.fhir_procedure_system.clone(),
+            },
+            replica,
+            data_dir: self.data_dir.clone(),
+        })
+    }
+
     /// Loopback, any free port, metrics on, with the given downstream URLs (`http://host:port`)
     /// and model registry directory: what tests and the all-in-one `capsule` binary use.
     /// Recordings go to `<models_dir>/../recordings` unless `data_dir` is changed.
@@ -236,6 +306,8 @@ impl Config {
             data_dir,
             // The tests' sessions naming no model exercise the network path.
             default_model: NEWEST_MODEL.into(),
+            // Tests that use the store set it (a shared models directory must not collect one).
+            store_url: STORE_NONE.into(),
             ..Self::default()
         }
     }
@@ -251,6 +323,8 @@ impl Config {
             ("max_batch", self.max_batch),
             ("inference_jobs", self.inference_jobs),
             ("max_pending_magnetic", self.max_pending_magnetic),
+            ("store_spool", self.store_spool),
+            ("watch_buffer", self.watch_buffer),
         ];
         for (name, value) in positive {
             if value == 0 {

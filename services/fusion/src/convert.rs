@@ -40,6 +40,28 @@ pub struct SessionSetup {
     pub initial_pose: Option<Pose>,
     /// Whether to record the session.
     pub record: bool,
+    /// The patient and procedure identifiers the client supplied (stored, never logged).
+    pub patient_id: Option<String>,
+    pub procedure_id: Option<String>,
+}
+
+/// Longest patient or procedure identifier.
+pub const MAX_CLINICAL_ID_LEN: usize = 64;
+
+/// Checks a patient or procedure identifier: empty (none), or 1-64 printable ASCII characters.
+/// The message never repeats the value (it is patient data).
+pub fn check_clinical_id(what: &str, id: &str) -> Result<Option<String>, String> {
+    if id.is_empty() {
+        return Ok(None);
+    }
+    if id.len() > MAX_CLINICAL_ID_LEN || !id.bytes().all(|b| b.is_ascii_graphic() || b == b' ') {
+        return Err(format!(
+            "{what} must be 1-{MAX_CLINICAL_ID_LEN} printable ASCII characters (got {} bytes{})",
+            id.len(),
+            if id.bytes().all(|b| b.is_ascii_graphic() || b == b' ') { "" } else { ", some not printable ASCII" }
+        ));
+    }
+    Ok(Some(id.to_string()))
 }
 
 fn finite(values: &[f64]) -> bool {
@@ -87,6 +109,8 @@ fn check_camera(c: &v1::CameraDescription) -> Result<(), String> {
 pub fn setup_from_start(start: &v1::SessionStart) -> Result<SessionSetup, String> {
     check_session_id(&start.session_id)?;
     short_name("model_version", &start.model_version)?;
+    let patient_id = check_clinical_id("patient_id", &start.patient_id)?;
+    let procedure_id = check_clinical_id("procedure_id", &start.procedure_id)?;
     let camera = start.camera.as_ref().ok_or("start has no camera description")?;
     check_camera(camera)?;
     let initial_pose = start.initial_pose.as_ref().map(|p| checked_pose(p, "initial_pose")).transpose()?;
@@ -125,6 +149,8 @@ pub fn setup_from_start(start: &v1::SessionStart) -> Result<SessionSetup, String
         model_version: start.model_version.clone(),
         initial_pose,
         record: start.record,
+        patient_id,
+        procedure_id,
     })
 }
 

@@ -17,6 +17,7 @@
 //! | [`service`] | the tonic service: session cap, downstream streams, reader and joiner, backpressure |
 //! | [`metrics`] | `fusion_*` counters, gauges and per-stage latency histograms |
 //! | [`health`] | this service's health follows the downstream services' (NOT_SERVING while either is down) |
+//! | [`catalog`] | the session store (capsule-store) fed by every session, and `capsule.v1.Sessions` over it: list, get, watch live, export (TUM, CSV, FHIR R4, MCAP), delete, audit trail, retention |
 //!
 //! Behaviour of `Localize`:
 //! - The first message must be a valid `start`: `session_id` of 1-128 characters from
@@ -54,6 +55,7 @@
 //! `record_queue`, and the batcher's); when a stage is slow, the one before it waits, down to
 //! HTTP/2 flow control on the client's stream.
 
+pub mod catalog;
 pub mod config;
 pub mod convert;
 pub mod engine;
@@ -118,11 +120,31 @@ pub async fn serve_with_models(
         },
     ];
     let watch = signal.1.clone();
-    let service = FusionService::new(&config, models, downstream, metrics, signal.1.clone());
+    let catalog = match config.catalog() {
+        Some(c) => {
+            let gauges = catalog::StoreGauges {
+                pending: registry.gauge("store_pending_writes", "Session store writes not yet committed (spooled)."),
+                dropped: registry
+                    .gauge("store_dropped_writes", "Estimates not stored because the store's spool was full."),
+                failed_batches: registry
+                    .gauge("store_failed_batches", "Store write batches the database refused (each retried)."),
+            };
+            Some(catalog::Catalog::open(c, gauges).await.map_err(ServiceError::Config)?)
+        }
+        None => None,
+    };
+    let service = FusionService::new(&config, models, downstream, metrics, signal.1.clone(), catalog.clone());
     let max = config.server.max_message_bytes;
     let server = FusionServer::new(service).max_decoding_message_size(max).max_encoding_message_size(max);
-    let handle =
-        GrpcServer::new(config.server.clone(), registry).add_service(server).start_with(shutdown, signal).await?;
+    let mut grpc = GrpcServer::new(config.server.clone(), registry).add_service(server);
+    if let Some(catalog) = catalog {
+        grpc = grpc.add_service(
+            capsule_proto::v1::sessions_server::SessionsServer::new(catalog::SessionsService::new(catalog))
+                .max_decoding_message_size(max)
+                .max_encoding_message_size(max),
+        );
+    }
+    let handle = grpc.start_with(shutdown, signal).await?;
     if config.downstream_health_ms > 0 {
         let interval = std::time::Duration::from_millis(config.downstream_health_ms);
         tokio::spawn(health::follow_downstream(targets, interval, handle.health().clone(), watch));

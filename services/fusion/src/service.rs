@@ -63,6 +63,7 @@ struct Inner {
     metrics: FusionMetrics,
     shutdown: Shutdown,
     next_session: AtomicU64,
+    catalog: Option<crate::catalog::Catalog>,
 }
 
 /// The service state shared by every call. Cheap to clone.
@@ -89,6 +90,7 @@ impl FusionService {
         downstream: Downstream,
         metrics: FusionMetrics,
         shutdown: Shutdown,
+        catalog: Option<crate::catalog::Catalog>,
     ) -> Self {
         let engine = Engine::start(config.inference_jobs, config.max_batch, config.max_sessions, metrics.clone());
         Self {
@@ -107,6 +109,7 @@ impl FusionService {
                 metrics,
                 shutdown,
                 next_session: AtomicU64::new(1),
+                catalog,
             }),
         }
     }
@@ -176,6 +179,8 @@ struct Opened {
     pre_rx: Streaming<v1::FrameFeatures>,
     mag: Option<(mpsc::Sender<v1::TrackInput>, Streaming<v1::MagneticPose>)>,
     recording: Option<Recording>,
+    /// The session's entry in the session store, when the service keeps one.
+    log: Option<Arc<crate::catalog::SessionLog>>,
 }
 
 #[tonic::async_trait]
@@ -202,7 +207,13 @@ impl Fusion for FusionService {
         let credential = request.metadata().get("authorization").cloned();
         let mut inbound = request.into_inner();
         let opened = match inner.open(&mut inbound, credential).await {
-            Ok(o) => o,
+            Ok(mut o) => {
+                o.log = inner.catalog.as_ref().map(|c| {
+                    let recording = o.recording.as_ref().map(|r| r.recorder.path());
+                    Arc::new(c.start(&o.setup, o.model.version(), identity.as_deref(), recording))
+                });
+                o
+            }
             Err(e) => {
                 let status = Status::from(e);
                 inner.metrics.ended(Some(status.code()));
@@ -211,7 +222,8 @@ impl Fusion for FusionService {
             }
         };
         inner.metrics.sessions.inc();
-        let span = tracing::info_span!("localize", session_id = %opened.setup.session_id, number, %peer, model = opened.model.version());
+        let uid = opened.log.as_ref().map(|l| l.uid().to_string()).unwrap_or_default();
+        let span = tracing::info_span!("localize", session_id = %opened.setup.session_id, number, %peer, model = opened.model.version(), store_uid = %uid);
         let me = inner.clone();
         let responses =
             slot.serve_to_end(inner.config.response_queue, inner.shutdown.clone(), span, move |out| async move {

@@ -268,6 +268,6 @@ impl Inner {
         } else {
             None
         };
-        Ok(Opened { setup: Arc::new(setup), model, pre_tx, pre_rx, mag, recording })
+        Ok(Opened { setup: Arc::new(setup), model, pre_tx, pre_rx, mag, recording, log: None })
     }
 }

@@ -31,6 +31,7 @@ pub(super) struct Joiner {
     pub(super) out: Out,
     pub(super) engine: Engine,
     pub(super) recording: Option<Recording>,
+    pub(super) log: Option<Arc<crate::catalog::SessionLog>>,
     pub(super) counts: Arc<Counts>,
     pub(super) metrics: FusionMetrics,
     pub(super) every_frame: bool,
@@ -56,6 +57,9 @@ impl Joiner {
                 self.metrics.in_band(e.reason);
                 let _ = self.out.send(session::error_estimate(&e, self.core.model_version())).await;
             }
+        }
+        if let Some(log) = &self.log {
+            log.estimate(&estimate);
         }
         Ok(self.out.send(estimate).await?)
     }

@@ -28,7 +28,7 @@ impl Inner {
         inbound: Streaming<v1::SessionInput>,
         out: Out,
     ) -> Result<(), Status> {
-        let Opened { setup, model, pre_tx, pre_rx, mag, recording } = opened;
+        let Opened { setup, model, pre_tx, pre_rx, mag, recording, log } = opened;
         let counts = Arc::new(Counts::default());
         let queue_cap = self.config.frame_queue + 4;
         let (events_tx, events_rx) = mpsc::channel(queue_cap);
@@ -59,6 +59,7 @@ impl Inner {
             out,
             engine: self.engine.clone(),
             recording: recording.clone(),
+            log: log.clone(),
             counts: counts.clone(),
             metrics: self.metrics.clone(),
             every_frame: self.config.estimate_every_frame,
@@ -108,6 +109,14 @@ impl Inner {
                     self.metrics.recording_errors.inc();
                     tracing::warn!(%path, error = %e, "recording failed");
                 }
+            }
+        }
+        if let Some(log) = &log {
+            use capsule_store::Status as S;
+            match &result {
+                Ok(()) => log.end(S::Completed, None),
+                Err(FusionError::ClientGone) => log.end(S::Cancelled, Some("the client went away before `end`".into())),
+                Err(e) => log.end(S::Failed, Some(e.to_string())),
             }
         }
         // The skeleton frees the slot before the client can see the stream end, so it may open

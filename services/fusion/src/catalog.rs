@@ -1,0 +1,690 @@
+//! The session catalog: every session this replica runs goes into the session store
+//! (capsule-store: SQLite by default, PostgreSQL for several replicas), and `capsule.v1.Sessions`
+//! serves it to hospital back-ends: list, get, watch live, export, delete, and the audit trail.
+//!
+//! - A session's start, each estimate it sends and its end go to the store's journal without
+//!   waiting ([`SessionLog`]): a database that is slow or down never stalls or fails a session;
+//!   the journal spools and catches up (capsule-store's `journal`).
+//! - A running session also keeps its latest [`LIVE_HISTORY`] estimates in memory and
+//!   broadcasts each new one: `WatchSession` replays that history, then follows. A subscriber's
+//!   buffer is the broadcast ring ([`Config::watch_buffer`](crate::Config) estimates); one that
+//!   falls further behind is ended with DATA_LOSS naming the last sequence it got, and the
+//!   session never waits for any subscriber.
+//! - Every call is written to the audit trail (identity, time, action, session) **before** it is
+//!   answered; when the audit cannot be written the call is refused with UNAVAILABLE (no
+//!   unaudited access). Patient and procedure identifiers are never logged; a list's audit
+//!   detail says which filters were set, not their values.
+//! - Retention (`--retention-days`): ended sessions older than that are deleted with their
+//!   recordings, hourly, audited as `retention-policy`.
+
+use std::collections::{HashMap, VecDeque};
+use std::path::{Path, PathBuf};
+use std::pin::Pin;
+use std::sync::{Arc, Mutex, PoisonError};
+use std::task::{Context, Poll};
+use std::time::Duration;
+
+use capsule_proto::v1;
+use capsule_proto::v1::sessions_server::Sessions;
+use capsule_service::metrics::Gauge;
+use capsule_store::export::FhirSystems;
+use capsule_store::{AuditEntry, Estimate, Filter, Journal, JournalConfig, SessionInfo, Source, Status as StoreStatus, Store};
+use tokio::sync::broadcast;
+use tokio_stream::Stream;
+use tokio_stream::wrappers::BroadcastStream;
+use tokio_stream::wrappers::errors::BroadcastStreamRecvError;
+use tonic::{Request, Response, Status};
+
+use crate::convert::SessionSetup;
+
+/// Estimates a running session keeps in memory for `WatchSession`'s replay (about 2 MB); a
+/// subscriber joining later gets the latest this many, then the live ones (`GetSession` has all).
+pub const LIVE_HISTORY: usize = 16_384;
+/// Bytes per `ExportSession` chunk.
+const EXPORT_CHUNK: usize = 64 * 1024;
+/// Interval of the retention sweep and of the store's gauges' update.
+const MAINTENANCE_INTERVAL: Duration = Duration::from_secs(5);
+const RETENTION_EVERY: u32 = 720; // x 5 s: hourly
+/// Identity written to the audit trail when the service does not authenticate.
+pub const ANONYMOUS: &str = "anonymous";
+
+/// How the catalog is set up (from [`crate::Config`]).
+#[derive(Debug, Clone)]
+pub struct CatalogConfig {
+    pub url: String,
+    pub journal: JournalConfig,
+    pub watch_buffer: usize,
+    pub retention: Option<Duration>,
+    pub fhir: FhirSystems,
+    pub replica: String,
+    pub data_dir: PathBuf,
+}
+
+struct Live {
+    history: VecDeque<Estimate>,
+    tx: broadcast::Sender<Estimate>,
+    model_version: String,
+}
+
+struct Inner {
+    store: Store,
+    journal: Journal,
+    live: Mutex<HashMap<Arc<str>, Live>>,
+    config: CatalogConfig,
+}
+
+/// The catalog shared by the fusion sessions and the `Sessions` service. Cheap to clone.
+#[derive(Clone)]
+pub struct Catalog {
+    inner: Arc<Inner>,
+}
+
+impl std::fmt::Debug for Catalog {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Catalog").field("backend", &self.inner.store.backend()).finish_non_exhaustive()
+    }
+}
+
+/// The store's gauges (`fusion_store_*`).
+#[derive(Debug, Clone)]
+pub struct StoreGauges {
+    pub pending: Gauge,
+    pub dropped: Gauge,
+    pub failed_batches: Gauge,
+}
+
+impl Catalog {
+    /// Opens the store (creating or migrating its schema) and starts the journal and the
+    /// maintenance task; the error names the URL and the database's reason.
+    pub async fn open(config: CatalogConfig, gauges: StoreGauges) -> Result<Self, String> {
+        let store = Store::open(&config.url).await.map_err(|e| e.to_string())?;
+        let (journal, _task) = Journal::start(store.clone(), config.journal);
+        let catalog = Self { inner: Arc::new(Inner { store, journal, live: Mutex::new(HashMap::new()), config }) };
+        tokio::spawn(maintain(Arc::downgrade(&catalog.inner), gauges));
+        Ok(catalog)
+    }
+
+    /// The store.
+    pub fn store(&self) -> &Store {
+        &self.inner.store
+    }
+
+    /// Waits until every write handed to the journal so far is committed.
+    pub async fn flush(&self) -> bool {
+        self.inner.journal.flush().await
+    }
+
+    /// Registers a starting session; its log takes its estimates and its end.
+    pub fn start(
+        &self,
+        setup: &SessionSetup,
+        model_version: &str,
+        identity: Option<&str>,
+        recording: Option<&Path>,
+    ) -> SessionLog {
+        let now = capsule_store::now_ns();
+        let c = &setup.camera;
+        let info = SessionInfo {
+            uid: SessionInfo::new_uid(&setup.session_id, &self.inner.config.replica, now),
+            session_id: setup.session_id.clone(),
+            patient_id: setup.patient_id.clone(),
+            procedure_id: setup.procedure_id.clone(),
+            identity: identity.map(str::to_string),
+            model_version: model_version.to_string(),
+            camera: format!(
+                "{}{}x{} fx={:.1} fy={:.1} cx={:.1} cy={:.1}",
+                if c.name.is_empty() { String::new() } else { format!("{} ", c.name) },
+                c.width,
+                c.height,
+                c.fx_px,
+                c.fy_px,
+                c.cx_px,
+                c.cy_px
+            ),
+            started_ns: now,
+            ended_ns: None,
+            status: StoreStatus::Running,
+            status_message: None,
+            recording: recording.map(|p| p.display().to_string()),
+            replica: self.inner.config.replica.clone(),
+            keyframes: 0,
+        };
+        let uid: Arc<str> = info.uid.as_str().into();
+        let (tx, _) = broadcast::channel(self.inner.config.watch_buffer.max(1));
+        self.inner.live.lock().unwrap_or_else(PoisonError::into_inner).insert(
+            uid.clone(),
+            Live { history: VecDeque::new(), tx, model_version: model_version.to_string() },
+        );
+        self.inner.journal.started(info);
+        SessionLog { uid, catalog: self.clone(), ended: std::sync::atomic::AtomicBool::new(false) }
+    }
+}
+
+/// One running session's side of the catalog. Ending it (or dropping it) ends the session's
+/// row and its watchers' streams.
+pub struct SessionLog {
+    uid: Arc<str>,
+    catalog: Catalog,
+    ended: std::sync::atomic::AtomicBool,
+}
+
+impl std::fmt::Debug for SessionLog {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SessionLog").field("uid", &self.uid).finish_non_exhaustive()
+    }
+}
+
+impl SessionLog {
+    /// The session's store key (its clients may Get/Watch it by this).
+    pub fn uid(&self) -> &str {
+        &self.uid
+    }
+
+    /// Stores and broadcasts an estimate sent to the client (in-band errors are not stored).
+    pub fn estimate(&self, e: &v1::PoseEstimate) {
+        let Some(estimate) = estimate_from_wire(e) else { return };
+        let inner = &self.catalog.inner;
+        inner.journal.estimate(&self.uid, estimate.clone());
+        let mut live = inner.live.lock().unwrap_or_else(PoisonError::into_inner);
+        if let Some(l) = live.get_mut(&self.uid) {
+            if l.history.len() >= LIVE_HISTORY {
+                l.history.pop_front();
+            }
+            l.history.push_back(estimate.clone());
+            // No subscriber is not an error.
+            let _ = l.tx.send(estimate);
+        }
+    }
+
+    /// The session ended: with `Ok` (completed), cancelled by its client, or failed.
+    pub fn end(&self, status: StoreStatus, message: Option<String>) {
+        if self.ended.swap(true, std::sync::atomic::Ordering::Relaxed) {
+            return;
+        }
+        let inner = &self.catalog.inner;
+        inner.journal.ended(&self.uid, capsule_store::now_ns(), status, message);
+        // Dropping the sender ends the watchers' streams once they have read what it holds.
+        inner.live.lock().unwrap_or_else(PoisonError::into_inner).remove(&self.uid);
+    }
+}
+
+impl Drop for SessionLog {
+    fn drop(&mut self) {
+        self.end(StoreStatus::Failed, Some("the session ended without a status (service stopping)".into()));
+    }
+}
+
+fn estimate_from_wire(e: &v1::PoseEstimate) -> Option<Estimate> {
+    if e.error.is_some() {
+        return None;
+    }
+    let pose = e.pose.as_ref()?;
+    let p = pose.position_m.as_ref()?;
+    let q = pose.orientation.as_ref()?;
+    let source = match v1::PoseSource::try_from(e.source).unwrap_or(v1::PoseSource::Unspecified) {
+        v1::PoseSource::Fused => Source::Fused,
+        v1::PoseSource::VisionOnly => Source::VisionOnly,
+        v1::PoseSource::MagneticOnly => Source::MagneticOnly,
+        v1::PoseSource::Initial | v1::PoseSource::Unspecified => Source::Initial,
+    };
+    Some(Estimate {
+        sequence: i64::try_from(e.sequence).ok()?,
+        timestamp_ns: i64::try_from(e.timestamp_ns).ok()?,
+        source,
+        position: [p.x, p.y, p.z],
+        orientation: [q.w, q.x, q.y, q.z],
+        keyframe: e.keyframe,
+        magnetic_position: e.magnetic.as_ref().and_then(|m| m.position_m.as_ref()).map(|m| [m.x, m.y, m.z]),
+        latency_ns: e.latency.as_ref().and_then(|l| i64::try_from(l.total_ns).ok()).filter(|&l| l > 0),
+    })
+}
+
+fn estimate_to_wire(e: &Estimate, model_version: &str) -> v1::PoseEstimate {
+    let [x, y, z] = e.position;
+    let [w, qx, qy, qz] = e.orientation;
+    let timestamp_ns = u64::try_from(e.timestamp_ns).unwrap_or(0);
+    v1::PoseEstimate {
+        sequence: u64::try_from(e.sequence).unwrap_or(0),
+        timestamp_ns,
+        pose: Some(v1::Pose {
+            timestamp_ns,
+            position_m: Some(v1::Vector3 { x, y, z }),
+            orientation: Some(v1::Quaternion { w, x: qx, y: qy, z: qz }),
+        }),
+        source: match e.source {
+            Source::Initial => v1::PoseSource::Initial,
+            Source::Fused => v1::PoseSource::Fused,
+            Source::VisionOnly => v1::PoseSource::VisionOnly,
+            Source::MagneticOnly => v1::PoseSource::MagneticOnly,
+        } as i32,
+        latency: e.latency_ns.map(|l| v1::StageLatency { total_ns: u64::try_from(l).unwrap_or(0), ..Default::default() }),
+        model_version: model_version.to_string(),
+        magnetic: e.magnetic_position.map(|[x, y, z]| v1::MagneticPose {
+            position_m: Some(v1::Vector3 { x, y, z }),
+            ..Default::default()
+        }),
+        error: None,
+        keyframe: e.keyframe,
+    }
+}
+
+fn status_to_wire(s: StoreStatus) -> v1::SessionStatus {
+    match s {
+        StoreStatus::Running => v1::SessionStatus::Running,
+        StoreStatus::Completed => v1::SessionStatus::Completed,
+        StoreStatus::Cancelled => v1::SessionStatus::Cancelled,
+        StoreStatus::Failed => v1::SessionStatus::Failed,
+    }
+}
+
+fn summary_to_wire(s: &SessionInfo) -> v1::SessionSummary {
+    v1::SessionSummary {
+        uid: s.uid.clone(),
+        session_id: s.session_id.clone(),
+        patient_id: s.patient_id.clone().unwrap_or_default(),
+        procedure_id: s.procedure_id.clone().unwrap_or_default(),
+        identity: s.identity.clone().unwrap_or_default(),
+        model_version: s.model_version.clone(),
+        camera: s.camera.clone(),
+        started_unix_ns: u64::try_from(s.started_ns).unwrap_or(0),
+        ended_unix_ns: s.ended_ns.and_then(|e| u64::try_from(e).ok()).unwrap_or(0),
+        status: status_to_wire(s.status) as i32,
+        status_message: s.status_message.clone().unwrap_or_default(),
+        recorded: s.recording.is_some(),
+        keyframes: u64::try_from(s.keyframes).unwrap_or(0),
+        replica: s.replica.clone(),
+    }
+}
+
+/// Longest identifier a filter or a uid may carry.
+const MAX_ID_LEN: usize = 128;
+
+fn checked_id<'a>(what: &str, value: &'a str) -> Result<&'a str, Status> {
+    if value.len() > MAX_ID_LEN || value.chars().any(|c| c.is_control()) {
+        return Err(Status::invalid_argument(format!(
+            "{what} must be at most {MAX_ID_LEN} characters without control characters"
+        )));
+    }
+    Ok(value)
+}
+
+fn opt(value: &str) -> Option<String> {
+    (!value.is_empty()).then(|| value.to_string())
+}
+
+fn unix_ns(what: &str, v: u64) -> Result<Option<i64>, Status> {
+    if v == 0 {
+        return Ok(None);
+    }
+    i64::try_from(v).map(Some).map_err(|_| Status::invalid_argument(format!("{what} is beyond the year 2262")))
+}
+
+fn store_error(e: capsule_store::StoreError) -> Status {
+    tracing::warn!(error = %e, "session store call failed");
+    Status::unavailable(format!("{e}; retry when the database answers"))
+}
+
+/// The `capsule.v1.Sessions` service over a catalog.
+#[derive(Debug, Clone)]
+pub struct SessionsService {
+    catalog: Catalog,
+}
+
+impl SessionsService {
+    pub fn new(catalog: Catalog) -> Self {
+        Self { catalog }
+    }
+
+    /// Writes the audit entry of a call, or refuses the call.
+    async fn audit<T>(&self, request: &Request<T>, action: &str, target: &str, detail: String) -> Result<(), Status> {
+        let identity = request
+            .extensions()
+            .get::<capsule_service::auth::Identity>()
+            .map_or_else(|| ANONYMOUS.to_string(), |i| i.name.clone());
+        let entry = AuditEntry {
+            at_ns: capsule_store::now_ns(),
+            identity,
+            action: action.to_string(),
+            target: target.to_string(),
+            detail,
+        };
+        self.catalog.store().audit(&entry).await.map_err(|e| {
+            tracing::warn!(error = %e, action, "audit trail not written; call refused");
+            Status::unavailable(format!("the audit trail cannot be written ({e}); the call is refused, retry later"))
+        })
+    }
+
+    async fn session(&self, uid: &str) -> Result<SessionInfo, Status> {
+        let uid = checked_id("uid", uid)?;
+        if uid.is_empty() {
+            return Err(Status::invalid_argument("uid is empty: give a session's uid (ListSessions lists them)"));
+        }
+        self.catalog
+            .store()
+            .get(uid)
+            .await
+            .map_err(store_error)?
+            .ok_or_else(|| Status::not_found(format!("no session with uid {uid:?} in the store")))
+    }
+}
+
+/// `WatchSession`'s response: the replay, then the live estimates; ends with DATA_LOSS when
+/// the subscriber fell behind the broadcast ring.
+struct WatchStream {
+    replay: VecDeque<Estimate>,
+    live: Option<BroadcastStream<Estimate>>,
+    model_version: String,
+    last: Option<i64>,
+}
+
+impl Stream for WatchStream {
+    type Item = Result<v1::PoseEstimate, Status>;
+
+    fn poll_next(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Option<Self::Item>> {
+        let me = &mut *self;
+        if let Some(e) = me.replay.pop_front() {
+            me.last = Some(e.sequence);
+            return Poll::Ready(Some(Ok(estimate_to_wire(&e, &me.model_version))));
+        }
+        let Some(live) = me.live.as_mut() else { return Poll::Ready(None) };
+        loop {
+            return match Pin::new(&mut *live).poll_next(cx) {
+                Poll::Pending => Poll::Pending,
+                Poll::Ready(None) => {
+                    me.live = None;
+                    Poll::Ready(None)
+                }
+                Poll::Ready(Some(Ok(e))) => {
+                    // The replay may already hold an estimate broadcast while it was taken.
+                    if me.last.is_some_and(|l| e.sequence <= l) {
+                        continue;
+                    }
+                    me.last = Some(e.sequence);
+                    Poll::Ready(Some(Ok(estimate_to_wire(&e, &me.model_version))))
+                }
+                Poll::Ready(Some(Err(BroadcastStreamRecvError::Lagged(n)))) => {
+                    me.live = None;
+                    Poll::Ready(Some(Err(Status::data_loss(format!(
+                        "this subscriber fell {n} estimates behind the session (the service keeps a bounded \
+                         buffer per subscriber); the last estimate received was sequence {}; GetSession has \
+                         the whole trajectory, WatchSession again follows from now",
+                        me.last.map_or_else(|| "none".to_string(), |l| l.to_string())
+                    )))))
+                }
+            };
+        }
+    }
+}
+
+/// Exported bytes in chunks.
+struct Chunks {
+    data: Vec<u8>,
+    at: usize,
+    content_type: Option<String>,
+}
+
+impl Stream for Chunks {
+    type Item = Result<v1::ExportChunk, Status>;
+
+    fn poll_next(mut self: Pin<&mut Self>, _cx: &mut Context<'_>) -> Poll<Option<Self::Item>> {
+        let me = &mut *self;
+        if me.at >= me.data.len() && me.content_type.is_none() {
+            return Poll::Ready(None);
+        }
+        let end = (me.at + EXPORT_CHUNK).min(me.data.len());
+        let chunk = v1::ExportChunk { content_type: me.content_type.take().unwrap_or_default(), data: me.data[me.at..end].to_vec() };
+        me.at = end;
+        Poll::Ready(Some(Ok(chunk)))
+    }
+}
+
+#[tonic::async_trait]
+impl Sessions for SessionsService {
+    async fn list_sessions(
+        &self,
+        request: Request<v1::ListSessionsRequest>,
+    ) -> Result<Response<v1::ListSessionsResponse>, Status> {
+        let r = request.get_ref();
+        let status = match v1::SessionStatus::try_from(r.status) {
+            Ok(v1::SessionStatus::Unspecified) => None,
+            Ok(v1::SessionStatus::Running) => Some(StoreStatus::Running),
+            Ok(v1::SessionStatus::Completed) => Some(StoreStatus::Completed),
+            Ok(v1::SessionStatus::Cancelled) => Some(StoreStatus::Cancelled),
+            Ok(v1::SessionStatus::Failed) => Some(StoreStatus::Failed),
+            Err(_) => return Err(Status::invalid_argument(format!("status {} is not a SessionStatus", r.status))),
+        };
+        let filter = Filter {
+            patient_id: opt(checked_id("patient_id", &r.patient_id)?),
+            procedure_id: opt(checked_id("procedure_id", &r.procedure_id)?),
+            status,
+            model_version: opt(checked_id("model_version", &r.model_version)?),
+            started_from_ns: unix_ns("started_from_unix_ns", r.started_from_unix_ns)?,
+            started_before_ns: unix_ns("started_before_unix_ns", r.started_before_unix_ns)?,
+            limit: r.limit,
+            offset: r.offset,
+        };
+        // Which filters were set, not their values (identifiers stay out of the trail's text).
+        let set: Vec<&str> = [
+            ("patient", filter.patient_id.is_some()),
+            ("procedure", filter.procedure_id.is_some()),
+            ("status", filter.status.is_some()),
+            ("model", filter.model_version.is_some()),
+            ("time", filter.started_from_ns.is_some() || filter.started_before_ns.is_some()),
+        ]
+        .into_iter()
+        .filter_map(|(n, s)| s.then_some(n))
+        .collect();
+        self.audit(&request, "list", "", format!("filters: {}", if set.is_empty() { "none".into() } else { set.join(",") }))
+            .await?;
+        let sessions = self.catalog.store().list(&filter).await.map_err(store_error)?;
+        Ok(Response::new(v1::ListSessionsResponse { sessions: sessions.iter().map(summary_to_wire).collect() }))
+    }
+
+    async fn get_session(&self, request: Request<v1::GetSessionRequest>) -> Result<Response<v1::SessionDetail>, Status> {
+        let session = self.session(&request.get_ref().uid).await?;
+        self.audit(&request, "get", &session.uid, String::new()).await?;
+        let estimates = if request.get_ref().summary_only {
+            Vec::new()
+        } else {
+            self.catalog.store().trajectory(&session.uid).await.map_err(store_error)?
+        };
+        Ok(Response::new(v1::SessionDetail {
+            session: Some(summary_to_wire(&session)),
+            estimates: estimates.iter().map(|e| estimate_to_wire(e, &session.model_version)).collect(),
+        }))
+    }
+
+    type WatchSessionStream = Pin<Box<dyn Stream<Item = Result<v1::PoseEstimate, Status>> + Send>>;
+
+    async fn watch_session(
+        &self,
+        request: Request<v1::WatchSessionRequest>,
+    ) -> Result<Response<Self::WatchSessionStream>, Status> {
+        let uid = checked_id("uid", &request.get_ref().uid)?.to_string();
+        let live = {
+            let live = self.catalog.inner.live.lock().unwrap_or_else(PoisonError::into_inner);
+            live.get(uid.as_str()).map(|l| (l.history.clone(), l.tx.subscribe(), l.model_version.clone()))
+        };
+        let stream = match live {
+            Some((history, rx, model_version)) => {
+                self.audit(&request, "watch", &uid, "live".into()).await?;
+                WatchStream { replay: history, live: Some(BroadcastStream::new(rx)), model_version, last: None }
+            }
+            None => {
+                // Not running here: what the store has, then the end.
+                let session = self.session(&uid).await?;
+                self.audit(&request, "watch", &uid, "stored".into()).await?;
+                let estimates = self.catalog.store().trajectory(&uid).await.map_err(store_error)?;
+                WatchStream { replay: estimates.into(), live: None, model_version: session.model_version, last: None }
+            }
+        };
+        Ok(Response::new(Box::pin(stream)))
+    }
+
+    type ExportSessionStream = Pin<Box<dyn Stream<Item = Result<v1::ExportChunk, Status>> + Send>>;
+
+    async fn export_session(
+        &self,
+        request: Request<v1::ExportSessionRequest>,
+    ) -> Result<Response<Self::ExportSessionStream>, Status> {
+        let format = v1::ExportFormat::try_from(request.get_ref().format).unwrap_or(v1::ExportFormat::Unspecified);
+        let name = match format {
+            v1::ExportFormat::Unspecified => {
+                return Err(Status::invalid_argument("format is unspecified: choose TUM, CSV, FHIR or MCAP"));
+            }
+            v1::ExportFormat::Tum => "tum",
+            v1::ExportFormat::Csv => "csv",
+            v1::ExportFormat::Fhir => "fhir",
+            v1::ExportFormat::Mcap => "mcap",
+        };
+        let session = self.session(&request.get_ref().uid).await?;
+        if format == v1::ExportFormat::Mcap && session.recording.is_none() {
+            return Err(Status::failed_precondition(format!(
+                "session {} was not recorded (its start did not ask for `record`): no MCAP to export",
+                session.uid
+            )));
+        }
+        self.audit(&request, &format!("export:{name}"), &session.uid, String::new()).await?;
+        let (content_type, data) = match format {
+            v1::ExportFormat::Mcap => {
+                let path = session.recording.clone().unwrap_or_default();
+                let data = tokio::fs::read(&path).await.map_err(|e| {
+                    Status::failed_precondition(format!("the session's recording cannot be read ({e})"))
+                })?;
+                ("application/x-mcap", data)
+            }
+            _ => {
+                let estimates = self.catalog.store().trajectory(&session.uid).await.map_err(store_error)?;
+                match format {
+                    v1::ExportFormat::Tum => ("text/plain", capsule_store::export::tum(&estimates).into_bytes()),
+                    v1::ExportFormat::Csv => ("text/csv", capsule_store::export::csv(&estimates).into_bytes()),
+                    _ => {
+                        let bundle = capsule_store::export::fhir_bundle(&session, &estimates, &self.catalog.inner.config.fhir);
+                        let text = serde_json::to_vec_pretty(&bundle)
+                            .map_err(|e| Status::internal(format!("the FHIR bundle did not serialize: {e}")))?;
+                        ("application/fhir+json", text)
+                    }
+                }
+            }
+        };
+        Ok(Response::new(Box::pin(Chunks { data, at: 0, content_type: Some(content_type.into()) })))
+    }
+
+    async fn delete_session(
+        &self,
+        request: Request<v1::DeleteSessionRequest>,
+    ) -> Result<Response<v1::DeleteSessionResponse>, Status> {
+        let session = self.session(&request.get_ref().uid).await?;
+        let running_here =
+            self.catalog.inner.live.lock().unwrap_or_else(PoisonError::into_inner).contains_key(session.uid.as_str());
+        if running_here || session.status == StoreStatus::Running {
+            return Err(Status::failed_precondition(format!(
+                "session {} is running{}: delete it after it ends",
+                session.uid,
+                if running_here { "" } else { " (on another replica, or its replica stopped without ending it)" }
+            )));
+        }
+        self.audit(&request, "delete", &session.uid, String::new()).await?;
+        let recording_deleted = delete_session(&self.catalog, &session).await?;
+        Ok(Response::new(v1::DeleteSessionResponse { recording_deleted }))
+    }
+
+    async fn list_audit(&self, request: Request<v1::ListAuditRequest>) -> Result<Response<v1::ListAuditResponse>, Status> {
+        let r = request.get_ref();
+        let identity = opt(checked_id("identity", &r.identity)?);
+        let uid = opt(checked_id("uid", &r.uid)?);
+        let from = unix_ns("from_unix_ns", r.from_unix_ns)?.unwrap_or(0);
+        let limit = r.limit;
+        self.audit(&request, "audit", uid.as_deref().unwrap_or(""), String::new()).await?;
+        let records = self
+            .catalog
+            .store()
+            .audit_log(from, identity.as_deref(), uid.as_deref(), limit)
+            .await
+            .map_err(store_error)?;
+        Ok(Response::new(v1::ListAuditResponse {
+            records: records
+                .into_iter()
+                .map(|e| v1::AuditRecord {
+                    at_unix_ns: u64::try_from(e.at_ns).unwrap_or(0),
+                    identity: e.identity,
+                    action: e.action,
+                    uid: e.target,
+                    detail: e.detail,
+                })
+                .collect(),
+        }))
+    }
+}
+
+/// Deletes a session's rows and its recording (only a file inside the data directory);
+/// whether a recording was deleted.
+async fn delete_session(catalog: &Catalog, session: &SessionInfo) -> Result<bool, Status> {
+    let mut recording_deleted = false;
+    if let Some(path) = &session.recording {
+        let path = Path::new(path);
+        let inside = match (path.canonicalize(), catalog.inner.config.data_dir.canonicalize()) {
+            (Ok(p), Ok(d)) => p.starts_with(d),
+            _ => false,
+        };
+        if inside {
+            match tokio::fs::remove_file(path).await {
+                Ok(()) => recording_deleted = true,
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                Err(e) => {
+                    return Err(Status::internal(format!(
+                        "the session's recording could not be deleted ({e}); nothing was deleted"
+                    )));
+                }
+            }
+        }
+    }
+    catalog.store().delete(&session.uid).await.map_err(store_error)?;
+    Ok(recording_deleted)
+}
+
+async fn maintain(inner: std::sync::Weak<Inner>, gauges: StoreGauges) {
+    use std::sync::atomic::Ordering::Relaxed;
+    let mut tick = 0u32;
+    loop {
+        tokio::time::sleep(MAINTENANCE_INTERVAL).await;
+        let Some(inner) = inner.upgrade() else { return };
+        let stats = inner.journal.stats();
+        gauges.pending.set(i64::try_from(stats.pending.load(Relaxed)).unwrap_or(i64::MAX));
+        gauges.dropped.set(i64::try_from(stats.dropped.load(Relaxed)).unwrap_or(i64::MAX));
+        gauges.failed_batches.set(i64::try_from(stats.failures.load(Relaxed)).unwrap_or(i64::MAX));
+        tick = tick.wrapping_add(1);
+        if let Some(keep) = inner.config.retention
+            && tick % RETENTION_EVERY == 1
+        {
+            let catalog = Catalog { inner: inner.clone() };
+            if let Err(e) = sweep(&catalog, keep).await {
+                tracing::warn!(error = %e.message(), "retention sweep failed; retried next hour");
+            }
+        }
+    }
+}
+
+/// Deletes the sessions that ended more than `keep` ago (the retention policy).
+pub async fn sweep(catalog: &Catalog, keep: Duration) -> Result<usize, Status> {
+    let before = capsule_store::now_ns().saturating_sub(i64::try_from(keep.as_nanos()).unwrap_or(i64::MAX));
+    let mut deleted = 0;
+    loop {
+        let expired = catalog.store().ended_before(before, 100).await.map_err(store_error)?;
+        if expired.is_empty() {
+            return Ok(deleted);
+        }
+        for s in &expired {
+            let entry = AuditEntry {
+                at_ns: capsule_store::now_ns(),
+                identity: "retention-policy".into(),
+                action: "retention-delete".into(),
+                target: s.uid.clone(),
+                detail: format!("ended more than {} days ago", keep.as_secs() / 86_400),
+            };
+            catalog.store().audit(&entry).await.map_err(store_error)?;
+            delete_session(catalog, s).await?;
+            deleted += 1;
+        }
+    }
+}

@@ -1,0 +1,295 @@
+//! `capsule.v1.Sessions` over the session store: a session lands in the store and is listed,
+//! got, watched, exported (TUM, CSV, FHIR, MCAP), deleted and audited; live watchers follow a
+//! running session, one that never reads is cut off with DATA_LOSS while the others and the
+//! session lose nothing; a locked database does not hold a session up, and the store is
+//! complete once the lock goes.
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::time::Duration;
+
+use capsule_proto::v1;
+use capsule_proto::v1::sessions_client::SessionsClient;
+use common::*;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::transport::Channel;
+
+fn with_store(c: &mut ChainConfig) {
+    c.fusion.store_url = String::new(); // the data directory's sqlite://.../sessions.db
+    c.fusion.default_model = "magnetic-kalman".into();
+}
+
+fn sessions_client(chain: &Chain) -> SessionsClient<Channel> {
+    let channel = Channel::from_shared(url(&chain.fusion)).unwrap().connect_lazy();
+    SessionsClient::new(channel)
+}
+
+async fn wait_for<T>(what: &str, mut f: impl AsyncFnMut() -> Option<T>) -> T {
+    for _ in 0..200 {
+        if let Some(v) = f().await {
+            return v;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    panic!("timed out waiting for {what}");
+}
+
+async fn export(client: &mut SessionsClient<Channel>, uid: &str, format: v1::ExportFormat) -> (String, Vec<u8>) {
+    let mut stream = client
+        .export_session(v1::ExportSessionRequest { uid: uid.into(), format: format as i32 })
+        .await
+        .unwrap()
+        .into_inner();
+    let (mut kind, mut data) = (String::new(), Vec::new());
+    while let Some(chunk) = stream.message().await.unwrap() {
+        if kind.is_empty() {
+            kind = chunk.content_type;
+        }
+        data.extend_from_slice(&chunk.data);
+    }
+    (kind, data)
+}
+
+fn position(e: &v1::PoseEstimate) -> [f64; 3] {
+    let p = e.pose.as_ref().unwrap().position_m.unwrap();
+    [p.x, p.y, p.z]
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_session_lands_in_the_store_and_is_listed_got_watched_exported_deleted_and_audited() {
+    let mut chain = start_chain(with_store).await;
+    let s = Synthetic::default();
+    let mut start = s.start("ward-7-run");
+    start.record = true;
+    start.patient_id = "MRN-000123".into();
+    start.procedure_id = "EX-2026-9".into();
+    let mut messages = vec![start_input(start)];
+    messages.extend(s.inputs(40));
+    messages.push(end_input());
+    let mut stream = chain.client.localize(tokio_stream::iter(messages)).await.unwrap().into_inner();
+    let sent: Vec<_> = collect(&mut stream).await.unwrap().into_iter().filter(|e| e.error.is_none()).collect();
+    assert!(sent.len() >= 3, "{} estimates", sent.len());
+
+    let mut client = sessions_client(&chain);
+    let by_patient = v1::ListSessionsRequest { patient_id: "MRN-000123".into(), ..Default::default() };
+    let summary = wait_for("the session's end in the store", async || {
+        let list = client.list_sessions(by_patient.clone()).await.unwrap().into_inner().sessions;
+        list.into_iter().find(|s| s.status == v1::SessionStatus::Completed as i32)
+    })
+    .await;
+    assert_eq!(summary.session_id, "ward-7-run");
+    assert_eq!(summary.procedure_id, "EX-2026-9");
+    assert_eq!(summary.model_version, "magnetic-kalman");
+    assert!(summary.recorded && summary.ended_unix_ns >= summary.started_unix_ns);
+    assert_eq!(summary.keyframes as usize, sent.iter().filter(|e| e.keyframe).count());
+    let other = v1::ListSessionsRequest { patient_id: "MRN-999".into(), ..Default::default() };
+    assert!(client.list_sessions(other).await.unwrap().into_inner().sessions.is_empty());
+
+    // Get: the stored trajectory is what the client received.
+    let uid = summary.uid.clone();
+    let detail = client.get_session(v1::GetSessionRequest { uid: uid.clone(), summary_only: false }).await.unwrap().into_inner();
+    assert_eq!(detail.estimates.len(), sent.len());
+    for (stored, got) in detail.estimates.iter().zip(&sent) {
+        assert_eq!((stored.sequence, stored.source, stored.keyframe), (got.sequence, got.source, got.keyframe));
+        assert_eq!(position(stored), position(got));
+    }
+    // Watch of a finished session: the stored estimates, then the end.
+    let mut watch = client.watch_session(v1::WatchSessionRequest { uid: uid.clone() }).await.unwrap().into_inner();
+    assert_eq!(collect(&mut watch).await.unwrap().len(), sent.len());
+
+    // Exports.
+    let (kind, tum) = export(&mut client, &uid, v1::ExportFormat::Tum).await;
+    assert_eq!(kind, "text/plain");
+    let tum = String::from_utf8(tum).unwrap();
+    assert_eq!(tum.lines().count(), sent.len());
+    let first: Vec<f64> = tum.lines().next().unwrap().split(' ').map(|v| v.parse().unwrap()).collect();
+    assert_eq!(first.len(), 8);
+    assert!((first[1] - position(&sent[0])[0]).abs() < 1e-9);
+    let (_, csv) = export(&mut client, &uid, v1::ExportFormat::Csv).await;
+    assert!(String::from_utf8(csv).unwrap().starts_with("sequence,timestamp_ns,source,keyframe,"));
+    let (kind, fhir) = export(&mut client, &uid, v1::ExportFormat::Fhir).await;
+    assert_eq!(kind, "application/fhir+json");
+    let bundle: serde_json::Value = serde_json::from_slice(&fhir).unwrap();
+    assert_eq!(bundle["resourceType"], "Bundle");
+    let procedure = &bundle["entry"][0]["resource"];
+    assert_eq!(procedure["resourceType"], "Procedure");
+    assert_eq!(procedure["status"], "completed");
+    assert_eq!(procedure["subject"]["identifier"]["value"], "MRN-000123");
+    assert_eq!(procedure["identifier"][0]["value"], "EX-2026-9");
+    let (kind, mcap) = export(&mut client, &uid, v1::ExportFormat::Mcap).await;
+    assert_eq!(kind, "application/x-mcap");
+    assert!(mcap.starts_with(b"\x89MCAP0\r\n"), "an MCAP file");
+    let bad = client.export_session(v1::ExportSessionRequest { uid: uid.clone(), format: 0 }).await.unwrap_err();
+    assert_eq!(bad.code(), tonic::Code::InvalidArgument);
+
+    // Delete takes the recording with it.
+    let recordings = || std::fs::read_dir(&chain.data_dir).unwrap().filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "mcap")).count();
+    assert_eq!(recordings(), 1);
+    let deleted = client.delete_session(v1::DeleteSessionRequest { uid: uid.clone() }).await.unwrap().into_inner();
+    assert!(deleted.recording_deleted);
+    assert_eq!(recordings(), 0);
+    let gone = client.get_session(v1::GetSessionRequest { uid: uid.clone(), summary_only: true }).await.unwrap_err();
+    assert_eq!(gone.code(), tonic::Code::NotFound);
+
+    // The audit trail has every call, and no patient identifier in its text.
+    let audit = client
+        .list_audit(v1::ListAuditRequest { uid: uid.clone(), ..Default::default() })
+        .await
+        .unwrap()
+        .into_inner()
+        .records;
+    let actions: Vec<&str> = audit.iter().map(|r| r.action.as_str()).collect();
+    // The audit query itself is audited before it answers.
+    let expected = ["get", "watch", "export:tum", "export:csv", "export:fhir", "export:mcap", "delete", "audit"];
+    assert_eq!(actions, expected, "{audit:?}");
+    assert!(audit.iter().all(|r| r.identity == "anonymous"));
+    let all = client.list_audit(v1::ListAuditRequest::default()).await.unwrap().into_inner().records;
+    let list = all.iter().find(|r| r.action == "list").unwrap();
+    assert_eq!(list.detail, "filters: patient");
+    assert!(all.iter().all(|r| !r.detail.contains("MRN") && !r.uid.contains("MRN")));
+    chain.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_bad_patient_id_is_refused_and_delete_waits_for_the_end() {
+    let mut chain = start_chain(with_store).await;
+    let s = Synthetic::default();
+    let mut start = s.start("bad-id");
+    start.patient_id = "x".repeat(65);
+    let status = localize_error(&mut chain.client, vec![start_input(start)]).await;
+    assert_eq!(status.code(), tonic::Code::InvalidArgument);
+    assert!(status.message().contains("patient_id must be 1-64 printable ASCII"), "{}", status.message());
+    assert!(!status.message().contains("xxxx"), "the message does not repeat the identifier");
+
+    // A running session cannot be deleted.
+    let (tx, rx) = mpsc::channel(256);
+    tx.send(start_input(s.start("running"))).await.unwrap();
+    let mut stream = chain.client.localize(ReceiverStream::new(rx)).await.unwrap().into_inner();
+    for m in s.inputs(10) {
+        tx.send(m).await.unwrap();
+    }
+    let _first = stream.message().await.unwrap().unwrap();
+    let mut client = sessions_client(&chain);
+    let running = v1::ListSessionsRequest { status: v1::SessionStatus::Running as i32, ..Default::default() };
+    let uid = wait_for("the running session in the store", async || {
+        client.list_sessions(running.clone()).await.unwrap().into_inner().sessions.pop().map(|s| s.uid)
+    })
+    .await;
+    let refused = client.delete_session(v1::DeleteSessionRequest { uid: uid.clone() }).await.unwrap_err();
+    assert_eq!(refused.code(), tonic::Code::FailedPrecondition);
+    tx.send(end_input()).await.unwrap();
+    collect(&mut stream).await.unwrap();
+    chain.stop().await;
+}
+
+/// Ten subscribers watch a running session (answered every frame); one of them never reads,
+/// over a connection with a tiny HTTP/2 window. The nine get every estimate the client got, in
+/// order; the tenth is cut off with DATA_LOSS; the session is not held up.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ten_watchers_follow_a_live_session_and_one_that_never_reads_is_cut_off_alone() {
+    let mut chain = start_chain(|c| {
+        with_store(c);
+        c.fusion.estimate_every_frame = true;
+        c.fusion.watch_buffer = 64;
+    })
+    .await;
+    let s = Synthetic::default();
+    let (tx, rx) = mpsc::channel(1024);
+    tx.send(start_input(s.start("watched"))).await.unwrap();
+    let mut stream = chain.client.localize(ReceiverStream::new(rx)).await.unwrap().into_inner();
+    let inputs = s.inputs(300);
+    // A few frames first, so the session is in the store.
+    let mut inputs = inputs.into_iter();
+    for m in inputs.by_ref().take(40) {
+        tx.send(m).await.unwrap();
+    }
+    let mut received = vec![stream.message().await.unwrap().unwrap()];
+    let mut client = sessions_client(&chain);
+    let running = v1::ListSessionsRequest { status: v1::SessionStatus::Running as i32, ..Default::default() };
+    let uid = wait_for("the running session in the store", async || {
+        client.list_sessions(running.clone()).await.unwrap().into_inner().sessions.pop().map(|s| s.uid)
+    })
+    .await;
+
+    let mut readers = Vec::new();
+    for _ in 0..9 {
+        let mut c = sessions_client(&chain);
+        let uid = uid.clone();
+        readers.push(tokio::spawn(async move {
+            let mut w = c.watch_session(v1::WatchSessionRequest { uid }).await.unwrap().into_inner();
+            collect(&mut w).await.unwrap()
+        }));
+    }
+    let tiny = Channel::from_shared(url(&chain.fusion))
+        .unwrap()
+        .initial_stream_window_size(Some(1024))
+        .initial_connection_window_size(Some(1024))
+        .connect()
+        .await
+        .unwrap();
+    let mut stalled =
+        SessionsClient::new(tiny).watch_session(v1::WatchSessionRequest { uid: uid.clone() }).await.unwrap().into_inner();
+
+    for m in inputs {
+        tx.send(m).await.unwrap();
+    }
+    tx.send(end_input()).await.unwrap();
+    received.extend(collect(&mut stream).await.unwrap());
+    let received: Vec<_> = received.into_iter().filter(|e| e.error.is_none()).collect();
+    assert!(received.len() >= 290, "an estimate per frame: {}", received.len());
+
+    for r in readers {
+        let got = r.await.unwrap();
+        assert_eq!(got.len(), received.len(), "a reading watcher gets every estimate");
+        for (a, b) in got.iter().zip(&received) {
+            assert_eq!((a.sequence, position(a)), (b.sequence, position(b)));
+        }
+    }
+    // The stalled one, read only now: a prefix, then DATA_LOSS.
+    match collect(&mut stalled).await {
+        Err((status, prefix)) => {
+            assert_eq!(status.code(), tonic::Code::DataLoss, "{status:?}");
+            assert!(status.message().contains("fell"), "{}", status.message());
+            assert!(prefix.len() < received.len());
+        }
+        Ok(all) => panic!("the stalled watcher got all {} estimates: its buffers were not bounded", all.len()),
+    }
+    chain.stop().await;
+}
+
+/// SQLite's write lock held by another connection for the whole session: the session gets
+/// every estimate as without a store; once the lock goes, the store catches up completely.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_locked_database_does_not_hold_a_session_up_and_the_store_catches_up() {
+    use sqlx::Connection;
+    let data = scratch("locked-db");
+    let url = format!("sqlite://{}", data.join("sessions.db").display());
+    let store = capsule_store::Store::open(&url).await.unwrap();
+    let mut chain = start_chain(|c| {
+        with_store(c);
+        c.fusion.store_url = url.clone();
+    })
+    .await;
+    let mut locker = sqlx::AnyConnection::connect(&url).await.unwrap();
+    sqlx::query("BEGIN EXCLUSIVE").execute(&mut locker).await.unwrap();
+
+    let s = Synthetic::default();
+    let mut messages = vec![start_input(s.start("locked"))];
+    messages.extend(s.inputs(40));
+    messages.push(end_input());
+    let mut stream = chain.client.localize(tokio_stream::iter(messages)).await.unwrap().into_inner();
+    let sent: Vec<_> = collect(&mut stream).await.unwrap().into_iter().filter(|e| e.error.is_none()).collect();
+    assert!(sent.len() >= 3);
+    assert!(store.list(&capsule_store::Filter::default()).await.unwrap().is_empty(), "nothing written while locked");
+
+    sqlx::query("ROLLBACK").execute(&mut locker).await.unwrap();
+    let session = wait_for("the store to catch up", async || {
+        let list = store.list(&capsule_store::Filter::default()).await.unwrap();
+        list.into_iter().find(|s| s.status == capsule_store::Status::Completed)
+    })
+    .await;
+    assert_eq!(store.trajectory(&session.uid).await.unwrap().len(), sent.len(), "nothing lost");
+    chain.stop().await;
+}
