@@ -165,10 +165,11 @@ fn request<T>(message: T, token: Option<&str>) -> anyhow::Result<tonic::Request<
 }
 
 async fn remote(c: &Connection, command: SessionsCommand) -> anyhow::Result<()> {
-    let tls = capsule_service::tls::ClientTls { ca: c.ca.clone(), cert: c.cert.clone(), key: c.key.clone(), domain: None };
+    let tls =
+        capsule_service::tls::ClientTls { ca: c.ca.clone(), cert: c.cert.clone(), key: c.key.clone(), domain: None };
     let channel = capsule_cluster::client::connect_with(&c.server, &tls).await?;
-    let mut client: SessionsClient<Channel> = SessionsClient::new(channel)
-        .max_decoding_message_size(capsule_service::DEFAULT_MAX_MESSAGE_BYTES);
+    let mut client: SessionsClient<Channel> =
+        SessionsClient::new(channel).max_decoding_message_size(capsule_service::DEFAULT_MAX_MESSAGE_BYTES);
     let token = c.token_file.as_deref().map(crate::token::read_token).transpose()?;
     let token = token.as_deref();
     match command {
@@ -194,13 +195,21 @@ async fn remote(c: &Connection, command: SessionsCommand) -> anyhow::Result<()> 
             list.iter().for_each(print_summary);
         }
         SessionsCommand::Show { uid } => {
-            let d = client.get_session(request(v1::GetSessionRequest { uid, summary_only: false }, token)?).await?.into_inner();
+            let d = client
+                .get_session(request(v1::GetSessionRequest { uid, summary_only: false }, token)?)
+                .await?
+                .into_inner();
             let s = d.session.context("the service sent no session")?;
             print_summary(&s);
             if !s.status_message.is_empty() {
                 println!("  ended: {}", s.status_message);
             }
-            println!("  camera {}; replica {}; streamed by {}", s.camera, s.replica, if s.identity.is_empty() { "-" } else { &s.identity });
+            println!(
+                "  camera {}; replica {}; streamed by {}",
+                s.camera,
+                s.replica,
+                if s.identity.is_empty() { "-" } else { &s.identity }
+            );
             println!("  {} estimates", d.estimates.len());
             if let (Some(a), Some(b)) = (d.estimates.first(), d.estimates.last()) {
                 println!("  first {}", estimate_line(a));
@@ -231,7 +240,10 @@ async fn remote(c: &Connection, command: SessionsCommand) -> anyhow::Result<()> 
             }
         }
         SessionsCommand::Delete { uid } => {
-            let r = client.delete_session(request(v1::DeleteSessionRequest { uid: uid.clone() }, token)?).await?.into_inner();
+            let r = client
+                .delete_session(request(v1::DeleteSessionRequest { uid: uid.clone() }, token)?)
+                .await?
+                .into_inner();
             println!("deleted {uid}{}", if r.recording_deleted { " and its recording" } else { "" });
         }
         SessionsCommand::Audit { identity, uid, limit } => {

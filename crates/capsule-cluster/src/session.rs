@@ -158,6 +158,7 @@ impl RecordedSession {
             model_version: model_version.to_string(),
             initial_pose: initial_pose.map(|p| pose_to_proto(first_ts, p)),
             record,
+            ..Default::default()
         }
     }
 

@@ -89,7 +89,12 @@ pub fn summary(estimates: &[Estimate]) -> Summary {
     };
     let keyframes = estimates.iter().filter(|e| e.keyframe).count();
     let fused = estimates.iter().filter(|e| e.keyframe && e.source == Source::Fused).count();
-    Summary { path_length_m, duration_s, keyframes, fused_share: if keyframes == 0 { 0.0 } else { fused as f64 / keyframes as f64 } }
+    Summary {
+        path_length_m,
+        duration_s,
+        keyframes,
+        fused_share: if keyframes == 0 { 0.0 } else { fused as f64 / keyframes as f64 },
+    }
 }
 
 /// Where the bundle's identifiers come from.
@@ -112,18 +117,17 @@ pub fn fhir_bundle(session: &SessionInfo, estimates: &[Estimate], systems: &Fhir
     let procedure_url = format!("urn:uuid:{}", uuid_for(&session.uid, "Procedure"));
     let observation_url = format!("urn:uuid:{}", uuid_for(&session.uid, "Observation"));
     let document_url = format!("urn:uuid:{}", uuid_for(&session.uid, "DocumentReference"));
-    let subject = session.patient_id.as_ref().map(|p| {
-        json!({ "identifier": { "system": systems.patient, "value": p }, "type": "Patient" })
-    });
+    let subject = session
+        .patient_id
+        .as_ref()
+        .map(|p| json!({ "identifier": { "system": systems.patient, "value": p }, "type": "Patient" }));
     let start = iso8601(session.started_ns);
     let end = session.ended_ns.map(iso8601);
     let mut period = json!({ "start": start });
     if let Some(end) = &end {
         period["end"] = json!(end);
     }
-    let own_code = |code: &str, text: &str| {
-        json!({ "coding": [{ "system": "urn:capsule:codes", "code": code, "display": text }], "text": text })
-    };
+    let own_code = |code: &str, text: &str| json!({ "coding": [{ "system": "urn:capsule:codes", "code": code, "display": text }], "text": text });
 
     let mut procedure = json!({
         "resourceType": "Procedure",
@@ -146,7 +150,8 @@ pub fn fhir_bundle(session: &SessionInfo, estimates: &[Estimate], systems: &Fhir
         procedure["identifier"] = json!([{ "system": systems.procedure, "value": p }]);
     }
     // Procedure.subject is required (1..1): without a patient identifier, the reference says so.
-    procedure["subject"] = subject.clone().unwrap_or_else(|| json!({ "display": "patient not identified by the client" }));
+    procedure["subject"] =
+        subject.clone().unwrap_or_else(|| json!({ "display": "patient not identified by the client" }));
 
     let s = summary(estimates);
     let quantity = |code: &str, text: &str, value: f64, unit: &str, ucum: &str| {
@@ -237,12 +242,7 @@ pub fn iso8601(ns: i64) -> String {
     let day = doy - (153 * mp + 2) / 5 + 1;
     let month = if mp < 10 { mp + 3 } else { mp - 9 };
     let year = yoe + era * 400 + i64::from(month <= 2);
-    format!(
-        "{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}.{millis:03}Z",
-        rem / 3600,
-        (rem % 3600) / 60,
-        rem % 60
-    )
+    format!("{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}.{millis:03}Z", rem / 3600, (rem % 3600) / 60, rem % 60)
 }
 
 #[cfg(test)]

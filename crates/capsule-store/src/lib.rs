@@ -48,7 +48,9 @@ pub enum StoreError {
     #[error("session store: a stored {what} is malformed: {detail}")]
     Malformed { what: &'static str, detail: String },
     /// The database's schema is newer than this build knows.
-    #[error("session store: the database's schema is version {found}, newer than this build's {known}; upgrade the service")]
+    #[error(
+        "session store: the database's schema is version {found}, newer than this build's {known}; upgrade the service"
+    )]
     SchemaTooNew { found: i64, known: i64 },
 }
 
@@ -285,13 +287,14 @@ impl Store {
         let (backend, url) = if let Some(rest) = url.strip_prefix("sqlite:") {
             let path = rest.trim_start_matches("//");
             let path = path.split('?').next().unwrap_or(path);
-            if path != ":memory:" && !path.is_empty() {
-                if let Some(dir) = Path::new(path).parent().filter(|d| !d.as_os_str().is_empty()) {
-                    std::fs::create_dir_all(dir).map_err(|e| StoreError::Url {
-                        url: url.into(),
-                        detail: format!("cannot create {}: {e}", dir.display()),
-                    })?;
-                }
+            if path != ":memory:"
+                && !path.is_empty()
+                && let Some(dir) = Path::new(path).parent().filter(|d| !d.as_os_str().is_empty())
+            {
+                std::fs::create_dir_all(dir).map_err(|e| StoreError::Url {
+                    url: url.into(),
+                    detail: format!("cannot create {}: {e}", dir.display()),
+                })?;
             }
             let url = if url.contains('?') { url.to_string() } else { format!("{url}?mode=rwc") };
             (Backend::Sqlite, url)
@@ -507,11 +510,7 @@ pub(crate) async fn insert_session(conn: &mut sqlx::AnyConnection, s: &SessionIn
     Ok(())
 }
 
-pub(crate) async fn insert_estimate(
-    conn: &mut sqlx::AnyConnection,
-    uid: &str,
-    e: &Estimate,
-) -> Result<(), StoreError> {
+pub(crate) async fn insert_estimate(conn: &mut sqlx::AnyConnection, uid: &str, e: &Estimate) -> Result<(), StoreError> {
     let [px, py, pz] = e.position;
     let [qw, qx, qy, qz] = e.orientation;
     let m = e.magnetic_position;

@@ -1,13 +1,14 @@
 //! The FHIR R4 export against HL7's JSON schema (vendored in tests/data/fhir-r4), and the TUM
 //! export read back.
+#![allow(clippy::unwrap_used)]
 
 use capsule_store::export::{FhirSystems, fhir_bundle, summary, tum};
 use capsule_store::{Estimate, SessionInfo, Source, Status};
 use serde_json::Value;
 
 fn validator() -> jsonschema::Validator {
-    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/fhir-r4/fhir.schema.json"))
-        .unwrap();
+    let text =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/fhir-r4/fhir.schema.json")).unwrap();
     let mut schema: Value = serde_json::from_str(&text).unwrap();
     // Medplum's copy adds its own resource types, 17 of which name two definitions the file
     // lacks (see tests/data/fhir-r4/README.md); they are given here so the schema compiles.

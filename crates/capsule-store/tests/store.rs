@@ -1,6 +1,7 @@
 //! The store on SQLite always and on PostgreSQL when the Debian server is installed (the
 //! PostgreSQL part says SKIPPED otherwise): schema, queries, audit, and the journal riding out
 //! a locked or stopped database.
+#![allow(clippy::unwrap_used)]
 
 mod common;
 
@@ -80,7 +81,10 @@ async fn exercise(store: &Store) {
     assert_eq!(by(Filter { patient_id: Some("P-2".into()), ..Filter::default() }).await, ["b"]);
     assert_eq!(by(Filter { procedure_id: Some("proc-P-1".into()), ..Filter::default() }).await, ["a"]);
     assert_eq!(by(Filter { status: Some(Status::Running), ..Filter::default() }).await, ["c"]);
-    assert_eq!(by(Filter { started_from_ns: Some(150), started_before_ns: Some(300), ..Filter::default() }).await, ["b"]);
+    assert_eq!(
+        by(Filter { started_from_ns: Some(150), started_before_ns: Some(300), ..Filter::default() }).await,
+        ["b"]
+    );
     assert_eq!(by(Filter { model_version: Some("other".into()), ..Filter::default() }).await, Vec::<String>::new());
     assert_eq!(by(Filter { limit: 1, offset: 1, ..Filter::default() }).await, ["b"]);
 

@@ -28,7 +28,9 @@ use capsule_proto::v1;
 use capsule_proto::v1::sessions_server::Sessions;
 use capsule_service::metrics::Gauge;
 use capsule_store::export::FhirSystems;
-use capsule_store::{AuditEntry, Estimate, Filter, Journal, JournalConfig, SessionInfo, Source, Status as StoreStatus, Store};
+use capsule_store::{
+    AuditEntry, Estimate, Filter, Journal, JournalConfig, SessionInfo, Source, Status as StoreStatus, Store,
+};
 use tokio::sync::broadcast;
 use tokio_stream::Stream;
 use tokio_stream::wrappers::BroadcastStream;
@@ -151,10 +153,11 @@ impl Catalog {
         };
         let uid: Arc<str> = info.uid.as_str().into();
         let (tx, _) = broadcast::channel(self.inner.config.watch_buffer.max(1));
-        self.inner.live.lock().unwrap_or_else(PoisonError::into_inner).insert(
-            uid.clone(),
-            Live { history: VecDeque::new(), tx, model_version: model_version.to_string() },
-        );
+        self.inner
+            .live
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .insert(uid.clone(), Live { history: VecDeque::new(), tx, model_version: model_version.to_string() });
         self.inner.journal.started(info);
         SessionLog { uid, catalog: self.clone(), ended: std::sync::atomic::AtomicBool::new(false) }
     }
@@ -257,12 +260,13 @@ fn estimate_to_wire(e: &Estimate, model_version: &str) -> v1::PoseEstimate {
             Source::VisionOnly => v1::PoseSource::VisionOnly,
             Source::MagneticOnly => v1::PoseSource::MagneticOnly,
         } as i32,
-        latency: e.latency_ns.map(|l| v1::StageLatency { total_ns: u64::try_from(l).unwrap_or(0), ..Default::default() }),
+        latency: e
+            .latency_ns
+            .map(|l| v1::StageLatency { total_ns: u64::try_from(l).unwrap_or(0), ..Default::default() }),
         model_version: model_version.to_string(),
-        magnetic: e.magnetic_position.map(|[x, y, z]| v1::MagneticPose {
-            position_m: Some(v1::Vector3 { x, y, z }),
-            ..Default::default()
-        }),
+        magnetic: e
+            .magnetic_position
+            .map(|[x, y, z]| v1::MagneticPose { position_m: Some(v1::Vector3 { x, y, z }), ..Default::default() }),
         error: None,
         keyframe: e.keyframe,
     }
@@ -432,7 +436,10 @@ impl Stream for Chunks {
             return Poll::Ready(None);
         }
         let end = (me.at + EXPORT_CHUNK).min(me.data.len());
-        let chunk = v1::ExportChunk { content_type: me.content_type.take().unwrap_or_default(), data: me.data[me.at..end].to_vec() };
+        let chunk = v1::ExportChunk {
+            content_type: me.content_type.take().unwrap_or_default(),
+            data: me.data[me.at..end].to_vec(),
+        };
         me.at = end;
         Poll::Ready(Some(Ok(chunk)))
     }
@@ -474,13 +481,21 @@ impl Sessions for SessionsService {
         .into_iter()
         .filter_map(|(n, s)| s.then_some(n))
         .collect();
-        self.audit(&request, "list", "", format!("filters: {}", if set.is_empty() { "none".into() } else { set.join(",") }))
-            .await?;
+        self.audit(
+            &request,
+            "list",
+            "",
+            format!("filters: {}", if set.is_empty() { "none".into() } else { set.join(",") }),
+        )
+        .await?;
         let sessions = self.catalog.store().list(&filter).await.map_err(store_error)?;
         Ok(Response::new(v1::ListSessionsResponse { sessions: sessions.iter().map(summary_to_wire).collect() }))
     }
 
-    async fn get_session(&self, request: Request<v1::GetSessionRequest>) -> Result<Response<v1::SessionDetail>, Status> {
+    async fn get_session(
+        &self,
+        request: Request<v1::GetSessionRequest>,
+    ) -> Result<Response<v1::SessionDetail>, Status> {
         let session = self.session(&request.get_ref().uid).await?;
         self.audit(&request, "get", &session.uid, String::new()).await?;
         let estimates = if request.get_ref().summary_only {
@@ -559,7 +574,8 @@ impl Sessions for SessionsService {
                     v1::ExportFormat::Tum => ("text/plain", capsule_store::export::tum(&estimates).into_bytes()),
                     v1::ExportFormat::Csv => ("text/csv", capsule_store::export::csv(&estimates).into_bytes()),
                     _ => {
-                        let bundle = capsule_store::export::fhir_bundle(&session, &estimates, &self.catalog.inner.config.fhir);
+                        let bundle =
+                            capsule_store::export::fhir_bundle(&session, &estimates, &self.catalog.inner.config.fhir);
                         let text = serde_json::to_vec_pretty(&bundle)
                             .map_err(|e| Status::internal(format!("the FHIR bundle did not serialize: {e}")))?;
                         ("application/fhir+json", text)
@@ -589,7 +605,10 @@ impl Sessions for SessionsService {
         Ok(Response::new(v1::DeleteSessionResponse { recording_deleted }))
     }
 
-    async fn list_audit(&self, request: Request<v1::ListAuditRequest>) -> Result<Response<v1::ListAuditResponse>, Status> {
+    async fn list_audit(
+        &self,
+        request: Request<v1::ListAuditRequest>,
+    ) -> Result<Response<v1::ListAuditResponse>, Status> {
         let r = request.get_ref();
         let identity = opt(checked_id("identity", &r.identity)?);
         let uid = opt(checked_id("uid", &r.uid)?);

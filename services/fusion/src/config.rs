@@ -216,6 +216,10 @@ pub struct Config {
     /// The identifier system of the procedure ids clients send, for the FHIR export.
     #[arg(long, env = "FUSION_FHIR_PROCEDURE_SYSTEM", default_value = capsule_store::export::DEFAULT_PROCEDURE_SYSTEM)]
     pub fhir_procedure_system: String,
+    /// Serve `capsule.v1.Sessions` also as HTTP/JSON with server-sent events on this address
+    /// (plaintext: loopback, or behind a TLS proxy with `--insecure`); unset: off.
+    #[arg(long, env = "FUSION_HTTP_ADDR")]
+    pub http_addr: Option<std::net::SocketAddr>,
     /// This replica's name in the store (default: the host name and the process id).
     #[arg(long, env = "FUSION_REPLICA", default_value = "")]
     pub replica: String,
@@ -256,6 +260,7 @@ impl Default for Config {
             fhir_patient_system: capsule_store::export::DEFAULT_PATIENT_SYSTEM.into(),
             fhir_procedure_system: capsule_store::export::DEFAULT_PROCEDURE_SYSTEM.into(),
             replica: String::new(),
+            http_addr: None,
         }
     }
 }

@@ -17,6 +17,7 @@
 //! | [`service`] | the tonic service: session cap, downstream streams, reader and joiner, backpressure |
 //! | [`metrics`] | `fusion_*` counters, gauges and per-stage latency histograms |
 //! | [`health`] | this service's health follows the downstream services' (NOT_SERVING while either is down) |
+//! | [`http`] | `capsule.v1.Sessions` over HTTP/JSON and server-sent events (`--http-addr`), described by `openapi.json` |
 //! | [`catalog`] | the session store (capsule-store) fed by every session, and `capsule.v1.Sessions` over it: list, get, watch live, export (TUM, CSV, FHIR R4, MCAP), delete, audit trail, retention |
 //!
 //! Behaviour of `Localize`:
@@ -62,6 +63,7 @@ pub mod engine;
 pub mod error;
 pub mod filter;
 pub mod health;
+pub mod http;
 pub mod metrics;
 pub mod recorder;
 pub mod service;
@@ -137,14 +139,49 @@ pub async fn serve_with_models(
     let max = config.server.max_message_bytes;
     let server = FusionServer::new(service).max_decoding_message_size(max).max_encoding_message_size(max);
     let mut grpc = GrpcServer::new(config.server.clone(), registry).add_service(server);
-    if let Some(catalog) = catalog {
+    if let Some(catalog) = &catalog {
         grpc = grpc.add_service(
-            capsule_proto::v1::sessions_server::SessionsServer::new(catalog::SessionsService::new(catalog))
+            capsule_proto::v1::sessions_server::SessionsServer::new(catalog::SessionsService::new(catalog.clone()))
                 .max_decoding_message_size(max)
                 .max_encoding_message_size(max),
         );
     }
+    let http_stop = signal.1.clone();
     let handle = grpc.start_with(shutdown, signal).await?;
+    if let Some(addr) = config.http_addr {
+        let catalog = catalog.ok_or_else(|| {
+            ServiceError::Config("--http-addr serves the session store, which --store-url none turns off".into())
+        })?;
+        let server = &config.server;
+        let jwt = server.jwt_config();
+        let mut files: Vec<std::path::PathBuf> = server.auth_tokens.iter().cloned().collect();
+        files.extend(jwt.as_ref().map(|j| j.public_keys.clone()));
+        let credentials = if files.is_empty() {
+            None
+        } else {
+            let tokens = server.auth_tokens.clone();
+            let build = move || capsule_service::auth::Credentials::load(tokens.as_deref(), jwt.as_ref());
+            let stop = http_stop.clone();
+            Some(
+                capsule_service::reload::Reloadable::watch(
+                    "HTTP API credentials",
+                    files,
+                    server.reload_interval(),
+                    build,
+                    async move {
+                        stop.wait().await;
+                    },
+                )
+                .map_err(ServiceError::Config)?,
+            )
+        };
+        let stop = http_stop.clone();
+        http::serve(addr, server.insecure, catalog::SessionsService::new(catalog), credentials, async move {
+            stop.wait().await;
+        })
+        .await
+        .map_err(ServiceError::Config)?;
+    }
     if config.downstream_health_ms > 0 {
         let interval = std::time::Duration::from_millis(config.downstream_health_ms);
         tokio::spawn(health::follow_downstream(targets, interval, handle.health().clone(), watch));

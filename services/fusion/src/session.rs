@@ -714,6 +714,8 @@ mod tests {
             model_version: String::new(),
             initial_pose,
             record: false,
+            patient_id: None,
+            procedure_id: None,
         })
     }
 

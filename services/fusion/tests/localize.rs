@@ -78,6 +78,7 @@ fn simulated_inputs(seconds: f64) -> (v1::SessionStart, Vec<v1::SessionInput>, V
         model_version: String::new(),
         initial_pose: None,
         record: true,
+        ..Default::default()
     };
     let mut inputs = Vec::new();
     let mut frames = Vec::new();

@@ -89,7 +89,8 @@ async fn a_session_lands_in_the_store_and_is_listed_got_watched_exported_deleted
 
     // Get: the stored trajectory is what the client received.
     let uid = summary.uid.clone();
-    let detail = client.get_session(v1::GetSessionRequest { uid: uid.clone(), summary_only: false }).await.unwrap().into_inner();
+    let detail =
+        client.get_session(v1::GetSessionRequest { uid: uid.clone(), summary_only: false }).await.unwrap().into_inner();
     assert_eq!(detail.estimates.len(), sent.len());
     for (stored, got) in detail.estimates.iter().zip(&sent) {
         assert_eq!((stored.sequence, stored.source, stored.keyframe), (got.sequence, got.source, got.keyframe));
@@ -125,7 +126,12 @@ async fn a_session_lands_in_the_store_and_is_listed_got_watched_exported_deleted
     assert_eq!(bad.code(), tonic::Code::InvalidArgument);
 
     // Delete takes the recording with it.
-    let recordings = || std::fs::read_dir(&chain.data_dir).unwrap().filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "mcap")).count();
+    let recordings = || {
+        std::fs::read_dir(&chain.data_dir)
+            .unwrap()
+            .filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "mcap"))
+            .count()
+    };
     assert_eq!(recordings(), 1);
     let deleted = client.delete_session(v1::DeleteSessionRequest { uid: uid.clone() }).await.unwrap().into_inner();
     assert!(deleted.recording_deleted);
@@ -229,8 +235,11 @@ async fn ten_watchers_follow_a_live_session_and_one_that_never_reads_is_cut_off_
         .connect()
         .await
         .unwrap();
-    let mut stalled =
-        SessionsClient::new(tiny).watch_session(v1::WatchSessionRequest { uid: uid.clone() }).await.unwrap().into_inner();
+    let mut stalled = SessionsClient::new(tiny)
+        .watch_session(v1::WatchSessionRequest { uid: uid.clone() })
+        .await
+        .unwrap()
+        .into_inner();
 
     for m in inputs {
         tx.send(m).await.unwrap();

@@ -2,7 +2,7 @@
 //! (`scripts/install-postgres.sh`): `initdb` into a temporary directory, `pg_ctl start` on a
 //! loopback port, stopped when dropped. Returns `None`, saying why, when it cannot start.
 
-#![allow(dead_code)]
+#![allow(dead_code, clippy::unwrap_used)]
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -36,7 +36,9 @@ impl Postgres {
             .filter(|b| b.join("initdb").exists() && b.join("pg_ctl").exists())
             .max()
         else {
-            eprintln!("SKIPPED the PostgreSQL part: no /usr/lib/postgresql/*/bin/initdb (run scripts/install-postgres.sh)");
+            eprintln!(
+                "SKIPPED the PostgreSQL part: no /usr/lib/postgresql/*/bin/initdb (run scripts/install-postgres.sh)"
+            );
             return None;
         };
         let root = Command::new("id").arg("-u").output().ok().is_some_and(|o| o.stdout.starts_with(b"0\n"));
@@ -52,7 +54,12 @@ impl Postgres {
         }
         let data = dir.join("data");
         let data_s = data.to_string_lossy().to_string();
-        let out = run(&bin.join("initdb"), root, &["-D", &data_s, "-U", "capsule", "--auth=trust", "-E", "UTF8", "--no-sync"]).ok()?;
+        let out = run(
+            &bin.join("initdb"),
+            root,
+            &["-D", &data_s, "-U", "capsule", "--auth=trust", "-E", "UTF8", "--no-sync"],
+        )
+        .ok()?;
         if !out.status.success() {
             eprintln!("SKIPPED the PostgreSQL part: initdb failed: {}", String::from_utf8_lossy(&out.stderr));
             return None;
