@@ -14,12 +14,14 @@
 //! | [`schema`] | the migrations and the version table |
 //! | [`journal`] | the writer off the session's hot path: bounded queue, batches, a spool that rides out a slow or stopped database |
 //! | [`export`] | TUM and CSV trajectories, the HL7 FHIR R4 Bundle |
+//! | [`pgtest`] | a throwaway PostgreSQL server for tests |
 //!
 //! Patient and procedure identifiers are data, never log fields: nothing in this crate logs
 //! them, and [`SessionInfo`]'s `Debug` leaves them out.
 
 pub mod export;
 pub mod journal;
+pub mod pgtest;
 pub mod schema;
 
 use std::fmt;

@@ -3,8 +3,6 @@
 //! a locked or stopped database.
 #![allow(clippy::unwrap_used)]
 
-mod common;
-
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
@@ -131,7 +129,7 @@ async fn sessions_estimates_and_audit_round_trip_on_sqlite() {
 
 #[tokio::test]
 async fn sessions_estimates_and_audit_round_trip_on_postgres() {
-    let Some(pg) = common::Postgres::start("roundtrip") else { return };
+    let Some(pg) = capsule_store::pgtest::Postgres::start("roundtrip") else { return };
     let store = Store::open(&pg.url).await.unwrap();
     assert_eq!(store.backend(), capsule_store::Backend::Postgres);
     exercise(&store).await;
@@ -222,7 +220,7 @@ async fn a_full_spool_drops_estimates_but_keeps_starts_and_ends() {
 /// PostgreSQL stopped with writes in flight and started again: the store is complete.
 #[tokio::test]
 async fn the_journal_catches_up_after_postgres_comes_back() {
-    let Some(pg) = common::Postgres::start("restart") else { return };
+    let Some(pg) = capsule_store::pgtest::Postgres::start("restart") else { return };
     let store = Store::open(&pg.url).await.unwrap();
     let (journal, _task) = Journal::start(store.clone(), JournalConfig::default());
     let uid: Arc<str> = "s".into();

@@ -3,8 +3,13 @@
 //! Hall samples sent at their timestamps) as a remote client would.
 //!
 //! ```sh
-//! cargo run --release -p capsule-fusion-service --example latency_bench -- [--seconds 20] [--sessions 1] [--max-batch 8] [--models DIR] [--csv FILE]
+//! cargo run --release -p capsule-fusion-service --example latency_bench -- [--seconds 20] [--sessions 1] [--max-batch 8] [--models DIR] [--csv FILE] [--store] [--watchers N]
 //! ```
+//!
+//! `--store` turns the session store on (SQLite in a scratch directory; off by default, as
+//! before the store existed); `--watchers N` (implies `--store`) subscribes N
+//! `Sessions.WatchSession` streams to the first session once it is in the store, one of them
+//! over a 1 KiB HTTP/2 window that never reads; it reports what each watcher got.
 //!
 //! Latency is client send to estimate received: per keyframe (the frame that completes a
 //! keyframe estimate) and per frame (the service runs with `estimate_every_frame`, so every
@@ -34,6 +39,8 @@ struct Args {
     max_batch: usize,
     models: Option<PathBuf>,
     csv: Option<PathBuf>,
+    store: bool,
+    watchers: usize,
 }
 
 fn args() -> Args {
@@ -43,9 +50,15 @@ fn args() -> Args {
         max_batch: capsule_fusion_service::config::DEFAULT_MAX_BATCH,
         models: None,
         csv: None,
+        store: false,
+        watchers: 0,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
+        if flag == "--store" {
+            a.store = true;
+            continue;
+        }
         let value = it.next().unwrap_or_else(|| panic!("{flag} needs a value"));
         match flag.as_str() {
             "--seconds" => a.seconds = value.parse().unwrap(),
@@ -53,6 +66,10 @@ fn args() -> Args {
             "--max-batch" => a.max_batch = value.parse().unwrap(),
             "--models" => a.models = Some(PathBuf::from(value)),
             "--csv" => a.csv = Some(PathBuf::from(value)),
+            "--watchers" => {
+                a.watchers = value.parse().unwrap();
+                a.store |= a.watchers > 0;
+            }
             other => panic!("unknown flag {other}"),
         }
     }
@@ -168,6 +185,47 @@ fn batching(models: &std::path::Path) {
     }
 }
 
+/// Subscribes `n` watchers to the first running session (the first never reads until the
+/// session is over); each task returns how many estimates it got and how its stream ended.
+async fn watch(addr: std::net::SocketAddr, n: usize) -> Vec<tokio::task::JoinHandle<(usize, String)>> {
+    use capsule_proto::v1::sessions_client::SessionsClient;
+    let url = format!("http://{addr}");
+    let mut client = SessionsClient::new(Channel::from_shared(url.clone()).unwrap().connect().await.unwrap());
+    let running = v1::ListSessionsRequest { status: v1::SessionStatus::Running as i32, ..Default::default() };
+    let uid = loop {
+        if let Some(s) = client.list_sessions(running.clone()).await.unwrap().into_inner().sessions.pop() {
+            break s.uid;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    let mut out = Vec::new();
+    for i in 0..n {
+        let mut endpoint = Channel::from_shared(url.clone()).unwrap();
+        if i == 0 {
+            endpoint = endpoint.initial_stream_window_size(Some(1024)).initial_connection_window_size(Some(1024));
+        }
+        let mut c = SessionsClient::new(endpoint.connect().await.unwrap());
+        let mut stream = c.watch_session(v1::WatchSessionRequest { uid: uid.clone() }).await.unwrap().into_inner();
+        out.push(tokio::spawn(async move {
+            if i == 0 {
+                // Never reads while the session runs.
+                while c.list_sessions(running.clone()).await.is_ok_and(|r| !r.into_inner().sessions.is_empty()) {
+                    tokio::time::sleep(Duration::from_millis(200)).await;
+                }
+            }
+            let mut got = 0;
+            loop {
+                match stream.message().await {
+                    Ok(Some(_)) => got += 1,
+                    Ok(None) => return (got, "the end".to_string()),
+                    Err(s) => return (got, format!("{:?}", s.code())),
+                }
+            }
+        }));
+    }
+    out
+}
+
 #[tokio::main(flavor = "multi_thread", worker_threads = 2)]
 async fn main() {
     let a = args();
@@ -269,6 +327,10 @@ async fn main() {
     config.estimate_every_frame = true;
     config.max_batch = a.max_batch;
     config.max_sessions = a.sessions.max(1);
+    if a.store {
+        config.data_dir = std::env::temp_dir().join(format!("fusion-bench-store-{}", std::process::id()));
+        config.store_url = String::new();
+    }
     let fusion = capsule_fusion_service::serve(config, std::future::pending()).await.unwrap();
     let channel = healthy(fusion.local_addr(), "capsule.v1.Fusion").await;
     let client = FusionClient::new(channel).max_encoding_message_size(64 << 20);
@@ -326,6 +388,7 @@ async fn main() {
             (samples, sources)
         }));
     }
+    let watchers = if a.watchers > 0 { watch(fusion.local_addr(), a.watchers).await } else { Vec::new() };
     let mut all = Vec::new();
     let mut sources: HashMap<i32, usize> = HashMap::new();
     for t in tasks {
@@ -334,6 +397,13 @@ async fn main() {
         for (k, v) in src {
             *sources.entry(k).or_default() += v;
         }
+    }
+    for (i, w) in watchers.into_iter().enumerate() {
+        let (got, end) = w.await.unwrap();
+        println!(
+            "watcher {i}{}: {got} estimates, then {end}",
+            if i == 0 { " (never reads, 1 KiB window)" } else { "" }
+        );
     }
     let load_after = load_average();
     let steal = steal_ms().zip(steal_before).map(|(a, b)| a - b);

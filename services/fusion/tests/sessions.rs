@@ -59,7 +59,24 @@ fn position(e: &v1::PoseEstimate) -> [f64; 3] {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_session_lands_in_the_store_and_is_listed_got_watched_exported_deleted_and_audited() {
-    let mut chain = start_chain(with_store).await;
+    lands_and_is_served(None).await;
+}
+
+/// The same on PostgreSQL (a throwaway server from the Debian package; SKIPPED without it).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_same_on_postgres() {
+    let Some(pg) = capsule_store::pgtest::Postgres::start("fusion-sessions") else { return };
+    lands_and_is_served(Some(pg.url.clone())).await;
+}
+
+async fn lands_and_is_served(store_url: Option<String>) {
+    let mut chain = start_chain(|c| {
+        with_store(c);
+        if let Some(url) = store_url {
+            c.fusion.store_url = url;
+        }
+    })
+    .await;
     let s = Synthetic::default();
     let mut start = s.start("ward-7-run");
     start.record = true;

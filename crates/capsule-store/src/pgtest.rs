@@ -1,13 +1,14 @@
-//! A throwaway PostgreSQL server for the tests, from the Debian package when it is installed
-//! (`scripts/install-postgres.sh`): `initdb` into a temporary directory, `pg_ctl start` on a
-//! loopback port, stopped when dropped. Returns `None`, saying why, when it cannot start.
-
-#![allow(dead_code, clippy::unwrap_used)]
+//! A throwaway PostgreSQL server for tests (this crate's and the fusion service's), from the
+//! Debian package when it is installed (`scripts/install-postgres.sh`): `initdb` into a
+//! temporary directory, `pg_ctl start` on a loopback port, stopped and removed when dropped.
+//! [`Postgres::start`] returns `None`, printing `SKIPPED` and why, when it cannot start.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+/// A running throwaway server.
 pub struct Postgres {
+    /// `postgres://capsule@127.0.0.1:PORT/postgres`.
     pub url: String,
     dir: PathBuf,
     bin: PathBuf,
@@ -28,6 +29,7 @@ fn free_port() -> u16 {
 }
 
 impl Postgres {
+    /// Starts a server for the test `name`.
     pub fn start(name: &str) -> Option<Self> {
         let versions = std::fs::read_dir("/usr/lib/postgresql").ok()?;
         let Some(bin) = versions
