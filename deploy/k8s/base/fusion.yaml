@@ -1,29 +1,51 @@
 # The fusion service (capsule.v1.Fusion): the clients' entry point. Serves the model bundles
 # baked into the image (/models); records sessions that ask for it under /data/recordings.
+#
+# Sizing, from BENCHMARKS.md (2-core AMD EPYC KVM guest, 2026-12-17): the whole chain in one
+# process (fusion + preprocess + magloc + the load generator's clients) sustained 3 to 6 30 fps
+# sessions on 2 cores, depending on the host ("Load test", "Overload"); at 3 admitted sessions
+# and 6 refused it stayed at 108 MiB resident ("Overload: three times the sustainable
+# sessions"). Fusion's own share of the CPU is small beside preprocessing (decode, the model
+# or filter step: "server: model" p50 3.4 ms a keyframe, "Fusion service"); its per-container
+# figures from the container smoke test are in deploy/README.md. A pod admits 8 sessions
+# (FUSION_MAX_SESSIONS, the service's default); request 500m and 256Mi, limit 2 cores and 1Gi.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
   name: capsule-fusion
   labels: {app.kubernetes.io/name: capsule-fusion, app.kubernetes.io/part-of: capsule}
 spec:
-  replicas: 2
+  # No `replicas`: the HorizontalPodAutoscaler (hpa.yaml) owns the count.
+  revisionHistoryLimit: 3
   selector:
     matchLabels: {app.kubernetes.io/name: capsule-fusion}
   template:
     metadata:
       labels: {app.kubernetes.io/name: capsule-fusion, app.kubernetes.io/part-of: capsule}
     spec:
+      # A session is one long stream that dies with its pod (issue 20, item 4): the grace period
+      # lets running sessions finish (CAPSULE_SHUTDOWN_GRACE_MS) before the kill.
       terminationGracePeriodSeconds: 30
-      securityContext: {runAsNonRoot: true, runAsUser: 10001, runAsGroup: 10001, fsGroup: 10001}
+      automountServiceAccountToken: false
+      enableServiceLinks: false
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        fsGroup: 10001
+        seccompProfile: {type: RuntimeDefault}
+      topologySpreadConstraints:
+        - maxSkew: 1
+          topologyKey: kubernetes.io/hostname
+          whenUnsatisfiable: ScheduleAnyway
+          labelSelector:
+            matchLabels: {app.kubernetes.io/name: capsule-fusion}
       containers:
         - name: fusion
-          image: capsule:dev
+          image: capsule
           args: ["fusion"]
           env:
             - {name: CAPSULE_GRPC_ADDR, value: "0.0.0.0:50051"}
-            # Plaintext on the pod network only behind a mesh that encrypts it; otherwise mount a TLS
-            # secret and set CAPSULE_TLS_CERT / CAPSULE_TLS_KEY (and CAPSULE_TLS_CLIENT_CA) instead.
-            - {name: CAPSULE_INSECURE, value: "true"}
             - {name: CAPSULE_METRICS_ADDR, value: "0.0.0.0:9090"}
             - {name: CAPSULE_SHUTDOWN_GRACE_MS, value: "20000"}
             - {name: FUSION_PREPROCESS_ADDR, value: "http://capsule-preprocess:50051"}
@@ -34,6 +56,8 @@ spec:
           ports:
             - {name: grpc, containerPort: 50051}
             - {name: metrics, containerPort: 9090}
+          # Readiness follows fusion's own health, which is NOT_SERVING while preprocess or
+          # magloc does not answer SERVING (FUSION_DOWNSTREAM_HEALTH_MS).
           readinessProbe:
             grpc: {port: 50051, service: capsule.v1.Fusion}
             periodSeconds: 5
@@ -42,18 +66,29 @@ spec:
             initialDelaySeconds: 5
             periodSeconds: 10
           resources:
-            requests: {cpu: 500m, memory: 512Mi}
-            limits: {memory: 1Gi}
+            requests: {cpu: 500m, memory: 256Mi}
+            limits: {cpu: "2", memory: 1Gi}
+          securityContext:
+            runAsNonRoot: true
+            runAsUser: 10001
+            runAsGroup: 10001
+            readOnlyRootFilesystem: true
+            allowPrivilegeEscalation: false
+            privileged: false
+            capabilities: {drop: [ALL]}
+            seccompProfile: {type: RuntimeDefault}
           volumeMounts:
             - {name: data, mountPath: /data}
-          securityContext: {allowPrivilegeEscalation: false, readOnlyRootFilesystem: true, capabilities: {drop: [ALL]}}
+            - {name: tmp, mountPath: /tmp}
       volumes:
         # Recordings live as long as the pod; use a PersistentVolumeClaim to keep them.
         - name: data
           emptyDir: {sizeLimit: 10Gi}
+        - name: tmp
+          emptyDir: {sizeLimit: 64Mi}
 ---
-# A session is one long gRPC stream: put an L7 (HTTP/2-aware) load balancer or a mesh in front
-# of this Service so new streams spread over the replicas.
+# A session is one long gRPC stream and a Service balances connections: put an HTTP/2-aware
+# load balancer or a mesh in front of this Service so new sessions spread over the replicas.
 apiVersion: v1
 kind: Service
 metadata:
@@ -62,5 +97,5 @@ metadata:
 spec:
   selector: {app.kubernetes.io/name: capsule-fusion}
   ports:
-    - {name: grpc, port: 50051, targetPort: grpc, appProtocol: kubernetes.io/h2c}
+    - {name: grpc, port: 50051, targetPort: grpc}
     - {name: metrics, port: 9090, targetPort: metrics}

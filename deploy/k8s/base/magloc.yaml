@@ -1,5 +1,13 @@
-# The magnetic localization service (capsule.v1.MagneticLocalizer): 5-DoF dipole fits at the
-# Hall array's rate, about 50 us each, so one small pod serves many sessions.
+# The magnetic localization service (capsule.v1.MagneticLocalizer): 5-DoF dipole fits of the
+# Hall array's samples.
+#
+# Sizing, from BENCHMARKS.md ("Magloc service", 2026-12-12): server-side fit p50 53-55 us, and
+# with the simulator's 2 uT noise (re-initialisations included) a mean of 0.117 ms a sample, at
+# most 0.3-0.5 ms: one 100 Hz stream costs about 1 % of a core, at worst 5 %. A stream fits one
+# sample at a time, so one stream uses at most one core. Request 250m (about 20 streams at 1 %,
+# 5 at the worst case); limit 1 core. Memory is not measured for this service alone (the whole
+# chain in one process: 78-113 MiB, BENCHMARKS.md "The classical VO in the served default");
+# request 64Mi, limit 256Mi.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -7,6 +15,7 @@ metadata:
   labels: {app.kubernetes.io/name: capsule-magloc, app.kubernetes.io/part-of: capsule}
 spec:
   replicas: 2
+  revisionHistoryLimit: 3
   selector:
     matchLabels: {app.kubernetes.io/name: capsule-magloc}
   template:
@@ -14,19 +23,29 @@ spec:
       labels: {app.kubernetes.io/name: capsule-magloc, app.kubernetes.io/part-of: capsule}
     spec:
       terminationGracePeriodSeconds: 30
-      securityContext: {runAsNonRoot: true, runAsUser: 10001, runAsGroup: 10001}
+      automountServiceAccountToken: false
+      enableServiceLinks: false
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        fsGroup: 10001
+        seccompProfile: {type: RuntimeDefault}
+      topologySpreadConstraints:
+        - maxSkew: 1
+          topologyKey: kubernetes.io/hostname
+          whenUnsatisfiable: ScheduleAnyway
+          labelSelector:
+            matchLabels: {app.kubernetes.io/name: capsule-magloc}
       containers:
         - name: magloc
-          image: capsule:dev
+          image: capsule
           args: ["magloc"]
           env:
             - {name: CAPSULE_GRPC_ADDR, value: "0.0.0.0:50051"}
-            # Plaintext on the pod network only behind a mesh that encrypts it; otherwise mount a TLS
-            # secret and set CAPSULE_TLS_CERT / CAPSULE_TLS_KEY (and CAPSULE_TLS_CLIENT_CA) instead.
-            - {name: CAPSULE_INSECURE, value: "true"}
             - {name: CAPSULE_METRICS_ADDR, value: "0.0.0.0:9090"}
             - {name: CAPSULE_SHUTDOWN_GRACE_MS, value: "20000"}
-            - {name: MAGLOC_MAX_STREAMS, value: "64"}
+            - {name: MAGLOC_MAX_STREAMS, value: "32"}
           ports:
             - {name: grpc, containerPort: 50051}
             - {name: metrics, containerPort: 9090}
@@ -38,9 +57,22 @@ spec:
             initialDelaySeconds: 5
             periodSeconds: 10
           resources:
-            requests: {cpu: 250m, memory: 128Mi}
-            limits: {memory: 256Mi}
-          securityContext: {allowPrivilegeEscalation: false, readOnlyRootFilesystem: true, capabilities: {drop: [ALL]}}
+            requests: {cpu: 250m, memory: 64Mi}
+            limits: {cpu: "1", memory: 256Mi}
+          securityContext:
+            runAsNonRoot: true
+            runAsUser: 10001
+            runAsGroup: 10001
+            readOnlyRootFilesystem: true
+            allowPrivilegeEscalation: false
+            privileged: false
+            capabilities: {drop: [ALL]}
+            seccompProfile: {type: RuntimeDefault}
+          volumeMounts:
+            - {name: tmp, mountPath: /tmp}
+      volumes:
+        - name: tmp
+          emptyDir: {sizeLimit: 64Mi}
 ---
 apiVersion: v1
 kind: Service
@@ -50,5 +82,5 @@ metadata:
 spec:
   selector: {app.kubernetes.io/name: capsule-magloc}
   ports:
-    - {name: grpc, port: 50051, targetPort: grpc, appProtocol: kubernetes.io/h2c}
+    - {name: grpc, port: 50051, targetPort: grpc}
     - {name: metrics, port: 9090, targetPort: metrics}

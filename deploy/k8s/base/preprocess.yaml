@@ -1,12 +1,26 @@
-# The preprocessing service (capsule.v1.Preprocess): vessel enhancement, keyframes, Farneback
-# flow. CPU-bound: about one core per active camera stream at 30 fps.
+# The preprocessing service (capsule.v1.Preprocess): decoding, vessel enhancement, keyframes,
+# Farneback flow and, for the default model `ekf-vo`, the classical VO. CPU-bound.
+#
+# Sizing, from BENCHMARKS.md (2-core AMD EPYC KVM guest, 2026-12-17):
+# - "Preprocess service": one frame per stream at a time on the service's CPU pool, so one
+#   stream keeps at most one core busy.
+# - "The classical VO in the served default": one 30 fps `ekf-vo` session keeps 0.87 cores busy
+#   for the whole chain (preprocess + magloc + fusion in one process), most of it here (the VO
+#   adds 11-12 ms of CPU a frame); `magnetic-kalman` sessions 0.51 cores each. The chain's
+#   resident memory grew from 97 MiB (1 session) to 121 / 173 / 216 MiB (2 / 3 / 4), about
+#   20 MiB a session for the VO's pyramids.
+# So a pod takes 2 streams (PREPROCESS_MAX_STREAMS) and requests 2 x 0.87 cores; its CPU pool
+# (PREPROCESS_CPU_JOBS=2) never runs more than 2 frames at once, so the limit is 2 cores.
+# Memory: the whole 2-session chain measured 121 MiB; request 192Mi, limit 512Mi (queues of
+# 640x480 frames under backpressure grow it; the limit is headroom, not a measurement).
 apiVersion: apps/v1
 kind: Deployment
 metadata:
   name: capsule-preprocess
   labels: {app.kubernetes.io/name: capsule-preprocess, app.kubernetes.io/part-of: capsule}
 spec:
-  replicas: 2
+  # No `replicas`: the HorizontalPodAutoscaler (hpa.yaml) owns the count.
+  revisionHistoryLimit: 3
   selector:
     matchLabels: {app.kubernetes.io/name: capsule-preprocess}
   template:
@@ -14,23 +28,36 @@ spec:
       labels: {app.kubernetes.io/name: capsule-preprocess, app.kubernetes.io/part-of: capsule}
     spec:
       terminationGracePeriodSeconds: 30
-      securityContext: {runAsNonRoot: true, runAsUser: 10001, runAsGroup: 10001}
+      automountServiceAccountToken: false
+      enableServiceLinks: false
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        fsGroup: 10001
+        seccompProfile: {type: RuntimeDefault}
+      topologySpreadConstraints:
+        - maxSkew: 1
+          topologyKey: kubernetes.io/hostname
+          whenUnsatisfiable: ScheduleAnyway
+          labelSelector:
+            matchLabels: {app.kubernetes.io/name: capsule-preprocess}
       containers:
         - name: preprocess
-          image: capsule:dev
+          image: capsule
           args: ["preprocess"]
           env:
             - {name: CAPSULE_GRPC_ADDR, value: "0.0.0.0:50051"}
-            # Plaintext on the pod network only behind a mesh that encrypts it; otherwise mount a TLS
-            # secret and set CAPSULE_TLS_CERT / CAPSULE_TLS_KEY (and CAPSULE_TLS_CLIENT_CA) instead.
-            - {name: CAPSULE_INSECURE, value: "true"}
             - {name: CAPSULE_METRICS_ADDR, value: "0.0.0.0:9090"}
             - {name: CAPSULE_SHUTDOWN_GRACE_MS, value: "20000"}
-            - {name: PREPROCESS_MAX_STREAMS, value: "4"}
+            - {name: PREPROCESS_MAX_STREAMS, value: "2"}
             - {name: PREPROCESS_CPU_JOBS, value: "2"}
           ports:
             - {name: grpc, containerPort: 50051}
             - {name: metrics, containerPort: 9090}
+          # Kubernetes' own gRPC health checks (grpc.health.v1, Kubernetes 1.27+), plaintext:
+          # readiness asks for this service, liveness for the server as a whole. The prod
+          # overlay replaces them (TLS, see deploy/README.md).
           readinessProbe:
             grpc: {port: 50051, service: capsule.v1.Preprocess}
             periodSeconds: 5
@@ -39,12 +66,26 @@ spec:
             initialDelaySeconds: 5
             periodSeconds: 10
           resources:
-            requests: {cpu: "2", memory: 512Mi}
-            limits: {memory: 1Gi}
-          securityContext: {allowPrivilegeEscalation: false, readOnlyRootFilesystem: true, capabilities: {drop: [ALL]}}
+            requests: {cpu: 1750m, memory: 192Mi}
+            limits: {cpu: "2", memory: 512Mi}
+          securityContext:
+            runAsNonRoot: true
+            runAsUser: 10001
+            runAsGroup: 10001
+            readOnlyRootFilesystem: true
+            allowPrivilegeEscalation: false
+            privileged: false
+            capabilities: {drop: [ALL]}
+            seccompProfile: {type: RuntimeDefault}
+          volumeMounts:
+            - {name: tmp, mountPath: /tmp}
+      volumes:
+        - name: tmp
+          emptyDir: {sizeLimit: 64Mi}
 ---
 # Fusion keeps one HTTP/2 connection per downstream service, so all of one fusion replica's
-# streams land on one pod behind this ClusterIP: scale with fusion, or add a gRPC-aware mesh.
+# streams land on the one pod behind this ClusterIP that the connection reached (issue 20,
+# item 3 is the fix).
 apiVersion: v1
 kind: Service
 metadata:
@@ -53,5 +94,5 @@ metadata:
 spec:
   selector: {app.kubernetes.io/name: capsule-preprocess}
   ports:
-    - {name: grpc, port: 50051, targetPort: grpc, appProtocol: kubernetes.io/h2c}
+    - {name: grpc, port: 50051, targetPort: grpc}
     - {name: metrics, port: 9090, targetPort: metrics}

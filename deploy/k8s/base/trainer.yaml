@@ -1,6 +1,11 @@
 # The trainer service (capsule.v1.Trainer): trains on CPU (one run at a time), publishes
 # verified bundles into its registry and serves them (ListModels, GetModel). Datasets and the
 # registry live on a persistent volume.
+#
+# Sizing: BENCHMARKS.md ("Training and accuracy") measured training on 2 cores (one thread per
+# run, RAYON_NUM_THREADS=1, beside other work): the fusion variant 22 minutes, the DVO variant
+# 3 minutes, features about 5 minutes. Its memory was not measured: request 1Gi and limit 4Gi
+# are a guess to check on the first real run.
 apiVersion: v1
 kind: PersistentVolumeClaim
 metadata:
@@ -18,6 +23,7 @@ metadata:
   labels: {app.kubernetes.io/name: capsule-trainer, app.kubernetes.io/part-of: capsule}
 spec:
   replicas: 1
+  revisionHistoryLimit: 3
   # One pod owns the volume: stop the old pod before starting the new one.
   strategy: {type: Recreate}
   selector:
@@ -27,16 +33,20 @@ spec:
       labels: {app.kubernetes.io/name: capsule-trainer, app.kubernetes.io/part-of: capsule}
     spec:
       terminationGracePeriodSeconds: 30
-      securityContext: {runAsNonRoot: true, runAsUser: 10001, runAsGroup: 10001, fsGroup: 10001}
+      automountServiceAccountToken: false
+      enableServiceLinks: false
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        fsGroup: 10001
+        seccompProfile: {type: RuntimeDefault}
       containers:
         - name: trainer
-          image: capsule:dev
+          image: capsule
           args: ["trainer"]
           env:
             - {name: CAPSULE_GRPC_ADDR, value: "0.0.0.0:50051"}
-            # Plaintext on the pod network only behind a mesh that encrypts it; otherwise mount a TLS
-            # secret and set CAPSULE_TLS_CERT / CAPSULE_TLS_KEY (and CAPSULE_TLS_CLIENT_CA) instead.
-            - {name: CAPSULE_INSECURE, value: "true"}
             - {name: CAPSULE_METRICS_ADDR, value: "0.0.0.0:9090"}
             - {name: TRAINER_REGISTRY, value: /data/models}
             - {name: TRAINER_DATA_ROOT, value: /data}
@@ -51,14 +61,25 @@ spec:
             initialDelaySeconds: 5
             periodSeconds: 10
           resources:
-            requests: {cpu: "2", memory: 2Gi}
-            limits: {memory: 4Gi}
+            requests: {cpu: "1", memory: 1Gi}
+            limits: {cpu: "2", memory: 4Gi}
+          securityContext:
+            runAsNonRoot: true
+            runAsUser: 10001
+            runAsGroup: 10001
+            readOnlyRootFilesystem: true
+            allowPrivilegeEscalation: false
+            privileged: false
+            capabilities: {drop: [ALL]}
+            seccompProfile: {type: RuntimeDefault}
           volumeMounts:
             - {name: data, mountPath: /data}
-          securityContext: {allowPrivilegeEscalation: false, readOnlyRootFilesystem: true, capabilities: {drop: [ALL]}}
+            - {name: tmp, mountPath: /tmp}
       volumes:
         - name: data
           persistentVolumeClaim: {claimName: capsule-trainer-data}
+        - name: tmp
+          emptyDir: {sizeLimit: 1Gi}
 ---
 apiVersion: v1
 kind: Service
@@ -68,5 +89,5 @@ metadata:
 spec:
   selector: {app.kubernetes.io/name: capsule-trainer}
   ports:
-    - {name: grpc, port: 50051, targetPort: grpc, appProtocol: kubernetes.io/h2c}
+    - {name: grpc, port: 50051, targetPort: grpc}
     - {name: metrics, port: 9090, targetPort: metrics}
