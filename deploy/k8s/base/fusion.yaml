@@ -3,12 +3,15 @@
 #
 # Sizing, from BENCHMARKS.md (2-core AMD EPYC KVM guest, 2026-12-17): the whole chain in one
 # process (fusion + preprocess + magloc + the load generator's clients) sustained 3 to 6 30 fps
-# sessions on 2 cores, depending on the host ("Load test", "Overload"); at 3 admitted sessions
+# sessions of the fusion network on 2 cores, depending on the host ("Load test", "Overload"),
+# 1 of the default `ekf-vo` ("The classical VO in the served default"); at 3 admitted sessions
 # and 6 refused it stayed at 108 MiB resident ("Overload: three times the sustainable
-# sessions"). Fusion's own share of the CPU is small beside preprocessing (decode, the model
-# or filter step: "server: model" p50 3.4 ms a keyframe, "Fusion service"); its per-container
-# figures from the container smoke test are in deploy/README.md. A pod admits 8 sessions
-# (FUSION_MAX_SESSIONS, the service's default); request 500m and 256Mi, limit 2 cores and 1Gi.
+# sessions"). Fusion's own share is small beside preprocessing: this container alone used
+# 4-5 % of a core (at most 6 %) and at most 33 MiB for one 30 fps `ekf-vo` session
+# (deploy/README.md, "Measured here"). A pod admits 8 sessions (FUSION_MAX_SESSIONS, the
+# service's default): request 500m (8 x 5 %, plus the fusion network's step, "server: model"
+# p50 3.4 ms a keyframe, for sessions that ask for it) and 128Mi; limit 2 cores and 1Gi
+# (headroom for recording queues, not a measurement).
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -66,7 +69,7 @@ spec:
             initialDelaySeconds: 5
             periodSeconds: 10
           resources:
-            requests: {cpu: 500m, memory: 256Mi}
+            requests: {cpu: 500m, memory: 128Mi}
             limits: {cpu: "2", memory: 1Gi}
           securityContext:
             runAsNonRoot: true

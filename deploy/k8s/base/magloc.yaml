@@ -1,13 +1,13 @@
 # The magnetic localization service (capsule.v1.MagneticLocalizer): 5-DoF dipole fits of the
 # Hall array's samples.
 #
-# Sizing, from BENCHMARKS.md ("Magloc service", 2026-12-12): server-side fit p50 53-55 us, and
-# with the simulator's 2 uT noise (re-initialisations included) a mean of 0.117 ms a sample, at
-# most 0.3-0.5 ms: one 100 Hz stream costs about 1 % of a core, at worst 5 %. A stream fits one
-# sample at a time, so one stream uses at most one core. Request 250m (about 20 streams at 1 %,
-# 5 at the worst case); limit 1 core. Memory is not measured for this service alone (the whole
-# chain in one process: 78-113 MiB, BENCHMARKS.md "The classical VO in the served default");
-# request 64Mi, limit 256Mi.
+# Sizing: BENCHMARKS.md ("Magloc service", 2026-12-12): server-side fit p50 53-55 us, and with
+# the simulator's 2 uT noise (re-initialisations included) a mean of 0.117 ms a sample, at most
+# 0.3-0.5 ms, so the fits of one 100 Hz stream take about 1 % of a core (at worst 5 %). With
+# the gRPC work around them, this container used 5 % of a core (at most 6 %) for one 100 Hz
+# stream and at most 3.9 MiB (deploy/README.md, "Measured here"). A pod takes 16 streams
+# (MAGLOC_MAX_STREAMS: about 0.8 core at that rate), requests 500m (10 streams) and is limited
+# to 1 core; memory request 32Mi, limit 256Mi (headroom, not a measurement).
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -45,7 +45,7 @@ spec:
             - {name: CAPSULE_GRPC_ADDR, value: "0.0.0.0:50051"}
             - {name: CAPSULE_METRICS_ADDR, value: "0.0.0.0:9090"}
             - {name: CAPSULE_SHUTDOWN_GRACE_MS, value: "20000"}
-            - {name: MAGLOC_MAX_STREAMS, value: "32"}
+            - {name: MAGLOC_MAX_STREAMS, value: "16"}
           ports:
             - {name: grpc, containerPort: 50051}
             - {name: metrics, containerPort: 9090}
@@ -57,7 +57,7 @@ spec:
             initialDelaySeconds: 5
             periodSeconds: 10
           resources:
-            requests: {cpu: 250m, memory: 64Mi}
+            requests: {cpu: 500m, memory: 32Mi}
             limits: {cpu: "1", memory: 256Mi}
           securityContext:
             runAsNonRoot: true

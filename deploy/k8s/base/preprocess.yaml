@@ -9,10 +9,13 @@
 #   adds 11-12 ms of CPU a frame); `magnetic-kalman` sessions 0.51 cores each. The chain's
 #   resident memory grew from 97 MiB (1 session) to 121 / 173 / 216 MiB (2 / 3 / 4), about
 #   20 MiB a session for the VO's pyramids.
+# - deploy/README.md ("Measured here", the container smoke test, 2026-12-17): this container
+#   alone, one 30 fps `ekf-vo` stream, used 64-73 % of a core on average (at most 91 %) and at
+#   most 33 MiB.
 # So a pod takes 2 streams (PREPROCESS_MAX_STREAMS) and requests 2 x 0.87 cores; its CPU pool
 # (PREPROCESS_CPU_JOBS=2) never runs more than 2 frames at once, so the limit is 2 cores.
-# Memory: the whole 2-session chain measured 121 MiB; request 192Mi, limit 512Mi (queues of
-# 640x480 frames under backpressure grow it; the limit is headroom, not a measurement).
+# Memory: request 128Mi (twice the one-stream peak, plus the VO's ~20 MiB a stream); limit
+# 512Mi (headroom for queued 640x480 frames under backpressure, not a measurement).
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -66,7 +69,7 @@ spec:
             initialDelaySeconds: 5
             periodSeconds: 10
           resources:
-            requests: {cpu: 1750m, memory: 192Mi}
+            requests: {cpu: 1750m, memory: 128Mi}
             limits: {cpu: "2", memory: 512Mi}
           securityContext:
             runAsNonRoot: true

@@ -4,8 +4,9 @@
 #
 # Sizing: BENCHMARKS.md ("Training and accuracy") measured training on 2 cores (one thread per
 # run, RAYON_NUM_THREADS=1, beside other work): the fusion variant 22 minutes, the DVO variant
-# 3 minutes, features about 5 minutes. Its memory was not measured: request 1Gi and limit 4Gi
-# are a guess to check on the first real run.
+# 3 minutes, features about 5 minutes. Idle, this container used at most 3.0 MiB
+# (deploy/README.md, "Measured here"); its memory while training was not measured: request 1Gi
+# and limit 4Gi are a guess to check on the first real run.
 apiVersion: v1
 kind: PersistentVolumeClaim
 metadata:
