@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 /// A running throwaway server.
+#[derive(Debug)]
 pub struct Postgres {
     /// `postgres://capsule@127.0.0.1:PORT/postgres`.
     pub url: String,

@@ -206,6 +206,7 @@ async fn watch(addr: std::net::SocketAddr, n: usize) -> Vec<tokio::task::JoinHan
         }
         let mut c = SessionsClient::new(endpoint.connect().await.unwrap());
         let mut stream = c.watch_session(v1::WatchSessionRequest { uid: uid.clone() }).await.unwrap().into_inner();
+        let running = running.clone();
         out.push(tokio::spawn(async move {
             if i == 0 {
                 // Never reads while the session runs.
