@@ -11,6 +11,7 @@
 #![allow(clippy::unwrap_used)]
 
 mod fixtures;
+mod store;
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};

@@ -29,7 +29,7 @@ enum ServeCommand {
     /// The magnetic localization service alone (`capsule.v1.MagneticLocalizer`), as `capsule-magloc`.
     Magloc(capsule_magloc_service::Config),
     /// The fusion service alone (`capsule.v1.Fusion`), as `capsule-fusion`.
-    Fusion(capsule_fusion_service::Config),
+    Fusion(Box<capsule_fusion_service::Config>),
     /// The trainer service alone (`capsule.v1.Trainer`), as `capsule-trainer`.
     Trainer(capsule_trainer_service::Config),
 }
@@ -134,7 +134,7 @@ pub fn run(args: ServeArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Result
                 serve_one("magloc", capsule_magloc_service::serve(config, capsule_service::termination()).await?).await
             }
             ServeCommand::Fusion(config) => {
-                serve_one("fusion", capsule_fusion_service::serve(config, capsule_service::termination()).await?).await
+                serve_one("fusion", capsule_fusion_service::serve(*config, capsule_service::termination()).await?).await
             }
             ServeCommand::Trainer(config) => {
                 serve_one("trainer", capsule_trainer_service::serve(config, capsule_service::termination()).await?)

@@ -10,7 +10,7 @@ use crate::{Store, StoreError, db, now_ns};
 /// The migrations, in order; entry `i` is version `i + 1`. Each is a list of statements run in
 /// one transaction.
 pub const MIGRATIONS: &[&[&str]] = &[&[
-    "CREATE TABLE sessions (
+    "CREATE TABLE IF NOT EXISTS sessions (
         uid TEXT PRIMARY KEY,
         session_id TEXT NOT NULL,
         patient_id TEXT,
@@ -26,11 +26,11 @@ pub const MIGRATIONS: &[&[&str]] = &[&[
         replica TEXT NOT NULL,
         keyframes BIGINT NOT NULL
     )",
-    "CREATE INDEX sessions_started ON sessions (started_ns)",
-    "CREATE INDEX sessions_patient ON sessions (patient_id, started_ns)",
-    "CREATE INDEX sessions_procedure ON sessions (procedure_id)",
-    "CREATE INDEX sessions_ended ON sessions (ended_ns)",
-    "CREATE TABLE estimates (
+    "CREATE INDEX IF NOT EXISTS sessions_started ON sessions (started_ns)",
+    "CREATE INDEX IF NOT EXISTS sessions_patient ON sessions (patient_id, started_ns)",
+    "CREATE INDEX IF NOT EXISTS sessions_procedure ON sessions (procedure_id)",
+    "CREATE INDEX IF NOT EXISTS sessions_ended ON sessions (ended_ns)",
+    "CREATE TABLE IF NOT EXISTS estimates (
         uid TEXT NOT NULL,
         sequence BIGINT NOT NULL,
         timestamp_ns BIGINT NOT NULL,
@@ -49,15 +49,15 @@ pub const MIGRATIONS: &[&[&str]] = &[&[
         latency_ns BIGINT,
         PRIMARY KEY (uid, sequence)
     )",
-    "CREATE TABLE audit (
+    "CREATE TABLE IF NOT EXISTS audit (
         at_ns BIGINT NOT NULL,
         identity TEXT NOT NULL,
         action TEXT NOT NULL,
         target TEXT NOT NULL,
         detail TEXT NOT NULL
     )",
-    "CREATE INDEX audit_at ON audit (at_ns)",
-    "CREATE INDEX audit_target ON audit (target, at_ns)",
+    "CREATE INDEX IF NOT EXISTS audit_at ON audit (at_ns)",
+    "CREATE INDEX IF NOT EXISTS audit_target ON audit (target, at_ns)",
 ]];
 
 /// This build's schema version.
@@ -65,8 +65,25 @@ pub fn current_version() -> i64 {
     MIGRATIONS.len() as i64
 }
 
-/// Creates the version table if missing and applies every migration the database lacks.
+/// Creates the version table if missing and applies every migration the database lacks; a
+/// failure (another opener migrating at the same time, a lock) is retried twice.
 pub(crate) async fn migrate(store: &Store) -> Result<(), StoreError> {
+    let mut attempt = 0;
+    loop {
+        match migrate_once(store).await {
+            Ok(()) => return Ok(()),
+            Err(e @ StoreError::SchemaTooNew { .. }) => return Err(e),
+            Err(e) if attempt >= 2 => return Err(e),
+            Err(e) => {
+                tracing::info!(error = %e, "session store migration raced or was locked; retrying");
+                attempt += 1;
+                tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+            }
+        }
+    }
+}
+
+async fn migrate_once(store: &Store) -> Result<(), StoreError> {
     let pool = store.pool();
     sqlx::query("CREATE TABLE IF NOT EXISTS schema_version (version BIGINT PRIMARY KEY, applied_ns BIGINT NOT NULL)")
         .execute(pool)
@@ -86,14 +103,14 @@ pub(crate) async fn migrate(store: &Store) -> Result<(), StoreError> {
         for statement in *statements {
             sqlx::query(*statement).execute(&mut *tx).await.map_err(db("migrating the schema"))?;
         }
-        // Two replicas migrating at once: the second's insert conflicts and its transaction
-        // rolls back; it then finds the schema current.
-        sqlx::query("INSERT INTO schema_version (version, applied_ns) VALUES ($1, $2)")
-            .bind(version)
-            .bind(now_ns())
-            .execute(&mut *tx)
-            .await
-            .map_err(db("recording a migration"))?;
+        sqlx::query(
+            "INSERT INTO schema_version (version, applied_ns) VALUES ($1, $2) ON CONFLICT (version) DO NOTHING",
+        )
+        .bind(version)
+        .bind(now_ns())
+        .execute(&mut *tx)
+        .await
+        .map_err(db("recording a migration"))?;
         tx.commit().await.map_err(db("migrating the schema"))?;
         tracing::info!(version, "session store schema migrated");
     }

@@ -253,3 +253,19 @@ fn tempdir(name: &str) -> std::path::PathBuf {
     std::fs::create_dir_all(&dir).unwrap();
     dir
 }
+
+/// Several replicas (or test clusters) opening one new database at the same moment all get
+/// a migrated store.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn concurrent_opens_of_a_new_database_all_succeed() {
+    let dir = tempdir("concurrent");
+    let url = Store::default_url(&dir);
+    let opens = (0..6).map(|_| {
+        let url = url.clone();
+        tokio::spawn(async move { Store::open(&url).await })
+    });
+    for o in opens.collect::<Vec<_>>() {
+        let store = o.await.unwrap().unwrap();
+        assert!(store.list(&Filter::default()).await.unwrap().is_empty());
+    }
+}
