@@ -6,6 +6,7 @@ use std::io::Write as _;
 use std::path::PathBuf;
 
 use anyhow::{Context as _, bail};
+use capsule_fusion_service::catalog::{source_name, status_name, status_to_wire};
 use capsule_proto::v1;
 use capsule_proto::v1::sessions_client::SessionsClient;
 use capsule_store::{AuditEntry, Filter, Store};
@@ -48,6 +49,17 @@ enum StatusArg {
     Completed,
     Cancelled,
     Failed,
+}
+
+impl StatusArg {
+    fn store(self) -> capsule_store::Status {
+        match self {
+            StatusArg::Running => capsule_store::Status::Running,
+            StatusArg::Completed => capsule_store::Status::Completed,
+            StatusArg::Cancelled => capsule_store::Status::Cancelled,
+            StatusArg::Failed => capsule_store::Status::Failed,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -99,16 +111,6 @@ enum SessionsCommand {
     },
 }
 
-fn status_name(s: i32) -> &'static str {
-    match v1::SessionStatus::try_from(s).unwrap_or(v1::SessionStatus::Unspecified) {
-        v1::SessionStatus::Running => "running",
-        v1::SessionStatus::Completed => "completed",
-        v1::SessionStatus::Cancelled => "cancelled",
-        v1::SessionStatus::Failed => "failed",
-        v1::SessionStatus::Unspecified => "?",
-    }
-}
-
 fn time(ns: u64) -> String {
     if ns == 0 { "-".into() } else { capsule_store::export::iso8601(i64::try_from(ns).unwrap_or(i64::MAX)) }
 }
@@ -129,13 +131,7 @@ fn print_summary(s: &v1::SessionSummary) {
 
 fn estimate_line(e: &v1::PoseEstimate) -> String {
     let p = e.pose.as_ref().and_then(|p| p.position_m).unwrap_or_default();
-    let source = match v1::PoseSource::try_from(e.source).unwrap_or(v1::PoseSource::Unspecified) {
-        v1::PoseSource::Fused => "fused",
-        v1::PoseSource::VisionOnly => "vision_only",
-        v1::PoseSource::MagneticOnly => "magnetic_only",
-        v1::PoseSource::Initial => "initial",
-        v1::PoseSource::Unspecified => "?",
-    };
+    let source = source_name(e.source);
     format!(
         "{:>6} t={:.3}s  x={:+.2} y={:+.2} z={:+.2} mm  {source}{}",
         e.sequence,
@@ -174,12 +170,7 @@ async fn remote(c: &Connection, command: SessionsCommand) -> anyhow::Result<()> 
     let token = token.as_deref();
     match command {
         SessionsCommand::List { patient, procedure, status, model, limit } => {
-            let status = status.map_or(0, |s| match s {
-                StatusArg::Running => v1::SessionStatus::Running,
-                StatusArg::Completed => v1::SessionStatus::Completed,
-                StatusArg::Cancelled => v1::SessionStatus::Cancelled,
-                StatusArg::Failed => v1::SessionStatus::Failed,
-            } as i32);
+            let status = status.map_or(0, |s| status_to_wire(s.store()) as i32);
             let r = v1::ListSessionsRequest {
                 patient_id: patient.unwrap_or_default(),
                 procedure_id: procedure.unwrap_or_default(),
@@ -294,12 +285,7 @@ async fn local(url: &str, command: SessionsCommand) -> anyhow::Result<()> {
             let filter = Filter {
                 patient_id: patient,
                 procedure_id: procedure,
-                status: status.map(|s| match s {
-                    StatusArg::Running => capsule_store::Status::Running,
-                    StatusArg::Completed => capsule_store::Status::Completed,
-                    StatusArg::Cancelled => capsule_store::Status::Cancelled,
-                    StatusArg::Failed => capsule_store::Status::Failed,
-                }),
+                status: status.map(StatusArg::store),
                 model_version: model,
                 limit,
                 ..Filter::default()

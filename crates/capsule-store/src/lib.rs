@@ -56,6 +56,17 @@ pub enum StoreError {
     SchemaTooNew { found: i64, known: i64 },
 }
 
+/// `SELECT <every session column> FROM sessions <rest>`, as one static string.
+macro_rules! select_sessions {
+    ($rest:literal) => {
+        concat!(
+            "SELECT uid, session_id, patient_id, procedure_id, identity, model_version, camera, started_ns, ",
+            "ended_ns, status, status_message, recording, replica, keyframes FROM sessions ",
+            $rest
+        )
+    };
+}
+
 fn db(what: &'static str) -> impl FnOnce(sqlx::Error) -> StoreError {
     move |source| StoreError::Database { what, source }
 }
@@ -356,14 +367,12 @@ impl Store {
     /// Sessions matching `filter`, newest first.
     pub async fn list(&self, filter: &Filter) -> Result<Vec<SessionInfo>, StoreError> {
         let limit = if filter.limit == 0 { DEFAULT_LIST_LIMIT } else { filter.limit.min(MAX_LIST_LIMIT) };
-        let rows = sqlx::query(
-            "SELECT uid, session_id, patient_id, procedure_id, identity, model_version, camera, started_ns, \
-             ended_ns, status, status_message, recording, replica, keyframes FROM sessions \
-             WHERE ($1 IS NULL OR patient_id = $1) AND ($2 IS NULL OR procedure_id = $2) \
+        let rows = sqlx::query(select_sessions!(
+            "WHERE ($1 IS NULL OR patient_id = $1) AND ($2 IS NULL OR procedure_id = $2) \
              AND ($3 IS NULL OR status = $3) AND ($4 IS NULL OR model_version = $4) \
              AND ($5 IS NULL OR started_ns >= $5) AND ($6 IS NULL OR started_ns < $6) \
-             ORDER BY started_ns DESC, uid LIMIT $7 OFFSET $8",
-        )
+             ORDER BY started_ns DESC, uid LIMIT $7 OFFSET $8"
+        ))
         .bind(filter.patient_id.clone())
         .bind(filter.procedure_id.clone())
         .bind(filter.status.map(|s| s.name().to_string()))
@@ -380,14 +389,11 @@ impl Store {
 
     /// The session `uid`.
     pub async fn get(&self, uid: &str) -> Result<Option<SessionInfo>, StoreError> {
-        let row = sqlx::query(
-            "SELECT uid, session_id, patient_id, procedure_id, identity, model_version, camera, started_ns, \
-             ended_ns, status, status_message, recording, replica, keyframes FROM sessions WHERE uid = $1",
-        )
-        .bind(uid.to_string())
-        .fetch_optional(&self.pool)
-        .await
-        .map_err(db("reading a session"))?;
+        let row = sqlx::query(select_sessions!("WHERE uid = $1"))
+            .bind(uid.to_string())
+            .fetch_optional(&self.pool)
+            .await
+            .map_err(db("reading a session"))?;
         row.as_ref().map(session_from_row).transpose()
     }
 
@@ -425,16 +431,13 @@ impl Store {
 
     /// Sessions that ended before `before_ns` (the retention policy's candidates), oldest first.
     pub async fn ended_before(&self, before_ns: i64, limit: u32) -> Result<Vec<SessionInfo>, StoreError> {
-        let rows = sqlx::query(
-            "SELECT uid, session_id, patient_id, procedure_id, identity, model_version, camera, started_ns, \
-             ended_ns, status, status_message, recording, replica, keyframes FROM sessions \
-             WHERE ended_ns IS NOT NULL AND ended_ns < $1 ORDER BY ended_ns LIMIT $2",
-        )
-        .bind(before_ns)
-        .bind(i64::from(limit))
-        .fetch_all(&self.pool)
-        .await
-        .map_err(db("finding expired sessions"))?;
+        let rows =
+            sqlx::query(select_sessions!("WHERE ended_ns IS NOT NULL AND ended_ns < $1 ORDER BY ended_ns LIMIT $2"))
+                .bind(before_ns)
+                .bind(i64::from(limit))
+                .fetch_all(&self.pool)
+                .await
+                .map_err(db("finding expired sessions"))?;
         rows.iter().map(session_from_row).collect()
     }
 

@@ -224,12 +224,7 @@ fn estimate_from_wire(e: &v1::PoseEstimate) -> Option<Estimate> {
     let pose = e.pose.as_ref()?;
     let p = pose.position_m.as_ref()?;
     let q = pose.orientation.as_ref()?;
-    let source = match v1::PoseSource::try_from(e.source).unwrap_or(v1::PoseSource::Unspecified) {
-        v1::PoseSource::Fused => Source::Fused,
-        v1::PoseSource::VisionOnly => Source::VisionOnly,
-        v1::PoseSource::MagneticOnly => Source::MagneticOnly,
-        v1::PoseSource::Initial | v1::PoseSource::Unspecified => Source::Initial,
-    };
+    let source = source_of(e.source).unwrap_or(Source::Initial);
     Some(Estimate {
         sequence: i64::try_from(e.sequence).ok()?,
         timestamp_ns: i64::try_from(e.timestamp_ns).ok()?,
@@ -272,7 +267,40 @@ fn estimate_to_wire(e: &Estimate, model_version: &str) -> v1::PoseEstimate {
     }
 }
 
-fn status_to_wire(s: StoreStatus) -> v1::SessionStatus {
+/// The store's source of a wire `PoseSource` (`None`: unspecified or unknown).
+pub fn source_of(source: i32) -> Option<Source> {
+    match v1::PoseSource::try_from(source).ok()? {
+        v1::PoseSource::Fused => Some(Source::Fused),
+        v1::PoseSource::VisionOnly => Some(Source::VisionOnly),
+        v1::PoseSource::MagneticOnly => Some(Source::MagneticOnly),
+        v1::PoseSource::Initial => Some(Source::Initial),
+        v1::PoseSource::Unspecified => None,
+    }
+}
+
+/// A wire `PoseSource`'s name as the store, the HTTP API and the CLI spell it.
+pub fn source_name(source: i32) -> &'static str {
+    source_of(source).map_or("unspecified", Source::name)
+}
+
+/// The store's status of a wire `SessionStatus` (`None`: unspecified).
+pub fn status_of(status: v1::SessionStatus) -> Option<StoreStatus> {
+    match status {
+        v1::SessionStatus::Running => Some(StoreStatus::Running),
+        v1::SessionStatus::Completed => Some(StoreStatus::Completed),
+        v1::SessionStatus::Cancelled => Some(StoreStatus::Cancelled),
+        v1::SessionStatus::Failed => Some(StoreStatus::Failed),
+        v1::SessionStatus::Unspecified => None,
+    }
+}
+
+/// A wire `SessionStatus`'s name as the store, the HTTP API and the CLI spell it.
+pub fn status_name(status: i32) -> &'static str {
+    v1::SessionStatus::try_from(status).ok().and_then(status_of).map_or("unspecified", StoreStatus::name)
+}
+
+/// The wire form of a store status.
+pub fn status_to_wire(s: StoreStatus) -> v1::SessionStatus {
     match s {
         StoreStatus::Running => v1::SessionStatus::Running,
         StoreStatus::Completed => v1::SessionStatus::Completed,
@@ -453,11 +481,7 @@ impl Sessions for SessionsService {
     ) -> Result<Response<v1::ListSessionsResponse>, Status> {
         let r = request.get_ref();
         let status = match v1::SessionStatus::try_from(r.status) {
-            Ok(v1::SessionStatus::Unspecified) => None,
-            Ok(v1::SessionStatus::Running) => Some(StoreStatus::Running),
-            Ok(v1::SessionStatus::Completed) => Some(StoreStatus::Completed),
-            Ok(v1::SessionStatus::Cancelled) => Some(StoreStatus::Cancelled),
-            Ok(v1::SessionStatus::Failed) => Some(StoreStatus::Failed),
+            Ok(status) => status_of(status),
             Err(_) => return Err(Status::invalid_argument(format!("status {} is not a SessionStatus", r.status))),
         };
         let filter = Filter {

@@ -33,7 +33,7 @@ use capsule_service::reload::Reloadable;
 use serde_json::{Value, json};
 use tokio_stream::StreamExt as _;
 
-use crate::catalog::SessionsService;
+use crate::catalog::{SessionsService, source_name, status_name, status_to_wire};
 
 /// The API's description, served at `/v1/openapi.json`.
 pub const OPENAPI: &str = include_str!("../openapi.json");
@@ -190,16 +190,6 @@ fn number<T: std::str::FromStr + Default>(q: &HashMap<String, String>, key: &str
     }
 }
 
-fn status_name(s: i32) -> &'static str {
-    match v1::SessionStatus::try_from(s).unwrap_or(v1::SessionStatus::Unspecified) {
-        v1::SessionStatus::Running => "running",
-        v1::SessionStatus::Completed => "completed",
-        v1::SessionStatus::Cancelled => "cancelled",
-        v1::SessionStatus::Failed => "failed",
-        v1::SessionStatus::Unspecified => "unspecified",
-    }
-}
-
 fn summary_json(s: &v1::SessionSummary) -> Value {
     json!({
         "uid": s.uid,
@@ -223,13 +213,7 @@ fn estimate_json(e: &v1::PoseEstimate) -> Value {
     let pose = e.pose.as_ref();
     let p = pose.and_then(|p| p.position_m).unwrap_or_default();
     let q = pose.and_then(|p| p.orientation).unwrap_or_default();
-    let source = match v1::PoseSource::try_from(e.source).unwrap_or(v1::PoseSource::Unspecified) {
-        v1::PoseSource::Fused => "fused",
-        v1::PoseSource::VisionOnly => "vision_only",
-        v1::PoseSource::MagneticOnly => "magnetic_only",
-        v1::PoseSource::Initial => "initial",
-        v1::PoseSource::Unspecified => "unspecified",
-    };
+    let source = source_name(e.source);
     let magnet = e.magnetic.as_ref().and_then(|m| m.position_m).map(|m| json!([m.x, m.y, m.z]));
     json!({
         "sequence": e.sequence,
@@ -250,10 +234,7 @@ async fn list(State(app): State<App>, headers: HeaderMap, RawQuery(raw): RawQuer
     };
     let status = match q.get("status").map(String::as_str) {
         None | Some("") => v1::SessionStatus::Unspecified,
-        Some("running") => v1::SessionStatus::Running,
-        Some("completed") => v1::SessionStatus::Completed,
-        Some("cancelled") => v1::SessionStatus::Cancelled,
-        Some("failed") => v1::SessionStatus::Failed,
+        Some(name) if let Some(status) = capsule_store::Status::parse(name) => status_to_wire(status),
         Some(other) => {
             return error(&tonic::Status::invalid_argument(format!(
                 "status={other:?}: use running, completed, cancelled or failed"
