@@ -66,7 +66,9 @@ pub use kalman::{
 pub use linalg::chi2_999;
 pub use odometry::{DEFAULT_VO_NOISE, OdometryEkf, VoNoise};
 pub use pose::camera_pose_from_magnet;
-pub use scaled_vo::{DEFAULT_CLASSICAL_VO_NOISE, ScaledVoEkf, StepUse};
+pub use scaled_vo::{
+    DEFAULT_CLASSICAL_VO_NOISE, DEFAULT_CLASSICAL_VO_ROLL_RATE_SIGMA, ScaledVoEkf, StepUse, classical_vo_ekf_config,
+};
 
 #[cfg(test)]
 mod tests;

@@ -14,19 +14,28 @@ use crate::{EkfConfig, VisualMagneticEkf};
 
 /// The noise the EKF is told for one increment, per axis: translation sigma
 /// `translation_m + translation_rel * |t|` (metres) and rotation sigma
-/// `rotation_deg + rotation_rel * angle` (degrees, the angle in radians times the factor).
+/// `rotation_deg + rotation_rel * angle` (degrees, the angle in radians times the factor)
+/// about the camera's optical (z) axis, `lateral_rotation_factor` times that about its x and y
+/// axes. A monocular VO with a narrow field of view measures the turn about its optical axis
+/// far better than the turns about the lateral axes, which look like a sideways translation.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct VoNoise {
     pub translation_m: f64,
     pub translation_rel: f64,
     pub rotation_deg: f64,
     pub rotation_rel: f64,
+    pub lateral_rotation_factor: f64,
 }
 
 /// The increments' noise tuned with `capsule eval --tune-vo --split validation` (the grid of
 /// `capsule_train::eval::tune_vo_noise`; models/README.md): 0.1 mm and 0.3 deg + 0.3 x angle.
-pub const DEFAULT_VO_NOISE: VoNoise =
-    VoNoise { translation_m: 1e-4, translation_rel: 0.0, rotation_deg: 0.3, rotation_rel: 0.3 };
+pub const DEFAULT_VO_NOISE: VoNoise = VoNoise {
+    translation_m: 1e-4,
+    translation_rel: 0.0,
+    rotation_deg: 0.3,
+    rotation_rel: 0.3,
+    lateral_rotation_factor: 1.0,
+};
 
 impl Default for VoNoise {
     fn default() -> Self {
@@ -35,7 +44,8 @@ impl Default for VoNoise {
 }
 
 impl VoNoise {
-    /// Checks the sigmas: finite, the constant parts > 0, the relative parts >= 0.
+    /// Checks the sigmas: finite, the constant parts > 0, the relative parts >= 0, the lateral
+    /// factor > 0.
     pub fn validate(&self) -> Result<()> {
         let ok = |v: f64| v.is_finite() && v >= 0.0;
         let fine = ok(self.translation_m)
@@ -43,13 +53,17 @@ impl VoNoise {
             && ok(self.rotation_deg)
             && ok(self.rotation_rel)
             && self.translation_m > 0.0
-            && self.rotation_deg > 0.0;
+            && self.rotation_deg > 0.0
+            && self.lateral_rotation_factor.is_finite()
+            && self.lateral_rotation_factor > 0.0;
         if fine {
             Ok(())
         } else {
             Err(FilterError::InvalidConfig {
                 field: "vo_noise",
-                reason: format!("{self:?}: sigmas must be finite, the constant parts > 0, the relative >= 0"),
+                reason: format!(
+                    "{self:?}: sigmas must be finite, the constant parts > 0, the relative >= 0, the lateral factor > 0"
+                ),
             })
         }
     }
@@ -58,7 +72,8 @@ impl VoNoise {
     pub fn sigmas(&self, relative: &Pose) -> (Vector3<f64>, Vector3<f64>) {
         let t = self.translation_m + self.translation_rel * relative.translation.vector.norm();
         let r = self.rotation_deg.to_radians() + self.rotation_rel * rotation_angle(&relative.rotation);
-        (Vector3::repeat(t), Vector3::repeat(r))
+        let lateral = r * self.lateral_rotation_factor;
+        (Vector3::repeat(t), Vector3::new(lateral, lateral, r))
     }
 }
 
@@ -154,7 +169,13 @@ mod tests {
 
     #[test]
     fn vo_noise_grows_with_the_increment_and_is_validated() {
-        let n = VoNoise { translation_m: 1e-3, translation_rel: 0.5, rotation_deg: 1.0, rotation_rel: 0.0 };
+        let n = VoNoise {
+            translation_m: 1e-3,
+            translation_rel: 0.5,
+            rotation_deg: 1.0,
+            rotation_rel: 0.0,
+            lateral_rotation_factor: 1.0,
+        };
         let step = Pose::from_parts(Translation3::new(0.002, 0.0, 0.0), UnitQuaternion::identity());
         let (t, r) = n.sigmas(&step);
         assert!((t.x - 2e-3).abs() < 1e-12 && (r.z - 1f64.to_radians()).abs() < 1e-12);
@@ -163,6 +184,12 @@ mod tests {
         assert!((r.x - 0.3f64.to_radians() - 0.15).abs() < 1e-9, "{r:?}");
         assert!(VoNoise { translation_m: 0.0, ..n }.validate().is_err());
         assert!(VoNoise { rotation_rel: f64::NAN, ..n }.validate().is_err());
+        assert!(VoNoise { lateral_rotation_factor: 0.0, ..n }.validate().is_err());
+        assert!(VoNoise { lateral_rotation_factor: f64::INFINITY, ..n }.validate().is_err());
+        // The lateral axes (x, y) get the factor, the optical axis (z) not.
+        let (_, r) = VoNoise { lateral_rotation_factor: 5.0, ..n }.sigmas(&step);
+        assert!((r.x - 5f64.to_radians()).abs() < 1e-12 && (r.y - r.x).abs() < 1e-15, "{r:?}");
+        assert!((r.z - 1f64.to_radians()).abs() < 1e-12, "{r:?}");
     }
 
     #[test]

@@ -19,12 +19,33 @@ use crate::kalman::UpdateOutcome;
 use crate::{EkfConfig, KalmanConfig, MagneticKalman, OdometryEkf, VoNoise};
 
 /// The noise `ekf-vo` (`capsule eval`, `capsule vo`, the fusion service's `ekf-vo` model) tells
-/// the EKF for a classical-VO increment, per axis: rotation 0.01 deg plus 0.3 x the step's
-/// angle, translation 0.3 mm + 1 x its norm (the norm is the magnetic Kalman filter's, not the
-/// frames'). The best of `capsule_train::vo::CLASSICAL_VO_TUNING_GRID` on the validation split
-/// of `sim20` (`capsule eval --tune-vo --split validation`, models/README.md).
-pub const DEFAULT_CLASSICAL_VO_NOISE: VoNoise =
-    VoNoise { translation_m: 3e-4, translation_rel: 1.0, rotation_deg: 0.01, rotation_rel: 0.3 };
+/// the EKF for a classical-VO increment, per axis: rotation about the optical axis (the roll)
+/// 0.01 deg plus 0.1 x the step's angle, about the lateral axes 10 x that (a narrow-angle
+/// monocular VO confuses those turns with a sideways translation, and letting them pull the
+/// tilt against the fits bent the roll), translation 0.3 mm + 1 x its norm (the norm is the
+/// magnetic Kalman filter's, not the frames'). The best of
+/// `capsule_train::vo::CLASSICAL_VO_TUNING_GRID` x `CLASSICAL_VO_LATERAL_GRID` x
+/// `CLASSICAL_VO_ROLL_PRIOR_GRID` on the train and validation sessions of both magnetic worlds
+/// (`capsule eval --tune-vo --tune-data`, models/README.md); the test split was not used.
+pub const DEFAULT_CLASSICAL_VO_NOISE: VoNoise = VoNoise {
+    translation_m: 3e-4,
+    translation_rel: 1.0,
+    rotation_deg: 0.01,
+    rotation_rel: 0.1,
+    lateral_rotation_factor: 10.0,
+};
+
+/// The sigma (rad/s) of `ekf-vo`'s prior that the capsule rarely turns about its own (the
+/// magnet's) axis while vision is present ([`EkfConfig::roll_rate_sigma_with_vision`]). Tuned
+/// with the noise above: the weakest prior of the grid (1 rad/s) won in both worlds, a stronger
+/// one (0.1 rad/s) costs the rolling sessions more than it gives the others.
+pub const DEFAULT_CLASSICAL_VO_ROLL_RATE_SIGMA: f64 = 1.0;
+
+/// The EKF configuration `ekf-vo` runs with (`capsule eval`, `capsule vo`, the fusion service):
+/// [`EkfConfig::default`] with the roll prior [`DEFAULT_CLASSICAL_VO_ROLL_RATE_SIGMA`].
+pub fn classical_vo_ekf_config() -> EkfConfig {
+    EkfConfig { roll_rate_sigma_with_vision: DEFAULT_CLASSICAL_VO_ROLL_RATE_SIGMA, ..EkfConfig::default() }
+}
 
 /// Tolerance when matching a step's start to the last keyframe's time, seconds.
 const STEP_TIME_TOLERANCE_S: f64 = 1e-6;

@@ -297,6 +297,10 @@ pub struct EvalArgs {
     /// EKF VO noise: rotation sigma per axis proportional to the increment's angle.
     #[arg(long, default_value_t = DEFAULT_VO_NOISE.rotation_rel)]
     pub vo_sigma_rotation_rel: f64,
+    /// EKF VO noise: the rotation sigma about the camera's lateral (x, y) axes as a multiple of
+    /// the one about its optical axis.
+    #[arg(long, default_value_t = DEFAULT_VO_NOISE.lateral_rotation_factor)]
+    pub vo_sigma_lateral_factor: f64,
     /// Sigma scale of flagged magnetic fits in both filters (default: the filters' own).
     #[arg(long)]
     pub flagged_sigma_scale: Option<f64>,
@@ -324,10 +328,23 @@ pub struct EvalArgs {
     /// ekf-vo noise: rotation sigma per axis proportional to the increment's angle.
     #[arg(long, default_value_t = DEFAULT_CLASSICAL_VO_NOISE.rotation_rel)]
     pub classical_vo_sigma_rotation_rel: f64,
-    /// Grid-search the EKF VO noise for the DVO bundle's increments and for the classical VO's
-    /// instead of evaluating (validation split only); prints the best trials.
+    /// ekf-vo noise: the rotation sigma about the camera's lateral (x, y) axes as a multiple of
+    /// the one about its optical axis.
+    #[arg(long, default_value_t = DEFAULT_CLASSICAL_VO_NOISE.lateral_rotation_factor)]
+    pub classical_vo_sigma_lateral_factor: f64,
+    /// ekf-vo: sigma of the prior that the capsule does not turn about its own axis while vision
+    /// is present, rad/s (`inf`: no prior).
+    #[arg(long, default_value_t = capsule_filter::DEFAULT_CLASSICAL_VO_ROLL_RATE_SIGMA)]
+    pub classical_vo_roll_rate_sigma: f64,
+    /// Grid-search the EKF VO noise for the DVO bundle's increments (on the validation split)
+    /// and for the classical VO's (with its roll prior, on the validation and train splits:
+    /// nothing of it is trained) instead of evaluating; give `--split validation`.
     #[arg(long)]
     pub tune_vo: bool,
+    /// With `--tune-vo`: also tune the classical VO on this data set's train and validation
+    /// sessions (repeatable; for example the clinical world beside the ideal one).
+    #[arg(long)]
+    pub tune_data: Vec<PathBuf>,
     /// Draw the error against path length of every method as a PNG here (`capsule` binary).
     #[arg(long)]
     pub plot: Option<PathBuf>,
@@ -352,6 +369,7 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<Option<EvalReport>> {
             translation_rel: args.vo_sigma_translation_rel,
             rotation_deg: args.vo_sigma_rotation_deg,
             rotation_rel: args.vo_sigma_rotation_rel,
+            lateral_rotation_factor: args.vo_sigma_lateral_factor,
         },
         flagged_sigma_scale: args.flagged_sigma_scale,
         classical_vo: (!args.no_classical_vo).then(|| {
@@ -372,16 +390,23 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<Option<EvalReport>> {
             translation_rel: args.classical_vo_sigma_translation_rel,
             rotation_deg: args.classical_vo_sigma_rotation_deg,
             rotation_rel: args.classical_vo_sigma_rotation_rel,
+            lateral_rotation_factor: args.classical_vo_sigma_lateral_factor,
         },
+        classical_vo_roll_rate_sigma: args.classical_vo_roll_rate_sigma,
+        tuning_datasets: args.tune_data.clone(),
     };
     if args.tune_vo {
         let tuning = tune_vo(&config, &|name| eprintln!("features: {name}"))?;
         for (what, trials) in [("DVO bundle", &tuning.dvo), ("classical VO (ekf-vo)", &tuning.classical)] {
             if let Some(trials) = trials {
-                println!(
-                    "{what}: VO noise grid on the {} split, best first (score = trans mm + rot deg / 10):",
-                    config.split
-                );
+                let on = if what == "DVO bundle" {
+                    format!("the {} split", config.split)
+                } else {
+                    let mut sets = vec![args.data.display().to_string()];
+                    sets.extend(args.tune_data.iter().map(|d| d.display().to_string()));
+                    format!("the train and validation splits of {}", sets.join(", "))
+                };
+                println!("{what}: VO noise grid on {on}, best first (score = trans mm + rot deg / 10):");
                 print!("{}", format_trials(trials, 15));
             }
         }

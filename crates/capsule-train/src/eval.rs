@@ -93,6 +93,12 @@ pub struct EvalConfig {
     pub classical_vo: Option<capsule_vo::VoConfig>,
     /// The noise `ekf-vo` tells the EKF for the classical VO's increments.
     pub classical_vo_noise: VoNoise,
+    /// `ekf-vo`'s roll-rate prior while vision is present, rad/s
+    /// ([`capsule_filter::DEFAULT_CLASSICAL_VO_ROLL_RATE_SIGMA`]; infinity: none).
+    pub classical_vo_roll_rate_sigma: f64,
+    /// More data sets whose train and validation sessions the classical VO's tuning also uses
+    /// (for example the clinical world beside the ideal one), so one setting serves both.
+    pub tuning_datasets: Vec<PathBuf>,
 }
 
 /// Errors of one method on one session.
@@ -156,18 +162,24 @@ fn filter_err(session: &str) -> impl Fn(capsule_filter::FilterError) -> TrainErr
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FilterSettings {
     pub kalman: KalmanConfig,
+    /// The EKF over a network's increments (`ekf-dvo`, `ekf-fusion`).
     pub ekf: EkfConfig,
+    /// The EKF of `ekf-vo` ([`capsule_filter::classical_vo_ekf_config`] by default).
+    pub classical_ekf: EkfConfig,
 }
 
 impl FilterSettings {
-    fn new(flagged_sigma_scale: Option<f64>) -> Self {
+    fn new(config: &EvalConfig) -> Self {
         let mut kalman = KalmanConfig::default();
         let mut ekf = EkfConfig::default();
-        if let Some(scale) = flagged_sigma_scale {
+        let mut classical_ekf = capsule_filter::classical_vo_ekf_config();
+        classical_ekf.roll_rate_sigma_with_vision = config.classical_vo_roll_rate_sigma;
+        if let Some(scale) = config.flagged_sigma_scale {
             kalman.flagged_sigma_scale = scale;
             ekf.flagged_sigma_scale = scale;
+            classical_ekf.flagged_sigma_scale = scale;
         }
-        Self { kalman, ekf }
+        Self { kalman, ekf, classical_ekf }
     }
 }
 
@@ -242,6 +254,8 @@ pub const VO_TUNING_GRID: ([f64; 4], [f64; 4], [f64; 4], [f64; 3]) =
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct VoTrial {
     pub noise: VoNoise,
+    /// The EKF's roll-rate prior while vision is present (rad/s; infinity: none).
+    pub roll_rate_sigma: f64,
     pub ate_translation_m: f64,
     pub ate_rotation_deg: f64,
     /// `translation (mm) + rotation (deg) / 10`: what is minimised.
@@ -258,17 +272,20 @@ pub fn tune_vo_noise(
     config: EkfConfig,
 ) -> Result<Vec<VoTrial>, TrainError> {
     let (ta, tr, ra, rr) = VO_TUNING_GRID;
-    search(&grid_of(&ta, &tr, &ra, &rr), |noise| {
+    let grid: Vec<(VoNoise, f64)> =
+        grid_of(&ta, &tr, &ra, &rr).into_iter().map(|n| (n, config.roll_rate_sigma_with_vision)).collect();
+    search(&grid, |(noise, roll)| {
         let mut estimates = Vec::with_capacity(sessions.len());
         for ((s, initial), (start, poses)) in sessions.iter().zip(initials).zip(vo) {
             estimates.push(ekf_track(s, initial, config, Some((start, poses)), noise)?);
         }
-        trial_of(noise, sessions, &estimates)
+        trial_of(noise, *roll, sessions, &estimates)
     })
 }
 
 /// The same search for `ekf-vo`'s classical-VO noise over the grid
-/// [`crate::vo::CLASSICAL_VO_TUNING_GRID`].
+/// [`crate::vo::CLASSICAL_VO_TUNING_GRID`], each point with every roll-rate prior of
+/// [`crate::vo::CLASSICAL_VO_ROLL_PRIOR_GRID`].
 pub fn tune_classical_vo_noise(
     sessions: &[Prepared],
     initials: &[Pose],
@@ -276,12 +293,20 @@ pub fn tune_classical_vo_noise(
     filters: FilterSettings,
 ) -> Result<Vec<VoTrial>, TrainError> {
     let (ta, tr, ra, rr) = crate::vo::CLASSICAL_VO_TUNING_GRID;
-    search(&grid_of(&ta, &tr, &ra, &rr), |noise| {
+    let grid: Vec<(VoNoise, f64)> = grid_of(&ta, &tr, &ra, &rr)
+        .into_iter()
+        .flat_map(|n| {
+            crate::vo::CLASSICAL_VO_LATERAL_GRID.map(|lateral_rotation_factor| VoNoise { lateral_rotation_factor, ..n })
+        })
+        .flat_map(|n| crate::vo::CLASSICAL_VO_ROLL_PRIOR_GRID.map(|roll| (n, roll)))
+        .collect();
+    search(&grid, |(noise, roll)| {
+        let ekf = EkfConfig { roll_rate_sigma_with_vision: *roll, ..filters.classical_ekf };
         let mut estimates = Vec::with_capacity(sessions.len());
         for ((s, initial), run) in sessions.iter().zip(initials).zip(runs) {
-            estimates.push(crate::vo::vo_estimates(s, run, initial, filters.kalman, filters.ekf, noise)?.1);
+            estimates.push(crate::vo::vo_estimates(s, run, initial, filters.kalman, ekf, noise)?.1);
         }
-        trial_of(noise, sessions, &estimates)
+        trial_of(noise, *roll, sessions, &estimates)
     })
 }
 
@@ -291,7 +316,13 @@ fn grid_of(ta: &[f64], tr: &[f64], ra: &[f64], rr: &[f64]) -> Vec<VoNoise> {
         for &translation_rel in tr {
             for &rotation_deg in ra {
                 for &rotation_rel in rr {
-                    grid.push(VoNoise { translation_m, translation_rel, rotation_deg, rotation_rel });
+                    grid.push(VoNoise {
+                        translation_m,
+                        translation_rel,
+                        rotation_deg,
+                        rotation_rel,
+                        lateral_rotation_factor: 1.0,
+                    });
                 }
             }
         }
@@ -300,7 +331,12 @@ fn grid_of(ta: &[f64], tr: &[f64], ra: &[f64], rr: &[f64]) -> Vec<VoNoise> {
 }
 
 /// One trial's score: every session's estimate at its keyframes after the first.
-fn trial_of(noise: &VoNoise, sessions: &[Prepared], estimates: &[Vec<Pose>]) -> Result<VoTrial, TrainError> {
+fn trial_of(
+    noise: &VoNoise,
+    roll_rate_sigma: f64,
+    sessions: &[Prepared],
+    estimates: &[Vec<Pose>],
+) -> Result<VoTrial, TrainError> {
     let (mut t_all, mut r_all) = (Vec::new(), Vec::new());
     for (s, estimate) in sessions.iter().zip(estimates) {
         let truth: Vec<Pose> = s.features.keyframes[1..].iter().map(|k| k.truth).collect();
@@ -315,13 +351,13 @@ fn trial_of(noise: &VoNoise, sessions: &[Prepared], estimates: &[Vec<Pose>]) -> 
     }
     let t = rmse(&t_all);
     let r = rmse(&r_all);
-    Ok(VoTrial { noise: *noise, ate_translation_m: t, ate_rotation_deg: r, score: t * 1e3 + r / 10.0 })
+    Ok(VoTrial { noise: *noise, roll_rate_sigma, ate_translation_m: t, ate_rotation_deg: r, score: t * 1e3 + r / 10.0 })
 }
 
 /// Runs `trial` over `grid` on two threads; trials sorted best first.
-fn search(
-    grid: &[VoNoise],
-    trial: impl Fn(&VoNoise) -> Result<VoTrial, TrainError> + Sync,
+fn search<P: Sync>(
+    grid: &[P],
+    trial: impl Fn(&P) -> Result<VoTrial, TrainError> + Sync,
 ) -> Result<Vec<VoTrial>, TrainError> {
     let trial = &trial;
     let results: Vec<Result<VoTrial, TrainError>> = std::thread::scope(|scope| {
@@ -556,8 +592,9 @@ pub struct VoTuning {
 }
 
 /// `capsule eval --tune-vo`: the grids of [`tune_vo_noise`] for the first DVO bundle's
-/// increments and of [`tune_classical_vo_noise`] for the classical VO, on the validation split
-/// only (tuning on the test split would report a fitted figure).
+/// increments, on the validation split only, and of [`tune_classical_vo_noise`] for the
+/// classical VO, on the validation and train splits (nothing of it is trained). The test split
+/// is refused: tuning on it would report a fitted figure.
 pub fn tune_vo(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Result<VoTuning, TrainError> {
     if config.split != Split::Validation {
         return Err(TrainError::Config {
@@ -566,7 +603,7 @@ pub fn tune_vo(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Resul
         });
     }
     let (models, sessions, paths) = load(config, on_session)?;
-    let filters = FilterSettings::new(config.flagged_sigma_scale);
+    let filters = FilterSettings::new(config);
     let initials: Vec<Pose> = sessions.iter().map(|s| filter_start(s, config)).collect();
     let dvo = match models.iter().find(|m| m.variant() == Variant::Dvo) {
         None => None,
@@ -583,6 +620,24 @@ pub fn tune_vo(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Resul
     let classical = match &config.classical_vo {
         None => None,
         Some(vc) => {
+            // Nothing of the classical VO or its filter is trained, so its noise is tuned on the
+            // train sessions as well as the validation ones (every trajectory level, rolling
+            // ones included); the test split stays held out.
+            let mut sessions = sessions;
+            let mut initials = initials;
+            let mut paths = paths;
+            let mut more = vec![EvalConfig { split: Split::Train, ..config.clone() }];
+            for dataset in &config.tuning_datasets {
+                for split in [Split::Validation, Split::Train] {
+                    more.push(EvalConfig { split, dataset: dataset.clone(), cache_dir: None, ..config.clone() });
+                }
+            }
+            for extra in &more {
+                let (_, extra_sessions, extra_paths) = load(extra, on_session)?;
+                initials.extend(extra_sessions.iter().map(|s| filter_start(s, config)));
+                sessions.extend(extra_sessions);
+                paths.extend(extra_paths);
+            }
             let runs = run_classical_vo(&paths, vc, config.session_seconds, config.feature_threads, &|p, _| {
                 on_session(&format!("classical VO: {}", p.display()))
             })?;
@@ -601,7 +656,7 @@ pub fn tune_vo(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Resul
 /// Evaluates `config.bundles` and the baselines on a split.
 pub fn evaluate(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Result<EvalReport, TrainError> {
     let (models, sessions, paths) = load(config, on_session)?;
-    let filters = FilterSettings::new(config.flagged_sigma_scale);
+    let filters = FilterSettings::new(config);
     let classical = match &config.classical_vo {
         None => None,
         Some(vc) => Some(run_classical_vo(&paths, vc, config.session_seconds, config.feature_threads, &|p, _| {
@@ -667,8 +722,14 @@ pub fn evaluate(config: &EvalConfig, on_session: &(dyn Fn(&str) + Sync)) -> Resu
         }
         if let Some(runs) = &classical {
             let run = &runs[si];
-            let (vo, ekf) =
-                crate::vo::vo_estimates(s, run, &start, filters.kalman, filters.ekf, &config.classical_vo_noise)?;
+            let (vo, ekf) = crate::vo::vo_estimates(
+                s,
+                run,
+                &start,
+                filters.kalman,
+                filters.classical_ekf,
+                &config.classical_vo_noise,
+            )?;
             estimates.push(vo);
             estimates.push(ekf);
         }
@@ -853,17 +914,19 @@ pub fn format_trials(trials: &[VoTrial], top: usize) -> String {
     let mut out = String::new();
     let _ = writeln!(
         out,
-        "{:>8} {:>8} {:>9} {:>8} {:>11} {:>10} {:>8}",
-        "t (mm)", "t rel", "r (deg)", "r rel", "trans (mm)", "rot (deg)", "score"
+        "{:>8} {:>8} {:>9} {:>8} {:>8} {:>12} {:>11} {:>10} {:>8}",
+        "t (mm)", "t rel", "r (deg)", "r rel", "lateral", "roll (rad/s)", "trans (mm)", "rot (deg)", "score"
     );
     for t in trials.iter().take(top) {
         let _ = writeln!(
             out,
-            "{:>8.2} {:>8.2} {:>9.2} {:>8.2} {:>11.3} {:>10.3} {:>8.3}",
+            "{:>8.2} {:>8.2} {:>9.2} {:>8.2} {:>8.1} {:>12.3} {:>11.3} {:>10.3} {:>8.3}",
             t.noise.translation_m * 1e3,
             t.noise.translation_rel,
             t.noise.rotation_deg,
             t.noise.rotation_rel,
+            t.noise.lateral_rotation_factor,
+            t.roll_rate_sigma,
             t.ate_translation_m * 1e3,
             t.ate_rotation_deg,
             t.score

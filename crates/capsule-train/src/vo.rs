@@ -37,8 +37,16 @@ use crate::train::Prepared;
 pub use capsule_filter::DEFAULT_CLASSICAL_VO_NOISE;
 
 /// The grid `--tune-vo` searches for the classical VO's noise (every combination).
-pub const CLASSICAL_VO_TUNING_GRID: ([f64; 3], [f64; 2], [f64; 4], [f64; 3]) =
-    ([3e-4, 1e-3, 1.0], [0.0, 1.0], [0.01, 0.03, 0.1, 0.3], [0.1, 0.3, 1.0]);
+pub const CLASSICAL_VO_TUNING_GRID: ([f64; 2], [f64; 3], [f64; 3], [f64; 2]) =
+    ([3e-4, 1e-3], [0.0, 0.3, 1.0], [0.01, 0.03, 0.1], [0.1, 0.3]);
+
+/// The roll-rate priors (rad/s, [`capsule_filter::EkfConfig::roll_rate_sigma_with_vision`])
+/// `--tune-vo` tries with every point of [`CLASSICAL_VO_TUNING_GRID`].
+pub const CLASSICAL_VO_ROLL_PRIOR_GRID: [f64; 2] = [1.0, 0.1];
+
+/// The lateral-rotation factors ([`VoNoise::lateral_rotation_factor`]) `--tune-vo` tries with
+/// every point of [`CLASSICAL_VO_TUNING_GRID`].
+pub const CLASSICAL_VO_LATERAL_GRID: [f64; 3] = [1.0, 3.0, 10.0];
 
 /// What the VO reported, in order. Times are the frames' timestamps.
 #[derive(Debug, Clone)]
@@ -292,9 +300,15 @@ pub fn vo_track(path: &Path, config: &VoConfig, noise: &VoNoise, from_truth: boo
         _ => (from_fit().ok_or_else(|| session_err("no valid magnetic fit to start from".into()))?, "magnetic"),
     };
     let err = |e: capsule_filter::FilterError| session_err(format!("filter: {e}"));
-    let mut filter =
-        ScaledVoEkf::new(KalmanConfig::default(), EkfConfig::default(), *noise, camera_from_magnet, 0.0, &initial)
-            .map_err(err)?;
+    let mut filter = ScaledVoEkf::new(
+        KalmanConfig::default(),
+        capsule_filter::classical_vo_ekf_config(),
+        *noise,
+        camera_from_magnet,
+        0.0,
+        &initial,
+    )
+    .map_err(err)?;
     // Every fit from the first frame on (as the fusion service weighs them), every VO event.
     let mut feed = Feed {
         fits: &fits,

@@ -6,7 +6,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use capsule_cluster::RecordedSession;
-use capsule_filter::{EkfConfig, KalmanConfig};
+use capsule_filter::{KalmanConfig, classical_vo_ekf_config};
 use capsule_geometry::{Alignment, ErrorStats, Pose, PoseRelation, absolute_errors};
 use capsule_sim::SessionSpec;
 use capsule_train::eval::magnetic_kalman;
@@ -49,7 +49,7 @@ fn ekf_vo_carries_the_roll_the_fits_cannot_see() {
     let truth: Vec<Pose> = s.features.keyframes[1..].iter().map(|k| k.truth).collect();
     let kalman = magnetic_kalman(&s, &start, KalmanConfig::default()).unwrap();
     let (scaled_vo, ekf_vo) =
-        vo_estimates(&s, &vo, &start, KalmanConfig::default(), EkfConfig::default(), &DEFAULT_CLASSICAL_VO_NOISE)
+        vo_estimates(&s, &vo, &start, KalmanConfig::default(), classical_vo_ekf_config(), &DEFAULT_CLASSICAL_VO_NOISE)
             .unwrap();
     let rot = |e: &[Pose]| rmse(&truth, e, PoseRelation::RotationAngleDeg);
     let trans = |e: &[Pose]| rmse(&truth, e, PoseRelation::TranslationPart) * 1e3;

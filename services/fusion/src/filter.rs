@@ -11,6 +11,7 @@
 
 use capsule_filter::{
     DEFAULT_CLASSICAL_VO_NOISE, EkfConfig, KalmanConfig, MagneticKalman, OdometryEkf, ScaledVoEkf, StepUse, VoNoise,
+    classical_vo_ekf_config,
 };
 use capsule_geometry::Pose;
 use capsule_proto::v1;
@@ -229,7 +230,7 @@ impl VoTrack {
     pub fn start(&mut self, camera: &Pose, t_ns: u64) -> Result<(), String> {
         let f = ScaledVoEkf::new(
             KalmanConfig::default(),
-            EkfConfig::default(),
+            classical_vo_ekf_config(),
             DEFAULT_CLASSICAL_VO_NOISE,
             self.hand_eye,
             0.0,
