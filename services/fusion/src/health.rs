@@ -17,18 +17,25 @@ use tonic_health::pb::health_client::HealthClient;
 use tonic_health::server::HealthReporter;
 
 /// One downstream service to check.
-#[derive(Debug, Clone)]
+#[derive(Clone)]
 pub struct Checked {
-    pub channel: Channel,
+    /// The channel in force (rebuilt when fusion's client TLS identity is reloaded).
+    pub channel: std::sync::Arc<dyn Fn() -> Channel + Send + Sync>,
     /// Its gRPC service name (`capsule.v1.Preprocess`).
     pub service: &'static str,
     /// "the preprocessing service at URL", for logs.
     pub name: String,
 }
 
+impl std::fmt::Debug for Checked {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Checked").field("service", &self.service).field("name", &self.name).finish_non_exhaustive()
+    }
+}
+
 /// `None` if `target` answers SERVING within `timeout`, else why not.
 async fn problem(target: &Checked, timeout: Duration) -> Option<String> {
-    let mut client = HealthClient::new(target.channel.clone());
+    let mut client = HealthClient::new((target.channel)());
     let request = HealthCheckRequest { service: target.service.to_string() };
     match tokio::time::timeout(timeout, client.check(request)).await {
         Err(_) => Some(format!("{} did not answer a health check within {} ms", target.name, timeout.as_millis())),

@@ -105,18 +105,25 @@ pub async fn serve_with_models(
 ) -> Result<ServerHandle, ServiceError> {
     config.validate().map_err(ServiceError::Config)?;
     let models = models.with_default(&config.default_model).map_err(ServiceError::Config)?;
-    let downstream = service::Downstream::new(&config).map_err(ServiceError::Config)?;
     let registry = Registry::new("fusion");
     let metrics = metrics::FusionMetrics::new(&registry);
     let signal = GrpcServer::shutdown_signal();
+    let downstream = {
+        let stop = signal.1.clone();
+        service::Downstream::new(&config, async move { stop.wait().await }).map_err(ServiceError::Config)?
+    };
+    let channel_of = |pick: fn(&service::Clients) -> tonic::transport::Channel| {
+        let d = downstream.clone();
+        std::sync::Arc::new(move || pick(&d.clients())) as std::sync::Arc<dyn Fn() -> _ + Send + Sync>
+    };
     let targets = vec![
         health::Checked {
-            channel: downstream.preprocess_channel.clone(),
+            channel: channel_of(|c| c.preprocess_channel.clone()),
             service: capsule_proto::v1::preprocess_server::SERVICE_NAME,
             name: downstream.preprocess_name.clone(),
         },
         health::Checked {
-            channel: downstream.magloc_channel.clone(),
+            channel: channel_of(|c| c.magloc_channel.clone()),
             service: capsule_proto::v1::magnetic_localizer_server::SERVICE_NAME,
             name: downstream.magloc_name.clone(),
         },

@@ -30,7 +30,7 @@ mod joiner;
 mod reader;
 mod supervise;
 
-pub use downstream::Downstream;
+pub use downstream::{Clients, Downstream};
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -181,6 +181,9 @@ struct Opened {
     recording: Option<Recording>,
     /// The session's entry in the session store, when the service keeps one.
     log: Option<Arc<crate::catalog::SessionLog>>,
+    /// The downstream clients the session opened its streams on, kept to its end: a reload of
+    /// fusion's client identity replaces them for new sessions only.
+    clients: Arc<downstream::Clients>,
 }
 
 #[tonic::async_trait]

@@ -8,11 +8,12 @@ use std::time::Duration;
 use capsule_proto::v1;
 use capsule_proto::v1::magnetic_localizer_client::MagneticLocalizerClient;
 use capsule_proto::v1::preprocess_client::PreprocessClient;
+use capsule_service::reload::Reloadable;
 use capsule_service::stream;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::metadata::AsciiMetadataValue;
-use tonic::transport::Channel;
+use tonic::transport::{Channel, ClientTlsConfig};
 use tonic::{Status, Streaming};
 
 use super::{Inner, Opened, Recording, preprocess_config_for};
@@ -22,20 +23,31 @@ use crate::error::FusionError;
 use crate::filter::Estimator;
 use crate::recorder::{self, Recorder};
 
-/// The downstream services, as clients on shared (multiplexed, lazily connected) channels.
+/// The downstream clients, built together from one client TLS identity (multiplexed, lazily
+/// connected channels).
 #[derive(Debug, Clone)]
-pub struct Downstream {
+pub struct Clients {
     /// `Preprocess` client.
     pub preprocess: PreprocessClient<Channel>,
     /// `MagneticLocalizer` client.
     pub magloc: MagneticLocalizerClient<Channel>,
+    /// The channels under the two clients (for health checks).
+    pub preprocess_channel: Channel,
+    pub magloc_channel: Channel,
+}
+
+/// The downstream services. The clients are rebuilt when fusion's client certificate, key or
+/// CA files change (`--reload-interval-ms`, see [`capsule_service::reload`]): a session opened
+/// after the change connects with the new identity, sessions already running keep the clients
+/// (and connections) they opened with; a change that does not build (a certificate without its
+/// key yet, an unreadable file) is logged and the previous identity stays in force.
+#[derive(Debug, Clone)]
+pub struct Downstream {
+    clients: Reloadable<Clients>,
     /// "the preprocessing service at URL", for messages.
     pub preprocess_name: String,
     /// "the magnetic localizer at URL", for messages.
     pub magloc_name: String,
-    /// The channels under the two clients (for health checks).
-    pub preprocess_channel: Channel,
-    pub magloc_channel: Channel,
     /// `authorization` metadata fusion presents downstream (`--downstream-token-file`); `None`:
     /// the client's own is passed on.
     pub credential: Option<AsciiMetadataValue>,
@@ -62,16 +74,18 @@ fn with_credential<T>(message: T, credential: Option<&AsciiMetadataValue>) -> to
     request
 }
 
-fn channel(url: &str, config: &Config) -> Result<Channel, String> {
+fn channel(url: &str, config: &Config, tls: Option<ClientTlsConfig>) -> Result<Channel, String> {
     let keepalive = Duration::from_millis(config.keepalive_ms.max(1));
     let mut endpoint = tonic::transport::Endpoint::from_shared(url.to_string()).map_err(|e| format!("{url}: {e}"))?;
-    if let Some(tls) = config.downstream_tls.client_tls().config()? {
+    if let Some(tls) = tls {
         if !url.starts_with("https://") {
             return Err(format!(
                 "{url}: TLS towards the downstream services (--downstream-ca/-cert) needs an https:// URL"
             ));
         }
-        endpoint = endpoint.tls_config(tls).map_err(|e| format!("{url}: TLS: {e}"))?;
+        // Builds the rustls configuration now: a certificate and a key that do not match are
+        // refused here, before any connection.
+        endpoint = endpoint.tls_config(tls).map_err(|e| format!("{url}: TLS: {}", error_chain(&e)))?;
     }
     Ok(endpoint
         .connect_timeout(Duration::from_millis(config.connect_timeout_ms.max(1)))
@@ -82,12 +96,25 @@ fn channel(url: &str, config: &Config) -> Result<Channel, String> {
         .connect_lazy())
 }
 
-impl Downstream {
-    /// Clients for the configured addresses (connected on first use).
-    pub fn new(config: &Config) -> Result<Self, String> {
+/// `e` and its sources ("TLS: transport error: the certificate and key do not match").
+fn error_chain(e: &dyn std::error::Error) -> String {
+    let mut text = e.to_string();
+    let mut source = e.source();
+    while let Some(s) = source {
+        text.push_str(": ");
+        text.push_str(&s.to_string());
+        source = s.source();
+    }
+    text
+}
+
+impl Clients {
+    /// Reads the TLS files (if any) and builds both clients.
+    fn build(config: &Config) -> Result<Self, String> {
         let max = config.server.max_message_bytes;
-        let preprocess_channel = channel(&config.preprocess_addr, config)?;
-        let magloc_channel = channel(&config.magloc_addr, config)?;
+        let tls = config.downstream_tls.client_tls().config()?;
+        let preprocess_channel = channel(&config.preprocess_addr, config, tls.clone())?;
+        let magloc_channel = channel(&config.magloc_addr, config, tls)?;
         Ok(Self {
             preprocess: PreprocessClient::new(preprocess_channel.clone())
                 .max_decoding_message_size(max)
@@ -95,12 +122,42 @@ impl Downstream {
             magloc: MagneticLocalizerClient::new(magloc_channel.clone())
                 .max_decoding_message_size(max)
                 .max_encoding_message_size(max),
-            preprocess_name: format!("the preprocessing service at {}", config.preprocess_addr),
-            magloc_name: format!("the magnetic localizer at {}", config.magloc_addr),
             preprocess_channel,
             magloc_channel,
+        })
+    }
+}
+
+impl Downstream {
+    /// Clients for the configured addresses (connected on first use); with client TLS files,
+    /// watched for changes every `--reload-interval-ms` until `stop` resolves. Must be called
+    /// inside a tokio runtime.
+    pub fn new(config: &Config, stop: impl std::future::Future<Output = ()> + Send + 'static) -> Result<Self, String> {
+        let tls = config.downstream_tls.client_tls();
+        let files: Vec<std::path::PathBuf> = [&tls.ca, &tls.cert, &tls.key].into_iter().flatten().cloned().collect();
+        let clients = if files.is_empty() {
+            Reloadable::fixed(Clients::build(config)?)
+        } else {
+            let for_build = config.clone();
+            Reloadable::watch(
+                "downstream client TLS identity",
+                files,
+                config.server.reload_interval(),
+                move || Clients::build(&for_build),
+                stop,
+            )?
+        };
+        Ok(Self {
+            clients,
+            preprocess_name: format!("the preprocessing service at {}", config.preprocess_addr),
+            magloc_name: format!("the magnetic localizer at {}", config.magloc_addr),
             credential: config.downstream_token_file.as_deref().map(credential_from).transpose()?,
         })
+    }
+
+    /// The clients in force now (a session keeps the ones it opened with).
+    pub fn clients(&self) -> Arc<Clients> {
+        self.clients.get()
     }
 }
 
@@ -203,12 +260,13 @@ impl Inner {
             }
         };
         let d = &self.downstream;
+        let clients = d.clients();
         let credential = d.credential.clone().or(client_credential);
         let (pre_tx, pre_req) = mpsc::channel(self.config.frame_queue);
         pre_tx
             .try_send(v1::PreprocessInput { input: Some(v1::preprocess_input::Input::Config(pre_config)) })
             .map_err(|_| FusionError::internal("the frame queue has no room for the config".into()))?;
-        let mut preprocess = d.preprocess.clone();
+        let mut preprocess = clients.preprocess.clone();
         let pre_call = with_credential(ReceiverStream::new(pre_req), credential.as_ref());
         let open_pre = async move { preprocess.process(pre_call).await };
         let mag_channel = match &setup.track_start {
@@ -224,7 +282,7 @@ impl Inner {
             Some((tx, rx)) => (Some(tx), Some(rx)),
             None => (None, None),
         };
-        let mut magloc = d.magloc.clone();
+        let mut magloc = clients.magloc.clone();
         let open_mag = async move {
             match mag_req {
                 Some(rx) => Some(magloc.track(with_credential(ReceiverStream::new(rx), credential.as_ref())).await),
@@ -268,6 +326,6 @@ impl Inner {
         } else {
             None
         };
-        Ok(Opened { setup: Arc::new(setup), model, pre_tx, pre_rx, mag, recording, log: None })
+        Ok(Opened { setup: Arc::new(setup), model, pre_tx, pre_rx, mag, recording, log: None, clients })
     }
 }

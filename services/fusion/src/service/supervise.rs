@@ -28,7 +28,7 @@ impl Inner {
         inbound: Streaming<v1::SessionInput>,
         out: Out,
     ) -> Result<(), Status> {
-        let Opened { setup, model, pre_tx, pre_rx, mag, recording, log } = opened;
+        let Opened { setup, model, pre_tx, pre_rx, mag, recording, log, clients } = opened;
         let counts = Arc::new(Counts::default());
         let queue_cap = self.config.frame_queue + 4;
         let (events_tx, events_rx) = mpsc::channel(queue_cap);
@@ -94,6 +94,7 @@ impl Inner {
         // Dropping both closes the downstream streams.
         drop(reader);
         drop(joiner);
+        drop(clients);
         let unanswered = |f: &AtomicU64, a: &AtomicU64| {
             i64::try_from(f.load(Ordering::Relaxed).saturating_sub(a.load(Ordering::Relaxed))).unwrap_or(0)
         };
