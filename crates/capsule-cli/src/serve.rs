@@ -82,13 +82,21 @@ pub struct AllArgs {
     auth_tokens: Option<PathBuf>,
     /// PEM file of an identity provider's public key(s): bearer tokens shaped like a JWT are
     /// verified against them on every service (with or without --auth-tokens).
-    #[arg(long, env = "CAPSULE_AUTH_JWT_KEY")]
+    #[arg(long, env = "CAPSULE_AUTH_JWT_KEY", group = "jwt_keys")]
     auth_jwt_key: Option<PathBuf>,
+    /// URL of an identity provider's JSON Web Key Set (https, or http to loopback): bearer
+    /// tokens shaped like a JWT are verified against its keys (by `kid`) on every service,
+    /// fetched at start and every reload interval (instead of --auth-jwt-key).
+    #[arg(long, env = "CAPSULE_AUTH_JWKS_URL", group = "jwt_keys")]
+    auth_jwks_url: Option<String>,
+    /// CA certificate(s) (PEM) of the JWKS server's certificate (default: the system's).
+    #[arg(long, env = "CAPSULE_AUTH_JWKS_CA", requires = "auth_jwks_url")]
+    auth_jwks_ca: Option<PathBuf>,
     /// The `iss` every JWT must carry.
-    #[arg(long, env = "CAPSULE_AUTH_JWT_ISSUER", requires = "auth_jwt_key")]
+    #[arg(long, env = "CAPSULE_AUTH_JWT_ISSUER", requires = "jwt_keys")]
     auth_jwt_issuer: Option<String>,
     /// An audience (`aud`) every JWT must list.
-    #[arg(long, env = "CAPSULE_AUTH_JWT_AUDIENCE", requires = "auth_jwt_key")]
+    #[arg(long, env = "CAPSULE_AUTH_JWT_AUDIENCE", requires = "jwt_keys")]
     auth_jwt_audience: Option<String>,
     /// Directory with `ca.pem`, `server.pem`, `server.key` (`capsule certs --out DIR`): every
     /// service speaks TLS; preprocess and magloc require fusion's client certificate (mutual
@@ -157,8 +165,10 @@ async fn serve_all(args: AllArgs) -> anyhow::Result<()> {
         shutdown_grace_ms: capsule_service::DEFAULT_SHUTDOWN_GRACE_MS,
         estimate_every_frame: args.estimate_every_frame,
         auth_tokens: args.auth_tokens.clone(),
-        auth_jwt: args.auth_jwt_key.clone().map(|public_keys| capsule_service::jwt::JwtConfig {
-            public_keys,
+        auth_jwt: (args.auth_jwt_key.is_some() || args.auth_jwks_url.is_some()).then(|| capsule_cluster::JwtSettings {
+            public_keys: args.auth_jwt_key.clone(),
+            jwks_url: args.auth_jwks_url.clone(),
+            jwks_ca: args.auth_jwks_ca.clone(),
             issuer: args.auth_jwt_issuer.clone(),
             audience: args.auth_jwt_audience.clone(),
         }),
@@ -172,6 +182,8 @@ async fn serve_all(args: AllArgs) -> anyhow::Result<()> {
             metrics_addr: args.metrics.then_some(SocketAddr::from(([127, 0, 0, 1], 0))),
             auth_tokens: args.auth_tokens.clone(),
             auth_jwt_key: args.auth_jwt_key.clone(),
+            auth_jwks_url: args.auth_jwks_url.clone(),
+            auth_jwks_ca: args.auth_jwks_ca.clone(),
             auth_jwt_issuer: args.auth_jwt_issuer.clone(),
             auth_jwt_audience: args.auth_jwt_audience.clone(),
             tls_cert: args.tls_dir.as_ref().map(|d| d.join("server.pem")),

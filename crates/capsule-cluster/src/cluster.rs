@@ -39,8 +39,8 @@ pub struct ClusterConfig {
     /// passes each client's token on to preprocess and magloc. `None`: no authentication.
     pub auth_tokens: Option<PathBuf>,
     /// JWTs of an identity provider every service accepts (`capsule_service::jwt`): the
-    /// provider's public key file, and the issuer and audience tokens must name.
-    pub auth_jwt: Option<capsule_service::jwt::JwtConfig>,
+    /// provider's keys, and the issuer and audience tokens must name.
+    pub auth_jwt: Option<JwtSettings>,
     /// Directory with `ca.pem`, `server.pem`, `server.key` (`capsule certs`): every service
     /// speaks TLS with that certificate; preprocess and magloc require a client certificate
     /// from that CA (mutual TLS), which fusion presents (the same certificate). `None`:
@@ -48,6 +48,21 @@ pub struct ClusterConfig {
     pub tls_dir: Option<PathBuf>,
     /// Allow plaintext on an address other than loopback (`--insecure`).
     pub insecure: bool,
+}
+
+/// Where the services get an identity provider's JWT keys, and what tokens must name.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct JwtSettings {
+    /// PEM file of the provider's public key(s) (`--auth-jwt-key`).
+    pub public_keys: Option<PathBuf>,
+    /// The provider's JSON Web Key Set URL (`--auth-jwks-url`), instead of `public_keys`.
+    pub jwks_url: Option<String>,
+    /// CA the JWKS server's certificate chains to (`--auth-jwks-ca`; default: the system's).
+    pub jwks_ca: Option<PathBuf>,
+    /// The `iss` every token must carry.
+    pub issuer: Option<String>,
+    /// An `aud` every token must list.
+    pub audience: Option<String>,
 }
 
 impl ClusterConfig {
@@ -104,7 +119,9 @@ impl ClusterConfig {
             metrics_addr: metrics,
             shutdown_grace_ms: self.shutdown_grace_ms,
             auth_tokens: self.auth_tokens.clone(),
-            auth_jwt_key: self.auth_jwt.as_ref().map(|j| j.public_keys.clone()),
+            auth_jwt_key: self.auth_jwt.as_ref().and_then(|j| j.public_keys.clone()),
+            auth_jwks_url: self.auth_jwt.as_ref().and_then(|j| j.jwks_url.clone()),
+            auth_jwks_ca: self.auth_jwt.as_ref().and_then(|j| j.jwks_ca.clone()),
             auth_jwt_issuer: self.auth_jwt.as_ref().and_then(|j| j.issuer.clone()),
             auth_jwt_audience: self.auth_jwt.as_ref().and_then(|j| j.audience.clone()),
             ..ServerArgs::default()

@@ -21,6 +21,6 @@ pub mod magnetic;
 pub mod models;
 pub mod session;
 
-pub use cluster::{Cluster, ClusterConfig, url_of};
+pub use cluster::{Cluster, ClusterConfig, JwtSettings, url_of};
 pub use error::ClusterError;
 pub use session::{Input, RecordedSession};

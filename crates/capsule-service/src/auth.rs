@@ -272,6 +272,58 @@ impl Credentials {
     }
 }
 
+/// The credentials a server with `args` accepts (`None`: no authentication configured): the
+/// token file and the JWT keys, re-read when their files change; with `--auth-jwks-url`, the
+/// provider's key set is fetched first (an error if that fails: the server could verify no
+/// token) and kept fresh until a future made by `stop` resolves.
+pub async fn server_credentials<S, F>(
+    args: &crate::ServerArgs,
+    stop: S,
+) -> Result<Option<Reloadable<Credentials>>, String>
+where
+    S: Fn() -> F,
+    F: std::future::Future<Output = ()> + Send + 'static,
+{
+    let keys = match (&args.auth_jwt_key, args.jwks_config()) {
+        (Some(_), Some(_)) => {
+            return Err("--auth-jwt-key and --auth-jwks-url both give the JWT keys: give one of them".into());
+        }
+        (Some(pem), None) => Some(crate::jwt::JwtKeys::Pem(pem.clone())),
+        (None, Some(jwks)) => {
+            let keys = crate::jwks::JwksKeys::start(jwks, stop()).await.map_err(|e| {
+                format!("--auth-jwks-url: the identity provider's key set is needed to verify any token: {e}")
+            })?;
+            Some(crate::jwt::JwtKeys::Jwks(keys))
+        }
+        (None, None) => {
+            if args.auth_jwt_issuer.is_some() || args.auth_jwt_audience.is_some() {
+                return Err("--auth-jwt-issuer and --auth-jwt-audience need the JWT keys: --auth-jwt-key or \
+                            --auth-jwks-url"
+                    .into());
+            }
+            None
+        }
+    };
+    let jwt = keys.map(|keys| crate::jwt::JwtConfig {
+        keys,
+        issuer: args.auth_jwt_issuer.clone(),
+        audience: args.auth_jwt_audience.clone(),
+    });
+    let mut files: Vec<std::path::PathBuf> = args.auth_tokens.iter().cloned().collect();
+    files.extend(jwt.as_ref().and_then(|j| j.keys.file()).map(Path::to_path_buf));
+    if files.is_empty() && jwt.is_none() {
+        return Ok(None);
+    }
+    let token_file = args.auth_tokens.clone();
+    let build = move || Credentials::load(token_file.as_deref(), jwt.as_ref());
+    let creds = if files.is_empty() {
+        Reloadable::fixed(build()?)
+    } else {
+        Reloadable::watch("credentials", files, args.reload_interval(), build, stop())?
+    };
+    Ok(Some(creds))
+}
+
 impl Tokens {
     /// Decides a call with this token file alone (see [`Credentials::authorize`]).
     pub fn authorize(&self, path: &str, header: Option<&str>) -> Result<Option<Identity>, tonic::Status> {

@@ -29,6 +29,7 @@ pub const DEFAULT_RELOAD_INTERVAL_MS: u64 = 10_000;
 
 /// Where and how a service listens.
 #[derive(Debug, Clone, PartialEq, Eq, clap::Args)]
+#[command(group(clap::ArgGroup::new("jwt_keys").args(["auth_jwt_key", "auth_jwks_url"])))]
 pub struct ServerArgs {
     /// gRPC listen address (port 0: any free port; the bound address is logged).
     #[arg(long = "grpc-addr", env = "CAPSULE_GRPC_ADDR", default_value = DEFAULT_GRPC_ADDR)]
@@ -62,14 +63,29 @@ pub struct ServerArgs {
     /// `capsule_service::jwt`). May be given with or without `--auth-tokens`.
     #[arg(long, env = "CAPSULE_AUTH_JWT_KEY")]
     pub auth_jwt_key: Option<std::path::PathBuf>,
+    /// URL of the identity provider's JSON Web Key Set (its `jwks_uri`; https, or http to a
+    /// loopback address unless `--insecure`): bearer tokens shaped like a JWT are verified
+    /// against its keys, selected by `kid` (see `capsule_service::jwks`). Fetched at start (the
+    /// server does not start without it), then every `--reload-interval-ms`; instead of
+    /// `--auth-jwt-key`.
+    #[arg(long, env = "CAPSULE_AUTH_JWKS_URL")]
+    pub auth_jwks_url: Option<String>,
+    /// CA certificate(s) (PEM) the JWKS server's certificate must chain to (default: the
+    /// system's CA bundle).
+    #[arg(long, env = "CAPSULE_AUTH_JWKS_CA", requires = "auth_jwks_url")]
+    pub auth_jwks_ca: Option<std::path::PathBuf>,
+    /// Shortest time between two early JWKS fetches asked for by tokens whose `kid` is not in
+    /// the set, milliseconds.
+    #[arg(long, env = "CAPSULE_AUTH_JWKS_MIN_REFETCH_MS", default_value_t = crate::jwks::DEFAULT_JWKS_MIN_REFETCH_MS)]
+    pub auth_jwks_min_refetch_ms: u64,
     /// The `iss` claim every JWT must carry.
-    #[arg(long, env = "CAPSULE_AUTH_JWT_ISSUER", requires = "auth_jwt_key")]
+    #[arg(long, env = "CAPSULE_AUTH_JWT_ISSUER", requires = "jwt_keys")]
     pub auth_jwt_issuer: Option<String>,
     /// An audience (`aud`) every JWT must list.
-    #[arg(long, env = "CAPSULE_AUTH_JWT_AUDIENCE", requires = "auth_jwt_key")]
+    #[arg(long, env = "CAPSULE_AUTH_JWT_AUDIENCE", requires = "jwt_keys")]
     pub auth_jwt_audience: Option<String>,
     /// How often the certificate, key, client CA, token file and JWT keys are checked for
-    /// changes and reloaded, milliseconds (0: read once at start).
+    /// changes and reloaded, and the JWKS fetched again, milliseconds (0: read once at start).
     #[arg(long, env = "CAPSULE_RELOAD_INTERVAL_MS", default_value_t = DEFAULT_RELOAD_INTERVAL_MS)]
     pub reload_interval_ms: u64,
     /// TLS certificate (PEM, chain allowed): the server then speaks TLS only.
@@ -83,7 +99,8 @@ pub struct ServerArgs {
     #[arg(long, env = "CAPSULE_TLS_CLIENT_CA")]
     pub tls_client_ca: Option<std::path::PathBuf>,
     /// Serve plaintext on an address other than loopback (only behind a TLS-terminating proxy
-    /// or in an isolated test network); without it, such a bind is refused.
+    /// or in an isolated test network), and allow an `http://` `--auth-jwks-url` to a host other
+    /// than loopback; without it, both are refused.
     #[arg(long, env = "CAPSULE_INSECURE")]
     pub insecure: bool,
 }
@@ -110,12 +127,13 @@ impl ServerArgs {
         (self.reload_interval_ms > 0).then(|| Duration::from_millis(self.reload_interval_ms))
     }
 
-    /// The JWT verifier's configuration, when `--auth-jwt-key` is given.
-    pub fn jwt_config(&self) -> Option<crate::jwt::JwtConfig> {
-        self.auth_jwt_key.as_ref().map(|k| crate::jwt::JwtConfig {
-            public_keys: k.clone(),
-            issuer: self.auth_jwt_issuer.clone(),
-            audience: self.auth_jwt_audience.clone(),
+    /// The JWKS settings, when `--auth-jwks-url` is given.
+    pub fn jwks_config(&self) -> Option<crate::jwks::JwksConfig> {
+        self.auth_jwks_url.as_ref().map(|url| crate::jwks::JwksConfig {
+            ca: self.auth_jwks_ca.clone(),
+            min_refetch: Duration::from_millis(self.auth_jwks_min_refetch_ms),
+            insecure: self.insecure,
+            ..crate::jwks::JwksConfig::new(url.clone(), self.reload_interval())
         })
     }
 
@@ -137,6 +155,9 @@ impl Default for ServerArgs {
             http2_keepalive_timeout_ms: DEFAULT_HTTP2_KEEPALIVE_TIMEOUT_MS,
             auth_tokens: None,
             auth_jwt_key: None,
+            auth_jwks_url: None,
+            auth_jwks_ca: None,
+            auth_jwks_min_refetch_ms: crate::jwks::DEFAULT_JWKS_MIN_REFETCH_MS,
             auth_jwt_issuer: None,
             auth_jwt_audience: None,
             reload_interval_ms: DEFAULT_RELOAD_INTERVAL_MS,
@@ -176,5 +197,17 @@ mod tests {
                 .unwrap();
         assert_eq!(cli.server.http2_keepalive_interval(), None);
         assert_eq!(cli.server.http2_keepalive_timeout(), Duration::from_millis(500));
+    }
+
+    #[test]
+    fn jwt_keys_come_from_a_pem_file_or_a_jwks_url_not_both() {
+        let cli =
+            Cli::try_parse_from(["x", "--auth-jwks-url", "https://idp/certs", "--auth-jwt-issuer", "idp"]).unwrap();
+        let jwks = cli.server.jwks_config().unwrap();
+        assert_eq!((jwks.url.as_str(), jwks.refresh), ("https://idp/certs", Some(Duration::from_secs(10))));
+        assert!(Cli::try_parse_from(["x", "--auth-jwt-key", "k.pem", "--auth-jwt-audience", "a"]).is_ok());
+        assert!(Cli::try_parse_from(["x", "--auth-jwt-key", "k.pem", "--auth-jwks-url", "https://idp/certs"]).is_err());
+        assert!(Cli::try_parse_from(["x", "--auth-jwt-issuer", "idp"]).is_err(), "an issuer needs keys");
+        assert!(Cli::try_parse_from(["x", "--auth-jwks-ca", "ca.pem"]).is_err(), "a JWKS CA needs a JWKS URL");
     }
 }

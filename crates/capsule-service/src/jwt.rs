@@ -24,36 +24,75 @@ use serde::Deserialize;
 use crate::auth::{Identity, MAX_IDENTITY_LEN, Scope};
 
 /// Where the JWT verifier's keys and expectations come from.
-#[derive(Debug, Clone, Default, PartialEq, Eq)]
+#[derive(Debug, Clone)]
 pub struct JwtConfig {
-    /// PEM file of the public key(s) tokens must be signed with.
-    pub public_keys: PathBuf,
+    /// The public key(s) tokens must be signed with.
+    pub keys: JwtKeys,
     /// The `iss` every token must carry, if set.
     pub issuer: Option<String>,
     /// An `aud` every token must list, if set.
     pub audience: Option<String>,
 }
 
-struct Key {
-    key: DecodingKey,
-    algorithms: Vec<Algorithm>,
-    kind: &'static str,
+/// Where the verification keys come from.
+#[derive(Debug, Clone)]
+pub enum JwtKeys {
+    /// A PEM file of public keys (`--auth-jwt-key`), re-read when it changes.
+    Pem(PathBuf),
+    /// The identity provider's JSON Web Key Set (`--auth-jwks-url`), fetched and kept fresh.
+    Jwks(crate::jwks::JwksKeys),
+}
+
+impl JwtKeys {
+    /// The PEM file, if the keys come from one (for the reload watcher).
+    pub fn file(&self) -> Option<&Path> {
+        match self {
+            JwtKeys::Pem(p) => Some(p),
+            JwtKeys::Jwks(_) => None,
+        }
+    }
+}
+
+/// One verification key: the algorithms it takes, and its key id when it came from a JWKS.
+pub(crate) struct Key {
+    pub(crate) key: DecodingKey,
+    pub(crate) algorithms: Vec<Algorithm>,
+    pub(crate) kind: &'static str,
+    pub(crate) kid: Option<String>,
+}
+
+impl fmt::Debug for Key {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Key")
+            .field("kind", &self.kind)
+            .field("kid", &self.kid)
+            .field("algorithms", &self.algorithms)
+            .finish()
+    }
+}
+
+enum Keys {
+    Fixed(Vec<Key>),
+    Jwks(crate::jwks::JwksKeys),
 }
 
 /// Verifies JWTs against a set of public keys.
 pub struct JwtVerifier {
-    keys: Vec<Key>,
+    keys: Keys,
     issuer: Option<String>,
     audience: Option<String>,
 }
 
 impl fmt::Debug for JwtVerifier {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.debug_struct("JwtVerifier")
-            .field("keys", &self.keys.iter().map(|k| k.kind).collect::<Vec<_>>())
-            .field("issuer", &self.issuer)
-            .field("audience", &self.audience)
-            .finish()
+        let mut d = f.debug_struct("JwtVerifier");
+        match &self.keys {
+            Keys::Fixed(keys) => d.field("keys", &keys.iter().map(|k| k.kind).collect::<Vec<_>>()),
+            Keys::Jwks(jwks) => d.field("jwks", jwks),
+        }
+        .field("issuer", &self.issuer)
+        .field("audience", &self.audience)
+        .finish()
     }
 }
 
@@ -88,14 +127,14 @@ fn key_of(pem: &str) -> Result<Key, String> {
         return Err("holds a PRIVATE key: give the provider's PUBLIC key (`openssl pkey -pubout`)".into());
     }
     if let Ok(key) = DecodingKey::from_ec_pem(bytes) {
-        return Ok(Key { key, algorithms: vec![Algorithm::ES256, Algorithm::ES384], kind: "ec" });
+        return Ok(Key { key, algorithms: vec![Algorithm::ES256, Algorithm::ES384], kind: "ec", kid: None });
     }
     if let Ok(key) = DecodingKey::from_ed_pem(bytes) {
-        return Ok(Key { key, algorithms: vec![Algorithm::EdDSA], kind: "ed25519" });
+        return Ok(Key { key, algorithms: vec![Algorithm::EdDSA], kind: "ed25519", kid: None });
     }
     if let Ok(key) = DecodingKey::from_rsa_pem(bytes) {
         use Algorithm::*;
-        return Ok(Key { key, algorithms: vec![RS256, RS384, RS512, PS256, PS384, PS512], kind: "rsa" });
+        return Ok(Key { key, algorithms: vec![RS256, RS384, RS512, PS256, PS384, PS512], kind: "rsa", kid: None });
     }
     Err("a PEM block is not an RSA, EC or Ed25519 public key".into())
 }
@@ -137,12 +176,22 @@ impl JwtVerifier {
             .enumerate()
             .map(|(i, b)| key_of(b).map_err(|e| format!("key {}: {e}", i + 1)))
             .collect::<Result<Vec<_>, _>>()?;
-        Ok(Self { keys, issuer, audience })
+        Ok(Self { keys: Keys::Fixed(keys), issuer, audience })
+    }
+
+    /// Verifies against the keys of a JWKS (selected by the token's `kid`).
+    pub fn from_jwks(jwks: crate::jwks::JwksKeys, issuer: Option<String>, audience: Option<String>) -> Self {
+        Self { keys: Keys::Jwks(jwks), issuer, audience }
     }
 
     /// Reads the keys of `config`.
     pub fn load(config: &JwtConfig) -> Result<Self, String> {
-        let path: &Path = &config.public_keys;
+        let path: &Path = match &config.keys {
+            JwtKeys::Pem(path) => path,
+            JwtKeys::Jwks(jwks) => {
+                return Ok(Self::from_jwks(jwks.clone(), config.issuer.clone(), config.audience.clone()));
+            }
+        };
         let text = std::fs::read_to_string(path)
             .map_err(|e| format!("cannot read the JWT public key file {}: {e}", path.display()))?;
         Self::from_pem(&text, config.issuer.clone(), config.audience.clone())
@@ -171,8 +220,29 @@ impl JwtVerifier {
             return Err(format!("the JWT is longer than {MAX_JWT_BYTES} bytes"));
         }
         let header = jsonwebtoken::decode_header(token).map_err(|e| format!("the JWT is malformed ({e})"))?;
+        let held;
+        let keys: &[Key] = match &self.keys {
+            Keys::Fixed(keys) => keys,
+            Keys::Jwks(jwks) => {
+                held = jwks.keys();
+                &held
+            }
+        };
+        // A key set names its keys: a token naming one is tried against that key only. (A PEM
+        // file names none: every key of the token's algorithm is tried.)
+        let named: Vec<&Key> = match (&self.keys, &header.kid) {
+            (Keys::Jwks(jwks), Some(kid)) => {
+                let named: Vec<&Key> = keys.iter().filter(|k| k.kid.as_deref() == Some(kid.as_str())).collect();
+                if named.is_empty() {
+                    jwks.unknown_kid();
+                    return Err(jwks.unknown_kid_message(kid, keys));
+                }
+                named
+            }
+            _ => keys.iter().collect(),
+        };
         let mut last = None;
-        for key in self.keys.iter().filter(|k| k.algorithms.contains(&header.alg)) {
+        for key in named.into_iter().filter(|k| k.algorithms.contains(&header.alg)) {
             match jsonwebtoken::decode::<Claims>(token, &key.key, &self.validation(&key.algorithms)) {
                 Ok(data) => return identity_of(data.claims),
                 Err(e) => {
@@ -207,7 +277,7 @@ impl JwtVerifier {
             None => format!(
                 "the JWT is signed with {:?}, which no configured key takes (keys: {})",
                 header.alg,
-                self.keys.iter().map(|k| k.kind).collect::<Vec<_>>().join(", ")
+                keys.iter().map(|k| k.kind).collect::<Vec<_>>().join(", ")
             ),
         })
     }

@@ -8,7 +8,7 @@
 //! | a cap on concurrent unary calls, refused `RESOURCE_EXHAUSTED` beyond it | [`CallLimit`] |
 //! | counters, gauges (in-flight streams), latency histograms (p50/p99), Prometheus text over HTTP | [`metrics`] |
 //! | the skeleton of every streaming call: stream slots freed before the stream closes, the start message under a timeout, the in-band error, the input-order check, one status per condition ([`stream::ServiceCode`]) | [`stream`] |
-//! | bearer tokens from a token file or JWTs verified against an identity provider's public keys, scopes per method (`UNAUTHENTICATED` / `PERMISSION_DENIED`), health open, the caller's identity for handlers | [`auth`] (`--auth-tokens`), [`jwt`] (`--auth-jwt-key`) |
+//! | bearer tokens from a token file or JWTs verified against an identity provider's public keys, scopes per method (`UNAUTHENTICATED` / `PERMISSION_DENIED`), health open, the caller's identity for handlers | [`auth`] (`--auth-tokens`), [`jwt`] (`--auth-jwt-key`), [`jwks`] (`--auth-jwks-url`: the provider's key set over HTTPS, by `kid`, kept fresh) |
 //! | certificates, keys, token files and JWT keys re-read when they change, a broken change never replacing a working one | [`reload`] (`--reload-interval-ms`) |
 //! | TLS on every server (`--tls-cert`/`--tls-key`, mutual with `--tls-client-ca`), plaintext only on loopback unless `--insecure`, client TLS settings, a development PKI | [`tls`] |
 //! | a shutdown signal services can watch to end long streams; SIGINT/SIGTERM for binaries | [`Shutdown`], [`termination`] |
@@ -33,6 +33,7 @@ mod calls;
 mod config;
 mod cpu;
 mod error;
+pub mod jwks;
 pub mod jwt;
 pub mod metrics;
 pub mod reload;

@@ -3,7 +3,6 @@
 use std::convert::Infallible;
 use std::future::Future;
 use std::net::SocketAddr;
-use std::path::PathBuf;
 
 use tokio::task::JoinHandle;
 use tonic::body::Body;
@@ -123,19 +122,11 @@ impl GrpcServer {
             None => None,
         };
         let tls_on = tls.is_some();
-        let jwt = args.jwt_config();
-        let mut auth_files: Vec<PathBuf> = args.auth_tokens.iter().cloned().collect();
-        auth_files.extend(jwt.as_ref().map(|j| j.public_keys.clone()));
-        let tokens = if auth_files.is_empty() {
-            None
-        } else {
-            let token_file = args.auth_tokens.clone();
-            let build = move || crate::auth::Credentials::load(token_file.as_deref(), jwt.as_ref());
-            let creds = Reloadable::watch("credentials", auth_files, reload_every, build, stop_wait())
-                .map_err(ServiceError::Config)?;
+        let tokens = crate::auth::server_credentials(&args, &stop_wait).await.map_err(ServiceError::Config)?;
+        if let Some(creds) = &tokens {
             tracing::info!(credentials = ?creds.get(), "bearer-token authentication on");
-            Some(creds)
-        };
+        }
+        let credentials = tokens.clone();
         let (reporter, health_service) = tonic_health::server::health_reporter();
         for name in &names {
             reporter.set_service_status(name, ServingStatus::Serving).await;
@@ -237,7 +228,7 @@ impl GrpcServer {
             result
         });
         tracing::info!(%local_addr, ?metrics_addr, services = ?names, tls = tls_on, "serving");
-        Ok(ServerHandle { local_addr, metrics_addr, stop: stop_tx, task, health: reporter, signal })
+        Ok(ServerHandle { local_addr, metrics_addr, stop: stop_tx, task, health: reporter, signal, credentials })
     }
 }
 
@@ -254,6 +245,7 @@ pub struct ServerHandle {
     task: JoinHandle<Result<(), ServiceError>>,
     health: HealthReporter,
     signal: Shutdown,
+    credentials: Option<Reloadable<crate::auth::Credentials>>,
 }
 
 impl ServerHandle {
@@ -270,6 +262,12 @@ impl ServerHandle {
     /// The health reporter, to mark a service NOT_SERVING (for example while a model reloads).
     pub fn health(&self) -> &HealthReporter {
         &self.health
+    }
+
+    /// The credentials the server checks calls against (`None`: no authentication), for other
+    /// listeners of the same service (fusion's HTTP API) to check the same way.
+    pub fn credentials(&self) -> Option<Reloadable<crate::auth::Credentials>> {
+        self.credentials.clone()
     }
 
     /// The shutdown signal handlers see.

@@ -160,28 +160,8 @@ pub async fn serve_with_models(
             ServiceError::Config("--http-addr serves the session store, which --store-url none turns off".into())
         })?;
         let server = &config.server;
-        let jwt = server.jwt_config();
-        let mut files: Vec<std::path::PathBuf> = server.auth_tokens.iter().cloned().collect();
-        files.extend(jwt.as_ref().map(|j| j.public_keys.clone()));
-        let credentials = if files.is_empty() {
-            None
-        } else {
-            let tokens = server.auth_tokens.clone();
-            let build = move || capsule_service::auth::Credentials::load(tokens.as_deref(), jwt.as_ref());
-            let stop = http_stop.clone();
-            Some(
-                capsule_service::reload::Reloadable::watch(
-                    "HTTP API credentials",
-                    files,
-                    server.reload_interval(),
-                    build,
-                    async move {
-                        stop.wait().await;
-                    },
-                )
-                .map_err(ServiceError::Config)?,
-            )
-        };
+        // The gRPC server's credentials (one token file watcher, one JWKS fetcher).
+        let credentials = handle.credentials();
         let stop = http_stop.clone();
         http::serve(addr, server.insecure, catalog::SessionsService::new(catalog), credentials, async move {
             stop.wait().await;
