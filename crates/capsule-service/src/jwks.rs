@@ -492,21 +492,26 @@ impl JwksKeys {
             tokio::pin!(stop);
             let mut last = tokio::time::Instant::now();
             loop {
-                let regular = async {
-                    match refresh {
-                        Some(every) => tokio::time::sleep_until(last + every).await,
+                let regular = refresh.map(|every| last + every);
+                let regular_due = async {
+                    match regular {
+                        Some(at) => tokio::time::sleep_until(at).await,
                         None => std::future::pending().await,
                     }
                 };
-                tokio::select! {
+                let woken = tokio::select! {
                     () = &mut stop => return,
-                    () = regular => {}
-                    () = shared.wake.notified() => {
-                        // However many unknown kids asked: one fetch, not before the minimum interval.
-                        tokio::select! {
-                            () = &mut stop => return,
-                            () = tokio::time::sleep_until(last + min_refetch) => {}
-                        }
+                    () = regular_due => false,
+                    () = shared.wake.notified() => true,
+                };
+                if woken {
+                    // However many unknown kids asked: one fetch, not before the minimum
+                    // interval (and not after the regular one).
+                    let early = last + min_refetch;
+                    let at = regular.map_or(early, |r| r.min(early));
+                    tokio::select! {
+                        () = &mut stop => return,
+                        () = tokio::time::sleep_until(at) => {}
                     }
                 }
                 last = tokio::time::Instant::now();
