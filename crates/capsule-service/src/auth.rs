@@ -13,8 +13,9 @@
 //! their hashes in constant time; neither tokens nor hashes are logged.
 //!
 //! A site with an identity provider gives its public key(s) instead, or as well
-//! (`--auth-jwt-key`, see [`crate::jwt`]): a bearer token shaped like a JWT is then verified
-//! against them, any other against the token file. Both files are re-read when they change
+//! (`--auth-jwt-key`, see [`crate::jwt`], or the provider's key set by URL, `--auth-jwks-url`,
+//! see [`crate::jwks`]): a bearer token shaped like a JWT is then verified against them, any
+//! other against the token file. Both files are re-read when they change
 //! ([`crate::reload`], `--reload-interval-ms`): a token revoked in the file is refused from the
 //! next call on, without a restart.
 

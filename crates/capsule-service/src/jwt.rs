@@ -1,4 +1,6 @@
-//! JWT bearer tokens verified against configured public keys (`--auth-jwt-key`).
+//! JWT bearer tokens verified against configured public keys (`--auth-jwt-key`), or against
+//! the identity provider's JSON Web Key Set fetched over HTTPS (`--auth-jwks-url`, see
+//! [`crate::jwks`]; a token's `kid` then selects its key).
 //!
 //! A site with an identity provider (Keycloak, Azure AD, a hospital's own OIDC server) issues
 //! signed JSON Web Tokens; the services verify them with the provider's **public** key(s), one

@@ -11,8 +11,9 @@
 //! The server's certificate, key and client CA are re-read when they change
 //! ([`crate::reload`], `--reload-interval-ms`): new connections get the new certificate, open
 //! ones keep their session. A half-written rotation (a new certificate with the old key) fails to
-//! build and the previous files stay in force until the rotation is complete. Client TLS (fusion
-//! calling preprocess and magloc) is read when a connection is made.
+//! build and the previous files stay in force until the rotation is complete. Client TLS
+//! ([`ClientTls`]) is read when a client is built; fusion rebuilds its downstream clients when
+//! those files change (its `service::downstream`).
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
