@@ -235,3 +235,24 @@ async fn serve_all(args: AllArgs) -> anyhow::Result<()> {
     stopped?;
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use clap::CommandFactory as _;
+
+    use super::*;
+
+    #[test]
+    fn serve_all_takes_a_jwks_url_or_a_key_file_not_both() {
+        AllArgs::command().debug_assert();
+        let args = AllArgs::try_parse_from(["all", "--auth-jwks-url", "https://idp/certs", "--auth-jwt-issuer", "idp"])
+            .unwrap();
+        assert_eq!(args.auth_jwks_url.as_deref(), Some("https://idp/certs"));
+        assert!(AllArgs::try_parse_from(["all", "--auth-jwt-key", "k.pem", "--auth-jwt-audience", "a"]).is_ok());
+        assert!(
+            AllArgs::try_parse_from(["all", "--auth-jwt-key", "k.pem", "--auth-jwks-url", "https://idp/c"]).is_err()
+        );
+        assert!(AllArgs::try_parse_from(["all", "--auth-jwt-issuer", "idp"]).is_err(), "an issuer needs keys");
+    }
+}

@@ -201,6 +201,8 @@ mod tests {
 
     #[test]
     fn jwt_keys_come_from_a_pem_file_or_a_jwks_url_not_both() {
+        use clap::CommandFactory as _;
+        Cli::command().debug_assert();
         let cli =
             Cli::try_parse_from(["x", "--auth-jwks-url", "https://idp/certs", "--auth-jwt-issuer", "idp"]).unwrap();
         let jwks = cli.server.jwks_config().unwrap();
