@@ -6,7 +6,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use capsule_cluster::RecordedSession;
-use capsule_filter::{KalmanConfig, classical_vo_ekf_config};
+use capsule_filter::{KalmanConfig, VoNoise, classical_vo_ekf_config};
 use capsule_geometry::{Alignment, ErrorStats, Pose, PoseRelation, absolute_errors};
 use capsule_sim::SessionSpec;
 use capsule_train::eval::magnetic_kalman;
@@ -70,4 +70,21 @@ fn ekf_vo_carries_the_roll_the_fits_cannot_see() {
     assert!(rot(&ekf_vo) < 0.5 * rot(&kalman), "ekf-vo {:.2} deg vs kalman {:.2}", rot(&ekf_vo), rot(&kalman));
     // The position stays the fits': no worse than the Kalman filter's by more than a tenth.
     assert!(trans(&ekf_vo) < 1.1 * trans(&kalman), "ekf-vo {:.3} mm vs kalman {:.3}", trans(&ekf_vo), trans(&kalman));
+    // The VO's lateral turns told as less certain than its roll (the default's factor)
+    // against one isotropic rotation sigma.
+    let isotropic = VoNoise { lateral_rotation_factor: 1.0, ..DEFAULT_CLASSICAL_VO_NOISE };
+    let (_, ekf_isotropic) =
+        vo_estimates(&s, &vo, &start, KalmanConfig::default(), classical_vo_ekf_config(), &isotropic).unwrap();
+    eprintln!(
+        "ekf-vo rotation: lateral x{} {:.2} deg, isotropic {:.2} deg",
+        DEFAULT_CLASSICAL_VO_NOISE.lateral_rotation_factor,
+        rot(&ekf_vo),
+        rot(&ekf_isotropic)
+    );
+    assert!(
+        rot(&ekf_vo) < rot(&ekf_isotropic),
+        "lateral {:.2} deg, isotropic {:.2}",
+        rot(&ekf_vo),
+        rot(&ekf_isotropic)
+    );
 }
