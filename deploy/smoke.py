@@ -83,8 +83,15 @@ def docker_args(args: argparse.Namespace) -> int:
         if name in ADDRESS_VARS:
             value = f"127.0.0.1:{mine[ADDRESS_VARS[name]]}"
         elif name in DOWNSTREAM_VARS:
-            url = urlsplit(value)
-            value = urlunsplit((url.scheme, f"127.0.0.1:{ports[DOWNSTREAM_VARS[name]]['grpc']}", url.path, "", ""))
+            port = ports[DOWNSTREAM_VARS[name]]["grpc"]
+            if value.startswith("dns:"):
+                # A headless Service's name (one replica here): its container on the host's
+                # loopback, over https when fusion has client TLS files, as on the cluster.
+                tls = any(e2["name"].startswith("FUSION_DOWNSTREAM_C") for e2 in c.get("env", []))
+                value = f"{'https' if tls else 'http'}://127.0.0.1:{port}"
+            else:
+                url = urlsplit(value)
+                value = urlunsplit((url.scheme, f"127.0.0.1:{port}", url.path, "", ""))
         out.append(f"--env={name}={value}")
     volumes = {v["name"]: v for v in pod.get("volumes", [])}
     for m in c.get("volumeMounts", []):

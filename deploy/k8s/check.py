@@ -190,8 +190,12 @@ def check_workloads(report: Report, docs: list[dict], env: str, root: Path) -> N
                 if name in ("capsule-preprocess", "capsule-magloc"):
                     report.check(bool(envs.get("CAPSULE_TLS_CLIENT_CA")), f"{cw}: prod requires fusion's client certificate")
                 if name == "capsule-fusion":
+                    # dns:/// names are reached over https when the client TLS files are set
+                    # (checked below); URLs must say https themselves.
                     for var in ("FUSION_PREPROCESS_ADDR", "FUSION_MAGLOC_ADDR"):
-                        report.check(str(envs.get(var, "")).startswith("https://"), f"{cw}: {var} is https")
+                        targets = [t.strip() for t in str(envs.get(var, "")).split(",") if t.strip()]
+                        report.check(bool(targets) and all(t.startswith(("https://", "dns:")) for t in targets),
+                                     f"{cw}: {var} is https (or dns:/// with client TLS)")
                     for var in ("FUSION_DOWNSTREAM_CA", "FUSION_DOWNSTREAM_CERT", "FUSION_DOWNSTREAM_KEY",
                                 "FUSION_DOWNSTREAM_TOKEN_FILE"):
                         report.check(bool(envs.get(var)), f"{cw}: {var} set")
@@ -215,6 +219,17 @@ def check_references(report: Report, docs: list[dict], env: str) -> None:
                      f"{env}: Service/{name} selects Deployment/{name}'s pods")
         ports = {p["port"]: p for p in svc["spec"]["ports"]}
         report.check(GRPC_PORT in ports, f"{env}: Service/{name} port {GRPC_PORT}")
+        if name in ("capsule-preprocess", "capsule-magloc"):
+            # Fusion spreads its sessions over the pods behind the name (a ClusterIP would
+            # balance connections, not streams).
+            report.check(svc["spec"].get("clusterIP") == "None", f"{env}: Service/{name} is headless")
+    fusion = deps.get("capsule-fusion")
+    if fusion is not None:
+        for c in fusion["spec"]["template"]["spec"].get("containers", []):
+            envs = {e["name"]: e.get("value") for e in c.get("env", [])}
+            for var, name in (("FUSION_PREPROCESS_ADDR", "capsule-preprocess"), ("FUSION_MAGLOC_ADDR", "capsule-magloc")):
+                report.check(str(envs.get(var)) == f"dns:///{name}:{GRPC_PORT}",
+                             f"{env}: fusion's {var} resolves the headless Service/{name}")
     pdbs = by_kind(docs, "PodDisruptionBudget")
     for name in WITH_PDB:
         pdb = pdbs.get(name)

@@ -161,6 +161,7 @@ enum Kind {
     Counter(Counter),
     LabelledCounter(Family<Labels, PromCounter>),
     Gauge(Gauge),
+    LabelledGauge(Family<Labels, PromGauge>),
     Histogram(Histogram),
 }
 
@@ -180,7 +181,7 @@ pub struct Registry {
 fn base_name<'a>(name: &'a str, kind: &Kind) -> &'a str {
     match kind {
         Kind::Counter(_) | Kind::LabelledCounter(_) => name.strip_suffix("_total").unwrap_or(name),
-        Kind::Gauge(_) | Kind::Histogram(_) => name,
+        Kind::Gauge(_) | Kind::LabelledGauge(_) | Kind::Histogram(_) => name,
     }
 }
 
@@ -210,6 +211,7 @@ impl Registry {
             Kind::Counter(c) => inner.registry.register(base, help, c.0.clone()),
             Kind::LabelledCounter(f) => inner.registry.register(base, help, f.clone()),
             Kind::Gauge(g) => inner.registry.register(base, help, g.0.clone()),
+            Kind::LabelledGauge(f) => inner.registry.register(base, help, f.clone()),
             Kind::Histogram(h) => inner.registry.register(base, help, h.exported.clone()),
         }
         inner.metrics.insert(name.to_owned(), kind.clone());
@@ -243,6 +245,20 @@ impl Registry {
     pub fn gauge(&self, name: &str, help: &str) -> Gauge {
         match self.get_or_register(name, help, || Kind::Gauge(Gauge::default())) {
             Kind::Gauge(g) => g,
+            _ => Gauge::default(),
+        }
+    }
+
+    /// A gauge series with constant labels, e.g. `&[("endpoint", "10.0.0.5:50052")]`.
+    pub fn gauge_with_labels(&self, name: &str, help: &str, labels: &[(&str, &str)]) -> Gauge {
+        if labels.is_empty() {
+            return self.gauge(name, help);
+        }
+        match self.get_or_register(name, help, || Kind::LabelledGauge(Family::default())) {
+            Kind::LabelledGauge(family) => {
+                let labels: Labels = labels.iter().map(|(k, v)| ((*k).to_owned(), (*v).to_owned())).collect();
+                Gauge(family.get_or_create_owned(&labels))
+            }
             _ => Gauge::default(),
         }
     }

@@ -51,8 +51,11 @@ spec:
             - {name: CAPSULE_GRPC_ADDR, value: "0.0.0.0:50051"}
             - {name: CAPSULE_METRICS_ADDR, value: "0.0.0.0:9090"}
             - {name: CAPSULE_SHUTDOWN_GRACE_MS, value: "20000"}
-            - {name: FUSION_PREPROCESS_ADDR, value: "http://capsule-preprocess:50051"}
-            - {name: FUSION_MAGLOC_ADDR, value: "http://capsule-magloc:50051"}
+            # Headless Services: every ready pod a replica, resolved again every 5 s; each
+            # session goes to the replica with the fewest and moves on if it dies.
+            - {name: FUSION_PREPROCESS_ADDR, value: "dns:///capsule-preprocess:50051"}
+            - {name: FUSION_MAGLOC_ADDR, value: "dns:///capsule-magloc:50051"}
+            - {name: FUSION_DOWNSTREAM_RESOLVE_MS, value: "5000"}
             - {name: FUSION_MODELS_DIR, value: /models}
             - {name: FUSION_DATA_DIR, value: /data/recordings}
             - {name: FUSION_MAX_SESSIONS, value: "8"}

@@ -1,10 +1,12 @@
-# Autoscaling. Scaling down ends the sessions on the removed pod (issue 20 items 3 and 4 are
-# not done), so both autoscalers scale up quickly and down slowly or not at all.
+# Autoscaling. Scaling down a fusion pod ends its sessions (issue 20 item 4 is not done), so
+# fusion's autoscaler scales up quickly and not down. A removed preprocess or magloc pod ends
+# no session: fusion moves each session's stream to another pod (item 3, services/fusion
+# README "Downstream replicas").
 #
 # Preprocess scales on CPU: its work is CPU-bound (one core per 30 fps stream at most, see
-# preprocess.yaml), so utilization of the request tracks streams. Until fusion balances its
-# streams over replicas (item 3), a new preprocess pod only gets the connections of fusion
-# replicas started after it.
+# preprocess.yaml), so utilization of the request tracks streams. Fusion re-resolves the
+# headless Service every 5 s, so a new preprocess pod gets the next new sessions (the fewest
+# sessions first); running sessions stay where they are.
 apiVersion: autoscaling/v2
 kind: HorizontalPodAutoscaler
 metadata:

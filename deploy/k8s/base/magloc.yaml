@@ -74,12 +74,15 @@ spec:
         - name: tmp
           emptyDir: {sizeLimit: 64Mi}
 ---
+# Headless, as capsule-preprocess (see there): fusion resolves dns:///capsule-magloc:50051 to the
+# ready pods and spreads its sessions' Track streams over them.
 apiVersion: v1
 kind: Service
 metadata:
   name: capsule-magloc
   labels: {app.kubernetes.io/name: capsule-magloc, app.kubernetes.io/part-of: capsule}
 spec:
+  clusterIP: None
   selector: {app.kubernetes.io/name: capsule-magloc}
   ports:
     - {name: grpc, port: 50051, targetPort: grpc}

@@ -86,15 +86,18 @@ spec:
         - name: tmp
           emptyDir: {sizeLimit: 64Mi}
 ---
-# Fusion keeps one HTTP/2 connection per downstream service, so all of one fusion replica's
-# streams land on the one pod behind this ClusterIP that the connection reached (issue 20,
-# item 3 is the fix).
+# Headless (no cluster IP): the name resolves to the ready pods' addresses, one per replica.
+# Fusion resolves it (FUSION_PREPROCESS_ADDR=dns:///capsule-preprocess:50051, again every
+# FUSION_DOWNSTREAM_RESOLVE_MS), keeps a connection to each pod and puts each new session on the
+# pod with the fewest; a ClusterIP would balance connections, not streams, and put all of one
+# fusion replica's sessions on one pod. A pod that is not ready drops out of the answer.
 apiVersion: v1
 kind: Service
 metadata:
   name: capsule-preprocess
   labels: {app.kubernetes.io/name: capsule-preprocess, app.kubernetes.io/part-of: capsule}
 spec:
+  clusterIP: None
   selector: {app.kubernetes.io/name: capsule-preprocess}
   ports:
     - {name: grpc, port: 50051, targetPort: grpc}

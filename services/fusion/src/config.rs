@@ -101,12 +101,20 @@ pub const DEFAULT_WATCH_BUFFER: usize = 256;
 pub struct Config {
     #[command(flatten)]
     pub server: ServerArgs,
-    /// URL of the preprocessing service (`capsule.v1.Preprocess`).
+    /// The preprocessing service (`capsule.v1.Preprocess`): a URL, a comma-separated list of
+    /// URLs (one per replica), and/or `dns:///HOST:PORT`, a name (a headless Service) whose
+    /// addresses are its replicas, resolved again every `--downstream-resolve-ms`. Each session
+    /// goes to the replica with the fewest sessions, and moves to another if its replica fails.
     #[arg(long, env = "FUSION_PREPROCESS_ADDR", default_value = DEFAULT_PREPROCESS_ADDR)]
     pub preprocess_addr: String,
-    /// URL of the magnetic localization service (`capsule.v1.MagneticLocalizer`).
+    /// The magnetic localization service (`capsule.v1.MagneticLocalizer`), written as
+    /// `--preprocess-addr`.
     #[arg(long, env = "FUSION_MAGLOC_ADDR", default_value = DEFAULT_MAGLOC_ADDR)]
     pub magloc_addr: String,
+    /// Interval between resolutions of the `dns:///` downstream names, milliseconds (0: resolved
+    /// once, at start).
+    #[arg(long, env = "FUSION_DOWNSTREAM_RESOLVE_MS", default_value_t = crate::balance::DEFAULT_RESOLVE_MS)]
+    pub downstream_resolve_ms: u64,
     /// Model registry directory: one bundle directory per version (`--default-model` picks
     /// what a session naming none gets).
     #[arg(long, env = "FUSION_MODELS_DIR", default_value = DEFAULT_MODELS_DIR)]
@@ -231,6 +239,7 @@ impl Default for Config {
             server: ServerArgs::default(),
             preprocess_addr: DEFAULT_PREPROCESS_ADDR.into(),
             magloc_addr: DEFAULT_MAGLOC_ADDR.into(),
+            downstream_resolve_ms: crate::balance::DEFAULT_RESOLVE_MS,
             models_dir: PathBuf::from(DEFAULT_MODELS_DIR),
             default_model: DEFAULT_MODEL.into(),
             data_dir: PathBuf::from(DEFAULT_DATA_DIR),
@@ -342,10 +351,13 @@ impl Config {
                 self.record_flush_ms
             ));
         }
-        for (name, url) in [("preprocess_addr", &self.preprocess_addr), ("magloc_addr", &self.magloc_addr)] {
-            if tonic::transport::Endpoint::from_shared(url.clone()).is_err() || !url.contains("://") {
-                return Err(format!("{name} must be a URL such as http://127.0.0.1:50052, got {url:?}"));
-            }
+        for (name, spec) in [("preprocess_addr", &self.preprocess_addr), ("magloc_addr", &self.magloc_addr)] {
+            crate::balance::parse_targets(spec).map_err(|e| {
+                format!(
+                    "{name} must be URLs such as http://127.0.0.1:50052 or dns:///HOST:PORT (comma-separated), got \
+                     {spec:?}: {e}"
+                )
+            })?;
         }
         Ok(())
     }

@@ -14,9 +14,10 @@
 //! | [`filter`] | the built-in estimators served as models (`ekf-vo`, the default: capsule-filter's `ScaledVoEkf` over the fits and the classical VO's steps; `magnetic-kalman`: capsule-filter's `MagneticKalman` over the fits; `<bundle>+ekf`) |
 //! | [`engine`] | the model bundles served ([`engine::Models`]) and the batcher running steps on the CPU pool ([`engine::Engine`]) |
 //! | [`recorder`] | the session's MCAP recording, flushed at least every second |
-//! | [`service`] | the tonic service: session cap, downstream streams, reader and joiner, backpressure |
+//! | [`service`] | the tonic service: session cap, downstream streams, reader and joiner, backpressure, failover of a session's downstream stream to another replica |
+//! | [`balance`] | the downstream replicas (URLs, `dns:///` names re-resolved), one channel each, the replica picked per session (fewest active sessions, ties in turn), replicas that failed avoided |
 //! | [`metrics`] | `fusion_*` counters, gauges and per-stage latency histograms |
-//! | [`health`] | this service's health follows the downstream services' (NOT_SERVING while either is down) |
+//! | [`health`] | every downstream replica health-checked; this service NOT_SERVING while a downstream service has no replica up |
 //! | [`http`] | `capsule.v1.Sessions` over HTTP/JSON and server-sent events (`--http-addr`), described by `openapi.json` |
 //! | [`catalog`] | the session store (capsule-store) fed by every session, and `capsule.v1.Sessions` over it: list, get, watch live, export (TUM, CSV, FHIR R4, MCAP), delete, audit trail, retention |
 //!
@@ -30,10 +31,16 @@
 //!   before `start`, or a second `start`, with `FAILED_PRECONDITION`; an empty message with
 //!   `INVALID_ARGUMENT`; beyond `max_sessions` sessions, `RESOURCE_EXHAUSTED`.
 //! - The service opens one `Preprocess.Process` stream (configured with the model's input size
-//!   and bins) and, with a sensor layout, one `MagneticLocalizer.Track` stream. A downstream
-//!   service that cannot be reached, or fails or goes away mid-session, ends the stream with
-//!   `UNAVAILABLE` naming the service (as soon as its stream reports it; HTTP/2 keep-alives
-//!   detect a silent peer within about two `keepalive_ms`).
+//!   and bins) and, with a sensor layout, one `MagneticLocalizer.Track` stream, each on the
+//!   replica of that service with the fewest active sessions ([`balance`]). When the replica
+//!   fails mid-session (as soon as its stream reports it; HTTP/2 keep-alives detect a silent
+//!   peer within about two `keepalive_ms`), the stream reopens on another replica and goes on:
+//!   the frames (samples) not answered yet are sent again after the one that set the
+//!   downstream state (the reference keyframe's frame, the last well-fitted sample), whose
+//!   answer is dropped. A network session's flows continue exactly; a classical-VO session's VO
+//!   restarts its chain (reported once in-band, reason `failover`). A downstream service with
+//!   no replica left (or that cannot be reached at all) ends the stream with `UNAVAILABLE`
+//!   naming it.
 //! - Each keyframe gets one `PoseEstimate` (`keyframe` true), in frame order: source `INITIAL`
 //!   for the first, then `FUSED`, `VISION_ONLY` (no valid magnetic fit within
 //!   `magnetic_timeout_ms`, or a DVO model) or `MAGNETIC_ONLY` (no usable flow); see
@@ -56,6 +63,7 @@
 //! `record_queue`, and the batcher's); when a stage is slow, the one before it waits, down to
 //! HTTP/2 flow control on the client's stream.
 
+pub mod balance;
 pub mod catalog;
 pub mod config;
 pub mod convert;
@@ -110,25 +118,23 @@ pub async fn serve_with_models(
     let signal = GrpcServer::shutdown_signal();
     let downstream = {
         let stop = signal.1.clone();
-        service::Downstream::new(&config, async move { stop.wait().await }).map_err(ServiceError::Config)?
-    };
-    let channel_of = |pick: fn(&service::Clients) -> tonic::transport::Channel| {
-        let d = downstream.clone();
-        std::sync::Arc::new(move || pick(&d.clients())) as std::sync::Arc<dyn Fn() -> _ + Send + Sync>
+        service::Downstream::new(&config, &registry, async move { stop.wait().await })
+            .await
+            .map_err(ServiceError::Config)?
     };
     let targets = vec![
         health::Checked {
-            channel: channel_of(|c| c.preprocess_channel.clone()),
+            pool: downstream.preprocess.clone(),
             service: capsule_proto::v1::preprocess_server::SERVICE_NAME,
-            name: downstream.preprocess_name.clone(),
         },
         health::Checked {
-            channel: channel_of(|c| c.magloc_channel.clone()),
+            pool: downstream.magloc.clone(),
             service: capsule_proto::v1::magnetic_localizer_server::SERVICE_NAME,
-            name: downstream.magloc_name.clone(),
         },
     ];
+    let pools = vec![downstream.preprocess.clone(), downstream.magloc.clone()];
     let watch = signal.1.clone();
+    let signal_for_resolve = signal.1.clone();
     let catalog = match config.catalog() {
         Some(c) => {
             let gauges = catalog::StoreGauges {
@@ -169,6 +175,11 @@ pub async fn serve_with_models(
         .await
         .map_err(ServiceError::Config)?;
     }
+    tokio::spawn(balance::resolve_every(
+        pools,
+        std::time::Duration::from_millis(config.downstream_resolve_ms),
+        signal_for_resolve,
+    ));
     if config.downstream_health_ms > 0 {
         let interval = std::time::Duration::from_millis(config.downstream_health_ms);
         tokio::spawn(health::follow_downstream(targets, interval, handle.health().clone(), watch));

@@ -50,8 +50,17 @@ const ENDED_NAME: &str = "sessions_ended_total";
 const ENDED_HELP: &str = "Sessions ended, by outcome (ok or the gRPC code sent).";
 const SOURCES: [&str; 5] = ["fused", "vision_only", "magnetic_only", "initial", "unspecified"];
 /// Every in-band reason the service produces.
-pub const IN_BAND_REASONS: [&str; 8] =
-    ["frame", "frame_size", "sample", "no_magnetics", "no_initial_pose", "no_estimate", "recording", "other"];
+pub const IN_BAND_REASONS: [&str; 9] = [
+    "frame",
+    "frame_size",
+    "sample",
+    "no_magnetics",
+    "no_initial_pose",
+    "no_estimate",
+    "recording",
+    "failover",
+    "other",
+];
 const OUTCOMES: [&str; 8] = [
     "ok",
     "invalid_argument",

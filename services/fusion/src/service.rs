@@ -20,17 +20,19 @@
 //!
 //! | module | owns |
 //! | --- | --- |
-//! | `downstream` | the downstream clients, and opening a session (start, downstream streams, recording) |
+//! | `downstream` | the downstream pools, and opening a session (start, downstream streams, recording) |
+//! | `link` | a session's stream to one downstream service: inputs forwarded and kept until answered, failover to another replica |
 //! | `reader` | the client's messages to the downstream streams and the recording |
 //! | `joiner` | downstream results joined, model steps, estimates out |
 //! | `supervise` | reader and joiner together, the session's end and its final status |
 
 mod downstream;
 mod joiner;
+mod link;
 mod reader;
 mod supervise;
 
-pub use downstream::{Clients, Downstream};
+pub use downstream::Downstream;
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -175,15 +177,14 @@ impl Recording {
 struct Opened {
     setup: Arc<SessionSetup>,
     model: Estimator,
+    /// The queue of frames for the `Process` stream, and the stream (on the replica it was
+    /// opened on, which it keeps to its end unless that replica fails).
     pre_tx: mpsc::Sender<v1::PreprocessInput>,
-    pre_rx: Streaming<v1::FrameFeatures>,
-    mag: Option<(mpsc::Sender<v1::TrackInput>, Streaming<v1::MagneticPose>)>,
+    pre: link::Link<v1::PreprocessInput, v1::FrameFeatures>,
+    mag: Option<(mpsc::Sender<v1::TrackInput>, link::Link<v1::TrackInput, v1::MagneticPose>)>,
     recording: Option<Recording>,
     /// The session's entry in the session store, when the service keeps one.
     log: Option<Arc<crate::catalog::SessionLog>>,
-    /// The downstream clients the session opened its streams on, kept to its end: a reload of
-    /// fusion's client identity replaces them for new sessions only.
-    clients: Arc<downstream::Clients>,
 }
 
 #[tonic::async_trait]

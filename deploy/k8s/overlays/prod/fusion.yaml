@@ -1,4 +1,4 @@
-# Fusion: https to its downstream services, with its own client certificate (mutual TLS) and
+# Fusion: https to every replica of its downstream services, with its own client certificate (mutual TLS) and
 # its own bearer token (identity with the `stream` scope); at most 4 sessions per identity.
 apiVersion: apps/v1
 kind: Deployment
@@ -10,8 +10,10 @@ spec:
       containers:
         - name: fusion
           env:
-            - {name: FUSION_PREPROCESS_ADDR, value: "https://capsule-preprocess:50051"}
-            - {name: FUSION_MAGLOC_ADDR, value: "https://capsule-magloc:50051"}
+            # With the client TLS files the resolved pods are reached over https, their
+            # certificates verified against the Service name (capsule-preprocess, capsule-magloc).
+            - {name: FUSION_PREPROCESS_ADDR, value: "dns:///capsule-preprocess:50051"}
+            - {name: FUSION_MAGLOC_ADDR, value: "dns:///capsule-magloc:50051"}
             - {name: FUSION_DOWNSTREAM_CA, value: /etc/capsule/tls/ca.crt}
             - {name: FUSION_DOWNSTREAM_CERT, value: /etc/capsule/fusion-client/tls.crt}
             - {name: FUSION_DOWNSTREAM_KEY, value: /etc/capsule/fusion-client/tls.key}

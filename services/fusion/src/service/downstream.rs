@@ -1,5 +1,6 @@
-//! The downstream services (preprocess, magloc): clients on shared channels, and opening a
-//! session: its `start` read and checked, its `Process` and `Track` streams and its recording.
+//! The downstream services (preprocess, magloc): their pools of replicas, and opening a
+//! session: its `start` read and checked, its `Process` and `Track` streams (each on the
+//! replica with the fewest sessions, see [`crate::balance`]) and its recording.
 
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
@@ -11,42 +12,33 @@ use capsule_proto::v1::preprocess_client::PreprocessClient;
 use capsule_service::reload::Reloadable;
 use capsule_service::stream;
 use tokio::sync::mpsc;
-use tokio_stream::wrappers::ReceiverStream;
 use tonic::metadata::AsciiMetadataValue;
-use tonic::transport::{Channel, ClientTlsConfig};
 use tonic::{Status, Streaming};
 
+use super::link::{Link, Opener};
 use super::{Inner, Opened, Recording, preprocess_config_for};
+use crate::balance::{self, ChannelSettings, Identity, Pool};
 use crate::config::Config;
 use crate::convert;
 use crate::error::FusionError;
 use crate::filter::Estimator;
 use crate::recorder::{self, Recorder};
 
-/// The downstream clients, built together from one client TLS identity (multiplexed, lazily
-/// connected channels).
-#[derive(Debug, Clone)]
-pub struct Clients {
-    /// `Preprocess` client.
-    pub preprocess: PreprocessClient<Channel>,
-    /// `MagneticLocalizer` client.
-    pub magloc: MagneticLocalizerClient<Channel>,
-    /// The channels under the two clients (for health checks).
-    pub preprocess_channel: Channel,
-    pub magloc_channel: Channel,
-}
-
-/// The downstream services. The clients are rebuilt when fusion's client certificate, key or
-/// CA files change (`--reload-interval-ms`, see [`capsule_service::reload`]): a session opened
-/// after the change connects with the new identity, sessions already running keep the clients
+/// The downstream services: a pool of replicas each (see [`crate::balance`]), built from one
+/// client TLS identity. The identity is rebuilt when fusion's client certificate, key or CA
+/// files change (`--reload-interval-ms`, see [`capsule_service::reload`]): a stream opened
+/// after the change connects with the new identity, streams already running keep the channels
 /// (and connections) they opened with; a change that does not build (a certificate without its
 /// key yet, an unreadable file) is logged and the previous identity stays in force.
 #[derive(Debug, Clone)]
 pub struct Downstream {
-    clients: Reloadable<Clients>,
-    /// "the preprocessing service at URL", for messages.
+    /// The preprocessing service's replicas.
+    pub preprocess: Arc<Pool>,
+    /// The magnetic localizer's replicas.
+    pub magloc: Arc<Pool>,
+    /// "the preprocessing service at ADDRESS", for messages.
     pub preprocess_name: String,
-    /// "the magnetic localizer at URL", for messages.
+    /// "the magnetic localizer at ADDRESS", for messages.
     pub magloc_name: String,
     /// `authorization` metadata fusion presents downstream (`--downstream-token-file`); `None`:
     /// the client's own is passed on.
@@ -74,91 +66,71 @@ fn with_credential<T>(message: T, credential: Option<&AsciiMetadataValue>) -> to
     request
 }
 
-fn channel(url: &str, config: &Config, tls: Option<ClientTlsConfig>) -> Result<Channel, String> {
-    let keepalive = Duration::from_millis(config.keepalive_ms.max(1));
-    let mut endpoint = tonic::transport::Endpoint::from_shared(url.to_string()).map_err(|e| format!("{url}: {e}"))?;
-    if let Some(tls) = tls {
-        if !url.starts_with("https://") {
-            return Err(format!(
-                "{url}: TLS towards the downstream services (--downstream-ca/-cert) needs an https:// URL"
-            ));
-        }
-        // Builds the rustls configuration now: a certificate and a key that do not match are
-        // refused here, before any connection.
-        endpoint = endpoint.tls_config(tls).map_err(|e| format!("{url}: TLS: {}", error_chain(&e)))?;
+/// Reads the TLS files (if any) into the identity; a certificate and a key that do not match
+/// are refused here (the rustls configuration is built once on a probe endpoint).
+fn identity(config: &Config, settings: ChannelSettings) -> Result<Identity, String> {
+    let tls = config.downstream_tls.client_tls().config()?;
+    if let Some(t) = &tls {
+        balance::channel("https://localhost", None, settings, Some(t))?;
     }
-    Ok(endpoint
-        .connect_timeout(Duration::from_millis(config.connect_timeout_ms.max(1)))
-        .tcp_nodelay(true)
-        .http2_keep_alive_interval(keepalive)
-        .keep_alive_timeout(keepalive)
-        .keep_alive_while_idle(true)
-        .connect_lazy())
-}
-
-/// `e` and its sources ("TLS: transport error: the certificate and key do not match").
-fn error_chain(e: &dyn std::error::Error) -> String {
-    let mut text = e.to_string();
-    let mut source = e.source();
-    while let Some(s) = source {
-        text.push_str(": ");
-        text.push_str(&s.to_string());
-        source = s.source();
-    }
-    text
-}
-
-impl Clients {
-    /// Reads the TLS files (if any) and builds both clients.
-    fn build(config: &Config) -> Result<Self, String> {
-        let max = config.server.max_message_bytes;
-        let tls = config.downstream_tls.client_tls().config()?;
-        let preprocess_channel = channel(&config.preprocess_addr, config, tls.clone())?;
-        let magloc_channel = channel(&config.magloc_addr, config, tls)?;
-        Ok(Self {
-            preprocess: PreprocessClient::new(preprocess_channel.clone())
-                .max_decoding_message_size(max)
-                .max_encoding_message_size(max),
-            magloc: MagneticLocalizerClient::new(magloc_channel.clone())
-                .max_decoding_message_size(max)
-                .max_encoding_message_size(max),
-            preprocess_channel,
-            magloc_channel,
-        })
-    }
+    Ok(Identity { tls })
 }
 
 impl Downstream {
-    /// Clients for the configured addresses (connected on first use); with client TLS files,
+    /// The pools of the configured addresses (connected on first use, DNS names resolved once
+    /// here and then by [`balance::resolve_every`]); with client TLS files, the identity is
     /// watched for changes every `--reload-interval-ms` until `stop` resolves. Must be called
     /// inside a tokio runtime.
-    pub fn new(config: &Config, stop: impl std::future::Future<Output = ()> + Send + 'static) -> Result<Self, String> {
+    pub async fn new(
+        config: &Config,
+        registry: &capsule_service::metrics::Registry,
+        stop: impl std::future::Future<Output = ()> + Send + 'static,
+    ) -> Result<Self, String> {
+        let settings = ChannelSettings {
+            connect_timeout: Duration::from_millis(config.connect_timeout_ms.max(1)),
+            keepalive: Duration::from_millis(config.keepalive_ms.max(1)),
+        };
         let tls = config.downstream_tls.client_tls();
         let files: Vec<std::path::PathBuf> = [&tls.ca, &tls.cert, &tls.key].into_iter().flatten().cloned().collect();
-        let clients = if files.is_empty() {
-            Reloadable::fixed(Clients::build(config)?)
+        let identity = if files.is_empty() {
+            Reloadable::fixed(identity(config, settings)?)
         } else {
             let for_build = config.clone();
             Reloadable::watch(
                 "downstream client TLS identity",
                 files,
                 config.server.reload_interval(),
-                move || Clients::build(&for_build),
+                move || identity(&for_build, settings),
                 stop,
             )?
         };
+        let pool = |service, what, spec: &str| {
+            Pool::new(service, what, spec, identity.clone(), settings, registry)
+                .map(Arc::new)
+                .map_err(|e| format!("{service} address: {e}"))
+        };
+        let preprocess = pool("preprocess", "the preprocessing service", &config.preprocess_addr)?;
+        let magloc = pool("magloc", "the magnetic localizer", &config.magloc_addr)?;
+        preprocess.resolve().await;
+        magloc.resolve().await;
         Ok(Self {
-            clients,
+            preprocess,
+            magloc,
             preprocess_name: format!("the preprocessing service at {}", config.preprocess_addr),
             magloc_name: format!("the magnetic localizer at {}", config.magloc_addr),
             credential: config.downstream_token_file.as_deref().map(credential_from).transpose()?,
         })
     }
+}
 
-    /// The clients in force now (a session keeps the ones it opened with).
-    pub fn clients(&self) -> Arc<Clients> {
-        self.clients.get()
-    }
+/// Whether a preprocessing answer sets the downstream session's reference keyframe.
+fn is_reference(f: &v1::FrameFeatures) -> bool {
+    f.is_keyframe && f.error.is_none()
+}
+
+/// Whether a magnetic answer becomes the tracker's prior.
+fn is_prior(m: &v1::MagneticPose) -> bool {
+    m.status == v1::FitStatus::Ok as i32
 }
 
 fn open_error(name: &str, what: &str, status: &Status) -> FusionError {
@@ -260,52 +232,66 @@ impl Inner {
             }
         };
         let d = &self.downstream;
-        let clients = d.clients();
         let credential = d.credential.clone().or(client_credential);
-        let (pre_tx, pre_req) = mpsc::channel(self.config.frame_queue);
-        pre_tx
-            .try_send(v1::PreprocessInput { input: Some(v1::preprocess_input::Input::Config(pre_config)) })
-            .map_err(|_| FusionError::internal("the frame queue has no room for the config".into()))?;
-        let mut preprocess = clients.preprocess.clone();
-        let pre_call = with_credential(ReceiverStream::new(pre_req), credential.as_ref());
-        let open_pre = async move { preprocess.process(pre_call).await };
-        let mag_channel = match &setup.track_start {
-            Some(track) => {
-                let (tx, rx) = mpsc::channel(self.config.sample_queue);
-                tx.try_send(v1::TrackInput { input: Some(v1::track_input::Input::Start(track.clone())) })
-                    .map_err(|_| FusionError::internal("the sample queue has no room for the start".into()))?;
-                Some((tx, rx))
-            }
-            None => None,
+        let max = self.config.server.max_message_bytes;
+        let pre_opener: Opener<v1::PreprocessInput, v1::FrameFeatures> = {
+            let credential = credential.clone();
+            Arc::new(move |channel, requests| {
+                let mut client =
+                    PreprocessClient::new(channel).max_decoding_message_size(max).max_encoding_message_size(max);
+                let request = with_credential(requests, credential.as_ref());
+                Box::pin(async move { client.process(request).await.map(tonic::Response::into_inner) })
+            })
         };
-        let (mag_tx, mag_req) = match mag_channel {
-            Some((tx, rx)) => (Some(tx), Some(rx)),
-            None => (None, None),
-        };
-        let mut magloc = clients.magloc.clone();
-        let open_mag = async move {
-            match mag_req {
-                Some(rx) => Some(magloc.track(with_credential(ReceiverStream::new(rx), credential.as_ref())).await),
-                None => None,
-            }
+        let mag_opener: Opener<v1::TrackInput, v1::MagneticPose> = {
+            let credential = credential.clone();
+            Arc::new(move |channel, requests| {
+                let mut client =
+                    MagneticLocalizerClient::new(channel).max_decoding_message_size(max).max_encoding_message_size(max);
+                let request = with_credential(requests, credential.as_ref());
+                Box::pin(async move { client.track(request).await.map(tonic::Response::into_inner) })
+            })
         };
         // Connecting is bounded by the channels' connect timeout; the calls themselves by the
         // downstream's own start handling.
         let limit = Duration::from_millis(self.config.connect_timeout_ms.max(1)) + timeout;
-        let opened = tokio::time::timeout(limit, async { tokio::join!(open_pre, open_mag) }).await;
-        let (pre, mag) = opened.map_err(|_| {
-            FusionError::Unavailable(format!(
-                "{} or {} did not open the session's streams within {} ms",
-                d.preprocess_name,
-                d.magloc_name,
-                limit.as_millis()
-            ))
+        let (pre_tx, pre_inbox) = mpsc::channel(self.config.frame_queue);
+        let pre_header = v1::PreprocessInput { input: Some(v1::preprocess_input::Input::Config(pre_config)) };
+        let open_pre = Link::open(
+            d.preprocess.clone(),
+            pre_opener,
+            pre_header,
+            self.config.frame_queue,
+            pre_inbox,
+            is_reference,
+            limit,
+        );
+        let (mag_tx, open_mag) = match &setup.track_start {
+            Some(track) => {
+                let (tx, inbox) = mpsc::channel(self.config.sample_queue);
+                let header = v1::TrackInput { input: Some(v1::track_input::Input::Start(track.clone())) };
+                let open =
+                    Link::open(d.magloc.clone(), mag_opener, header, self.config.sample_queue, inbox, is_prior, limit);
+                (Some(tx), Some(open))
+            }
+            None => (None, None),
+        };
+        let open_mag = async move {
+            match open_mag {
+                Some(open) => Some(open.await),
+                None => None,
+            }
+        };
+        let (pre, mag) = tokio::join!(open_pre, open_mag);
+        let pre_link = pre.map_err(|(s, url)| {
+            open_error(&format!("the preprocessing service at {url}"), "preprocessing config", &s)
         })?;
-        let pre_rx = pre.map_err(|s| open_error(&d.preprocess_name, "preprocessing config", &s))?.into_inner();
         let mag = match (mag, mag_tx) {
             (Some(r), Some(tx)) => Some((
                 tx,
-                r.map_err(|s| open_error(&d.magloc_name, "sensor layout, coils or magnet", &s))?.into_inner(),
+                r.map_err(|(s, url)| {
+                    open_error(&format!("the magnetic localizer at {url}"), "sensor layout, coils or magnet", &s)
+                })?,
             )),
             _ => None,
         };
@@ -326,6 +312,6 @@ impl Inner {
         } else {
             None
         };
-        Ok(Opened { setup: Arc::new(setup), model, pre_tx, pre_rx, mag, recording, log: None, clients })
+        Ok(Opened { setup: Arc::new(setup), model, pre_tx, pre: pre_link, mag, recording, log: None })
     }
 }

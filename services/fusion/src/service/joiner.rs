@@ -8,8 +8,9 @@ use std::time::{Duration, Instant};
 
 use capsule_proto::v1;
 use tokio::sync::mpsc;
-use tonic::{Status, Streaming};
+use tonic::Status;
 
+use super::link::Link;
 use super::{Counts, Event, FrameMeta, Out, Recording};
 use crate::engine::Engine;
 use crate::error::{FusionError, InBand};
@@ -17,17 +18,38 @@ use crate::metrics::FusionMetrics;
 use crate::recorder::RecordItem;
 use crate::session::{self, SessionCore};
 
-async fn next_magnetic(stream: &mut Option<Streaming<v1::MagneticPose>>) -> Result<Option<v1::MagneticPose>, Status> {
-    match stream {
-        Some(s) => s.message().await,
+type PreLink = Link<v1::PreprocessInput, v1::FrameFeatures>;
+type MagLink = Link<v1::TrackInput, v1::MagneticPose>;
+
+/// How a failed `Process` stream is reported when no replica can take it.
+fn pre_failed(url: &str, status: Result<(), &Status>) -> FusionError {
+    let name = format!("the preprocessing service at {url}");
+    match status {
+        Ok(()) => FusionError::Unavailable(format!("{name} ended the session's Process stream unexpectedly")),
+        Err(s) => FusionError::downstream(&name, "failed mid-session", s),
+    }
+}
+
+/// How a failed `Track` stream is reported when no replica can take it.
+fn mag_failed(url: &str, status: Result<(), &Status>) -> FusionError {
+    let name = format!("the magnetic localizer at {url}");
+    match status {
+        Ok(()) => FusionError::Unavailable(format!("{name} ended the session's Track stream unexpectedly")),
+        Err(s) => FusionError::downstream(&name, "failed mid-session", s),
+    }
+}
+
+async fn next_magnetic(link: &mut Option<MagLink>) -> Result<Option<v1::MagneticPose>, FusionError> {
+    match link {
+        Some(l) => l.next(mag_failed).await,
         None => std::future::pending().await,
     }
 }
 
 pub(super) struct Joiner {
     pub(super) core: SessionCore,
-    pub(super) pre: Streaming<v1::FrameFeatures>,
-    pub(super) mag: Option<Streaming<v1::MagneticPose>>,
+    pub(super) pre: PreLink,
+    pub(super) mag: Option<MagLink>,
     pub(super) out: Out,
     pub(super) engine: Engine,
     pub(super) recording: Option<Recording>,
@@ -42,6 +64,10 @@ pub(super) struct Joiner {
     pub(super) magnetic_timeout: Duration,
     /// Whether the preprocessing service closed its stream after answering every frame.
     pub(super) pre_done: bool,
+    /// Whether the session's vision restarts when its `Process` stream moves to another
+    /// replica (the classical VO's state cannot be carried over; a network's reference
+    /// keyframe can, exactly).
+    pub(super) vision_restarts_on_failover: bool,
 }
 
 impl Joiner {
@@ -77,7 +103,31 @@ impl Joiner {
         self.send(estimate, None).await
     }
 
-    async fn on_magnetic(&mut self, m: Result<Option<v1::MagneticPose>, Status>) -> Result<(), FusionError> {
+    /// Reports a failover of the `Process` stream: in-band, once, when the session's vision
+    /// restarts (the classical VO); a network session continues exactly and is only logged and
+    /// counted (as is a `Track` failover, whose tracker prior is re-established).
+    async fn on_pre_failover(&mut self, next_sequence: u64) -> Result<(), FusionError> {
+        let Some(f) = self.pre.take_failover() else { return Ok(()) };
+        if !self.vision_restarts_on_failover {
+            return Ok(());
+        }
+        let e = InBand {
+            code: v1::ErrorCode::Aborted,
+            reason: "failover",
+            message: format!(
+                "the preprocessing replica {} failed ({}); the session goes on on {} ({} frame(s) sent again): the \
+                 classical VO restarts its chain there, the magnetic fits carry the pose meanwhile",
+                f.from, f.why, f.to, f.replayed
+            ),
+            sequence: next_sequence,
+            timestamp_ns: 0,
+        };
+        self.emit_error(e).await
+    }
+
+    async fn on_magnetic(&mut self, m: Result<Option<v1::MagneticPose>, FusionError>) -> Result<(), FusionError> {
+        // A `Track` failover (logged and counted by the pool) needs no word to the client.
+        let _ = self.mag.as_mut().and_then(Link::take_failover);
         let pose = match m {
             Ok(Some(p)) => p,
             Ok(None) => {
@@ -93,7 +143,7 @@ impl Joiner {
                     self.names.1
                 )));
             }
-            Err(status) => return Err(FusionError::downstream(&self.names.1, "failed mid-session", &status)),
+            Err(e) => return Err(e),
         };
         self.counts.samples_answered.fetch_add(1, Ordering::Relaxed);
         self.metrics.samples_in_flight.add(-1);
@@ -180,7 +230,12 @@ impl Joiner {
                     Some(e) => queue.push_back(e),
                     None => events_closed = true,
                 },
-                f = self.pre.message(), if !self.pre_done => {
+                f = self.pre.next(pre_failed), if !self.pre_done => {
+                    let next_sequence = match queue.front() {
+                        Some(Event::Frame(m)) => m.sequence,
+                        _ => 0,
+                    };
+                    self.on_pre_failover(next_sequence).await?;
                     let features = match f {
                         Ok(Some(f)) => f,
                         Ok(None) => {
@@ -194,9 +249,7 @@ impl Joiner {
                                 "{} ended the session's Process stream unexpectedly", self.names.0
                             )));
                         }
-                        Err(status) => {
-                            return Err(FusionError::downstream(&self.names.0, "failed mid-session", &status));
-                        }
+                        Err(e) => return Err(e),
                     };
                     let meta = match queue.pop_front() {
                         Some(Event::Frame(m)) => m,
@@ -231,12 +284,14 @@ impl Joiner {
         if self.pre_done {
             return Ok(());
         }
-        match self.pre.message().await {
+        let answer = self.pre.next(pre_failed).await;
+        self.on_pre_failover(0).await?;
+        match answer {
             Ok(None) => Ok(()),
             Ok(Some(f)) => {
                 Err(FusionError::internal(format!("{} answered frame {} that was not sent", self.names.0, f.sequence)))
             }
-            Err(status) => Err(FusionError::downstream(&self.names.0, "failed at the end of the session", &status)),
+            Err(e) => Err(e),
         }
     }
 }

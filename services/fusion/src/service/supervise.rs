@@ -28,7 +28,7 @@ impl Inner {
         inbound: Streaming<v1::SessionInput>,
         out: Out,
     ) -> Result<(), Status> {
-        let Opened { setup, model, pre_tx, pre_rx, mag, recording, log, clients } = opened;
+        let Opened { setup, model, pre_tx, pre, mag, recording, log } = opened;
         let counts = Arc::new(Counts::default());
         let queue_cap = self.config.frame_queue + 4;
         let (events_tx, events_rx) = mpsc::channel(queue_cap);
@@ -46,6 +46,7 @@ impl Inner {
             metrics: self.metrics.clone(),
             idle_timeout: self.config.idle_timeout(),
         };
+        let vision_restarts_on_failover = matches!(model, crate::filter::Estimator::ClassicalVo);
         let core = SessionCore::new(
             model,
             setup.clone(),
@@ -54,7 +55,7 @@ impl Inner {
         );
         let joiner = Joiner {
             core,
-            pre: pre_rx,
+            pre,
             mag: mag_rx,
             out,
             engine: self.engine.clone(),
@@ -67,6 +68,7 @@ impl Inner {
             queue_cap,
             magnetic_timeout: Duration::from_millis(self.config.magnetic_timeout_ms),
             pre_done: false,
+            vision_restarts_on_failover,
         };
         let mut reader = Box::pin(reader.run(inbound));
         let mut joiner = Box::pin(joiner.run(events_rx));
@@ -94,7 +96,6 @@ impl Inner {
         // Dropping both closes the downstream streams.
         drop(reader);
         drop(joiner);
-        drop(clients);
         let unanswered = |f: &AtomicU64, a: &AtomicU64| {
             i64::try_from(f.load(Ordering::Relaxed).saturating_sub(a.load(Ordering::Relaxed))).unwrap_or(0)
         };

@@ -1,0 +1,292 @@
+//! Fusion over two replicas of each downstream service, all real processes on loopback
+//! (`capsule serve preprocess|magloc|fusion`, the client `capsule stream`): sessions spread
+//! evenly over the replicas (counted by the replicas' own metrics), a replica killed with
+//! `kill -9` mid-session leaves its sessions to the survivor (they complete, with every
+//! estimate), new sessions avoid it, and once it is back it is used again.
+#![allow(clippy::unwrap_used)]
+
+use std::io::{Read, Write};
+use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("capsule-balance-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn capsule() -> PathBuf {
+    assert_cmd::cargo::cargo_bin("capsule")
+}
+
+fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+fn models_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models")
+}
+
+/// A network bundle: its flows continue exactly across a failover.
+const NETWORK: &str = "fusion-20261217-60ed713d";
+/// The classical VO in an EKF: its VO restarts its chain across a failover.
+const EKF_VO: &str = "ekf-vo";
+
+/// A service process with a metrics port, killed (SIGKILL) when dropped.
+struct Service {
+    child: Child,
+    metrics: u16,
+    log: PathBuf,
+}
+
+impl Service {
+    fn start(dir: &Path, name: &str, port: u16, extra: &[String]) -> Self {
+        let metrics = free_port();
+        let log = dir.join(format!("{name}-{port}-{metrics}.log"));
+        let file = std::fs::File::create(&log).unwrap();
+        let child = Command::new(capsule())
+            .args(["serve", name, "--grpc-addr", &format!("127.0.0.1:{port}")])
+            .args(["--metrics-addr", &format!("127.0.0.1:{metrics}")])
+            .args(extra)
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::null())
+            .stderr(file)
+            .spawn()
+            .unwrap();
+        let me = Self { child, metrics, log };
+        let until = Instant::now() + Duration::from_secs(60);
+        for p in [port, metrics] {
+            let addr = SocketAddr::from(([127, 0, 0, 1], p));
+            while TcpStream::connect_timeout(&addr, Duration::from_millis(200)).is_err() {
+                assert!(Instant::now() < until, "{name} did not listen on {p}: {}", me.log_text());
+                std::thread::sleep(Duration::from_millis(50));
+            }
+        }
+        me
+    }
+
+    fn log_text(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    /// The value of the metric line starting with `series` (name and labels), 0 when absent.
+    fn metric(&self, series: &str) -> f64 {
+        let mut s = TcpStream::connect(("127.0.0.1", self.metrics)).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+        write!(s, "GET /metrics HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n").unwrap();
+        let mut text = String::new();
+        s.read_to_string(&mut text).unwrap();
+        text.lines()
+            .filter(|l| !l.starts_with('#'))
+            .find_map(|l| l.strip_prefix(series).and_then(|rest| rest.trim().parse::<f64>().ok()))
+            .unwrap_or(0.0)
+    }
+
+    fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Drop for Service {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
+
+fn url(port: u16) -> String {
+    format!("http://127.0.0.1:{port}")
+}
+
+/// A simulated session (10 frames per second, to keep ten sessions at their pace on 2 cores).
+fn session_file(dir: &Path, seconds: u32) -> PathBuf {
+    let path = dir.join(format!("session-{seconds}.mcap"));
+    let out = Command::new(capsule())
+        .args(["simulate", "--stomach", "4", "--camera", "1", "--trajectory", "4", "--seed", "5", "--fps", "10"])
+        .args(["--seconds", &seconds.to_string(), "--out"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    path
+}
+
+fn stream(port: u16, session: &Path, model: &str) -> Child {
+    Command::new(capsule())
+        .args(["stream", "--server", &url(port), "--model-version", model, "--idle-timeout", "30", "--realtime"])
+        .arg(session)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+/// Waits for a client (at most `limit`): (success, stdout + stderr).
+fn finish(child: Child, limit: Duration) -> (bool, String) {
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = tx.send(child.wait_with_output());
+    });
+    let out = rx.recv_timeout(limit).expect("the client did not end: the session hangs").unwrap();
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    (out.status.success(), text)
+}
+
+/// "received N poses" of a client's summary.
+fn poses(text: &str) -> usize {
+    text.split("received ").nth(1).and_then(|r| r.split(' ').next()).and_then(|n| n.parse().ok()).unwrap_or(0)
+}
+
+/// Waits until `done` holds (polled), at most `limit`.
+fn eventually(limit: Duration, what: &str, mut done: impl FnMut() -> bool) {
+    let until = Instant::now() + limit;
+    while !done() {
+        assert!(Instant::now() < until, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn streams(s: &Service, name: &str) -> f64 {
+    let metric = if name == "preprocess" { "preprocess_process_streams_total" } else { "magloc_track_streams_total" };
+    s.metric(metric)
+}
+
+fn fusion_series(fusion: &Service, metric: &str, service: &str, endpoint: Option<u16>) -> f64 {
+    match endpoint {
+        Some(p) => fusion.metric(&format!("fusion_{metric}{{service=\"{service}\",endpoint=\"{}\"}}", url(p))),
+        None => fusion.metric(&format!("fusion_{metric}_total{{service=\"{service}\"}}")),
+    }
+}
+
+#[test]
+fn sessions_spread_over_the_replicas_survive_a_killed_one_and_use_it_again_once_back() {
+    let dir = scratch("spread");
+    let short = session_file(&dir, 4);
+    let long = session_file(&dir, 10);
+    let (pa, pb, ma, mb, fp) = (free_port(), free_port(), free_port(), free_port(), free_port());
+    let mut pre_a = Service::start(&dir, "preprocess", pa, &[]);
+    let pre_b = Service::start(&dir, "preprocess", pb, &[]);
+    let mut mag_a = Service::start(&dir, "magloc", ma, &[]);
+    let mag_b = Service::start(&dir, "magloc", mb, &[]);
+    let fusion_args: Vec<String> = [
+        "--preprocess-addr",
+        &format!("{},{}", url(pa), url(pb)),
+        "--magloc-addr",
+        &format!("{},{}", url(ma), url(mb)),
+        "--models-dir",
+        &models_dir().display().to_string(),
+        "--data-dir",
+        &dir.join("data").display().to_string(),
+        "--max-sessions",
+        "12",
+        "--keepalive-ms",
+        "500",
+        "--downstream-health-ms",
+        "300",
+    ]
+    .iter()
+    .map(|s| (*s).to_string())
+    .collect();
+    let fusion = Service::start(&dir, "fusion", fp, &fusion_args);
+
+    // Ten sessions at once: five on each replica of each service.
+    let clients: Vec<Child> = (0..10).map(|_| stream(fp, &short, NETWORK)).collect();
+    eventually(Duration::from_secs(30), "ten sessions open", || {
+        streams(&pre_a, "preprocess") + streams(&pre_b, "preprocess") >= 10.0
+    });
+    let outputs: Vec<(bool, String)> = clients.into_iter().map(|c| finish(c, Duration::from_secs(120))).collect();
+    for (ok, text) in &outputs {
+        assert!(*ok, "{text}");
+    }
+    let spread = [
+        streams(&pre_a, "preprocess"),
+        streams(&pre_b, "preprocess"),
+        streams(&mag_a, "magloc"),
+        streams(&mag_b, "magloc"),
+    ];
+    println!("ten sessions: preprocess {} / {}, magloc {} / {}", spread[0], spread[1], spread[2], spread[3]);
+    assert_eq!(spread, [5.0, 5.0, 5.0, 5.0], "sessions per replica");
+    let short_poses = poses(&outputs[0].1);
+    assert!(short_poses > 0 && outputs.iter().all(|(_, t)| poses(t) == short_poses), "{outputs:?}");
+
+    // An uninterrupted run of the long session: the poses every session of it must get.
+    let (ok, text) = finish(stream(fp, &long, NETWORK), Duration::from_secs(120));
+    assert!(ok, "{text}");
+    let long_poses = poses(&text);
+    let (ok, text) = finish(stream(fp, &long, EKF_VO), Duration::from_secs(120));
+    assert!(ok, "{text}");
+    let long_vo_poses = poses(&text);
+
+    // Four long sessions (two network, two classical VO), two on each replica; kill -9 of
+    // preprocess A, then of magloc A, mid-session.
+    let before = (streams(&pre_b, "preprocess"), streams(&mag_b, "magloc"));
+    let models = [NETWORK, EKF_VO, NETWORK, EKF_VO];
+    let clients: Vec<Child> = models.iter().map(|m| stream(fp, &long, m)).collect();
+    eventually(Duration::from_secs(30), "four sessions open", || {
+        fusion_series(&fusion, "downstream_sessions", "preprocess", Some(pa)) == 2.0
+            && fusion_series(&fusion, "downstream_sessions", "preprocess", Some(pb)) == 2.0
+    });
+    std::thread::sleep(Duration::from_secs(3));
+    pre_a.kill();
+    std::thread::sleep(Duration::from_secs(1));
+    mag_a.kill();
+    let outputs: Vec<(bool, String)> = clients.into_iter().map(|c| finish(c, Duration::from_secs(120))).collect();
+    for (ok, text) in &outputs {
+        assert!(*ok, "a session whose replica died must complete on the other: {text}");
+    }
+    let failovers = (
+        fusion_series(&fusion, "downstream_failovers", "preprocess", None),
+        fusion_series(&fusion, "downstream_failovers", "magloc", None),
+    );
+    let notices: usize = outputs.iter().map(|(_, t)| t.matches("classical VO restarts").count()).sum();
+    println!(
+        "kill -9 of preprocess A and magloc A: failovers {failovers:?}; poses {:?} (uninterrupted: network {long_poses}, \
+         ekf-vo {long_vo_poses}); {notices} in-band VO restart notice(s)",
+        outputs.iter().map(|(_, t)| poses(t)).collect::<Vec<_>>()
+    );
+    assert_eq!(failovers, (2.0, 2.0), "the two sessions on each killed replica moved");
+    assert_eq!(
+        (streams(&pre_b, "preprocess") - before.0, streams(&mag_b, "magloc") - before.1),
+        (4.0, 4.0),
+        "the survivors took the moved streams"
+    );
+    for (model, (_, text)) in models.iter().zip(&outputs) {
+        let expected = if *model == NETWORK { long_poses } else { long_vo_poses };
+        // A network session's estimates continue exactly; a VO session's VO restarts once
+        // (one in-band notice) and every keyframe still gets its pose.
+        assert_eq!(poses(text), expected, "{model}: {text}");
+    }
+    assert!(notices <= 2, "at most one notice per VO session: {outputs:?}");
+
+    // New sessions avoid the dead replicas.
+    let clients: Vec<Child> = (0..2).map(|_| stream(fp, &short, NETWORK)).collect();
+    for c in clients {
+        let (ok, text) = finish(c, Duration::from_secs(120));
+        assert!(ok, "new sessions go to the survivors: {text}");
+    }
+    assert_eq!(fusion_series(&fusion, "downstream_replica_up", "preprocess", Some(pa)), 0.0);
+
+    // Back on their ports: used again by new sessions.
+    let pre_a = Service::start(&dir, "preprocess", pa, &[]);
+    let mag_a = Service::start(&dir, "magloc", ma, &[]);
+    eventually(Duration::from_secs(20), "the restarted replicas up", || {
+        fusion_series(&fusion, "downstream_replica_up", "preprocess", Some(pa)) == 1.0
+            && fusion_series(&fusion, "downstream_replica_up", "magloc", Some(ma)) == 1.0
+    });
+    let clients: Vec<Child> = (0..2).map(|_| stream(fp, &short, NETWORK)).collect();
+    for c in clients {
+        let (ok, text) = finish(c, Duration::from_secs(120));
+        assert!(ok, "{text}");
+    }
+    println!(
+        "after the restart: preprocess A took {}, magloc A {} of two new sessions",
+        streams(&pre_a, "preprocess"),
+        streams(&mag_a, "magloc")
+    );
+    assert_eq!((streams(&pre_a, "preprocess"), streams(&mag_a, "magloc")), (1.0, 1.0));
+    drop((pre_a, pre_b, mag_a, mag_b, fusion));
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -1,0 +1,294 @@
+//! A session's stream to one downstream service (`Preprocess.Process` or
+//! `MagneticLocalizer.Track`) that survives the death of the replica it runs on.
+//!
+//! The reader queues inputs (frames, samples) in the link's inbox; the link forwards them to the
+//! current call while the joiner waits for answers ([`Link::next`] does both, so no input waits
+//! for the joiner to be idle and no answer for an input to be sent). Each input forwarded is kept
+//! until its answer arrives (answers come one per input, in order), and so is the **anchor**: the
+//! input whose answer set the downstream session's state (for preprocessing the current reference
+//! keyframe's frame; for the magnetic localizer the last sample with a valid fit, the tracker's
+//! prior).
+//!
+//! When the call fails in a way another replica could help with (unreachable, reset, ended
+//! early), the link marks the replica failed, leases another ([`crate::balance::Pool::lease`]),
+//! opens a new call with the same opening message (config or start), sends the anchor first and
+//! drops its answer (which re-establishes the reference keyframe, or the tracker's prior), then
+//! sends again every input that was not answered, and goes on. With no other replica the
+//! session ends UNAVAILABLE as it would have with one.
+
+use std::collections::VecDeque;
+use std::future::Future;
+use std::pin::Pin;
+use std::sync::Arc;
+
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::transport::Channel;
+use tonic::{Code, Status, Streaming};
+
+use crate::balance::{Lease, Pool};
+use crate::error::FusionError;
+
+/// Failovers one stream may make; past them the failure ends the session (a replica that fails
+/// every stream it is given must not keep a session bouncing).
+pub(super) const MAX_FAILOVERS: u32 = 8;
+
+type OpenFuture<O> = Pin<Box<dyn Future<Output = Result<Streaming<O>, Status>> + Send>>;
+/// Opens the call on a channel with the given request stream (the client, its limits and the
+/// session's credential inside).
+pub(super) type Opener<I, O> = Arc<dyn Fn(Channel, ReceiverStream<I>) -> OpenFuture<O> + Send + Sync>;
+
+/// Whether a call failing with `status` may be retried on another replica: the replica or the
+/// path to it failed, not the request.
+pub(super) fn retryable(status: &Status) -> bool {
+    matches!(
+        status.code(),
+        Code::Unavailable | Code::Unknown | Code::Cancelled | Code::DeadlineExceeded | Code::Aborted | Code::Internal
+    )
+}
+
+/// What a failover did, for the joiner to report.
+#[derive(Debug, Clone)]
+pub(super) struct Failover {
+    pub(super) from: String,
+    pub(super) to: String,
+    pub(super) why: String,
+    /// Inputs sent again.
+    pub(super) replayed: usize,
+}
+
+pub(super) struct Link<I, O> {
+    pool: Arc<Pool>,
+    lease: Lease,
+    opener: Opener<I, O>,
+    /// The opening message of every call (config or start).
+    header: I,
+    /// Capacity of a call's request queue.
+    queue: usize,
+    /// Longest wait for a call to open.
+    limit: std::time::Duration,
+    /// The current call's requests; `None` once the input is over and everything was sent.
+    tx: Option<mpsc::Sender<I>>,
+    rx: Streaming<O>,
+    inbox: mpsc::Receiver<I>,
+    inbox_closed: bool,
+    /// An input waiting for room in the call's queue; `true`: not yet kept in `unanswered`.
+    next: Option<(I, bool)>,
+    /// Inputs to send (again) on the current call before anything else.
+    resend: VecDeque<(I, bool)>,
+    /// Inputs sent and not answered yet, oldest first.
+    unanswered: VecDeque<I>,
+    anchor: Option<I>,
+    /// Whether an answer makes its input the anchor.
+    anchors: fn(&O) -> bool,
+    /// Answers to drop (the anchor's, after a failover).
+    skip: usize,
+    failovers: u32,
+    /// The last failover, until the joiner takes it.
+    reported: Option<Failover>,
+}
+
+impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
+    /// Opens the stream on the best replica of `pool`, trying the others when one cannot be
+    /// reached. `Err` carries the last refusal (its status, and the replica's URL).
+    pub(super) async fn open(
+        pool: Arc<Pool>,
+        opener: Opener<I, O>,
+        header: I,
+        queue: usize,
+        inbox: mpsc::Receiver<I>,
+        anchors: fn(&O) -> bool,
+        limit: std::time::Duration,
+    ) -> Result<Self, (Status, String)> {
+        let mut tried = Vec::new();
+        loop {
+            let lease = match pool.lease(&tried) {
+                Ok(l) => l,
+                Err(why) => return Err((Status::unavailable(why), pool.spec.clone())),
+            };
+            let url = lease.replica.url.clone();
+            tried.push(url.clone());
+            match call(&opener, &lease, vec![header.clone()], queue, limit).await {
+                Ok((tx, rx)) => {
+                    return Ok(Self {
+                        pool,
+                        lease,
+                        opener,
+                        header,
+                        queue,
+                        limit,
+                        tx: Some(tx),
+                        rx,
+                        inbox,
+                        inbox_closed: false,
+                        next: None,
+                        resend: VecDeque::new(),
+                        unanswered: VecDeque::new(),
+                        anchor: None,
+                        anchors,
+                        skip: 0,
+                        failovers: 0,
+                        reported: None,
+                    });
+                }
+                Err(status) if retryable(&status) || status.code() == Code::ResourceExhausted => {
+                    if status.code() != Code::ResourceExhausted {
+                        lease.replica.mark_failed();
+                    }
+                    tracing::info!(service = pool.service, endpoint = %url, %status, "downstream replica refused a new stream; trying another");
+                    if tried.len() >= pool.replicas().len() {
+                        return Err((status, url));
+                    }
+                }
+                Err(status) => return Err((status, url)),
+            }
+        }
+    }
+
+    /// The last failover, once.
+    pub(super) fn take_failover(&mut self) -> Option<Failover> {
+        self.reported.take()
+    }
+
+    /// The next answer, forwarding queued inputs meanwhile and failing over when the replica
+    /// dies. `Ok(None)`: the stream ended after the input ended and every input was answered.
+    /// `Err`: the call failed and no other replica could take it (`describe` words the error).
+    pub(super) async fn next(
+        &mut self,
+        describe: impl Fn(&str, Result<(), &Status>) -> FusionError,
+    ) -> Result<Option<O>, FusionError> {
+        loop {
+            if self.next.is_none() {
+                self.next = self.resend.pop_front();
+            }
+            if self.inbox_closed && self.next.is_none() && self.resend.is_empty() {
+                // Everything sent: close the request stream so the downstream ends its side.
+                self.tx = None;
+            }
+            let can_send = self.next.is_some() && self.tx.is_some();
+            let tx = self.tx.clone();
+            tokio::select! {
+                biased;
+                m = self.rx.message() => match m {
+                    Ok(Some(o)) => {
+                        if self.skip > 0 {
+                            self.skip -= 1;
+                            continue;
+                        }
+                        let input = self.unanswered.pop_front();
+                        if (self.anchors)(&o) && input.is_some() {
+                            self.anchor = input;
+                        }
+                        return Ok(Some(o));
+                    }
+                    Ok(None) if self.inbox_closed && self.next.is_none() && self.resend.is_empty() && self.unanswered.is_empty() => {
+                        return Ok(None);
+                    }
+                    Ok(None) => {
+                        let why = describe(&self.lease.replica.url, Ok(()));
+                        self.fail_over(why, "ended the stream early".into()).await?;
+                    }
+                    Err(status) if retryable(&status) => {
+                        let why = describe(&self.lease.replica.url, Err(&status));
+                        self.fail_over(why, status.message().to_string()).await?;
+                    }
+                    Err(status) => return Err(describe(&self.lease.replica.url, Err(&status))),
+                },
+                permit = reserve(tx.as_ref()), if can_send => {
+                    if let (Ok(permit), Some((input, new))) = (permit, self.next.take()) {
+                        if new {
+                            self.unanswered.push_back(input.clone());
+                        }
+                        permit.send(input);
+                    }
+                    // A closed request queue: the call is gone, its answer stream says why.
+                }
+                input = self.inbox.recv(), if self.next.is_none() && !self.inbox_closed => match input {
+                    Some(i) => self.next = Some((i, true)),
+                    None => self.inbox_closed = true,
+                },
+            }
+        }
+    }
+
+    /// Reopens the stream on another replica; `Err(why)` when none is left (or too many
+    /// failovers were made).
+    async fn fail_over(&mut self, why: FusionError, cause: String) -> Result<(), FusionError> {
+        let from = self.lease.replica.url.clone();
+        self.lease.replica.mark_failed();
+        if self.failovers >= MAX_FAILOVERS {
+            self.pool.failovers_failed.inc();
+            return Err(why);
+        }
+        let mut tried = vec![from.clone()];
+        loop {
+            let lease = match self.pool.lease(&tried) {
+                Ok(l) => l,
+                Err(none) => {
+                    self.pool.failovers_failed.inc();
+                    tracing::warn!(service = self.pool.service, endpoint = %from, cause = %cause, why = %none, "downstream replica failed and no other is left");
+                    return Err(why);
+                }
+            };
+            let to = lease.replica.url.clone();
+            tried.push(to.clone());
+            let mut opening = vec![self.header.clone()];
+            opening.extend(self.anchor.clone());
+            match call(&self.opener, &lease, opening, self.queue, self.limit).await {
+                Ok((tx, rx)) => {
+                    self.skip = usize::from(self.anchor.is_some());
+                    let mut resend: VecDeque<(I, bool)> = self.unanswered.iter().cloned().map(|i| (i, false)).collect();
+                    // An input taken but not sent yet goes after those, kept when sent; one
+                    // being sent again is in `unanswered` already.
+                    if let Some((i, true)) = self.next.take() {
+                        resend.push_back((i, true));
+                    }
+                    let replayed = self.unanswered.len();
+                    self.resend = resend;
+                    self.tx = Some(tx);
+                    self.rx = rx;
+                    self.lease = lease;
+                    self.failovers += 1;
+                    self.pool.failovers.inc();
+                    tracing::warn!(service = self.pool.service, from = %from, to = %to, cause = %cause, replayed, anchored = self.anchor.is_some(), "downstream replica failed: the stream continues on another");
+                    self.reported = Some(Failover { from, to, why: cause, replayed });
+                    return Ok(());
+                }
+                Err(status) => {
+                    lease.replica.mark_failed();
+                    tracing::info!(service = self.pool.service, endpoint = %to, %status, "downstream replica refused the reopened stream; trying another");
+                }
+            }
+        }
+    }
+}
+
+async fn reserve<I>(tx: Option<&mpsc::Sender<I>>) -> Result<mpsc::Permit<'_, I>, mpsc::error::SendError<()>> {
+    match tx {
+        Some(tx) => tx.reserve().await,
+        None => std::future::pending().await,
+    }
+}
+
+/// Opens one call on `lease` with `opening` queued first (bounded by `limit`).
+async fn call<I: Send + 'static, O>(
+    opener: &Opener<I, O>,
+    lease: &Lease,
+    opening: Vec<I>,
+    queue: usize,
+    limit: std::time::Duration,
+) -> Result<(mpsc::Sender<I>, Streaming<O>), Status> {
+    let (tx, rx) = mpsc::channel(queue.max(opening.len()).max(1));
+    for message in opening {
+        tx.try_send(message).map_err(|_| Status::internal("the opening messages do not fit the request queue"))?;
+    }
+    match tokio::time::timeout(limit, opener(lease.channel.clone(), ReceiverStream::new(rx))).await {
+        Ok(Ok(stream)) => Ok((tx, stream)),
+        Ok(Err(status)) => Err(status),
+        Err(_) => Err(Status::unavailable(format!(
+            "{} did not open the stream within {} ms",
+            lease.replica.url,
+            limit.as_millis()
+        ))),
+    }
+}
