@@ -15,7 +15,7 @@ use tokio::sync::mpsc;
 use tonic::metadata::AsciiMetadataValue;
 use tonic::{Status, Streaming};
 
-use super::link::{Link, Opener};
+use super::link::{Anchor, Link, Opener};
 use super::{Inner, Opened, Recording, preprocess_config_for};
 use crate::balance::{self, ChannelSettings, Identity, Pool};
 use crate::config::Config;
@@ -123,14 +123,20 @@ impl Downstream {
     }
 }
 
-/// Whether a preprocessing answer sets the downstream session's reference keyframe.
-fn is_reference(f: &v1::FrameFeatures) -> bool {
-    f.is_keyframe && f.error.is_none()
+/// A preprocessing answer that is a keyframe makes its frame the reference (the stream's only
+/// state); a rejected frame or a skipped one changes nothing.
+fn reference(f: &v1::FrameFeatures) -> Anchor {
+    if f.is_keyframe && f.error.is_none() { Anchor::Set } else { Anchor::Keep }
 }
 
-/// Whether a magnetic answer becomes the tracker's prior.
-fn is_prior(m: &v1::MagneticPose) -> bool {
-    m.status == v1::FitStatus::Ok as i32
+/// A fit OK becomes the tracker's prior; any other fit clears it (the next sample initialises
+/// globally); a sample rejected before fitting changes nothing.
+fn prior(m: &v1::MagneticPose) -> Anchor {
+    match v1::FitStatus::try_from(m.status) {
+        Ok(v1::FitStatus::Ok) => Anchor::Set,
+        Ok(v1::FitStatus::Rejected | v1::FitStatus::Unspecified) | Err(_) => Anchor::Keep,
+        Ok(_) => Anchor::Clear,
+    }
 }
 
 fn open_error(name: &str, what: &str, status: &Status) -> FusionError {
@@ -263,7 +269,7 @@ impl Inner {
             pre_header,
             self.config.frame_queue,
             pre_inbox,
-            is_reference,
+            reference,
             limit,
         );
         let (mag_tx, open_mag) = match &setup.track_start {
@@ -271,7 +277,7 @@ impl Inner {
                 let (tx, inbox) = mpsc::channel(self.config.sample_queue);
                 let header = v1::TrackInput { input: Some(v1::track_input::Input::Start(track.clone())) };
                 let open =
-                    Link::open(d.magloc.clone(), mag_opener, header, self.config.sample_queue, inbox, is_prior, limit);
+                    Link::open(d.magloc.clone(), mag_opener, header, self.config.sample_queue, inbox, prior, limit);
                 (Some(tx), Some(open))
             }
             None => (None, None),

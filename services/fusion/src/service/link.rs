@@ -47,6 +47,18 @@ pub(super) fn retryable(status: &Status) -> bool {
     )
 }
 
+/// What an answer does to the anchor (the input to send first on a new stream).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Anchor {
+    /// Its input becomes the anchor.
+    Set,
+    /// The downstream state no longer depends on any earlier input (a failed fit clears the
+    /// tracker's prior): no anchor.
+    Clear,
+    /// Unchanged (a rejected input changes no state).
+    Keep,
+}
+
 /// What a failover did, for the joiner to report.
 #[derive(Debug, Clone)]
 pub(super) struct Failover {
@@ -79,13 +91,15 @@ pub(super) struct Link<I, O> {
     /// Inputs sent and not answered yet, oldest first.
     unanswered: VecDeque<I>,
     anchor: Option<I>,
-    /// Whether an answer makes its input the anchor.
-    anchors: fn(&O) -> bool,
+    /// What an answer does to the anchor.
+    anchors: fn(&O) -> Anchor,
     /// Answers to drop (the anchor's, after a failover).
     skip: usize,
     failovers: u32,
     /// The last failover, until the joiner takes it.
     reported: Option<Failover>,
+    /// A failover under way.
+    reopening: Option<Reopening<I, O>>,
 }
 
 impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
@@ -97,7 +111,7 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
         header: I,
         queue: usize,
         inbox: mpsc::Receiver<I>,
-        anchors: fn(&O) -> bool,
+        anchors: fn(&O) -> Anchor,
         limit: std::time::Duration,
     ) -> Result<Self, (Status, String)> {
         let mut tried = Vec::new();
@@ -108,7 +122,8 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
             };
             let url = lease.replica.url.clone();
             tried.push(url.clone());
-            match call(&opener, &lease, vec![header.clone()], queue, limit).await {
+            let opening = vec![header.clone()];
+            match call(opener.clone(), lease.channel.clone(), url.clone(), opening, queue, limit).await {
                 Ok((tx, rx)) => {
                     return Ok(Self {
                         pool,
@@ -129,6 +144,7 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
                         skip: 0,
                         failovers: 0,
                         reported: None,
+                        reopening: None,
                     });
                 }
                 Err(status) if retryable(&status) || status.code() == Code::ResourceExhausted => {
@@ -158,6 +174,7 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
         describe: impl Fn(&str, Result<(), &Status>) -> FusionError,
     ) -> Result<Option<O>, FusionError> {
         loop {
+            self.reopen().await?;
             if self.next.is_none() {
                 self.next = self.resend.pop_front();
             }
@@ -176,8 +193,10 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
                             continue;
                         }
                         let input = self.unanswered.pop_front();
-                        if (self.anchors)(&o) && input.is_some() {
-                            self.anchor = input;
+                        match (self.anchors)(&o) {
+                            Anchor::Set if input.is_some() => self.anchor = input,
+                            Anchor::Clear => self.anchor = None,
+                            _ => {}
                         }
                         return Ok(Some(o));
                     }
@@ -186,11 +205,11 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
                     }
                     Ok(None) => {
                         let why = describe(&self.lease.replica.url, Ok(()));
-                        self.fail_over(why, "ended the stream early".into()).await?;
+                        self.fail_over(why, "ended the stream early".into())?;
                     }
                     Err(status) if retryable(&status) => {
                         let why = describe(&self.lease.replica.url, Err(&status));
-                        self.fail_over(why, status.message().to_string()).await?;
+                        self.fail_over(why, status.message().to_string())?;
                     }
                     Err(status) => return Err(describe(&self.lease.replica.url, Err(&status))),
                 },
@@ -211,31 +230,60 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
         }
     }
 
-    /// Reopens the stream on another replica; `Err(why)` when none is left (or too many
+    /// Starts reopening the stream on another replica (the attempt lives in `self.reopening`,
+    /// so a caller that stops waiting loses nothing); `Err(why)` when none is left (or too many
     /// failovers were made).
-    async fn fail_over(&mut self, why: FusionError, cause: String) -> Result<(), FusionError> {
+    fn fail_over(&mut self, why: FusionError, cause: String) -> Result<(), FusionError> {
         let from = self.lease.replica.url.clone();
         self.lease.replica.mark_failed();
         if self.failovers >= MAX_FAILOVERS {
             self.pool.failovers_failed.inc();
+            tracing::warn!(service = self.pool.service, endpoint = %from, cause = %cause, "downstream replica failed and the stream has failed over {MAX_FAILOVERS} times already");
             return Err(why);
         }
-        let mut tried = vec![from.clone()];
-        loop {
-            let lease = match self.pool.lease(&tried) {
-                Ok(l) => l,
-                Err(none) => {
-                    self.pool.failovers_failed.inc();
-                    tracing::warn!(service = self.pool.service, endpoint = %from, cause = %cause, why = %none, "downstream replica failed and no other is left");
-                    return Err(why);
-                }
+        self.try_next(Reopening { tried: vec![from.clone()], from, why, cause, attempt: None })
+    }
+
+    /// Leases the next replica to try and starts the call on it.
+    fn try_next(&mut self, mut r: Reopening<I, O>) -> Result<(), FusionError> {
+        let lease = match self.pool.lease(&r.tried) {
+            Ok(l) => l,
+            Err(none) => {
+                self.pool.failovers_failed.inc();
+                tracing::warn!(service = self.pool.service, endpoint = %r.from, cause = %r.cause, why = %none, "downstream replica failed and no other is left");
+                return Err(r.why);
+            }
+        };
+        r.tried.push(lease.replica.url.clone());
+        let mut opening = vec![self.header.clone()];
+        opening.extend(self.anchor.clone());
+        let call = call(
+            self.opener.clone(),
+            lease.channel.clone(),
+            lease.replica.url.clone(),
+            opening,
+            self.queue,
+            self.limit,
+        );
+        r.attempt = Some((lease, Box::pin(call)));
+        self.reopening = Some(r);
+        Ok(())
+    }
+
+    /// Waits for the reopening call; on success the stream goes on there, else the next
+    /// replica is tried.
+    async fn reopen(&mut self) -> Result<(), FusionError> {
+        while let Some(r) = self.reopening.as_mut() {
+            let Some((_, attempt)) = r.attempt.as_mut() else {
+                self.reopening = None;
+                break;
             };
-            let to = lease.replica.url.clone();
-            tried.push(to.clone());
-            let mut opening = vec![self.header.clone()];
-            opening.extend(self.anchor.clone());
-            match call(&self.opener, &lease, opening, self.queue, self.limit).await {
+            let result = attempt.as_mut().await;
+            let Some(mut r) = self.reopening.take() else { break };
+            let Some((lease, _)) = r.attempt.take() else { break };
+            match result {
                 Ok((tx, rx)) => {
+                    let to = lease.replica.url.clone();
                     self.skip = usize::from(self.anchor.is_some());
                     let mut resend: VecDeque<(I, bool)> = self.unanswered.iter().cloned().map(|i| (i, false)).collect();
                     // An input taken but not sent yet goes after those, kept when sent; one
@@ -250,17 +298,29 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
                     self.lease = lease;
                     self.failovers += 1;
                     self.pool.failovers.inc();
-                    tracing::warn!(service = self.pool.service, from = %from, to = %to, cause = %cause, replayed, anchored = self.anchor.is_some(), "downstream replica failed: the stream continues on another");
-                    self.reported = Some(Failover { from, to, why: cause, replayed });
-                    return Ok(());
+                    tracing::warn!(service = self.pool.service, from = %r.from, to = %to, cause = %r.cause, replayed, anchored = self.anchor.is_some(), "downstream replica failed: the stream continues on another");
+                    self.reported = Some(Failover { from: r.from, to, why: r.cause, replayed });
                 }
                 Err(status) => {
                     lease.replica.mark_failed();
-                    tracing::info!(service = self.pool.service, endpoint = %to, %status, "downstream replica refused the reopened stream; trying another");
+                    tracing::info!(service = self.pool.service, endpoint = %lease.replica.url, %status, "downstream replica refused the reopened stream; trying another");
+                    self.try_next(r)?;
                 }
             }
         }
+        Ok(())
     }
+}
+
+type CallFuture<I, O> = Pin<Box<dyn Future<Output = Result<(mpsc::Sender<I>, Streaming<O>), Status>> + Send>>;
+
+/// A failover in progress: the replicas tried, why the stream failed, the call being opened.
+struct Reopening<I, O> {
+    from: String,
+    tried: Vec<String>,
+    why: FusionError,
+    cause: String,
+    attempt: Option<(Lease, CallFuture<I, O>)>,
 }
 
 async fn reserve<I>(tx: Option<&mpsc::Sender<I>>) -> Result<mpsc::Permit<'_, I>, mpsc::error::SendError<()>> {
@@ -270,10 +330,11 @@ async fn reserve<I>(tx: Option<&mpsc::Sender<I>>) -> Result<mpsc::Permit<'_, I>,
     }
 }
 
-/// Opens one call on `lease` with `opening` queued first (bounded by `limit`).
+/// Opens one call on `channel` with `opening` queued first (bounded by `limit`).
 async fn call<I: Send + 'static, O>(
-    opener: &Opener<I, O>,
-    lease: &Lease,
+    opener: Opener<I, O>,
+    channel: Channel,
+    url: String,
     opening: Vec<I>,
     queue: usize,
     limit: std::time::Duration,
@@ -282,13 +343,9 @@ async fn call<I: Send + 'static, O>(
     for message in opening {
         tx.try_send(message).map_err(|_| Status::internal("the opening messages do not fit the request queue"))?;
     }
-    match tokio::time::timeout(limit, opener(lease.channel.clone(), ReceiverStream::new(rx))).await {
+    match tokio::time::timeout(limit, opener(channel, ReceiverStream::new(rx))).await {
         Ok(Ok(stream)) => Ok((tx, stream)),
         Ok(Err(status)) => Err(status),
-        Err(_) => Err(Status::unavailable(format!(
-            "{} did not open the stream within {} ms",
-            lease.replica.url,
-            limit.as_millis()
-        ))),
+        Err(_) => Err(Status::unavailable(format!("{url} did not open the stream within {} ms", limit.as_millis()))),
     }
 }
