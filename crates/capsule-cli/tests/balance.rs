@@ -167,7 +167,7 @@ fn sessions_spread_over_the_replicas_survive_a_killed_one_and_use_it_again_once_
     let short = session_file(&dir, 4);
     let long = session_file(&dir, 10);
     let (pa, pb, ma, mb, fp) = (free_port(), free_port(), free_port(), free_port(), free_port());
-    let mut pre_a = Service::start(&dir, "preprocess", pa, &[]);
+    let pre_a = Service::start(&dir, "preprocess", pa, &[]);
     let pre_b = Service::start(&dir, "preprocess", pb, &[]);
     let mut mag_a = Service::start(&dir, "magloc", ma, &[]);
     let mag_b = Service::start(&dir, "magloc", mb, &[]);
@@ -220,17 +220,27 @@ fn sessions_spread_over_the_replicas_survive_a_killed_one_and_use_it_again_once_
     assert!(ok, "{text}");
     let long_vo_poses = poses(&text);
 
-    // Four long sessions (two network, two classical VO), two on each replica; kill -9 of
-    // preprocess A, then of magloc A, mid-session.
-    let before = (streams(&pre_b, "preprocess"), streams(&mag_b, "magloc"));
-    let models = [NETWORK, EKF_VO, NETWORK, EKF_VO];
-    let clients: Vec<Child> = models.iter().map(|m| stream(fp, &long, m)).collect();
-    eventually(Duration::from_secs(30), "four sessions open", || {
-        fusion_series(&fusion, "downstream_sessions", "preprocess", Some(pa)) == 2.0
-            && fusion_series(&fusion, "downstream_sessions", "preprocess", Some(pb)) == 2.0
-    });
+    // Four long sessions (classical VO, network, network, classical VO), opened one after the
+    // other so that where each went is known (fusion's per-replica gauge): two on each replica.
+    // kill -9 of the preprocess replica of the first (a VO session), then of a magloc replica,
+    // mid-session.
+    let models = [EKF_VO, NETWORK, NETWORK, EKF_VO];
+    let on_pre = |p: u16| fusion_series(&fusion, "downstream_sessions", "preprocess", Some(p));
+    let mut clients = Vec::new();
+    let mut on_a = Vec::new();
+    for (i, m) in models.iter().enumerate() {
+        let a_before = on_pre(pa);
+        clients.push(stream(fp, &long, m));
+        eventually(Duration::from_secs(30), "the session open", || on_pre(pa) + on_pre(pb) == (i + 1) as f64);
+        on_a.push(on_pre(pa) > a_before);
+    }
+    assert_eq!(on_a.iter().filter(|a| **a).count(), 2, "two sessions on each replica: {on_a:?}");
+    // The replica of the first session (a VO one) is the victim.
+    let (mut victim, survivor, victim_port) = if on_a[0] { (pre_a, pre_b, pa) } else { (pre_b, pre_a, pb) };
+    let on_victim: Vec<bool> = on_a.iter().map(|a| *a == on_a[0]).collect();
+    let before = (streams(&survivor, "preprocess"), streams(&mag_b, "magloc"));
     std::thread::sleep(Duration::from_secs(3));
-    pre_a.kill();
+    victim.kill();
     std::thread::sleep(Duration::from_secs(1));
     mag_a.kill();
     let outputs: Vec<(bool, String)> = clients.into_iter().map(|c| finish(c, Duration::from_secs(120))).collect();
@@ -241,25 +251,27 @@ fn sessions_spread_over_the_replicas_survive_a_killed_one_and_use_it_again_once_
         fusion_series(&fusion, "downstream_failovers", "preprocess", None),
         fusion_series(&fusion, "downstream_failovers", "magloc", None),
     );
-    let notices: usize = outputs.iter().map(|(_, t)| t.matches("classical VO restarts").count()).sum();
+    let notices: Vec<usize> = outputs.iter().map(|(_, t)| t.matches("classical VO restarts").count()).collect();
     println!(
-        "kill -9 of preprocess A and magloc A: failovers {failovers:?}; poses {:?} (uninterrupted: network {long_poses}, \
-         ekf-vo {long_vo_poses}); {notices} in-band VO restart notice(s)",
+        "kill -9 of a preprocess and a magloc replica: failovers {failovers:?}; poses {:?} (uninterrupted: network \
+         {long_poses}, ekf-vo {long_vo_poses}); on the killed preprocess {on_victim:?}; in-band VO restart notices \
+         {notices:?}",
         outputs.iter().map(|(_, t)| poses(t)).collect::<Vec<_>>()
     );
     assert_eq!(failovers, (2.0, 2.0), "the two sessions on each killed replica moved");
     assert_eq!(
-        (streams(&pre_b, "preprocess") - before.0, streams(&mag_b, "magloc") - before.1),
+        (streams(&survivor, "preprocess") - before.0, streams(&mag_b, "magloc") - before.1),
         (4.0, 4.0),
         "the survivors took the moved streams"
     );
-    for (model, (_, text)) in models.iter().zip(&outputs) {
+    for (i, (model, (_, text))) in models.iter().zip(&outputs).enumerate() {
         let expected = if *model == NETWORK { long_poses } else { long_vo_poses };
-        // A network session's estimates continue exactly; a VO session's VO restarts once
-        // (one in-band notice) and every keyframe still gets its pose.
+        // A network session's estimates continue exactly; a VO session's VO restarts (one
+        // in-band notice) and every keyframe still gets its pose.
         assert_eq!(poses(text), expected, "{model}: {text}");
+        let notice = usize::from(*model == EKF_VO && on_victim[i]);
+        assert_eq!(notices[i], notice, "session {i} ({model}): {text}");
     }
-    assert!(notices <= 2, "at most one notice per VO session: {outputs:?}");
 
     // New sessions avoid the dead replicas.
     let clients: Vec<Child> = (0..2).map(|_| stream(fp, &short, NETWORK)).collect();
@@ -267,13 +279,14 @@ fn sessions_spread_over_the_replicas_survive_a_killed_one_and_use_it_again_once_
         let (ok, text) = finish(c, Duration::from_secs(120));
         assert!(ok, "new sessions go to the survivors: {text}");
     }
-    assert_eq!(fusion_series(&fusion, "downstream_replica_up", "preprocess", Some(pa)), 0.0);
+    assert_eq!(fusion_series(&fusion, "downstream_replica_up", "preprocess", Some(victim_port)), 0.0);
 
     // Back on their ports: used again by new sessions.
-    let pre_a = Service::start(&dir, "preprocess", pa, &[]);
+    drop(victim);
+    let pre_a = Service::start(&dir, "preprocess", victim_port, &[]);
     let mag_a = Service::start(&dir, "magloc", ma, &[]);
     eventually(Duration::from_secs(20), "the restarted replicas up", || {
-        fusion_series(&fusion, "downstream_replica_up", "preprocess", Some(pa)) == 1.0
+        fusion_series(&fusion, "downstream_replica_up", "preprocess", Some(victim_port)) == 1.0
             && fusion_series(&fusion, "downstream_replica_up", "magloc", Some(ma)) == 1.0
     });
     let clients: Vec<Child> = (0..2).map(|_| stream(fp, &short, NETWORK)).collect();
@@ -287,6 +300,6 @@ fn sessions_spread_over_the_replicas_survive_a_killed_one_and_use_it_again_once_
         streams(&mag_a, "magloc")
     );
     assert_eq!((streams(&pre_a, "preprocess"), streams(&mag_a, "magloc")), (1.0, 1.0));
-    drop((pre_a, pre_b, mag_a, mag_b, fusion));
+    drop((pre_a, survivor, mag_a, mag_b, fusion));
     std::fs::remove_dir_all(&dir).unwrap();
 }

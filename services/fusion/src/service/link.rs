@@ -213,15 +213,19 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
                     }
                     Err(status) => return Err(describe(&self.lease.replica.url, Err(&status))),
                 },
-                permit = reserve(tx.as_ref()), if can_send => {
-                    if let (Ok(permit), Some((input, new))) = (permit, self.next.take()) {
-                        if new {
-                            self.unanswered.push_back(input.clone());
+                permit = reserve(tx.as_ref()), if can_send => match permit {
+                    Ok(permit) => {
+                        if let Some((input, new)) = self.next.take() {
+                            if new {
+                                self.unanswered.push_back(input.clone());
+                            }
+                            permit.send(input);
                         }
-                        permit.send(input);
                     }
-                    // A closed request queue: the call is gone, its answer stream says why.
-                }
+                    // A closed request queue: the call is gone and its answer stream says why;
+                    // the input waits (in `next`) for the stream that replaces it.
+                    Err(_) => self.tx = None,
+                },
                 input = self.inbox.recv(), if self.next.is_none() && !self.inbox_closed => match input {
                     Some(i) => self.next = Some((i, true)),
                     None => self.inbox_closed = true,
