@@ -261,8 +261,8 @@ fn sessions_spread_over_the_replicas_survive_a_killed_one_and_use_it_again_once_
     assert_eq!(failovers, (2.0, 2.0), "the two sessions on each killed replica moved");
     assert_eq!(
         (streams(&survivor, "preprocess") - before.0, streams(&mag_b, "magloc") - before.1),
-        (4.0, 4.0),
-        "the survivors took the moved streams"
+        (2.0, 2.0),
+        "each survivor took the two streams moved off its killed sibling"
     );
     for (i, (model, (_, text))) in models.iter().zip(&outputs).enumerate() {
         let expected = if *model == NETWORK { long_poses } else { long_vo_poses };
