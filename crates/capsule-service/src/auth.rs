@@ -79,6 +79,8 @@ pub fn required_scope(path: &str) -> Option<Scope> {
         ("grpc.reflection.v1.ServerReflection" | "grpc.reflection.v1alpha.ServerReflection", _) => Some(Scope::Read),
         ("capsule.v1.Fusion", "Localize") => Some(Scope::Stream),
         ("capsule.v1.Fusion", "GetInfo") => Some(Scope::Read),
+        // Swaps the models every new session gets.
+        ("capsule.v1.Fusion", "ReloadModels") => Some(Scope::Admin),
         ("capsule.v1.Sessions", "ListSessions" | "GetSession" | "WatchSession" | "ExportSession") => Some(Scope::Read),
         ("capsule.v1.Preprocess" | "capsule.v1.MagneticLocalizer", _) => Some(Scope::Stream),
         ("capsule.v1.Trainer", "Train") => Some(Scope::Train),
@@ -418,6 +420,7 @@ mod tests {
         assert_eq!(required_scope("/grpc.health.v1.Health/Check"), None);
         assert_eq!(required_scope("/capsule.v1.Fusion/Localize"), Some(Scope::Stream));
         assert_eq!(required_scope("/capsule.v1.Fusion/GetInfo"), Some(Scope::Read));
+        assert_eq!(required_scope("/capsule.v1.Fusion/ReloadModels"), Some(Scope::Admin));
         assert_eq!(required_scope("/capsule.v1.Trainer/Train"), Some(Scope::Train));
         assert_eq!(required_scope("/capsule.v1.Trainer/GetModel"), Some(Scope::Read));
         assert_eq!(required_scope("/capsule.v1.MagneticLocalizer/Locate"), Some(Scope::Stream));

@@ -38,6 +38,12 @@ impl DownstreamTlsArgs {
     }
 }
 
+/// Default interval between scans of the model registry directory for new, changed and removed
+/// bundles, milliseconds (0: only at start and on `Fusion.ReloadModels`).
+pub const DEFAULT_MODELS_POLL_MS: u64 = 5_000;
+/// Default largest number of bundles loaded at once: the newest by creation time are served,
+/// older ones stand by unloaded (each costs its graphs and tract plans, tens of MB at most).
+pub const DEFAULT_MAX_MODELS: usize = 8;
 /// What a session naming no model gets (`--default-model`): the built-in `ekf-vo` (classical VO
 /// and magnetic EKF), the lowest translation and rotation ATE measured on the ideal world's test
 /// split (models/README.md, which also says where it loses).
@@ -111,6 +117,17 @@ pub struct Config {
     /// what a session naming none gets).
     #[arg(long, env = "FUSION_MODELS_DIR", default_value = DEFAULT_MODELS_DIR)]
     pub models_dir: PathBuf,
+    /// Interval between scans of `--models-dir`, milliseconds: a bundle published into it (the
+    /// trainer's atomic rename, or a copy once its files are complete and stopped changing) is
+    /// loaded and served to new sessions without a restart; a removed one is no longer offered
+    /// to new sessions (running sessions keep theirs). 0: only at start and on
+    /// `Fusion.ReloadModels`.
+    #[arg(long, env = "FUSION_MODELS_POLL_MS", default_value_t = DEFAULT_MODELS_POLL_MS)]
+    pub models_poll_ms: u64,
+    /// Bundles loaded at once: the newest (by creation time) are served, older valid ones stand
+    /// by unloaded (a fixed `--default-model` bundle is always kept).
+    #[arg(long, env = "FUSION_MAX_MODELS", default_value_t = DEFAULT_MAX_MODELS)]
+    pub max_models: usize,
     /// The model a session gets when its start names none: a bundle version, `ekf-vo` (the
     /// classical VO, run by the preprocessing service, in an EKF with the magnetic fits),
     /// `magnetic-kalman` (the built-in Kalman filter over the fits, no vision), `<bundle>+ekf`,
@@ -232,6 +249,8 @@ impl Default for Config {
             preprocess_addr: DEFAULT_PREPROCESS_ADDR.into(),
             magloc_addr: DEFAULT_MAGLOC_ADDR.into(),
             models_dir: PathBuf::from(DEFAULT_MODELS_DIR),
+            models_poll_ms: DEFAULT_MODELS_POLL_MS,
+            max_models: DEFAULT_MAX_MODELS,
             default_model: DEFAULT_MODEL.into(),
             data_dir: PathBuf::from(DEFAULT_DATA_DIR),
             max_sessions: DEFAULT_MAX_SESSIONS,
@@ -330,6 +349,7 @@ impl Config {
             ("max_pending_magnetic", self.max_pending_magnetic),
             ("store_spool", self.store_spool),
             ("watch_buffer", self.watch_buffer),
+            ("max_models", self.max_models),
         ];
         for (name, value) in positive {
             if value == 0 {

@@ -1,5 +1,5 @@
-//! The model side: the bundles this replica serves ([`Models`]) and the batcher that runs the
-//! sessions' steps off the async reactor ([`Engine`]).
+//! The batcher that runs the sessions' model steps off the async reactor ([`Engine`]), and the
+//! warm-up of a freshly loaded model. (The models served are [`crate::library`]'s.)
 //!
 //! **Batching.** Sessions submit [`Step`]s to one bounded queue. Each of `inference_jobs`
 //! lanes takes the oldest step, plus every other step already waiting (up to `max_batch`), and
@@ -11,43 +11,31 @@
 //! call, so one session's bad input cannot fail another's step.
 
 use std::collections::BTreeMap;
-use std::path::Path;
 use std::sync::Arc;
 use std::time::Instant;
 
-use capsule_model::{Flow, MagneticInput, Model, RuntimeOptions, State};
+use capsule_model::{Flow, MagneticInput, Model, State};
 use capsule_service::CpuPool;
 use tokio::sync::{Mutex, mpsc, oneshot};
 
 use crate::error::FusionError;
-use crate::filter::{CLASSICAL_VO, EKF_SUFFIX, Estimator, MAGNETIC_KALMAN, ekf_version};
 use crate::metrics::FusionMetrics;
 use crate::session::{Step, StepDone};
 
-/// The model bundles this replica serves, by version, and the built-in `magnetic-kalman`
-/// filter (always served).
-#[derive(Debug, Clone)]
-pub struct Models {
-    by_version: BTreeMap<String, Model>,
-    default: String,
-    /// The newest fusion bundle, else the newest DVO bundle: what a session naming no model
-    /// gets when the default is the filter and the session has no magnetic stream.
-    newest_network: Option<String>,
-}
-
 /// Runs one magnetic and one core step at every planned batch size, so that the first
 /// sessions do not pay tract's first-call costs (measured: about 30 ms on the first keyframe
-/// of a fresh model, 3 ms after). Errors are ignored: a model that cannot step fails its
-/// sessions' steps with a message later, as it would have. Returns the time it took.
-pub fn warm_up(model: &Model, batch_sizes: &[usize]) -> std::time::Duration {
+/// of a fresh model, 3 ms after), and so that a model that cannot step is refused before any
+/// session gets it. Returns the time it took, or what failed: a step's error, or a state that
+/// is not finite after it.
+pub fn warm_up(model: &Model, batch_sizes: &[usize]) -> Result<std::time::Duration, String> {
     let started = Instant::now();
     let c = model.config();
     for &n in batch_sizes {
         let steps = (0..n)
-            .filter_map(|_| {
-                Some(Step {
+            .map(|_| {
+                Ok(Step {
                     model: model.clone(),
-                    state: model.new_state([0.0, 0.0, 0.08, 1.0, 0.0, 0.0, 0.0]).ok()?,
+                    state: model.new_state([0.0, 0.0, 0.08, 1.0, 0.0, 0.0, 0.0]).map_err(|e| e.to_string())?,
                     magnetic: if model.variant() == capsule_model::Variant::Fusion {
                         vec![MagneticInput {
                             position_m: [0.0, 0.0, 0.08],
@@ -62,10 +50,17 @@ pub fn warm_up(model: &Model, batch_sizes: &[usize]) -> std::time::Duration {
                     flow: Some(vec![(c.bins / 2) as f32; c.flow_len()]),
                 })
             })
-            .collect();
-        run_batch(steps);
+            .collect::<Result<Vec<_>, String>>()?;
+        for done in run_batch(steps) {
+            if let Some(e) = done.error {
+                return Err(format!("a step at batch size {n} failed: {e}"));
+            }
+            if !done.state.pose.iter().all(|v| v.is_finite()) {
+                return Err(format!("a step at batch size {n} gave a pose that is not finite"));
+            }
+        }
     }
-    started.elapsed()
+    Ok(started.elapsed())
 }
 
 /// Batch sizes to plan for: powers of two up to `max_batch`, and `max_batch` itself.
@@ -76,190 +71,6 @@ pub fn batch_sizes(max_batch: usize) -> Vec<usize> {
     sizes.sort_unstable();
     sizes.dedup();
     sizes
-}
-
-impl Models {
-    /// Loads every valid bundle of the registry directory `dir` (`capsule_model::Registry`: one
-    /// directory per version, hidden and invalid ones skipped, the latter with a warning). No
-    /// valid bundle at all is a warning: the replica then serves `magnetic-kalman` only. The
-    /// default is the newest fusion bundle (by creation time), else the newest DVO bundle, else
-    /// `magnetic-kalman`. An unreadable directory is an error.
-    pub fn load(dir: &Path, max_batch: usize) -> Result<Self, String> {
-        let registry = capsule_model::Registry::open(dir).map_err(|e| {
-            format!(
-                "cannot read the model registry {}: {e} (set --models-dir to a directory of bundles)",
-                dir.display()
-            )
-        })?;
-        let mut failures = Vec::new();
-        for bad in registry.invalid() {
-            tracing::warn!(bundle = %bad.dir.display(), error = %bad.error, "model bundle skipped");
-            failures.push(bad.error.to_string());
-        }
-        let options = RuntimeOptions { batch_sizes: batch_sizes(max_batch) };
-        let mut models = Vec::new();
-        for entry in registry.bundles() {
-            match registry.load(entry.version(), &options) {
-                Ok(model) => {
-                    let warm = warm_up(&model, &options.batch_sizes);
-                    tracing::info!(
-                        version = model.version(),
-                        variant = %model.variant(),
-                        warm_up_ms = warm.as_secs_f64() * 1e3,
-                        "model loaded"
-                    );
-                    if model.manifest().training.preprocess.is_none() {
-                        tracing::warn!(
-                            version = model.version(),
-                            "the bundle records no preprocessing (training.preprocess): its sessions get the \
-                             preprocessing service's defaults beyond input size, bins and keyframe threshold; \
-                             start that service with the settings the model was trained with"
-                        );
-                    }
-                    models.push(model);
-                }
-                Err(e) => {
-                    tracing::warn!(bundle = %entry.dir.display(), error = %e, "model bundle skipped");
-                    failures.push(e.to_string());
-                }
-            }
-        }
-        if models.is_empty() {
-            tracing::warn!(
-                dir = %dir.display(),
-                failures = %failures.join("; "),
-                "no loadable model bundle: serving the built-in {MAGNETIC_KALMAN} and {CLASSICAL_VO} filters only"
-            );
-        }
-        Self::from_models(models)
-    }
-
-    /// A set of already loaded models (for tests and embedding); the default is chosen as in
-    /// [`Models::load`].
-    pub fn from_models(models: Vec<Model>) -> Result<Self, String> {
-        let newest = |variant: capsule_model::Variant| {
-            models
-                .iter()
-                .filter(|m| m.variant() == variant)
-                .max_by_key(|m| (m.manifest().created_unix_ns, m.version().to_string()))
-                .map(|m| m.version().to_string())
-        };
-        let newest_network = newest(capsule_model::Variant::Fusion)
-            .or_else(|| newest(capsule_model::Variant::Dvo))
-            .filter(|v| v != MAGNETIC_KALMAN);
-        let default = newest_network.clone().unwrap_or_else(|| MAGNETIC_KALMAN.to_string());
-        let by_version: BTreeMap<String, Model> = models
-            .into_iter()
-            .filter(|m| {
-                let builtin = m.version() == MAGNETIC_KALMAN || m.version() == CLASSICAL_VO;
-                if builtin {
-                    tracing::warn!("model bundle {} skipped: the name is a built-in filter's", m.version());
-                }
-                !builtin
-            })
-            .map(|m| (m.version().to_string(), m))
-            .collect();
-        Ok(Self { by_version, default, newest_network })
-    }
-
-    /// The same models with `version` as the default: a loaded bundle, `magnetic-kalman`, or
-    /// `newest` (or empty) to keep the default chosen by [`Models::load`] (the newest fusion
-    /// bundle, else DVO, else `magnetic-kalman`).
-    /// `newest+ekf` is the EKF over the newest network bundle (`magnetic-kalman` when there is
-    /// none, with a warning).
-    pub fn with_default(mut self, version: &str) -> Result<Self, String> {
-        if version.is_empty() || version == crate::config::NEWEST_MODEL {
-            return Ok(self);
-        }
-        if version == crate::config::NEWEST_EKF_MODEL {
-            self.default = match &self.newest_network {
-                Some(network) => ekf_version(network),
-                None => {
-                    tracing::warn!(
-                        "default model {version}: no network bundle is loaded; the default is {MAGNETIC_KALMAN}"
-                    );
-                    MAGNETIC_KALMAN.to_string()
-                }
-            };
-            return Ok(self);
-        }
-        if self.get(version).is_err() {
-            return Err(format!(
-                "the default model {version:?} (--default-model) is not served; this replica serves {} (or pass \
-                 {:?} for the newest network bundle, {:?} for the EKF over it)",
-                self.versions().join(", "),
-                crate::config::NEWEST_MODEL,
-                crate::config::NEWEST_EKF_MODEL,
-            ));
-        }
-        self.default = version.to_string();
-        Ok(self)
-    }
-
-    /// What a session naming no model runs: the default, except that a session without a
-    /// magnetic stream (`has_magnetics` false) gets the newest network bundle when the default
-    /// is a filter (which would have no fits to filter): for `<bundle>+ekf`, that bundle.
-    pub fn default_for(&self, has_magnetics: bool) -> Result<Estimator, String> {
-        if has_magnetics {
-            return self.get("");
-        }
-        match (self.default.strip_suffix(EKF_SUFFIX), &self.newest_network) {
-            (Some(bundle), _) => self.get(bundle),
-            (None, Some(network)) if self.default == MAGNETIC_KALMAN || self.default == CLASSICAL_VO => {
-                self.get(network)
-            }
-            _ => self.get(""),
-        }
-    }
-
-    /// What a session asking for `version` runs (the default for an empty version).
-    pub fn get(&self, version: &str) -> Result<Estimator, String> {
-        let version = if version.is_empty() { self.default.as_str() } else { version };
-        if version == MAGNETIC_KALMAN {
-            return Ok(Estimator::MagneticKalman);
-        }
-        if version == CLASSICAL_VO {
-            return Ok(Estimator::ClassicalVo);
-        }
-        if let Some(model) = version.strip_suffix(EKF_SUFFIX).and_then(|bundle| self.by_version.get(bundle)) {
-            return Ok(Estimator::OdometryEkf { model: model.clone(), version: version.to_string() });
-        }
-        self.by_version.get(version).cloned().map(Estimator::Network).ok_or_else(|| {
-            format!(
-                "unknown model version {version:?}; this replica serves {} (leave model_version empty for the default, {})",
-                self.versions().join(", "),
-                self.default
-            )
-        })
-    }
-
-    /// Every version, sorted: the bundles, the EKF over each (`<bundle>+ekf`) and
-    /// `magnetic-kalman`.
-    pub fn versions(&self) -> Vec<String> {
-        let mut v: Vec<String> = self
-            .by_version
-            .keys()
-            .flat_map(|b| [b.clone(), ekf_version(b)])
-            .chain([MAGNETIC_KALMAN.to_string(), CLASSICAL_VO.to_string()])
-            .collect();
-        v.sort();
-        v
-    }
-
-    /// The newest fusion bundle, else the newest DVO bundle, if any is loaded.
-    pub fn newest_network(&self) -> Option<&Model> {
-        self.by_version.get(self.newest_network.as_deref()?)
-    }
-
-    /// The loaded network bundle of `version`, if any.
-    pub fn network(&self, version: &str) -> Option<&Model> {
-        self.by_version.get(version)
-    }
-
-    /// The default version.
-    pub fn default_version(&self) -> &str {
-        &self.default
-    }
 }
 
 struct Job {
@@ -349,6 +160,8 @@ async fn run_jobs(pool: &CpuPool, metrics: &FusionMetrics, jobs: Vec<Job>) {
 pub fn run_batch(steps: Vec<Step>) -> Vec<StepDone> {
     let started = Instant::now();
     let mut steps: Vec<(Step, Option<String>)> = steps.into_iter().map(|s| (s, None)).collect();
+    // Grouped by version: two loaded copies of one version (a bundle reloaded after its files
+    // changed) run the same graphs, since the version names the graphs' hash.
     let mut groups: BTreeMap<String, Vec<usize>> = BTreeMap::new();
     for (i, (s, error)) in steps.iter_mut().enumerate() {
         *error = check(s).err();

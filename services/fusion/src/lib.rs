@@ -12,7 +12,8 @@
 //! | [`error`] | [`FusionError`] and its one `tonic::Status` mapping; in-band [`error::InBand`] |
 //! | [`session`] | the synchronous core of a session: magnetic poses and keyframes in, model [`session::Step`]s and estimates out; the pose-source rules |
 //! | [`filter`] | the built-in estimators served as models (`ekf-vo`, the default: capsule-filter's `ScaledVoEkf` over the fits and the classical VO's steps; `magnetic-kalman`: capsule-filter's `MagneticKalman` over the fits; `<bundle>+ekf`) |
-//! | [`engine`] | the model bundles served ([`engine::Models`]) and the batcher running steps on the CPU pool ([`engine::Engine`]) |
+//! | [`library`] | the model bundles served ([`Models`]) and hot model swap: the registry directory scanned for new, changed and removed bundles, the set new sessions get swapped whole ([`library::LiveModels`]) |
+//! | [`engine`] | the batcher running steps on the CPU pool ([`engine::Engine`]), the warm-up of a loaded model |
 //! | [`recorder`] | the session's MCAP recording, flushed at least every second |
 //! | [`service`] | the tonic service: session cap, downstream streams, reader and joiner, backpressure |
 //! | [`metrics`] | `fusion_*` counters, gauges and per-stage latency histograms |
@@ -64,6 +65,7 @@ pub mod error;
 pub mod filter;
 pub mod health;
 pub mod http;
+pub mod library;
 pub mod metrics;
 pub mod recorder;
 pub mod service;
@@ -76,37 +78,61 @@ use capsule_service::metrics::Registry;
 use capsule_service::{GrpcServer, ServerHandle, ServiceError};
 
 pub use config::Config;
-pub use engine::Models;
 pub use error::FusionError;
+pub use library::Models;
 pub use service::FusionService;
 
 /// Loads the model registry, starts the service (with health, reflection and metrics) and
 /// returns once it listens; the server stops when `shutdown` completes (or
 /// [`ServerHandle::shutdown`] is called). Downstream services are connected on first use, so
-/// they may start after this one.
+/// they may start after this one. The registry is scanned again every `models_poll_ms` (and on
+/// `Fusion.ReloadModels`): see [`library`].
 pub async fn serve(
     config: Config,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<ServerHandle, ServiceError> {
     config.validate().map_err(ServiceError::Config)?;
-    let (dir, max_batch) = (config.models_dir.clone(), config.max_batch);
-    let models = tokio::task::spawn_blocking(move || Models::load(&dir, max_batch))
-        .await
-        .map_err(|e| ServiceError::Config(format!("loading the models failed: {e}")))?
-        .map_err(ServiceError::Config)?;
-    serve_with_models(config, models, shutdown).await
+    let scanner = library::Scanner::new(&config.models_dir, config.max_batch, config.max_models, &config.default_model);
+    serve_scanned(config, scanner, shutdown).await
 }
 
-/// As [`serve`], with models already loaded (`config.default_model` applies to them).
+/// As [`serve`], with models already loaded: they are served for the replica's life
+/// (`config.default_model` applies to them), and the registry directory `config.models_dir`
+/// adds its bundles to them (a directory of the same version as one of them is taken to be
+/// its, not loaded again).
 pub async fn serve_with_models(
     config: Config,
     models: Models,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<ServerHandle, ServiceError> {
     config.validate().map_err(ServiceError::Config)?;
-    let models = models.with_default(&config.default_model).map_err(ServiceError::Config)?;
+    let scanner = library::Scanner::new(&config.models_dir, config.max_batch, config.max_models, &config.default_model)
+        .with_given(models.bundles().cloned().collect::<Vec<_>>());
+    serve_scanned(config, scanner, shutdown).await
+}
+
+async fn serve_scanned(
+    config: Config,
+    mut scanner: library::Scanner,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<ServerHandle, ServiceError> {
+    let (scanner, first) = tokio::task::spawn_blocking(move || {
+        let report = scanner.scan(false);
+        (scanner, report)
+    })
+    .await
+    .map_err(|e| ServiceError::Config(format!("loading the models failed: {e}")))?;
+    let first = first.map_err(ServiceError::Config)?;
+    let loaded = scanner.models();
+    library::warn_if_empty(scanner.dir(), &loaded, &first);
+    let models = Models::from_models(loaded)
+        .and_then(|m| m.with_default(&config.default_model))
+        .map_err(ServiceError::Config)?;
     let registry = Registry::new("fusion");
     let metrics = metrics::FusionMetrics::new(&registry);
+    metrics.model_loads_loaded.add(first.loaded.len() as u64);
+    metrics.model_loads_failed.add(first.newly_failed as u64);
+    let models = library::LiveModels::new(models, scanner, &config.default_model, metrics.clone());
     let signal = GrpcServer::shutdown_signal();
     let downstream = {
         let stop = signal.1.clone();
@@ -142,6 +168,11 @@ pub async fn serve_with_models(
         }
         None => None,
     };
+    if config.models_poll_ms > 0 {
+        let stop = signal.1.clone();
+        let interval = std::time::Duration::from_millis(config.models_poll_ms);
+        tokio::spawn(models.clone().watch(interval, async move { stop.wait().await }));
+    }
     let service = FusionService::new(&config, models, downstream, metrics, signal.1.clone(), catalog.clone());
     let max = config.server.max_message_bytes;
     let server = FusionServer::new(service).max_decoding_message_size(max).max_encoding_message_size(max);

@@ -40,6 +40,12 @@ pub struct FusionMetrics {
     pub total: Histogram,
     /// Time a model call waited for the inference pool.
     pub inference_wait: Histogram,
+    /// Bundles loaded (at start and by scans of the registry) and bundles refused (incomplete,
+    /// corrupt, failing to load or to warm up; each counted once until its files change).
+    pub model_loads_loaded: Counter,
+    pub model_loads_failed: Counter,
+    /// Network bundles offered to new sessions now.
+    pub models_served: Gauge,
 }
 
 const ESTIMATES_NAME: &str = "estimates_total";
@@ -48,6 +54,9 @@ const IN_BAND_NAME: &str = "in_band_errors_total";
 const IN_BAND_HELP: &str = "Inputs answered with an in-band error, by reason.";
 const ENDED_NAME: &str = "sessions_ended_total";
 const ENDED_HELP: &str = "Sessions ended, by outcome (ok or the gRPC code sent).";
+const MODEL_LOADS_NAME: &str = "model_loads_total";
+const MODEL_LOADS_HELP: &str =
+    "Model bundles loaded, or refused (incomplete, corrupt, failing to load or warm up; once per change).";
 const SOURCES: [&str; 5] = ["fused", "vision_only", "magnetic_only", "initial", "unspecified"];
 /// Every in-band reason the service produces.
 pub const IN_BAND_REASONS: [&str; 8] =
@@ -128,6 +137,17 @@ impl FusionMetrics {
             inference: registry.histogram("inference_seconds", "Model time of an estimate (magnetic and core steps)."),
             total: registry.histogram("total_seconds", "From receipt of a frame to its estimate being sent."),
             inference_wait: registry.histogram("inference_wait_seconds", "Time a model call waited for the pool."),
+            model_loads_loaded: registry.counter_with_labels(
+                MODEL_LOADS_NAME,
+                MODEL_LOADS_HELP,
+                &[("outcome", "loaded")],
+            ),
+            model_loads_failed: registry.counter_with_labels(
+                MODEL_LOADS_NAME,
+                MODEL_LOADS_HELP,
+                &[("outcome", "failed")],
+            ),
+            models_served: registry.gauge("models_served", "Model bundles offered to new sessions."),
         }
     }
 

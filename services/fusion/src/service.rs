@@ -46,9 +46,10 @@ use tonic::{Request, Response, Status, Streaming};
 
 use crate::config::Config;
 use crate::convert::SessionSetup;
-use crate::engine::{Engine, Models};
+use crate::engine::Engine;
 use crate::error::{FusionError, InBand};
 use crate::filter::Estimator;
+use crate::library::LiveModels;
 use crate::metrics::FusionMetrics;
 use crate::recorder::{RecordItem, Recorder};
 
@@ -56,7 +57,9 @@ type Out = Responses<v1::PoseEstimate>;
 
 struct Inner {
     config: Config,
-    models: Models,
+    /// The models new sessions get (swapped when the registry changes; a session keeps the
+    /// model it started with).
+    models: LiveModels,
     engine: Engine,
     downstream: Downstream,
     slots: StreamSlots,
@@ -75,7 +78,7 @@ pub struct FusionService {
 impl std::fmt::Debug for FusionService {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("FusionService")
-            .field("models", &self.inner.models.versions())
+            .field("models", &self.inner.models.current().versions())
             .field("max_sessions", &self.inner.config.max_sessions)
             .finish_non_exhaustive()
     }
@@ -86,7 +89,7 @@ impl FusionService {
     /// sessions on `shutdown`. Must be called inside a tokio runtime (it starts the batcher).
     pub fn new(
         config: &Config,
-        models: Models,
+        models: LiveModels,
         downstream: Downstream,
         metrics: FusionMetrics,
         shutdown: Shutdown,
@@ -240,11 +243,41 @@ impl Fusion for FusionService {
         let inner = &self.inner;
         let max = inner.slots.limit();
         let active = inner.slots.in_use();
+        let models = inner.models.current();
         Ok(Response::new(v1::FusionInfo {
-            model_versions: inner.models.versions(),
-            default_model_version: inner.models.default_version().to_string(),
+            model_versions: models.versions(),
+            default_model_version: models.default_version().to_string(),
             max_sessions: u32::try_from(max).unwrap_or(u32::MAX),
             active_sessions: u32::try_from(active).unwrap_or(u32::MAX),
+        }))
+    }
+
+    async fn reload_models(
+        &self,
+        request: Request<v1::ReloadModelsRequest>,
+    ) -> Result<Response<v1::ReloadModelsResponse>, Status> {
+        let identity = request.extensions().get::<capsule_service::auth::Identity>().map(|i| i.name.clone());
+        let outcome = self.inner.models.rescan(false).await.map_err(FusionError::Precondition)?;
+        let r = &outcome.report;
+        tracing::info!(
+            identity = identity.as_deref().unwrap_or("anonymous"),
+            loaded = r.loaded.len(),
+            unloaded = r.unloaded.len(),
+            failed = r.failed.len(),
+            "models reloaded on request"
+        );
+        let problems = |list: &[(String, String)]| {
+            list.iter()
+                .map(|(bundle, reason)| v1::BundleProblem { bundle: bundle.clone(), reason: reason.clone() })
+                .collect()
+        };
+        Ok(Response::new(v1::ReloadModelsResponse {
+            loaded: r.loaded.clone(),
+            unloaded: r.unloaded.iter().map(|(v, _)| v.clone()).collect(),
+            failed: problems(&r.failed),
+            standby: problems(&r.standby),
+            model_versions: outcome.versions,
+            default_model_version: outcome.default_version,
         }))
     }
 }

@@ -213,10 +213,12 @@ impl Inner {
         };
         let setup =
             convert::setup_from_start(&start).map_err(|m| FusionError::InvalidStart(format!("invalid start: {m}")))?;
+        // One snapshot for the whole start: the session keeps what it gets from it.
+        let models = self.models.current();
         let model = if setup.model_version.is_empty() {
-            self.models.default_for(setup.camera_from_magnet.is_some())
+            models.default_for(setup.camera_from_magnet.is_some())
         } else {
-            self.models.get(&setup.model_version)
+            models.get(&setup.model_version)
         }
         .map_err(|m| FusionError::InvalidStart(format!("invalid start: {m}")))?;
         let pre_config = match &model {
@@ -242,7 +244,7 @@ impl Inner {
                         model.version()
                     )));
                 }
-                self.models.newest_network().map(preprocess_config_for).unwrap_or_default()
+                models.newest_network().map(preprocess_config_for).unwrap_or_default()
             }
             // The same keyframes, and the classical VO on the frames of the session's camera.
             Estimator::ClassicalVo => {
@@ -253,7 +255,7 @@ impl Inner {
                         model.version()
                     )));
                 }
-                let mut config = self.models.newest_network().map(preprocess_config_for).unwrap_or_default();
+                let mut config = models.newest_network().map(preprocess_config_for).unwrap_or_default();
                 config.classical_vo = true;
                 config.camera = Some(setup.camera.clone());
                 config
