@@ -83,10 +83,22 @@ fn complete(dir: &Path) -> Result<Manifest, String> {
 
 /// The bundle in `dir` verified, its plans built and warmed up (a step at every planned batch
 /// size must run and give a finite state).
+/// A panic while building the plans or stepping (a graph tract trips on) refuses the bundle.
 fn load(dir: &Path, options: &RuntimeOptions) -> Result<Model, String> {
-    let bundle = Bundle::open(dir).map_err(|e| e.to_string())?;
-    let model = Model::from_bundle(bundle, options).map_err(|e| e.to_string())?;
-    let warm = warm_up(&model, &options.batch_sizes).map_err(|e| format!("warm-up: {e}"))?;
+    let built = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        let bundle = Bundle::open(dir).map_err(|e| e.to_string())?;
+        let model = Model::from_bundle(bundle, options).map_err(|e| e.to_string())?;
+        let warm = warm_up(&model, &options.batch_sizes).map_err(|e| format!("warm-up: {e}"))?;
+        Ok::<_, String>((model, warm))
+    }));
+    let (model, warm) = built.map_err(|panic| {
+        let what = panic
+            .downcast_ref::<&str>()
+            .map(|s| (*s).to_string())
+            .or_else(|| panic.downcast_ref::<String>().cloned())
+            .unwrap_or_default();
+        format!("loading panicked: {what}")
+    })??;
     tracing::info!(
         version = model.version(),
         variant = %model.variant(),
@@ -236,7 +248,6 @@ impl Scanner {
             }
         }
         // New and changed directories, and pending ones now complete.
-        let mut candidates: Vec<(PathBuf, Manifest)> = Vec::new();
         for path in &listing {
             let fp = fingerprint(path);
             let previous = self.known.get(path);
@@ -250,11 +261,8 @@ impl Scanner {
                 report.unloaded.push((m.version().to_string(), format!("the files of {} changed", path.display())));
             }
             let state = match complete(path) {
-                Ok(manifest) => {
-                    candidates.push((path.clone(), manifest.clone()));
-                    // Decided below.
-                    DirState::Standby(manifest, String::new())
-                }
+                // Loaded or left standing by in `select`.
+                Ok(manifest) => DirState::Standby(manifest, String::new()),
                 // Still being written: the next scan looks again.
                 Err(reason) if settle && !unchanged => DirState::Pending(reason),
                 Err(reason) => {
@@ -274,7 +282,9 @@ impl Scanner {
                 DirState::Loaded(_) => {}
             }
         }
-        // The fixed default's model is served whatever became of its directory.
+        // Given models are served whatever became of their directories.
+        report.unloaded.retain(|(v, _)| !self.given.contains_key(v));
+        // So is the fixed default's.
         if let Some(pinned) = &self.pinned
             && self.pinned_model.is_some()
             && report.unloaded.iter().any(|(v, _)| v == pinned)
