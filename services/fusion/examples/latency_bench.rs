@@ -132,7 +132,8 @@ struct Sample {
 /// One keyframe's model work (one magnetic step, one core step) for `n` sessions: as one
 /// batched call and as `n` calls, median of 50 rounds each.
 fn batching(models: &std::path::Path) {
-    use capsule_fusion_service::engine::{Models, run_batch};
+    use capsule_fusion_service::Models;
+    use capsule_fusion_service::engine::run_batch;
     use capsule_fusion_service::session::Step;
     let models = Models::load(models, 8).unwrap();
     let model = models.network(models.default_version()).expect("a network bundle").clone();

@@ -126,7 +126,7 @@ enum DirState {
     Loaded(Model),
     /// Complete, not loaded (beyond `max_models`, or a second directory of a served version):
     /// considered again every scan.
-    Standby(Manifest, String),
+    Standby(Box<Manifest>, String),
     /// Refused; retried when its files change.
     Failed(String),
 }
@@ -262,7 +262,7 @@ impl Scanner {
             }
             let state = match complete(path) {
                 // Loaded or left standing by in `select`.
-                Ok(manifest) => DirState::Standby(manifest, String::new()),
+                Ok(manifest) => DirState::Standby(Box::new(manifest), String::new()),
                 // Still being written: the next scan looks again.
                 Err(reason) if settle && !unchanged => DirState::Pending(reason),
                 Err(reason) => {
@@ -363,7 +363,7 @@ impl Scanner {
             match (next, &known.state) {
                 (Some(why), DirState::Loaded(m)) => {
                     report.unloaded.push((version.clone(), why.clone()));
-                    let manifest = m.manifest().clone();
+                    let manifest = Box::new(m.manifest().clone());
                     known.state = DirState::Standby(manifest, why);
                 }
                 (Some(why), DirState::Standby(manifest, _)) => {
@@ -376,7 +376,7 @@ impl Scanner {
                     served.insert(version, path);
                 }
                 (None, DirState::Standby(manifest, _)) => {
-                    let given = self.given.get(&version).filter(|m| m.manifest() == manifest).cloned();
+                    let given = self.given.get(&version).filter(|m| m.manifest() == manifest.as_ref()).cloned();
                     let loaded = match given {
                         Some(m) => Ok(m),
                         None => load(&path, &self.options),
