@@ -34,6 +34,9 @@ pub const DEFAULT_WORKSPACE_MIN_M: [f64; 3] = [-0.05, -0.05, 0.03];
 pub const DEFAULT_WORKSPACE_MAX_M: [f64; 3] = [0.05, 0.05, 0.09];
 /// Default LM iteration cap.
 pub const DEFAULT_MAX_ITERATIONS: u32 = 300;
+/// The most solver iterations a client (or the service's own configuration) may ask for: one
+/// fit's cost is bounded by it (a fit converges in tens of iterations; the default is 300).
+pub const MAX_SOLVER_ITERATIONS: u32 = 10_000;
 /// A sensor quaternion whose norm is within this of 1 is normalized; beyond, it is rejected.
 const QUATERNION_NORM_TOLERANCE: f64 = 0.01;
 /// Positions agreeing within this (m) are the same grid node.
@@ -114,8 +117,8 @@ impl SolverSettings {
         {
             return Err(format!("max_residual_rms_t must be positive, got {r}"));
         }
-        if self.max_iterations == 0 {
-            return Err("max_iterations must be at least 1".into());
+        if self.max_iterations == 0 || self.max_iterations > MAX_SOLVER_ITERATIONS {
+            return Err(format!("max_iterations must be 1..={MAX_SOLVER_ITERATIONS}, got {}", self.max_iterations));
         }
         Ok(())
     }
@@ -551,8 +554,8 @@ pub fn localizer_config(
         config.noise_sigma = Some(rms / config.max_normalized_residual);
     }
     let iterations = options.and_then(|o| o.max_iterations).unwrap_or(defaults.max_iterations);
-    if iterations == 0 {
-        return Err("options: max_iterations must be at least 1".into());
+    if iterations == 0 || iterations > MAX_SOLVER_ITERATIONS {
+        return Err(format!("options: max_iterations must be 1..={MAX_SOLVER_ITERATIONS}, got {iterations}"));
     }
     let params = match moment {
         MomentModel::Known(_) => 5,

@@ -455,6 +455,9 @@ async fn locate_answers_and_rejects_bad_requests() {
     let mut r = request.clone();
     r.options = Some(v1::SolverOptions { differentiate: Some(true), max_iterations: Some(0), ..Default::default() });
     bad.push((r, "max_iterations"));
+    let mut r = request.clone();
+    r.options = Some(v1::SolverOptions { max_iterations: Some(u32::MAX), ..Default::default() });
+    bad.push((r, "options: max_iterations must be 1..=10000, got 4294967295"));
     for (r, wanted) in bad {
         let status = server.client.locate(r).await.unwrap_err();
         assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
