@@ -5,101 +5,17 @@
 //! estimate), new sessions avoid it, and once it is back it is used again.
 #![allow(clippy::unwrap_used)]
 
-use std::io::{Read, Write};
-use std::net::{SocketAddr, TcpListener, TcpStream};
+mod common;
+
+use common::{Service, capsule, free_port, models_dir, scratch, url};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("capsule-balance-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-fn capsule() -> PathBuf {
-    assert_cmd::cargo::cargo_bin("capsule")
-}
-
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
-
-fn models_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models")
-}
 
 /// A network bundle: its flows continue exactly across a failover.
 const NETWORK: &str = "fusion-20261217-60ed713d";
 /// The classical VO in an EKF: its VO restarts its chain across a failover.
 const EKF_VO: &str = "ekf-vo";
-
-/// A service process with a metrics port, killed (SIGKILL) when dropped.
-struct Service {
-    child: Child,
-    metrics: u16,
-    log: PathBuf,
-}
-
-impl Service {
-    fn start(dir: &Path, name: &str, port: u16, extra: &[String]) -> Self {
-        let metrics = free_port();
-        let log = dir.join(format!("{name}-{port}-{metrics}.log"));
-        let file = std::fs::File::create(&log).unwrap();
-        let child = Command::new(capsule())
-            .args(["serve", name, "--grpc-addr", &format!("127.0.0.1:{port}")])
-            .args(["--metrics-addr", &format!("127.0.0.1:{metrics}")])
-            .args(extra)
-            .env("RUST_LOG", "info")
-            .stdout(Stdio::null())
-            .stderr(file)
-            .spawn()
-            .unwrap();
-        let me = Self { child, metrics, log };
-        let until = Instant::now() + Duration::from_secs(60);
-        for p in [port, metrics] {
-            let addr = SocketAddr::from(([127, 0, 0, 1], p));
-            while TcpStream::connect_timeout(&addr, Duration::from_millis(200)).is_err() {
-                assert!(Instant::now() < until, "{name} did not listen on {p}: {}", me.log_text());
-                std::thread::sleep(Duration::from_millis(50));
-            }
-        }
-        me
-    }
-
-    fn log_text(&self) -> String {
-        std::fs::read_to_string(&self.log).unwrap_or_default()
-    }
-
-    /// The value of the metric line starting with `series` (name and labels), 0 when absent.
-    fn metric(&self, series: &str) -> f64 {
-        let mut s = TcpStream::connect(("127.0.0.1", self.metrics)).unwrap();
-        s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
-        write!(s, "GET /metrics HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n").unwrap();
-        let mut text = String::new();
-        s.read_to_string(&mut text).unwrap();
-        text.lines()
-            .filter(|l| !l.starts_with('#'))
-            .find_map(|l| l.strip_prefix(series).and_then(|rest| rest.trim().parse::<f64>().ok()))
-            .unwrap_or(0.0)
-    }
-
-    fn kill(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-impl Drop for Service {
-    fn drop(&mut self) {
-        self.kill();
-    }
-}
-
-fn url(port: u16) -> String {
-    format!("http://127.0.0.1:{port}")
-}
 
 /// A simulated session (10 frames per second, to keep ten sessions at their pace on 2 cores).
 fn session_file(dir: &Path, seconds: u32) -> PathBuf {
@@ -163,7 +79,7 @@ fn fusion_series(fusion: &Service, metric: &str, service: &str, endpoint: Option
 
 #[test]
 fn sessions_spread_over_the_replicas_survive_a_killed_one_and_use_it_again_once_back() {
-    let dir = scratch("spread");
+    let dir = scratch("balance", "spread");
     let short = session_file(&dir, 4);
     let long = session_file(&dir, 10);
     let (pa, pb, ma, mb, fp) = (free_port(), free_port(), free_port(), free_port(), free_port());

@@ -7,7 +7,10 @@
 //! second of its recording.
 #![allow(clippy::unwrap_used)]
 
-use std::net::{SocketAddr, TcpListener};
+mod common;
+
+use common::{Service, capsule, free_port, models_dir, scratch, url};
+use std::net::TcpListener;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
@@ -24,81 +27,8 @@ fn serial() -> std::sync::MutexGuard<'static, ()> {
     SERIAL.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("capsule-faults-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-fn capsule() -> PathBuf {
-    assert_cmd::cargo::cargo_bin("capsule")
-}
-
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
-
-fn models_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models")
-}
-
 /// The bundle the fault sessions use: the network needs both downstream services.
 const NETWORK: &str = "fusion-20261217-60ed713d";
-
-/// A service process, killed (SIGKILL) when dropped.
-struct Service {
-    child: Child,
-    port: u16,
-    log: PathBuf,
-}
-
-impl Service {
-    fn start(dir: &Path, name: &str, port: u16, extra: &[String]) -> Self {
-        let log = dir.join(format!("{name}-{port}.log"));
-        let file = std::fs::File::create(&log).unwrap();
-        let child = Command::new(capsule())
-            .args(["serve", name, "--grpc-addr", &format!("127.0.0.1:{port}")])
-            .args(extra)
-            .env("RUST_LOG", "info")
-            .stdout(Stdio::null())
-            .stderr(file)
-            .spawn()
-            .unwrap();
-        let me = Self { child, port, log };
-        me.wait_listening();
-        me
-    }
-
-    fn wait_listening(&self) {
-        let addr = SocketAddr::from(([127, 0, 0, 1], self.port));
-        let until = Instant::now() + Duration::from_secs(60);
-        while std::net::TcpStream::connect_timeout(&addr, Duration::from_millis(200)).is_err() {
-            assert!(Instant::now() < until, "{} did not listen: {}", self.port, self.log_text());
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    }
-
-    fn log_text(&self) -> String {
-        std::fs::read_to_string(&self.log).unwrap_or_default()
-    }
-
-    /// `kill -9`.
-    fn kill(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-impl Drop for Service {
-    fn drop(&mut self) {
-        self.kill();
-    }
-}
-
-fn url(port: u16) -> String {
-    format!("http://127.0.0.1:{port}")
-}
 
 fn fusion_args(preprocess: u16, magloc: u16, data: &Path) -> Vec<String> {
     vec![
@@ -156,7 +86,7 @@ fn finish(child: Child, limit: Duration) -> (bool, String, Duration) {
 #[test]
 fn kill_9_of_a_downstream_ends_the_session_naming_it_and_fusion_serves_on_after_its_restart() {
     let _serial = serial();
-    let dir = scratch("kill-downstream");
+    let dir = scratch("faults", "kill-downstream");
     let session = session_file(&dir, 8);
     for (victim, named) in [("preprocess", "preprocessing service"), ("magloc", "magnetic localizer")] {
         let (pp, mp, fp) = (free_port(), free_port(), free_port());
@@ -198,7 +128,7 @@ fn kill_9_of_a_downstream_ends_the_session_naming_it_and_fusion_serves_on_after_
 #[test]
 fn kill_9_of_fusion_loses_at_most_about_a_second_of_the_recording() {
     let _serial = serial();
-    let dir = scratch("kill-fusion");
+    let dir = scratch("faults", "kill-fusion");
     let session = session_file(&dir, 8);
     let data = dir.join("data");
     let (pp, mp, fp) = (free_port(), free_port(), free_port());
@@ -302,7 +232,7 @@ fn pump(mut from: std::net::TcpStream, mut to: std::net::TcpStream, mode: &Atomi
 #[test]
 fn a_blackholed_downstream_ends_the_session_within_the_keepalive_and_a_slow_one_only_slows_it() {
     let _serial = serial();
-    let dir = scratch("blackhole");
+    let dir = scratch("faults", "blackhole");
     let session = session_file(&dir, 6);
     let (pp, mp, fp) = (free_port(), free_port(), free_port());
     let _preprocess = Service::start(&dir, "preprocess", pp, &[]);
@@ -345,7 +275,7 @@ fn a_full_disk_stops_the_recording_in_band_and_the_session_goes_on() {
         eprintln!("SKIPPED: mounting a 256 KiB tmpfs as the data directory needs root");
         return;
     }
-    let dir = scratch("disk-full");
+    let dir = scratch("faults", "disk-full");
     let session = session_file(&dir, 4);
     let data = dir.join("small");
     std::fs::create_dir_all(&data).unwrap();

@@ -9,16 +9,15 @@ use std::time::{Duration, Instant};
 
 use base64::Engine as _;
 use base64::engine::general_purpose::URL_SAFE_NO_PAD;
+mod common;
+
 use capsule_service::metrics::Registry;
 use capsule_service::{GrpcServer, ServerArgs, ServerHandle};
+use common::list_services;
 use http_body_util::Full;
 use hyper::body::Bytes;
 use jsonwebtoken::{Algorithm, EncodingKey, Header, encode};
 use tonic::Code;
-use tonic::transport::Channel;
-use tonic_reflection::pb::v1::ServerReflectionRequest;
-use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
-use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
 
 const ISSUER: &str = "https://idp.hospital.example";
 
@@ -138,17 +137,6 @@ fn args(url: String, reload_ms: u64) -> ServerArgs {
 
 async fn start(args: ServerArgs) -> Result<ServerHandle, String> {
     GrpcServer::new(args, Registry::new("test")).start(std::future::pending()).await.map_err(|e| e.to_string())
-}
-
-async fn list_services(addr: SocketAddr, token: &str) -> Result<(), tonic::Status> {
-    let channel = Channel::from_shared(format!("http://{addr}")).unwrap().connect().await.unwrap();
-    let mut request = tonic::Request::new(tokio_stream::iter([ServerReflectionRequest {
-        host: String::new(),
-        message_request: Some(MessageRequest::ListServices(String::new())),
-    }]));
-    request.metadata_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
-    let mut replies = ServerReflectionClient::new(channel).server_reflection_info(request).await?.into_inner();
-    replies.message().await.map(|_| ())
 }
 
 async fn eventually_ok(addr: SocketAddr, token: &str) -> bool {

@@ -5,15 +5,15 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
+mod common;
+
 use capsule_service::metrics::Registry;
 use capsule_service::{GrpcServer, ServerArgs, ServerHandle};
+use common::list_services;
 use tonic::Code;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig};
 use tonic_health::pb::HealthCheckRequest;
 use tonic_health::pb::health_client::HealthClient;
-use tonic_reflection::pb::v1::ServerReflectionRequest;
-use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
-use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
 
 fn temp_dir(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("capsule-reload-{name}-{}", std::process::id()));
@@ -101,17 +101,6 @@ async fn a_rotated_certificate_is_served_without_a_restart_and_a_broken_one_is_n
     health_over_tls(addr, &new.ca_pem).await.unwrap();
     server.shutdown_and_wait().await.unwrap();
     std::fs::remove_dir_all(&dir).unwrap();
-}
-
-async fn list_services(addr: std::net::SocketAddr, token: &str) -> Result<(), tonic::Status> {
-    let channel = Channel::from_shared(format!("http://{addr}")).unwrap().connect().await.unwrap();
-    let mut request = tonic::Request::new(tokio_stream::iter([ServerReflectionRequest {
-        host: String::new(),
-        message_request: Some(MessageRequest::ListServices(String::new())),
-    }]));
-    request.metadata_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
-    let mut replies = ServerReflectionClient::new(channel).server_reflection_info(request).await?.into_inner();
-    replies.message().await.map(|_| ())
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
