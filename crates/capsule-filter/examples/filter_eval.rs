@@ -41,9 +41,9 @@ use capsule_geometry::{Alignment, ErrorStats, Pose, PoseRelation, absolute_error
 use capsule_magnetics::sim::SimRng;
 use capsule_magnetics::{
     Background, Estimate, FitStatus, Localizer, LocalizerConfig, MagnetModel, MagneticSetup, MomentModel, Sample,
-    Tracker, Workspace,
+    SelfCalConfig, Tracker, Workspace,
 };
-use capsule_sim::{MagneticWorld, Session, SessionSpec};
+use capsule_sim::{ClinicalParams, MagneticWorld, Session, SessionSpec};
 use nalgebra::{Matrix5, Translation3, Unit, Vector3};
 
 /// The magloc service's default LM evaluation cap (services/magloc/src/config.rs).
@@ -55,6 +55,8 @@ struct EvalOptions {
     cylinder: bool,
     /// The solver's relative-residual test (magloc's default: 0.1).
     max_relative_residual: f64,
+    /// The tracker's online self-calibration (`--self-calibrate`).
+    self_calibrate: bool,
 }
 
 static OPTIONS: OnceLock<EvalOptions> = OnceLock::new();
@@ -64,6 +66,7 @@ fn options() -> EvalOptions {
         world: MagneticWorld::Ideal,
         cylinder: false,
         max_relative_residual: 0.1,
+        self_calibrate: false,
     })
 }
 
@@ -159,6 +162,7 @@ fn cache_path(spec: &Spec) -> PathBuf {
     } else {
         String::new()
     };
+    let gate = if o.self_calibrate { format!("{gate}-selfcal") } else { gate };
     let suffix = match (o.world, o.cylinder) {
         (MagneticWorld::Ideal, false) => String::new(),
         (MagneticWorld::Ideal, true) => "-ideal-cylinder".to_string(),
@@ -214,13 +218,18 @@ fn load(spec: &Spec) -> Data {
                 config.magnet =
                     MagnetModel::Cylinder { radius: 0.5 * rig.magnet.diameter_m, length: rig.magnet.length_m };
             }
-            let mut tracker = Tracker::new(Localizer::new(config).unwrap());
+            let localizer = Localizer::new(config).unwrap();
+            let mut tracker = if options().self_calibrate {
+                Tracker::with_self_calibration(localizer, SelfCalConfig::default(), &setup).unwrap()
+            } else {
+                Tracker::new(localizer)
+            };
             let mut out = Vec::new();
             let mut text = String::new();
             for j in 0..session.hall_count() {
                 let h = session.hall(j);
                 let sample = Sample::with_currents(&h.reading.values, &h.reading.currents_a);
-                let e: Estimate = tracker.update(&setup, &sample).unwrap();
+                let e: Estimate = tracker.update_at(&setup, &sample, h.timestamp_ns as f64 * 1e-9).unwrap();
                 let mut v = [0.0; 37];
                 v[0..3].copy_from_slice(e.pose.position.as_slice());
                 v[3..6].copy_from_slice(e.pose.axis.as_slice());
@@ -601,6 +610,38 @@ fn load_all(specs: &[Spec]) -> Vec<Data> {
     out.into_iter().map(|d| d.unwrap()).collect()
 }
 
+/// The clinical world `p` with only `effect` left on.
+fn only(p: &ClinicalParams, effect: &str) -> ClinicalParams {
+    let mut q = ClinicalParams {
+        gain_sigma: 0.0,
+        offset_sigma_t: 0.0,
+        misalignment_sigma_rad: 0.0,
+        finite_magnet: false,
+        coil_scale_sigma: 0.0,
+        coil_channel_sigma: 0.0,
+        background_drift_t: 0.0,
+        offset_drift_t: 0.0,
+        burst_interval_s: 0.0,
+        clock_offset_s: 0.0,
+        clock_jitter_s: 0.0,
+        ..*p
+    };
+    match effect {
+        "gain" => q.gain_sigma = p.gain_sigma,
+        "offset" => q.offset_sigma_t = p.offset_sigma_t,
+        "misalignment" => q.misalignment_sigma_rad = p.misalignment_sigma_rad,
+        "magnet" => q.finite_magnet = p.finite_magnet,
+        "coils" => (q.coil_scale_sigma, q.coil_channel_sigma) = (p.coil_scale_sigma, p.coil_channel_sigma),
+        "coil-scale" => q.coil_scale_sigma = p.coil_scale_sigma,
+        "coil-channel" => q.coil_channel_sigma = p.coil_channel_sigma,
+        "drift" => (q.background_drift_t, q.offset_drift_t) = (p.background_drift_t, p.offset_drift_t),
+        "bursts" => q.burst_interval_s = p.burst_interval_s,
+        "clock" => (q.clock_offset_s, q.clock_jitter_s) = (p.clock_offset_s, p.clock_jitter_s),
+        other => panic!("--clinical-only: unknown effect {other:?}"),
+    }
+    q
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let quick = args.iter().any(|a| a == "--quick");
@@ -617,6 +658,12 @@ fn main() {
         }
         (w, _) => w,
     };
+    // `--clinical-only EFFECT`: keep one effect of the clinical world, every other one off
+    // (gain, offset, misalignment, magnet, coils, drift, bursts, clock): the error budget.
+    let world = match (world, args.iter().position(|a| a == "--clinical-only").and_then(|i| args.get(i + 1))) {
+        (MagneticWorld::Clinical(p), Some(effect)) => MagneticWorld::Clinical(only(&p, effect)),
+        (w, _) => w,
+    };
     // `--max-relative-residual R`: the solver's quality test (default magloc's 0.1).
     let max_relative_residual = args
         .iter()
@@ -624,7 +671,8 @@ fn main() {
         .and_then(|i| args.get(i + 1))
         .and_then(|v| v.parse().ok())
         .unwrap_or(0.1);
-    let _ = OPTIONS.set(EvalOptions { world, cylinder, max_relative_residual });
+    let self_calibrate = args.iter().any(|a| a == "--self-calibrate");
+    let _ = OPTIONS.set(EvalOptions { world, cylinder, max_relative_residual, self_calibrate });
     println!(
         "magnetic world {} {:?}, solver magnet model {}, max relative residual {max_relative_residual}",
         world.name(),

@@ -62,6 +62,7 @@ pub mod dipole;
 mod error;
 pub mod layout;
 mod setup;
+pub mod selfcal;
 pub mod sim;
 mod solver;
 pub mod track;
@@ -72,8 +73,9 @@ pub use layout::{Channel, GridSpec, Sensor, SensorArray, SensorAxes};
 pub use setup::{Background, Coil, CoilField, MagneticSetup, Sample};
 pub use solver::{
     Estimate, FitMethod, FitStatus, Localizer, LocalizerConfig, MagnetModel, MagnetPose, MomentModel, ResidualModel,
-    Tracker, Workspace, quaternion_from_axis,
+    Tracker, Workspace, quaternion_from_axis, ASSUMED_SAMPLE_RATE_HZ,
 };
+pub use selfcal::{SelfCalConfig, SelfCalibration};
 pub use track::{
     CoilSpec, Fit, HallSample, InitialGuess, Layout, LayoutSpec, LocateRequest, MagnetSpec, MeasuredAxis,
     SampleRejection, SensorSpec, SolverOptions, SolverSettings, TrackSession, TrackStart,

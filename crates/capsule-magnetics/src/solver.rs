@@ -50,6 +50,7 @@ use crate::dipole::{axis_from_angles, chart_centred_on, dipole_field_and_pose_ja
 use crate::error::{Error, Result};
 use crate::layout::Channel;
 use crate::setup::{MagneticSetup, Sample};
+use crate::selfcal::{SelfCalConfig, SelfCalibration};
 
 /// Costs are in units of the features' mean square; below this per residual, two fits are
 /// equally exact (a relative residual of 1e-6), whatever their ratio.
@@ -985,12 +986,33 @@ impl Localizer {
 pub struct Tracker {
     localizer: Localizer,
     last: Option<MagnetPose>,
+    /// Online self-calibration ([`crate::selfcal`]), if enabled, with its scratch readings.
+    selfcal: Option<(SelfCalibration, Vec<f64>)>,
+    /// Samples seen, for the self-calibration's clock when no timestamps are given.
+    samples: u64,
 }
+
+/// The sample rate [`Tracker::update`] assumes for the self-calibration's memory when it is not
+/// given timestamps ([`Tracker::update_at`]), Hz.
+pub const ASSUMED_SAMPLE_RATE_HZ: f64 = 100.0;
 
 impl Tracker {
     /// A tracker with no prior.
     pub fn new(localizer: Localizer) -> Self {
-        Self { localizer, last: None }
+        Self { localizer, last: None, selfcal: None, samples: 0 }
+    }
+
+    /// A tracker that also learns the array's calibration residuals from its fits and removes
+    /// them from the readings ([`crate::selfcal`]); the calibration is sized for `setup` (a
+    /// sample with another setup is fitted without it).
+    pub fn with_self_calibration(localizer: Localizer, config: SelfCalConfig, setup: &MagneticSetup) -> Result<Self> {
+        let selfcal = SelfCalibration::new(config, setup)?;
+        Ok(Self { localizer, last: None, selfcal: Some((selfcal, Vec::new())), samples: 0 })
+    }
+
+    /// The self-calibration, if enabled.
+    pub fn self_calibration(&self) -> Option<&SelfCalibration> {
+        self.selfcal.as_ref().map(|(s, _)| s)
     }
 
     /// The last `Ok` pose, if any.
@@ -1004,16 +1026,50 @@ impl Tracker {
     }
 
     /// Processes one sample. `setup` may differ from one sample to the next (a flexible array).
+    /// The self-calibration's clock assumes [`ASSUMED_SAMPLE_RATE_HZ`].
     pub fn update(&mut self, setup: &MagneticSetup, sample: &Sample<'_>) -> Result<Estimate> {
-        let estimate = match self.last {
-            Some(prior) => {
-                let tracked = self.localizer.track(setup, sample, &prior)?;
-                if tracked.is_ok() { tracked } else { self.localizer.locate(setup, sample)? }
+        let t = self.samples as f64 / ASSUMED_SAMPLE_RATE_HZ;
+        self.update_at(setup, sample, t)
+    }
+
+    /// [`Tracker::update`] without the self-calibration (a sample of another layout): it is
+    /// neither applied nor taught.
+    pub fn update_uncalibrated(&mut self, setup: &MagneticSetup, sample: &Sample<'_>) -> Result<Estimate> {
+        self.samples += 1;
+        let estimate = fit(&self.localizer, self.last.as_ref(), setup, sample)?;
+        self.last = estimate.is_ok().then_some(estimate.pose);
+        Ok(estimate)
+    }
+
+    /// [`Tracker::update`] for a sample taken at `time_s` (seconds, non-decreasing; only the
+    /// self-calibration's memory uses it).
+    pub fn update_at(&mut self, setup: &MagneticSetup, sample: &Sample<'_>, time_s: f64) -> Result<Estimate> {
+        self.samples += 1;
+        let magnet = self.localizer.config.magnet;
+        let fits_setup = |s: &SelfCalibration| s.channel_count() == setup.array().channel_count();
+        let estimate = match self.selfcal.as_mut() {
+            Some((cal, buffer)) if fits_setup(cal) && sample.readings.len() == setup.array().channel_count() => {
+                cal.correct_into(setup, sample, buffer);
+                let corrected = Sample::with_currents(buffer, sample.currents);
+                let estimate = fit(&self.localizer, self.last.as_ref(), setup, &corrected)?;
+                cal.observe(setup, sample, &estimate, magnet, self.localizer.config.moment, time_s);
+                estimate
             }
-            None => self.localizer.locate(setup, sample)?,
+            _ => fit(&self.localizer, self.last.as_ref(), setup, sample)?,
         };
         self.last = estimate.is_ok().then_some(estimate.pose);
         Ok(estimate)
+    }
+}
+
+/// Tracks from `prior` (a global localization if there is none or tracking fails).
+fn fit(localizer: &Localizer, prior: Option<&MagnetPose>, setup: &MagneticSetup, sample: &Sample<'_>) -> Result<Estimate> {
+    match prior {
+        Some(prior) => {
+            let tracked = localizer.track(setup, sample, prior)?;
+            if tracked.is_ok() { Ok(tracked) } else { localizer.locate(setup, sample) }
+        }
+        None => localizer.locate(setup, sample),
     }
 }
 

@@ -22,6 +22,7 @@ use nalgebra::{Quaternion, Unit, UnitQuaternion, Vector3};
 use crate::diff::EdgeHandling;
 use crate::error::Error;
 use crate::layout::{GridSpec, Sensor, SensorArray};
+use crate::selfcal::SelfCalConfig;
 use crate::setup::{Background, Coil, CoilField, MagneticSetup, Sample};
 use crate::solver::{Estimate, Localizer, LocalizerConfig, MagnetPose, MomentModel, ResidualModel, Tracker, Workspace};
 
@@ -91,6 +92,9 @@ pub struct SolverSettings {
     pub workspace_max_m: [f64; 3],
     /// LM iteration cap (evaluations, rounded up to a multiple of parameters + 1).
     pub max_iterations: u32,
+    /// Learn the coil tables' scale errors and the background's drift from the stream's own
+    /// fits and remove them ([`crate::selfcal`]); `Track` streams only.
+    pub self_calibrate: bool,
 }
 
 impl Default for SolverSettings {
@@ -101,6 +105,7 @@ impl Default for SolverSettings {
             workspace_min_m: DEFAULT_WORKSPACE_MIN_M,
             workspace_max_m: DEFAULT_WORKSPACE_MAX_M,
             max_iterations: DEFAULT_MAX_ITERATIONS,
+            self_calibrate: true,
         }
     }
 }
@@ -182,6 +187,7 @@ pub struct SolverOptions {
     pub workspace_min_m: Option<Vector3<f64>>,
     pub workspace_max_m: Option<Vector3<f64>>,
     pub max_iterations: Option<u32>,
+    pub self_calibrate: Option<bool>,
 }
 
 /// What a tracking stream starts with.
@@ -636,7 +642,14 @@ impl TrackSession {
         let config =
             localizer_config(start.magnet.as_ref(), start.options.as_ref(), defaults).map_err(Error::InvalidSetup)?;
         let localizer = Localizer::new(config).map_err(|e| Error::InvalidSetup(e.to_string()))?;
-        Ok(Self { coils, coil_names, differentiate, stream, own: None, tracker: Tracker::new(localizer), last: None })
+        let self_calibrate = start.options.as_ref().and_then(|o| o.self_calibrate).unwrap_or(defaults.self_calibrate);
+        let tracker = if self_calibrate {
+            Tracker::with_self_calibration(localizer, SelfCalConfig::default(), &stream.setup)
+                .map_err(|e| Error::InvalidSetup(e.to_string()))?
+        } else {
+            Tracker::new(localizer)
+        };
+        Ok(Self { coils, coil_names, differentiate, stream, own: None, tracker, last: None })
     }
 
     /// Answers one sample: a fit (whatever its status), or a rejection. Never fails otherwise.
@@ -660,19 +673,26 @@ impl TrackSession {
         }
         // The order reference and the tracker's prior move only with a fitted sample (below):
         // a sample rejected for its content (a corrupt sequence number with it) changes nothing.
-        let setup = match &sample.layout {
-            None => &self.stream,
+        let (setup, calibrate) = match &sample.layout {
+            None => (&self.stream, true),
             Some(layout) => match &self.own {
-                Some((spec, setup)) if spec == layout => setup,
+                Some((spec, setup)) if spec == layout => (setup, false),
                 _ => {
                     let built = build_setup(layout, &self.coils, &self.coil_names, self.differentiate)
                         .map_err(|e| SampleRejection::invalid("layout", format!("its layout is invalid: {e}")))?;
-                    &self.own.insert((layout.clone(), built)).1
+                    (&self.own.insert((layout.clone(), built)).1, false)
                 }
             },
         };
         let started = Instant::now();
-        let result = self.tracker.update(&setup.setup, &Sample::with_currents(sample.values_t, sample.coil_currents_a));
+        let raw = Sample::with_currents(sample.values_t, sample.coil_currents_a);
+        // The self-calibration is the stream layout's: a sample with a layout of its own is
+        // fitted without it (and teaches it nothing).
+        let result = if calibrate {
+            self.tracker.update_at(&setup.setup, &raw, ts as f64 * 1e-9)
+        } else {
+            self.tracker.update_uncalibrated(&setup.setup, &raw)
+        };
         let latency_ns = nanos_since(started);
         let estimate =
             result.map_err(|e| SampleRejection::invalid(reason(&e), describe(&e, &setup.layout, &self.coil_names)))?;

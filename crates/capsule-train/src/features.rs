@@ -283,11 +283,22 @@ impl FeatureConfig {
     /// SHA-256 over everything that shapes the features: the cache format, the preprocessing
     /// configuration and the localizer defaults.
     pub fn config_hash(&self) -> Result<[u8; 32], TrainError> {
+        self.config_hash_with(&SolverSettings::default())
+    }
+
+    /// [`FeatureConfig::config_hash`] as it was before the localizer self-calibrated: a cache
+    /// file with this key has the frames' features of today and fits of yesterday's solver
+    /// (its Hall samples are refitted, its frames kept).
+    fn config_hash_before_self_calibration(&self) -> Result<[u8; 32], TrainError> {
+        self.config_hash_with(&SolverSettings { self_calibrate: false, ..SolverSettings::default() })
+    }
+
+    fn config_hash_with(&self, solver: &SolverSettings) -> Result<[u8; 32], TrainError> {
         let pipeline = self.pipeline_description()?;
         let mut h = Sha256::new();
         h.update(format!(
             "capsule-train features v{FEATURE_KEY_VERSION}\npipeline {pipeline}\nsolver {}\noptions none\nseconds {:?}\n",
-            solver_description(&SolverSettings::default()),
+            solver_description(solver),
             self.session_seconds
         ));
         Ok(h.finalize().into())
@@ -304,12 +315,14 @@ impl FeatureConfig {
 /// The solver defaults as the cache key has always spelled them (the `Debug` form of the magloc
 /// service's former `SolverDefaults`), so that caches computed before the defaults moved into
 /// `capsule-magnetics` still hit.
+/// The self-calibration is named only when on (so a key without it is the old one).
 fn solver_description(s: &SolverSettings) -> String {
-    format!(
+    let base = format!(
         "SolverDefaults {{ differentiate: {:?}, max_residual_rms_t: {:?}, workspace_min_m: {:?}, workspace_max_m: {:?}, \
          max_iterations: {:?} }}",
         s.differentiate, s.max_residual_rms_t, s.workspace_min_m, s.workspace_max_m, s.max_iterations
-    )
+    );
+    if s.self_calibrate { format!("{base} self_calibrate {:?}", capsule_magnetics::SelfCalConfig::default()) } else { base }
 }
 
 /// Runs one session file through the preprocessing and the magnetic localizer.
@@ -660,6 +673,12 @@ pub fn decode(data: &[u8], key: &CacheKey) -> Result<SessionFeatures, String> {
 /// [`decode`], also of a version-2 file (fits without status beyond valid, no covariance);
 /// answers the version read.
 fn decode_any(data: &[u8], key: &CacheKey) -> Result<(SessionFeatures, u32), String> {
+    decode_either(data, key, None).map(|(f, v, _)| (f, v))
+}
+
+/// [`decode_any`] accepting also the key `refit` (its frames stand, its fits are to be
+/// recomputed); answers the version read and whether `refit` matched.
+fn decode_either(data: &[u8], key: &CacheKey, refit: Option<&CacheKey>) -> Result<(SessionFeatures, u32, bool), String> {
     if data.len() < CACHE_MAGIC.len() + 4 + 32 {
         return Err("too short".into());
     }
@@ -677,7 +696,8 @@ fn decode_any(data: &[u8], key: &CacheKey) -> Result<(SessionFeatures, u32), Str
         return Err(format!("format version {version}, expected {CACHE_FORMAT_VERSION}"));
     }
     let stored = CacheKey { config_hash: c.array()?, source_len: c.u64()?, source_mtime_ns: c.u64()? };
-    if stored != *key {
+    let stale_fits = refit.is_some_and(|r| stored == *r) && stored != *key;
+    if stored != *key && !stale_fits {
         return Err("stale (computed for another session file or configuration)".into());
     }
     let name_len = c.count()?;
@@ -756,6 +776,7 @@ fn decode_any(data: &[u8], key: &CacheKey) -> Result<(SessionFeatures, u32), Str
             rejected_frames,
         },
         version,
+        stale_fits,
     ))
 }
 
@@ -800,6 +821,7 @@ pub fn load_session(
 ) -> Result<(SessionFeatures, CacheOutcome), TrainError> {
     let Some(dir) = cache_dir else { return Ok((extract_session(path, config)?, CacheOutcome::Computed)) };
     let key = CacheKey::of(path, config)?;
+    let before_self_calibration = CacheKey { config_hash: config.config_hash_before_self_calibration()?, ..key };
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     let file = cache_path(dir, &name);
     let outcome = match std::fs::metadata(&file) {
@@ -807,9 +829,16 @@ pub fn load_session(
         Ok(m) if m.len() > CACHE_LIMIT => CacheOutcome::Recomputed(format!("{} bytes is too large", m.len())),
         Ok(_) => match std::fs::read(&file) {
             Err(e) => CacheOutcome::Recomputed(e.to_string()),
-            Ok(bytes) => match decode_any(&bytes, &key) {
-                Ok((f, CACHE_FORMAT_VERSION)) => return Ok((f, CacheOutcome::Hit)),
-                Ok((mut f, _)) => {
+            Ok(bytes) => match decode_either(&bytes, &key, Some(&before_self_calibration)) {
+                Ok((f, CACHE_FORMAT_VERSION, false)) => return Ok((f, CacheOutcome::Hit)),
+                Ok((mut f, _, true)) => {
+                    // Computed before the localizer self-calibrated: the frames' features
+                    // stand; the Hall samples are refitted by today's localizer.
+                    f.magnetic = extract_magnetic(path, config)?;
+                    let _ = write_atomic(&file, &encode(&f, &key));
+                    return Ok((f, CacheOutcome::Upgraded));
+                }
+                Ok((mut f, _, false)) => {
                     // Version 2: the frames' features stand; refit the Hall samples for the
                     // status and covariance, and check they are the same fits.
                     let refit = extract_magnetic(path, config)?;
@@ -1039,19 +1068,22 @@ pub(crate) mod tests {
 
     /// The cache key of the default bundles' configuration (80x60, threshold 8 px, whole
     /// sessions), as computed before the preprocessing and solver defaults moved into the domain
-    /// crates: a cache made before still hits.
+    /// crates: a cache made before still hits, and one made before the localizer self-calibrated
+    /// is recognised (its fits are redone, its frames kept).
     #[test]
-    fn the_cache_key_is_unchanged() {
+    fn the_cache_key_without_self_calibration_is_unchanged() {
         let config = FeatureConfig { keyframe_threshold_px: 8.0, ..FeatureConfig::new(80, 60) };
         assert_eq!(
             config.pipeline_description().unwrap(),
             "PipelineConfig { enhance: Some(EnhanceParams { frangi: FrangiParams { sigmas: [4.0, 8.0], alpha: 0.5, beta: 0.5, gamma: None, black_ridges: true, border: Reflect, downsample_from: Some(2.0) }, strength: 0.5, threads: 1 }), enhance_at: FlowResolution, flow: FarnebackParams { pyr_scale: 0.5, levels: 5, winsize: 13, iterations: 10, poly_n: 5, poly_sigma: 1.1, gaussian_window: false }, decision_flow: FarnebackParams { pyr_scale: 0.5, levels: 5, winsize: 13, iterations: 10, poly_n: 5, poly_sigma: 1.1, gaussian_window: false }, decision_reduction: 4, flow_reduction: 4, tau: 8.0, quantize: QuantizeParams { bins: 1024, range: None, output_size: Some((80, 60)) }, max_pixels: 2073600 }"
         );
+        let before = SolverSettings { self_calibrate: false, ..SolverSettings::default() };
         assert_eq!(
-            solver_description(&SolverSettings::default()),
+            solver_description(&before),
             "SolverDefaults { differentiate: false, max_residual_rms_t: None, workspace_min_m: [-0.05, -0.05, 0.03], workspace_max_m: [0.05, 0.05, 0.09], max_iterations: 300 }"
         );
-        let hex: String = config.config_hash().unwrap().iter().map(|b| format!("{b:02x}")).collect();
+        assert!(solver_description(&SolverSettings::default()).contains("self_calibrate"));
+        let hex: String = config.config_hash_before_self_calibration().unwrap().iter().map(|b| format!("{b:02x}")).collect();
         assert_eq!(hex, "ff1245c89995095e1c5e81829b2abf1c024ac6a04271b8882e6f27342a896287");
     }
 
@@ -1098,6 +1130,37 @@ pub(crate) mod tests {
         let (upgraded, outcome) = load_session(&session, Some(&cache), &config).unwrap();
         assert_eq!((outcome, &upgraded), (CacheOutcome::Upgraded, &first));
         assert_eq!(load_session(&session, Some(&cache), &config).unwrap().1, CacheOutcome::Hit);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+    /// A file written before the localizer self-calibrated keeps its frames' features and gets
+    /// today's fits; a file of another configuration is recomputed whole.
+    #[test]
+    fn a_cache_file_from_before_self_calibration_gets_todays_fits() {
+        let dir = std::env::temp_dir().join(format!("capsule-train-cache-selfcal-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let session = dir.join("s.mcap");
+        write_session(&session, 8);
+        let config = FeatureConfig::new(16, 12);
+        let cache = dir.join("cache");
+        let (today, _) = load_session(&session, Some(&cache), &config).unwrap();
+        let key = CacheKey::of(&session, &config).unwrap();
+        let old_key = CacheKey { config_hash: config.config_hash_before_self_calibration().unwrap(), ..key };
+        assert_ne!(old_key, key, "the self-calibration is part of the key");
+        // Yesterday's file: same frames, fits marked so that a kept fit would show.
+        let mut old = today.clone();
+        for m in &mut old.magnetic {
+            m.position[0] += 1.0;
+        }
+        let file = cache_path(&cache, "s.mcap");
+        std::fs::write(&file, encode(&old, &old_key)).unwrap();
+        let (upgraded, outcome) = load_session(&session, Some(&cache), &config).unwrap();
+        assert_eq!((outcome, &upgraded), (CacheOutcome::Upgraded, &today));
+        assert_eq!(load_session(&session, Some(&cache), &config).unwrap().1, CacheOutcome::Hit);
+        // Another configuration altogether is not taken for yesterday's.
+        let other = CacheKey { config_hash: [7; 32], ..key };
+        std::fs::write(&file, encode(&old, &other)).unwrap();
+        assert!(matches!(load_session(&session, Some(&cache), &config).unwrap().1, CacheOutcome::Recomputed(_)));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

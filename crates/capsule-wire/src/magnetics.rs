@@ -81,6 +81,7 @@ pub fn solver_options(o: &v1::SolverOptions) -> SolverOptions {
         workspace_min_m: o.workspace_min_m.as_ref().map(vector),
         workspace_max_m: o.workspace_max_m.as_ref().map(vector),
         max_iterations: o.max_iterations,
+        self_calibrate: o.self_calibrate,
     }
 }
 

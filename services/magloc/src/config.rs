@@ -47,6 +47,10 @@ pub struct SolverDefaults {
     /// LM iteration cap (evaluations, rounded up to a multiple of parameters + 1).
     #[arg(long, env = "MAGLOC_MAX_ITERATIONS", default_value_t = DEFAULT_MAX_ITERATIONS)]
     pub max_iterations: u32,
+    /// Learn each Track stream's coil-table and background errors from its own fits, for
+    /// streams that do not say (`true` or `false`).
+    #[arg(long, env = "MAGLOC_SELF_CALIBRATE", default_value_t = true, action = clap::ArgAction::Set)]
+    pub self_calibrate: bool,
 }
 
 impl SolverDefaults {
@@ -63,6 +67,7 @@ impl SolverDefaults {
             workspace_min_m: corner(&self.workspace_min_m)?,
             workspace_max_m: corner(&self.workspace_max_m)?,
             max_iterations: self.max_iterations,
+            self_calibrate: self.self_calibrate,
         };
         settings.validate()?;
         Ok(settings)
@@ -83,6 +88,7 @@ impl Default for SolverDefaults {
             workspace_min_m: d.workspace_min_m.to_vec(),
             workspace_max_m: d.workspace_max_m.to_vec(),
             max_iterations: d.max_iterations,
+            self_calibrate: d.self_calibrate,
         }
     }
 }
