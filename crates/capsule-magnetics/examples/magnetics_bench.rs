@@ -12,7 +12,7 @@ mod scenario;
 use std::time::Instant;
 
 use capsule_magnetics::{
-    EdgeHandling, Localizer, LocalizerConfig, MagnetPose, MomentModel, ResidualModel, Sample, Tracker,
+    EdgeHandling, Localizer, LocalizerConfig, MagnetPose, MomentModel, ResidualModel, Sample, SelfCalConfig, Tracker,
 };
 use nalgebra::{Unit, Vector3};
 use scenario::{Disturbances, MAGNET_STRENGTH, NOISE_SIGMA, Scenario};
@@ -64,6 +64,25 @@ fn main() {
             samples as f64 / elapsed,
             elapsed / samples as f64 * 1e6,
             iterations as f64 / samples as f64,
+            (se / samples as f64).sqrt() * 1e3
+        );
+
+        // The same with the online self-calibration (the magloc service's default).
+        let mut tracker =
+            Tracker::with_self_calibration(localizer.clone(), SelfCalConfig::default(), &scenario.setup).unwrap();
+        tracker.update(&scenario.setup, &Sample::with_currents(&first.readings, &first.currents)).unwrap();
+        let (mut ok, mut se) = (0usize, 0.0);
+        let start = Instant::now();
+        for (truth, s) in &data {
+            let est = tracker.update(&scenario.setup, &Sample::with_currents(&s.readings, &s.currents)).unwrap();
+            ok += usize::from(est.is_ok());
+            se += (est.position() - truth.position).norm_squared();
+        }
+        let elapsed = start.elapsed().as_secs_f64();
+        println!(
+            "{residual:?}: tracking + self-calibration {:.0} fits/s ({:.1} us/fit, {ok}/{samples} Ok, position RMSE {:.2} mm)",
+            samples as f64 / elapsed,
+            elapsed / samples as f64 * 1e6,
             (se / samples as f64).sqrt() * 1e3
         );
 

@@ -22,9 +22,11 @@
 //! with the pose **marginalized** at each fit: linearizing at the fitted pose `p` (Jacobian `J`),
 //! a sample adds `Phi^T (I - P_J) Phi` to the information and `Phi^T (I - P_J) z` to its vector,
 //! `z = y - b(p)`, `P_J = J (J^T J)^-1 J^T`, so only what no pose change can explain teaches it.
-//! (Per-channel gains, offsets and axis errors are not in the model: each channel's own error
-//! can mimic any pose change while the magnet stands still, which takes a joint estimate of all
-//! of them at once; see the README.) Information is forgotten with the time constant
+//! (Per-channel gains, offsets and axis errors are not in the model. A joint estimate of all of
+//! them with the pose marginalized, 256 more unknowns for the 8 x 8 array, was built and
+//! measured: over a 20 s session its posterior uncertainty is as large as the errors themselves
+//! (0.6-1.4 deg on an axis, 0.3 % on a gain), and it made capsule-sim's clinical fits worse,
+//! 3.0 against 1.6 mm; see the README.) Information is forgotten with the time constant
 //! [`SelfCalConfig::memory_s`] (a drifting background is followed), a ridge prior
 //! ([`SelfCalConfig::prior_sigmas`]) bounds what little data says, and a sample whose projected
 //! residual is far beyond the running scale (an interference burst, a wrong fit) is down-weighted
