@@ -396,6 +396,25 @@ mod tests {
         assert!(calibrated < 1.1 * plain, "position RMS {calibrated} m with, {plain} m without");
     }
 
+    /// A calibrated stream still refuses what the setup refuses, and goes on after it.
+    #[test]
+    fn bad_samples_stay_refused_with_the_calibration_on() {
+        let (_, mut tracker) = run([0.02, -0.015, 0.01, -0.005], Vector3::zeros(), true);
+        let setup = MagneticSetup::new(SensorArray::default_hall_8x8(), Background::None, &coils()).unwrap();
+        let currents = [1.0, 1.1, 1.2, 1.3];
+        let mut readings = vec![1e-4; 64];
+        readings[5] = 0.01; // the default array's full scale: saturated
+        let e = tracker.update_at(&setup, &Sample::with_currents(&readings, &currents), 20.0).unwrap_err();
+        assert!(matches!(e, Error::Saturated { channel: 5, .. }), "{e:?}");
+        readings[5] = f64::NAN;
+        assert!(matches!(
+            tracker.update_at(&setup, &Sample::with_currents(&readings, &currents), 20.01),
+            Err(Error::NonFiniteReading { channel: 5, .. })
+        ));
+        assert!(tracker.update_at(&setup, &Sample::with_currents(&readings[..10], &currents), 20.02).is_err());
+        assert!(tracker.update_at(&setup, &Sample::with_currents(&[1e-4; 64], &currents[..2]), 20.03).is_err());
+    }
+
     #[test]
     fn bad_settings_are_refused() {
         let setup = MagneticSetup::bare(SensorArray::default_hall_8x8());
