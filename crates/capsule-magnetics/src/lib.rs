@@ -61,8 +61,8 @@ pub mod diff;
 pub mod dipole;
 mod error;
 pub mod layout;
-mod setup;
 pub mod selfcal;
+mod setup;
 pub mod sim;
 mod solver;
 pub mod track;
@@ -70,12 +70,12 @@ pub mod track;
 pub use diff::{EdgeHandling, GridInfo, SecondDerivative};
 pub use error::{Error, Result};
 pub use layout::{Channel, GridSpec, Sensor, SensorArray, SensorAxes};
+pub use selfcal::{SelfCalConfig, SelfCalibration};
 pub use setup::{Background, Coil, CoilField, MagneticSetup, Sample};
 pub use solver::{
-    Estimate, FitMethod, FitStatus, Localizer, LocalizerConfig, MagnetModel, MagnetPose, MomentModel, ResidualModel,
-    Tracker, Workspace, quaternion_from_axis, ASSUMED_SAMPLE_RATE_HZ,
+    ASSUMED_SAMPLE_RATE_HZ, Estimate, FitMethod, FitStatus, Localizer, LocalizerConfig, MagnetModel, MagnetPose,
+    MomentModel, ResidualModel, Tracker, Workspace, quaternion_from_axis,
 };
-pub use selfcal::{SelfCalConfig, SelfCalibration};
 pub use track::{
     CoilSpec, Fit, HallSample, InitialGuess, Layout, LayoutSpec, LocateRequest, MagnetSpec, MeasuredAxis,
     SampleRejection, SensorSpec, SolverOptions, SolverSettings, TrackSession, TrackStart,

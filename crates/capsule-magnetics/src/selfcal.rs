@@ -75,7 +75,10 @@ impl SelfCalConfig {
     /// Checks every field.
     pub fn validate(&self) -> Result<()> {
         let ok = |v: f64| v.is_finite() && v > 0.0;
-        if !(ok(self.memory_s) && self.prior_sigmas.iter().all(|s| ok(*s)) && ok(self.noise_sigma_t) && ok(self.huber_k))
+        if !(ok(self.memory_s)
+            && self.prior_sigmas.iter().all(|s| ok(*s))
+            && ok(self.noise_sigma_t)
+            && ok(self.huber_k))
         {
             return Err(Error::InvalidConfig("self-calibration settings must be finite and positive".into()));
         }
@@ -338,12 +341,19 @@ mod tests {
         for j in 0..2000 {
             let t = j as f64 * 0.01;
             let truth = MagnetPose {
-                position: Vector3::new(0.02 * (0.3 * t).sin(), 0.015 * (0.21 * t).cos(), 0.06 + 0.01 * (0.17 * t).sin()),
+                position: Vector3::new(
+                    0.02 * (0.3 * t).sin(),
+                    0.015 * (0.21 * t).cos(),
+                    0.06 + 0.01 * (0.17 * t).sin(),
+                ),
                 axis: Unit::new_normalize(Vector3::new((0.25 * t).sin(), 0.4 * (0.2 * t).cos(), 1.0)),
                 strength: STRENGTH,
             };
-            let currents: Vec<f64> =
-                [0.37, 0.61, 0.83, 1.07].iter().enumerate().map(|(k, f)| (1.0 + 0.1 * k as f64) * (f * t).sin()).collect();
+            let currents: Vec<f64> = [0.37, 0.61, 0.83, 1.07]
+                .iter()
+                .enumerate()
+                .map(|(k, f)| (1.0 + 0.1 * k as f64) * (f * t).sin())
+                .collect();
             let field = magnet_channel_field(&array, &truth);
             let readings: Vec<f64> = array
                 .channels()

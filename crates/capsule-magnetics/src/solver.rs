@@ -49,8 +49,8 @@ use crate::diff::{EdgeHandling, SecondDerivative};
 use crate::dipole::{axis_from_angles, chart_centred_on, dipole_field_and_pose_jacobian, dipole_matrix};
 use crate::error::{Error, Result};
 use crate::layout::Channel;
-use crate::setup::{MagneticSetup, Sample};
 use crate::selfcal::{SelfCalConfig, SelfCalibration};
+use crate::setup::{MagneticSetup, Sample};
 
 /// Costs are in units of the features' mean square; below this per residual, two fits are
 /// equally exact (a relative residual of 1e-6), whatever their ratio.
@@ -1066,7 +1066,12 @@ impl Tracker {
 }
 
 /// Tracks from `prior` (a global localization if there is none or tracking fails).
-fn fit(localizer: &Localizer, prior: Option<&MagnetPose>, setup: &MagneticSetup, sample: &Sample<'_>) -> Result<Estimate> {
+fn fit(
+    localizer: &Localizer,
+    prior: Option<&MagnetPose>,
+    setup: &MagneticSetup,
+    sample: &Sample<'_>,
+) -> Result<Estimate> {
     match prior {
         Some(prior) => {
             let tracked = localizer.track(setup, sample, prior)?;

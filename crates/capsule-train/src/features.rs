@@ -322,7 +322,11 @@ fn solver_description(s: &SolverSettings) -> String {
          max_iterations: {:?} }}",
         s.differentiate, s.max_residual_rms_t, s.workspace_min_m, s.workspace_max_m, s.max_iterations
     );
-    if s.self_calibrate { format!("{base} self_calibrate {:?}", capsule_magnetics::SelfCalConfig::default()) } else { base }
+    if s.self_calibrate {
+        format!("{base} self_calibrate {:?}", capsule_magnetics::SelfCalConfig::default())
+    } else {
+        base
+    }
 }
 
 /// Runs one session file through the preprocessing and the magnetic localizer.
@@ -678,7 +682,11 @@ fn decode_any(data: &[u8], key: &CacheKey) -> Result<(SessionFeatures, u32), Str
 
 /// [`decode_any`] accepting also the key `refit` (its frames stand, its fits are to be
 /// recomputed); answers the version read and whether `refit` matched.
-fn decode_either(data: &[u8], key: &CacheKey, refit: Option<&CacheKey>) -> Result<(SessionFeatures, u32, bool), String> {
+fn decode_either(
+    data: &[u8],
+    key: &CacheKey,
+    refit: Option<&CacheKey>,
+) -> Result<(SessionFeatures, u32, bool), String> {
     if data.len() < CACHE_MAGIC.len() + 4 + 32 {
         return Err("too short".into());
     }
@@ -1083,7 +1091,8 @@ pub(crate) mod tests {
             "SolverDefaults { differentiate: false, max_residual_rms_t: None, workspace_min_m: [-0.05, -0.05, 0.03], workspace_max_m: [0.05, 0.05, 0.09], max_iterations: 300 }"
         );
         assert!(solver_description(&SolverSettings::default()).contains("self_calibrate"));
-        let hex: String = config.config_hash_before_self_calibration().unwrap().iter().map(|b| format!("{b:02x}")).collect();
+        let hex: String =
+            config.config_hash_before_self_calibration().unwrap().iter().map(|b| format!("{b:02x}")).collect();
         assert_eq!(hex, "ff1245c89995095e1c5e81829b2abf1c024ac6a04271b8882e6f27342a896287");
     }
 
