@@ -304,6 +304,57 @@ impl MagneticKalman {
     pub fn camera_pose(&self) -> Option<Pose> {
         self.state.map(|s| camera_pose_from_magnet(&s.p, &s.u, &self.camera_from_magnet, &self.camera_rotation))
     }
+
+    /// Everything the filter holds besides its configuration and hand-eye calibration: with
+    /// [`MagneticKalman::from_carry`], the same filter in another process (fusion's session
+    /// snapshots), bit for bit.
+    pub fn carry(&self) -> KalmanCarry {
+        KalmanCarry { state: self.state(), camera_rotation: self.camera_rotation, rejections: self.rejections }
+    }
+
+    /// The filter [`MagneticKalman::carry`] described. Values that are not finite, or a
+    /// rotation or axis that is not unit, are refused (nothing from outside makes it panic).
+    pub fn from_carry(config: KalmanConfig, camera_from_magnet: Pose, carry: &KalmanCarry) -> Result<Self> {
+        let mut f = Self::new(config, camera_from_magnet)?;
+        let unit = |n: f64| n.is_finite() && (n - 1.0).abs() < 1e-6;
+        if !unit(carry.camera_rotation.quaternion().norm()) {
+            return Err(FilterError::Degenerate("carried camera rotation"));
+        }
+        f.camera_rotation = carry.camera_rotation;
+        f.rejections = carry.rejections;
+        if let Some(s) = &carry.state {
+            let finite = [s.position, s.velocity, s.axis_rate, s.tangent_basis[0], s.tangent_basis[1]]
+                .iter()
+                .all(|v| v.iter().all(|x| x.is_finite()))
+                && s.covariance.iter().all(|x| x.is_finite())
+                && s.time_s.is_finite();
+            if !finite {
+                return Err(FilterError::NonFinite("carried kalman state"));
+            }
+            if !unit(s.axis.norm()) {
+                return Err(FilterError::Degenerate("carried axis"));
+            }
+            f.state = Some(Nominal {
+                time_s: s.time_s,
+                p: s.position,
+                v: s.velocity,
+                u: s.axis,
+                r: s.axis_rate,
+                basis: s.tangent_basis,
+                cov: s.covariance,
+            });
+        }
+        Ok(f)
+    }
+}
+
+/// What [`MagneticKalman::carry`] returns: the estimate (if initialized), the camera rotation
+/// the roll continues from, and the count of consecutive rejections.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KalmanCarry {
+    pub state: Option<KalmanState>,
+    pub camera_rotation: UnitQuaternion<f64>,
+    pub rejections: u32,
 }
 
 /// The CV prediction of a nominal state and its covariance.

@@ -60,7 +60,8 @@ pub use ekf::{DEFAULT_EKF_ACCEL_PSD, DEFAULT_EKF_ANGULAR_ACCEL_PSD, EKF_DIM, Ekf
 pub use error::{FilterError, Result};
 pub use input::{FixQuality, FlagReason, MagneticFix, VoIncrement};
 pub use kalman::{
-    DEFAULT_KALMAN_ACCEL_PSD, DEFAULT_KALMAN_AXIS_ACCEL_PSD, KALMAN_DIM, KalmanConfig, KalmanState, MagneticKalman,
+    DEFAULT_KALMAN_ACCEL_PSD, DEFAULT_KALMAN_AXIS_ACCEL_PSD, KALMAN_DIM, KalmanCarry, KalmanConfig, KalmanState,
+    MagneticKalman,
     UpdateOutcome,
 };
 pub use linalg::chi2_999;
