@@ -72,6 +72,11 @@ pub struct StreamArgs {
     /// In-band errors printed one by one (the rest are counted).
     #[arg(long, default_value_t = 20)]
     max_errors_shown: usize,
+    /// Resume the session this token was given for (printed by an earlier `capsule stream`
+    /// against a fusion service with `--resume-dir`), after its replica died: the file is
+    /// streamed again and the service skips what it had already answered.
+    #[arg(long, env = "CAPSULE_RESUME_TOKEN")]
+    resume_token: Option<String>,
 }
 
 /// What reading the file alongside the stream collected.
@@ -171,6 +176,10 @@ pub fn run(args: StreamArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Resul
     let mut start = recorded.start_message(&session_id, &args.model_version, initial.as_ref(), args.record);
     start.patient_id = args.patient_id.clone().unwrap_or_default();
     start.procedure_id = args.procedure_id.clone().unwrap_or_default();
+    if let Some(token) = &args.resume_token {
+        // Everything else comes from the session's snapshot.
+        start = v1::SessionStart { resume_token: token.trim().to_string(), ..Default::default() };
+    }
     // The magnet's axis in the camera frame, to split the rotation error into what magnetic fits
     // observe and what they cannot.
     let magnet_axis = start
@@ -223,6 +232,12 @@ pub fn run(args: StreamArgs, runtime: &tokio::runtime::Runtime) -> anyhow::Resul
     let collected =
         collected.lock().map(|c| Collected { truth: c.truth.clone(), error: c.error.clone() }).unwrap_or_default();
 
+    if let Some(token) = &report.resume_token {
+        eprintln!("resume token: {token} (if the stream breaks: capsule stream --resume-token {token} ...)");
+    }
+    if let Some((frame, sample)) = report.resumed_after {
+        eprintln!("resumed after frame {frame}{}", sample.map(|s| format!(" and Hall sample {s}")).unwrap_or_default());
+    }
     let poses: Vec<_> = report.poses().collect();
     let mut by_source = std::collections::BTreeMap::<&str, usize>::new();
     for p in &poses {

@@ -93,6 +93,11 @@ pub struct StreamReport {
     /// frame interval, the chain could not keep up and slowed the client.
     pub max_send_lag: Duration,
     pub elapsed: Duration,
+    /// The session's resume token (`capsule-resume-token`), from a fusion service started with
+    /// `--resume-dir`.
+    pub resume_token: Option<String>,
+    /// A resumed session: the frame (and sample) it resumed after.
+    pub resumed_after: Option<(u64, Option<u64>)>,
 }
 
 impl StreamReport {
@@ -185,6 +190,8 @@ where
                 samples_sent: 0,
                 max_send_lag: Duration::ZERO,
                 elapsed: began.elapsed(),
+                resume_token: None,
+                resumed_after: None,
             };
         }
     };
@@ -213,9 +220,15 @@ where
         request.metadata_mut().insert("authorization", v);
     }
     let mut estimates = Vec::new();
+    let (mut resume_token, mut resumed_after) = (None, None);
     let status = match client.localize(request).await {
         Err(status) => Err(status),
         Ok(response) => {
+            let meta = |key: &str| response.metadata().get(key).and_then(|v| v.to_str().ok()).map(str::to_string);
+            resume_token = meta("capsule-resume-token");
+            resumed_after = meta("capsule-resumed-after-frame")
+                .and_then(|f| f.parse().ok())
+                .map(|f| (f, meta("capsule-resumed-after-sample").and_then(|s| s.parse().ok())));
             let mut stream = response.into_inner();
             loop {
                 let next = match tokio::time::timeout(options.idle_timeout, stream.message()).await {
@@ -258,7 +271,16 @@ where
     // The stream is over: a producer still waiting to send is stopped.
     producer.abort();
     let (frames_sent, samples_sent, max_send_lag) = counts.lock().map(|c| *c).unwrap_or_default();
-    StreamReport { estimates, status, frames_sent, samples_sent, max_send_lag, elapsed: began.elapsed() }
+    StreamReport {
+        estimates,
+        status,
+        frames_sent,
+        samples_sent,
+        max_send_lag,
+        elapsed: began.elapsed(),
+        resume_token,
+        resumed_after,
+    }
 }
 
 type Outgoing = (v1::SessionInput, Option<(u64, Instant)>);

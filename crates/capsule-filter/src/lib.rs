@@ -61,8 +61,7 @@ pub use error::{FilterError, Result};
 pub use input::{FixQuality, FlagReason, MagneticFix, VoIncrement};
 pub use kalman::{
     DEFAULT_KALMAN_ACCEL_PSD, DEFAULT_KALMAN_AXIS_ACCEL_PSD, KALMAN_DIM, KalmanCarry, KalmanConfig, KalmanState,
-    MagneticKalman,
-    UpdateOutcome,
+    MagneticKalman, UpdateOutcome,
 };
 pub use linalg::chi2_999;
 pub use odometry::{DEFAULT_VO_NOISE, OdometryEkf, VoNoise};

@@ -248,6 +248,21 @@ pub struct Config {
     /// This replica's name in the store (default: the host name and the process id).
     #[arg(long, env = "FUSION_REPLICA", default_value = "")]
     pub replica: String,
+    /// Keep a snapshot of every session here at each keyframe, so that its client can resume
+    /// it on any replica sharing the directory after this one dies (a volume shared by the
+    /// replicas; see `Fusion.Localize` and the README). Unset: sessions get no resume token
+    /// and a resume is refused.
+    #[arg(long, env = "FUSION_RESUME_DIR")]
+    pub resume_dir: Option<PathBuf>,
+    /// Time a session's snapshot is kept after its last keyframe, seconds: past it the session
+    /// can no longer be resumed and its snapshot is removed (a session that ends cleanly has
+    /// its snapshot removed at once).
+    #[arg(long, env = "FUSION_RESUME_TTL_S", default_value_t = crate::resume::DEFAULT_RESUME_TTL_S)]
+    pub resume_ttl_s: u64,
+    /// Largest session snapshot written or read, bytes (the anchor frame is most of it);
+    /// a larger one is not written (counted in `fusion_resume_snapshot_errors_total`).
+    #[arg(long, env = "FUSION_RESUME_MAX_BYTES", default_value_t = crate::resume::DEFAULT_RESUME_MAX_BYTES)]
+    pub resume_max_bytes: usize,
 }
 
 impl Default for Config {
@@ -289,6 +304,9 @@ impl Default for Config {
             fhir_procedure_system: capsule_store::export::DEFAULT_PROCEDURE_SYSTEM.into(),
             replica: String::new(),
             http_addr: None,
+            resume_dir: None,
+            resume_ttl_s: crate::resume::DEFAULT_RESUME_TTL_S,
+            resume_max_bytes: crate::resume::DEFAULT_RESUME_MAX_BYTES,
         }
     }
 }

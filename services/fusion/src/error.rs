@@ -23,6 +23,11 @@ pub enum FusionError {
     /// A downstream service is unreachable or went away (`UNAVAILABLE`).
     #[error("{0}")]
     Unavailable(String),
+    /// A resume refused, with its code: NOT_FOUND (unknown or expired token), ALREADY_EXISTS
+    /// (the session runs elsewhere), PERMISSION_DENIED (another identity's token), DATA_LOSS
+    /// (corrupt snapshot), FAILED_PRECONDITION (newer format, model not served, resuming off).
+    #[error("{1}")]
+    Resume(Code, String),
     /// The client went away; nothing can be sent to it (`CANCELLED`, for metrics).
     #[error("the client closed the stream")]
     ClientGone,
@@ -75,6 +80,7 @@ impl ServiceCode for FusionError {
             FusionError::Precondition(_) => Code::FailedPrecondition,
             FusionError::Exhausted(_) => Code::ResourceExhausted,
             FusionError::Unavailable(_) => Code::Unavailable,
+            FusionError::Resume(code, _) => *code,
             FusionError::ClientGone => Code::Cancelled,
             FusionError::Stream(e) => e.code(),
         }

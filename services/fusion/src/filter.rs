@@ -101,6 +101,68 @@ impl KalmanTrack {
         }
     }
 
+    /// The filter, exactly, for a session snapshot.
+    pub fn snapshot(&self) -> crate::resume::KalmanSnapshot {
+        let mut out =
+            crate::resume::KalmanSnapshot { started: self.filter.is_some(), last_s: self.last_s, ..Default::default() };
+        if let Some(f) = &self.filter {
+            let carry = f.carry();
+            let q = carry.camera_rotation.quaternion();
+            out.camera_rotation = vec![q.w, q.i, q.j, q.k];
+            out.rejections = carry.rejections;
+            if let Some(s) = carry.state {
+                out.has_state = true;
+                out.values.push(s.time_s);
+                for v in
+                    [s.position, s.velocity, s.axis.into_inner(), s.axis_rate, s.tangent_basis[0], s.tangent_basis[1]]
+                {
+                    out.values.extend(v.iter());
+                }
+                out.values.extend(s.covariance.iter());
+            }
+        }
+        out
+    }
+
+    /// The filter a snapshot described (for a session with the hand-eye calibration
+    /// `hand_eye`); an inconsistent snapshot is an error sentence.
+    pub fn restore(hand_eye: Pose, s: &crate::resume::KalmanSnapshot) -> Result<Self, String> {
+        let mut track = Self::new(hand_eye);
+        track.last_s = s.last_s;
+        if !s.started {
+            return Ok(track);
+        }
+        let [w, x, y, z] = <[f64; 4]>::try_from(s.camera_rotation.as_slice())
+            .map_err(|_| "the Kalman snapshot's camera rotation is not 4 numbers".to_string())?;
+        let state = if s.has_state {
+            let n = 1 + 6 * 3 + capsule_filter::KALMAN_DIM * capsule_filter::KALMAN_DIM;
+            if s.values.len() != n {
+                return Err(format!("the Kalman snapshot has {} values where {n} are expected", s.values.len()));
+            }
+            let v3 = |i: usize| Vector3::new(s.values[i], s.values[i + 1], s.values[i + 2]);
+            Some(capsule_filter::KalmanState {
+                time_s: s.values[0],
+                position: v3(1),
+                velocity: v3(4),
+                axis: Unit::new_unchecked(v3(7)),
+                axis_rate: v3(10),
+                tangent_basis: [v3(13), v3(16)],
+                covariance: nalgebra::SMatrix::from_column_slice(&s.values[19..]),
+            })
+        } else {
+            None
+        };
+        let carry = capsule_filter::KalmanCarry {
+            state,
+            camera_rotation: UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(w, x, y, z)),
+            rejections: s.rejections,
+        };
+        let filter =
+            MagneticKalman::from_carry(KalmanConfig::default(), hand_eye, &carry).map_err(|e| e.to_string())?;
+        track.filter = Some(filter);
+        Ok(track)
+    }
+
     /// The camera pose predicted to `time_s` (the filter itself is not moved), if started.
     pub fn camera_at(&self, time_s: f64) -> Option<Pose> {
         let mut f = self.filter.clone()?;
@@ -149,6 +211,11 @@ impl OdometryTrack {
 
     fn seconds(&self, t_ns: u64) -> f64 {
         (i128::from(t_ns) - i128::from(self.t0_ns)) as f64 * 1e-9
+    }
+
+    /// Whether the filter has started.
+    pub fn started(&self) -> bool {
+        self.filter.is_some()
     }
 
     /// Starts at the camera pose `camera` at the keyframe `t_ns`, where the network's own pose

@@ -20,6 +20,7 @@
 //! | [`metrics`] | `fusion_*` counters, gauges and per-stage latency histograms |
 //! | [`health`] | every downstream replica health-checked; this service NOT_SERVING while a downstream service has no replica up |
 //! | [`http`] | `capsule.v1.Sessions` over HTTP/JSON and server-sent events (`--http-addr`), described by `openapi.json` |
+//! | [`resume`] | session snapshots in `--resume-dir` (shared by the replicas): resume tokens, the snapshot file format, locks, expiry |
 //! | [`catalog`] | the session store (capsule-store) fed by every session, and `capsule.v1.Sessions` over it: list, get, watch live, export (TUM, CSV, FHIR R4, MCAP), delete, audit trail, retention |
 //!
 //! Behaviour of `Localize`:
@@ -76,6 +77,7 @@ pub mod http;
 pub mod library;
 pub mod metrics;
 pub mod recorder;
+pub mod resume;
 pub mod service;
 pub mod session;
 
@@ -179,7 +181,21 @@ async fn serve_scanned(
         let interval = std::time::Duration::from_millis(config.models_poll_ms);
         tokio::spawn(models.clone().watch(interval, async move { stop.wait().await }));
     }
-    let service = FusionService::new(&config, models, downstream, metrics, signal.1.clone(), catalog.clone());
+    let resume = match &config.resume_dir {
+        Some(dir) => {
+            let ttl = std::time::Duration::from_secs(config.resume_ttl_s.max(1));
+            let store = std::sync::Arc::new(
+                resume::ResumeStore::open(dir, ttl, config.resume_max_bytes).map_err(ServiceError::Config)?,
+            );
+            let stop = signal.1.clone();
+            let every = (ttl / 4).clamp(std::time::Duration::from_secs(1), std::time::Duration::from_secs(60));
+            tokio::spawn(store.clone().sweep_every(every, metrics.clone(), async move { stop.wait().await }));
+            Some(store)
+        }
+        None => None,
+    };
+    let service =
+        FusionService::new(&config, models, downstream, metrics, signal.1.clone(), catalog.clone()).with_resume(resume);
     let max = config.server.max_message_bytes;
     let server = FusionServer::new(service).max_decoding_message_size(max).max_encoding_message_size(max);
     let mut grpc = GrpcServer::new(config.server.clone(), registry).add_service(server);

@@ -46,6 +46,15 @@ pub struct FusionMetrics {
     pub model_loads_failed: Counter,
     /// Network bundles offered to new sessions now.
     pub models_served: Gauge,
+    /// Session snapshots written to `--resume-dir`, their bytes, and those that failed.
+    pub resume_snapshots: Counter,
+    pub resume_snapshot_bytes: Counter,
+    pub resume_snapshot_errors: Counter,
+    /// Snapshots removed by the sweep (older than `--resume-ttl-s`).
+    pub resume_expired: Counter,
+    /// Sessions resumed from a snapshot.
+    pub resumed: Counter,
+    resume_refused: HashMap<&'static str, Counter>,
 }
 
 const ESTIMATES_NAME: &str = "estimates_total";
@@ -57,9 +66,24 @@ const ENDED_HELP: &str = "Sessions ended, by outcome (ok or the gRPC code sent).
 const MODEL_LOADS_NAME: &str = "model_loads_total";
 const MODEL_LOADS_HELP: &str =
     "Model bundles loaded, or refused (incomplete, corrupt, failing to load or warm up; once per change).";
+const RESUME_REFUSED_NAME: &str = "resume_refused_total";
+const RESUME_REFUSED_HELP: &str = "Resumes refused, by reason.";
+/// Every reason a resume is refused for.
+pub const RESUME_REFUSED_REASONS: [&str; 10] = [
+    "disabled",
+    "malformed_token",
+    "not_found",
+    "expired",
+    "already_running",
+    "corrupt",
+    "newer_format",
+    "io",
+    "permission_denied",
+    "model_missing",
+];
 const SOURCES: [&str; 5] = ["fused", "vision_only", "magnetic_only", "initial", "unspecified"];
 /// Every in-band reason the service produces.
-pub const IN_BAND_REASONS: [&str; 9] = [
+pub const IN_BAND_REASONS: [&str; 10] = [
     "frame",
     "frame_size",
     "sample",
@@ -68,9 +92,10 @@ pub const IN_BAND_REASONS: [&str; 9] = [
     "no_estimate",
     "recording",
     "failover",
+    "resume",
     "other",
 ];
-const OUTCOMES: [&str; 8] = [
+const OUTCOMES: [&str; 12] = [
     "ok",
     "invalid_argument",
     "failed_precondition",
@@ -78,6 +103,10 @@ const OUTCOMES: [&str; 8] = [
     "unavailable",
     "cancelled",
     "deadline_exceeded",
+    "not_found",
+    "already_exists",
+    "permission_denied",
+    "data_loss",
     "internal",
 ];
 
@@ -102,6 +131,10 @@ pub fn outcome_label(code: Option<tonic::Code>) -> &'static str {
         Some(tonic::Code::Unavailable) => "unavailable",
         Some(tonic::Code::Cancelled) => "cancelled",
         Some(tonic::Code::DeadlineExceeded) => "deadline_exceeded",
+        Some(tonic::Code::NotFound) => "not_found",
+        Some(tonic::Code::AlreadyExists) => "already_exists",
+        Some(tonic::Code::PermissionDenied) => "permission_denied",
+        Some(tonic::Code::DataLoss) => "data_loss",
         Some(_) => "internal",
     }
 }
@@ -157,6 +190,24 @@ impl FusionMetrics {
                 &[("outcome", "failed")],
             ),
             models_served: registry.gauge("models_served", "Model bundles offered to new sessions."),
+            resume_snapshots: registry
+                .counter("resume_snapshots_total", "Session snapshots written to the resume directory."),
+            resume_snapshot_bytes: registry
+                .counter("resume_snapshot_bytes_total", "Bytes of session snapshots written to the resume directory."),
+            resume_snapshot_errors: registry.counter(
+                "resume_snapshot_errors_total",
+                "Session snapshots not written (disk, size limit); the session went on.",
+            ),
+            resume_expired: registry
+                .counter("resume_snapshots_expired_total", "Session snapshots removed after --resume-ttl-s."),
+            resumed: registry.counter("sessions_resumed_total", "Sessions resumed from a snapshot."),
+            resume_refused: labelled(
+                registry,
+                RESUME_REFUSED_NAME,
+                RESUME_REFUSED_HELP,
+                "reason",
+                &RESUME_REFUSED_REASONS,
+            ),
         }
     }
 
@@ -193,6 +244,11 @@ impl FusionMetrics {
     /// Counts one in-band error.
     pub fn in_band(&self, reason: &'static str) {
         self.bump(&self.in_band, IN_BAND_NAME, IN_BAND_HELP, "reason", reason);
+    }
+
+    /// Counts one refused resume.
+    pub fn resume_refused(&self, reason: &'static str) {
+        self.bump(&self.resume_refused, RESUME_REFUSED_NAME, RESUME_REFUSED_HELP, "reason", reason);
     }
 
     /// Counts one ended session.

@@ -54,6 +54,8 @@ use crate::filter::Estimator;
 use crate::library::LiveModels;
 use crate::metrics::FusionMetrics;
 use crate::recorder::{RecordItem, Recorder};
+use crate::resume::{self, Lease, ResumeStore, Snapshot, Token};
+use crate::session::SessionCore;
 
 type Out = Responses<v1::PoseEstimate>;
 
@@ -69,6 +71,8 @@ struct Inner {
     shutdown: Shutdown,
     next_session: AtomicU64,
     catalog: Option<crate::catalog::Catalog>,
+    /// The resume directory (`--resume-dir`), if sessions are snapshotted.
+    resume: Option<Arc<ResumeStore>>,
 }
 
 /// The service state shared by every call. Cheap to clone.
@@ -115,8 +119,18 @@ impl FusionService {
                 shutdown,
                 next_session: AtomicU64::new(1),
                 catalog,
+                resume: None,
             }),
         }
+    }
+
+    /// Snapshots every session into `store` (resume tokens, `SessionStart.resume_token`). Call
+    /// before serving.
+    pub fn with_resume(mut self, store: Option<Arc<ResumeStore>>) -> Self {
+        if let Some(inner) = Arc::get_mut(&mut self.inner) {
+            inner.resume = store;
+        }
+        self
     }
 }
 
@@ -188,6 +202,20 @@ struct Opened {
     recording: Option<Recording>,
     /// The session's entry in the session store, when the service keeps one.
     log: Option<Arc<crate::catalog::SessionLog>>,
+    /// Its snapshots, when the service keeps them.
+    resume: Option<SessionResume>,
+}
+
+/// A session's resuming: its token and lock, and for a resumed session what it continues from.
+struct SessionResume {
+    token: Token,
+    lease: Lease,
+    /// The original start (what every snapshot carries).
+    start: v1::SessionStart,
+    identity: Option<String>,
+    /// A resumed session: its snapshot, and its core rebuilt from it (with whether its EKF
+    /// restarted).
+    from: Option<(Snapshot, SessionCore, bool)>,
 }
 
 #[tonic::async_trait]
@@ -213,7 +241,7 @@ impl Fusion for FusionService {
         // The client's credential, passed on to the downstream services unless fusion has its own.
         let credential = request.metadata().get("authorization").cloned();
         let mut inbound = request.into_inner();
-        let opened = match inner.open(&mut inbound, credential).await {
+        let opened = match inner.open(&mut inbound, credential, identity.as_deref()).await {
             Ok(mut o) => {
                 o.log = inner.catalog.as_ref().map(|c| {
                     let recording = o.recording.as_ref().map(|r| r.recorder.path());
@@ -229,6 +257,19 @@ impl Fusion for FusionService {
             }
         };
         inner.metrics.sessions.inc();
+        // What the client needs to resume, in the response's initial metadata.
+        let mut resume_metadata = Vec::new();
+        if let Some(r) = &opened.resume {
+            resume_metadata.push((resume::TOKEN_METADATA, r.token.hex()));
+            if let Some((snap, _, _)) = &r.from {
+                inner.metrics.resumed.inc();
+                resume_metadata.push((resume::AFTER_FRAME_METADATA, snap.after_frame.to_string()));
+                if let Some(s) = snap.after_sample {
+                    resume_metadata.push((resume::AFTER_SAMPLE_METADATA, s.to_string()));
+                }
+                tracing::info!(session_id = %opened.setup.session_id, after_frame = snap.after_frame, after_sample = ?snap.after_sample, resumes = snap.resumes + 1, "session resumed from its snapshot");
+            }
+        }
         let uid = opened.log.as_ref().map(|l| l.uid().to_string()).unwrap_or_default();
         let span = tracing::info_span!("localize", session_id = %opened.setup.session_id, number, %peer, model = opened.model.version(), store_uid = %uid);
         let me = inner.clone();
@@ -237,7 +278,13 @@ impl Fusion for FusionService {
                 tracing::info!("session started");
                 me.run_session(opened, inbound, out).await
             });
-        Ok(Response::new(responses))
+        let mut response = Response::new(responses);
+        for (key, value) in resume_metadata {
+            if let Ok(v) = tonic::metadata::AsciiMetadataValue::try_from(value) {
+                response.metadata_mut().insert(key, v);
+            }
+        }
+        Ok(response)
     }
 
     async fn get_info(&self, _request: Request<v1::GetInfoRequest>) -> Result<Response<v1::FusionInfo>, Status> {

@@ -29,6 +29,7 @@ use nalgebra::{Quaternion, Translation3, UnitQuaternion};
 use crate::convert::SessionSetup;
 use crate::error::InBand;
 use crate::filter::{Estimator, KalmanTrack, MAX_VO_EVENTS_PER_KEYFRAME, OdometryTrack, VoTrack};
+use crate::resume::{CoreSnapshot, ModelState};
 
 /// Model work for one session: magnetic steps in order, then (optionally) one core step.
 #[derive(Debug)]
@@ -180,6 +181,127 @@ impl SessionCore {
             latest_valid: None,
             first_valid: None,
         }
+    }
+
+    /// The core's state for a session snapshot, taken between keyframes (`None` while a step
+    /// runs: the state is then with the batcher).
+    pub fn snapshot(&self) -> Option<CoreSnapshot> {
+        if self.model.is_some() && self.initialized && self.state.is_none() {
+            return None;
+        }
+        let pose = self.pose.map(|p| {
+            let (t, q) = (p.translation.vector, p.rotation);
+            vec![t.x, t.y, t.z, q.w, q.i, q.j, q.k]
+        });
+        Some(CoreSnapshot {
+            initialized: self.initialized,
+            pose: pose.unwrap_or_default(),
+            source: self.source as i32,
+            pending: self.pending.iter().cloned().collect(),
+            last_stepped_ns: self.last_stepped_ns,
+            latest_valid: self.latest_valid.clone(),
+            first_valid: self.first_valid.clone(),
+            state: self.state.as_ref().map(|s| ModelState {
+                pose: s.pose.to_vec(),
+                mag_h: s.mag_h.clone(),
+                mag_c: s.mag_c.clone(),
+                core_h: s.core_h.clone(),
+                core_c: s.core_c.clone(),
+                anchor: s.anchor.to_vec(),
+            }),
+            kalman: self.kalman.as_ref().map(KalmanTrack::snapshot),
+            filter_started: self.odometry.as_ref().is_some_and(OdometryTrack::started)
+                || self.vo.as_ref().is_some_and(VoTrack::started),
+        })
+    }
+
+    /// The session a snapshot described, continuing after its keyframe at `keyframe_ns`.
+    /// Exact for a network and for `magnetic-kalman`; the EKF of `<bundle>+ekf` and `ekf-vo`
+    /// restarts at the snapshot's estimate (`Ok((core, true))`: its covariance and the VO's
+    /// chain are not carried). An inconsistent snapshot (state sizes not the model's, values not
+    /// finite) is an error sentence.
+    pub fn restore(
+        estimator: Estimator,
+        setup: Arc<SessionSetup>,
+        magnetic_timeout: Duration,
+        max_pending: usize,
+        snap: &CoreSnapshot,
+        keyframe_ns: u64,
+    ) -> Result<(Self, bool), String> {
+        let mut core = Self::new(estimator, setup, magnetic_timeout, max_pending);
+        core.initialized = snap.initialized;
+        core.pose = match snap.pose.as_slice() {
+            [] => None,
+            [x, y, z, w, i, j, k] if snap.pose.iter().all(|v| v.is_finite()) => {
+                let q = Quaternion::new(*w, *i, *j, *k);
+                if (q.norm() - 1.0).abs() > 1e-6 {
+                    return Err("the snapshot's pose has no unit quaternion".into());
+                }
+                Some(Pose::from_parts(Translation3::new(*x, *y, *z), UnitQuaternion::new_unchecked(q)))
+            }
+            _ => return Err("the snapshot's pose is not 7 finite numbers".into()),
+        };
+        core.source = v1::PoseSource::try_from(snap.source).unwrap_or(v1::PoseSource::Unspecified);
+        core.pending = snap.pending.iter().cloned().collect();
+        core.last_stepped_ns = snap.last_stepped_ns;
+        core.latest_valid = snap.latest_valid.clone();
+        core.first_valid = snap.first_valid.clone();
+        if let Some(model) = &core.model {
+            core.state = match &snap.state {
+                None if core.initialized => return Err("the snapshot has no network state".into()),
+                None => None,
+                Some(m) => {
+                    let fresh = model.new_state(pose_values(&Pose::identity())).map_err(|e| e.to_string())?;
+                    let same = |a: &[f32], b: &[f32]| a.len() == b.len();
+                    if !(same(&m.mag_h, &fresh.mag_h)
+                        && same(&m.mag_c, &fresh.mag_c)
+                        && same(&m.core_h, &fresh.core_h)
+                        && same(&m.core_c, &fresh.core_c))
+                    {
+                        return Err(format!("the snapshot's network state does not fit model {}", model.version()));
+                    }
+                    let all = [&m.pose, &m.mag_h, &m.mag_c, &m.core_h, &m.core_c, &m.anchor];
+                    if !all.iter().all(|v| v.iter().all(|x| x.is_finite())) {
+                        return Err("the snapshot's network state is not finite".into());
+                    }
+                    Some(State {
+                        pose: m
+                            .pose
+                            .as_slice()
+                            .try_into()
+                            .map_err(|_| "the snapshot's network pose is not 7 numbers")?,
+                        mag_h: m.mag_h.clone(),
+                        mag_c: m.mag_c.clone(),
+                        core_h: m.core_h.clone(),
+                        core_c: m.core_c.clone(),
+                        anchor: m
+                            .anchor
+                            .as_slice()
+                            .try_into()
+                            .map_err(|_| "the snapshot's magnetic anchor has the wrong size")?,
+                    })
+                }
+            };
+        }
+        if core.kalman.is_some() {
+            let hand_eye = core.setup.camera_from_magnet.ok_or("the magnetic-kalman snapshot has no hand-eye")?;
+            let k = snap.kalman.as_ref().ok_or("the snapshot has no Kalman filter state")?;
+            core.kalman = Some(KalmanTrack::restore(hand_eye, k)?);
+        }
+        let mut approximate = false;
+        if snap.filter_started
+            && let Some(pose) = core.pose
+        {
+            approximate = true;
+            if let Some(track) = core.odometry.as_mut() {
+                let network = core.state.as_ref().and_then(|s| pose_from_values(&s.pose)).unwrap_or(pose);
+                track.start(&pose, keyframe_ns, &network)?;
+            }
+            if let Some(v) = core.vo.as_mut() {
+                v.start(&pose, keyframe_ns)?;
+            }
+        }
+        Ok((core, approximate))
     }
 
     /// The model's version.
@@ -903,6 +1025,67 @@ mod tests {
         assert_eq!(e.source, v1::PoseSource::VisionOnly as i32);
         let moved = capsule_record::pose_from_proto(e.pose.as_ref().unwrap()).unwrap();
         assert!((moved.translation.vector - Vector3::new(0.0, 0.01, 0.07)).norm() < 0.05);
+    }
+
+    /// A core rebuilt from its snapshot (through the file format) continues exactly as the
+    /// original: a network (its LSTM states) and `magnetic-kalman` (its filter); the EKFs say
+    /// they restart.
+    #[test]
+    fn a_restored_core_continues_exactly() {
+        let start = Pose::from_parts(Translation3::new(0.01, 0.0, 0.072), UnitQuaternion::identity());
+        let feed = |core: &mut SessionCore, k: u64| {
+            assert!(core.on_magnetic(fit(2 * k, 20 * k, v1::FitStatus::Ok)).is_none());
+            assert!(core.on_magnetic(fit(2 * k + 1, 20 * k + 15, v1::FitStatus::Ok)).is_none());
+            step(core, &keyframe(k, 20 * k + 10, 1024)).unwrap()
+        };
+        let estimators = [
+            (Estimator::Network(model(Variant::Fusion)), false),
+            (Estimator::MagneticKalman, false),
+            (Estimator::OdometryEkf { model: model(Variant::Fusion), version: "x+ekf".into() }, true),
+        ];
+        for (estimator, approximate) in estimators {
+            let version = estimator.version().to_string();
+            let new = || SessionCore::new(estimator.clone(), setup(Some(start)), Duration::from_millis(100), 64);
+            let mut a = new();
+            for k in 0..5 {
+                feed(&mut a, k);
+            }
+            let snap = crate::resume::Snapshot {
+                start: Some(v1::SessionStart::default()),
+                core: Some(a.snapshot().unwrap()),
+                ..Default::default()
+            };
+            let snap = crate::resume::decode(&crate::resume::encode(&snap)).unwrap().core.unwrap();
+            let (mut b, approx) = SessionCore::restore(
+                estimator.clone(),
+                setup(Some(start)),
+                Duration::from_millis(100),
+                64,
+                &snap,
+                80_000_000,
+            )
+            .unwrap();
+            assert_eq!(approx, approximate, "{version}");
+            assert_eq!(b.pending.len(), a.pending.len());
+            for k in 5..10 {
+                let (ea, eb) = (feed(&mut a, k), feed(&mut b, k));
+                if !approximate {
+                    assert_eq!(ea, eb, "{version}: keyframe {k}");
+                }
+            }
+            // A snapshot of the wrong model's state is refused, never a panic.
+            if let Estimator::Network(_) = estimator {
+                let dvo = Estimator::Network(model(Variant::Dvo));
+                let mut bad = snap.clone();
+                bad.state.as_mut().unwrap().mag_h.push(0.0);
+                let e = SessionCore::restore(estimator.clone(), setup(None), Duration::ZERO, 64, &bad, 0).unwrap_err();
+                assert!(e.contains("does not fit"), "{e}");
+                let _ = SessionCore::restore(dvo, setup(None), Duration::ZERO, 64, &snap, 0);
+                let mut nan = snap.clone();
+                nan.pose = vec![f64::NAN; 7];
+                assert!(SessionCore::restore(estimator.clone(), setup(None), Duration::ZERO, 64, &nan, 0).is_err());
+            }
+        }
     }
 
     #[test]

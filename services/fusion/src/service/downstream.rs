@@ -16,13 +16,15 @@ use tonic::metadata::AsciiMetadataValue;
 use tonic::{Status, Streaming};
 
 use super::link::{Anchor, Link, Opener};
-use super::{Inner, Opened, Recording, preprocess_config_for};
+use super::{Inner, Opened, Recording, SessionResume, preprocess_config_for};
 use crate::balance::{self, ChannelSettings, Identity, Pool};
 use crate::config::Config;
 use crate::convert;
 use crate::error::FusionError;
 use crate::filter::Estimator;
 use crate::recorder::{self, Recorder};
+use crate::resume::{self, Lease, Snapshot, Token};
+use crate::session::SessionCore;
 
 /// The downstream services: a pool of replicas each (see [`crate::balance`]), built from one
 /// client TLS identity. The identity is rebuilt when fusion's client certificate, key or CA
@@ -161,6 +163,7 @@ impl Inner {
         &self,
         inbound: &mut Streaming<v1::SessionInput>,
         client_credential: Option<AsciiMetadataValue>,
+        identity: Option<&str>,
     ) -> Result<Opened, FusionError> {
         let timeout = self.config.start_timeout();
         let first = stream::read_start(inbound, timeout, "Localize").await?;
@@ -189,16 +192,37 @@ impl Inner {
                 ));
             }
         };
+        // A resume: the session's own start, model and anchors come from its snapshot.
+        let (start, resumed) = if start.resume_token.is_empty() {
+            (start, None)
+        } else {
+            let (snapshot, lease, token) = self.resume_lookup(&start.resume_token, identity)?;
+            let original = snapshot.start.clone().unwrap_or_default();
+            (original, Some((snapshot, lease, token)))
+        };
         let setup =
             convert::setup_from_start(&start).map_err(|m| FusionError::InvalidStart(format!("invalid start: {m}")))?;
         // One snapshot for the whole start: the session keeps what it gets from it.
         let models = self.models.current();
-        let model = if setup.model_version.is_empty() {
-            models.default_for(setup.camera_from_magnet.is_some())
-        } else {
-            models.get(&setup.model_version)
-        }
-        .map_err(|m| FusionError::InvalidStart(format!("invalid start: {m}")))?;
+        let model = match &resumed {
+            Some((snapshot, _, _)) => models.get(&snapshot.model_version).map_err(|why| {
+                self.metrics.resume_refused("model_missing");
+                FusionError::Resume(
+                    tonic::Code::FailedPrecondition,
+                    format!(
+                        "the session runs model {} and this replica does not serve it ({why}); resume on a replica \
+                         that serves it (Fusion.GetInfo lists a replica's models)",
+                        snapshot.model_version
+                    ),
+                )
+            })?,
+            None => if setup.model_version.is_empty() {
+                models.default_for(setup.camera_from_magnet.is_some())
+            } else {
+                models.get(&setup.model_version)
+            }
+            .map_err(|m| FusionError::InvalidStart(format!("invalid start: {m}")))?,
+        };
         let pre_config = match &model {
             Estimator::Network(m) => preprocess_config_for(m),
             Estimator::OdometryEkf { model: m, .. } => {
@@ -263,6 +287,16 @@ impl Inner {
         // Connecting is bounded by the channels' connect timeout; the calls themselves by the
         // downstream's own start handling.
         let limit = Duration::from_millis(self.config.connect_timeout_ms.max(1)) + timeout;
+        // A resumed session's downstream streams start from its snapshot's anchors.
+        let (frame_anchor, sample_anchor) = match &resumed {
+            Some((snap, _, _)) => (
+                snap.frame_anchor
+                    .clone()
+                    .map(|f| v1::PreprocessInput { input: Some(v1::preprocess_input::Input::Frame(f)) }),
+                snap.sample_anchor.clone().map(|h| v1::TrackInput { input: Some(v1::track_input::Input::Sample(h)) }),
+            ),
+            None => (None, None),
+        };
         let (pre_tx, pre_inbox) = mpsc::channel(self.config.frame_queue);
         let pre_header = v1::PreprocessInput { input: Some(v1::preprocess_input::Input::Config(pre_config)) };
         let open_pre = Link::open(
@@ -273,13 +307,22 @@ impl Inner {
             pre_inbox,
             reference,
             limit,
+            frame_anchor,
         );
         let (mag_tx, open_mag) = match &setup.track_start {
             Some(track) => {
                 let (tx, inbox) = mpsc::channel(self.config.sample_queue);
                 let header = v1::TrackInput { input: Some(v1::track_input::Input::Start(track.clone())) };
-                let open =
-                    Link::open(d.magloc.clone(), mag_opener, header, self.config.sample_queue, inbox, prior, limit);
+                let open = Link::open(
+                    d.magloc.clone(),
+                    mag_opener,
+                    header,
+                    self.config.sample_queue,
+                    inbox,
+                    prior,
+                    limit,
+                    sample_anchor,
+                );
                 (Some(tx), Some(open))
             }
             None => (None, None),
@@ -320,6 +363,93 @@ impl Inner {
         } else {
             None
         };
-        Ok(Opened { setup: Arc::new(setup), model, pre_tx, pre: pre_link, mag, recording, log: None })
+        let setup = Arc::new(setup);
+        let resume = match resumed {
+            Some((snapshot, lease, token)) => {
+                let core = snapshot.core.as_ref().ok_or_else(|| {
+                    FusionError::Resume(tonic::Code::DataLoss, "the session's snapshot has no state".into())
+                })?;
+                let (core, approximate) = SessionCore::restore(
+                    model.clone(),
+                    setup.clone(),
+                    Duration::from_millis(self.config.magnetic_timeout_ms),
+                    self.config.max_pending_magnetic,
+                    core,
+                    snapshot.keyframe_ns,
+                )
+                .map_err(|why| {
+                    self.metrics.resume_refused("corrupt");
+                    FusionError::Resume(
+                        tonic::Code::DataLoss,
+                        format!("the session's snapshot cannot be restored ({why}): start a new session"),
+                    )
+                })?;
+                let identity = snapshot.identity.clone();
+                Some(SessionResume { token, lease, start, identity, from: Some((snapshot, core, approximate)) })
+            }
+            None => match &self.resume {
+                Some(store) => match Token::random().map_err(resume::ResumeError::Io).and_then(|t| {
+                    let lease = store.lease(&t)?;
+                    Ok((t, lease))
+                }) {
+                    Ok((token, lease)) => {
+                        Some(SessionResume { token, lease, start, identity: identity.map(str::to_string), from: None })
+                    }
+                    Err(e) => {
+                        // The session runs, it just cannot be resumed.
+                        tracing::warn!(error = %e, "no resume token for this session");
+                        None
+                    }
+                },
+                None => None,
+            },
+        };
+        Ok(Opened { setup, model, pre_tx, pre: pre_link, mag, recording, log: None, resume })
+    }
+
+    /// The snapshot, lock and token of the session `text` resumes, checked against the caller's
+    /// `identity`.
+    fn resume_lookup(&self, text: &str, identity: Option<&str>) -> Result<(Snapshot, Lease, Token), FusionError> {
+        let refuse = |reason: &'static str, code: tonic::Code, message: String| {
+            self.metrics.resume_refused(reason);
+            tracing::info!(reason, "resume refused");
+            FusionError::Resume(code, message)
+        };
+        let Some(store) = &self.resume else {
+            return Err(refuse(
+                "disabled",
+                tonic::Code::FailedPrecondition,
+                "this fusion replica keeps no session snapshots (started without --resume-dir): resume on a replica \
+                 sharing the resume directory, or start a new session"
+                    .into(),
+            ));
+        };
+        let Some(token) = Token::parse(text) else {
+            return Err(refuse(
+                "malformed_token",
+                tonic::Code::InvalidArgument,
+                format!(
+                    "invalid start: resume_token is not a resume token (32 hex digits, as the {} response metadata \
+                     gave it)",
+                    resume::TOKEN_METADATA
+                ),
+            ));
+        };
+        let failed = |e: resume::ResumeError| refuse(e.label(), e.code(), e.to_string());
+        if !store.snapshot_path(&token).exists() {
+            return Err(failed(resume::ResumeError::NotFound));
+        }
+        let lease = store.lease(&token).map_err(failed)?;
+        let snapshot = store.read(&lease).map_err(failed)?;
+        if snapshot.identity.as_deref() != identity {
+            return Err(refuse(
+                "permission_denied",
+                tonic::Code::PermissionDenied,
+                "this resume token belongs to a session of another identity: only the identity that started a \
+                 session may resume it"
+                    .into(),
+            ));
+        }
+        Ok((snapshot, lease, token))
     }
 }

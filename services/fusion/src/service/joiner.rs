@@ -16,6 +16,7 @@ use crate::engine::Engine;
 use crate::error::{FusionError, InBand};
 use crate::metrics::FusionMetrics;
 use crate::recorder::RecordItem;
+use crate::resume;
 use crate::session::{self, SessionCore};
 
 type PreLink = Link<v1::PreprocessInput, v1::FrameFeatures>;
@@ -68,6 +69,25 @@ pub(super) struct Joiner {
     /// replica (the classical VO's state cannot be carried over; a network's reference
     /// keyframe can, exactly).
     pub(super) vision_restarts_on_failover: bool,
+    /// Where the session's snapshots go (`--resume-dir`).
+    pub(super) snapshots: Option<Snapshots>,
+    /// A resumed session whose filter restarted: said in-band once, first.
+    pub(super) resumed_notice: Option<InBand>,
+}
+
+/// What a session's snapshots carry besides its core's state.
+pub(super) struct Snapshots {
+    pub(super) writer: Arc<resume::Writer>,
+    pub(super) start: v1::SessionStart,
+    pub(super) identity: Option<String>,
+    pub(super) model_version: String,
+    pub(super) resumes: u32,
+    /// The last Hall sample answered.
+    pub(super) last_sample: Option<u64>,
+    /// The last answers sent (at most `resume::RECENT_ANSWERS`).
+    pub(super) recent: VecDeque<v1::PoseEstimate>,
+    /// A resumed session: the answers to repeat first.
+    pub(super) repeat: Vec<v1::PoseEstimate>,
 }
 
 impl Joiner {
@@ -86,6 +106,12 @@ impl Joiner {
         }
         if let Some(log) = &self.log {
             log.estimate(&estimate);
+        }
+        if let Some(s) = self.snapshots.as_mut() {
+            if s.recent.len() >= resume::RECENT_ANSWERS {
+                s.recent.pop_front();
+            }
+            s.recent.push_back(estimate.clone());
         }
         Ok(self.out.send(estimate).await?)
     }
@@ -147,6 +173,9 @@ impl Joiner {
         };
         self.counts.samples_answered.fetch_add(1, Ordering::Relaxed);
         self.metrics.samples_in_flight.add(-1);
+        if let Some(s) = self.snapshots.as_mut() {
+            s.last_sample = Some(pose.sequence);
+        }
         if let Some(e) = self.core.on_magnetic(pose) {
             self.emit_error(e).await?;
         }
@@ -205,13 +234,53 @@ impl Joiner {
             Some(step) => Some(self.engine.run(step).await?),
             None => None,
         };
-        match self.core.end_keyframe(work, done) {
+        let result = match self.core.end_keyframe(work, done) {
             Ok(estimate) => self.send(estimate, Some(meta.received)).await,
             Err(e) => self.emit_error(e).await,
-        }
+        };
+        // After the keyframe's answer went out: a resume continues after it.
+        self.offer_snapshot(&features);
+        result
+    }
+
+    /// Hands the session's state after the keyframe `features` to its snapshot writer.
+    fn offer_snapshot(&self, features: &v1::FrameFeatures) {
+        let Some(s) = &self.snapshots else { return };
+        let Some(core) = self.core.snapshot() else { return };
+        let frame_anchor = self.pre.anchor().and_then(|i| match &i.input {
+            Some(v1::preprocess_input::Input::Frame(f)) => Some(f.clone()),
+            _ => None,
+        });
+        let sample_anchor = self.mag.as_ref().and_then(Link::anchor).and_then(|i| match &i.input {
+            Some(v1::track_input::Input::Sample(h)) => Some(h.clone()),
+            _ => None,
+        });
+        s.writer.offer(resume::Snapshot {
+            start: Some(s.start.clone()),
+            identity: s.identity.clone(),
+            model_version: s.model_version.clone(),
+            written_unix_ms: 0,
+            after_frame: features.sequence,
+            keyframe_ns: features.timestamp_ns,
+            after_sample: s.last_sample,
+            frame_anchor,
+            sample_anchor,
+            core: Some(core),
+            resumes: s.resumes,
+            recent: s.recent.iter().cloned().collect(),
+        });
     }
 
     pub(super) async fn run(mut self, mut events: mpsc::Receiver<Event>) -> Result<(), FusionError> {
+        // A resumed session first repeats the answers its snapshot kept (the client drops those
+        // it has), then says if its filter restarted.
+        let repeat = self.snapshots.as_mut().map(|s| std::mem::take(&mut s.repeat)).unwrap_or_default();
+        for e in repeat {
+            self.out.send(e).await?;
+        }
+        if let Some(e) = self.resumed_notice.take() {
+            self.emit_error(e).await?;
+        }
         let mut queue: VecDeque<Event> = VecDeque::new();
         let mut events_closed = false;
         loop {

@@ -104,7 +104,10 @@ pub(super) struct Link<I, O> {
 
 impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
     /// Opens the stream on the best replica of `pool`, trying the others when one cannot be
-    /// reached. `Err` carries the last refusal (its status, and the replica's URL).
+    /// reached. `Err` carries the last refusal (its status, and the replica's URL). `anchor`
+    /// (a resumed session's, from its snapshot) is sent first and its answer dropped, as after
+    /// a failover.
+    #[allow(clippy::too_many_arguments)]
     pub(super) async fn open(
         pool: Arc<Pool>,
         opener: Opener<I, O>,
@@ -113,6 +116,7 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
         inbox: mpsc::Receiver<I>,
         anchors: fn(&O) -> Anchor,
         limit: std::time::Duration,
+        anchor: Option<I>,
     ) -> Result<Self, (Status, String)> {
         let mut tried = Vec::new();
         loop {
@@ -122,7 +126,8 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
             };
             let url = lease.replica.url.clone();
             tried.push(url.clone());
-            let opening = vec![header.clone()];
+            let mut opening = vec![header.clone()];
+            opening.extend(anchor.clone());
             match call(opener.clone(), lease.channel.clone(), url.clone(), opening, queue, limit).await {
                 Ok((tx, rx)) => {
                     return Ok(Self {
@@ -139,9 +144,9 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
                         next: None,
                         resend: VecDeque::new(),
                         unanswered: VecDeque::new(),
-                        anchor: None,
+                        skip: usize::from(anchor.is_some()),
+                        anchor,
                         anchors,
-                        skip: 0,
                         failovers: 0,
                         reported: None,
                         reopening: None,
@@ -159,6 +164,11 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
                 Err(status) => return Err((status, url)),
             }
         }
+    }
+
+    /// The input the downstream session's state depends on now (see the module's docs).
+    pub(super) fn anchor(&self) -> Option<&I> {
+        self.anchor.as_ref()
     }
 
     /// The last failover, once.

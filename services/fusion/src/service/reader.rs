@@ -35,6 +35,10 @@ pub(super) struct Reader {
     pub(super) metrics: FusionMetrics,
     /// Longest wait for the client's next message (zero: no limit).
     pub(super) idle_timeout: Duration,
+    /// A resumed session: frames and Hall samples at or before these sequence numbers were
+    /// answered before its snapshot, and are ignored.
+    pub(super) frames_done: Option<u64>,
+    pub(super) samples_done: Option<u64>,
 }
 
 impl Reader {
@@ -86,6 +90,10 @@ impl Reader {
                     )));
                 }
                 Some(v1::session_input::Input::End(_)) => return Ok(ReaderEnd::Finished),
+                Some(v1::session_input::Input::Frame(frame))
+                    if self.frames_done.is_some_and(|d| frame.sequence <= d) => {}
+                Some(v1::session_input::Input::HallSample(sample))
+                    if self.samples_done.is_some_and(|d| sample.sequence <= d) => {}
                 Some(v1::session_input::Input::Frame(frame)) => {
                     self.metrics.frames.inc();
                     let arrived = Instant::now();

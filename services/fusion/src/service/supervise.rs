@@ -10,10 +10,11 @@ use capsule_proto::v1;
 use tokio::sync::mpsc;
 use tonic::{Status, Streaming};
 
-use super::joiner::Joiner;
+use super::joiner::{Joiner, Snapshots};
 use super::reader::{Reader, ReaderEnd};
 use super::{Counts, Inner, Opened, Out};
-use crate::error::FusionError;
+use crate::error::{FusionError, InBand};
+use crate::resume;
 use crate::session::SessionCore;
 
 /// How long a session whose downstream request stream closed waits for the downstream's own
@@ -28,7 +29,51 @@ impl Inner {
         inbound: Streaming<v1::SessionInput>,
         out: Out,
     ) -> Result<(), Status> {
-        let Opened { setup, model, pre_tx, pre, mag, recording, log } = opened;
+        let Opened { setup, model, pre_tx, pre, mag, recording, log, resume } = opened;
+        // Snapshots: a resumed session continues from its own, every session writes them.
+        let (mut core, mut snapshots, mut resumed_notice) = (None, None, None);
+        let (mut frames_done, mut samples_done) = (None, None);
+        let mut writer = None;
+        if let (Some(r), Some(store)) = (resume, self.resume.clone()) {
+            let mut resumes = 0;
+            let mut last_sample = None;
+            let mut repeat = Vec::new();
+            if let Some((snap, restored, approximate)) = r.from {
+                repeat = snap.recent.clone();
+                core = Some(restored);
+                frames_done = Some(snap.after_frame);
+                samples_done = snap.after_sample;
+                last_sample = snap.after_sample;
+                resumes = snap.resumes + 1;
+                if approximate {
+                    resumed_notice = Some(InBand {
+                        code: v1::ErrorCode::Aborted,
+                        reason: "resume",
+                        message: format!(
+                            "the session resumed after frame {} on another fusion replica: the {} filter restarts \
+                             at the snapshot's estimate (its covariance and the classical VO's chain are not \
+                             carried over)",
+                            snap.after_frame,
+                            model.version()
+                        ),
+                        sequence: snap.after_frame,
+                        timestamp_ns: snap.keyframe_ns,
+                    });
+                }
+            }
+            let w = Arc::new(resume::Writer::start(store, r.lease, self.metrics.clone()));
+            writer = Some(w.clone());
+            snapshots = Some(Snapshots {
+                writer: w,
+                start: r.start,
+                identity: r.identity,
+                model_version: model.version().to_string(),
+                resumes,
+                last_sample,
+                recent: repeat.iter().rev().take(resume::RECENT_ANSWERS).rev().cloned().collect(),
+                repeat,
+            });
+        }
         let counts = Arc::new(Counts::default());
         let queue_cap = self.config.frame_queue + 4;
         let (events_tx, events_rx) = mpsc::channel(queue_cap);
@@ -45,14 +90,19 @@ impl Inner {
             counts: counts.clone(),
             metrics: self.metrics.clone(),
             idle_timeout: self.config.idle_timeout(),
+            frames_done,
+            samples_done,
         };
         let vision_restarts_on_failover = matches!(model, crate::filter::Estimator::ClassicalVo);
-        let core = SessionCore::new(
-            model,
-            setup.clone(),
-            Duration::from_millis(self.config.magnetic_timeout_ms),
-            self.config.max_pending_magnetic,
-        );
+        let core = match core {
+            Some(c) => c,
+            None => SessionCore::new(
+                model,
+                setup.clone(),
+                Duration::from_millis(self.config.magnetic_timeout_ms),
+                self.config.max_pending_magnetic,
+            ),
+        };
         let joiner = Joiner {
             core,
             pre,
@@ -69,6 +119,8 @@ impl Inner {
             magnetic_timeout: Duration::from_millis(self.config.magnetic_timeout_ms),
             pre_done: false,
             vision_restarts_on_failover,
+            snapshots,
+            resumed_notice: resumed_notice.take(),
         };
         let mut reader = Box::pin(reader.run(inbound));
         let mut joiner = Box::pin(joiner.run(events_rx));
@@ -112,6 +164,17 @@ impl Inner {
                     tracing::warn!(%path, error = %e, "recording failed");
                 }
             }
+        }
+        // The last snapshot written; a clean end removes it (nothing left to resume), any other
+        // end keeps it for the client to resume (the lock is released either way).
+        if let Some(w) = writer
+            && let Ok(w) = Arc::try_unwrap(w)
+            && let Some(lease) = w.finish().await
+            && let Some(store) = &self.resume
+            && (result.is_ok() || !store.has_snapshot(&lease))
+        {
+            // (A session that ended before its first snapshot leaves nothing to resume either.)
+            store.remove(lease);
         }
         if let Some(log) = &log {
             use capsule_store::Status as S;
