@@ -369,11 +369,13 @@ async fn a_session_killed_with_its_fusion_replica_resumes_on_another_exactly() {
     let (bob, bob_line) = token("bob");
     let tokens = dir.join("tokens.txt");
     std::fs::write(&tokens, format!("{alice_line}\n{bob_line}\n")).unwrap();
-    let pre = capsule_preprocess_service::serve(capsule_preprocess_service::Config::for_tests(), std::future::pending())
+    let pre =
+        capsule_preprocess_service::serve(capsule_preprocess_service::Config::for_tests(), std::future::pending())
+            .await
+            .unwrap();
+    let mag = capsule_magloc_service::serve(capsule_magloc_service::Config::for_tests(), std::future::pending())
         .await
         .unwrap();
-    let mag =
-        capsule_magloc_service::serve(capsule_magloc_service::Config::for_tests(), std::future::pending()).await.unwrap();
     let (pre_url, mag_url) = (format!("http://{}", pre.local_addr()), format!("http://{}", mag.local_addr()));
     let fusion = Fusion::start(&dir, &fusion_args(&models_dir(), &resume_dir, &tokens, &pre_url, &mag_url));
     let mut cluster =
