@@ -435,6 +435,21 @@ async fn a_session_killed_with_its_fusion_replica_resumes_on_another_exactly() {
     assert_eq!(missing.code(), Code::FailedPrecondition, "{missing:?}");
     assert!(missing.message().contains(NETWORK), "{missing:?}");
     drop(bare);
+    // A replica without a resume directory: no token, and a resume is refused.
+    let args = fusion_args(&models_dir(), &resume_dir, &cluster.tokens, &cluster.pre, &cluster.mag);
+    let keep = args.iter().position(|a| a == "--resume-dir").unwrap();
+    let args: Vec<String> =
+        args.iter().enumerate().filter(|(i, _)| *i != keep && *i != keep + 1).map(|(_, a)| a.clone()).collect();
+    let off = Fusion::start(&dir, &args);
+    let disabled = refused(open(off.port, resume_start(&token), &alice).await);
+    assert_eq!(disabled.code(), Code::FailedPrecondition, "{disabled:?}");
+    assert!(disabled.message().contains("--resume-dir"), "{disabled:?}");
+    let (start, _) = session(KALMAN);
+    let s = open(off.port, start, &alice).await.unwrap();
+    assert!(s.meta("capsule-resume-token").is_none());
+    let (status, _) = s.finish().await;
+    assert!(status.is_ok(), "{status:?}");
+    drop(off);
     // Corrupt, then of a newer format.
     let good = std::fs::read(&kept[0]).unwrap();
     let mut bad = good.clone();
