@@ -373,9 +373,17 @@ async fn a_session_killed_with_its_fusion_replica_resumes_on_another_exactly() {
         capsule_preprocess_service::serve(capsule_preprocess_service::Config::for_tests(), std::future::pending())
             .await
             .unwrap();
-    let mag = capsule_magloc_service::serve(capsule_magloc_service::Config::for_tests(), std::future::pending())
-        .await
-        .unwrap();
+    // The magnetic localizer's online self-calibration (its default) is state of the magloc
+    // stream that no snapshot of fusion holds: a resumed (or failed-over) stream relearns it from
+    // zero. The exact cases run against a localizer without it; the default's difference is
+    // measured below.
+    let mut exact = capsule_magloc_service::Config::for_tests();
+    exact.solver.self_calibrate = false;
+    let mag = capsule_magloc_service::serve(exact, std::future::pending()).await.unwrap();
+    let default_mag =
+        capsule_magloc_service::serve(capsule_magloc_service::Config::for_tests(), std::future::pending())
+            .await
+            .unwrap();
     let (pre_url, mag_url) = (format!("http://{}", pre.local_addr()), format!("http://{}", mag.local_addr()));
     let fusion = Fusion::start(&dir, &fusion_args(&models_dir(), &resume_dir, &tokens, &pre_url, &mag_url));
     let mut cluster =
@@ -392,6 +400,20 @@ async fn a_session_killed_with_its_fusion_replica_resumes_on_another_exactly() {
         println!("{model}: {} poses, largest difference to the uninterrupted run {worst:.3e}", reference.len());
         assert!(worst <= TOLERANCE, "{model}: the resumed trajectory differs by {worst:e}");
     }
+    // The network against the self-calibrating localizer (the service default): the resumed
+    // magnetic stream starts its calibration again, so the trajectory is close, not equal.
+    let exact_mag = std::mem::replace(&mut cluster.mag, format!("http://{}", default_mag.local_addr()));
+    cluster.fusion.kill();
+    cluster.fusion = cluster.fusion_with(&models_dir());
+    let (reference, combined, _) = kill_and_resume(&mut cluster, NETWORK, &alice, &bob).await;
+    assert_eq!(combined.keys().collect::<Vec<_>>(), reference.keys().collect::<Vec<_>>());
+    let worst = reference.iter().map(|(k, p)| largest_difference(p, &combined[k])).fold(0.0, f64::max);
+    println!("{NETWORK} with the localizer's self-calibration: largest difference {worst:.3e}");
+    assert!(worst < 1e-2, "{NETWORK}: with the self-calibration the resumed trajectory drifts by {worst:e}");
+    cluster.mag = exact_mag;
+    cluster.fusion.kill();
+    cluster.fusion = cluster.fusion_with(&models_dir());
+
     // ekf-vo: its filter restarts at the snapshot's estimate; said once in-band.
     let (reference, combined, after) = kill_and_resume(&mut cluster, EKF_VO, &alice, &bob).await;
     let notices = after
