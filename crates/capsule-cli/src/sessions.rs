@@ -49,6 +49,7 @@ enum StatusArg {
     Completed,
     Cancelled,
     Failed,
+    Interrupted,
 }
 
 impl StatusArg {
@@ -58,6 +59,7 @@ impl StatusArg {
             StatusArg::Completed => capsule_store::Status::Completed,
             StatusArg::Cancelled => capsule_store::Status::Cancelled,
             StatusArg::Failed => capsule_store::Status::Failed,
+            StatusArg::Interrupted => capsule_store::Status::Interrupted,
         }
     }
 }

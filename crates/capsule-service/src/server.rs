@@ -122,6 +122,7 @@ impl GrpcServer {
             None => None,
         };
         let tls_on = tls.is_some();
+        let tls_config = tls.clone();
         let tokens = crate::auth::server_credentials(&args, &stop_wait).await.map_err(ServiceError::Config)?;
         if let Some(creds) = &tokens {
             tracing::info!(credentials = ?creds.get(), "bearer-token authentication on");
@@ -228,7 +229,16 @@ impl GrpcServer {
             result
         });
         tracing::info!(%local_addr, ?metrics_addr, services = ?names, tls = tls_on, "serving");
-        Ok(ServerHandle { local_addr, metrics_addr, stop: stop_tx, task, health: reporter, signal, credentials })
+        Ok(ServerHandle {
+            local_addr,
+            metrics_addr,
+            stop: stop_tx,
+            task,
+            health: reporter,
+            signal,
+            credentials,
+            tls: tls_config,
+        })
     }
 }
 
@@ -246,9 +256,17 @@ pub struct ServerHandle {
     health: HealthReporter,
     signal: Shutdown,
     credentials: Option<Reloadable<crate::auth::Credentials>>,
+    tls: Option<Reloadable<rustls::ServerConfig>>,
 }
 
 impl ServerHandle {
+    /// The server's TLS configuration as reloaded from its files (`None`: plaintext), for other
+    /// listeners of the same service to serve the same certificate
+    /// ([`crate::tls::http1_tls_incoming`]).
+    pub fn tls(&self) -> Option<Reloadable<rustls::ServerConfig>> {
+        self.tls.clone()
+    }
+
     /// The bound gRPC address (the real port when port 0 was asked for).
     pub fn local_addr(&self) -> SocketAddr {
         self.local_addr

@@ -139,9 +139,47 @@ pub const TLS_HANDSHAKE_TIMEOUT: std::time::Duration = std::time::Duration::from
 pub(crate) fn tls_incoming(
     listener: tokio::net::TcpListener,
     config: crate::reload::Reloadable<rustls::ServerConfig>,
-) -> tokio_stream::wrappers::ReceiverStream<
-    Result<tokio_rustls::server::TlsStream<tokio::net::TcpStream>, std::io::Error>,
-> {
+) -> tokio_stream::wrappers::ReceiverStream<Result<TlsStream, std::io::Error>> {
+    incoming_with(listener, move || config.get())
+}
+
+/// A server's rustls configuration (what [`ServerTlsFiles::build`] makes).
+pub type ServerConfig = rustls::ServerConfig;
+
+/// A server-side TLS connection over TCP.
+pub type TlsStream = tokio_rustls::server::TlsStream<tokio::net::TcpStream>;
+
+/// As the gRPC server's incoming connections, for an HTTP/1.1 listener of the same service
+/// (fusion's HTTP/JSON API): the same reloaded configuration — certificate, key, client CA and
+/// so mutual TLS when the gRPC side requires it — with ALPN `http/1.1` instead of `h2`. A
+/// rotation the gRPC side takes is taken here for the next connection too.
+pub fn http1_tls_incoming(
+    listener: tokio::net::TcpListener,
+    config: crate::reload::Reloadable<rustls::ServerConfig>,
+) -> tokio_stream::wrappers::ReceiverStream<Result<TlsStream, std::io::Error>> {
+    // The derived configuration, kept while the gRPC one in force is the same.
+    type Cache = Option<(std::sync::Arc<rustls::ServerConfig>, std::sync::Arc<rustls::ServerConfig>)>;
+    let cache: std::sync::Mutex<Cache> = std::sync::Mutex::new(None);
+    incoming_with(listener, move || {
+        let current = config.get();
+        let mut cache = cache.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        if let Some((source, derived)) = cache.as_ref()
+            && std::sync::Arc::ptr_eq(source, &current)
+        {
+            return derived.clone();
+        }
+        let mut http1 = (*current).clone();
+        http1.alpn_protocols = vec![b"http/1.1".to_vec()];
+        let derived = std::sync::Arc::new(http1);
+        *cache = Some((current, derived.clone()));
+        derived
+    })
+}
+
+fn incoming_with(
+    listener: tokio::net::TcpListener,
+    config: impl Fn() -> std::sync::Arc<rustls::ServerConfig> + Send + 'static,
+) -> tokio_stream::wrappers::ReceiverStream<Result<TlsStream, std::io::Error>> {
     let (tx, rx) = tokio::sync::mpsc::channel(64);
     let handshakes = std::sync::Arc::new(tokio::sync::Semaphore::new(MAX_TLS_HANDSHAKES));
     tokio::spawn(async move {
@@ -163,7 +201,7 @@ pub(crate) fn tls_incoming(
                 tracing::warn!(%peer, "too many TLS handshakes in progress: connection closed");
                 continue;
             };
-            let acceptor = tokio_rustls::TlsAcceptor::from(config.get());
+            let acceptor = tokio_rustls::TlsAcceptor::from(config());
             let tx = tx.clone();
             tokio::spawn(async move {
                 let _permit = permit;

@@ -6,7 +6,8 @@
 //!   identifier the client supplied, the performed period, the subject a Patient *by
 //!   identifier*: the hospital's system has the Patient, the cluster only its identifier);
 //! - an **Observation** with the session's summary figures as components (path length in mm,
-//!   duration in s, keyframe estimates, the share of fused estimates), part of the Procedure;
+//!   duration in s, keyframe estimates, the share of fused estimates, and, when the model
+//!   had a filter, the mean and largest position uncertainty in mm), part of the Procedure;
 //! - a **DocumentReference** carrying the trajectory as a TUM attachment (base64), related to
 //!   the Procedure.
 //!
@@ -36,10 +37,14 @@ pub fn tum(estimates: &[Estimate]) -> String {
     s
 }
 
-/// The trajectory as CSV with a header row: every stored field of every estimate.
+/// The trajectory as CSV with a header row: every stored field of every estimate, the
+/// covariance as per-axis standard deviations (position along the world axes, m; rotation about
+/// the camera's axes, rad; empty where the model has none, rotation also empty for a
+/// position-only filter).
 pub fn csv(estimates: &[Estimate]) -> String {
     let mut s = String::from(
-        "sequence,timestamp_ns,source,keyframe,x_m,y_m,z_m,qw,qx,qy,qz,magnet_x_m,magnet_y_m,magnet_z_m,latency_ns\n",
+        "sequence,timestamp_ns,source,keyframe,x_m,y_m,z_m,qw,qx,qy,qz,magnet_x_m,magnet_y_m,magnet_z_m,latency_ns,\
+         sigma_x_m,sigma_y_m,sigma_z_m,sigma_rx_rad,sigma_ry_rad,sigma_rz_rad\n",
     );
     for e in estimates {
         let [x, y, z] = e.position;
@@ -49,9 +54,12 @@ pub fn csv(estimates: &[Estimate]) -> String {
             None => Default::default(),
         };
         let latency = e.latency_ns.map(|l| l.to_string()).unwrap_or_default();
+        let three = |v: Option<[f64; 3]>| v.map_or_else(|| ",,".to_string(), |[a, b, c]| format!("{a:e},{b:e},{c:e}"));
+        let position_sigma = three(e.covariance.as_ref().map(|c| c.position_sigmas()));
+        let rotation_sigma = three(e.covariance.as_ref().and_then(|c| c.rotation_sigmas()));
         let _ = writeln!(
             s,
-            "{},{},{},{},{x:.9},{y:.9},{z:.9},{w:.9},{qx:.9},{qy:.9},{qz:.9},{mx},{my},{mz},{latency}",
+            "{},{},{},{},{x:.9},{y:.9},{z:.9},{w:.9},{qx:.9},{qy:.9},{qz:.9},{mx},{my},{mz},{latency},{position_sigma},{rotation_sigma}",
             e.sequence,
             e.timestamp_ns,
             e.source.name(),
@@ -72,6 +80,10 @@ pub struct Summary {
     pub keyframes: usize,
     /// Share of the keyframe estimates whose source is `fused`.
     pub fused_share: f64,
+    /// Mean and largest of the keyframe estimates' RMS position sigma (`sqrt(trace / 3)` of
+    /// the position covariance), metres, over those that carry a covariance; `None` when none
+    /// does (a network without a filter, or rows from before covariances were stored).
+    pub position_sigma_m: Option<(f64, f64)>,
 }
 
 /// The summary of `estimates`.
@@ -89,11 +101,22 @@ pub fn summary(estimates: &[Estimate]) -> Summary {
     };
     let keyframes = estimates.iter().filter(|e| e.keyframe).count();
     let fused = estimates.iter().filter(|e| e.keyframe && e.source == Source::Fused).count();
+    let sigmas: Vec<f64> = estimates
+        .iter()
+        .filter(|e| e.keyframe)
+        .filter_map(|e| e.covariance.as_ref())
+        .map(crate::Covariance::mean_position_sigma)
+        .filter(|s| s.is_finite())
+        .collect();
+    let position_sigma_m = (!sigmas.is_empty()).then(|| {
+        (sigmas.iter().sum::<f64>() / sigmas.len() as f64, sigmas.iter().fold(0.0f64, |m, &s| m.max(s)))
+    });
     Summary {
         path_length_m,
         duration_s,
         keyframes,
         fused_share: if keyframes == 0 { 0.0 } else { fused as f64 / keyframes as f64 },
+        position_sigma_m,
     }
 }
 
@@ -134,7 +157,7 @@ pub fn fhir_bundle(session: &SessionInfo, estimates: &[Estimate], systems: &Fhir
         "status": match session.status {
             Status::Running => "in-progress",
             Status::Completed => "completed",
-            Status::Cancelled | Status::Failed => "stopped",
+            Status::Cancelled | Status::Failed | Status::Interrupted => "stopped",
         },
         "code": own_code("capsule-localization", "Magnetically guided capsule endoscopy with localization"),
         "performedPeriod": period,
@@ -173,6 +196,25 @@ pub fn fhir_bundle(session: &SessionInfo, estimates: &[Estimate], systems: &Fhir
             quantity("fused-share", "Share of fused estimates", s.fused_share * 100.0, "%", "%"),
         ],
     });
+    if let Some((mean, max)) = s.position_sigma_m
+        && let Some(components) = observation["component"].as_array_mut()
+    {
+        // The filters' own uncertainty (1 sigma, RMS over the three axes), where they have one.
+        components.push(quantity(
+            "position-sigma-mean",
+            "Mean position uncertainty (1 sigma, RMS of the axes)",
+            mean * 1e3,
+            "mm",
+            "mm",
+        ));
+        components.push(quantity(
+            "position-sigma-max",
+            "Largest position uncertainty (1 sigma, RMS of the axes)",
+            max * 1e3,
+            "mm",
+            "mm",
+        ));
+    }
     if let Some(subject) = &subject {
         observation["subject"] = subject.clone();
     }

@@ -89,11 +89,15 @@ pub enum Status {
     Cancelled,
     /// Ended by an error (its message is kept).
     Failed,
+    /// Its replica stopped (crashed, killed, lost its database) without ending it: the
+    /// replica's lease expired ([`Store::interrupt_expired`]); the message says so.
+    Interrupted,
 }
 
 impl Status {
     /// Every status, in order.
-    pub const ALL: [Status; 4] = [Status::Running, Status::Completed, Status::Cancelled, Status::Failed];
+    pub const ALL: [Status; 5] =
+        [Status::Running, Status::Completed, Status::Cancelled, Status::Failed, Status::Interrupted];
 
     /// The stored (and wire) name.
     pub fn name(self) -> &'static str {
@@ -102,6 +106,7 @@ impl Status {
             Status::Completed => "completed",
             Status::Cancelled => "cancelled",
             Status::Failed => "failed",
+            Status::Interrupted => "interrupted",
         }
     }
 
@@ -231,6 +236,59 @@ pub struct Estimate {
     pub magnetic_position: Option<[f64; 3]>,
     /// Receipt of the frame to the estimate being sent, ns.
     pub latency_ns: Option<i64>,
+    /// The pose's uncertainty, when the model that produced it has one (the filters).
+    pub covariance: Option<Covariance>,
+}
+
+/// An estimate's covariance (the wire's `PoseCovariance`). The pose's error is
+/// `[dp_x, dp_y, dp_z, dth_x, dth_y, dth_z]`: the camera position's error in the world frame
+/// (m), the orientation's as a right perturbation `R = R_hat Exp(dth)` in the camera frame
+/// (rad). Row-major; m^2, m rad, rad^2.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Covariance {
+    /// The position block, 3x3 (m^2).
+    pub position: [f64; 9],
+    /// The whole 6x6 pose covariance, when the model estimates the orientation's uncertainty
+    /// too (36 values; `None` for a position-only filter).
+    pub pose: Option<Vec<f64>>,
+}
+
+impl Covariance {
+    /// Per-axis position standard deviations (world x, y, z), m.
+    pub fn position_sigmas(&self) -> [f64; 3] {
+        [0, 4, 8].map(|i| self.position[i].max(0.0).sqrt())
+    }
+
+    /// Per-axis rotation standard deviations (camera x, y, z), rad, when known.
+    pub fn rotation_sigmas(&self) -> Option<[f64; 3]> {
+        let pose = self.pose.as_ref().filter(|p| p.len() == 36)?;
+        Some([21, 28, 35].map(|i| pose[i].max(0.0).sqrt()))
+    }
+
+    /// The root-mean-square position sigma, sqrt(trace / 3), m.
+    pub fn mean_position_sigma(&self) -> f64 {
+        ((self.position[0] + self.position[4] + self.position[8]).max(0.0) / 3.0).sqrt()
+    }
+}
+
+/// Values as the store keeps them: space-separated, shortest round-trip form.
+fn encode_values(values: &[f64]) -> String {
+    values.iter().map(f64::to_string).collect::<Vec<_>>().join(" ")
+}
+
+fn decode_values(text: &str, n: usize, column: &str) -> Result<Vec<f64>, StoreError> {
+    let values: Vec<f64> = text
+        .split_ascii_whitespace()
+        .map(str::parse)
+        .collect::<Result<_, _>>()
+        .map_err(|e| StoreError::Malformed { what: "estimate", detail: format!("{column}: {e}") })?;
+    if values.len() != n {
+        return Err(StoreError::Malformed {
+            what: "estimate",
+            detail: format!("{column}: {} values, expected {n}", values.len()),
+        });
+    }
+    Ok(values)
 }
 
 /// What [`Store::list`] returns: any field set narrows it.
@@ -400,8 +458,8 @@ impl Store {
     /// The session `uid`'s estimates, in sequence order.
     pub async fn trajectory(&self, uid: &str) -> Result<Vec<Estimate>, StoreError> {
         let rows = sqlx::query(
-            "SELECT sequence, timestamp_ns, source, px, py, pz, qw, qx, qy, qz, keyframe, mx, my, mz, latency_ns \
-             FROM estimates WHERE uid = $1 ORDER BY sequence",
+            "SELECT sequence, timestamp_ns, source, px, py, pz, qw, qx, qy, qz, keyframe, mx, my, mz, latency_ns, \
+             cov_position, cov_pose FROM estimates WHERE uid = $1 ORDER BY sequence",
         )
         .bind(uid.to_string())
         .fetch_all(&self.pool)
@@ -439,6 +497,85 @@ impl Store {
                 .await
                 .map_err(db("finding expired sessions"))?;
         rows.iter().map(session_from_row).collect()
+    }
+
+    /// Renews `replica`'s lease: it is alive at `now_ns` and until `now_ns + lease` (the row is
+    /// created on the first call). A replica renews it well within the lease (a third of it).
+    pub async fn heartbeat(&self, replica: &str, now_ns: i64, lease: Duration) -> Result<(), StoreError> {
+        let expires = now_ns.saturating_add(i64::try_from(lease.as_nanos()).unwrap_or(i64::MAX));
+        sqlx::query(
+            "INSERT INTO replicas (replica, heartbeat_ns, expires_ns) VALUES ($1, $2, $3) \
+             ON CONFLICT (replica) DO UPDATE SET heartbeat_ns = $2, expires_ns = $3",
+        )
+        .bind(replica.to_string())
+        .bind(now_ns)
+        .bind(expires)
+        .execute(&self.pool)
+        .await
+        .map_err(db("renewing the replica's lease"))?;
+        Ok(())
+    }
+
+    /// Marks `interrupted` (ended at `now_ns`, with a message naming the replica) every
+    /// `running` session of a replica whose lease expired before `now_ns`, and forgets those
+    /// leases; how many sessions it marked. Sessions of a replica that never held a lease (a
+    /// build from before leases) are left as they are. If that replica was only cut off from
+    /// the database, its journal's end of the session later replaces the status.
+    pub async fn interrupt_expired(&self, now_ns: i64) -> Result<u64, StoreError> {
+        let mut tx = self.pool.begin().await.map_err(db("interrupting sessions of expired replicas"))?;
+        let n = sqlx::query(
+            "UPDATE sessions SET status = $2, ended_ns = $1, \
+             status_message = 'its fusion replica ' || replica || ' stopped renewing its lease in the session store \
+             (it crashed, was killed, or lost its database) before the session ended; the estimates stored are \
+             those it wrote', \
+             keyframes = (SELECT COUNT(*) FROM estimates WHERE estimates.uid = sessions.uid AND keyframe = 1) \
+             WHERE status = $3 AND replica IN (SELECT replica FROM replicas WHERE expires_ns < $1)",
+        )
+        .bind(now_ns)
+        .bind(Status::Interrupted.name().to_string())
+        .bind(Status::Running.name().to_string())
+        .execute(&mut *tx)
+        .await
+        .map_err(db("interrupting sessions of expired replicas"))?
+        .rows_affected();
+        sqlx::query("DELETE FROM replicas WHERE expires_ns < $1")
+            .bind(now_ns)
+            .execute(&mut *tx)
+            .await
+            .map_err(db("forgetting expired leases"))?;
+        tx.commit().await.map_err(db("interrupting sessions of expired replicas"))?;
+        Ok(n)
+    }
+
+    /// Marks `interrupted` every `running` session of `replica` itself: what a replica
+    /// restarting under a fixed name (`--replica`) left behind in its earlier life. How many.
+    pub async fn interrupt_own(&self, replica: &str, now_ns: i64) -> Result<u64, StoreError> {
+        let n = sqlx::query(
+            "UPDATE sessions SET status = $2, ended_ns = $1, \
+             status_message = 'its fusion replica ' || replica || ' restarted before the session ended; the \
+             estimates stored are those it wrote', \
+             keyframes = (SELECT COUNT(*) FROM estimates WHERE estimates.uid = sessions.uid AND keyframe = 1) \
+             WHERE status = $3 AND replica = $4",
+        )
+        .bind(now_ns)
+        .bind(Status::Interrupted.name().to_string())
+        .bind(Status::Running.name().to_string())
+        .bind(replica.to_string())
+        .execute(&self.pool)
+        .await
+        .map_err(db("interrupting the replica's earlier sessions"))?
+        .rows_affected();
+        Ok(n)
+    }
+
+    /// Gives up `replica`'s lease (a clean stop, after its sessions ended).
+    pub async fn release(&self, replica: &str) -> Result<(), StoreError> {
+        sqlx::query("DELETE FROM replicas WHERE replica = $1")
+            .bind(replica.to_string())
+            .execute(&self.pool)
+            .await
+            .map_err(db("releasing the replica's lease"))?;
+        Ok(())
     }
 
     /// Appends an audit entry.
@@ -520,8 +657,10 @@ pub(crate) async fn insert_estimate(conn: &mut sqlx::AnyConnection, uid: &str, e
     let [qw, qx, qy, qz] = e.orientation;
     let m = e.magnetic_position;
     sqlx::query(
-        "INSERT INTO estimates (uid, sequence, timestamp_ns, source, px, py, pz, qw, qx, qy, qz, keyframe, mx, my, mz, latency_ns) \
-         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16) ON CONFLICT (uid, sequence) DO NOTHING",
+        "INSERT INTO estimates (uid, sequence, timestamp_ns, source, px, py, pz, qw, qx, qy, qz, keyframe, mx, my, mz, latency_ns, \
+         cov_position, cov_pose) \
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18) \
+         ON CONFLICT (uid, sequence) DO NOTHING",
     )
     .bind(uid.to_string())
     .bind(e.sequence)
@@ -539,6 +678,8 @@ pub(crate) async fn insert_estimate(conn: &mut sqlx::AnyConnection, uid: &str, e
     .bind(m.map(|m| m[1]))
     .bind(m.map(|m| m[2]))
     .bind(e.latency_ns)
+    .bind(e.covariance.as_ref().map(|c| encode_values(&c.position)))
+    .bind(e.covariance.as_ref().and_then(|c| c.pose.as_deref()).map(encode_values))
     .execute(&mut *conn)
     .await
     .map_err(db("storing an estimate"))?;
@@ -600,6 +741,18 @@ fn estimate_from_row(r: &AnyRow) -> Result<Estimate, StoreError> {
     let my: Option<f64> = get(r, "my")?;
     let mz: Option<f64> = get(r, "mz")?;
     let keyframe: i64 = get(r, "keyframe")?;
+    let cov_position: Option<String> = get(r, "cov_position")?;
+    let cov_pose: Option<String> = get(r, "cov_pose")?;
+    let covariance = match cov_position {
+        None => None,
+        Some(text) => {
+            let position = decode_values(&text, 9, "cov_position")?;
+            let mut block = [0.0; 9];
+            block.copy_from_slice(&position);
+            let pose = cov_pose.map(|p| decode_values(&p, 36, "cov_pose")).transpose()?;
+            Some(Covariance { position: block, pose })
+        }
+    };
     Ok(Estimate {
         sequence: get(r, "sequence")?,
         timestamp_ns: get(r, "timestamp_ns")?,
@@ -613,5 +766,6 @@ fn estimate_from_row(r: &AnyRow) -> Result<Estimate, StoreError> {
             _ => None,
         },
         latency_ns: get(r, "latency_ns")?,
+        covariance,
     })
 }

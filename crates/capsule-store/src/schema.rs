@@ -58,6 +58,22 @@ pub const MIGRATIONS: &[&[&str]] = &[&[
     )",
     "CREATE INDEX IF NOT EXISTS audit_at ON audit (at_ns)",
     "CREATE INDEX IF NOT EXISTS audit_target ON audit (target, at_ns)",
+],
+// Version 2 (issue 19): each estimate's covariance, when its model has one (rows of version 1
+// read as none: NULL), and the replicas' leases (a session whose replica's lease expired is
+// marked `interrupted`).
+&[
+    // 9 values, row-major, space-separated: the camera position's covariance (world, m^2).
+    "ALTER TABLE estimates ADD COLUMN cov_position TEXT",
+    // 36 values, row-major, space-separated: the pose's covariance over [dp (world, m),
+    // dtheta (camera frame, right perturbation, rad)]; NULL when only the position's is known.
+    "ALTER TABLE estimates ADD COLUMN cov_pose TEXT",
+    "CREATE TABLE IF NOT EXISTS replicas (
+        replica TEXT PRIMARY KEY,
+        heartbeat_ns BIGINT NOT NULL,
+        expires_ns BIGINT NOT NULL
+    )",
+    "CREATE INDEX IF NOT EXISTS sessions_running ON sessions (status, replica)",
 ]];
 
 /// This build's schema version.

@@ -3,7 +3,7 @@
 #![allow(clippy::unwrap_used)]
 
 use capsule_store::export::{FhirSystems, fhir_bundle, summary, tum};
-use capsule_store::{Estimate, SessionInfo, Source, Status};
+use capsule_store::{Covariance, Estimate, SessionInfo, Source, Status};
 use serde_json::Value;
 
 fn validator() -> jsonschema::Validator {
@@ -54,8 +54,21 @@ fn estimates() -> Vec<Estimate> {
             keyframe: true,
             magnetic_position: None,
             latency_ns: None,
+            // Position sigmas of 1 mm per axis on odd keyframes, 2 mm on even ones (i > 0).
+            covariance: (i > 0).then(|| {
+                let v = if i % 2 == 1 { 1e-6 } else { 4e-6 };
+                Covariance { position: [v, 0.0, 0.0, 0.0, v, 0.0, 0.0, 0.0, v], pose: None }
+            }),
         })
         .collect()
+}
+
+fn component<'a>(bundle: &'a Value, code: &str) -> Option<&'a Value> {
+    bundle["entry"][1]["resource"]["component"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["code"]["coding"][0]["code"] == code)
 }
 
 #[test]
@@ -66,9 +79,12 @@ fn every_exported_bundle_is_valid_fhir_r4() {
         session(Status::Running, Some("MRN-000123"), None),
         session(Status::Failed, None, Some(1_797_541_302_250_000_000)),
         session(Status::Cancelled, Some("x"), Some(1_797_541_292_250_000_001)),
+        session(Status::Interrupted, Some("x"), Some(1_797_541_292_250_000_001)),
     ];
+    let without_covariance: Vec<Estimate> =
+        estimates().into_iter().map(|e| Estimate { covariance: None, ..e }).collect();
     for s in &cases {
-        for traj in [estimates(), Vec::new()] {
+        for traj in [estimates(), without_covariance.clone(), Vec::new()] {
             let bundle = fhir_bundle(s, &traj, &FhirSystems::default());
             let e = errors(&v, &bundle);
             assert!(e.is_empty(), "{:?} with {} estimates:\n{}", s.status, traj.len(), e.join("\n"));
@@ -112,4 +128,21 @@ fn the_bundle_links_its_resources_and_carries_the_trajectory() {
     assert_eq!(fhir_bundle(&s, &traj, &systems)["entry"][2]["fullUrl"], entries[2]["fullUrl"]);
     let sum = summary(&traj);
     assert_eq!((sum.keyframes, sum.fused_share), (5, 0.8));
+}
+
+#[test]
+fn the_bundle_reports_the_filters_position_uncertainty_only_when_there_is_one() {
+    let s = session(Status::Completed, Some("MRN-000123"), Some(1_797_541_302_250_000_000));
+    let b = fhir_bundle(&s, &estimates(), &FhirSystems::default());
+    // Sigmas 1, 2, 1, 2 mm on the four keyframes with a covariance: mean 1.5, largest 2.
+    let mean = &component(&b, "position-sigma-mean").unwrap()["valueQuantity"];
+    assert_eq!(mean["unit"], "mm");
+    assert!((mean["value"].as_f64().unwrap() - 1.5).abs() < 1e-6, "{mean}");
+    let max = &component(&b, "position-sigma-max").unwrap()["valueQuantity"];
+    assert!((max["value"].as_f64().unwrap() - 2.0).abs() < 1e-6, "{max}");
+    // A network without a filter (no covariance anywhere): no made-up figure.
+    let plain: Vec<Estimate> = estimates().into_iter().map(|e| Estimate { covariance: None, ..e }).collect();
+    let b = fhir_bundle(&s, &plain, &FhirSystems::default());
+    assert!(component(&b, "position-sigma-mean").is_none() && component(&b, "position-sigma-max").is_none());
+    assert!(component(&b, "path-length").is_some());
 }

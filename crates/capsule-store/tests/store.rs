@@ -8,7 +8,7 @@ use std::sync::atomic::Ordering;
 use std::time::Duration;
 
 use capsule_store::{
-    AuditEntry, Estimate, Filter, Journal, JournalConfig, SessionInfo, Source, Status, Store, StoreError,
+    AuditEntry, Covariance, Estimate, Filter, Journal, JournalConfig, SessionInfo, Source, Status, Store, StoreError,
 };
 use sqlx::Connection;
 
@@ -42,6 +42,16 @@ fn estimate(sequence: i64) -> Estimate {
         keyframe: sequence % 2 == 0,
         magnetic_position: (sequence % 3 != 0).then_some([t, t, t]),
         latency_ns: Some(5_000_000 + sequence),
+        // None, position only, and a whole pose covariance in turn (values that do not print
+        // short, to check they come back exactly).
+        covariance: match sequence % 3 {
+            0 => None,
+            1 => Some(Covariance { position: std::array::from_fn(|i| (i as f64 + 1.0) / 3e7), pose: None }),
+            _ => {
+                let pose: Vec<f64> = (0..36).map(|i| ((i % 7) as f64 + 0.1) / 7e5).collect();
+                Some(Covariance { position: std::array::from_fn(|i| pose[(i / 3) * 6 + i % 3]), pose: Some(pose) })
+            }
+        },
     }
 }
 
@@ -268,4 +278,132 @@ async fn concurrent_opens_of_a_new_database_all_succeed() {
         let store = o.await.unwrap().unwrap();
         assert!(store.list(&Filter::default()).await.unwrap().is_empty());
     }
+}
+
+/// A database of schema version 1 (before covariances and leases), with a session and an
+/// estimate in it, is migrated on open: the old estimate reads as "no covariance", new ones
+/// keep theirs.
+async fn migrates_a_version_1_database(url: &str) {
+    let mut conn = sqlx::AnyConnection::connect(url).await.unwrap();
+    sqlx::query("CREATE TABLE schema_version (version BIGINT PRIMARY KEY, applied_ns BIGINT NOT NULL)")
+        .execute(&mut conn)
+        .await
+        .unwrap();
+    for statement in capsule_store::schema::MIGRATIONS[0] {
+        sqlx::query(statement).execute(&mut conn).await.unwrap();
+    }
+    sqlx::query("INSERT INTO schema_version (version, applied_ns) VALUES (1, 0)").execute(&mut conn).await.unwrap();
+    sqlx::query(
+        "INSERT INTO sessions (uid, session_id, model_version, camera, started_ns, status, replica, keyframes) \
+         VALUES ('old', 'sid-old', 'ekf-vo', '320x240', 5, 'completed', 'r0', 1)",
+    )
+    .execute(&mut conn)
+    .await
+    .unwrap();
+    sqlx::query(
+        "INSERT INTO estimates (uid, sequence, timestamp_ns, source, px, py, pz, qw, qx, qy, qz, keyframe) \
+         VALUES ('old', 0, 7, 'fused', 0.5, 0.25, 0.125, 1, 0, 0, 0, 1)",
+    )
+    .execute(&mut conn)
+    .await
+    .unwrap();
+    conn.close().await.unwrap();
+
+    let store = Store::open(url).await.unwrap();
+    let version: i64 = sqlx::query_scalar("SELECT MAX(version) FROM schema_version")
+        .fetch_one(&mut sqlx::AnyConnection::connect(url).await.unwrap())
+        .await
+        .unwrap();
+    assert_eq!(version, capsule_store::schema::current_version());
+    assert!(version >= 2);
+    let old = store.trajectory("old").await.unwrap();
+    assert_eq!(old.len(), 1);
+    assert_eq!((old[0].position, old[0].covariance.clone()), ([0.5, 0.25, 0.125], None), "no covariance");
+    assert_eq!(store.get("old").await.unwrap().unwrap().status, Status::Completed);
+    // New writes into the migrated database keep their covariance.
+    store.insert_session(&session("new", None, 10, Status::Running)).await.unwrap();
+    let (journal, _task) = Journal::start(store.clone(), JournalConfig::default());
+    let uid: Arc<str> = "new".into();
+    for i in 0..3 {
+        journal.estimate(&uid, estimate(i));
+    }
+    assert!(journal.flush().await);
+    let new = store.trajectory("new").await.unwrap();
+    assert_eq!(new, (0..3).map(estimate).collect::<Vec<_>>());
+    assert!(new[1].covariance.is_some() && new[2].covariance.as_ref().unwrap().pose.is_some());
+    store.close().await;
+}
+
+#[tokio::test]
+async fn a_version_1_sqlite_database_is_migrated_and_its_estimates_have_no_covariance() {
+    let dir = tempdir("migrate-v1");
+    migrates_a_version_1_database(&format!("{}?mode=rwc", Store::default_url(&dir))).await;
+}
+
+#[tokio::test]
+async fn a_version_1_postgres_database_is_migrated_and_its_estimates_have_no_covariance() {
+    let Some(pg) = capsule_store::pgtest::Postgres::start("migrate-v1") else { return };
+    migrates_a_version_1_database(&pg.url).await;
+}
+
+/// Two replicas share one database (two store handles). Replica A stops renewing its lease
+/// (it died); B, sweeping, marks A's running sessions `interrupted` once A's lease has
+/// expired, and only those. Times are explicit, so nothing here depends on the clock.
+async fn interrupts_the_sessions_of_a_dead_replica(a: &Store, b: &Store) {
+    const S: i64 = 1_000_000_000;
+    let lease = Duration::from_secs(30);
+    let of = |uid: &str, replica: &str, status: Status| SessionInfo {
+        replica: replica.into(),
+        ..session(uid, Some("P-9"), 100, status)
+    };
+    a.heartbeat("replica-a", 1_000 * S, lease).await.unwrap();
+    b.heartbeat("replica-b", 1_000 * S, lease).await.unwrap();
+    for s in [
+        of("a-running", "replica-a", Status::Running),
+        of("a-done", "replica-a", Status::Completed),
+        of("b-running", "replica-b", Status::Running),
+        of("legacy", "replica-without-lease", Status::Running),
+    ] {
+        a.insert_session(&s).await.unwrap();
+    }
+    // Within A's lease nothing changes.
+    assert_eq!(b.interrupt_expired(1_029 * S).await.unwrap(), 0);
+    // B keeps renewing; A does not. Past A's lease:
+    b.heartbeat("replica-b", 1_020 * S, lease).await.unwrap();
+    assert_eq!(b.interrupt_expired(1_031 * S).await.unwrap(), 1);
+    let s = b.get("a-running").await.unwrap().unwrap();
+    assert_eq!((s.status, s.ended_ns), (Status::Interrupted, Some(1_031 * S)));
+    let message = s.status_message.unwrap();
+    assert!(message.contains("replica-a") && message.contains("lease"), "{message}");
+    assert_eq!(b.get("a-done").await.unwrap().unwrap().status, Status::Completed);
+    assert_eq!(b.get("b-running").await.unwrap().unwrap().status, Status::Running);
+    assert_eq!(b.get("legacy").await.unwrap().unwrap().status, Status::Running, "no lease, never interrupted");
+    let listed = b.list(&Filter { status: Some(Status::Interrupted), ..Filter::default() }).await.unwrap();
+    assert_eq!(listed.iter().map(|s| s.uid.as_str()).collect::<Vec<_>>(), ["a-running"]);
+    // A second sweep finds nothing more (the expired lease is gone).
+    assert_eq!(b.interrupt_expired(1_032 * S).await.unwrap(), 0);
+    // A replica that was only cut off comes back: its end of the session replaces the status.
+    let (journal, _task) = Journal::start(a.clone(), JournalConfig::default());
+    journal.ended(&"a-running".into(), 1_040 * S, Status::Completed, None);
+    assert!(journal.flush().await);
+    assert_eq!(b.get("a-running").await.unwrap().unwrap().status, Status::Completed);
+    // A clean stop releases the lease: its later sweep by others has nothing to mark.
+    b.release("replica-b").await.unwrap();
+    assert_eq!(a.interrupt_expired(2_000 * S).await.unwrap(), 0);
+    assert_eq!(a.get("b-running").await.unwrap().unwrap().status, Status::Running);
+}
+
+#[tokio::test]
+async fn a_dead_replicas_running_sessions_are_interrupted_when_its_lease_expires_on_sqlite() {
+    let dir = tempdir("lease");
+    let url = Store::default_url(&dir);
+    let (a, b) = (Store::open(&url).await.unwrap(), Store::open(&url).await.unwrap());
+    interrupts_the_sessions_of_a_dead_replica(&a, &b).await;
+}
+
+#[tokio::test]
+async fn a_dead_replicas_running_sessions_are_interrupted_when_its_lease_expires_on_postgres() {
+    let Some(pg) = capsule_store::pgtest::Postgres::start("lease") else { return };
+    let (a, b) = (Store::open(&pg.url).await.unwrap(), Store::open(&pg.url).await.unwrap());
+    interrupts_the_sessions_of_a_dead_replica(&a, &b).await;
 }

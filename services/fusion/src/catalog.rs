@@ -29,7 +29,8 @@ use capsule_proto::v1::sessions_server::Sessions;
 use capsule_service::metrics::Gauge;
 use capsule_store::export::FhirSystems;
 use capsule_store::{
-    AuditEntry, Estimate, Filter, Journal, JournalConfig, SessionInfo, Source, Status as StoreStatus, Store,
+    AuditEntry, Covariance, Estimate, Filter, Journal, JournalConfig, SessionInfo, Source, Status as StoreStatus,
+    Store,
 };
 use tokio::sync::broadcast;
 use tokio_stream::Stream;
@@ -60,6 +61,8 @@ pub struct CatalogConfig {
     pub fhir: FhirSystems,
     pub replica: String,
     pub data_dir: PathBuf,
+    /// The replica's lease in the store (`None`: no lease, no sweep).
+    pub lease: Option<Duration>,
 }
 
 struct Live {
@@ -100,9 +103,20 @@ impl Catalog {
     /// maintenance task; the error names the URL and the database's reason.
     pub async fn open(config: CatalogConfig, gauges: StoreGauges) -> Result<Self, String> {
         let store = Store::open(&config.url).await.map_err(|e| e.to_string())?;
+        if config.lease.is_some() {
+            // Sessions left `running` by an earlier life of this replica's name ended with it.
+            match store.interrupt_own(&config.replica, capsule_store::now_ns()).await {
+                Ok(0) => {}
+                Ok(n) => tracing::warn!(sessions = n, "sessions of this replica's earlier run marked interrupted"),
+                Err(e) => tracing::warn!(error = %e, "could not mark this replica's earlier sessions interrupted"),
+            }
+        }
         let (journal, _task) = Journal::start(store.clone(), config.journal);
         let catalog = Self { inner: Arc::new(Inner { store, journal, live: Mutex::new(HashMap::new()), config }) };
         tokio::spawn(maintain(Arc::downgrade(&catalog.inner), gauges));
+        if let Some(lease) = catalog.inner.config.lease {
+            tokio::spawn(keep_lease(Arc::downgrade(&catalog.inner), lease));
+        }
         Ok(catalog)
     }
 
@@ -234,7 +248,31 @@ fn estimate_from_wire(e: &v1::PoseEstimate) -> Option<Estimate> {
         keyframe: e.keyframe,
         magnetic_position: e.magnetic.as_ref().and_then(|m| m.position_m.as_ref()).map(|m| [m.x, m.y, m.z]),
         latency_ns: e.latency.as_ref().and_then(|l| i64::try_from(l.total_ns).ok()).filter(|&l| l > 0),
+        covariance: e.covariance.as_ref().and_then(covariance_from_wire),
     })
+}
+
+/// The store's form of a wire covariance (`None` unless it has the 9 position values and,
+/// if any, the 36 pose values).
+fn covariance_from_wire(c: &v1::PoseCovariance) -> Option<Covariance> {
+    let position: [f64; 9] = c.position.as_slice().try_into().ok()?;
+    let pose = match c.pose.len() {
+        0 => None,
+        36 => Some(c.pose.clone()),
+        _ => return None,
+    };
+    Some(Covariance { position, pose })
+}
+
+/// The wire form of a stored covariance (the sigmas derived again from its diagonal).
+pub fn covariance_to_wire(c: &Covariance) -> v1::PoseCovariance {
+    let vector = |[x, y, z]: [f64; 3]| v1::Vector3 { x, y, z };
+    v1::PoseCovariance {
+        pose: c.pose.clone().unwrap_or_default(),
+        position: c.position.to_vec(),
+        position_sigma_m: Some(vector(c.position_sigmas())),
+        rotation_sigma_rad: c.rotation_sigmas().map(vector),
+    }
 }
 
 fn estimate_to_wire(e: &Estimate, model_version: &str) -> v1::PoseEstimate {
@@ -264,6 +302,7 @@ fn estimate_to_wire(e: &Estimate, model_version: &str) -> v1::PoseEstimate {
             .map(|[x, y, z]| v1::MagneticPose { position_m: Some(v1::Vector3 { x, y, z }), ..Default::default() }),
         error: None,
         keyframe: e.keyframe,
+        covariance: e.covariance.as_ref().map(covariance_to_wire),
     }
 }
 
@@ -290,6 +329,7 @@ pub fn status_of(status: v1::SessionStatus) -> Option<StoreStatus> {
         v1::SessionStatus::Completed => Some(StoreStatus::Completed),
         v1::SessionStatus::Cancelled => Some(StoreStatus::Cancelled),
         v1::SessionStatus::Failed => Some(StoreStatus::Failed),
+        v1::SessionStatus::Interrupted => Some(StoreStatus::Interrupted),
         v1::SessionStatus::Unspecified => None,
     }
 }
@@ -306,6 +346,7 @@ pub fn status_to_wire(s: StoreStatus) -> v1::SessionStatus {
         StoreStatus::Completed => v1::SessionStatus::Completed,
         StoreStatus::Cancelled => v1::SessionStatus::Cancelled,
         StoreStatus::Failed => v1::SessionStatus::Failed,
+        StoreStatus::Interrupted => v1::SessionStatus::Interrupted,
     }
 }
 
@@ -705,6 +746,43 @@ async fn maintain(inner: std::sync::Weak<Inner>, gauges: StoreGauges) {
                 tracing::warn!(error = %e.message(), "retention sweep failed; retried next hour");
             }
         }
+    }
+}
+
+/// Renews this replica's lease every third of it and marks the running sessions of replicas
+/// whose lease expired `interrupted`; off the sessions' path (a database that does not answer
+/// delays only this task; each call is bounded by the pool's acquire timeout).
+async fn keep_lease(inner: std::sync::Weak<Inner>, lease: Duration) {
+    let every = (lease / 3).max(Duration::from_millis(10));
+    let mut failing = false;
+    loop {
+        let Some(strong) = inner.upgrade() else { return };
+        let store = strong.store.clone();
+        let replica = strong.config.replica.clone();
+        drop(strong);
+        let result = async {
+            store.heartbeat(&replica, capsule_store::now_ns(), lease).await?;
+            store.interrupt_expired(capsule_store::now_ns()).await
+        }
+        .await;
+        match result {
+            Ok(n) => {
+                if n > 0 {
+                    tracing::warn!(sessions = n, "sessions of replicas whose lease expired marked interrupted");
+                }
+                if failing {
+                    tracing::info!("the replica's lease is renewed again");
+                }
+                failing = false;
+            }
+            Err(e) => {
+                if !failing {
+                    tracing::warn!(error = %e, "the replica's lease could not be renewed (sessions go on)");
+                }
+                failing = true;
+            }
+        }
+        tokio::time::sleep(every).await;
     }
 }
 

@@ -248,7 +248,17 @@ pub struct Config {
     /// This replica's name in the store (default: the host name and the process id).
     #[arg(long, env = "FUSION_REPLICA", default_value = "")]
     pub replica: String,
+    /// The replica's lease in the store, ms: renewed every third of it; a replica that has not
+    /// renewed it for this long is taken as dead and its running sessions are marked
+    /// `interrupted` by the others (and by itself if it restarts under the same name). The
+    /// replicas' clocks must agree to well within it. 0: no lease (sessions of a replica that
+    /// dies stay `running`).
+    #[arg(long, env = "FUSION_STORE_LEASE_MS", default_value_t = DEFAULT_STORE_LEASE_MS)]
+    pub store_lease_ms: u64,
 }
+
+/// Default `--store-lease-ms`.
+pub const DEFAULT_STORE_LEASE_MS: u64 = 30_000;
 
 impl Default for Config {
     fn default() -> Self {
@@ -289,6 +299,7 @@ impl Default for Config {
             fhir_procedure_system: capsule_store::export::DEFAULT_PROCEDURE_SYSTEM.into(),
             replica: String::new(),
             http_addr: None,
+            store_lease_ms: DEFAULT_STORE_LEASE_MS,
         }
     }
 }
@@ -323,6 +334,7 @@ impl Config {
             },
             replica,
             data_dir: self.data_dir.clone(),
+            lease: (self.store_lease_ms > 0).then(|| Duration::from_millis(self.store_lease_ms)),
         })
     }
 

@@ -15,7 +15,7 @@ use capsule_filter::{
 };
 use capsule_geometry::Pose;
 use capsule_proto::v1;
-use nalgebra::{Unit, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, Matrix6, SMatrix, Unit, UnitQuaternion, Vector3};
 
 use capsule_wire::magnetics::{magnetic_fix, magnetic_fix_at};
 
@@ -109,6 +109,97 @@ impl KalmanTrack {
         }
         f.camera_pose()
     }
+
+    /// The covariance of the camera position predicted to `time_s` (the filter is not moved):
+    /// the filter's magnet position and axis covariance carried through the hand-eye
+    /// calibration to first order. Position only: the filter does not estimate the roll about
+    /// the magnet's axis (it carries it), so it has no rotation covariance to give.
+    pub fn covariance_at(&self, time_s: f64) -> Option<v1::PoseCovariance> {
+        let mut f = self.filter.clone()?;
+        if self.last_s.is_none_or(|t| time_s > t) {
+            f.predict(time_s).ok()?;
+        }
+        let state = f.state()?;
+        let camera = f.camera_pose()?;
+        let rotation = camera.rotation;
+        let [ta, tb] = state.tangent_basis;
+        let position_of = |dp: Vector3<f64>, da: f64, db: f64| {
+            let tangent = ta * da + tb * db;
+            let angle = tangent.norm();
+            let axis = if angle > 0.0 {
+                Unit::new_normalize(state.axis.into_inner() * angle.cos() + tangent / angle * angle.sin())
+            } else {
+                state.axis
+            };
+            capsule_filter::camera_pose_from_magnet(&(state.position + dp), &axis, &self.hand_eye, &rotation)
+                .translation
+                .vector
+        };
+        // d camera position / d [p(3), e_a, e_b], central differences (the map is smooth).
+        const H: f64 = 1e-6;
+        let mut jacobian = SMatrix::<f64, 3, 5>::zeros();
+        for k in 0..5 {
+            let step = |h: f64| match k {
+                0..=2 => position_of(Vector3::ith(k, h), 0.0, 0.0),
+                3 => position_of(Vector3::zeros(), h, 0.0),
+                _ => position_of(Vector3::zeros(), 0.0, h),
+            };
+            jacobian.set_column(k, &((step(H) - step(-H)) / (2.0 * H)));
+        }
+        // The filter's order is [p(3), v(3), e_a, e_b, r_a, r_b].
+        let index = [0, 1, 2, 6, 7];
+        let p5 = SMatrix::<f64, 5, 5>::from_fn(|r, c| state.covariance[(index[r], index[c])]);
+        position_covariance(&(jacobian * p5 * jacobian.transpose()))
+    }
+}
+
+/// Relative tolerance on a covariance's negative eigenvalues (rounding), of its largest one.
+const PSD_TOLERANCE: f64 = 1e-9;
+
+/// `c` symmetrized, if finite and positive semi-definite (to rounding).
+fn checked_psd<const N: usize>(c: &SMatrix<f64, N, N>) -> Option<SMatrix<f64, N, N>> {
+    if !c.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let c = (c + c.transpose()) * 0.5;
+    let eigen = c.symmetric_eigenvalues();
+    let largest = eigen.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    eigen.iter().all(|&v| v >= -PSD_TOLERANCE * largest).then_some(c)
+}
+
+fn sigmas(c: &Matrix3<f64>) -> v1::Vector3 {
+    let s = |i: usize| c[(i, i)].max(0.0).sqrt();
+    v1::Vector3 { x: s(0), y: s(1), z: s(2) }
+}
+
+fn row_major<const N: usize>(c: &SMatrix<f64, N, N>) -> Vec<f64> {
+    (0..N).flat_map(|r| (0..N).map(move |k| (r, k))).map(|(r, k)| c[(r, k)]).collect()
+}
+
+/// The wire form of a camera pose covariance over `[dp (world, m), dtheta (camera, rad, right
+/// perturbation)]`; `None` when it is not finite and positive semi-definite (never sent made up).
+pub fn pose_covariance(c: &Matrix6<f64>) -> Option<v1::PoseCovariance> {
+    let c = checked_psd(c)?;
+    let position: Matrix3<f64> = c.fixed_view::<3, 3>(0, 0).into_owned();
+    let rotation: Matrix3<f64> = c.fixed_view::<3, 3>(3, 3).into_owned();
+    Some(v1::PoseCovariance {
+        pose: row_major(&c),
+        position: row_major(&position),
+        position_sigma_m: Some(sigmas(&position)),
+        rotation_sigma_rad: Some(sigmas(&rotation)),
+    })
+}
+
+/// The wire form of a camera position covariance alone (world, m^2); `None` as for
+/// [`pose_covariance`].
+pub fn position_covariance(c: &Matrix3<f64>) -> Option<v1::PoseCovariance> {
+    let c = checked_psd(c)?;
+    Some(v1::PoseCovariance {
+        pose: Vec::new(),
+        position: row_major(&c),
+        position_sigma_m: Some(sigmas(&c)),
+        rotation_sigma_rad: None,
+    })
 }
 
 /// Weighs the magnetic pose `m` at `t` seconds with `update` unless it is older than `last_s`
@@ -179,6 +270,12 @@ impl OdometryTrack {
             .map_err(|e| e.to_string())?;
         self.last_s = t;
         Ok(pose)
+    }
+
+    /// The covariance of the EKF's current camera pose (after [`OdometryTrack::keyframe`]: at
+    /// that keyframe), if started.
+    pub fn covariance(&self) -> Option<v1::PoseCovariance> {
+        pose_covariance(&self.filter.as_ref()?.ekf().state().pose_covariance)
     }
 }
 
@@ -300,5 +397,11 @@ impl VoTrack {
         let pose = filter.pose_at(t).map_err(|e| e.to_string())?;
         self.last_s = t;
         Ok(pose)
+    }
+
+    /// The covariance of the EKF's current camera pose (after [`VoTrack::pose_at`]: at that
+    /// time), if started.
+    pub fn covariance(&self) -> Option<v1::PoseCovariance> {
+        pose_covariance(&self.filter.as_ref()?.odometry_ekf().ekf().state().pose_covariance)
     }
 }

@@ -14,8 +14,12 @@
 //! | `GET /v1/openapi.json` | this API's description (open) |
 //!
 //! Errors are JSON `{"code": "NOT_FOUND", "message": "..."}` with the HTTP status of the gRPC
-//! code. The listener is plaintext HTTP/1.1: it refuses an address other than loopback unless
-//! `--insecure` (behind a TLS-terminating proxy).
+//! code. The listener speaks HTTP/1.1 over TLS when the gRPC port does: the same certificate,
+//! key and client CA (`--tls-cert`, `--tls-key`, `--tls-client-ca`: mutual TLS when the gRPC
+//! side requires client certificates), reloaded with them (a rotation applies to the next
+//! connection), ALPN `http/1.1`; a plaintext client's connection is dropped at the handshake.
+//! Without TLS it is plaintext and refuses an address other than loopback unless `--insecure`
+//! (behind a TLS-terminating proxy).
 
 use std::collections::HashMap;
 use std::convert::Infallible;
@@ -55,18 +59,21 @@ struct App {
     credentials: Option<Reloadable<Credentials>>,
 }
 
-/// Serves the API on `addr` until `shutdown`; returns the bound address.
+/// Serves the API on `addr` until `shutdown`, over TLS with `tls` (the gRPC server's reloaded
+/// configuration), else plaintext; returns the bound address.
 pub async fn serve(
     addr: SocketAddr,
     insecure: bool,
     service: SessionsService,
     credentials: Option<Reloadable<Credentials>>,
+    tls: Option<Reloadable<capsule_service::tls::ServerConfig>>,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<SocketAddr, String> {
-    if !addr.ip().is_loopback() && !insecure {
+    if tls.is_none() && !addr.ip().is_loopback() && !insecure {
         return Err(format!(
-            "--http-addr {addr} is not a loopback address and the HTTP/JSON API is plaintext: serve it on \
-             loopback behind a TLS-terminating proxy, or pass --insecure if one is in front"
+            "--http-addr {addr} is not a loopback address and the HTTP/JSON API would be plaintext: give the \
+             service --tls-cert/--tls-key (the API then speaks TLS with them), serve it on loopback behind a \
+             TLS-terminating proxy, or pass --insecure if one is in front"
         ));
     }
     let app = App { service, credentials };
@@ -80,13 +87,57 @@ pub async fn serve(
         .with_state(app);
     let listener = tokio::net::TcpListener::bind(addr).await.map_err(|e| format!("--http-addr {addr}: {e}"))?;
     let bound = listener.local_addr().map_err(|e| e.to_string())?;
-    tokio::spawn(async move {
-        if let Err(e) = axum::serve(listener, router).with_graceful_shutdown(shutdown).await {
-            tracing::warn!(error = %e, "HTTP/JSON API stopped");
+    let tls_on = tls.is_some();
+    match tls {
+        Some(config) => {
+            let listener =
+                TlsListener { incoming: capsule_service::tls::http1_tls_incoming(listener, config), local: bound };
+            tokio::spawn(async move {
+                if let Err(e) = axum::serve(listener, router).with_graceful_shutdown(shutdown).await {
+                    tracing::warn!(error = %e, "HTTP/JSON API stopped");
+                }
+            });
         }
-    });
-    tracing::info!(%bound, "HTTP/JSON sessions API listening");
+        None => {
+            tokio::spawn(async move {
+                if let Err(e) = axum::serve(listener, router).with_graceful_shutdown(shutdown).await {
+                    tracing::warn!(error = %e, "HTTP/JSON API stopped");
+                }
+            });
+        }
+    }
+    tracing::info!(%bound, tls = tls_on, "HTTP/JSON sessions API listening");
     Ok(bound)
+}
+
+/// The TLS connections of [`capsule_service::tls::http1_tls_incoming`] as axum's listener
+/// (handshakes bounded in number and time there; a failed one never reaches axum).
+struct TlsListener {
+    incoming: tokio_stream::wrappers::ReceiverStream<Result<capsule_service::tls::TlsStream, std::io::Error>>,
+    local: SocketAddr,
+}
+
+impl axum::serve::Listener for TlsListener {
+    type Io = capsule_service::tls::TlsStream;
+    type Addr = SocketAddr;
+
+    async fn accept(&mut self) -> (Self::Io, Self::Addr) {
+        loop {
+            match self.incoming.next().await {
+                Some(Ok(tls)) => {
+                    let peer = tls.get_ref().0.peer_addr().unwrap_or(self.local);
+                    return (tls, peer);
+                }
+                Some(Err(e)) => tracing::debug!(error = %e, "HTTP/JSON API: a connection failed before TLS"),
+                // The acceptor stopped (it does only when this listener is dropped): no more.
+                None => std::future::pending::<()>().await,
+            }
+        }
+    }
+
+    fn local_addr(&self) -> std::io::Result<Self::Addr> {
+        Ok(self.local)
+    }
 }
 
 fn http_status(code: tonic::Code) -> StatusCode {
@@ -224,6 +275,19 @@ fn estimate_json(e: &v1::PoseEstimate) -> Value {
         "keyframe": e.keyframe,
         "magnet_position_m": magnet,
         "latency_ns": e.latency.map(|l| l.total_ns),
+        "covariance": e.covariance.as_ref().map(covariance_json),
+    })
+}
+
+/// An estimate's covariance (`PoseCovariance`): `pose` (36, row-major, or null), `position`
+/// (9), and the per-axis sigmas.
+fn covariance_json(c: &v1::PoseCovariance) -> Value {
+    let vector = |v: Option<v1::Vector3>| v.map(|v| json!([v.x, v.y, v.z]));
+    json!({
+        "pose": (!c.pose.is_empty()).then_some(&c.pose),
+        "position": c.position,
+        "position_sigma_m": vector(c.position_sigma_m),
+        "rotation_sigma_rad": vector(c.rotation_sigma_rad),
     })
 }
 
@@ -237,7 +301,7 @@ async fn list(State(app): State<App>, headers: HeaderMap, RawQuery(raw): RawQuer
         Some(name) if let Some(status) = capsule_store::Status::parse(name) => status_to_wire(status),
         Some(other) => {
             return error(&tonic::Status::invalid_argument(format!(
-                "status={other:?}: use running, completed, cancelled or failed"
+                "status={other:?}: use running, completed, cancelled, failed or interrupted"
             )));
         }
     };

@@ -199,8 +199,10 @@ async fn serve_scanned(
         let server = &config.server;
         // The gRPC server's credentials (one token file watcher, one JWKS fetcher).
         let credentials = handle.credentials();
+        // The gRPC server's TLS (same files, same reloads, mutual when it is).
+        let tls = handle.tls();
         let stop = http_stop.clone();
-        http::serve(addr, server.insecure, catalog::SessionsService::new(catalog), credentials, async move {
+        http::serve(addr, server.insecure, catalog::SessionsService::new(catalog), credentials, tls, async move {
             stop.wait().await;
         })
         .await

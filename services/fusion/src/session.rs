@@ -115,6 +115,8 @@ pub struct SessionCore {
     /// The latest estimate's pose and source.
     pose: Option<Pose>,
     source: v1::PoseSource,
+    /// The latest keyframe estimate's covariance (its filter's; `None` without a filter).
+    covariance: Option<v1::PoseCovariance>,
     /// Fitted magnetic poses not yet stepped, in order.
     pending: VecDeque<v1::MagneticPose>,
     /// Timestamp of the previous stepped magnetic pose.
@@ -175,6 +177,7 @@ impl SessionCore {
             initialized: false,
             pose: None,
             source: v1::PoseSource::Unspecified,
+            covariance: None,
             pending: VecDeque::new(),
             last_stepped_ns: None,
             latest_valid: None,
@@ -645,6 +648,7 @@ impl SessionCore {
         };
         self.pose = Some(pose);
         self.source = source;
+        self.covariance = self.filter_covariance(t);
         Ok(v1::PoseEstimate {
             sequence: seq,
             timestamp_ns: t,
@@ -655,7 +659,20 @@ impl SessionCore {
             magnetic,
             error: None,
             keyframe: true,
+            covariance: self.covariance.clone(),
         })
+    }
+
+    /// The covariance of the estimate just made at `t_ns` by the session's filter (the EKFs'
+    /// current state, the Kalman filter predicted there); `None` for a network without one.
+    fn filter_covariance(&self, t_ns: u64) -> Option<v1::PoseCovariance> {
+        if let Some(v) = &self.vo {
+            return v.covariance();
+        }
+        if let Some(o) = &self.odometry {
+            return o.covariance();
+        }
+        self.kalman.as_ref().and_then(|k| k.covariance_at(t_ns as f64 * 1e-9))
     }
 
     /// The estimate for a frame that is not a keyframe: the latest pose, if the session has one.
@@ -673,6 +690,8 @@ impl SessionCore {
             magnetic: None,
             error: None,
             keyframe: false,
+            // The latest keyframe's pose, with its covariance (as of that keyframe).
+            covariance: self.covariance.clone(),
         })
     }
 }

@@ -33,14 +33,21 @@ impl Reply {
     }
 }
 
+fn request(method: &str, path: &str, token: Option<&str>) -> String {
+    let auth = token.map(|t| format!("Authorization: Bearer {t}\r\n")).unwrap_or_default();
+    format!("{method} {path} HTTP/1.1\r\nHost: x\r\n{auth}Connection: close\r\n\r\n")
+}
+
 /// One HTTP/1.1 request, `Connection: close`, the whole reply (chunked bodies joined).
 async fn call(addr: SocketAddr, method: &str, path: &str, token: Option<&str>) -> Reply {
     let mut tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
-    let auth = token.map(|t| format!("Authorization: Bearer {t}\r\n")).unwrap_or_default();
-    let req = format!("{method} {path} HTTP/1.1\r\nHost: x\r\n{auth}Connection: close\r\n\r\n");
-    tcp.write_all(req.as_bytes()).await.unwrap();
+    tcp.write_all(request(method, path, token).as_bytes()).await.unwrap();
     let mut raw = Vec::new();
     tokio::time::timeout(Duration::from_secs(20), tcp.read_to_end(&mut raw)).await.unwrap().unwrap();
+    parse(&raw)
+}
+
+fn parse(raw: &[u8]) -> Reply {
     let split = raw.windows(4).position(|w| w == b"\r\n\r\n").unwrap();
     let head = String::from_utf8_lossy(&raw[..split]).to_string();
     let mut body = raw[split + 4..].to_vec();
@@ -65,6 +72,67 @@ async fn call(addr: SocketAddr, method: &str, path: &str, token: Option<&str>) -
         body = out;
     }
     Reply { status, content_type: header("content-type").unwrap_or_default(), body }
+}
+
+/// A TLS client trusting `ca_pem`, presenting `identity` (certificate, key PEM) when given.
+fn tls_client(ca_pem: &str, identity: Option<(&str, &str)>) -> tokio_rustls::TlsConnector {
+    use rustls::pki_types::pem::PemObject as _;
+    use rustls::pki_types::{CertificateDer, PrivateKeyDer};
+    #[allow(deprecated)]
+    let provider = std::sync::Arc::new(rustls::crypto::ring::default_provider());
+    let mut roots = rustls::RootCertStore::empty();
+    for c in CertificateDer::pem_slice_iter(ca_pem.as_bytes()) {
+        roots.add(c.unwrap()).unwrap();
+    }
+    let builder = rustls::ClientConfig::builder_with_provider(provider)
+        .with_safe_default_protocol_versions()
+        .unwrap()
+        .with_root_certificates(roots);
+    let mut config = match identity {
+        Some((cert, key)) => builder
+            .with_client_auth_cert(
+                CertificateDer::pem_slice_iter(cert.as_bytes()).collect::<Result<Vec<_>, _>>().unwrap(),
+                PrivateKeyDer::from_pem_slice(key.as_bytes()).unwrap(),
+            )
+            .unwrap(),
+        None => builder.with_no_client_auth(),
+    };
+    config.alpn_protocols = vec![b"http/1.1".to_vec()];
+    tokio_rustls::TlsConnector::from(std::sync::Arc::new(config))
+}
+
+/// One request over TLS to `localhost` at `addr`; the reply, or why there is none (handshake
+/// refused either way, connection closed without an answer).
+async fn call_tls(
+    addr: SocketAddr,
+    client: &tokio_rustls::TlsConnector,
+    method: &str,
+    path: &str,
+) -> Result<Reply, String> {
+    let tcp = tokio::net::TcpStream::connect(addr).await.map_err(|e| e.to_string())?;
+    let name = rustls::pki_types::ServerName::try_from("localhost").unwrap();
+    let mut tls = tokio::time::timeout(Duration::from_secs(20), client.connect(name, tcp))
+        .await
+        .map_err(|_| "handshake timed out".to_string())?
+        .map_err(|e| format!("handshake: {e}"))?;
+    assert_eq!(tls.get_ref().1.alpn_protocol(), Some(&b"http/1.1"[..]), "ALPN http/1.1");
+    tls.write_all(request(method, path, None).as_bytes()).await.map_err(|e| format!("write: {e}"))?;
+    let mut raw = Vec::new();
+    let mut buf = [0u8; 16 * 1024];
+    loop {
+        match tokio::time::timeout(Duration::from_secs(20), tls.read(&mut buf)).await {
+            Err(_) => return Err("read timed out".into()),
+            Ok(Ok(0)) => break,
+            Ok(Ok(n)) => raw.extend_from_slice(&buf[..n]),
+            // A peer that closes without close_notify after a whole answer.
+            Ok(Err(e)) if e.kind() == std::io::ErrorKind::UnexpectedEof && !raw.is_empty() => break,
+            Ok(Err(e)) => return Err(format!("read: {e}")),
+        }
+    }
+    if raw.is_empty() {
+        return Err("closed without an answer".into());
+    }
+    Ok(parse(&raw))
 }
 
 async fn run_session(chain: &mut Chain, session_id: &str, patient: &str) -> usize {
@@ -132,6 +200,11 @@ async fn every_route_answers_as_its_grpc_call() {
     let detail = call(addr, "GET", &format!("/v1/sessions/{uid}"), None).await.json();
     assert_eq!(detail["estimates"].as_array().unwrap().len(), sent);
     assert_eq!(detail["estimates"][0]["position_m"].as_array().unwrap().len(), 3);
+    // magnetic-kalman: the camera position's covariance and sigmas, no rotation block.
+    let covariance = &detail["estimates"][1]["covariance"];
+    assert_eq!(covariance["position"].as_array().unwrap().len(), 9, "{covariance}");
+    assert_eq!(covariance["position_sigma_m"].as_array().unwrap().len(), 3, "{covariance}");
+    assert!(covariance["pose"].is_null() && covariance["rotation_sigma_rad"].is_null(), "{covariance}");
     let summary = call(addr, "GET", &format!("/v1/sessions/{uid}?summary_only=true"), None).await.json();
     assert!(summary["estimates"].as_array().unwrap().is_empty());
 
@@ -230,4 +303,75 @@ async fn tokens_and_scopes_apply_as_on_grpc_and_a_non_loopback_plaintext_address
     config.http_addr = Some("0.0.0.0:0".parse().unwrap());
     let e = capsule_fusion_service::serve_with_models(config, models(), std::future::pending()).await.unwrap_err();
     assert!(e.to_string().contains("not a loopback address"), "{e}");
+}
+
+/// Replaces `path` whole, at once (as a Secret volume or an operator's `mv` does).
+fn replace(path: &std::path::Path, text: &str) {
+    let tmp = path.with_extension("new");
+    std::fs::write(&tmp, text).unwrap();
+    std::fs::rename(&tmp, path).unwrap();
+}
+
+/// With `--tls-cert/--tls-key/--tls-client-ca` the HTTP/JSON API speaks TLS with the gRPC
+/// port's certificate, mutual like it: a client with a certificate of the client CA is
+/// answered, one without is refused, a plaintext client gets no HTTP answer, and a rotated
+/// certificate is served to the next connection (the old one no longer).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_api_speaks_mutual_tls_with_the_grpc_certificate_and_follows_its_rotation() {
+    let dir = scratch("http-tls");
+    let hosts = ["localhost".to_string(), "127.0.0.1".to_string()];
+    let first = capsule_service::tls::dev_pki(&hosts, "ward-system").unwrap();
+    std::fs::write(dir.join("server.pem"), &first.server_pem).unwrap();
+    std::fs::write(dir.join("server.key"), &first.server_key_pem).unwrap();
+    std::fs::write(dir.join("client-ca.pem"), &first.ca_pem).unwrap();
+    let addr = free_addr();
+    let mut config =
+        capsule_fusion_service::Config::for_tests("http://127.0.0.1:1", "http://127.0.0.1:1", registry().0.clone());
+    config.store_url = String::new();
+    config.data_dir = scratch("http-tls-data");
+    // Not loopback-only any more: TLS needs no --insecure.
+    config.http_addr = Some(addr);
+    config.server.insecure = false;
+    config.server.tls_cert = Some(dir.join("server.pem"));
+    config.server.tls_key = Some(dir.join("server.key"));
+    config.server.tls_client_ca = Some(dir.join("client-ca.pem"));
+    config.server.reload_interval_ms = 50;
+    let fusion = capsule_fusion_service::serve_with_models(config, models(), std::future::pending()).await.unwrap();
+
+    let with_cert = tls_client(&first.ca_pem, Some((&first.client_pem, &first.client_key_pem)));
+    let reply = call_tls(addr, &with_cert, "GET", "/v1/sessions").await.unwrap();
+    assert_eq!(reply.status, 200, "{}", reply.text());
+    assert!(reply.json()["sessions"].as_array().unwrap().is_empty());
+    let openapi = call_tls(addr, &with_cert, "GET", "/v1/openapi.json").await.unwrap();
+    assert_eq!(openapi.json()["info"]["version"], "1");
+
+    // Mutual TLS: no client certificate, no answer.
+    let anonymous = tls_client(&first.ca_pem, None);
+    let refused = call_tls(addr, &anonymous, "GET", "/v1/sessions").await;
+    assert!(refused.is_err(), "a client without a certificate was answered: {}", refused.unwrap().status);
+    // Plaintext HTTP on the TLS port: no HTTP answer (the handshake fails, the connection closes).
+    let mut tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
+    tcp.write_all(request("GET", "/v1/sessions", None).as_bytes()).await.unwrap();
+    let mut raw = Vec::new();
+    let _ = tokio::time::timeout(Duration::from_secs(20), tcp.read_to_end(&mut raw)).await.unwrap();
+    assert!(!raw.starts_with(b"HTTP/"), "a plaintext client was answered: {}", String::from_utf8_lossy(&raw));
+
+    // Rotation to a new CA, server certificate and key: the next connections get the new ones.
+    let second = capsule_service::tls::dev_pki(&hosts, "ward-system").unwrap();
+    replace(&dir.join("server.key"), &second.server_key_pem);
+    replace(&dir.join("server.pem"), &second.server_pem);
+    replace(&dir.join("client-ca.pem"), &second.ca_pem);
+    let rotated = tls_client(&second.ca_pem, Some((&second.client_pem, &second.client_key_pem)));
+    let mut answered = None;
+    for _ in 0..400 {
+        if let Ok(r) = call_tls(addr, &rotated, "GET", "/v1/sessions").await {
+            answered = Some(r);
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(25)).await;
+    }
+    assert_eq!(answered.expect("the rotated certificate was never served").status, 200);
+    let old = call_tls(addr, &with_cert, "GET", "/v1/sessions").await;
+    assert!(old.is_err(), "the old CA's client still verified the server after the rotation");
+    fusion.shutdown_and_wait().await.unwrap();
 }

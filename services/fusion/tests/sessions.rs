@@ -319,3 +319,118 @@ async fn a_locked_database_does_not_hold_a_session_up_and_the_store_catches_up()
     assert_eq!(store.trajectory(&session.uid).await.unwrap().len(), sent.len(), "nothing lost");
     chain.stop().await;
 }
+
+/// Whether a row-major `n`x`n` matrix is symmetric and positive semi-definite (to rounding).
+fn psd(values: &[f64], n: usize) -> bool {
+    let m = nalgebra::DMatrix::from_row_slice(n, n, values);
+    let scale = m.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+    let symmetric = (0..n).all(|r| (0..n).all(|c| (m[(r, c)] - m[(c, r)]).abs() <= 1e-12 * scale));
+    symmetric && m.symmetric_eigenvalues().iter().all(|&v| v >= -1e-9 * scale)
+}
+
+/// Checks a filter's covariance: the shapes its model gives, positive semi-definite, the
+/// position block and the sigmas consistent with the whole.
+fn check_covariance(c: &v1::PoseCovariance, whole_pose: bool, what: &str) {
+    assert_eq!(c.position.len(), 9, "{what}");
+    assert!(psd(&c.position, 3), "{what}: {:?}", c.position);
+    assert!(c.position.iter().step_by(4).all(|&v| v > 0.0), "{what}: a positive variance on every axis");
+    let s = c.position_sigma_m.unwrap();
+    assert_eq!([s.x, s.y, s.z], [c.position[0].sqrt(), c.position[4].sqrt(), c.position[8].sqrt()], "{what}");
+    if whole_pose {
+        assert_eq!(c.pose.len(), 36, "{what}");
+        assert!(psd(&c.pose, 6), "{what}: {:?}", c.pose);
+        let block: Vec<f64> = (0..9).map(|i| c.pose[(i / 3) * 6 + i % 3]).collect();
+        assert_eq!(block, c.position, "{what}: the position block of the pose covariance");
+        let r = c.rotation_sigma_rad.unwrap();
+        assert_eq!([r.x, r.y, r.z], [c.pose[21].sqrt(), c.pose[28].sqrt(), c.pose[35].sqrt()], "{what}");
+    } else {
+        assert!(c.pose.is_empty() && c.rotation_sigma_rad.is_none(), "{what}: no rotation block");
+    }
+}
+
+/// A filter model's estimates carry its covariance, streamed and stored alike (GetSession,
+/// WatchSession, CSV, FHIR); a plain network's carry none, and its exports make none up.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn estimates_carry_their_filters_covariance_to_the_client_and_the_store_and_none_without_a_filter() {
+    let mut chain = start_chain(with_store).await;
+    let (_, fusion_version, _) = registry();
+    let mut client = sessions_client(&chain);
+    // (model, whether it has a covariance, whether a whole pose covariance)
+    let cases = [
+        ("magnetic-kalman".to_string(), true, false),
+        ("ekf-vo".to_string(), true, true),
+        (format!("{fusion_version}+ekf"), true, true),
+        (fusion_version.clone(), false, false),
+    ];
+    for (i, (model, filtered, whole)) in cases.iter().enumerate() {
+        let s = Synthetic::default();
+        let session_id = format!("covariance-{i}");
+        let mut start = s.start(&session_id);
+        start.model_version = model.clone();
+        let mut messages = vec![start_input(start)];
+        messages.extend(s.inputs(30));
+        messages.push(end_input());
+        let mut stream = chain.client.localize(tokio_stream::iter(messages)).await.unwrap().into_inner();
+        let sent: Vec<_> = collect(&mut stream).await.unwrap().into_iter().filter(|e| e.error.is_none()).collect();
+        assert!(sent.len() >= 3, "{model}: {} estimates", sent.len());
+        for e in &sent {
+            match (&e.covariance, filtered) {
+                (Some(c), true) => check_covariance(c, *whole, model),
+                (None, false) => {}
+                (c, _) => panic!("{model}: covariance {c:?} on estimate {}", e.sequence),
+            }
+        }
+
+        let summary = wait_for("the session's end in the store", async || {
+            let list = client.list_sessions(v1::ListSessionsRequest::default()).await.unwrap().into_inner().sessions;
+            list.into_iter().find(|s| s.session_id == session_id && s.status == v1::SessionStatus::Completed as i32)
+        })
+        .await;
+        let uid = summary.uid;
+        let detail = client
+            .get_session(v1::GetSessionRequest { uid: uid.clone(), summary_only: false })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(detail.estimates.len(), sent.len(), "{model}");
+        for (stored, got) in detail.estimates.iter().zip(&sent) {
+            assert_eq!(stored.sequence, got.sequence);
+            assert_eq!(stored.covariance, got.covariance, "{model}: the stored covariance is the one streamed");
+        }
+        let mut watch = client.watch_session(v1::WatchSessionRequest { uid: uid.clone() }).await.unwrap().into_inner();
+        let watched = collect(&mut watch).await.unwrap();
+        assert_eq!(watched.iter().map(|e| e.covariance.clone()).collect::<Vec<_>>(), sent.iter().map(|e| e.covariance.clone()).collect::<Vec<_>>(), "{model}");
+
+        let (_, csv) = export(&mut client, &uid, v1::ExportFormat::Csv).await;
+        let csv = String::from_utf8(csv).unwrap();
+        let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+        let column = |name: &str| header.iter().position(|h| *h == name).unwrap();
+        let (sx, srx) = (column("sigma_x_m"), column("sigma_rx_rad"));
+        for (line, e) in csv.lines().skip(1).zip(&sent) {
+            let fields: Vec<&str> = line.split(',').collect();
+            assert_eq!(fields.len(), header.len(), "{line}");
+            match &e.covariance {
+                Some(c) => {
+                    // Printed in the shortest form that reads back exactly.
+                    let v: f64 = fields[sx].parse().unwrap();
+                    assert_eq!(v, c.position_sigma_m.unwrap().x, "{model}: {line}");
+                    assert_eq!(fields[srx].is_empty(), !*whole, "{model}: {line}");
+                }
+                None => assert!(fields[sx].is_empty() && fields[srx].is_empty(), "{model}: {line}"),
+            }
+        }
+        let (_, fhir) = export(&mut client, &uid, v1::ExportFormat::Fhir).await;
+        let bundle: serde_json::Value = serde_json::from_slice(&fhir).unwrap();
+        let components = bundle["entry"][1]["resource"]["component"].as_array().unwrap().clone();
+        let sigma = components.iter().find(|c| c["code"]["coding"][0]["code"] == "position-sigma-mean");
+        match sigma {
+            Some(c) => {
+                assert!(*filtered, "{model}: no uncertainty is made up for a plain network");
+                let mm = c["valueQuantity"]["value"].as_f64().unwrap();
+                assert!(mm > 0.0 && mm.is_finite(), "{model}: {mm} mm");
+            }
+            None => assert!(!*filtered, "{model}: the filter's uncertainty is in the FHIR summary"),
+        }
+    }
+    chain.stop().await;
+}
