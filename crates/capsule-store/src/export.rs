@@ -108,9 +108,8 @@ pub fn summary(estimates: &[Estimate]) -> Summary {
         .map(crate::Covariance::mean_position_sigma)
         .filter(|s| s.is_finite())
         .collect();
-    let position_sigma_m = (!sigmas.is_empty()).then(|| {
-        (sigmas.iter().sum::<f64>() / sigmas.len() as f64, sigmas.iter().fold(0.0f64, |m, &s| m.max(s)))
-    });
+    let position_sigma_m = (!sigmas.is_empty())
+        .then(|| (sigmas.iter().sum::<f64>() / sigmas.len() as f64, sigmas.iter().fold(0.0f64, |m, &s| m.max(s))));
     Summary {
         path_length_m,
         duration_s,
@@ -249,6 +248,35 @@ pub fn fhir_bundle(session: &SessionInfo, estimates: &[Estimate], systems: &Fhir
             { "fullUrl": document_url, "resource": document },
         ],
     })
+}
+
+/// The identifier system under which a pushed bundle's resources carry the store's uid, so a
+/// push retried after a lost answer creates nothing twice (conditional create).
+pub const STORE_UID_SYSTEM: &str = "urn:capsule:store-uid";
+
+/// The session as an HL7 FHIR R4 **transaction** Bundle, to POST to a FHIR server's base URL:
+/// the resources of [`fhir_bundle`], each also identified by the store's uid
+/// ([`STORE_UID_SYSTEM`]) and created only if none with that identifier exists
+/// (`request.ifNoneExist`), so a retried push is idempotent.
+pub fn fhir_transaction(session: &SessionInfo, estimates: &[Estimate], systems: &FhirSystems) -> Value {
+    let mut bundle = fhir_bundle(session, estimates, systems);
+    bundle["type"] = json!("transaction");
+    if let Some(entries) = bundle["entry"].as_array_mut() {
+        for entry in entries {
+            let kind = entry["resource"]["resourceType"].as_str().unwrap_or_default().to_string();
+            let own = json!({ "system": STORE_UID_SYSTEM, "value": session.uid });
+            match entry["resource"]["identifier"].as_array_mut() {
+                Some(ids) => ids.push(own),
+                None => entry["resource"]["identifier"] = json!([own]),
+            }
+            entry["request"] = json!({
+                "method": "POST",
+                "url": kind,
+                "ifNoneExist": format!("identifier={STORE_UID_SYSTEM}|{}", session.uid),
+            });
+        }
+    }
+    bundle
 }
 
 fn round6(v: f64) -> f64 {

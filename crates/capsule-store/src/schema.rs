@@ -9,8 +9,9 @@ use crate::{Store, StoreError, db, now_ns};
 
 /// The migrations, in order; entry `i` is version `i + 1`. Each is a list of statements run in
 /// one transaction.
-pub const MIGRATIONS: &[&[&str]] = &[&[
-    "CREATE TABLE IF NOT EXISTS sessions (
+pub const MIGRATIONS: &[&[&str]] = &[
+    &[
+        "CREATE TABLE IF NOT EXISTS sessions (
         uid TEXT PRIMARY KEY,
         session_id TEXT NOT NULL,
         patient_id TEXT,
@@ -26,11 +27,11 @@ pub const MIGRATIONS: &[&[&str]] = &[&[
         replica TEXT NOT NULL,
         keyframes BIGINT NOT NULL
     )",
-    "CREATE INDEX IF NOT EXISTS sessions_started ON sessions (started_ns)",
-    "CREATE INDEX IF NOT EXISTS sessions_patient ON sessions (patient_id, started_ns)",
-    "CREATE INDEX IF NOT EXISTS sessions_procedure ON sessions (procedure_id)",
-    "CREATE INDEX IF NOT EXISTS sessions_ended ON sessions (ended_ns)",
-    "CREATE TABLE IF NOT EXISTS estimates (
+        "CREATE INDEX IF NOT EXISTS sessions_started ON sessions (started_ns)",
+        "CREATE INDEX IF NOT EXISTS sessions_patient ON sessions (patient_id, started_ns)",
+        "CREATE INDEX IF NOT EXISTS sessions_procedure ON sessions (procedure_id)",
+        "CREATE INDEX IF NOT EXISTS sessions_ended ON sessions (ended_ns)",
+        "CREATE TABLE IF NOT EXISTS estimates (
         uid TEXT NOT NULL,
         sequence BIGINT NOT NULL,
         timestamp_ns BIGINT NOT NULL,
@@ -49,32 +50,33 @@ pub const MIGRATIONS: &[&[&str]] = &[&[
         latency_ns BIGINT,
         PRIMARY KEY (uid, sequence)
     )",
-    "CREATE TABLE IF NOT EXISTS audit (
+        "CREATE TABLE IF NOT EXISTS audit (
         at_ns BIGINT NOT NULL,
         identity TEXT NOT NULL,
         action TEXT NOT NULL,
         target TEXT NOT NULL,
         detail TEXT NOT NULL
     )",
-    "CREATE INDEX IF NOT EXISTS audit_at ON audit (at_ns)",
-    "CREATE INDEX IF NOT EXISTS audit_target ON audit (target, at_ns)",
-],
-// Version 2 (issue 19): each estimate's covariance, when its model has one (rows of version 1
-// read as none: NULL), and the replicas' leases (a session whose replica's lease expired is
-// marked `interrupted`).
-&[
-    // 9 values, row-major, space-separated: the camera position's covariance (world, m^2).
-    "ALTER TABLE estimates ADD COLUMN cov_position TEXT",
-    // 36 values, row-major, space-separated: the pose's covariance over [dp (world, m),
-    // dtheta (camera frame, right perturbation, rad)]; NULL when only the position's is known.
-    "ALTER TABLE estimates ADD COLUMN cov_pose TEXT",
-    "CREATE TABLE IF NOT EXISTS replicas (
+        "CREATE INDEX IF NOT EXISTS audit_at ON audit (at_ns)",
+        "CREATE INDEX IF NOT EXISTS audit_target ON audit (target, at_ns)",
+    ],
+    // Version 2 (issue 19): each estimate's covariance, when its model has one (rows of version 1
+    // read as none: NULL), and the replicas' leases (a session whose replica's lease expired is
+    // marked `interrupted`).
+    &[
+        // 9 values, row-major, space-separated: the camera position's covariance (world, m^2).
+        "ALTER TABLE estimates ADD COLUMN cov_position TEXT",
+        // 36 values, row-major, space-separated: the pose's covariance over [dp (world, m),
+        // dtheta (camera frame, right perturbation, rad)]; NULL when only the position's is known.
+        "ALTER TABLE estimates ADD COLUMN cov_pose TEXT",
+        "CREATE TABLE IF NOT EXISTS replicas (
         replica TEXT PRIMARY KEY,
         heartbeat_ns BIGINT NOT NULL,
         expires_ns BIGINT NOT NULL
     )",
-    "CREATE INDEX IF NOT EXISTS sessions_running ON sessions (status, replica)",
-]];
+        "CREATE INDEX IF NOT EXISTS sessions_running ON sessions (status, replica)",
+    ],
+];
 
 /// This build's schema version.
 pub fn current_version() -> i64 {

@@ -2,7 +2,7 @@
 //! export read back.
 #![allow(clippy::unwrap_used)]
 
-use capsule_store::export::{FhirSystems, fhir_bundle, summary, tum};
+use capsule_store::export::{FhirSystems, STORE_UID_SYSTEM, fhir_bundle, fhir_transaction, summary, tum};
 use capsule_store::{Covariance, Estimate, SessionInfo, Source, Status};
 use serde_json::Value;
 
@@ -88,6 +88,9 @@ fn every_exported_bundle_is_valid_fhir_r4() {
             let bundle = fhir_bundle(s, &traj, &FhirSystems::default());
             let e = errors(&v, &bundle);
             assert!(e.is_empty(), "{:?} with {} estimates:\n{}", s.status, traj.len(), e.join("\n"));
+            let transaction = fhir_transaction(s, &traj, &FhirSystems::default());
+            let e = errors(&v, &transaction);
+            assert!(e.is_empty(), "transaction, {:?} with {} estimates:\n{}", s.status, traj.len(), e.join("\n"));
         }
     }
     // The check bites: a Procedure without its required subject (the schema cannot require a
@@ -145,4 +148,27 @@ fn the_bundle_reports_the_filters_position_uncertainty_only_when_there_is_one() 
     let b = fhir_bundle(&s, &plain, &FhirSystems::default());
     assert!(component(&b, "position-sigma-mean").is_none() && component(&b, "position-sigma-max").is_none());
     assert!(component(&b, "path-length").is_some());
+}
+
+#[test]
+fn the_transaction_bundle_creates_each_resource_once_by_the_store_uid() {
+    let s = session(Status::Completed, Some("MRN-000123"), Some(1_797_541_302_250_000_000));
+    let t = fhir_transaction(&s, &estimates(), &FhirSystems::default());
+    assert_eq!(t["type"], "transaction");
+    let entries = t["entry"].as_array().unwrap();
+    assert_eq!(entries.len(), 3);
+    for e in entries {
+        let kind = e["resource"]["resourceType"].as_str().unwrap();
+        assert_eq!(e["request"]["method"], "POST");
+        assert_eq!(e["request"]["url"], kind);
+        assert_eq!(e["request"]["ifNoneExist"], format!("identifier={STORE_UID_SYSTEM}|{}", s.uid));
+        let ids = e["resource"]["identifier"].as_array().unwrap();
+        assert!(ids.iter().any(|i| i["system"] == STORE_UID_SYSTEM && i["value"] == s.uid.as_str()), "{kind}");
+    }
+    // The Procedure keeps the hospital's procedure identifier first.
+    assert_eq!(entries[0]["resource"]["identifier"][0]["value"], "EX-2026-9");
+    // The schema checks the requests: a method HTTP does not have is refused.
+    let mut broken = t.clone();
+    broken["entry"][0]["request"]["method"] = "FETCH".into();
+    assert!(!errors(&validator(), &broken).is_empty());
 }

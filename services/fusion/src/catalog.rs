@@ -29,8 +29,7 @@ use capsule_proto::v1::sessions_server::Sessions;
 use capsule_service::metrics::Gauge;
 use capsule_store::export::FhirSystems;
 use capsule_store::{
-    AuditEntry, Covariance, Estimate, Filter, Journal, JournalConfig, SessionInfo, Source, Status as StoreStatus,
-    Store,
+    AuditEntry, Covariance, Estimate, Filter, Journal, JournalConfig, SessionInfo, Source, Status as StoreStatus, Store,
 };
 use tokio::sync::broadcast;
 use tokio_stream::Stream;
@@ -63,6 +62,8 @@ pub struct CatalogConfig {
     pub data_dir: PathBuf,
     /// The replica's lease in the store (`None`: no lease, no sweep).
     pub lease: Option<Duration>,
+    /// Where each ended session's FHIR bundle is pushed (`None`: nowhere).
+    pub fhir_push: Option<crate::fhir_push::PushConfig>,
 }
 
 struct Live {
@@ -71,11 +72,12 @@ struct Live {
     model_version: String,
 }
 
-struct Inner {
+pub(crate) struct Inner {
     store: Store,
     journal: Journal,
     live: Mutex<HashMap<Arc<str>, Live>>,
     config: CatalogConfig,
+    pusher: std::sync::OnceLock<crate::fhir_push::Pusher>,
 }
 
 /// The catalog shared by the fusion sessions and the `Sessions` service. Cheap to clone.
@@ -112,7 +114,19 @@ impl Catalog {
             }
         }
         let (journal, _task) = Journal::start(store.clone(), config.journal);
-        let catalog = Self { inner: Arc::new(Inner { store, journal, live: Mutex::new(HashMap::new()), config }) };
+        let catalog = Self {
+            inner: Arc::new(Inner {
+                store,
+                journal,
+                live: Mutex::new(HashMap::new()),
+                config,
+                pusher: std::sync::OnceLock::new(),
+            }),
+        };
+        if let Some(push) = catalog.inner.config.fhir_push.clone() {
+            let pusher = crate::fhir_push::Pusher::start(push, Arc::downgrade(&catalog.inner))?;
+            let _ = catalog.inner.pusher.set(pusher);
+        }
         tokio::spawn(maintain(Arc::downgrade(&catalog.inner), gauges));
         if let Some(lease) = catalog.inner.config.lease {
             tokio::spawn(keep_lease(Arc::downgrade(&catalog.inner), lease));
@@ -123,6 +137,20 @@ impl Catalog {
     /// The store.
     pub fn store(&self) -> &Store {
         &self.inner.store
+    }
+
+    pub(crate) fn from_inner(inner: Arc<Inner>) -> Self {
+        Self { inner }
+    }
+
+    /// The identifier systems of the FHIR exports.
+    pub fn fhir_systems(&self) -> &FhirSystems {
+        &self.inner.config.fhir
+    }
+
+    /// The FHIR pusher's counters, when `--fhir-url` is set.
+    pub fn fhir_push_stats(&self) -> Option<Arc<crate::fhir_push::PushStats>> {
+        self.inner.pusher.get().map(|p| p.stats().clone())
     }
 
     /// Waits until every write handed to the journal so far is committed.
@@ -220,6 +248,9 @@ impl SessionLog {
         }
         let inner = &self.catalog.inner;
         inner.journal.ended(&self.uid, capsule_store::now_ns(), status, message);
+        if let Some(pusher) = inner.pusher.get() {
+            pusher.ended(&self.uid);
+        }
         // Dropping the sender ends the watchers' streams once they have read what it holds.
         inner.live.lock().unwrap_or_else(PoisonError::into_inner).remove(&self.uid);
     }

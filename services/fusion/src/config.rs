@@ -255,6 +255,16 @@ pub struct Config {
     /// dies stay `running`).
     #[arg(long, env = "FUSION_STORE_LEASE_MS", default_value_t = DEFAULT_STORE_LEASE_MS)]
     pub store_lease_ms: u64,
+    /// Push each ended session's FHIR R4 transaction Bundle to this FHIR server base URL
+    /// (https://, or http:// to loopback unless --insecure), retried with a backoff, audited.
+    #[arg(long, env = "FUSION_FHIR_URL")]
+    pub fhir_url: Option<String>,
+    /// A file holding the bearer token for --fhir-url (read at each push).
+    #[arg(long, env = "FUSION_FHIR_TOKEN_FILE", requires = "fhir_url")]
+    pub fhir_token_file: Option<PathBuf>,
+    /// The CA certificate (PEM) of --fhir-url's server (default: the system's CA bundle).
+    #[arg(long, env = "FUSION_FHIR_CA", requires = "fhir_url")]
+    pub fhir_ca: Option<PathBuf>,
 }
 
 /// Default `--store-lease-ms`.
@@ -300,6 +310,9 @@ impl Default for Config {
             replica: String::new(),
             http_addr: None,
             store_lease_ms: DEFAULT_STORE_LEASE_MS,
+            fhir_url: None,
+            fhir_token_file: None,
+            fhir_ca: None,
         }
     }
 }
@@ -335,6 +348,12 @@ impl Config {
             replica,
             data_dir: self.data_dir.clone(),
             lease: (self.store_lease_ms > 0).then(|| Duration::from_millis(self.store_lease_ms)),
+            fhir_push: self.fhir_url.as_ref().map(|url| crate::fhir_push::PushConfig {
+                token_file: self.fhir_token_file.clone(),
+                ca: self.fhir_ca.clone(),
+                insecure: self.server.insecure,
+                ..crate::fhir_push::PushConfig::new(url.clone())
+            }),
         })
     }
 

@@ -162,7 +162,7 @@ fn checked_psd<const N: usize>(c: &SMatrix<f64, N, N>) -> Option<SMatrix<f64, N,
         return None;
     }
     let c = (c + c.transpose()) * 0.5;
-    let eigen = c.symmetric_eigenvalues();
+    let eigen = nalgebra::DMatrix::from_column_slice(N, N, c.as_slice()).symmetric_eigenvalues();
     let largest = eigen.iter().fold(0.0f64, |m, v| m.max(v.abs()));
     eigen.iter().all(|&v| v >= -PSD_TOLERANCE * largest).then_some(c)
 }

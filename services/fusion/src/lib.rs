@@ -70,6 +70,7 @@ pub mod config;
 pub mod convert;
 pub mod engine;
 pub mod error;
+pub mod fhir_push;
 pub mod filter;
 pub mod health;
 pub mod http;

@@ -399,7 +399,11 @@ async fn estimates_carry_their_filters_covariance_to_the_client_and_the_store_an
         }
         let mut watch = client.watch_session(v1::WatchSessionRequest { uid: uid.clone() }).await.unwrap().into_inner();
         let watched = collect(&mut watch).await.unwrap();
-        assert_eq!(watched.iter().map(|e| e.covariance.clone()).collect::<Vec<_>>(), sent.iter().map(|e| e.covariance.clone()).collect::<Vec<_>>(), "{model}");
+        assert_eq!(
+            watched.iter().map(|e| e.covariance.clone()).collect::<Vec<_>>(),
+            sent.iter().map(|e| e.covariance.clone()).collect::<Vec<_>>(),
+            "{model}"
+        );
 
         let (_, csv) = export(&mut client, &uid, v1::ExportFormat::Csv).await;
         let csv = String::from_utf8(csv).unwrap();
@@ -432,5 +436,200 @@ async fn estimates_carry_their_filters_covariance_to_the_client_and_the_store_an
             None => assert!(!*filtered, "{model}: the filter's uncertainty is in the FHIR summary"),
         }
     }
+    chain.stop().await;
+}
+
+/// One request a tiny loopback FHIR server received.
+#[derive(Debug)]
+struct Received {
+    head: String,
+    body: Vec<u8>,
+}
+
+/// A tiny loopback HTTP/1.1 server: answers each request with the next status of `statuses`
+/// (the last one repeats) and hands every request over.
+async fn fhir_server(statuses: Vec<u16>) -> (std::net::SocketAddr, mpsc::UnboundedReceiver<Received>) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let (tx, rx) = mpsc::unbounded_channel();
+    tokio::spawn(async move {
+        let mut n = 0;
+        loop {
+            let Ok((mut tcp, _)) = listener.accept().await else { return };
+            let mut raw = Vec::new();
+            let mut buf = [0u8; 64 * 1024];
+            // Head, then Content-Length bytes of body.
+            let (head, length) = loop {
+                let Ok(k) = tcp.read(&mut buf).await else { break (String::new(), 0) };
+                if k == 0 {
+                    break (String::new(), 0);
+                }
+                raw.extend_from_slice(&buf[..k]);
+                if let Some(end) = raw.windows(4).position(|w| w == b"\r\n\r\n") {
+                    let head = String::from_utf8_lossy(&raw[..end]).to_string();
+                    raw.drain(..end + 4);
+                    let length = head
+                        .lines()
+                        .find_map(|l| {
+                            l.to_ascii_lowercase().strip_prefix("content-length:").map(|v| v.trim().to_string())
+                        })
+                        .and_then(|v| v.parse().ok())
+                        .unwrap_or(0usize);
+                    break (head, length);
+                }
+            };
+            while raw.len() < length {
+                match tcp.read(&mut buf).await {
+                    Ok(0) | Err(_) => break,
+                    Ok(k) => raw.extend_from_slice(&buf[..k]),
+                }
+            }
+            let status = statuses[n.min(statuses.len() - 1)];
+            n += 1;
+            let body = r#"{"resourceType":"Bundle","type":"transaction-response"}"#;
+            let answer = format!(
+                "HTTP/1.1 {status} X\r\nContent-Type: application/fhir+json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+                body.len()
+            );
+            let _ = tcp.write_all(answer.as_bytes()).await;
+            let _ = tcp.shutdown().await;
+            let _ = tx.send(Received { head, body: raw });
+        }
+    });
+    (addr, rx)
+}
+
+/// `--fhir-url`: each ended session's transaction Bundle is POSTed to the FHIR server with the
+/// bearer token, a 503 retried, and the outcome audited; a server that refuses (4xx) is not
+/// retried and the refusal is audited too.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_ended_session_is_pushed_to_the_fhir_server_with_retries_and_audited() {
+    let (addr, mut received) = fhir_server(vec![503, 200, 400]).await;
+    let token = scratch("fhir-token").join("token");
+    std::fs::write(&token, "fhir-secret\n").unwrap();
+    let mut chain = start_chain(|c| {
+        with_store(c);
+        c.fusion.fhir_url = Some(format!("http://{addr}/fhir/r4"));
+        c.fusion.fhir_token_file = Some(token.clone());
+    })
+    .await;
+    let mut client = sessions_client(&chain);
+    let run = async |chain: &mut Chain, id: &str| {
+        let s = Synthetic::default();
+        let mut start = s.start(id);
+        start.patient_id = "MRN-000777".into();
+        let mut messages = vec![start_input(start)];
+        messages.extend(s.inputs(20));
+        messages.push(end_input());
+        let mut stream = chain.client.localize(tokio_stream::iter(messages)).await.unwrap().into_inner();
+        collect(&mut stream).await.unwrap();
+    };
+    run(&mut chain, "pushed").await;
+    // First attempt answered 503, the retry 200.
+    let first = tokio::time::timeout(Duration::from_secs(60), received.recv()).await.unwrap().unwrap();
+    let second = tokio::time::timeout(Duration::from_secs(60), received.recv()).await.unwrap().unwrap();
+    for r in [&first, &second] {
+        assert!(r.head.starts_with("POST /fhir/r4 HTTP/1.1"), "{}", r.head);
+        let lower = r.head.to_ascii_lowercase();
+        assert!(lower.contains("authorization: bearer fhir-secret"), "{}", r.head);
+        assert!(lower.contains("content-type: application/fhir+json"), "{}", r.head);
+    }
+    assert_eq!(first.body, second.body, "the retry sends the same bundle");
+    let bundle: serde_json::Value = serde_json::from_slice(&second.body).unwrap();
+    assert_eq!(bundle["type"], "transaction");
+    assert_eq!(bundle["entry"][0]["resource"]["subject"]["identifier"]["value"], "MRN-000777");
+    let uid = bundle["entry"][0]["resource"]["identifier"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|i| i["system"] == capsule_store::export::STORE_UID_SYSTEM)
+        .unwrap()["value"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let audited = wait_for("the push's audit entry", async || {
+        let records = client
+            .list_audit(v1::ListAuditRequest { uid: uid.clone(), ..Default::default() })
+            .await
+            .unwrap()
+            .into_inner()
+            .records;
+        records.into_iter().find(|r| r.action == "fhir-push")
+    })
+    .await;
+    assert_eq!(audited.identity, "fhir-push");
+    assert!(audited.detail.starts_with("created: HTTP 200 (attempt 2 of"), "{}", audited.detail);
+    assert!(!audited.detail.contains("MRN"), "{}", audited.detail);
+
+    // A refusal (400) is final: audited, not retried.
+    run(&mut chain, "refused").await;
+    let refused = tokio::time::timeout(Duration::from_secs(60), received.recv()).await.unwrap().unwrap();
+    let bundle: serde_json::Value = serde_json::from_slice(&refused.body).unwrap();
+    let other = bundle["entry"][0]["resource"]["identifier"].as_array().unwrap().last().unwrap()["value"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert_ne!(other, uid);
+    let audited = wait_for("the refusal's audit entry", async || {
+        let records = client
+            .list_audit(v1::ListAuditRequest { uid: other.clone(), ..Default::default() })
+            .await
+            .unwrap()
+            .into_inner()
+            .records;
+        records.into_iter().find(|r| r.action == "fhir-push")
+    })
+    .await;
+    assert!(audited.detail.starts_with("refused: HTTP 400 (not retried) (attempt 1 of"), "{}", audited.detail);
+    chain.stop().await;
+    assert!(received.try_recv().is_err(), "the refusal was not retried");
+}
+
+/// A replica that died (its lease in the store expired, its session still `running`) is found
+/// by a live fusion replica's lease task, which marks the session `interrupted`; listed with
+/// that status over `ListSessions`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_live_replica_marks_the_sessions_of_a_dead_one_interrupted() {
+    let chain = start_chain(|c| {
+        with_store(c);
+        c.fusion.store_lease_ms = 300;
+    })
+    .await;
+    // The dead replica, written straight into the shared database: a lease that expired long
+    // ago and a session it never ended.
+    let url = capsule_store::Store::default_url(&chain.data_dir);
+    let other = capsule_store::Store::open(&url).await.unwrap();
+    other.heartbeat("dead-replica:1", 1_000, Duration::from_secs(30)).await.unwrap();
+    let session = capsule_store::SessionInfo {
+        uid: "0000000000000000000000000000dead".into(),
+        session_id: "orphan".into(),
+        patient_id: Some("MRN-1".into()),
+        procedure_id: None,
+        identity: None,
+        model_version: "ekf-vo".into(),
+        camera: "320x240".into(),
+        started_ns: 2_000,
+        ended_ns: None,
+        status: capsule_store::Status::Running,
+        status_message: None,
+        recording: None,
+        replica: "dead-replica:1".into(),
+        keyframes: 0,
+    };
+    other.insert_session(&session).await.unwrap();
+    let mut client = sessions_client(&chain);
+    let interrupted = v1::ListSessionsRequest { status: v1::SessionStatus::Interrupted as i32, ..Default::default() };
+    let found = wait_for("the orphan marked interrupted", async || {
+        client.list_sessions(interrupted.clone()).await.unwrap().into_inner().sessions.pop()
+    })
+    .await;
+    assert_eq!(found.uid, session.uid);
+    assert!(found.ended_unix_ns > 0);
+    assert!(found.status_message.contains("dead-replica:1") && found.status_message.contains("lease"));
+    // The live replica's own lease is held (its sessions are not touched).
+    let running = v1::ListSessionsRequest { status: v1::SessionStatus::Running as i32, ..Default::default() };
+    assert!(client.list_sessions(running).await.unwrap().into_inner().sessions.is_empty());
+    other.close().await;
     chain.stop().await;
 }
