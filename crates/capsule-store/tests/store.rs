@@ -290,7 +290,7 @@ async fn migrates_a_version_1_database(url: &str) {
         .await
         .unwrap();
     for statement in capsule_store::schema::MIGRATIONS[0] {
-        sqlx::query(statement).execute(&mut conn).await.unwrap();
+        sqlx::query(*statement).execute(&mut conn).await.unwrap();
     }
     sqlx::query("INSERT INTO schema_version (version, applied_ns) VALUES (1, 0)").execute(&mut conn).await.unwrap();
     sqlx::query(
