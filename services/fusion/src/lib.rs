@@ -19,8 +19,9 @@
 //! | [`balance`] | the downstream replicas (URLs, `dns:///` names re-resolved), one channel each, the replica picked per session (fewest active sessions, ties in turn), replicas that failed avoided |
 //! | [`metrics`] | `fusion_*` counters, gauges and per-stage latency histograms |
 //! | [`health`] | every downstream replica health-checked; this service NOT_SERVING while a downstream service has no replica up |
-//! | [`http`] | `capsule.v1.Sessions` over HTTP/JSON and server-sent events (`--http-addr`), described by `openapi.json` |
-//! | [`catalog`] | the session store (capsule-store) fed by every session, and `capsule.v1.Sessions` over it: list, get, watch live, export (TUM, CSV, FHIR R4, MCAP), delete, audit trail, retention |
+//! | [`http`] | `capsule.v1.Sessions` over HTTP/JSON and server-sent events (`--http-addr`), described by `openapi.json`; TLS with the gRPC port's reloaded certificate |
+//! | [`catalog`] | the session store (capsule-store) fed by every session, and `capsule.v1.Sessions` over it: list, get, watch live, export (TUM, CSV, FHIR R4, MCAP), delete, audit trail, retention, the replica's lease (sessions of dead replicas marked `interrupted`) |
+//! | [`fhir_push`] | each ended session's FHIR R4 transaction Bundle POSTed to `--fhir-url`, retried, audited |
 //!
 //! Behaviour of `Localize`:
 //! - The first message must be a valid `start`: `session_id` of 1-128 characters from
