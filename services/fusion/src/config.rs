@@ -263,7 +263,27 @@ pub struct Config {
     /// a larger one is not written (counted in `fusion_resume_snapshot_errors_total`).
     #[arg(long, env = "FUSION_RESUME_MAX_BYTES", default_value_t = crate::resume::DEFAULT_RESUME_MAX_BYTES)]
     pub resume_max_bytes: usize,
+    /// The replica's lease in the store, ms: renewed every third of it; a replica that has not
+    /// renewed it for this long is taken as dead and its running sessions are marked
+    /// `interrupted` by the others (and by itself if it restarts under the same name). The
+    /// replicas' clocks must agree to well within it. 0: no lease (sessions of a replica that
+    /// dies stay `running`).
+    #[arg(long, env = "FUSION_STORE_LEASE_MS", default_value_t = DEFAULT_STORE_LEASE_MS)]
+    pub store_lease_ms: u64,
+    /// Push each ended session's FHIR R4 transaction Bundle to this FHIR server base URL
+    /// (https://, or http:// to loopback unless --insecure), retried with a backoff, audited.
+    #[arg(long, env = "FUSION_FHIR_URL")]
+    pub fhir_url: Option<String>,
+    /// A file holding the bearer token for --fhir-url (read at each push).
+    #[arg(long, env = "FUSION_FHIR_TOKEN_FILE", requires = "fhir_url")]
+    pub fhir_token_file: Option<PathBuf>,
+    /// The CA certificate (PEM) of --fhir-url's server (default: the system's CA bundle).
+    #[arg(long, env = "FUSION_FHIR_CA", requires = "fhir_url")]
+    pub fhir_ca: Option<PathBuf>,
 }
+
+/// Default `--store-lease-ms`.
+pub const DEFAULT_STORE_LEASE_MS: u64 = 30_000;
 
 impl Default for Config {
     fn default() -> Self {
@@ -307,6 +327,10 @@ impl Default for Config {
             resume_dir: None,
             resume_ttl_s: crate::resume::DEFAULT_RESUME_TTL_S,
             resume_max_bytes: crate::resume::DEFAULT_RESUME_MAX_BYTES,
+            store_lease_ms: DEFAULT_STORE_LEASE_MS,
+            fhir_url: None,
+            fhir_token_file: None,
+            fhir_ca: None,
         }
     }
 }
@@ -341,6 +365,13 @@ impl Config {
             },
             replica,
             data_dir: self.data_dir.clone(),
+            lease: (self.store_lease_ms > 0).then(|| Duration::from_millis(self.store_lease_ms)),
+            fhir_push: self.fhir_url.as_ref().map(|url| crate::fhir_push::PushConfig {
+                token_file: self.fhir_token_file.clone(),
+                ca: self.fhir_ca.clone(),
+                insecure: self.server.insecure,
+                ..crate::fhir_push::PushConfig::new(url.clone())
+            }),
         })
     }
 

@@ -19,9 +19,10 @@
 //! | [`balance`] | the downstream replicas (URLs, `dns:///` names re-resolved), one channel each, the replica picked per session (fewest active sessions, ties in turn), replicas that failed avoided |
 //! | [`metrics`] | `fusion_*` counters, gauges and per-stage latency histograms |
 //! | [`health`] | every downstream replica health-checked; this service NOT_SERVING while a downstream service has no replica up |
-//! | [`http`] | `capsule.v1.Sessions` over HTTP/JSON and server-sent events (`--http-addr`), described by `openapi.json` |
+//! | [`http`] | `capsule.v1.Sessions` over HTTP/JSON and server-sent events (`--http-addr`), described by `openapi.json`; TLS with the gRPC port's reloaded certificate |
 //! | [`resume`] | session snapshots in `--resume-dir` (shared by the replicas): resume tokens, the snapshot file format, locks, expiry |
-//! | [`catalog`] | the session store (capsule-store) fed by every session, and `capsule.v1.Sessions` over it: list, get, watch live, export (TUM, CSV, FHIR R4, MCAP), delete, audit trail, retention |
+//! | [`catalog`] | the session store (capsule-store) fed by every session, and `capsule.v1.Sessions` over it: list, get, watch live, export (TUM, CSV, FHIR R4, MCAP), delete, audit trail, retention, the replica's lease (sessions of dead replicas marked `interrupted`) |
+//! | [`fhir_push`] | each ended session's FHIR R4 transaction Bundle POSTed to `--fhir-url`, retried, audited |
 //!
 //! Behaviour of `Localize`:
 //! - The first message must be a valid `start`: `session_id` of 1-128 characters from
@@ -71,6 +72,7 @@ pub mod config;
 pub mod convert;
 pub mod engine;
 pub mod error;
+pub mod fhir_push;
 pub mod filter;
 pub mod health;
 pub mod http;
@@ -215,8 +217,10 @@ async fn serve_scanned(
         let server = &config.server;
         // The gRPC server's credentials (one token file watcher, one JWKS fetcher).
         let credentials = handle.credentials();
+        // The gRPC server's TLS (same files, same reloads, mutual when it is).
+        let tls = handle.tls();
         let stop = http_stop.clone();
-        http::serve(addr, server.insecure, catalog::SessionsService::new(catalog), credentials, async move {
+        http::serve(addr, server.insecure, catalog::SessionsService::new(catalog), credentials, tls, async move {
             stop.wait().await;
         })
         .await

@@ -116,6 +116,8 @@ pub struct SessionCore {
     /// The latest estimate's pose and source.
     pose: Option<Pose>,
     source: v1::PoseSource,
+    /// The latest keyframe estimate's covariance (its filter's; `None` without a filter).
+    covariance: Option<v1::PoseCovariance>,
     /// Fitted magnetic poses not yet stepped, in order.
     pending: VecDeque<v1::MagneticPose>,
     /// Timestamp of the previous stepped magnetic pose.
@@ -176,6 +178,7 @@ impl SessionCore {
             initialized: false,
             pose: None,
             source: v1::PoseSource::Unspecified,
+            covariance: None,
             pending: VecDeque::new(),
             last_stepped_ns: None,
             latest_valid: None,
@@ -767,6 +770,7 @@ impl SessionCore {
         };
         self.pose = Some(pose);
         self.source = source;
+        self.covariance = self.filter_covariance(t);
         Ok(v1::PoseEstimate {
             sequence: seq,
             timestamp_ns: t,
@@ -777,7 +781,20 @@ impl SessionCore {
             magnetic,
             error: None,
             keyframe: true,
+            covariance: self.covariance.clone(),
         })
+    }
+
+    /// The covariance of the estimate just made at `t_ns` by the session's filter (the EKFs'
+    /// current state, the Kalman filter predicted there); `None` for a network without one.
+    fn filter_covariance(&self, t_ns: u64) -> Option<v1::PoseCovariance> {
+        if let Some(v) = &self.vo {
+            return v.covariance();
+        }
+        if let Some(o) = &self.odometry {
+            return o.covariance();
+        }
+        self.kalman.as_ref().and_then(|k| k.covariance_at(t_ns as f64 * 1e-9))
     }
 
     /// The estimate for a frame that is not a keyframe: the latest pose, if the session has one.
@@ -795,6 +812,8 @@ impl SessionCore {
             magnetic: None,
             error: None,
             keyframe: false,
+            // The latest keyframe's pose, with its covariance (as of that keyframe).
+            covariance: self.covariance.clone(),
         })
     }
 }

@@ -319,3 +319,317 @@ async fn a_locked_database_does_not_hold_a_session_up_and_the_store_catches_up()
     assert_eq!(store.trajectory(&session.uid).await.unwrap().len(), sent.len(), "nothing lost");
     chain.stop().await;
 }
+
+/// Whether a row-major `n`x`n` matrix is symmetric and positive semi-definite (to rounding).
+fn psd(values: &[f64], n: usize) -> bool {
+    let m = nalgebra::DMatrix::from_row_slice(n, n, values);
+    let scale = m.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+    let symmetric = (0..n).all(|r| (0..n).all(|c| (m[(r, c)] - m[(c, r)]).abs() <= 1e-12 * scale));
+    symmetric && m.symmetric_eigenvalues().iter().all(|&v| v >= -1e-9 * scale)
+}
+
+/// Checks a filter's covariance: the shapes its model gives, positive semi-definite, the
+/// position block and the sigmas consistent with the whole.
+fn check_covariance(c: &v1::PoseCovariance, whole_pose: bool, what: &str) {
+    assert_eq!(c.position.len(), 9, "{what}");
+    assert!(psd(&c.position, 3), "{what}: {:?}", c.position);
+    assert!(c.position.iter().step_by(4).all(|&v| v > 0.0), "{what}: a positive variance on every axis");
+    let s = c.position_sigma_m.unwrap();
+    assert_eq!([s.x, s.y, s.z], [c.position[0].sqrt(), c.position[4].sqrt(), c.position[8].sqrt()], "{what}");
+    if whole_pose {
+        assert_eq!(c.pose.len(), 36, "{what}");
+        assert!(psd(&c.pose, 6), "{what}: {:?}", c.pose);
+        let block: Vec<f64> = (0..9).map(|i| c.pose[(i / 3) * 6 + i % 3]).collect();
+        assert_eq!(block, c.position, "{what}: the position block of the pose covariance");
+        let r = c.rotation_sigma_rad.unwrap();
+        assert_eq!([r.x, r.y, r.z], [c.pose[21].sqrt(), c.pose[28].sqrt(), c.pose[35].sqrt()], "{what}");
+    } else {
+        assert!(c.pose.is_empty() && c.rotation_sigma_rad.is_none(), "{what}: no rotation block");
+    }
+}
+
+/// A filter model's estimates carry its covariance, streamed and stored alike (GetSession,
+/// WatchSession, CSV, FHIR); a plain network's carry none, and its exports make none up.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn estimates_carry_their_filters_covariance_to_the_client_and_the_store_and_none_without_a_filter() {
+    let mut chain = start_chain(with_store).await;
+    let (_, fusion_version, _) = registry();
+    let mut client = sessions_client(&chain);
+    // (model, whether it has a covariance, whether a whole pose covariance)
+    let cases = [
+        ("magnetic-kalman".to_string(), true, false),
+        ("ekf-vo".to_string(), true, true),
+        (format!("{fusion_version}+ekf"), true, true),
+        (fusion_version.clone(), false, false),
+    ];
+    for (i, (model, filtered, whole)) in cases.iter().enumerate() {
+        let s = Synthetic::default();
+        let session_id = format!("covariance-{i}");
+        let mut start = s.start(&session_id);
+        start.model_version = model.clone();
+        let mut messages = vec![start_input(start)];
+        messages.extend(s.inputs(30));
+        messages.push(end_input());
+        let mut stream = chain.client.localize(tokio_stream::iter(messages)).await.unwrap().into_inner();
+        let sent: Vec<_> = collect(&mut stream).await.unwrap().into_iter().filter(|e| e.error.is_none()).collect();
+        assert!(sent.len() >= 3, "{model}: {} estimates", sent.len());
+        for e in &sent {
+            match (&e.covariance, filtered) {
+                (Some(c), true) => check_covariance(c, *whole, model),
+                (None, false) => {}
+                (c, _) => panic!("{model}: covariance {c:?} on estimate {}", e.sequence),
+            }
+        }
+
+        let summary = wait_for("the session's end in the store", async || {
+            let list = client.list_sessions(v1::ListSessionsRequest::default()).await.unwrap().into_inner().sessions;
+            list.into_iter().find(|s| s.session_id == session_id && s.status == v1::SessionStatus::Completed as i32)
+        })
+        .await;
+        let uid = summary.uid;
+        let detail = client
+            .get_session(v1::GetSessionRequest { uid: uid.clone(), summary_only: false })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(detail.estimates.len(), sent.len(), "{model}");
+        for (stored, got) in detail.estimates.iter().zip(&sent) {
+            assert_eq!(stored.sequence, got.sequence);
+            assert_eq!(stored.covariance, got.covariance, "{model}: the stored covariance is the one streamed");
+        }
+        let mut watch = client.watch_session(v1::WatchSessionRequest { uid: uid.clone() }).await.unwrap().into_inner();
+        let watched = collect(&mut watch).await.unwrap();
+        assert_eq!(
+            watched.iter().map(|e| e.covariance.clone()).collect::<Vec<_>>(),
+            sent.iter().map(|e| e.covariance.clone()).collect::<Vec<_>>(),
+            "{model}"
+        );
+
+        let (_, csv) = export(&mut client, &uid, v1::ExportFormat::Csv).await;
+        let csv = String::from_utf8(csv).unwrap();
+        let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+        let column = |name: &str| header.iter().position(|h| *h == name).unwrap();
+        let (sx, srx) = (column("sigma_x_m"), column("sigma_rx_rad"));
+        for (line, e) in csv.lines().skip(1).zip(&sent) {
+            let fields: Vec<&str> = line.split(',').collect();
+            assert_eq!(fields.len(), header.len(), "{line}");
+            match &e.covariance {
+                Some(c) => {
+                    // Printed in the shortest form that reads back exactly.
+                    let v: f64 = fields[sx].parse().unwrap();
+                    assert_eq!(v, c.position_sigma_m.unwrap().x, "{model}: {line}");
+                    assert_eq!(fields[srx].is_empty(), !*whole, "{model}: {line}");
+                }
+                None => assert!(fields[sx].is_empty() && fields[srx].is_empty(), "{model}: {line}"),
+            }
+        }
+        let (_, fhir) = export(&mut client, &uid, v1::ExportFormat::Fhir).await;
+        let bundle: serde_json::Value = serde_json::from_slice(&fhir).unwrap();
+        let components = bundle["entry"][1]["resource"]["component"].as_array().unwrap().clone();
+        let sigma = components.iter().find(|c| c["code"]["coding"][0]["code"] == "position-sigma-mean");
+        match sigma {
+            Some(c) => {
+                assert!(*filtered, "{model}: no uncertainty is made up for a plain network");
+                let mm = c["valueQuantity"]["value"].as_f64().unwrap();
+                assert!(mm > 0.0 && mm.is_finite(), "{model}: {mm} mm");
+            }
+            None => assert!(!*filtered, "{model}: the filter's uncertainty is in the FHIR summary"),
+        }
+    }
+    chain.stop().await;
+}
+
+/// One request a tiny loopback FHIR server received.
+#[derive(Debug)]
+struct Received {
+    head: String,
+    body: Vec<u8>,
+}
+
+/// A tiny loopback HTTP/1.1 server: answers each request with the next status of `statuses`
+/// (the last one repeats) and hands every request over.
+async fn fhir_server(statuses: Vec<u16>) -> (std::net::SocketAddr, mpsc::UnboundedReceiver<Received>) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let (tx, rx) = mpsc::unbounded_channel();
+    tokio::spawn(async move {
+        let mut n = 0;
+        loop {
+            let Ok((mut tcp, _)) = listener.accept().await else { return };
+            let mut raw = Vec::new();
+            let mut buf = [0u8; 64 * 1024];
+            // Head, then Content-Length bytes of body.
+            let (head, length) = loop {
+                let Ok(k) = tcp.read(&mut buf).await else { break (String::new(), 0) };
+                if k == 0 {
+                    break (String::new(), 0);
+                }
+                raw.extend_from_slice(&buf[..k]);
+                if let Some(end) = raw.windows(4).position(|w| w == b"\r\n\r\n") {
+                    let head = String::from_utf8_lossy(&raw[..end]).to_string();
+                    raw.drain(..end + 4);
+                    let length = head
+                        .lines()
+                        .find_map(|l| {
+                            l.to_ascii_lowercase().strip_prefix("content-length:").map(|v| v.trim().to_string())
+                        })
+                        .and_then(|v| v.parse().ok())
+                        .unwrap_or(0usize);
+                    break (head, length);
+                }
+            };
+            while raw.len() < length {
+                match tcp.read(&mut buf).await {
+                    Ok(0) | Err(_) => break,
+                    Ok(k) => raw.extend_from_slice(&buf[..k]),
+                }
+            }
+            let status = statuses[n.min(statuses.len() - 1)];
+            n += 1;
+            let body = r#"{"resourceType":"Bundle","type":"transaction-response"}"#;
+            let answer = format!(
+                "HTTP/1.1 {status} X\r\nContent-Type: application/fhir+json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+                body.len()
+            );
+            let _ = tcp.write_all(answer.as_bytes()).await;
+            let _ = tcp.shutdown().await;
+            let _ = tx.send(Received { head, body: raw });
+        }
+    });
+    (addr, rx)
+}
+
+/// `--fhir-url`: each ended session's transaction Bundle is POSTed to the FHIR server with the
+/// bearer token, a 503 retried, and the outcome audited; a server that refuses (4xx) is not
+/// retried and the refusal is audited too.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_ended_session_is_pushed_to_the_fhir_server_with_retries_and_audited() {
+    let (addr, mut received) = fhir_server(vec![503, 200, 400]).await;
+    let token = scratch("fhir-token").join("token");
+    std::fs::write(&token, "fhir-secret\n").unwrap();
+    let mut chain = start_chain(|c| {
+        with_store(c);
+        c.fusion.fhir_url = Some(format!("http://{addr}/fhir/r4"));
+        c.fusion.fhir_token_file = Some(token.clone());
+    })
+    .await;
+    let mut client = sessions_client(&chain);
+    let run = async |chain: &mut Chain, id: &str| {
+        let s = Synthetic::default();
+        let mut start = s.start(id);
+        start.patient_id = "MRN-000777".into();
+        let mut messages = vec![start_input(start)];
+        messages.extend(s.inputs(20));
+        messages.push(end_input());
+        let mut stream = chain.client.localize(tokio_stream::iter(messages)).await.unwrap().into_inner();
+        collect(&mut stream).await.unwrap();
+    };
+    run(&mut chain, "pushed").await;
+    // First attempt answered 503, the retry 200.
+    let first = tokio::time::timeout(Duration::from_secs(60), received.recv()).await.unwrap().unwrap();
+    let second = tokio::time::timeout(Duration::from_secs(60), received.recv()).await.unwrap().unwrap();
+    for r in [&first, &second] {
+        assert!(r.head.starts_with("POST /fhir/r4 HTTP/1.1"), "{}", r.head);
+        let lower = r.head.to_ascii_lowercase();
+        assert!(lower.contains("authorization: bearer fhir-secret"), "{}", r.head);
+        assert!(lower.contains("content-type: application/fhir+json"), "{}", r.head);
+    }
+    assert_eq!(first.body, second.body, "the retry sends the same bundle");
+    let bundle: serde_json::Value = serde_json::from_slice(&second.body).unwrap();
+    assert_eq!(bundle["type"], "transaction");
+    assert_eq!(bundle["entry"][0]["resource"]["subject"]["identifier"]["value"], "MRN-000777");
+    let uid = bundle["entry"][0]["resource"]["identifier"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|i| i["system"] == capsule_store::export::STORE_UID_SYSTEM)
+        .unwrap()["value"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let audited = wait_for("the push's audit entry", async || {
+        let records = client
+            .list_audit(v1::ListAuditRequest { uid: uid.clone(), ..Default::default() })
+            .await
+            .unwrap()
+            .into_inner()
+            .records;
+        records.into_iter().find(|r| r.action == "fhir-push")
+    })
+    .await;
+    assert_eq!(audited.identity, "fhir-push");
+    assert!(audited.detail.starts_with("created: HTTP 200 (attempt 2 of"), "{}", audited.detail);
+    assert!(!audited.detail.contains("MRN"), "{}", audited.detail);
+
+    // A refusal (400) is final: audited, not retried.
+    run(&mut chain, "refused").await;
+    let refused = tokio::time::timeout(Duration::from_secs(60), received.recv()).await.unwrap().unwrap();
+    let bundle: serde_json::Value = serde_json::from_slice(&refused.body).unwrap();
+    let other = bundle["entry"][0]["resource"]["identifier"].as_array().unwrap().last().unwrap()["value"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert_ne!(other, uid);
+    let audited = wait_for("the refusal's audit entry", async || {
+        let records = client
+            .list_audit(v1::ListAuditRequest { uid: other.clone(), ..Default::default() })
+            .await
+            .unwrap()
+            .into_inner()
+            .records;
+        records.into_iter().find(|r| r.action == "fhir-push")
+    })
+    .await;
+    assert!(audited.detail.starts_with("refused: HTTP 400 (not retried) (attempt 1 of"), "{}", audited.detail);
+    chain.stop().await;
+    assert!(received.try_recv().is_err(), "the refusal was not retried");
+}
+
+/// A replica that died (its lease in the store expired, its session still `running`) is found
+/// by a live fusion replica's lease task, which marks the session `interrupted`; listed with
+/// that status over `ListSessions`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_live_replica_marks_the_sessions_of_a_dead_one_interrupted() {
+    let chain = start_chain(|c| {
+        with_store(c);
+        c.fusion.store_lease_ms = 300;
+    })
+    .await;
+    // The dead replica, written straight into the shared database: a lease that expired long
+    // ago and a session it never ended.
+    let url = capsule_store::Store::default_url(&chain.data_dir);
+    let other = capsule_store::Store::open(&url).await.unwrap();
+    other.heartbeat("dead-replica:1", 1_000, Duration::from_secs(30)).await.unwrap();
+    let session = capsule_store::SessionInfo {
+        uid: "0000000000000000000000000000dead".into(),
+        session_id: "orphan".into(),
+        patient_id: Some("MRN-1".into()),
+        procedure_id: None,
+        identity: None,
+        model_version: "ekf-vo".into(),
+        camera: "320x240".into(),
+        started_ns: 2_000,
+        ended_ns: None,
+        status: capsule_store::Status::Running,
+        status_message: None,
+        recording: None,
+        replica: "dead-replica:1".into(),
+        keyframes: 0,
+    };
+    other.insert_session(&session).await.unwrap();
+    let mut client = sessions_client(&chain);
+    let interrupted = v1::ListSessionsRequest { status: v1::SessionStatus::Interrupted as i32, ..Default::default() };
+    let found = wait_for("the orphan marked interrupted", async || {
+        client.list_sessions(interrupted.clone()).await.unwrap().into_inner().sessions.pop()
+    })
+    .await;
+    assert_eq!(found.uid, session.uid);
+    assert!(found.ended_unix_ns > 0);
+    assert!(found.status_message.contains("dead-replica:1") && found.status_message.contains("lease"));
+    // The live replica's own lease is held (its sessions are not touched).
+    let running = v1::ListSessionsRequest { status: v1::SessionStatus::Running as i32, ..Default::default() };
+    assert!(client.list_sessions(running).await.unwrap().into_inner().sessions.is_empty());
+    other.close().await;
+    chain.stop().await;
+}
