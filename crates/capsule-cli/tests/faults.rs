@@ -291,7 +291,12 @@ fn a_full_disk_stops_the_recording_in_band_and_the_session_goes_on() {
     let (pp, mp, fp) = (free_port(), free_port(), free_port());
     let _preprocess = Service::start(&dir, "preprocess", pp, &[]);
     let _magloc = Service::start(&dir, "magloc", mp, &[]);
-    let fusion = Service::start(&dir, "fusion", fp, &fusion_args(pp, mp, &data));
+    // The session store (SQLite, by default in the data directory) lives beside it: this test
+    // is about the recording, and the store's database and WAL alone (schema v2, the replica
+    // lease) fill most of 256 KiB before the recording starts.
+    let mut args = fusion_args(pp, mp, &data);
+    args.extend(["--store-url".to_string(), format!("sqlite://{}/sessions.db", dir.display())]);
+    let fusion = Service::start(&dir, "fusion", fp, &args);
     // 4 s of 640x480 JPEG frames are several MiB: the 256 KiB filesystem fills within the first
     // second of the recording.
     let (ok, text, _) = finish(stream(fp, &session, &["--record", "--session-id", "full"]), Duration::from_secs(120));
