@@ -61,13 +61,17 @@ pub struct SelfCalConfig {
     /// A sample whose projected residual RMS exceeds this many running scales is down-weighted
     /// (Huber, > 0).
     pub huber_k: f64,
+    /// Fits learnt from before any correction is applied (the first ones barely determine the
+    /// unknowns: one fit moved a coil's estimate by 0.7 %, and the demo's session lost 0.17 mm
+    /// to that transient before this existed).
+    pub warm_up_fits: u64,
 }
 
 impl Default for SelfCalConfig {
     /// Two minutes of memory; prior 5 % on a coil table, 20 uT on the background; 2 uT noise
-    /// (the rig's); Huber at 3.
+    /// (the rig's); Huber at 3; 200 fits (2 s at 100 Hz) of warm-up.
     fn default() -> Self {
-        Self { memory_s: 120.0, prior_sigmas: [0.05, 2e-5], noise_sigma_t: 2e-6, huber_k: 3.0 }
+        Self { memory_s: 120.0, prior_sigmas: [0.05, 2e-5], noise_sigma_t: 2e-6, huber_k: 3.0, warm_up_fits: 200 }
     }
 }
 
@@ -172,8 +176,11 @@ impl SelfCalibration {
     pub fn correct_into(&mut self, setup: &MagneticSetup, sample: &Sample<'_>, out: &mut Vec<f64>) {
         self.regressors(setup, sample);
         out.clear();
+        // Warm-up: the first fits barely determine the unknowns (one fit moved a coil's estimate
+        // by 0.7 %), so nothing is removed until `warm_up_fits` have taught it.
+        let warm = self.updates >= self.config.warm_up_fits;
         for (c, (ch, &raw)) in setup.array().channels().iter().zip(sample.readings).enumerate() {
-            let correction = self.phi[c].dot(&self.psi);
+            let correction = if warm { self.phi[c].dot(&self.psi) } else { 0.0 };
             out.push(if correction.is_finite() { raw - correction * ch.gain } else { raw });
         }
     }
