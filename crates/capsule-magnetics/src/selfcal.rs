@@ -171,9 +171,12 @@ impl SelfCalibration {
         }
     }
 
-    /// The readings of `sample` with the current correction removed (raw units, channel order),
-    /// into `out`.
-    pub fn correct_into(&mut self, setup: &MagneticSetup, sample: &Sample<'_>, out: &mut Vec<f64>) {
+    /// Checks `sample` as the setup does (its error is the setup's: a saturated reading stays
+    /// refused even when the correction would bring it under full scale), keeps its nominal
+    /// field for [`SelfCalibration::observe`], and writes its readings with the current
+    /// correction removed (raw units, channel order) into `out`.
+    pub fn correct_into(&mut self, setup: &MagneticSetup, sample: &Sample<'_>, out: &mut Vec<f64>) -> Result<()> {
+        setup.magnet_field_into(sample, &mut self.nominal)?;
         self.regressors(setup, sample);
         out.clear();
         // Warm-up: the first fits barely determine the unknowns (one fit moved a coil's estimate
@@ -183,15 +186,16 @@ impl SelfCalibration {
             let correction = if warm { self.phi[c].dot(&self.psi) } else { 0.0 };
             out.push(if correction.is_finite() { raw - correction * ch.gain } else { raw });
         }
+        Ok(())
     }
 
-    /// Learns from the fit `estimate` of the corrected `sample` (given uncorrected) taken at
-    /// `time_s` (seconds, non-decreasing). Only fits that converged inside the workspace teach
-    /// (`Ok`, `ResidualTooHigh`, `Ambiguous`); a sample the setup refuses teaches nothing.
+    /// Learns from the fit `estimate` of the sample last given to
+    /// [`SelfCalibration::correct_into`] (whose nominal field it kept), taken at `time_s`
+    /// (seconds, non-decreasing). Only fits that converged inside the workspace teach (`Ok`,
+    /// `ResidualTooHigh`, `Ambiguous`).
     pub fn observe(
         &mut self,
         setup: &MagneticSetup,
-        sample: &Sample<'_>,
         estimate: &Estimate,
         magnet: MagnetModel,
         moment: MomentModel,
@@ -201,24 +205,9 @@ impl SelfCalibration {
         if !usable || !time_s.is_finite() || self.last_time_s.is_some_and(|t| time_s < t) {
             return;
         }
-        let mut nominal = std::mem::take(&mut self.nominal);
-        if setup.magnet_field_into(sample, &mut nominal).is_ok() && nominal.len() == self.channels {
-            self.learn(setup, sample, estimate, magnet, moment, time_s, &nominal);
+        if self.nominal.len() != self.channels {
+            return;
         }
-        self.nominal = nominal;
-    }
-
-    #[allow(clippy::too_many_arguments)]
-    fn learn(
-        &mut self,
-        setup: &MagneticSetup,
-        sample: &Sample<'_>,
-        estimate: &Estimate,
-        magnet: MagnetModel,
-        moment: MomentModel,
-        time_s: f64,
-        nominal: &[f64],
-    ) {
         let pose = estimate.pose;
         let chart = chart_centred_on(&pose.axis);
         let theta = std::f64::consts::FRAC_PI_2;
@@ -226,7 +215,7 @@ impl SelfCalibration {
             MomentModel::Known(_) => 5,
             MomentModel::Free => 6,
         };
-        self.regressors(setup, sample);
+        // `self.phi` holds this sample's regressors (computed by `correct_into`; they do not depend on the pose).
         // Accumulate J^T J, J^T Phi, J^T z, Phi^T Phi, Phi^T z, z^T z over the channels.
         let mut jtj = SMatrix::<f64, 6, 6>::zeros();
         let mut jtphi = SMatrix::<f64, 6, G>::zeros();
@@ -254,7 +243,7 @@ impl SelfCalibration {
             let row = j.tr_mul(&d);
             let mut jrow = SVector::<f64, 6>::zeros();
             jrow.rows_mut(0, n_pose).copy_from(&row.rows(0, n_pose));
-            let z = nominal[c] - d.dot(&b);
+            let z = self.nominal[c] - d.dot(&b);
             let phi = self.phi[c];
             if !(z.is_finite() && jrow.iter().all(|v| v.is_finite())) {
                 return;

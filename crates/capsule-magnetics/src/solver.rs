@@ -1049,13 +1049,10 @@ impl Tracker {
         let fits_setup = |s: &SelfCalibration| s.channel_count() == setup.array().channel_count();
         let estimate = match self.selfcal.as_mut() {
             Some((cal, buffer)) if fits_setup(cal) && sample.readings.len() == setup.array().channel_count() => {
-                // The raw sample's checks stand (a saturated reading stays refused even if the
-                // correction would bring it under full scale).
-                setup.magnet_field(sample)?;
-                cal.correct_into(setup, sample, buffer);
+                cal.correct_into(setup, sample, buffer)?;
                 let corrected = Sample::with_currents(buffer, sample.currents);
                 let estimate = fit(&self.localizer, self.last.as_ref(), setup, &corrected)?;
-                cal.observe(setup, sample, &estimate, magnet, self.localizer.config.moment, time_s);
+                cal.observe(setup, &estimate, magnet, self.localizer.config.moment, time_s);
                 estimate
             }
             _ => fit(&self.localizer, self.last.as_ref(), setup, sample)?,
