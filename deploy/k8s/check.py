@@ -225,8 +225,20 @@ def check_references(report: Report, docs: list[dict], env: str) -> None:
             report.check(svc["spec"].get("clusterIP") == "None", f"{env}: Service/{name} is headless")
     fusion = deps.get("capsule-fusion")
     if fusion is not None:
-        for c in fusion["spec"]["template"]["spec"].get("containers", []):
+        pod = fusion["spec"]["template"]["spec"]
+        volumes = {v["name"]: v for v in pod.get("volumes", [])}
+        claims = by_kind(docs, "PersistentVolumeClaim")
+        for c in pod.get("containers", []):
             envs = {e["name"]: e.get("value") for e in c.get("env", [])}
+            # Sessions resume on any replica (issue 20 item 4) only if every replica sees the
+            # snapshots: FUSION_RESUME_DIR on a ReadWriteMany claim defined here.
+            resume = envs.get("FUSION_RESUME_DIR")
+            if report.check(isinstance(resume, str) and resume.startswith("/"), f"{env}: fusion sets FUSION_RESUME_DIR"):
+                mount = next((m for m in c.get("volumeMounts", []) if m["mountPath"].rstrip("/") == resume.rstrip("/")), None)
+                claim = ((volumes.get(mount["name"]) or {}).get("persistentVolumeClaim") or {}).get("claimName") if mount else None
+                pvc = claims.get(claim) if claim else None
+                report.check(pvc is not None and "ReadWriteMany" in pvc["spec"].get("accessModes", []),
+                             f"{env}: fusion's FUSION_RESUME_DIR is a ReadWriteMany PersistentVolumeClaim shared by its replicas")
             for var, name in (("FUSION_PREPROCESS_ADDR", "capsule-preprocess"), ("FUSION_MAGLOC_ADDR", "capsule-magloc")):
                 report.check(str(envs.get(var)) == f"dns:///{name}:{GRPC_PORT}",
                              f"{env}: fusion's {var} resolves the headless Service/{name}")

@@ -79,6 +79,28 @@ struct Args {
     /// at once, and the admitted ones keep their latency. Default: the largest step.
     #[arg(long, requires = "in_process")]
     admit: Option<usize>,
+    /// With --server: a process of the deployment to account for, `NAME=PID` (repeatable, e.g.
+    /// `fusion=1234`): each step reports the CPU cores those processes kept busy together and
+    /// each one's resident memory after the step (from /proc; Linux).
+    #[arg(long = "watch-pid", value_parser = parse_watched, requires = "server")]
+    watch_pids: Vec<Watched>,
+}
+
+/// A server process the load test accounts for (`--watch-pid NAME=PID`).
+#[derive(Debug, Clone, PartialEq)]
+struct Watched {
+    name: String,
+    pid: u32,
+}
+
+fn parse_watched(s: &str) -> Result<Watched, String> {
+    let (name, pid) = s.split_once('=').ok_or_else(|| format!("expected NAME=PID, got {s:?}"))?;
+    let pid: u32 = pid.trim().parse().map_err(|_| format!("{pid:?} is not a process id (in {s:?})"))?;
+    let name = name.trim();
+    if name.is_empty() || name.contains(['|', ' ']) {
+        return Err(format!("the name in {s:?} must be non-empty, without spaces or '|'"));
+    }
+    Ok(Watched { name: name.into(), pid })
 }
 
 #[derive(Debug, Serialize)]
@@ -108,11 +130,20 @@ struct Step {
     cpu_cores_busy: Option<f64>,
     load_average: Option<String>,
     sustained: bool,
+    /// `--watch-pid`: the watched processes' CPU cores busy over the step, together.
+    server_cpu_cores_busy: Option<f64>,
+    /// `--watch-pid`: each watched process's resident memory after the step and its peak, MiB.
+    server_rss_mib: Vec<(String, Option<f64>, Option<f64>)>,
 }
 
 /// CPU seconds this process has used (user + system), from /proc (Linux; 100 ticks a second).
 fn process_cpu_seconds() -> Option<f64> {
-    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    cpu_seconds_of("self")
+}
+
+/// CPU seconds process `pid` (`self` or a number) has used, from /proc/PID/stat.
+fn cpu_seconds_of(pid: &str) -> Option<f64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
     // Fields after the command name (which is in parentheses and may hold spaces).
     let rest = stat.rsplit_once(')')?.1;
     let fields: Vec<&str> = rest.split_whitespace().collect();
@@ -123,7 +154,12 @@ fn process_cpu_seconds() -> Option<f64> {
 
 /// A `/proc/self/status` memory field (`VmRSS`, `VmHWM`), MiB.
 fn memory_mib(field: &str) -> Option<f64> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    memory_mib_of("self", field)
+}
+
+/// A `/proc/PID/status` memory field, MiB.
+fn memory_mib_of(pid: &str, field: &str) -> Option<f64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
     let line = status.lines().find(|l| l.starts_with(field))?;
     let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kib / 1024.0)
@@ -159,6 +195,9 @@ async fn run_step(
                 .max_encoding_message_size(capsule_service::DEFAULT_MAX_MESSAGE_BYTES),
         );
     }
+    let watched_cpu =
+        || -> Option<f64> { args.watch_pids.iter().map(|w| cpu_seconds_of(&w.pid.to_string())).sum::<Option<f64>>() };
+    let server_cpu_before = watched_cpu();
     let cpu_before = process_cpu_seconds();
     let began = Instant::now();
     let mut tasks = Vec::with_capacity(k);
@@ -192,6 +231,19 @@ async fn run_step(
     }
     let elapsed = began.elapsed().as_secs_f64();
     let cpu = cpu_before.zip(process_cpu_seconds()).map(|(a, b)| (b - a) / elapsed);
+    let server_cpu = if args.watch_pids.is_empty() {
+        None
+    } else {
+        server_cpu_before.zip(watched_cpu()).map(|(a, b)| (b - a) / elapsed)
+    };
+    let server_rss = args
+        .watch_pids
+        .iter()
+        .map(|w| {
+            let pid = w.pid.to_string();
+            (w.name.clone(), memory_mib_of(&pid, "VmRSS:"), memory_mib_of(&pid, "VmHWM:"))
+        })
+        .collect();
 
     let measured = |r: &StreamReport| -> Vec<ReceivedEstimate> {
         r.poses().filter(|e| e.received_after >= warmup).cloned().collect()
@@ -244,6 +296,8 @@ async fn run_step(
         cpu_cores_busy: cpu,
         load_average: load_average(),
         sustained,
+        server_cpu_cores_busy: server_cpu,
+        server_rss_mib: server_rss,
     })
 }
 
@@ -251,9 +305,16 @@ fn fmt(v: Option<f64>) -> String {
     v.map_or_else(|| "-".into(), |v| format!("{v:.1}"))
 }
 
-fn print_row(s: &Step) {
+fn print_row(s: &Step, watched: bool) {
+    let server = if watched {
+        let rss: Vec<String> =
+            s.server_rss_mib.iter().map(|(name, now, peak)| format!("{name} {} / {}", fmt(*now), fmt(*peak))).collect();
+        format!(" {} | {} |", s.server_cpu_cores_busy.map_or_else(|| "-".into(), |c| format!("{c:.2}")), rss.join(", "))
+    } else {
+        String::new()
+    };
     println!(
-        "| {} | {} | {} | {:.1} | {:.1} | {} | {} | {} | {} | {} | {} | {:.0} | {} | {} | {} | {} | {} |",
+        "| {} | {} | {} | {:.1} | {:.1} | {} | {} | {} | {} | {} | {} | {:.0} | {} | {} | {} | {} | {} |{server}",
         s.sessions,
         s.sessions - s.refused,
         if s.refused == 0 {
@@ -340,15 +401,23 @@ async fn main() -> anyhow::Result<()> {
         args.seconds, args.warmup, args.clip_seconds, args.stomach, args.camera, args.trajectory
     );
     println!();
+    let watched = !args.watch_pids.is_empty();
+    if let Some(w) = args.watch_pids.iter().find(|w| cpu_seconds_of(&w.pid.to_string()).is_none()) {
+        bail!("--watch-pid {}={}: no such process (or /proc is not readable)", w.name, w.pid);
+    }
     println!(
-        "| sessions | admitted | refused | frames/s sent | poses/s | p50 | p99 | max | keyframe p50 | keyframe p99 | p99 from schedule | max send lag | errors | CPU cores busy | load avg | sustained | RSS / peak MiB |"
+        "| sessions | admitted | refused | frames/s sent | poses/s | p50 | p99 | max | keyframe p50 | keyframe p99 | p99 from schedule | max send lag | errors | CPU cores busy | load avg | sustained | RSS / peak MiB |{}",
+        if watched { " server CPU cores busy | server RSS / peak MiB |" } else { "" }
     );
-    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+    println!(
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |{}",
+        if watched { " --- | --- |" } else { "" }
+    );
     let mut steps = Vec::new();
     let mut misses = 0;
     for &k in &args.sessions {
         let step = run_step(&url, k, &inputs, &clip, frame_interval_ns, &args).await?;
-        print_row(&step);
+        print_row(&step, watched);
         for f in &step.failed_sessions {
             eprintln!("  {f}");
         }
@@ -374,4 +443,26 @@ async fn main() -> anyhow::Result<()> {
     }
     let _ = std::fs::remove_dir_all(&tmp_models);
     Ok(())
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_watched_process_is_name_equals_pid() {
+        assert_eq!(parse_watched("fusion=42"), Ok(Watched { name: "fusion".into(), pid: 42 }));
+        assert!(parse_watched("fusion").unwrap_err().contains("NAME=PID"));
+        assert!(parse_watched("fusion=x").unwrap_err().contains("not a process id"));
+        assert!(parse_watched("=42").unwrap_err().contains("non-empty"));
+    }
+
+    #[test]
+    fn this_process_is_accounted_for_through_proc() {
+        let pid = std::process::id().to_string();
+        assert!(cpu_seconds_of(&pid).is_some_and(|s| s >= 0.0));
+        assert!(memory_mib_of(&pid, "VmRSS:").is_some_and(|m| m > 0.0));
+        assert_eq!(cpu_seconds_of("4294967295"), None);
+    }
 }

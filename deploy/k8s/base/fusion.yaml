@@ -12,6 +12,24 @@
 # service's default): request 500m (8 x 5 %, plus the fusion network's step, "server: model"
 # p50 3.4 ms a keyframe, for sessions that ask for it) and 128Mi; limit 2 cores and 1Gi
 # (headroom for recording queues, not a measurement).
+#
+# Sessions survive a fusion pod (issue 20, item 4): every replica writes a snapshot of each of
+# its sessions at each keyframe into FUSION_RESUME_DIR, a volume all replicas share; a client
+# whose pod died reconnects with its resume token (the `capsule-resume-token` response
+# metadata) and continues on any replica. That needs a ReadWriteMany volume (NFS, CephFS,
+# EFS, Filestore, Azure Files...): set `storageClassName` for your cluster's RWX class. One
+# snapshot is about 40 KB and is removed when its session ends cleanly or after
+# FUSION_RESUME_TTL_S (1 h), so 1 GiB holds far more sessions than the replicas admit.
+apiVersion: v1
+kind: PersistentVolumeClaim
+metadata:
+  name: capsule-fusion-resume
+  labels: {app.kubernetes.io/name: capsule-fusion, app.kubernetes.io/part-of: capsule}
+spec:
+  accessModes: [ReadWriteMany]
+  resources:
+    requests: {storage: 1Gi}
+---
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -59,6 +77,7 @@ spec:
             - {name: FUSION_MODELS_DIR, value: /models}
             - {name: FUSION_DATA_DIR, value: /data/recordings}
             - {name: FUSION_MAX_SESSIONS, value: "8"}
+            - {name: FUSION_RESUME_DIR, value: /resume}
           ports:
             - {name: grpc, containerPort: 50051}
             - {name: metrics, containerPort: 9090}
@@ -85,11 +104,15 @@ spec:
             seccompProfile: {type: RuntimeDefault}
           volumeMounts:
             - {name: data, mountPath: /data}
+            - {name: resume, mountPath: /resume}
             - {name: tmp, mountPath: /tmp}
       volumes:
         # Recordings live as long as the pod; use a PersistentVolumeClaim to keep them.
         - name: data
           emptyDir: {sizeLimit: 10Gi}
+        # Shared by every fusion replica (see the PersistentVolumeClaim above).
+        - name: resume
+          persistentVolumeClaim: {claimName: capsule-fusion-resume}
         - name: tmp
           emptyDir: {sizeLimit: 64Mi}
 ---
