@@ -121,7 +121,20 @@ pub struct PipelineDefaults {
     /// Farneback parameters (not flags: OpenCV's class defaults unless built in code).
     #[arg(skip = DEFAULT_FARNEBACK)]
     pub farneback: FarnebackParams,
+    /// The classical VO of streams that ask for it (`classical_vo`, the `ekf-vo` model): track
+    /// every N-th frame only, 1..=10 (1: every frame, the default). 2 halves the VO's CPU time
+    /// (the largest part of an `ekf-vo` frame) for a larger rotation error (BENCHMARKS.md,
+    /// "The classical VO in the served default": validation split 0.61 -> 0.84 deg, translation
+    /// unchanged); an operator's trade of accuracy for sessions per core.
+    #[arg(long, env = "PREPROCESS_VO_FRAME_STRIDE", default_value_t = 1)]
+    pub vo_frame_stride: u32,
+    /// The classical VO: most corners detected at a (re)start, 8..=4000 (default 400).
+    #[arg(long, env = "PREPROCESS_VO_MAX_CORNERS", default_value_t = DEFAULT_VO_MAX_CORNERS)]
+    pub vo_max_corners: usize,
 }
+
+/// The classical VO's corner budget (capsule-vo's `VoConfig` default).
+pub const DEFAULT_VO_MAX_CORNERS: usize = 400;
 
 impl Default for PipelineDefaults {
     fn default() -> Self {
@@ -137,11 +150,28 @@ impl Default for PipelineDefaults {
             flow_reduction: DEFAULT_FLOW_REDUCTION,
             max_frame_pixels: DEFAULT_MAX_FRAME_PIXELS,
             farneback: DEFAULT_FARNEBACK,
+            vo_frame_stride: 1,
+            vo_max_corners: DEFAULT_VO_MAX_CORNERS,
         }
     }
 }
 
 impl PipelineDefaults {
+    /// The classical VO's configuration these flags give, checked (an error names the flag).
+    pub fn vo_config(&self) -> Result<capsule_vo::VoConfig, String> {
+        let mut vo = capsule_vo::VoConfig::default();
+        if !(1..=10).contains(&self.vo_frame_stride) {
+            return Err(format!("--vo-frame-stride {} is not in 1..=10", self.vo_frame_stride));
+        }
+        if !(8..=4000).contains(&self.vo_max_corners) {
+            return Err(format!("--vo-max-corners {} is not in 8..=4000", self.vo_max_corners));
+        }
+        vo.frame_stride = self.vo_frame_stride;
+        vo.corners.max_corners = self.vo_max_corners;
+        vo.validate().map_err(|e| format!("classical VO: {e}"))?;
+        Ok(vo)
+    }
+
     /// The domain settings these flags give (not yet checked: see
     /// [`PreprocessSettings::pipeline_config`]).
     pub fn settings(&self) -> PreprocessSettings {
@@ -214,6 +244,18 @@ mod tests {
     use clap::Parser as _;
 
     use super::*;
+
+    #[test]
+    fn the_vo_flags_configure_the_classical_vo_and_bad_values_are_refused_by_name() {
+        let c = Config::try_parse_from(["capsule-preprocess", "--vo-frame-stride", "2", "--vo-max-corners", "200"]).unwrap();
+        let vo = c.pipeline.vo_config().unwrap();
+        assert_eq!((vo.frame_stride, vo.corners.max_corners), (2, 200));
+        assert_eq!(PipelineDefaults::default().vo_config().unwrap(), capsule_vo::VoConfig::default());
+        for (flag, value) in [("--vo-frame-stride", "0"), ("--vo-frame-stride", "11"), ("--vo-max-corners", "4")] {
+            let c = Config::try_parse_from(["capsule-preprocess", flag, value]).unwrap();
+            assert!(c.pipeline.vo_config().unwrap_err().contains(flag), "{flag} {value}");
+        }
+    }
 
     #[test]
     fn defaults_match_the_constants() {

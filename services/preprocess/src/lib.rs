@@ -58,6 +58,7 @@ pub async fn serve(
     convert::pipeline_config(&config.pipeline, None)
         .and_then(PreprocessSession::new)
         .map_err(|e| ServiceError::Config(format!("default pipeline: {e}")))?;
+    config.pipeline.vo_config().map_err(ServiceError::Config)?;
     let registry = Registry::new("preprocess");
     let metrics = metrics::PreprocessMetrics::new(&registry);
     let signal = GrpcServer::shutdown_signal();

@@ -28,6 +28,7 @@ pub struct VoStream {
     intrinsics: Intrinsics,
     distortion: BrownConrady,
     vo: GeometricVo,
+    config: VoConfig,
     /// The first frame's timestamp (the VO's clock starts there).
     t0_ns: Option<u64>,
     /// The VO's current keyframe.
@@ -41,8 +42,8 @@ impl std::fmt::Debug for VoStream {
     }
 }
 
-fn build_vo(intrinsics: Intrinsics, distortion: &BrownConrady) -> Result<GeometricVo, String> {
-    let mut vo = GeometricVo::new(intrinsics, VoConfig::default()).map_err(|e| e.to_string())?;
+fn build_vo(intrinsics: Intrinsics, distortion: &BrownConrady, config: VoConfig) -> Result<GeometricVo, String> {
+    let mut vo = GeometricVo::new(intrinsics, config).map_err(|e| e.to_string())?;
     if let Some(f) = distortion.undistorter(intrinsics).map_err(|e| e.to_string())? {
         vo = vo.with_undistortion(f);
     }
@@ -50,13 +51,19 @@ fn build_vo(intrinsics: Intrinsics, distortion: &BrownConrady) -> Result<Geometr
 }
 
 impl VoStream {
-    /// A VO for frames of `camera`. Errors are sentences naming the field.
+    /// A VO for frames of `camera` with capsule-vo's default configuration. Errors are
+    /// sentences naming the field.
     pub fn new(camera: Option<&v1::CameraDescription>) -> Result<Self, String> {
+        Self::with_config(camera, VoConfig::default())
+    }
+
+    /// A VO for frames of `camera` with `config` (the service's `--vo-*` flags).
+    pub fn with_config(camera: Option<&v1::CameraDescription>, config: VoConfig) -> Result<Self, String> {
         let c = camera.ok_or("classical_vo needs camera (its intrinsics fx_px, fy_px, cx_px, cy_px)")?;
         let intrinsics = Intrinsics { fx: c.fx_px, fy: c.fy_px, cx: c.cx_px, cy: c.cy_px };
         let distortion = BrownConrady { k1: c.k1, k2: c.k2, p1: c.p1, p2: c.p2, k3: c.k3 };
-        let vo = build_vo(intrinsics, &distortion).map_err(|e| format!("camera: {e}"))?;
-        Ok(Self { intrinsics, distortion, vo, t0_ns: None, keyframe_ns: 0, pending: Vec::new() })
+        let vo = build_vo(intrinsics, &distortion, config).map_err(|e| format!("camera: {e}"))?;
+        Ok(Self { intrinsics, distortion, vo, config, t0_ns: None, keyframe_ns: 0, pending: Vec::new() })
     }
 
     /// One accepted frame at `timestamp_ns`.
@@ -69,7 +76,7 @@ impl VoStream {
                 // The VO refused this frame (a size it cannot track, say): restart it; the next
                 // accepted frame starts it again and is reported as a restart.
                 tracing::debug!(timestamp_ns, error = %e, "classical VO restarted");
-                match build_vo(self.intrinsics, &self.distortion) {
+                match build_vo(self.intrinsics, &self.distortion, self.config) {
                     Ok(vo) => self.vo = vo,
                     Err(why) => tracing::warn!(error = %why, "classical VO could not be rebuilt"),
                 }
@@ -113,8 +120,17 @@ impl VoStream {
 impl StreamCore {
     /// A stream with `session` and the VO `config` asks for.
     pub fn new(session: PreprocessSession, config: Option<&v1::PreprocessConfig>) -> Result<Self, String> {
+        Self::with_vo_config(session, config, VoConfig::default())
+    }
+
+    /// [`StreamCore::new`] with the classical VO configured by `vo` (the service's flags).
+    pub fn with_vo_config(
+        session: PreprocessSession,
+        config: Option<&v1::PreprocessConfig>,
+        vo: VoConfig,
+    ) -> Result<Self, String> {
         let vo = match config {
-            Some(c) if c.classical_vo => Some(VoStream::new(c.camera.as_ref())?),
+            Some(c) if c.classical_vo => Some(VoStream::with_config(c.camera.as_ref(), vo)?),
             _ => None,
         };
         Ok(Self { session, vo })
@@ -220,6 +236,27 @@ mod tests {
     /// keyframe at or after it, none lost.
     #[test]
     fn the_classical_vo_steps_reach_the_keyframes_in_order() {
+        let every = vo_steps_on_rendered_frames(VoConfig::default());
+        // The service's `--vo-frame-stride 2`: the same contract, every step between tracked
+        // frames (even frame indices since the start; frames are 1/30 s apart).
+        let defaults = PipelineDefaults { vo_frame_stride: 2, ..PipelineDefaults::default() };
+        let strided = vo_steps_on_rendered_frames(defaults.vo_config().unwrap());
+        assert!(strided.len() >= 3, "{} steps with the stride", strided.len());
+        let frame_ns = 1e9 / 30.0;
+        for e in &strided {
+            let frames = e.timestamp_ns as f64 / frame_ns;
+            assert!((frames.round() as u64).is_multiple_of(2), "a step at frame {frames:.2}, which was not tracked");
+        }
+        assert_ne!(
+            every.iter().map(|e| e.timestamp_ns).collect::<Vec<_>>(),
+            strided.iter().map(|e| e.timestamp_ns).collect::<Vec<_>>(),
+            "the stride reached the VO"
+        );
+    }
+
+    /// Streams a rendered session through a stream whose VO is configured by `vo` and checks
+    /// the events; returns the steps.
+    fn vo_steps_on_rendered_frames(vo: VoConfig) -> Vec<v1::VoEvent> {
         use capsule_sim::{Session, SessionSpec, SimEvent};
         let spec = SessionSpec { stomach: 4, camera: 1, trajectory: 6, seconds: 2.0, seed: 3, ..Default::default() };
         let sim = Session::new(spec).unwrap();
@@ -246,7 +283,7 @@ mod tests {
             ..Default::default()
         };
         let session = PreprocessSession::new(convert::pipeline_config(&defaults, Some(&wire)).unwrap()).unwrap();
-        let mut s = StreamCore::new(session, Some(&wire)).unwrap();
+        let mut s = StreamCore::with_vo_config(session, Some(&wire), vo).unwrap();
         let mut events: Vec<v1::VoEvent> = Vec::new();
         let mut last_keyframe_ts = 0;
         for event in sim.events(2) {
@@ -281,13 +318,14 @@ mod tests {
                 assert_eq!(pair[1].from_timestamp_ns, pair[0].timestamp_ns, "a step starts at the previous event");
             }
         }
-        for e in steps {
+        for e in &steps {
             let q = e.rotation.unwrap();
             let d = e.direction.unwrap();
             assert!(((q.w * q.w + q.x * q.x + q.y * q.y + q.z * q.z).sqrt() - 1.0).abs() < 1e-9);
             assert!(((d.x * d.x + d.y * d.y + d.z * d.z).sqrt() - 1.0).abs() < 1e-9);
             assert!(e.inliers >= 15);
         }
+        steps.into_iter().cloned().collect()
     }
 
     #[test]
