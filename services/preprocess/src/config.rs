@@ -247,7 +247,8 @@ mod tests {
 
     #[test]
     fn the_vo_flags_configure_the_classical_vo_and_bad_values_are_refused_by_name() {
-        let c = Config::try_parse_from(["capsule-preprocess", "--vo-frame-stride", "2", "--vo-max-corners", "200"]).unwrap();
+        let c = Config::try_parse_from(["capsule-preprocess", "--vo-frame-stride", "2", "--vo-max-corners", "200"])
+            .unwrap();
         let vo = c.pipeline.vo_config().unwrap();
         assert_eq!((vo.frame_stride, vo.corners.max_corners), (2, 200));
         assert_eq!(PipelineDefaults::default().vo_config().unwrap(), capsule_vo::VoConfig::default());

@@ -68,12 +68,12 @@ impl PreprocessService {
         let built = self
             .pool
             .run(move || {
-                convert::pipeline_config(&defaults, config.as_ref())
-                    .and_then(PreprocessSession::new)
-                    .and_then(|session| {
+                convert::pipeline_config(&defaults, config.as_ref()).and_then(PreprocessSession::new).and_then(
+                    |session| {
                         let vo = defaults.vo_config()?;
                         StreamCore::with_vo_config(session, config.as_ref(), vo)
-                    })
+                    },
+                )
             })
             .await?;
         built.map_err(|m| {
