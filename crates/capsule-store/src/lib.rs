@@ -468,6 +468,28 @@ impl Store {
         rows.iter().map(estimate_from_row).collect()
     }
 
+    /// At most `limit` of the session `uid`'s estimates with a sequence after `after` (all
+    /// when `None`), in sequence order: a page of a trajectory, for following a session that
+    /// another replica is writing (`WatchSession` through the shared store).
+    pub async fn trajectory_after(
+        &self,
+        uid: &str,
+        after: Option<i64>,
+        limit: u32,
+    ) -> Result<Vec<Estimate>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT sequence, timestamp_ns, source, px, py, pz, qw, qx, qy, qz, keyframe, mx, my, mz, latency_ns, \
+             cov_position, cov_pose FROM estimates WHERE uid = $1 AND sequence > $2 ORDER BY sequence LIMIT $3",
+        )
+        .bind(uid.to_string())
+        .bind(after.unwrap_or(i64::MIN))
+        .bind(i64::from(limit))
+        .fetch_all(&self.pool)
+        .await
+        .map_err(db("reading a trajectory"))?;
+        rows.iter().map(estimate_from_row).collect()
+    }
+
     /// Deletes the session `uid` and its estimates; whether it existed. The recording is the
     /// caller's (its path is in the session's row).
     pub async fn delete(&self, uid: &str) -> Result<bool, StoreError> {

@@ -99,6 +99,12 @@ async fn exercise(store: &Store) {
     let trajectory = store.trajectory("a").await.unwrap();
     assert_eq!(trajectory.len(), 40);
     assert_eq!(trajectory, (0..40).map(estimate).collect::<Vec<_>>(), "estimates come back exactly");
+    // In pages after a sequence, as a follower of another replica's session reads it.
+    assert_eq!(store.trajectory_after("a", None, 7).await.unwrap(), trajectory[..7]);
+    assert_eq!(store.trajectory_after("a", Some(6), 7).await.unwrap(), trajectory[7..14]);
+    assert_eq!(store.trajectory_after("a", Some(35), 100).await.unwrap(), trajectory[36..]);
+    assert!(store.trajectory_after("a", Some(39), 100).await.unwrap().is_empty());
+    assert!(store.trajectory_after("nope", None, 100).await.unwrap().is_empty());
 
     for (at, who, target) in [(10, "alice", "a"), (20, "bob", "a"), (30, "alice", "b")] {
         store

@@ -14,6 +14,14 @@
 //!   answered; when the audit cannot be written the call is refused with UNAVAILABLE (no
 //!   unaudited access). Patient and procedure identifiers are never logged; a list's audit
 //!   detail says which filters were set, not their values.
+//! - A session that runs on **another replica** (several replicas sharing one PostgreSQL store)
+//!   is followed through the store: `WatchSession` on any replica sends what the store holds,
+//!   then reads the store again every [`FOLLOW_POLL`] for the estimates after the last one sent,
+//!   until the session's row is no longer `running` (its replica ended it, or its lease expired:
+//!   `interrupted`) and the last estimates are sent. The delay is the owning replica's journal
+//!   batching plus the poll; a subscriber that reads slowly only slows its own reads of the
+//!   store (bounded channel, nothing dropped). At most [`MAX_FOLLOWERS`] such followers per
+//!   replica; more get RESOURCE_EXHAUSTED.
 //! - Retention (`--retention-days`): ended sessions older than that are deleted with their
 //!   recordings, hourly, audited as `retention-policy`.
 
@@ -49,6 +57,12 @@ const MAINTENANCE_INTERVAL: Duration = Duration::from_secs(5);
 const RETENTION_EVERY: u32 = 720; // x 5 s: hourly
 /// Identity written to the audit trail when the service does not authenticate.
 pub const ANONYMOUS: &str = "anonymous";
+/// Interval between a follower's reads of the store (a session running on another replica).
+pub const FOLLOW_POLL: Duration = Duration::from_millis(250);
+/// Estimates a follower reads from the store at once.
+const FOLLOW_PAGE: u32 = 1024;
+/// Followers of sessions on other replicas that one replica serves at once.
+pub const MAX_FOLLOWERS: usize = 64;
 
 /// How the catalog is set up (from [`crate::Config`]).
 #[derive(Debug, Clone)]
@@ -78,6 +92,8 @@ pub(crate) struct Inner {
     live: Mutex<HashMap<Arc<str>, Live>>,
     config: CatalogConfig,
     pusher: std::sync::OnceLock<crate::fhir_push::Pusher>,
+    /// Permits of the followers of other replicas' sessions ([`MAX_FOLLOWERS`]).
+    followers: Arc<tokio::sync::Semaphore>,
 }
 
 /// The catalog shared by the fusion sessions and the `Sessions` service. Cheap to clone.
@@ -121,6 +137,7 @@ impl Catalog {
                 live: Mutex::new(HashMap::new()),
                 config,
                 pusher: std::sync::OnceLock::new(),
+                followers: Arc::new(tokio::sync::Semaphore::new(MAX_FOLLOWERS)),
             }),
         };
         if let Some(push) = catalog.inner.config.fhir_push.clone() {
@@ -472,6 +489,56 @@ impl SessionsService {
     }
 }
 
+/// Follows a session another replica runs through the store (see the module docs): its
+/// estimates in order, then the end once its row is no longer running. Ends early when the
+/// subscriber goes away, or with UNAVAILABLE when the store stops answering.
+async fn follow(
+    store: Store,
+    session: SessionInfo,
+    tx: tokio::sync::mpsc::Sender<Result<v1::PoseEstimate, Status>>,
+    _permit: tokio::sync::OwnedSemaphorePermit,
+) {
+    let uid = session.uid.as_str();
+    let mut last: Option<i64> = None;
+    let mut ended = false;
+    loop {
+        let page = match store.trajectory_after(uid, last, FOLLOW_PAGE).await {
+            Ok(page) => page,
+            Err(e) => {
+                let _ = tx.send(Err(store_error(e))).await;
+                return;
+            }
+        };
+        let full = page.len() == FOLLOW_PAGE as usize;
+        for e in &page {
+            last = Some(e.sequence);
+            if tx.send(Ok(estimate_to_wire(e, &session.model_version))).await.is_err() {
+                return;
+            }
+        }
+        if full {
+            continue;
+        }
+        if ended {
+            // Read once more after the row said it ended: the last estimates are in.
+            return;
+        }
+        tokio::select! {
+            () = tokio::time::sleep(FOLLOW_POLL) => {}
+            () = tx.closed() => return,
+        }
+        match store.get(uid).await {
+            Ok(Some(now)) => ended = now.status != StoreStatus::Running,
+            // Deleted meanwhile: what was sent stands.
+            Ok(None) => return,
+            Err(e) => {
+                let _ = tx.send(Err(store_error(e))).await;
+                return;
+            }
+        }
+    }
+}
+
 /// `WatchSession`'s response: the replay, then the live estimates; ends with DATA_LOSS when
 /// the subscriber fell behind the broadcast ring.
 struct WatchStream {
@@ -622,8 +689,22 @@ impl Sessions for SessionsService {
                 WatchStream { replay: history, live: Some(BroadcastStream::new(rx)), model_version, last: None }
             }
             None => {
-                // Not running here: what the store has, then the end.
                 let session = self.session(&uid).await?;
+                if session.status == StoreStatus::Running {
+                    // Running on another replica: followed through the shared store.
+                    let permit = self.catalog.inner.followers.clone().try_acquire_owned().map_err(|_| {
+                        Status::resource_exhausted(format!(
+                            "this replica already follows {MAX_FOLLOWERS} sessions of other replicas; watch \
+                             from another replica or retry later"
+                        ))
+                    })?;
+                    self.audit(&request, "watch", &uid, "followed through the store".into()).await?;
+                    let (tx, rx) = tokio::sync::mpsc::channel(64);
+                    let store = self.catalog.store().clone();
+                    tokio::spawn(follow(store, session, tx, permit));
+                    return Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))));
+                }
+                // Ended: what the store has, then the end.
                 self.audit(&request, "watch", &uid, "stored".into()).await?;
                 let estimates = self.catalog.store().trajectory(&uid).await.map_err(store_error)?;
                 WatchStream { replay: estimates.into(), live: None, model_version: session.model_version, last: None }

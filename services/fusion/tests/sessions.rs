@@ -633,3 +633,102 @@ async fn a_live_replica_marks_the_sessions_of_a_dead_one_interrupted() {
     other.close().await;
     chain.stop().await;
 }
+
+/// A session running on another replica (here: written straight into the shared database by a
+/// second store handle and its journal, as that replica would) is followed through the store:
+/// `WatchSession` on this replica sends what the store holds, then each estimate the other
+/// replica writes later, in order and exactly, and ends once that replica ends the session.
+async fn follows_another_replicas_session(store_url: Option<String>) {
+    let chain = start_chain(|c| {
+        with_store(c);
+        if let Some(url) = &store_url {
+            c.fusion.store_url = url.clone();
+        }
+    })
+    .await;
+    let url = store_url.unwrap_or_else(|| capsule_store::Store::default_url(&chain.data_dir));
+    let other = capsule_store::Store::open(&url).await.unwrap();
+    // The other replica holds its lease, so this replica's sweep leaves its session running.
+    other.heartbeat("other-replica:7", capsule_store::now_ns(), Duration::from_secs(300)).await.unwrap();
+    let uid = "00000000000000000000000000000f01";
+    other
+        .insert_session(&capsule_store::SessionInfo {
+            uid: uid.into(),
+            session_id: "elsewhere".into(),
+            patient_id: Some("MRN-9".into()),
+            procedure_id: None,
+            identity: None,
+            model_version: "ekf-vo".into(),
+            camera: "320x240".into(),
+            started_ns: capsule_store::now_ns(),
+            ended_ns: None,
+            status: capsule_store::Status::Running,
+            status_message: None,
+            recording: None,
+            replica: "other-replica:7".into(),
+            keyframes: 0,
+        })
+        .await
+        .unwrap();
+    let estimate = |i: i64| capsule_store::Estimate {
+        sequence: i,
+        timestamp_ns: i * 33_333_333,
+        source: capsule_store::Source::Fused,
+        position: [0.001 * i as f64, -0.002, 0.05 + 1e-7 * i as f64],
+        orientation: [1.0, 0.0, 0.0, 0.0],
+        keyframe: i % 3 == 0,
+        magnetic_position: None,
+        latency_ns: Some(1_000_000 + i),
+        covariance: None,
+    };
+    let (journal, task) = capsule_store::Journal::start(other.clone(), capsule_store::JournalConfig::default());
+    let id: std::sync::Arc<str> = uid.into();
+    for i in 1..=20 {
+        journal.estimate(&id, estimate(i));
+    }
+    assert!(journal.flush().await);
+
+    let mut client = sessions_client(&chain);
+    let mut watch = client.watch_session(v1::WatchSessionRequest { uid: uid.into() }).await.unwrap().into_inner();
+    let mut got = Vec::new();
+    while got.len() < 20 {
+        got.push(tokio::time::timeout(Duration::from_secs(10), watch.message()).await.unwrap().unwrap().unwrap());
+    }
+    // Written after the watch began: they arrive too, then the end.
+    for i in 21..=45 {
+        journal.estimate(&id, estimate(i));
+        if i % 5 == 0 {
+            assert!(journal.flush().await);
+            tokio::time::sleep(Duration::from_millis(120)).await;
+        }
+    }
+    journal.ended(&id, capsule_store::now_ns(), capsule_store::Status::Completed, None);
+    assert!(journal.flush().await);
+    while let Some(e) = tokio::time::timeout(Duration::from_secs(10), watch.message()).await.unwrap().unwrap() {
+        got.push(e);
+    }
+    assert_eq!(got.iter().map(|e| e.sequence).collect::<Vec<_>>(), (1..=45).collect::<Vec<u64>>());
+    for e in &got {
+        assert_eq!(position(e), estimate(e.sequence as i64).position, "sequence {}", e.sequence);
+    }
+    // The watch was audited as a follow.
+    let audit =
+        client.list_audit(v1::ListAuditRequest { uid: uid.into(), ..Default::default() }).await.unwrap().into_inner();
+    assert!(audit.records.iter().any(|a| a.action == "watch" && a.detail.contains("store")), "{:?}", audit.records);
+    drop(journal);
+    task.await.unwrap();
+    other.close().await;
+    chain.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_session_on_another_replica_is_followed_through_the_shared_store() {
+    follows_another_replicas_session(None).await;
+}
+
+/// The same on PostgreSQL, the deployment's store for several replicas (SKIPPED without it).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_session_on_another_replica_is_followed_through_postgres() {
+    let Some(pg) = capsule_store::pgtest::Postgres::start("fusion-follow") else { return };
+    follows_another_replicas_session(Some(pg.url.clone())).await;
+}
