@@ -106,6 +106,12 @@ pub struct AllArgs {
     /// Serve plaintext on a --host other than loopback (behind a TLS-terminating proxy only).
     #[arg(long, env = "CAPSULE_INSECURE")]
     insecure: bool,
+    /// Fusion's live view for the Foxglove app on this address (`ws://HOST:PORT`, Foxglove
+    /// WebSocket; port 0: a free one): every running session's camera, estimated pose and
+    /// magnetic fits. The protocol has no authentication: an address other than loopback needs
+    /// --insecure; reach it through an authenticated proxy or port-forward. Unset: off.
+    #[arg(long, env = "CAPSULE_FOXGLOVE_ADDR")]
+    foxglove_addr: Option<SocketAddr>,
 }
 
 fn init_tracing() {
@@ -174,6 +180,7 @@ async fn serve_all(args: AllArgs) -> anyhow::Result<()> {
         }),
         tls_dir: args.tls_dir.clone(),
         insecure: args.insecure,
+        foxglove_addr: args.foxglove_addr,
     };
     let cluster = Cluster::start(&config).await?;
     let trainer_config = capsule_trainer_service::Config {
@@ -225,6 +232,9 @@ async fn serve_all(args: AllArgs) -> anyhow::Result<()> {
         let metrics =
             handle.metrics_addr().map(|m: SocketAddr| format!("  metrics http://{m}/metrics")).unwrap_or_default();
         println!("  {name:<11} {:<24}{metrics}  {note}", capsule_cluster::cluster::url_with(handle.local_addr(), tls));
+    }
+    if let Some(live) = capsule_fusion_service::live_view_addr(&cluster.fusion) {
+        println!("  live view   ws://{live}  (Foxglove app: Open connection -> Foxglove WebSocket)");
     }
     println!("Ctrl-C to stop.");
     capsule_service::termination().await;

@@ -48,6 +48,9 @@ pub struct ClusterConfig {
     pub tls_dir: Option<PathBuf>,
     /// Allow plaintext on an address other than loopback (`--insecure`).
     pub insecure: bool,
+    /// Fusion's live view for the Foxglove app (`--foxglove-addr`; loopback unless
+    /// `insecure`). `None`: off.
+    pub foxglove_addr: Option<SocketAddr>,
 }
 
 /// Where the services get an identity provider's JWT keys, and what tokens must name.
@@ -83,6 +86,7 @@ impl ClusterConfig {
             auth_jwt: None,
             tls_dir: None,
             insecure: false,
+            foxglove_addr: None,
         }
     }
 

@@ -18,6 +18,7 @@ pub(crate) fn config(
         data_dir: cluster.data_dir.clone(),
         max_sessions: cluster.max_sessions,
         estimate_every_frame: cluster.estimate_every_frame,
+        foxglove_addr: cluster.foxglove_addr,
         downstream_tls: {
             let t = cluster.client_tls();
             capsule_fusion_service::config::DownstreamTlsArgs { ca: t.ca, cert: t.cert, key: t.key }

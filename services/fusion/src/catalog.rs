@@ -98,6 +98,8 @@ pub struct StoreGauges {
     pub pending: Gauge,
     pub dropped: Gauge,
     pub failed_batches: Gauge,
+    /// The FHIR pushes' outcomes (`--fhir-url`).
+    pub fhir_push: crate::fhir_push::PushCounters,
 }
 
 impl Catalog {
@@ -124,7 +126,7 @@ impl Catalog {
             }),
         };
         if let Some(push) = catalog.inner.config.fhir_push.clone() {
-            let pusher = crate::fhir_push::Pusher::start(push, Arc::downgrade(&catalog.inner))?;
+            let pusher = crate::fhir_push::Pusher::start(push, Arc::downgrade(&catalog.inner), gauges.fhir_push.clone())?;
             let _ = catalog.inner.pusher.set(pusher);
         }
         tokio::spawn(maintain(Arc::downgrade(&catalog.inner), gauges));

@@ -96,6 +96,10 @@ pub const DEFAULT_RECORD_FLUSH_MS: u64 = 1_000;
 pub const STORE_NONE: &str = "none";
 /// Default per-subscriber buffer of `Sessions.WatchSession`, estimates.
 pub const DEFAULT_WATCH_BUFFER: usize = 256;
+/// Default `--foxglove-backlog`: messages queued per live-view client (about 1.5 s of a session's
+/// frames, estimates and fits at 30 fps and 100 Hz; at most 256 frames' worth of memory), the
+/// oldest dropped past it.
+pub const DEFAULT_FOXGLOVE_BACKLOG: usize = 256;
 
 /// Everything `capsule-fusion` is configured with.
 #[derive(Debug, Clone, PartialEq, clap::Parser)]
@@ -280,6 +284,18 @@ pub struct Config {
     /// The CA certificate (PEM) of --fhir-url's server (default: the system's CA bundle).
     #[arg(long, env = "FUSION_FHIR_CA", requires = "fhir_url")]
     pub fhir_ca: Option<PathBuf>,
+    /// Live view: serve every running session (camera, estimated pose, magnetic fits) to the
+    /// Foxglove app on this address, protocol `Foxglove WebSocket` (`ws://HOST:PORT`; port 0: a
+    /// free one, logged). Unset: off. The protocol has NO authentication and no TLS here: anyone
+    /// who reaches the port sees every session's video, so an address other than loopback is
+    /// refused unless --insecure; a hospital deployment keeps it on loopback and lets clinicians
+    /// in through an authenticated proxy or port-forward. Topics carry the session id only.
+    #[arg(long, env = "FUSION_FOXGLOVE_ADDR")]
+    pub foxglove_addr: Option<std::net::SocketAddr>,
+    /// Messages queued per live-view client; a slow client loses the oldest past it (sessions
+    /// never wait for a live-view client).
+    #[arg(long, env = "FUSION_FOXGLOVE_BACKLOG", default_value_t = DEFAULT_FOXGLOVE_BACKLOG)]
+    pub foxglove_backlog: usize,
 }
 
 /// Default `--store-lease-ms`.
@@ -331,6 +347,8 @@ impl Default for Config {
             fhir_url: None,
             fhir_token_file: None,
             fhir_ca: None,
+            foxglove_addr: None,
+            foxglove_backlog: DEFAULT_FOXGLOVE_BACKLOG,
         }
     }
 }
@@ -408,6 +426,7 @@ impl Config {
             ("store_spool", self.store_spool),
             ("watch_buffer", self.watch_buffer),
             ("max_models", self.max_models),
+            ("foxglove_backlog", self.foxglove_backlog),
         ];
         for (name, value) in positive {
             if value == 0 {
@@ -418,6 +437,16 @@ impl Config {
             return Err(format!(
                 "record_flush_ms must be in 1..=1000 (an abrupt stop may lose at most a second), got {}",
                 self.record_flush_ms
+            ));
+        }
+        if let Some(addr) = self.foxglove_addr
+            && !addr.ip().is_loopback()
+            && !self.server.insecure
+        {
+            return Err(format!(
+                "--foxglove-addr {addr} is not a loopback address, and the Foxglove WebSocket protocol has no \
+                 authentication (anyone reaching the port would see every session): serve it on loopback and let \
+                 clinicians in through an authenticated proxy or port-forward, or pass --insecure if one is in front"
             ));
         }
         for (name, spec) in [("preprocess_addr", &self.preprocess_addr), ("magloc_addr", &self.magloc_addr)] {
@@ -476,5 +505,19 @@ mod tests {
         assert!(bad.validate().unwrap_err().contains("frame_queue"));
         let bad = Config { magloc_addr: "localhost".into(), ..Config::default() };
         assert!(bad.validate().unwrap_err().contains("magloc_addr"));
+    }
+
+    #[test]
+    fn the_live_view_stays_on_loopback_unless_insecure() {
+        let parsed = Config::try_parse_from(["capsule-fusion", "--foxglove-addr", "127.0.0.1:0"]).unwrap();
+        assert_eq!(parsed.foxglove_addr, Some("127.0.0.1:0".parse().unwrap()));
+        assert!(parsed.validate().is_ok());
+        let open = Config::try_parse_from(["capsule-fusion", "--foxglove-addr", "0.0.0.0:8765"]).unwrap();
+        assert!(open.validate().unwrap_err().contains("--foxglove-addr"));
+        let mut open = open;
+        open.server.insecure = true;
+        assert!(open.validate().is_ok());
+        let bad = Config { foxglove_backlog: 0, ..Config::default() };
+        assert!(bad.validate().unwrap_err().contains("foxglove_backlog"));
     }
 }

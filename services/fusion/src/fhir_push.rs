@@ -11,7 +11,8 @@
 //! connection failure, a timeout, 408, 429 or a 5xx is retried with a backoff (1 s doubling
 //! to 60 s, [`PushConfig::attempts`] attempts); any other answer is final. Every outcome is
 //! written to the audit trail (identity `fhir-push`, action `fhir-push`, the session's uid,
-//! the outcome and the attempts). Patient identifiers go only into the bundle, never into a
+//! the outcome and the attempts) and counted in `fusion_fhir_pushes_total{outcome}` (`pushed`,
+//! `failed`, `dropped`). Patient identifiers go only into the bundle, never into a
 //! log line or the audit detail.
 //!
 //! `https://` URLs are verified against `--fhir-ca` (else the system's CA bundle); `http://`
@@ -22,6 +23,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
 
+use capsule_service::metrics::{Counter, Registry};
 use capsule_store::AuditEntry;
 use tokio::sync::mpsc;
 
@@ -163,30 +165,60 @@ pub struct PushStats {
     pub dropped: AtomicU64,
 }
 
+/// The same outcomes as Prometheus counters, `fusion_fhir_pushes_total{outcome}` (`pushed`,
+/// `failed`, `dropped`); detached (counting into nothing) by default.
+#[derive(Debug, Clone, Default)]
+pub struct PushCounters {
+    pub pushed: Counter,
+    pub failed: Counter,
+    pub dropped: Counter,
+}
+
+impl PushCounters {
+    /// The counters, registered in `registry`.
+    pub fn register(registry: &Registry) -> Self {
+        let c = |outcome| {
+            registry.counter_with_labels(
+                "fhir_pushes_total",
+                "Ended sessions pushed to --fhir-url, by outcome (pushed, failed: refused or every attempt failed, \
+                 dropped: the queue was full).",
+                &[("outcome", outcome)],
+            )
+        };
+        Self { pushed: c("pushed"), failed: c("failed"), dropped: c("dropped") }
+    }
+}
+
 /// The sending side: a session's end hands its uid over without waiting.
 #[derive(Debug, Clone)]
 pub struct Pusher {
     tx: mpsc::Sender<Arc<str>>,
     stats: Arc<PushStats>,
+    counters: PushCounters,
 }
 
 impl Pusher {
     /// Checks the configuration (URL, CA) and starts the task; it ends when every `Pusher`
     /// clone is dropped (after the pushes queued).
-    pub(crate) fn start(config: PushConfig, catalog: std::sync::Weak<crate::catalog::Inner>) -> Result<Self, String> {
+    pub(crate) fn start(
+        config: PushConfig,
+        catalog: std::sync::Weak<crate::catalog::Inner>,
+        counters: PushCounters,
+    ) -> Result<Self, String> {
         let target = parse_url(&config.url, config.insecure)?;
         let tls = if target.https { Some(tls_connector(config.ca.as_deref())?) } else { None };
         let (tx, rx) = mpsc::channel(PUSH_QUEUE);
         let stats = Arc::new(PushStats::default());
         let client = Client { target, tls, config };
-        tokio::spawn(run(client, catalog, rx, stats.clone()));
-        Ok(Self { tx, stats })
+        tokio::spawn(run(client, catalog, rx, stats.clone(), counters.clone()));
+        Ok(Self { tx, stats, counters })
     }
 
     /// Queues the ended session `uid`.
     pub fn ended(&self, uid: &Arc<str>) {
         if self.tx.try_send(uid.clone()).is_err() {
             self.stats.dropped.fetch_add(1, Ordering::Relaxed);
+            self.counters.dropped.inc();
             tracing::warn!(uid = %uid, "FHIR push queue full: this session is not pushed (export it by hand)");
         }
     }
@@ -289,6 +321,7 @@ async fn run(
     catalog: std::sync::Weak<crate::catalog::Inner>,
     mut rx: mpsc::Receiver<Arc<str>>,
     stats: Arc<PushStats>,
+    counters: PushCounters,
 ) {
     while let Some(uid) = rx.recv().await {
         let Some(inner) = catalog.upgrade() else { return };
@@ -296,9 +329,11 @@ async fn run(
         let (outcome, ok) = push_one(&client, &catalog, &uid).await;
         if ok {
             stats.pushed.fetch_add(1, Ordering::Relaxed);
+            counters.pushed.inc();
             tracing::info!(uid = %uid, outcome = %outcome, "session pushed to the FHIR server");
         } else {
             stats.failed.fetch_add(1, Ordering::Relaxed);
+            counters.failed.inc();
             tracing::warn!(uid = %uid, outcome = %outcome, "session not pushed to the FHIR server");
         }
         let entry = AuditEntry {

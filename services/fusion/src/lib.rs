@@ -22,6 +22,7 @@
 //! | [`http`] | `capsule.v1.Sessions` over HTTP/JSON and server-sent events (`--http-addr`), described by `openapi.json`; TLS with the gRPC port's reloaded certificate |
 //! | [`resume`] | session snapshots in `--resume-dir` (shared by the replicas): resume tokens, the snapshot file format, locks, expiry |
 //! | [`catalog`] | the session store (capsule-store) fed by every session, and `capsule.v1.Sessions` over it: list, get, watch live, export (TUM, CSV, FHIR R4, MCAP), delete, audit trail, retention, the replica's lease (sessions of dead replicas marked `interrupted`) |
+//! | [`live`] | the live view (`--foxglove-addr`): every running session's camera, estimates and magnetic fits on a Foxglove WebSocket server, never waited for |
 //! | [`fhir_push`] | each ended session's FHIR R4 transaction Bundle POSTed to `--fhir-url`, retried, audited |
 //!
 //! Behaviour of `Localize`:
@@ -77,6 +78,7 @@ pub mod filter;
 pub mod health;
 pub mod http;
 pub mod library;
+pub mod live;
 pub mod metrics;
 pub mod recorder;
 pub mod resume;
@@ -93,6 +95,12 @@ pub use config::Config;
 pub use error::FusionError;
 pub use library::Models;
 pub use service::FusionService;
+
+/// The live view's address (`--foxglove-addr`, with the port bound) of the fusion server
+/// listening on `handle`, while it serves; `None` without a live view.
+pub fn live_view_addr(handle: &ServerHandle) -> Option<std::net::SocketAddr> {
+    live::lookup(handle.local_addr())
+}
 
 /// Loads the model registry, starts the service (with health, reflection and metrics) and
 /// returns once it listens; the server stops when `shutdown` completes (or
@@ -173,6 +181,11 @@ async fn serve_scanned(
                     .gauge("store_dropped_writes", "Estimates not stored because the store's spool was full."),
                 failed_batches: registry
                     .gauge("store_failed_batches", "Store write batches the database refused (each retried)."),
+                fhir_push: if c.fhir_push.is_some() {
+                    fhir_push::PushCounters::register(&registry)
+                } else {
+                    fhir_push::PushCounters::default()
+                },
             };
             Some(catalog::Catalog::open(c, gauges).await.map_err(ServiceError::Config)?)
         }
@@ -196,8 +209,23 @@ async fn serve_scanned(
         }
         None => None,
     };
-    let service =
-        FusionService::new(&config, models, downstream, metrics, signal.1.clone(), catalog.clone()).with_resume(resume);
+    let live = match config.foxglove_addr {
+        Some(addr) => {
+            let clients = registry.gauge("live_view_clients", "Foxglove live-view clients connected (--foxglove-addr).");
+            let view = live::LiveView::start(addr, config.foxglove_backlog, clients).await.map_err(ServiceError::Config)?;
+            tracing::info!(
+                addr = %view.addr(),
+                "live view: Foxglove WebSocket on ws://{} (no authentication: keep it on loopback or behind an \
+                 authenticated proxy)",
+                view.addr()
+            );
+            Some(view)
+        }
+        None => None,
+    };
+    let service = FusionService::new(&config, models, downstream, metrics, signal.1.clone(), catalog.clone())
+        .with_resume(resume)
+        .with_live(live.clone());
     let max = config.server.max_message_bytes;
     let server = FusionServer::new(service).max_decoding_message_size(max).max_encoding_message_size(max);
     let mut grpc = GrpcServer::new(config.server.clone(), registry).add_service(server);
@@ -209,7 +237,17 @@ async fn serve_scanned(
         );
     }
     let http_stop = signal.1.clone();
+    let live_stop = signal.1.clone();
     let handle = grpc.start_with(shutdown, signal).await?;
+    if let Some(view) = live {
+        let grpc_addr = handle.local_addr();
+        live::register(grpc_addr, view.addr());
+        tokio::spawn(async move {
+            live_stop.wait().await;
+            live::unregister(grpc_addr);
+            view.stop().await;
+        });
+    }
     if let Some(addr) = config.http_addr {
         let catalog = catalog.ok_or_else(|| {
             ServiceError::Config("--http-addr serves the session store, which --store-url none turns off".into())

@@ -73,6 +73,8 @@ struct Inner {
     catalog: Option<crate::catalog::Catalog>,
     /// The resume directory (`--resume-dir`), if sessions are snapshotted.
     resume: Option<Arc<ResumeStore>>,
+    /// The live view (`--foxglove-addr`), if sessions are shown live.
+    live: Option<Arc<crate::live::LiveView>>,
 }
 
 /// The service state shared by every call. Cheap to clone.
@@ -120,6 +122,7 @@ impl FusionService {
                 next_session: AtomicU64::new(1),
                 catalog,
                 resume: None,
+                live: None,
             }),
         }
     }
@@ -129,6 +132,14 @@ impl FusionService {
     pub fn with_resume(mut self, store: Option<Arc<ResumeStore>>) -> Self {
         if let Some(inner) = Arc::get_mut(&mut self.inner) {
             inner.resume = store;
+        }
+        self
+    }
+
+    /// Shows every session on the live view (`--foxglove-addr`). Call before serving.
+    pub fn with_live(mut self, live: Option<Arc<crate::live::LiveView>>) -> Self {
+        if let Some(inner) = Arc::get_mut(&mut self.inner) {
+            inner.live = live;
         }
         self
     }
@@ -202,6 +213,8 @@ struct Opened {
     recording: Option<Recording>,
     /// The session's entry in the session store, when the service keeps one.
     log: Option<Arc<crate::catalog::SessionLog>>,
+    /// Its channels on the live view, when the service has one.
+    live: Option<Arc<crate::live::LiveSession>>,
     /// Its snapshots, when the service keeps them.
     resume: Option<SessionResume>,
 }
@@ -247,6 +260,7 @@ impl Fusion for FusionService {
                     let recording = o.recording.as_ref().map(|r| r.recorder.path());
                     Arc::new(c.start(&o.setup, o.model.version(), identity.as_deref(), recording))
                 });
+                o.live = inner.live.as_ref().map(|v| Arc::new(v.session(&o.setup.session_id)));
                 o
             }
             Err(e) => {

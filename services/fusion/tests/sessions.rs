@@ -582,6 +582,11 @@ async fn an_ended_session_is_pushed_to_the_fhir_server_with_retries_and_audited(
     })
     .await;
     assert!(audited.detail.starts_with("refused: HTTP 400 (not retried) (attempt 1 of"), "{}", audited.detail);
+    // The outcomes are also Prometheus counters.
+    let text = metrics_text(&chain.fusion).await;
+    assert_eq!(metric(&text, r#"fusion_fhir_pushes_total{outcome="pushed"}"#), 1.0, "{text}");
+    assert_eq!(metric(&text, r#"fusion_fhir_pushes_total{outcome="failed"}"#), 1.0);
+    assert_eq!(metric(&text, r#"fusion_fhir_pushes_total{outcome="dropped"}"#), 0.0);
     chain.stop().await;
     assert!(received.try_recv().is_err(), "the refusal was not retried");
 }

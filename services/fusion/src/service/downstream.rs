@@ -404,7 +404,7 @@ impl Inner {
                 None => None,
             },
         };
-        Ok(Opened { setup, model, pre_tx, pre: pre_link, mag, recording, log: None, resume })
+        Ok(Opened { setup, model, pre_tx, pre: pre_link, mag, recording, log: None, live: None, resume })
     }
 
     /// The snapshot, lock and token of the session `text` resumes, checked against the caller's

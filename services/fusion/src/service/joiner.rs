@@ -55,6 +55,8 @@ pub(super) struct Joiner {
     pub(super) engine: Engine,
     pub(super) recording: Option<Recording>,
     pub(super) log: Option<Arc<crate::catalog::SessionLog>>,
+    /// The live view's channels (never waited for).
+    pub(super) live: Option<Arc<crate::live::LiveSession>>,
     pub(super) counts: Arc<Counts>,
     pub(super) metrics: FusionMetrics,
     pub(super) every_frame: bool,
@@ -106,6 +108,9 @@ impl Joiner {
         }
         if let Some(log) = &self.log {
             log.estimate(&estimate);
+        }
+        if let Some(live) = &self.live {
+            live.estimate(&estimate);
         }
         if let Some(s) = self.snapshots.as_mut() {
             if s.recent.len() >= resume::RECENT_ANSWERS {
@@ -175,6 +180,9 @@ impl Joiner {
         self.metrics.samples_in_flight.add(-1);
         if let Some(s) = self.snapshots.as_mut() {
             s.last_sample = Some(pose.sequence);
+        }
+        if let Some(live) = &self.live {
+            live.magnetic(&pose);
         }
         if let Some(e) = self.core.on_magnetic(pose) {
             self.emit_error(e).await?;

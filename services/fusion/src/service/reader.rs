@@ -31,6 +31,8 @@ pub(super) struct Reader {
     pub(super) mag_tx: Option<mpsc::Sender<v1::TrackInput>>,
     pub(super) events: mpsc::Sender<Event>,
     pub(super) recording: Option<Recording>,
+    /// The live view's channels (never waited for).
+    pub(super) live: Option<Arc<crate::live::LiveSession>>,
     pub(super) counts: Arc<Counts>,
     pub(super) metrics: FusionMetrics,
     /// Longest wait for the client's next message (zero: no limit).
@@ -100,6 +102,9 @@ impl Reader {
                     let (seq, ts) = (frame.sequence, frame.timestamp_ns);
                     if self.recording.is_some() {
                         self.record(RecordItem::Frame(frame.clone()), seq, ts).await?;
+                    }
+                    if let Some(live) = &self.live {
+                        live.frame(&frame);
                     }
                     if (frame.width, frame.height) != camera {
                         let e = InBand {

@@ -29,7 +29,7 @@ impl Inner {
         inbound: Streaming<v1::SessionInput>,
         out: Out,
     ) -> Result<(), Status> {
-        let Opened { setup, model, pre_tx, pre, mag, recording, log, resume } = opened;
+        let Opened { setup, model, pre_tx, pre, mag, recording, log, live, resume } = opened;
         // Snapshots: a resumed session continues from its own, every session writes them.
         let (mut core, mut snapshots, mut resumed_notice) = (None, None, None);
         let (mut frames_done, mut samples_done) = (None, None);
@@ -87,6 +87,7 @@ impl Inner {
             mag_tx,
             events: events_tx,
             recording: recording.clone(),
+            live: live.clone(),
             counts: counts.clone(),
             metrics: self.metrics.clone(),
             idle_timeout: self.config.idle_timeout(),
@@ -111,6 +112,7 @@ impl Inner {
             engine: self.engine.clone(),
             recording: recording.clone(),
             log: log.clone(),
+            live: live.clone(),
             counts: counts.clone(),
             metrics: self.metrics.clone(),
             every_frame: self.config.estimate_every_frame,
@@ -145,9 +147,11 @@ impl Inner {
             },
             j = &mut joiner => j,
         };
-        // Dropping both closes the downstream streams.
+        // Dropping both closes the downstream streams; the last handle on the live view's
+        // channels unadvertises them.
         drop(reader);
         drop(joiner);
+        drop(live);
         let unanswered = |f: &AtomicU64, a: &AtomicU64| {
             i64::try_from(f.load(Ordering::Relaxed).saturating_sub(a.load(Ordering::Relaxed))).unwrap_or(0)
         };
