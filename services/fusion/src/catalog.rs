@@ -126,7 +126,8 @@ impl Catalog {
             }),
         };
         if let Some(push) = catalog.inner.config.fhir_push.clone() {
-            let pusher = crate::fhir_push::Pusher::start(push, Arc::downgrade(&catalog.inner), gauges.fhir_push.clone())?;
+            let pusher =
+                crate::fhir_push::Pusher::start(push, Arc::downgrade(&catalog.inner), gauges.fhir_push.clone())?;
             let _ = catalog.inner.pusher.set(pusher);
         }
         tokio::spawn(maintain(Arc::downgrade(&catalog.inner), gauges));

@@ -211,8 +211,10 @@ async fn serve_scanned(
     };
     let live = match config.foxglove_addr {
         Some(addr) => {
-            let clients = registry.gauge("live_view_clients", "Foxglove live-view clients connected (--foxglove-addr).");
-            let view = live::LiveView::start(addr, config.foxglove_backlog, clients).await.map_err(ServiceError::Config)?;
+            let clients =
+                registry.gauge("live_view_clients", "Foxglove live-view clients connected (--foxglove-addr).");
+            let view =
+                live::LiveView::start(addr, config.foxglove_backlog, clients).await.map_err(ServiceError::Config)?;
             tracing::info!(
                 addr = %view.addr(),
                 "live view: Foxglove WebSocket on ws://{} (no authentication: keep it on loopback or behind an \

@@ -90,10 +90,15 @@ impl LiveView {
     /// Must be called inside a tokio runtime (the server's tasks run on it).
     pub async fn start(addr: SocketAddr, backlog: usize, clients: Gauge) -> Result<Arc<Self>, String> {
         let context = Context::new();
+        // (The SDK binds `host:port` as text: an IPv6 host goes in brackets.)
+        let host = match addr.ip() {
+            std::net::IpAddr::V4(ip) => ip.to_string(),
+            std::net::IpAddr::V6(ip) => format!("[{ip}]"),
+        };
         let handle = context
             .websocket_server()
             .name(concat!("capsule-fusion ", env!("CARGO_PKG_VERSION")))
-            .bind(addr.ip().to_string(), addr.port())
+            .bind(host, addr.port())
             .message_backlog_size(backlog.max(1))
             .listener(Arc::new(ClientGauge(clients)))
             .start()

@@ -216,12 +216,15 @@ async fn a_foxglove_client_follows_a_running_session_live() {
     tx.send(end_input()).await.unwrap();
     let estimates: Vec<_> = collect(&mut stream).await.unwrap().into_iter().filter(|e| e.error.is_none()).collect();
     assert!(estimates.len() >= 5, "estimates: {}", estimates.len());
-    let ws = tokio::time::timeout(Duration::from_secs(60), reader).await.expect("the channels were not closed").unwrap();
+    let ws =
+        tokio::time::timeout(Duration::from_secs(60), reader).await.expect("the channels were not closed").unwrap();
 
     let mut got: HashMap<u64, Vec<(u64, Vec<u8>)>> = HashMap::new();
     while let Ok((sub, t, data)) = sink_rx.try_recv() {
         got.entry(sub).or_default().push((t, data));
     }
+    let counts: BTreeMap<&str, usize> = TOPICS.iter().map(|(t, _)| (*t, got.get(&id(t)).map_or(0, Vec::len))).collect();
+    eprintln!("live messages per topic: {counts:?}; gRPC estimates: {}", estimates.len());
     for suffix in ["/camera/image", "/estimate/pose", "/estimate/camera", "/tf", "/magnet/fit"] {
         assert!(got.get(&id(suffix)).is_some_and(|v| !v.is_empty()), "no messageData on {suffix}");
     }
@@ -234,7 +237,8 @@ async fn a_foxglove_client_follows_a_running_session_live() {
         assert_eq!(&img.data[..], &sent_jpegs[t][..], "frame at {t} ns is the JPEG sent");
     }
     // Estimates: what the gRPC client got, to the bit, logged at their own timestamp.
-    let by_seq: HashMap<(u64, bool), &v1::PoseEstimate> = estimates.iter().map(|e| ((e.sequence, e.keyframe), e)).collect();
+    let by_seq: HashMap<(u64, bool), &v1::PoseEstimate> =
+        estimates.iter().map(|e| ((e.sequence, e.keyframe), e)).collect();
     let by_time: HashMap<u64, &v1::PoseEstimate> = estimates.iter().map(|e| (e.timestamp_ns, e)).collect();
     let live_estimates = &got[&id("/estimate/pose")];
     for (t, data) in live_estimates {
@@ -308,6 +312,34 @@ async fn a_stalled_foxglove_client_does_not_hold_a_session_up() {
     let answered: HashSet<u64> = estimates.iter().filter(|e| e.error.is_none()).map(|e| e.sequence).collect();
     assert!(answered.len() as u64 >= frames - 10, "an estimate per frame: {} of {frames}", answered.len());
     eprintln!("session of {frames} frames with a stalled live-view client: {:?}", started.elapsed());
+    // Read only now: the client's queue was bounded, so it lost frames (the oldest) rather than
+    // the session waiting or the server buffering the whole session for it.
+    let image_raw = channels.iter().find(|(_, a)| a.topic.ends_with("/camera/image_raw")).map(|(id, _)| *id).unwrap();
+    let mut open: HashSet<u64> = channels.keys().copied().collect();
+    let mut frames_seen = 0u64;
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(60);
+    while !open.is_empty() {
+        match tokio::time::timeout_at(deadline, stalled.next()).await.expect("no unadvertise") {
+            Some(Ok(Message::Binary(b))) => {
+                if u64::from(u32::from_le_bytes(b[1..5].try_into().unwrap())) == image_raw {
+                    frames_seen += 1;
+                }
+            }
+            Some(Ok(Message::Text(t))) => {
+                let v: serde_json::Value = serde_json::from_str(&t).unwrap();
+                if v["op"] == "unadvertise" {
+                    for c in v["channelIds"].as_array().unwrap() {
+                        open.remove(&c.as_u64().unwrap());
+                    }
+                }
+            }
+            // The server may also have dropped the client (its control queue full).
+            Some(Ok(Message::Close(_))) | Some(Err(_)) | None => break,
+            Some(Ok(_)) => {}
+        }
+    }
+    eprintln!("the stalled client got {frames_seen} of {frames} frames");
+    assert!(frames_seen < frames, "the stalled client got every frame: its queue was not bounded");
     drop(stalled);
     chain.stop().await;
 }
