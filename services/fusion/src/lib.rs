@@ -240,7 +240,16 @@ async fn serve_scanned(
     }
     let http_stop = signal.1.clone();
     let live_stop = signal.1.clone();
-    let handle = grpc.start_with(shutdown, signal).await?;
+    let handle = match grpc.start_with(shutdown, signal).await {
+        Ok(h) => h,
+        Err(e) => {
+            // A dropped handle would leave the live view's server running.
+            if let Some(view) = &live {
+                view.stop().await;
+            }
+            return Err(e);
+        }
+    };
     if let Some(view) = live {
         let grpc_addr = handle.local_addr();
         live::register(grpc_addr, view.addr());
