@@ -265,4 +265,11 @@ mod tests {
         );
         assert!(AllArgs::try_parse_from(["all", "--auth-jwt-issuer", "idp"]).is_err(), "an issuer needs keys");
     }
+
+    #[test]
+    fn serve_all_passes_the_live_view_address_to_fusion() {
+        let args = AllArgs::try_parse_from(["all", "--foxglove-addr", "127.0.0.1:8765"]).unwrap();
+        assert_eq!(args.foxglove_addr, Some("127.0.0.1:8765".parse().unwrap()));
+        assert_eq!(AllArgs::try_parse_from(["all"]).unwrap().foxglove_addr, None);
+    }
 }
