@@ -22,6 +22,8 @@
 # records every session into a temporary data directory removed at the end. Only loopback
 # addresses are used. The services are stopped with SIGTERM when the test ends (or fails).
 set -euo pipefail
+# The services read these from the environment; the script sets every address itself.
+unset CAPSULE_GRPC_ADDR CAPSULE_METRICS_ADDR FUSION_PREPROCESS_ADDR FUSION_MAGLOC_ADDR FUSION_HTTP_ADDR FUSION_FOXGLOVE_ADDR
 
 replicas=1
 magloc_replicas=1
@@ -61,14 +63,26 @@ work=$(mktemp -d "${TMPDIR:-/tmp}/capsule-deployment.XXXXXX")
 pids=()
 names=()
 stop_all() {
-    for pid in "${pids[@]}"; do kill -TERM "$pid" 2>/dev/null || true; done
-    for pid in "${pids[@]}"; do wait "$pid" 2>/dev/null || true; done
+    for pid in ${pids[@]+"${pids[@]}"}; do kill -TERM "$pid" 2>/dev/null || true; done
+    # SIGKILL what has not stopped within 20 s.
+    for _ in $(seq 200); do
+        alive=0
+        for pid in ${pids[@]+"${pids[@]}"}; do kill -0 "$pid" 2>/dev/null && alive=1; done
+        [ $alive = 0 ] && break
+        sleep 0.1
+    done
+    for pid in ${pids[@]+"${pids[@]}"}; do kill -KILL "$pid" 2>/dev/null || true; wait "$pid" 2>/dev/null || true; done
     rm -rf "$work"
 }
 trap stop_all EXIT
 
-wait_port() { # port, name: until something listens there (15 s)
+wait_port() { # port, name, pid: until the process listens there (15 s)
     for _ in $(seq 150); do
+        if ! kill -0 "$3" 2>/dev/null; then
+            echo "deployment.sh: $2 exited at start; its log:" >&2
+            cat "$work/$2.log" >&2
+            exit 1
+        fi
         if (exec 3<>"/dev/tcp/127.0.0.1/$1") 2>/dev/null; then return 0; fi
         sleep 0.1
     done
@@ -80,17 +94,21 @@ wait_port() { # port, name: until something listens there (15 s)
 start() { # name, port, command...
     local name="$1" port="$2"
     shift 2
+    if (exec 3<>"/dev/tcp/127.0.0.1/$port") 2>/dev/null; then
+        echo "deployment.sh: 127.0.0.1:$port is already in use (choose another --base-port)" >&2
+        exit 1
+    fi
     "$@" >"$work/$name.log" 2>&1 &
     pids+=("$!")
     names+=("$name=$!")
-    wait_port "$port" "$name"
+    wait_port "$port" "$name" "$!"
 }
 
 preprocess_addrs=()
 for i in $(seq 0 $((replicas - 1))); do
     port=$((base + 20 + i))
     start "preprocess$i" "$port" "$bin/capsule-preprocess" --grpc-addr "127.0.0.1:$port" \
-        --metrics-addr "127.0.0.1:$((base + 40 + i))" "${preprocess_extra[@]}"
+        --metrics-addr "127.0.0.1:$((base + 40 + i))" ${preprocess_extra[@]+"${preprocess_extra[@]}"}
     preprocess_addrs+=("http://127.0.0.1:$port")
 done
 magloc_addrs=()
@@ -104,7 +122,7 @@ mkdir -p "$work/data"
 start fusion "$base" "$bin/capsule-fusion" --grpc-addr "127.0.0.1:$base" \
     --preprocess-addr "$(join "${preprocess_addrs[@]}")" --magloc-addr "$(join "${magloc_addrs[@]}")" \
     --models-dir "$models" --models-poll-ms 0 --data-dir "$work/data" --estimate-every-frame \
-    "${fusion_extra[@]}"
+    ${fusion_extra[@]+"${fusion_extra[@]}"}
 
 watch=()
 for n in "${names[@]}"; do watch+=(--watch-pid "$n"); done

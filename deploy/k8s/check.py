@@ -235,10 +235,16 @@ def check_references(report: Report, docs: list[dict], env: str) -> None:
             resume = envs.get("FUSION_RESUME_DIR")
             if report.check(isinstance(resume, str) and resume.startswith("/"), f"{env}: fusion sets FUSION_RESUME_DIR"):
                 mount = next((m for m in c.get("volumeMounts", []) if m["mountPath"].rstrip("/") == resume.rstrip("/")), None)
-                claim = ((volumes.get(mount["name"]) or {}).get("persistentVolumeClaim") or {}).get("claimName") if mount else None
+                volume = (volumes.get(mount["name"]) or {}) if mount else {}
+                claim = (volume.get("persistentVolumeClaim") or {}).get("claimName")
                 pvc = claims.get(claim) if claim else None
-                report.check(pvc is not None and "ReadWriteMany" in pvc["spec"].get("accessModes", []),
-                             f"{env}: fusion's FUSION_RESUME_DIR is a ReadWriteMany PersistentVolumeClaim shared by its replicas")
+                if env == "dev":
+                    # Development clusters seldom have an RWX class: an emptyDir is allowed there.
+                    report.check("emptyDir" in volume or (pvc is not None and "ReadWriteMany" in pvc["spec"].get("accessModes", [])),
+                                 f"{env}: fusion's FUSION_RESUME_DIR is an emptyDir or a ReadWriteMany claim")
+                else:
+                    report.check(pvc is not None and "ReadWriteMany" in pvc["spec"].get("accessModes", []),
+                                 f"{env}: fusion's FUSION_RESUME_DIR is a ReadWriteMany PersistentVolumeClaim shared by its replicas")
             for var, name in (("FUSION_PREPROCESS_ADDR", "capsule-preprocess"), ("FUSION_MAGLOC_ADDR", "capsule-magloc")):
                 report.check(str(envs.get(var)) == f"dns:///{name}:{GRPC_PORT}",
                              f"{env}: fusion's {var} resolves the headless Service/{name}")

@@ -16,12 +16,16 @@
 //!   detail says which filters were set, not their values.
 //! - A session that runs on **another replica** (several replicas sharing one PostgreSQL store)
 //!   is followed through the store: `WatchSession` on any replica sends what the store holds,
-//!   then reads the store again every [`FOLLOW_POLL`] for the estimates after the last one sent,
-//!   until the session's row is no longer `running` (its replica ended it, or its lease expired:
-//!   `interrupted`) and the last estimates are sent. The delay is the owning replica's journal
+//!   then reads the store again every [`FOLLOW_POLL`] (doubling up to 2 s while nothing new
+//!   comes) for the estimates after the last one sent, until the session's row is no longer
+//!   `running` (its replica ended it, or its lease expired: `interrupted`) and the last estimates
+//!   are sent; a row that says running but gets no estimate for [`FOLLOW_IDLE`] ends the follow
+//!   with ABORTED, a deleted one with NOT_FOUND. The delay is the owning replica's journal
 //!   batching plus the poll; a subscriber that reads slowly only slows its own reads of the
-//!   store (bounded channel, nothing dropped). At most [`MAX_FOLLOWERS`] such followers per
-//!   replica; more get RESOURCE_EXHAUSTED.
+//!   store (bounded channel, nothing dropped; one that takes nothing for 30 s is ended). At most
+//!   [`MAX_FOLLOWERS`] such followers per replica (more get RESOURCE_EXHAUSTED), and at most two
+//!   of their store reads at once, so they never crowd the journal and the lease out of the
+//!   store's connection pool.
 //! - Retention (`--retention-days`): ended sessions older than that are deleted with their
 //!   recordings, hourly, audited as `retention-policy`.
 
@@ -57,12 +61,22 @@ const MAINTENANCE_INTERVAL: Duration = Duration::from_secs(5);
 const RETENTION_EVERY: u32 = 720; // x 5 s: hourly
 /// Identity written to the audit trail when the service does not authenticate.
 pub const ANONYMOUS: &str = "anonymous";
-/// Interval between a follower's reads of the store (a session running on another replica).
+/// Interval between a follower's reads of the store (a session running on another replica);
+/// it doubles, up to [`FOLLOW_POLL_MAX`], while the session writes nothing new.
 pub const FOLLOW_POLL: Duration = Duration::from_millis(250);
+const FOLLOW_POLL_MAX: Duration = Duration::from_secs(2);
+/// A followed session that writes no estimate for this long ends its followers with ABORTED
+/// (its replica may have died without a lease that would mark it interrupted).
+pub const FOLLOW_IDLE: Duration = Duration::from_secs(120);
+/// A follower whose subscriber does not take an estimate for this long is ended.
+const FOLLOW_SEND_TIMEOUT: Duration = Duration::from_secs(30);
 /// Estimates a follower reads from the store at once.
 const FOLLOW_PAGE: u32 = 1024;
 /// Followers of sessions on other replicas that one replica serves at once.
 pub const MAX_FOLLOWERS: usize = 64;
+/// Store reads of all followers at once (the store's pool is shared with the journal and the
+/// lease; followers never take more than this many of its connections).
+const FOLLOW_READS: usize = 2;
 
 /// How the catalog is set up (from [`crate::Config`]).
 #[derive(Debug, Clone)]
@@ -94,6 +108,8 @@ pub(crate) struct Inner {
     pusher: std::sync::OnceLock<crate::fhir_push::Pusher>,
     /// Permits of the followers of other replicas' sessions ([`MAX_FOLLOWERS`]).
     followers: Arc<tokio::sync::Semaphore>,
+    /// Permits of the followers' store reads ([`FOLLOW_READS`]).
+    follow_reads: Arc<tokio::sync::Semaphore>,
 }
 
 /// The catalog shared by the fusion sessions and the `Sessions` service. Cheap to clone.
@@ -140,6 +156,7 @@ impl Catalog {
                 config,
                 pusher: std::sync::OnceLock::new(),
                 followers: Arc::new(tokio::sync::Semaphore::new(MAX_FOLLOWERS)),
+                follow_reads: Arc::new(tokio::sync::Semaphore::new(FOLLOW_READS)),
             }),
         };
         if let Some(push) = catalog.inner.config.fhir_push.clone() {
@@ -494,18 +511,27 @@ impl SessionsService {
 
 /// Follows a session another replica runs through the store (see the module docs): its
 /// estimates in order, then the end once its row is no longer running. Ends early when the
-/// subscriber goes away, or with UNAVAILABLE when the store stops answering.
+/// subscriber goes away or stops reading ([`FOLLOW_SEND_TIMEOUT`]), with NOT_FOUND when the
+/// session is deleted meanwhile, with ABORTED when it writes nothing for [`FOLLOW_IDLE`], and
+/// with UNAVAILABLE when the store stops answering.
 async fn follow(
     store: Store,
     session: SessionInfo,
     tx: tokio::sync::mpsc::Sender<Result<v1::PoseEstimate, Status>>,
     _permit: tokio::sync::OwnedSemaphorePermit,
+    reads: Arc<tokio::sync::Semaphore>,
 ) {
     let uid = session.uid.as_str();
     let mut last: Option<i64> = None;
     let mut ended = false;
+    let mut poll = FOLLOW_POLL;
+    let mut last_new = tokio::time::Instant::now();
     loop {
-        let page = match store.trajectory_after(uid, last, FOLLOW_PAGE).await {
+        let page = {
+            let Ok(_read) = reads.acquire().await else { return };
+            store.trajectory_after(uid, last, FOLLOW_PAGE).await
+        };
+        let page = match page {
             Ok(page) => page,
             Err(e) => {
                 let _ = tx.send(Err(store_error(e))).await;
@@ -513,9 +539,15 @@ async fn follow(
             }
         };
         let full = page.len() == FOLLOW_PAGE as usize;
+        if !page.is_empty() {
+            last_new = tokio::time::Instant::now();
+            poll = FOLLOW_POLL;
+        }
         for e in &page {
             last = Some(e.sequence);
-            if tx.send(Ok(estimate_to_wire(e, &session.model_version))).await.is_err() {
+            let sent =
+                tokio::time::timeout(FOLLOW_SEND_TIMEOUT, tx.send(Ok(estimate_to_wire(e, &session.model_version))));
+            if !matches!(sent.await, Ok(Ok(()))) {
                 return;
             }
         }
@@ -526,14 +558,33 @@ async fn follow(
             // Read once more after the row said it ended: the last estimates are in.
             return;
         }
+        if last_new.elapsed() >= FOLLOW_IDLE {
+            let _ = tx
+                .send(Err(Status::aborted(format!(
+                    "session {uid} wrote no estimate for {} s while its row says running (its replica {:?} \
+                     may be gone without a lease); GetSession has what is stored",
+                    FOLLOW_IDLE.as_secs(),
+                    session.replica
+                ))))
+                .await;
+            return;
+        }
         tokio::select! {
-            () = tokio::time::sleep(FOLLOW_POLL) => {}
+            () = tokio::time::sleep(poll) => {}
             () = tx.closed() => return,
         }
-        match store.get(uid).await {
+        poll = (poll * 2).min(FOLLOW_POLL_MAX);
+        let now = {
+            let Ok(_read) = reads.acquire().await else { return };
+            store.get(uid).await
+        };
+        match now {
             Ok(Some(now)) => ended = now.status != StoreStatus::Running,
-            // Deleted meanwhile: what was sent stands.
-            Ok(None) => return,
+            Ok(None) => {
+                let _ =
+                    tx.send(Err(Status::not_found(format!("session {uid} was deleted while it was followed")))).await;
+                return;
+            }
             Err(e) => {
                 let _ = tx.send(Err(store_error(e))).await;
                 return;
@@ -693,8 +744,10 @@ impl Sessions for SessionsService {
             }
             None => {
                 let session = self.session(&uid).await?;
-                if session.status == StoreStatus::Running {
-                    // Running on another replica: followed through the shared store.
+                // Running on another replica: followed through the shared store. A row of this
+                // replica's own that is running but not live here is a leftover (its end was not
+                // written): what it holds, then the end.
+                if session.status == StoreStatus::Running && session.replica != self.catalog.inner.config.replica {
                     let permit = self.catalog.inner.followers.clone().try_acquire_owned().map_err(|_| {
                         Status::resource_exhausted(format!(
                             "this replica already follows {MAX_FOLLOWERS} sessions of other replicas; watch \
@@ -704,7 +757,8 @@ impl Sessions for SessionsService {
                     self.audit(&request, "watch", &uid, "followed through the store".into()).await?;
                     let (tx, rx) = tokio::sync::mpsc::channel(64);
                     let store = self.catalog.store().clone();
-                    tokio::spawn(follow(store, session, tx, permit));
+                    let reads = self.catalog.inner.follow_reads.clone();
+                    tokio::spawn(follow(store, session, tx, permit, reads));
                     return Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))));
                 }
                 // Ended: what the store has, then the end.

@@ -719,7 +719,11 @@ async fn follows_another_replicas_session(store_url: Option<String>) {
     // The watch was audited as a follow.
     let audit =
         client.list_audit(v1::ListAuditRequest { uid: uid.into(), ..Default::default() }).await.unwrap().into_inner();
-    assert!(audit.records.iter().any(|a| a.action == "watch" && a.detail.contains("store")), "{:?}", audit.records);
+    assert!(
+        audit.records.iter().any(|a| a.action == "watch" && a.detail == "followed through the store"),
+        "{:?}",
+        audit.records
+    );
     drop(journal);
     task.await.unwrap();
     other.close().await;

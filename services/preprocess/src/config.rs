@@ -128,7 +128,8 @@ pub struct PipelineDefaults {
     /// unchanged); an operator's trade of accuracy for sessions per core.
     #[arg(long, env = "PREPROCESS_VO_FRAME_STRIDE", default_value_t = 1)]
     pub vo_frame_stride: u32,
-    /// The classical VO: most corners detected at a (re)start, 8..=4000 (default 400).
+    /// The classical VO: most corners detected at a (re)start, 100..=4000 (default 400; at least
+    /// the 100 tracks below which the VO forces a keyframe and detects again).
     #[arg(long, env = "PREPROCESS_VO_MAX_CORNERS", default_value_t = DEFAULT_VO_MAX_CORNERS)]
     pub vo_max_corners: usize,
 }
@@ -163,8 +164,13 @@ impl PipelineDefaults {
         if !(1..=10).contains(&self.vo_frame_stride) {
             return Err(format!("--vo-frame-stride {} is not in 1..=10", self.vo_frame_stride));
         }
-        if !(8..=4000).contains(&self.vo_max_corners) {
-            return Err(format!("--vo-max-corners {} is not in 8..=4000", self.vo_max_corners));
+        let least = vo.min_tracks.max(8);
+        if !(least..=4000).contains(&self.vo_max_corners) {
+            return Err(format!(
+                "--vo-max-corners {} is not in {least}..=4000 (fewer corners than the VO's {} tracks would make \
+                 every frame a keyframe)",
+                self.vo_max_corners, vo.min_tracks
+            ));
         }
         vo.frame_stride = self.vo_frame_stride;
         vo.corners.max_corners = self.vo_max_corners;
@@ -252,7 +258,12 @@ mod tests {
         let vo = c.pipeline.vo_config().unwrap();
         assert_eq!((vo.frame_stride, vo.corners.max_corners), (2, 200));
         assert_eq!(PipelineDefaults::default().vo_config().unwrap(), capsule_vo::VoConfig::default());
-        for (flag, value) in [("--vo-frame-stride", "0"), ("--vo-frame-stride", "11"), ("--vo-max-corners", "4")] {
+        for (flag, value) in [
+            ("--vo-frame-stride", "0"),
+            ("--vo-frame-stride", "11"),
+            ("--vo-max-corners", "4"),
+            ("--vo-max-corners", "99"),
+        ] {
             let c = Config::try_parse_from(["capsule-preprocess", flag, value]).unwrap();
             assert!(c.pipeline.vo_config().unwrap_err().contains(flag), "{flag} {value}");
         }

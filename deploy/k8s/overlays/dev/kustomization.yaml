@@ -38,3 +38,23 @@ patches:
       - op: replace
         path: /spec/replicas
         value: 1
+  # No ReadWriteMany storage class on a development cluster (kind, minikube): the resume
+  # snapshots on an emptyDir (a session survives its container's restart, not its pod's).
+  - target: {kind: Deployment, name: capsule-fusion}
+    patch: |-
+      apiVersion: apps/v1
+      kind: Deployment
+      metadata: {name: capsule-fusion}
+      spec:
+        template:
+          spec:
+            volumes:
+              - name: resume
+                persistentVolumeClaim: null
+                emptyDir: {sizeLimit: 1Gi}
+  - target: {kind: PersistentVolumeClaim, name: capsule-fusion-resume}
+    patch: |-
+      $patch: delete
+      apiVersion: v1
+      kind: PersistentVolumeClaim
+      metadata: {name: capsule-fusion-resume}
