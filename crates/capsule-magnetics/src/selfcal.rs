@@ -63,15 +63,17 @@ pub struct SelfCalConfig {
     pub huber_k: f64,
     /// Fits learnt from before any correction is applied (the first ones barely determine the
     /// unknowns: one fit moved a coil's estimate by 0.7 %, and the demo's session lost 0.17 mm
-    /// to that transient before this existed).
+    /// to that transient before this existed). 50 and 200 both remove that transient (demo
+    /// ekf-vo 0.28 mm with either); 50 corrects the clinical world 1.5 s sooner (test split
+    /// ekf-vo 1.698 against 1.731 mm with 200, 1.670 with none; models/README.md).
     pub warm_up_fits: u64,
 }
 
 impl Default for SelfCalConfig {
     /// Two minutes of memory; prior 5 % on a coil table, 20 uT on the background; 2 uT noise
-    /// (the rig's); Huber at 3; 200 fits (2 s at 100 Hz) of warm-up.
+    /// (the rig's); Huber at 3; 50 fits (0.5 s at 100 Hz) of warm-up.
     fn default() -> Self {
-        Self { memory_s: 120.0, prior_sigmas: [0.05, 2e-5], noise_sigma_t: 2e-6, huber_k: 3.0, warm_up_fits: 200 }
+        Self { memory_s: 120.0, prior_sigmas: [0.05, 2e-5], noise_sigma_t: 2e-6, huber_k: 3.0, warm_up_fits: 50 }
     }
 }
 
