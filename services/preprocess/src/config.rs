@@ -122,8 +122,8 @@ pub struct PipelineDefaults {
     #[arg(skip = DEFAULT_FARNEBACK)]
     pub farneback: FarnebackParams,
     /// The classical VO of streams that ask for it (`classical_vo`, the `ekf-vo` model): track
-    /// every N-th frame only, 1..=10 (1: every frame, the default). 2 halves the VO's CPU time
-    /// (the largest part of an `ekf-vo` frame) for a larger rotation error (BENCHMARKS.md,
+    /// every N-th frame only, 1..=10 (1: every frame, the default). 2 saves 9-31 % of an
+    /// `ekf-vo` session's CPU (measured through the deployment) for a larger rotation error (BENCHMARKS.md,
     /// "The classical VO in the served default": validation split 0.61 -> 0.84 deg, translation
     /// unchanged); an operator's trade of accuracy for sessions per core.
     #[arg(long, env = "PREPROCESS_VO_FRAME_STRIDE", default_value_t = 1)]
