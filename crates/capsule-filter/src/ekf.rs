@@ -20,7 +20,12 @@
 //! `d pos / d dp = I`, `d pos / d dtheta = -R [t_cm]x`, `d axis / d dtheta = -R [R_cm e_z]x`,
 //! the axis residual taken as the geodesic from the predicted to the measured axis in a tangent
 //! basis at the prediction. Rotation about the magnet axis leaves both unchanged: the fix says
-//! nothing about that roll, as it should.
+//! nothing about that roll, as it should. The fix's gain is **observability-constrained**: its
+//! components about the magnet axis (of the orientation, the angular rate and the clone's
+//! orientation) are removed before it is applied, with the Joseph form keeping the covariance
+//! that of the estimate. An unconstrained gain still turned the roll through the correlations
+//! the linearization builds between tilt and roll, so the roll random-walked with the fits'
+//! noise (5 deg in 10 s of a nearly still clinical session without a VO step).
 //!
 //! **Visual odometry** by stochastic cloning, not as the motion model: an increment relates two
 //! keyframe poses 0.1-0.3 s apart while fixes arrive every 10 ms, so it cannot drive the
@@ -49,7 +54,7 @@ use nalgebra::{Matrix3, SMatrix, SVector, Translation3, Unit, UnitQuaternion, Ve
 use crate::error::{FilterError, Result};
 use crate::input::{MagneticFix, VoIncrement, check_pose, finite_time, skew, tangent_basis};
 use crate::kalman::{UpdateOutcome, carry_covariance, log_sphere};
-use crate::linalg::{Gated, chi2_999, gated_update};
+use crate::linalg::{Gated, chi2_999, constrained_update, gated_update};
 use crate::pose::camera_pose_from_magnet;
 
 /// Error-state dimension.
@@ -297,7 +302,10 @@ impl VisualMagneticEkf {
         y[4] = basis[1].dot(&g);
         let r = carry_covariance(&r5, &basis, &fix.tangent);
         let h = self.magnetic_jacobian(&basis);
-        match gated_update(&self.s.cov, &h, &r, &y, self.config.gate_fix_chi2, "ekf magnetic update")? {
+        let m_c = self.m_c;
+        let keep_roll = |k: &mut SMatrix<f64, EKF_DIM, 5>| without_roll(k, &m_c);
+        match constrained_update(&self.s.cov, &h, &r, &y, self.config.gate_fix_chi2, "ekf magnetic update", keep_roll)?
+        {
             Gated::Rejected { d2 } => {
                 self.rejections += 1;
                 if self.rejections > self.config.max_consecutive_rejections {
@@ -485,6 +493,20 @@ fn vo_jacobian(
     h.fixed_view_mut::<3, 3>(3, 3).copy_from(&Matrix3::identity());
     h.fixed_view_mut::<3, 3>(3, 15).copy_from(&(-dr_t));
     h
+}
+
+/// Removes from a fix's gain every correction about the magnet's axis `m_c` (camera frame) of
+/// the orientation, the angular rate and the keyframe clone's orientation (error-state rows
+/// 3-5, 9-11, 15-17; right perturbations, so the axis is `m_c` in each): a 5-DoF fix cannot
+/// observe that roll, and an unconstrained gain corrects it anyway through the correlations
+/// the linearization builds (the tilt and the roll mix as the state turns), so each noisy fix
+/// nudged the roll and the roll random-walked with the fits' noise.
+fn without_roll<const M: usize>(k: &mut SMatrix<f64, EKF_DIM, M>, m_c: &Vector3<f64>) {
+    for block in [3usize, 9, 15] {
+        let mut rows = k.fixed_view_mut::<3, M>(block, 0);
+        let along = m_c.transpose() * &rows;
+        rows -= m_c * along;
+    }
 }
 
 /// Clones the current pose into the keyframe slot, with its covariance and correlations.

@@ -27,6 +27,21 @@ pub(crate) fn gated_update<const N: usize, const M: usize>(
     gate: f64,
     what: &'static str,
 ) -> Result<Gated<N>> {
+    constrained_update(p, h, r, y, gate, what, |_| {})
+}
+
+/// [`gated_update`] with the gain passed through `constrain` before it is applied (for example
+/// to keep a measurement from correcting a direction it cannot observe). The Joseph form keeps
+/// the covariance that of the estimate for any gain, so the result stays consistent.
+pub(crate) fn constrained_update<const N: usize, const M: usize>(
+    p: &SMatrix<f64, N, N>,
+    h: &SMatrix<f64, M, N>,
+    r: &SMatrix<f64, M, M>,
+    y: &SVector<f64, M>,
+    gate: f64,
+    what: &'static str,
+    constrain: impl Fn(&mut SMatrix<f64, N, M>),
+) -> Result<Gated<N>> {
     let ph_t = p * h.transpose();
     let s = h * ph_t + r;
     let s = (s + s.transpose()) * 0.5;
@@ -40,7 +55,8 @@ pub(crate) fn gated_update<const N: usize, const M: usize>(
         return Ok(Gated::Rejected { d2 });
     }
     // K = P H^T S^-1, computed as (S^-1 H P)^T since S and P are symmetric.
-    let k: SMatrix<f64, N, M> = chol.solve(&ph_t.transpose()).transpose();
+    let mut k: SMatrix<f64, N, M> = chol.solve(&ph_t.transpose()).transpose();
+    constrain(&mut k);
     let dx = k * y;
     let i_kh = SMatrix::<f64, N, N>::identity() - k * h;
     let p_new = i_kh * p * i_kh.transpose() + k * r * k.transpose();

@@ -27,6 +27,10 @@ use crate::{EkfConfig, KalmanConfig, MagneticKalman, OdometryEkf, VoNoise};
 /// `capsule_train::vo::CLASSICAL_VO_TUNING_GRID` x `CLASSICAL_VO_LATERAL_GRID` x
 /// `CLASSICAL_VO_ROLL_PRIOR_GRID` on the train and validation sessions of both magnetic worlds
 /// (`capsule eval --tune-vo --tune-data`, models/README.md); the test split was not used.
+/// Kept when the fixes' gain was constrained ([`crate::VisualMagneticEkf`], 2026-12-18): the
+/// grid's new best (isotropic, no relative translation term) won the pooled score only through
+/// one session every method loses, and is worse on the other train and validation sessions of
+/// the clinical world (models/README.md says what was measured and in which order).
 pub const DEFAULT_CLASSICAL_VO_NOISE: VoNoise = VoNoise {
     translation_m: 3e-4,
     translation_rel: 1.0,

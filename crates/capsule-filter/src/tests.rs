@@ -495,3 +495,49 @@ fn an_opposite_axis_is_a_half_turn_not_a_match() {
     assert!(matches!(kal.update(&flipped).unwrap(), UpdateOutcome::Rejected { .. }));
     assert!(matches!(ekf.update_fix(&flipped).unwrap(), UpdateOutcome::Rejected { .. }));
 }
+
+/// A 5-DoF fix cannot observe the turn about the magnet's axis, so weighing one must not turn
+/// the camera about it, nor change the angular rate about it, whatever correlations the motion
+/// built in the covariance (the camera here precesses and moves, with VO increments every
+/// 0.1 s for 10 s, then fixes alone for 10 s).
+#[test]
+fn fixes_never_turn_the_camera_about_the_magnet_axis() {
+    let mut rng = SimRng::new(41);
+    let spin = 0.3;
+    let start = truth(0.0, spin);
+    // No zero roll-rate prior (it legitimately informs the rate): the fix's update alone.
+    let config = EkfConfig {
+        vision_timeout_s: f64::INFINITY,
+        roll_rate_sigma_with_vision: f64::INFINITY,
+        ..EkfConfig::default()
+    };
+    let mut ekf = VisualMagneticEkf::new(config, hand_eye(), 0.0, &start).unwrap();
+    let m_c = hand_eye().rotation * Vector3::z();
+    let mut key = (0.0, start);
+    let mut worst_roll = 0.0f64;
+    let mut worst_rate = 0.0f64;
+    let mut roll_moved_by_tilt = 0.0f64;
+    for j in 1..=2000usize {
+        let t = j as f64 * HALL_DT;
+        let cam = truth(t, spin);
+        let fix = noisy_fix(t, &cam, &mut rng);
+        ekf.predict(t).unwrap();
+        let before = ekf.state();
+        let outcome = ekf.update_fix(&fix).unwrap();
+        let after = ekf.state();
+        if matches!(outcome, UpdateOutcome::Accepted { .. }) {
+            let turn = log_so3(&(before.pose.rotation.inverse() * after.pose.rotation));
+            worst_roll = worst_roll.max(turn.dot(&m_c).abs());
+            roll_moved_by_tilt = roll_moved_by_tilt.max((turn - m_c * turn.dot(&m_c)).norm());
+            worst_rate = worst_rate.max((after.angular_velocity - before.angular_velocity).dot(&m_c).abs());
+        }
+        if t < 10.0 && j % 10 == 0 {
+            let inc = noisy_increment(key.0, t, &key.1, &cam, &mut rng, 2e-3, 1.0);
+            ekf.update_vo(&inc).unwrap();
+            key = (t, cam);
+        }
+    }
+    assert!(roll_moved_by_tilt > 1e-5, "the fixes corrected the tilt at all ({roll_moved_by_tilt:e} rad)");
+    assert!(worst_roll < 1e-12, "a fix turned the camera about the magnet axis by {worst_roll:e} rad");
+    assert!(worst_rate < 1e-12, "a fix changed the rate about the magnet axis by {worst_rate:e} rad/s");
+}
