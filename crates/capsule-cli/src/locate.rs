@@ -104,6 +104,7 @@ fn read_session(path: &Path) -> anyhow::Result<Recording> {
         coils: Some(header.coil_layout),
         magnet: Some(header.magnet),
         options: None,
+        resume_state: Vec::new(),
     };
     Ok(Recording { start, samples, truth })
 }
@@ -208,6 +209,7 @@ fn read_csv(path: &Path, background: Option<&Path>) -> anyhow::Result<Recording>
         coils: None,
         magnet: Some(v1::MagnetDescription { moment_am2: 0.0, fit_moment: true }),
         options: None,
+        resume_state: Vec::new(),
     };
     Ok(Recording { start, samples, truth })
 }
@@ -243,6 +245,7 @@ fn with_workspace(start: &v1::TrackStart, (lo, hi): ([f64; 3], [f64; 3])) -> v1:
     options.workspace_min_m = Some(v1::Vector3 { x: lo[0], y: lo[1], z: lo[2] });
     options.workspace_max_m = Some(v1::Vector3 { x: hi[0], y: hi[1], z: hi[2] });
     start
+    resume_state: Vec::new(),
 }
 
 /// Of the candidate workspaces, the one where the first sample's global fit is OK with the

@@ -169,7 +169,9 @@ impl RecordedSession {
             coils: Some(self.header.coil_layout.clone()),
             magnet: Some(self.header.magnet),
             options: None,
+            resume_state: Vec::new(),
         }
+        resume_state: Vec::new(),
     }
 
     /// Writes the session (inputs, ground truth and `estimates`, each logged at its own

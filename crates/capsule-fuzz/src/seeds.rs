@@ -164,8 +164,17 @@ pub fn wire() -> Vec<(&'static str, Vec<u8>)> {
     };
     let flow =
         v1::QuantizedFlow { width: 4, height: 3, bins: 16, values: (0..24).map(|i| i % 16).collect(), range_px: 8.0 };
+    // The same start resuming from a checkpoint of a stream that started with it.
+    let resumed = match capsule_magnetics::TrackSession::from_start(
+        &magnetics::track_start(&start),
+        &capsule_magnetics::SolverSettings::default(),
+    ) {
+        Ok(session) => v1::TrackStart { resume_state: session.checkpoint(), ..start.clone() },
+        Err(e) => panic!("the seed's own start is refused: {e}"),
+    };
     vec![
         ("track-start-8x8", wire_input("TrackStart", &start)),
+        ("track-start-resume-8x8", wire_input("TrackStart", &resumed)),
         ("locate-8x8", wire_input("LocateRequest", &locate)),
         ("hall-sample-64", wire_input("HallSample", &hall(2))),
         ("frame-jpeg", wire_input("Frame", &jpeg_frame)),

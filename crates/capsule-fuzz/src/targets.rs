@@ -46,7 +46,7 @@ pub const WIRE_KINDS: [&str; 8] =
 pub fn wire(data: &[u8]) -> bool {
     let Some((&selector, body)) = data.split_first() else { return false };
     match usize::from(selector) % WIRE_KINDS.len() {
-        0 => v1::TrackStart::decode(body).is_ok_and(|s| track_start(&magnetics::track_start(&s))),
+        0 => v1::TrackStart::decode(body).is_ok_and(|s| track_start(&magnetics::track_start(&s), &s.resume_state)),
         1 => v1::LocateRequest::decode(body).is_ok_and(|r| locate_request(&r)),
         2 => v1::HallSample::decode(body).is_ok_and(|s| hall_sample(&s)),
         3 => v1::Frame::decode(body).is_ok_and(|f| frame_message(&f, FRAME_MAX_PIXELS)),
@@ -63,8 +63,23 @@ fn capped(mut start: TrackStart) -> TrackStart {
     start
 }
 
-fn track_start(start: &TrackStart) -> bool {
-    TrackSession::from_start(&capped(start.clone()), &SolverSettings::default()).is_ok()
+/// A start, and its `resume_state` if it has one (restored as the service does: refused with
+/// a typed error, never a panic).
+fn track_start(start: &TrackStart, resume_state: &[u8]) -> bool {
+    let start = capped(start.clone());
+    if resume_state.is_empty() {
+        return TrackSession::from_start(&start, &SolverSettings::default()).is_ok();
+    }
+    match TrackSession::resume(&start, &SolverSettings::default(), resume_state) {
+        Ok(session) => {
+            assert_eq!(session.checkpoint().len(), capsule_magnetics::checkpoint::STATE_LEN);
+            true
+        }
+        Err(e) => {
+            assert!(!e.to_string().is_empty());
+            false
+        }
+    }
 }
 
 fn locate_request(r: &v1::LocateRequest) -> bool {

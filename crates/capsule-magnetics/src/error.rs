@@ -92,6 +92,9 @@ pub enum Error {
     /// the field; see [`crate::track`]).
     #[error("{0}")]
     InvalidSetup(String),
+    /// A checkpoint given to resume a stream cannot be restored ([`crate::TrackSession::resume`]).
+    #[error("resume_state cannot be restored: {0}")]
+    InvalidResumeState(#[from] crate::checkpoint::StateError),
 }
 
 /// Result alias.

@@ -56,6 +56,7 @@
 //! # Ok::<(), capsule_magnetics::Error>(())
 //! ```
 
+pub mod checkpoint;
 pub mod cylinder;
 pub mod diff;
 pub mod dipole;
@@ -67,6 +68,7 @@ pub mod sim;
 mod solver;
 pub mod track;
 
+pub use checkpoint::StateError;
 pub use diff::{EdgeHandling, GridInfo, SecondDerivative};
 pub use error::{Error, Result};
 pub use layout::{Channel, GridSpec, Sensor, SensorArray, SensorAxes};

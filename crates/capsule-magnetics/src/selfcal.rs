@@ -298,6 +298,50 @@ impl SelfCalibration {
     }
 }
 
+/// The part of a [`SelfCalibration`] that the samples taught (everything but its settings, its
+/// sizes and its scratch): what a checkpoint carries ([`crate::track::TrackSession::checkpoint`]).
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct SelfCalState {
+    /// The forgotten data information, column-major (G x G).
+    pub(crate) info: [f64; G * G],
+    pub(crate) rhs: [f64; G],
+    pub(crate) psi: [f64; G],
+    pub(crate) scale2: f64,
+    pub(crate) last_time_s: Option<f64>,
+    pub(crate) updates: u64,
+}
+
+/// Number of global unknowns a [`SelfCalState`] holds.
+pub(crate) const STATE_UNKNOWNS: usize = G;
+
+impl SelfCalibration {
+    /// Its learnt state.
+    pub(crate) fn state(&self) -> SelfCalState {
+        let mut info = [0.0; G * G];
+        info.copy_from_slice(self.info.as_slice());
+        let mut rhs = [0.0; G];
+        rhs.copy_from_slice(self.rhs.as_slice());
+        let mut psi = [0.0; G];
+        psi.copy_from_slice(self.psi.as_slice());
+        SelfCalState { info, rhs, psi, scale2: self.scale2, last_time_s: self.last_time_s, updates: self.updates }
+    }
+
+    /// Replaces its learnt state (the caller checked the values are finite).
+    pub(crate) fn restore(&mut self, state: &SelfCalState) {
+        self.info = Mat::from_column_slice(&state.info);
+        self.rhs = GVec::from_column_slice(&state.rhs);
+        self.psi = GVec::from_column_slice(&state.psi);
+        self.scale2 = state.scale2;
+        self.last_time_s = state.last_time_s;
+        self.updates = state.updates;
+    }
+
+    /// Its settings.
+    pub(crate) fn config(&self) -> &SelfCalConfig {
+        &self.config
+    }
+}
+
 #[cfg(test)]
 mod tests {
     #![allow(clippy::unwrap_used)]

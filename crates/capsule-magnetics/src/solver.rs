@@ -1025,6 +1025,31 @@ impl Tracker {
         self.last = None;
     }
 
+    /// The localizer it fits with.
+    pub(crate) fn localizer(&self) -> &Localizer {
+        &self.localizer
+    }
+
+    /// Samples seen (the self-calibration's clock without timestamps).
+    pub(crate) fn samples(&self) -> u64 {
+        self.samples
+    }
+
+    /// Its state as a checkpoint restores it: the prior, the sample count, and the
+    /// self-calibration (whose scratch needs nothing: it is rewritten before each use).
+    pub(crate) fn restore(
+        &mut self,
+        last: Option<MagnetPose>,
+        samples: u64,
+        selfcal: Option<&crate::selfcal::SelfCalState>,
+    ) {
+        self.last = last;
+        self.samples = samples;
+        if let (Some((cal, _)), Some(state)) = (self.selfcal.as_mut(), selfcal) {
+            cal.restore(state);
+        }
+    }
+
     /// Processes one sample. `setup` may differ from one sample to the next (a flexible array).
     /// The self-calibration's clock assumes [`ASSUMED_SAMPLE_RATE_HZ`].
     pub fn update(&mut self, setup: &MagneticSetup, sample: &Sample<'_>) -> Result<Estimate> {

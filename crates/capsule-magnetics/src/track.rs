@@ -19,10 +19,11 @@ use std::time::Instant;
 
 use nalgebra::{Quaternion, Unit, UnitQuaternion, Vector3};
 
+use crate::checkpoint::{self, Fnv, StateError, TrackState};
 use crate::diff::EdgeHandling;
 use crate::error::Error;
 use crate::layout::{GridSpec, Sensor, SensorArray};
-use crate::selfcal::SelfCalConfig;
+use crate::selfcal::{SelfCalConfig, SelfCalibration};
 use crate::setup::{Background, Coil, CoilField, MagneticSetup, Sample};
 use crate::solver::{Estimate, Localizer, LocalizerConfig, MagnetPose, MomentModel, ResidualModel, Tracker, Workspace};
 
@@ -652,6 +653,81 @@ impl TrackSession {
         Ok(Self { coils, coil_names, differentiate, stream, own: None, tracker, last: None })
     }
 
+    /// A stream started from `start` and restored from `state`, a [`TrackSession::checkpoint`]
+    /// of a stream with the same start: it goes on bit for bit as that stream would have. The
+    /// error is the start's ([`Error::InvalidSetup`]) or the state's
+    /// ([`Error::InvalidResumeState`]: damaged, another version, another layout or options).
+    pub fn resume(start: &TrackStart, defaults: &SolverSettings, state: &[u8]) -> Result<Self, Error> {
+        let mut session = Self::from_start(start, defaults)?;
+        let decoded = checkpoint::decode(state)?;
+        let channels = session.stream.setup.array().channel_count();
+        if decoded.channels != channels {
+            return Err(StateError::Channels { state: decoded.channels, start: channels }.into());
+        }
+        let calibrating = session.tracker.self_calibration().is_some();
+        if decoded.selfcal.is_some() != calibrating {
+            return Err(StateError::SelfCalibration { state: decoded.selfcal.is_some(), start: calibrating }.into());
+        }
+        let fingerprint = session.fingerprint();
+        if decoded.fingerprint != fingerprint || decoded.coils != session.stream.setup.coil_count() {
+            return Err(StateError::Fingerprint { state: decoded.fingerprint, start: fingerprint }.into());
+        }
+        session.tracker.restore(decoded.prior, decoded.samples, decoded.selfcal.as_ref());
+        session.last = decoded.last;
+        Ok(session)
+    }
+
+    /// Sequence and timestamp (ns) of the last fitted sample, if any.
+    pub fn last_sample(&self) -> Option<(u64, u64)> {
+        self.last
+    }
+
+    /// The stream's state as an opaque, versioned blob ([`crate::checkpoint`], a little over a
+    /// kilobyte): [`TrackSession::resume`] continues from it exactly. Cheap (no fit).
+    pub fn checkpoint(&self) -> Vec<u8> {
+        let selfcal = self.tracker.self_calibration().map(SelfCalibration::state);
+        checkpoint::encode(&TrackState {
+            fingerprint: self.fingerprint(),
+            channels: self.stream.setup.array().channel_count(),
+            coils: self.stream.setup.coil_count(),
+            last: self.last,
+            samples: self.tracker.samples(),
+            prior: self.tracker.last().copied(),
+            selfcal,
+        })
+    }
+
+    /// What a checkpoint must have been taken with: the stream's channels (geometry, gains,
+    /// offsets, full scales), background, coil fields, and the solver's and self-calibration's
+    /// settings.
+    fn fingerprint(&self) -> u64 {
+        let mut h = Fnv::default();
+        let setup = &self.stream.setup;
+        h.u64(setup.array().channel_count() as u64);
+        for ch in setup.array().channels() {
+            for v in ch.position.iter().chain(ch.direction.iter()) {
+                h.f64(*v);
+            }
+            h.f64(ch.gain);
+            h.f64(ch.offset);
+            h.f64(ch.full_scale.unwrap_or(-1.0));
+        }
+        for v in setup.background() {
+            h.f64(*v);
+        }
+        h.u64(setup.coil_count() as u64);
+        for k in 0..setup.coil_count() {
+            for v in setup.coil_field(k).unwrap_or(&[]) {
+                h.f64(*v);
+            }
+        }
+        // The settings' Debug text: every field, floats in their shortest exact form.
+        h.bytes(format!("{:?}", self.tracker.localizer().config()).as_bytes());
+        h.bytes(format!("{:?}", self.tracker.self_calibration().map(SelfCalibration::config)).as_bytes());
+        h.u64(u64::from(self.differentiate));
+        h.finish()
+    }
+
     /// Answers one sample: a fit (whatever its status), or a rejection. Never fails otherwise.
     /// A rejected sample changes no state: neither the order reference (sequence, timestamp)
     /// nor the tracker's prior.
@@ -805,5 +881,162 @@ mod tests {
         let e = session.process(&sample).unwrap_err();
         assert_eq!((e.kind, e.reason), (RejectKind::InvalidArgument, "layout"));
         assert!(e.message(1).ends_with("layout.sensors lists 5000 sensors; the limit is 1024"), "{}", e.message(1));
+    }
+
+    /// An 8 x 8 grid of z sensors (the default array's positions) and four actuation coils.
+    fn grid_start(self_calibrate: bool) -> TrackStart {
+        let sensors = SensorArray::default_hall_8x8()
+            .channels()
+            .iter()
+            .enumerate()
+            .map(|(i, ch)| SensorSpec {
+                id: format!("s{i}"),
+                position_m: Some(ch.position),
+                axes: vec![MeasuredAxis::Z],
+                ..Default::default()
+            })
+            .collect();
+        let coils = [(0.15, 0.0), (-0.15, 0.0), (0.0, 0.15), (0.0, -0.15)]
+            .iter()
+            .enumerate()
+            .map(|(i, &(x, y))| CoilSpec {
+                id: format!("c{i}"),
+                position_m: Some(Vector3::new(x, y, 0.05)),
+                axis: Some(Vector3::new(-x, -y, 0.0)),
+                moment_per_ampere: 2.0,
+                field_per_ampere_t: Vec::new(),
+            })
+            .collect();
+        TrackStart {
+            layout: Some(LayoutSpec { name: "grid".into(), sensors, ..Default::default() }),
+            coils: Some(coils),
+            magnet: Some(MagnetSpec { moment_am2: 0.25, fit_moment: false }),
+            options: Some(SolverOptions { self_calibrate: Some(self_calibrate), ..Default::default() }),
+        }
+    }
+
+    /// Sample `j` (100 Hz) of a moving magnet, coils driven with tables 2 % off, 2 uT noise.
+    fn grid_sample(session: &TrackSession, rng: &mut crate::sim::SimRng, j: u64) -> (Vec<f64>, Vec<f64>) {
+        let t = j as f64 * 0.01;
+        let truth = MagnetPose {
+            position: Vector3::new(0.02 * (0.3 * t).sin(), 0.015 * (0.21 * t).cos(), 0.06),
+            axis: Unit::new_normalize(Vector3::new((0.25 * t).sin(), 0.3, 1.0)),
+            strength: 0.25,
+        };
+        let setup = &session.stream.setup;
+        let currents: Vec<f64> = [0.37, 0.61, 0.83, 1.07].iter().map(|f| (f * t).sin()).collect();
+        let field = crate::sim::magnet_channel_field(setup.array(), &truth);
+        let readings = (0..field.len())
+            .map(|c| {
+                let coils: f64 = (0..4).map(|k| 1.02 * setup.coil_field(k).unwrap()[c] * currents[k]).sum();
+                field[c] + coils + 2e-6 * rng.normal()
+            })
+            .collect();
+        (readings, currents)
+    }
+
+    fn feed(session: &mut TrackSession, rng: &mut crate::sim::SimRng, range: std::ops::Range<u64>) -> Vec<Estimate> {
+        range
+            .map(|j| {
+                let (values, currents) = grid_sample(session, rng, j);
+                let sample = HallSample {
+                    sequence: j + 1,
+                    timestamp_ns: j * 10_000_000,
+                    values_t: &values,
+                    coil_currents_a: &currents,
+                    layout: None,
+                };
+                session.process(&sample).unwrap().estimate
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_resumed_stream_continues_bit_for_bit() {
+        for calibrate in [true, false] {
+            let start = grid_start(calibrate);
+            let defaults = SolverSettings::default();
+            let mut original = TrackSession::from_start(&start, &defaults).unwrap();
+            let mut rng = crate::sim::SimRng::new(3);
+            feed(&mut original, &mut rng, 0..150);
+            let state = original.checkpoint();
+            assert_eq!(state.len(), checkpoint::STATE_LEN);
+            let mut resumed = TrackSession::resume(&start, &defaults, &state).unwrap();
+            assert_eq!(resumed.checkpoint(), state, "the restored state is the state");
+            let (mut a, mut b, mut c) = (rng.clone(), rng.clone(), rng);
+            let expected = feed(&mut original, &mut a, 150..300);
+            let got = feed(&mut resumed, &mut b, 150..300);
+            assert_eq!(got, expected, "self-calibration {calibrate}");
+            assert_eq!(resumed.checkpoint(), original.checkpoint());
+            // A fresh stream given the same samples differs, so the test can tell.
+            let mut fresh = TrackSession::from_start(&start, &defaults).unwrap();
+            let fresh_fits = feed(&mut fresh, &mut c, 150..300);
+            assert_ne!(fresh_fits, expected);
+            // The order reference came along: an old sample is still refused.
+            let values = vec![0.0; 64];
+            let old = HallSample {
+                sequence: 10,
+                timestamp_ns: 0,
+                values_t: &values,
+                coil_currents_a: &[0.0; 4],
+                layout: None,
+            };
+            assert_eq!(resumed.process(&old).unwrap_err().reason, "sequence");
+        }
+    }
+
+    #[test]
+    fn a_damaged_or_foreign_state_is_refused_never_a_panic() {
+        let start = grid_start(true);
+        let defaults = SolverSettings::default();
+        let mut session = TrackSession::from_start(&start, &defaults).unwrap();
+        feed(&mut session, &mut crate::sim::SimRng::new(5), 0..60);
+        let state = session.checkpoint();
+        let refused = |bytes: &[u8], start: &TrackStart| match TrackSession::resume(start, &defaults, bytes) {
+            Err(Error::InvalidResumeState(e)) => e,
+            other => panic!("not refused: {other:?}"),
+        };
+        for i in 0..state.len() {
+            let mut b = state.clone();
+            b[i] ^= 0x10;
+            let e = refused(&b, &start);
+            assert!(
+                matches!(e, StateError::NotAState | StateError::Version(_) | StateError::Checksum),
+                "byte {i}: {e:?}"
+            );
+            refused(&state[..i], &start);
+        }
+        assert!(matches!(refused(&vec![0u8; 100_000], &start), StateError::TooLarge { len: 100_000 }));
+        let mut padded = state.clone();
+        padded.push(0);
+        assert!(matches!(refused(&padded, &start), StateError::Length { .. }));
+        // A NaN with a valid checksum.
+        let mut nan = state.clone();
+        nan[116..124].copy_from_slice(&f64::NAN.to_le_bytes());
+        let body = nan.len() - 8;
+        let mut sum = Fnv::default();
+        sum.bytes(&nan[..body]);
+        nan[body..].copy_from_slice(&sum.finish().to_le_bytes());
+        assert!(matches!(refused(&nan, &start), StateError::NonFinite(_)), "{:?}", refused(&nan, &start));
+        // Another stream's state.
+        let mut smaller = grid_start(true);
+        if let Some(l) = smaller.layout.as_mut() {
+            l.sensors.truncate(32);
+        }
+        let e = refused(&state, &smaller);
+        assert_eq!(e, StateError::Channels { state: 64, start: 32 });
+        assert!(e.to_string().contains("64 channels and this start's layout has 32"), "{e}");
+        assert_eq!(refused(&state, &grid_start(false)), StateError::SelfCalibration { state: true, start: false });
+        let mut moved = grid_start(true);
+        if let Some(c) = moved.coils.as_mut() {
+            c[0].moment_per_ampere = 2.5;
+        }
+        assert!(matches!(refused(&state, &moved), StateError::Fingerprint { .. }));
+        // The message says what to do.
+        let e = TrackSession::resume(&start, &defaults, b"junk").unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "resume_state cannot be restored: it is not a checkpoint of this localizer (no CMTS magic)"
+        );
     }
 }

@@ -218,6 +218,7 @@ pub fn pose_to_proto(est: &Estimate, sequence: u64, timestamp_ns: u64, fit_laten
         covariance: covariance_to_wire(est),
         error,
         fit_latency_ns,
+        checkpoint: None,
     }
 }
 
