@@ -40,6 +40,7 @@ fn main() {
                 coils: Some(convert::coils_to_proto(&rig.coils)),
                 magnet: Some(v1::MagnetDescription { moment_am2: rig.magnet.moment_am2(), fit_moment: false }),
                 options: None,
+                resume_state: Vec::new(),
             };
             let mut tracker = session::start(&start, &SolverDefaults::default()).unwrap();
             for j in 0..session.hall_count() {

@@ -27,6 +27,7 @@ fn start(rig: &MagneticRig) -> v1::TrackInput {
             coils: Some(convert::coils_to_proto(&rig.coils)),
             magnet: Some(v1::MagnetDescription { moment_am2: rig.magnet.moment_am2(), fit_moment: false }),
             options: None,
+            resume_state: Vec::new(),
         })),
     }
 }

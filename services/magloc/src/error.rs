@@ -13,6 +13,9 @@ pub enum MaglocError {
     /// The stream's start message is invalid (`INVALID_ARGUMENT`).
     #[error("{0}")]
     InvalidStart(String),
+    /// The start's `resume_state` cannot be restored (`INVALID_ARGUMENT`).
+    #[error("{0}")]
+    InvalidResumeState(String),
     /// A unary request is invalid (`INVALID_ARGUMENT`).
     #[error("{0}")]
     InvalidRequest(String),
@@ -25,7 +28,9 @@ pub enum MaglocError {
 impl ServiceCode for MaglocError {
     fn code(&self) -> Code {
         match self {
-            MaglocError::InvalidStart(_) | MaglocError::InvalidRequest(_) => Code::InvalidArgument,
+            MaglocError::InvalidStart(_) | MaglocError::InvalidResumeState(_) | MaglocError::InvalidRequest(_) => {
+                Code::InvalidArgument
+            }
             MaglocError::Stream(e) => e.code(),
         }
     }

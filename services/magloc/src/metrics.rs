@@ -25,6 +25,12 @@ pub struct MaglocMetrics {
     pub streams_active: Gauge,
     /// Locate calls.
     pub locate_requests: Counter,
+    /// Track streams restored from a `resume_state`.
+    pub streams_resumed: Counter,
+    /// Track streams refused for a `resume_state` that cannot be restored.
+    pub resume_refused: Counter,
+    /// Checkpoint requests answered.
+    pub checkpoints: Counter,
     /// Time per fit (Track and Locate), on the CPU pool.
     pub fit_latency: Histogram,
     /// Time a fit waited for a CPU permit.
@@ -54,6 +60,13 @@ impl MaglocMetrics {
                 .counter("track_streams_refused_total", "Track streams refused with RESOURCE_EXHAUSTED (stream cap)."),
             streams_active: registry.gauge("track_streams_active", "Track streams in flight."),
             locate_requests: registry.counter("locate_requests_total", "Locate calls."),
+            streams_resumed: registry
+                .counter("track_streams_resumed_total", "Track streams restored from a start's resume_state."),
+            resume_refused: registry.counter(
+                "track_resume_refused_total",
+                "Track streams refused with INVALID_ARGUMENT for a resume_state that cannot be restored.",
+            ),
+            checkpoints: registry.counter("track_checkpoints_total", "Checkpoint requests answered on Track streams."),
             fit_latency: registry.histogram("fit_latency_seconds", "Time per magnetic fit on the CPU pool."),
             cpu_wait: registry.histogram("cpu_wait_seconds", "Time a fit waited for a CPU permit."),
         }

@@ -57,14 +57,27 @@ async fn read_start(
     timeout: Duration,
     defaults: &SolverDefaults,
     pool: &CpuPool,
+    metrics: &MaglocMetrics,
 ) -> Result<TrackSession, MaglocError> {
     let first = stream::read_start(inbound, timeout, "Track").await?;
     match first.input {
         Some(v1::track_input::Input::Start(start)) => {
             let defaults = defaults.clone();
+            let resuming = !start.resume_state.is_empty();
             // Validating a layout (and building differentiation operators) is CPU work too.
-            pool.run(move || session::start(&start, &defaults)).await?
+            let session = pool.run(move || session::start(&start, &defaults)).await?;
+            match &session {
+                Ok(_) if resuming => metrics.streams_resumed.inc(),
+                Err(MaglocError::InvalidResumeState(_)) => metrics.resume_refused.inc(),
+                _ => {}
+            }
+            session
         }
+        Some(v1::track_input::Input::Checkpoint(_)) => Err(StreamError::OutOfOrder(
+            "the first message of a Track stream must be `start` (with the sensor layout); got a checkpoint request"
+                .into(),
+        )
+        .into()),
         Some(v1::track_input::Input::Sample(s)) => Err(StreamError::OutOfOrder(format!(
             "the first message of a Track stream must be `start` (with the sensor layout); got sample {}",
             s.sequence
@@ -93,6 +106,14 @@ impl MaglocService {
             let sample = match message {
                 None => return Ok(()),
                 Some(v1::TrackInput { input: Some(v1::track_input::Input::Sample(sample)) }) => sample,
+                Some(v1::TrackInput { input: Some(v1::track_input::Input::Checkpoint(request)) }) => {
+                    // A little over a kilobyte copied out, no fit: cheap enough for this task.
+                    self.metrics.checkpoints.inc();
+                    if let Err(e) = out.send(session::checkpoint(&session, &request)).await {
+                        return e.outcome(SERVICE);
+                    }
+                    continue;
+                }
                 Some(v1::TrackInput { input: Some(v1::track_input::Input::Start(_)) }) => {
                     return Err(StreamError::OutOfOrder(format!(
                         "message {received} is a second `start`: a Track stream has one start, first; open a new stream to change the layout"
@@ -101,7 +122,8 @@ impl MaglocService {
                 }
                 Some(v1::TrackInput { input: None }) => {
                     return Err(
-                        StreamError::InvalidMessage(format!("message {received} is empty: expected a sample")).into()
+                        StreamError::InvalidMessage(format!("message {received} is empty: expected a sample or a checkpoint request"))
+                            .into()
                     );
                 }
             };
@@ -134,7 +156,8 @@ impl MagneticLocalizer for MaglocService {
         let slot = self.slots.acquire().map_err(MaglocError::from)?;
         let peer = request.remote_addr().map(|a| a.to_string()).unwrap_or_default();
         let mut inbound = request.into_inner();
-        let session = read_start(&mut inbound, self.limits.start_timeout, &self.defaults, &self.pool).await?;
+        let session =
+            read_start(&mut inbound, self.limits.start_timeout, &self.defaults, &self.pool, &self.metrics).await?;
         self.metrics.streams_opened.inc();
         let span = tracing::info_span!("track", %peer);
         let me = self.clone();

@@ -18,11 +18,33 @@ pub enum Outcome {
     Fitted(v1::FitStatus),
 }
 
-/// Validates a wire `start`; errors are `InvalidStart` with a sentence naming the field.
+/// Validates a wire `start` (restoring its `resume_state`, if any); errors are `InvalidStart`
+/// with a sentence naming the field.
 pub fn start(start: &v1::TrackStart, defaults: &SolverDefaults) -> Result<TrackSession, MaglocError> {
     let invalid = |m: String| MaglocError::InvalidStart(format!("invalid start: {m}"));
     let settings = defaults.settings().map_err(invalid)?;
-    TrackSession::from_start(&wire::track_start(start), &settings).map_err(|e| invalid(e.to_string()))
+    let domain = wire::track_start(start);
+    if start.resume_state.is_empty() {
+        return TrackSession::from_start(&domain, &settings).map_err(|e| invalid(e.to_string()));
+    }
+    TrackSession::resume(&domain, &settings, &start.resume_state).map_err(|e| match e {
+        capsule_magnetics::Error::InvalidResumeState(why) => MaglocError::InvalidResumeState(format!(
+            "invalid start: resume_state cannot be restored: {why}; send the state a checkpoint of a stream with \
+             this same start returned, or leave resume_state empty to start the stream fresh"
+        )),
+        other => invalid(other.to_string()),
+    })
+}
+
+/// The reply to a `checkpoint` request: the stream's state after every sample before it.
+pub fn checkpoint(session: &TrackSession, request: &v1::Checkpoint) -> v1::MagneticPose {
+    let (sequence, timestamp_ns) = session.last_sample().unwrap_or((0, 0));
+    v1::MagneticPose {
+        sequence,
+        timestamp_ns,
+        checkpoint: Some(v1::TrackCheckpoint { id: request.id, track_state: session.checkpoint() }),
+        ..Default::default()
+    }
 }
 
 /// Answers one wire sample: a fit, or a REJECTED pose with an in-band error. Never fails.

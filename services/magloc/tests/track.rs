@@ -44,6 +44,7 @@ fn start_message(rig: &MagneticRig) -> v1::TrackInput {
             coils: Some(convert::coils_to_proto(&rig.coils)),
             magnet: Some(v1::MagnetDescription { moment_am2: rig.magnet.moment_am2(), fit_moment: false }),
             options: None,
+            resume_state: Vec::new(),
         })),
     }
 }
@@ -572,5 +573,106 @@ async fn a_client_that_does_not_read_is_slowed_down() {
         k += 1;
     }
     assert!(k >= sent, "{k} poses for {sent} samples");
+    server.handle.shutdown_and_wait().await.unwrap();
+}
+
+fn checkpoint_message(id: u64) -> v1::TrackInput {
+    v1::TrackInput { input: Some(v1::track_input::Input::Checkpoint(v1::Checkpoint { id })) }
+}
+
+fn resuming(rig: &MagneticRig, state: &[u8]) -> v1::TrackInput {
+    let mut start = start_message(rig);
+    if let Some(v1::track_input::Input::Start(s)) = &mut start.input {
+        s.resume_state = state.to_vec();
+    }
+    start
+}
+
+async fn answers(client: &mut MagneticLocalizerClient<Channel>, messages: Vec<v1::TrackInput>) -> Vec<v1::MagneticPose> {
+    let mut stream = client.track(tokio_stream::iter(messages)).await.unwrap().into_inner();
+    let mut out = Vec::new();
+    while let Some(pose) = stream.message().await.unwrap() {
+        out.push(pose);
+    }
+    out
+}
+
+/// What a fit says, without its wall time (which differs from run to run).
+fn fitted(poses: &[v1::MagneticPose]) -> Vec<v1::MagneticPose> {
+    poses.iter().map(|p| v1::MagneticPose { fit_latency_ns: 0, ..p.clone() }).collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_checkpoint_resumes_a_new_stream_exactly_and_a_damaged_one_is_refused() {
+    let mut server = start(Config::for_tests()).await;
+    let rig = rig();
+    const N: u64 = 240;
+    const AT: usize = 120;
+    let samples: Vec<v1::HallSample> = (0..N).map(|k| simulated(&rig, k).0).collect();
+    // One stream, with a checkpoint request after AT samples.
+    let mut messages = vec![start_message(&rig)];
+    for (k, s) in samples.iter().enumerate() {
+        if k == AT {
+            messages.push(checkpoint_message(7));
+        }
+        messages.push(sample_message(s.clone()));
+    }
+    let all = answers(&mut server.client, messages).await;
+    assert_eq!(all.len(), N as usize + 1, "one answer per sample, one per checkpoint");
+    let reply = &all[AT];
+    let checkpoint = reply.checkpoint.clone().expect("the checkpoint's reply comes in order, after its samples");
+    assert_eq!(checkpoint.id, 7);
+    assert_eq!((reply.sequence, reply.status), (AT as u64 - 1, v1::FitStatus::Unspecified as i32));
+    assert!(reply.position_m.is_none() && reply.covariance.is_empty());
+    assert!(all.iter().enumerate().all(|(i, p)| p.checkpoint.is_some() == (i == AT)));
+    assert_eq!(checkpoint.track_state.len(), capsule_magnetics::checkpoint::STATE_LEN);
+    let after: Vec<_> = all[AT + 1..].to_vec();
+
+    // A new stream from the state, given the samples after the checkpoint: the same fits.
+    let mut messages = vec![resuming(&rig, &checkpoint.track_state)];
+    messages.extend(samples[AT..].iter().cloned().map(sample_message));
+    let resumed = answers(&mut server.client, messages).await;
+    assert_eq!(fitted(&resumed), fitted(&after), "the resumed stream continues exactly");
+    // Without the state, the stream starts again (the self-calibration with it): it differs.
+    let mut messages = vec![start_message(&rig)];
+    messages.extend(samples[AT..].iter().cloned().map(sample_message));
+    let fresh = answers(&mut server.client, messages).await;
+    let moved = fresh.iter().zip(&after).map(|(a, b)| (v(&a.position_m) - v(&b.position_m)).norm()).fold(0.0, f64::max);
+    println!("a fresh stream from the checkpoint's sample differs by up to {:.3e} m", moved);
+    assert!(moved > 0.0);
+    // A checkpoint of a fresh stream: no sample yet.
+    let first = answers(&mut server.client, vec![start_message(&rig), checkpoint_message(1)]).await;
+    assert_eq!(first.len(), 1);
+    assert_eq!(first[0].sequence, 0);
+    let fresh_state = first[0].checkpoint.clone().unwrap().track_state;
+
+    // Damaged, foreign or junk states: INVALID_ARGUMENT, saying what to do.
+    let mut damaged = checkpoint.track_state.clone();
+    damaged[600] ^= 0x04;
+    let mut uncalibrated = resuming(&rig, &fresh_state);
+    if let Some(v1::track_input::Input::Start(s)) = &mut uncalibrated.input {
+        s.options = Some(v1::SolverOptions { self_calibrate: Some(false), ..Default::default() });
+    }
+    let cases = [
+        (vec![resuming(&rig, &damaged)], "checksum does not match"),
+        (vec![resuming(&rig, &checkpoint.track_state[..100])], "truncated"),
+        (vec![resuming(&rig, b"not a state")], "not a checkpoint of this localizer"),
+        (vec![resuming(&rig, &vec![0u8; 100_000])], "over the limit"),
+        (vec![uncalibrated], "self-calibration on and this start has it off"),
+    ];
+    let refused = cases.len() as u64;
+    for (messages, expected) in cases {
+        let status = track_error(&mut server.client, messages).await;
+        assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+        assert!(status.message().contains(expected), "{expected}: {status:?}");
+        assert!(status.message().contains("leave resume_state empty to start the stream fresh"), "{status:?}");
+    }
+    // A checkpoint before the start is out of order.
+    let status = track_error(&mut server.client, vec![checkpoint_message(1)]).await;
+    assert_eq!(status.code(), Code::FailedPrecondition, "{status:?}");
+
+    assert_eq!(metric(&server.handle, "magloc_track_checkpoints_total").await, 2);
+    assert_eq!(metric(&server.handle, "magloc_track_streams_resumed_total").await, 1);
+    assert_eq!(metric(&server.handle, "magloc_track_resume_refused_total").await, refused);
     server.handle.shutdown_and_wait().await.unwrap();
 }
