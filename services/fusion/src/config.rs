@@ -222,6 +222,14 @@ pub struct Config {
     /// the estimate), so a client gets a pose at the camera's rate.
     #[arg(long, env = "FUSION_ESTIMATE_EVERY_FRAME", default_value_t = false)]
     pub estimate_every_frame: bool,
+    /// Ask the magnetic localizer for a checkpoint of each session's `Track` stream at every
+    /// keyframe (`true` or `false`): a resume snapshot carries it and a magloc failover
+    /// restores it, so that both continue the stream exactly, its self-calibration included.
+    /// Off: both replay the last well-fitted sample (the tracker's prior only). Turn it off
+    /// while magloc replicas older than the checkpoint request still serve (they end a stream
+    /// that sends one).
+    #[arg(long, env = "FUSION_MAGLOC_CHECKPOINTS", default_value_t = true, action = clap::ArgAction::Set)]
+    pub magloc_checkpoints: bool,
     /// The session store `capsule.v1.Sessions` serves (every session, its estimates, the audit
     /// trail): `sqlite://PATH`, `postgres://USER@HOST/DB` (several replicas sharing one), or
     /// `none`. Empty: `sqlite://<data-dir>/sessions.db`.
@@ -332,6 +340,7 @@ impl Default for Config {
             max_pending_magnetic: DEFAULT_MAX_PENDING_MAGNETIC,
             record_flush_ms: DEFAULT_RECORD_FLUSH_MS,
             estimate_every_frame: false,
+            magloc_checkpoints: true,
             store_url: String::new(),
             store_spool: capsule_store::journal::DEFAULT_SPOOL,
             watch_buffer: DEFAULT_WATCH_BUFFER,

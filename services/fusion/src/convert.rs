@@ -137,6 +137,7 @@ pub fn setup_from_start(start: &v1::SessionStart) -> Result<SessionSetup, String
                 coils: start.coil_layout.clone(),
                 magnet: Some(magnet),
                 options: None,
+                resume_state: Vec::new(),
             };
             (Some(track), Some(hand_eye))
         }

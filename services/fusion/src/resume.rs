@@ -22,7 +22,16 @@
 //! fit is the tracker's prior: what [`crate::service`]'s links replay on a new downstream
 //! stream), and the fusion core's state ([`CoreSnapshot`]: the network's LSTM states and
 //! anchor, the `magnetic-kalman` filter, magnetic poses waiting for the next keyframe, the
-//! latest pose).
+//! latest pose), and the magnetic localizer's own stream state (a `Track` checkpoint, so that
+//! its self-calibration is carried too: [`Snapshot::magnetic_state`]).
+//!
+//! A session with a magnetic stream takes its snapshot at a keyframe in two steps: the parts of
+//! the keyframe (its frame anchor) are kept, a `checkpoint` request is sent on the `Track`
+//! stream, and the snapshot is completed and written when its reply arrives (after the answers
+//! of every sample sent before it), with the core's state, the last sample answered and the
+//! checkpoint as they are then: all three at the same point of the sample stream. The next
+//! keyframe is not stepped before that reply. The field is new in format version 1 (protobuf:
+//! a build before it ignores it and replays the anchor; a snapshot without it is resumed so).
 
 use std::fs::{File, OpenOptions};
 use std::io::{Read, Write};
@@ -159,6 +168,13 @@ pub struct Snapshot {
     /// that none that was in flight when the replica died is lost.
     #[prost(message, repeated, tag = "12")]
     pub recent: Vec<v1::PoseEstimate>,
+    /// The magnetic localizer's `Track` stream state right after `after_sample` (a checkpoint
+    /// reply's `track_state`, self-calibration included): a resumed stream starts from it
+    /// (`TrackStart.resume_state`) and continues exactly. Empty in snapshots of builds before
+    /// it, or when no checkpoint could be taken: then `sample_anchor` is replayed (the
+    /// tracker's prior only; the self-calibration starts again).
+    #[prost(bytes = "vec", tag = "13")]
+    pub magnetic_state: Vec<u8>,
 }
 
 /// Answers a snapshot repeats (see [`Snapshot::recent`]).

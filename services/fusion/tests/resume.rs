@@ -3,7 +3,10 @@
 //! session is streamed halfway to fusion A, A is killed (`kill -9`), fusion B (sharing A's
 //! `--resume-dir`) resumes it from the token A gave, and the trajectory (the poses the client
 //! got from A up to the resume point, then B's) equals an uninterrupted run's pose by pose to
-//! 1e-5, for a trained network bundle of the repository's registry and for `magnetic-kalman`;
+//! 1e-5, for a trained network bundle of the repository's registry and for `magnetic-kalman`,
+//! with the magnetic localizer's self-calibration on (its default: the snapshot carries a
+//! checkpoint of the localizer's stream) and off; a snapshot without that checkpoint (an older
+//! build's) resumes approximately;
 //! `ekf-vo` resumes with its documented approximation (one in-band notice, every keyframe
 //! answered). Refusals: a malformed token (INVALID_ARGUMENT), an unknown one (NOT_FOUND),
 //! another identity's (PERMISSION_DENIED), a second resume of a running session
@@ -279,6 +282,16 @@ fn session(model: &str) -> (v1::SessionStart, Vec<v1::SessionInput>) {
     (start, s.inputs(FRAMES))
 }
 
+/// How the snapshot is resumed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Snapshot {
+    /// As written.
+    AsWritten,
+    /// Without the magnetic localizer's checkpoint, as a build before it wrote them: the
+    /// resumed `Track` stream replays the anchor sample and relearns its self-calibration.
+    WithoutMagneticState,
+}
+
 /// One model's case: an uninterrupted run, then the same session interrupted by `kill -9` of
 /// fusion halfway and resumed on a new replica; returns (uninterrupted, resumed) poses and the
 /// resumed stream's answers.
@@ -288,6 +301,7 @@ async fn kill_and_resume(
     model: &str,
     alice: &str,
     bob: &str,
+    snapshot: Snapshot,
 ) -> (BTreeMap<u64, [f64; 7]>, BTreeMap<u64, [f64; 7]>, Vec<v1::PoseEstimate>) {
     let (start, inputs) = session(model);
 
@@ -322,6 +336,15 @@ async fn kill_and_resume(
     let status = tokio::time::timeout(Duration::from_secs(30), reader).await.unwrap().unwrap();
     assert!(status.is_err(), "{model}: the killed replica's stream must fail");
     let before = answers.lock().unwrap().clone();
+    // Every snapshot of a session with a magnetic stream carries its checkpoint.
+    let files = snapshots(&cluster.resume_dir);
+    assert_eq!(files.len(), 1, "{files:?}");
+    let mut snap = capsule_fusion_service::resume::decode(&std::fs::read(&files[0]).unwrap()).unwrap();
+    assert!(!snap.magnetic_state.is_empty(), "{model}: the snapshot carries the magnetic stream's checkpoint");
+    if snapshot == Snapshot::WithoutMagneticState {
+        snap.magnetic_state.clear();
+        std::fs::write(&files[0], capsule_fusion_service::resume::encode(&snap)).unwrap();
+    }
 
     // A new replica sharing the resume directory.
     cluster.fusion = cluster.fusion_with(&models_dir());
@@ -374,48 +397,59 @@ async fn a_session_killed_with_its_fusion_replica_resumes_on_another_exactly() {
             .await
             .unwrap();
     // The magnetic localizer's online self-calibration (its default) is state of the magloc
-    // stream that no snapshot of fusion holds: a resumed (or failed-over) stream relearns it from
-    // zero. The exact cases run against a localizer without it; the default's difference is
-    // measured below.
-    let mut exact = capsule_magloc_service::Config::for_tests();
-    exact.solver.self_calibrate = false;
-    let mag = capsule_magloc_service::serve(exact, std::future::pending()).await.unwrap();
-    let default_mag =
-        capsule_magloc_service::serve(capsule_magloc_service::Config::for_tests(), std::future::pending())
-            .await
-            .unwrap();
+    // stream: each snapshot carries a checkpoint of it, so the resumed stream continues it
+    // exactly. The exact cases run against the default localizer, and once against one without
+    // the calibration (a checkpoint of just the tracker's prior and the sample order).
+    let mag = capsule_magloc_service::serve(capsule_magloc_service::Config::for_tests(), std::future::pending())
+        .await
+        .unwrap();
+    let mut uncalibrated = capsule_magloc_service::Config::for_tests();
+    uncalibrated.solver.self_calibrate = false;
+    let uncalibrated_mag = capsule_magloc_service::serve(uncalibrated, std::future::pending()).await.unwrap();
     let (pre_url, mag_url) = (format!("http://{}", pre.local_addr()), format!("http://{}", mag.local_addr()));
     let fusion = Fusion::start(&dir, &fusion_args(&models_dir(), &resume_dir, &tokens, &pre_url, &mag_url));
     let mut cluster =
         Cluster { dir: dir.clone(), resume_dir: resume_dir.clone(), tokens, pre: pre_url, mag: mag_url, fusion };
-    // Exact models.
+    // Exact models, with the localizer's self-calibration on.
     for model in [NETWORK, KALMAN] {
-        let (reference, combined, _) = kill_and_resume(&mut cluster, model, &alice, &bob).await;
+        let (reference, combined, _) = kill_and_resume(&mut cluster, model, &alice, &bob, Snapshot::AsWritten).await;
         assert_eq!(
             combined.keys().collect::<Vec<_>>(),
             reference.keys().collect::<Vec<_>>(),
             "{model}: the resumed trajectory has the uninterrupted run's keyframes"
         );
         let worst = reference.iter().map(|(k, p)| largest_difference(p, &combined[k])).fold(0.0, f64::max);
-        println!("{model}: {} poses, largest difference to the uninterrupted run {worst:.3e}", reference.len());
+        println!(
+            "{model} with the localizer's self-calibration: {} poses, largest difference to the uninterrupted run \
+             {worst:.3e}",
+            reference.len()
+        );
         assert!(worst <= TOLERANCE, "{model}: the resumed trajectory differs by {worst:e}");
     }
-    // The network against the self-calibrating localizer (the service default): the resumed
-    // magnetic stream starts its calibration again, so the trajectory is close, not equal.
-    let exact_mag = std::mem::replace(&mut cluster.mag, format!("http://{}", default_mag.local_addr()));
+    // The network against a localizer without the self-calibration.
+    let calibrated_mag = std::mem::replace(&mut cluster.mag, format!("http://{}", uncalibrated_mag.local_addr()));
     cluster.fusion.kill();
     cluster.fusion = cluster.fusion_with(&models_dir());
-    let (reference, combined, _) = kill_and_resume(&mut cluster, NETWORK, &alice, &bob).await;
+    let (reference, combined, _) = kill_and_resume(&mut cluster, NETWORK, &alice, &bob, Snapshot::AsWritten).await;
     assert_eq!(combined.keys().collect::<Vec<_>>(), reference.keys().collect::<Vec<_>>());
     let worst = reference.iter().map(|(k, p)| largest_difference(p, &combined[k])).fold(0.0, f64::max);
-    println!("{NETWORK} with the localizer's self-calibration: largest difference {worst:.3e}");
-    assert!(worst < 1e-2, "{NETWORK}: with the self-calibration the resumed trajectory drifts by {worst:e}");
-    cluster.mag = exact_mag;
+    println!("{NETWORK} without the self-calibration: largest difference {worst:.3e}");
+    assert!(worst <= TOLERANCE, "{NETWORK}: the resumed trajectory differs by {worst:e}");
+    cluster.mag = calibrated_mag;
     cluster.fusion.kill();
     cluster.fusion = cluster.fusion_with(&models_dir());
 
     // ekf-vo: its filter restarts at the snapshot's estimate; said once in-band.
-    let (reference, combined, after) = kill_and_resume(&mut cluster, EKF_VO, &alice, &bob).await;
+    // A snapshot without the magnetic checkpoint (an older build's) still resumes, replaying
+    // the anchor sample: close, not exact (the self-calibration starts again).
+    let (reference, combined, _) =
+        kill_and_resume(&mut cluster, NETWORK, &alice, &bob, Snapshot::WithoutMagneticState).await;
+    assert_eq!(combined.keys().collect::<Vec<_>>(), reference.keys().collect::<Vec<_>>());
+    let worst = reference.iter().map(|(k, p)| largest_difference(p, &combined[k])).fold(0.0, f64::max);
+    println!("{NETWORK} from a snapshot without the magnetic checkpoint: largest difference {worst:.3e}");
+    assert!(worst < 1e-2, "{NETWORK}: from an older snapshot the resumed trajectory drifts by {worst:e}");
+
+    let (reference, combined, after) = kill_and_resume(&mut cluster, EKF_VO, &alice, &bob, Snapshot::AsWritten).await;
     let notices = after
         .iter()
         .filter(|e| e.error.as_ref().is_some_and(|x| x.message.contains("filter restarts at the snapshot")))

@@ -15,7 +15,7 @@ use tokio::sync::mpsc;
 use tonic::metadata::AsciiMetadataValue;
 use tonic::{Status, Streaming};
 
-use super::link::{Anchor, Link, Opener};
+use super::link::{Anchor, Link, Opener, Restart};
 use super::{Inner, Opened, Recording, SessionResume, preprocess_config_for};
 use crate::balance::{self, ChannelSettings, Identity, Pool};
 use crate::config::Config;
@@ -138,6 +138,17 @@ fn prior(m: &v1::MagneticPose) -> Anchor {
         Ok(v1::FitStatus::Ok) => Anchor::Set,
         Ok(v1::FitStatus::Rejected | v1::FitStatus::Unspecified) | Err(_) => Anchor::Keep,
         Ok(_) => Anchor::Clear,
+    }
+}
+
+/// A checkpoint reply restores the `Track` stream from a start with its state.
+fn restore_track(header: &v1::TrackInput, reply: &v1::MagneticPose) -> Option<v1::TrackInput> {
+    let state = &reply.checkpoint.as_ref()?.track_state;
+    match &header.input {
+        Some(v1::track_input::Input::Start(start)) if !state.is_empty() => Some(v1::TrackInput {
+            input: Some(v1::track_input::Input::Start(v1::TrackStart { resume_state: state.clone(), ..start.clone() })),
+        }),
+        _ => None,
     }
 }
 
@@ -287,15 +298,28 @@ impl Inner {
         // Connecting is bounded by the channels' connect timeout; the calls themselves by the
         // downstream's own start handling.
         let limit = Duration::from_millis(self.config.connect_timeout_ms.max(1)) + timeout;
-        // A resumed session's downstream streams start from its snapshot's anchors.
-        let (frame_anchor, sample_anchor) = match &resumed {
+        // A resumed session's downstream streams start from its snapshot: the reference
+        // keyframe's frame; the magnetic localizer's checkpoint (exact, its self-calibration
+        // with it), or, in a snapshot without one (an older version's), the last well-fitted
+        // sample replayed (the tracker's prior only).
+        let (frame_anchor, sample_restart) = match &resumed {
             Some((snap, _, _)) => (
-                snap.frame_anchor
-                    .clone()
-                    .map(|f| v1::PreprocessInput { input: Some(v1::preprocess_input::Input::Frame(f)) }),
-                snap.sample_anchor.clone().map(|h| v1::TrackInput { input: Some(v1::track_input::Input::Sample(h)) }),
+                match snap.frame_anchor.clone() {
+                    Some(f) => Restart::Anchor(v1::PreprocessInput { input: Some(v1::preprocess_input::Input::Frame(f)) }),
+                    None => Restart::Fresh,
+                },
+                match (&setup.track_start, snap.sample_anchor.clone()) {
+                    (Some(track), _) if !snap.magnetic_state.is_empty() => Restart::From(v1::TrackInput {
+                        input: Some(v1::track_input::Input::Start(v1::TrackStart {
+                            resume_state: snap.magnetic_state.clone(),
+                            ..track.clone()
+                        })),
+                    }),
+                    (_, Some(h)) => Restart::Anchor(v1::TrackInput { input: Some(v1::track_input::Input::Sample(h)) }),
+                    (_, None) => Restart::Fresh,
+                },
             ),
-            None => (None, None),
+            None => (Restart::Fresh, Restart::Fresh),
         };
         let (pre_tx, pre_inbox) = mpsc::channel(self.config.frame_queue);
         let pre_header = v1::PreprocessInput { input: Some(v1::preprocess_input::Input::Config(pre_config)) };
@@ -321,7 +345,7 @@ impl Inner {
                     inbox,
                     prior,
                     limit,
-                    sample_anchor,
+                    sample_restart,
                 );
                 (Some(tx), Some(open))
             }
@@ -340,8 +364,12 @@ impl Inner {
         let mag = match (mag, mag_tx) {
             (Some(r), Some(tx)) => Some((
                 tx,
-                r.map_err(|(s, url)| {
-                    open_error(&format!("the magnetic localizer at {url}"), "sensor layout, coils or magnet", &s)
+                r.map(|link| link.with_checkpoints(restore_track)).map_err(|(s, url)| {
+                    open_error(
+                        &format!("the magnetic localizer at {url}"),
+                        "sensor layout, coils, magnet or resume state",
+                        &s,
+                    )
                 })?,
             )),
             _ => None,

@@ -60,6 +60,9 @@ pub(super) struct Joiner {
     pub(super) counts: Arc<Counts>,
     pub(super) metrics: FusionMetrics,
     pub(super) every_frame: bool,
+    /// Whether a checkpoint of the `Track` stream is asked for at each keyframe
+    /// (`--magloc-checkpoints`).
+    pub(super) checkpoints: bool,
     pub(super) names: (String, String),
     /// Capacity of the local queue of reader events.
     pub(super) queue_cap: usize,
@@ -75,6 +78,11 @@ pub(super) struct Joiner {
     pub(super) snapshots: Option<Snapshots>,
     /// A resumed session whose filter restarted: said in-band once, first.
     pub(super) resumed_notice: Option<InBand>,
+    /// A keyframe's snapshot waiting for the `Track` stream's checkpoint reply (see
+    /// [`crate::resume`]).
+    pub(super) awaiting_checkpoint: Option<resume::Snapshot>,
+    /// The last checkpoint request's id.
+    pub(super) checkpoint_id: u64,
 }
 
 /// What a session's snapshots carry besides its core's state.
@@ -160,8 +168,13 @@ impl Joiner {
         // A `Track` failover (logged and counted by the pool) needs no word to the client.
         let _ = self.mag.as_mut().and_then(Link::take_failover);
         let pose = match m {
+            Ok(Some(p)) if p.checkpoint.is_some() => {
+                self.on_checkpoint(p);
+                return Ok(());
+            }
             Ok(Some(p)) => p,
             Ok(None) => {
+                self.offer_without_checkpoint();
                 if self.counts.input_closed.load(Ordering::Relaxed)
                     && self.counts.samples_answered.load(Ordering::Relaxed)
                         >= self.counts.samples_forwarded.load(Ordering::Relaxed)
@@ -223,8 +236,12 @@ impl Joiner {
             }
             return Ok(());
         }
-        // Every sample forwarded before this frame is answered before its step.
-        while self.mag.is_some() && self.counts.samples_answered.load(Ordering::Relaxed) < meta.samples_before {
+        // Every sample forwarded before this frame is answered before its step, and the last
+        // keyframe's snapshot is completed (its checkpoint reply) before the core moves on.
+        while self.mag.is_some()
+            && (self.counts.samples_answered.load(Ordering::Relaxed) < meta.samples_before
+                || self.awaiting_checkpoint.is_some())
+        {
             let m = next_magnetic(&mut self.mag).await;
             self.on_magnetic(m).await?;
         }
@@ -247,23 +264,70 @@ impl Joiner {
             Err(e) => self.emit_error(e).await,
         };
         // After the keyframe's answer went out: a resume continues after it.
-        self.offer_snapshot(&features);
+        self.checkpoint_at_keyframe(&features);
         result
     }
 
-    /// Hands the session's state after the keyframe `features` to its snapshot writer.
-    fn offer_snapshot(&self, features: &v1::FrameFeatures) {
+    /// Completes the keyframe's snapshot waiting for this checkpoint reply: the core's state,
+    /// the last sample answered and the magnetic stream's state, all as of the reply (which
+    /// follows the answers of every sample before it).
+    fn on_checkpoint(&mut self, reply: v1::MagneticPose) {
+        let Some(mut snapshot) = self.awaiting_checkpoint.take() else { return };
         let Some(s) = &self.snapshots else { return };
         let Some(core) = self.core.snapshot() else { return };
+        snapshot.core = Some(core);
+        snapshot.after_sample = s.last_sample;
+        snapshot.sample_anchor = self.sample_anchor();
+        snapshot.recent = s.recent.iter().cloned().collect();
+        snapshot.magnetic_state = reply.checkpoint.map(|c| c.track_state).unwrap_or_default();
+        s.writer.offer(snapshot);
+    }
+
+    /// Writes a snapshot waiting for a checkpoint that will not come (the `Track` stream
+    /// ended) as it was taken at its keyframe: a resume from it replays the anchor.
+    fn offer_without_checkpoint(&mut self) {
+        if let (Some(snapshot), Some(s)) = (self.awaiting_checkpoint.take(), &self.snapshots) {
+            s.writer.offer(snapshot);
+        }
+    }
+
+    /// Asks for a checkpoint of the `Track` stream (the link restores it on a magloc failover),
+    /// and the keyframe's snapshot waits for its reply; without a magnetic stream (or one that
+    /// takes no more input) the snapshot is written now.
+    fn checkpoint_at_keyframe(&mut self, features: &v1::FrameFeatures) {
+        let snapshot = self.keyframe_snapshot(features);
+        let asked = self.checkpoints
+            && self.mag.as_mut().is_some_and(|mag| {
+                self.checkpoint_id += 1;
+                mag.request(v1::TrackInput {
+                    input: Some(v1::track_input::Input::Checkpoint(v1::Checkpoint { id: self.checkpoint_id })),
+                })
+            });
+        match (snapshot, &self.snapshots) {
+            (Some(snapshot), _) if asked => self.awaiting_checkpoint = Some(snapshot),
+            (Some(snapshot), Some(s)) => s.writer.offer(snapshot),
+            _ => {}
+        }
+    }
+
+    /// The sample whose fit is the `Track` stream's prior now.
+    fn sample_anchor(&self) -> Option<v1::HallSample> {
+        self.mag.as_ref().and_then(Link::anchor).and_then(|i| match &i.input {
+            Some(v1::track_input::Input::Sample(h)) => Some(h.clone()),
+            _ => None,
+        })
+    }
+
+    /// The session's state after the keyframe `features`, for its snapshot writer.
+    fn keyframe_snapshot(&self, features: &v1::FrameFeatures) -> Option<resume::Snapshot> {
+        let s = self.snapshots.as_ref()?;
+        let core = self.core.snapshot()?;
         let frame_anchor = self.pre.anchor().and_then(|i| match &i.input {
             Some(v1::preprocess_input::Input::Frame(f)) => Some(f.clone()),
             _ => None,
         });
-        let sample_anchor = self.mag.as_ref().and_then(Link::anchor).and_then(|i| match &i.input {
-            Some(v1::track_input::Input::Sample(h)) => Some(h.clone()),
-            _ => None,
-        });
-        s.writer.offer(resume::Snapshot {
+        let sample_anchor = self.sample_anchor();
+        Some(resume::Snapshot {
             start: Some(s.start.clone()),
             identity: s.identity.clone(),
             model_version: s.model_version.clone(),
@@ -276,7 +340,8 @@ impl Joiner {
             core: Some(core),
             resumes: s.resumes,
             recent: s.recent.iter().cloned().collect(),
-        });
+            magnetic_state: Vec::new(),
+        })
     }
 
     pub(super) async fn run(mut self, mut events: mpsc::Receiver<Event>) -> Result<(), FusionError> {

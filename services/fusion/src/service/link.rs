@@ -15,6 +15,15 @@
 //! drops its answer (which re-establishes the reference keyframe, or the tracker's prior), then
 //! sends again every input that was not answered, and goes on. With no other replica the
 //! session ends UNAVAILABLE as it would have with one.
+//!
+//! A link can also follow **checkpoints** ([`Link::with_checkpoints`]): an answer that carries
+//! the downstream session's whole state (the magnetic localizer's reply to a `checkpoint`
+//! request, [`Link::request`]) gives a new opening message that restores it (a `TrackStart` with
+//! `resume_state`). The inputs answered after it are kept (at most [`MAX_SINCE_CHECKPOINT`]), and
+//! a failover then opens the new call with that message, sends those inputs again and drops
+//! their answers: the downstream state is then exactly what the failed replica had (the anchor
+//! re-establishes only the tracker's prior, not the self-calibration). Past the bound, or
+//! before the first checkpoint, the anchor is used.
 
 use std::collections::VecDeque;
 use std::future::Future;
@@ -32,6 +41,32 @@ use crate::error::FusionError;
 /// Failovers one stream may make; past them the failure ends the session (a replica that fails
 /// every stream it is given must not keep a session bouncing).
 pub(super) const MAX_FAILOVERS: u32 = 8;
+/// Answered inputs kept after the last checkpoint, to send again after it on a failover (5 s of
+/// samples at 100 Hz; keyframes, and so checkpoints, come several times a second). Past it the
+/// checkpoint is dropped and a failover falls back to the anchor.
+pub(super) const MAX_SINCE_CHECKPOINT: usize = 512;
+
+/// How a link's first call starts the downstream session.
+#[derive(Debug, Clone)]
+pub(super) enum Restart<I> {
+    /// Fresh: the opening message alone.
+    Fresh,
+    /// Sends this input after the opening message and drops its answer (a resumed session's
+    /// anchor, as after a failover).
+    Anchor(I),
+    /// Opens with this message instead, which restores the downstream state (a checkpoint's).
+    From(I),
+}
+
+/// Makes the opening message that restores the state an answer carries, if it is a checkpoint
+/// (from the plain opening message and the answer).
+pub(super) type Restorer<I, O> = fn(&I, &O) -> Option<I>;
+
+/// The latest checkpoint: the opening message restoring it, and the inputs answered since.
+struct Checkpoint<I> {
+    header: I,
+    since: Vec<I>,
+}
 
 type OpenFuture<O> = Pin<Box<dyn Future<Output = Result<Streaming<O>, Status>> + Send>>;
 /// Opens the call on a channel with the given request stream (the client, its limits and the
@@ -100,6 +135,10 @@ pub(super) struct Link<I, O> {
     reported: Option<Failover>,
     /// A failover under way.
     reopening: Option<Reopening<I, O>>,
+    /// Makes a restoring opening message from a checkpoint answer (links that follow them).
+    restorer: Option<Restorer<I, O>>,
+    /// The latest checkpoint, while it can be used.
+    checkpoint: Option<Checkpoint<I>>,
 }
 
 impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
@@ -116,8 +155,13 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
         inbox: mpsc::Receiver<I>,
         anchors: fn(&O) -> Anchor,
         limit: std::time::Duration,
-        anchor: Option<I>,
+        restart: Restart<I>,
     ) -> Result<Self, (Status, String)> {
+        let (anchor, checkpoint) = match restart {
+            Restart::Fresh => (None, None),
+            Restart::Anchor(i) => (Some(i), None),
+            Restart::From(h) => (None, Some(Checkpoint { header: h, since: Vec::new() })),
+        };
         let mut tried = Vec::new();
         loop {
             let lease = match pool.lease(&tried) {
@@ -126,8 +170,10 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
             };
             let url = lease.replica.url.clone();
             tried.push(url.clone());
-            let mut opening = vec![header.clone()];
-            opening.extend(anchor.clone());
+            let opening = match &checkpoint {
+                Some(c) => vec![c.header.clone()],
+                None => std::iter::once(header.clone()).chain(anchor.clone()).collect(),
+            };
             match call(opener.clone(), lease.channel.clone(), url.clone(), opening, queue, limit).await {
                 Ok((tx, rx)) => {
                     return Ok(Self {
@@ -150,6 +196,8 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
                         failovers: 0,
                         reported: None,
                         reopening: None,
+                        restorer: None,
+                        checkpoint,
                     });
                 }
                 Err(status) if retryable(&status) || status.code() == Code::ResourceExhausted => {
@@ -169,6 +217,55 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
     /// The input the downstream session's state depends on now (see the module's docs).
     pub(super) fn anchor(&self) -> Option<&I> {
         self.anchor.as_ref()
+    }
+
+    /// Follows checkpoints: `restorer` tells a checkpoint answer and makes the opening message
+    /// that restores it (see the module's docs).
+    pub(super) fn with_checkpoints(mut self, restorer: Restorer<I, O>) -> Self {
+        self.restorer = Some(restorer);
+        self
+    }
+
+    /// Sends `input` (one the joiner makes, such as a checkpoint request) after the inputs
+    /// taken so far; its answer comes in order like any other. `false` when the call takes no
+    /// more input (its request stream is closed: the input is over, or the call failed): then
+    /// nothing is sent.
+    pub(super) fn request(&mut self, input: I) -> bool {
+        if self.tx.is_none() || self.reopening.is_some() {
+            return false;
+        }
+        self.resend.push_back((input, true));
+        true
+    }
+
+    /// The opening messages of a new call and how many of their answers to drop: the latest
+    /// checkpoint's and the inputs answered since it, else the plain opening and the anchor.
+    fn opening(&self) -> (Vec<I>, usize) {
+        match &self.checkpoint {
+            Some(c) => (std::iter::once(c.header.clone()).chain(c.since.iter().cloned()).collect(), c.since.len()),
+            None => {
+                let anchor = self.anchor.clone();
+                let skip = usize::from(anchor.is_some());
+                (std::iter::once(self.header.clone()).chain(anchor).collect(), skip)
+            }
+        }
+    }
+
+    /// Keeps what an answer does to the latest checkpoint: a checkpoint answer replaces it, any
+    /// other answer's input is kept after it (up to the bound).
+    fn follow_checkpoint(&mut self, input: Option<&I>, answer: &O) {
+        let Some(restorer) = self.restorer else { return };
+        if let Some(header) = restorer(&self.header, answer) {
+            self.checkpoint = Some(Checkpoint { header, since: Vec::new() });
+            return;
+        }
+        let Some(c) = self.checkpoint.as_mut() else { return };
+        if c.since.len() >= MAX_SINCE_CHECKPOINT {
+            tracing::debug!(service = self.pool.service, "no checkpoint for {MAX_SINCE_CHECKPOINT} answers: a failover replays the anchor");
+            self.checkpoint = None;
+        } else if let Some(i) = input {
+            c.since.push(i.clone());
+        }
     }
 
     /// The last failover, once.
@@ -203,6 +300,7 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
                             continue;
                         }
                         let input = self.unanswered.pop_front();
+                        self.follow_checkpoint(input.as_ref(), &o);
                         match (self.anchors)(&o) {
                             Anchor::Set if input.is_some() => self.anchor = input,
                             Anchor::Clear => self.anchor = None,
@@ -255,7 +353,7 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
             tracing::warn!(service = self.pool.service, endpoint = %from, cause = %cause, "downstream replica failed and the stream has failed over {MAX_FAILOVERS} times already");
             return Err(why);
         }
-        self.try_next(Reopening { tried: vec![from.clone()], from, why, cause, attempt: None })
+        self.try_next(Reopening { tried: vec![from.clone()], from, why, cause, attempt: None, skip: 0 })
     }
 
     /// Leases the next replica to try and starts the call on it.
@@ -269,8 +367,8 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
             }
         };
         r.tried.push(lease.replica.url.clone());
-        let mut opening = vec![self.header.clone()];
-        opening.extend(self.anchor.clone());
+        let (opening, skip) = self.opening();
+        r.skip = skip;
         let call = call(
             self.opener.clone(),
             lease.channel.clone(),
@@ -298,13 +396,15 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
             match result {
                 Ok((tx, rx)) => {
                     let to = lease.replica.url.clone();
-                    self.skip = usize::from(self.anchor.is_some());
+                    self.skip = r.skip;
                     let mut resend: VecDeque<(I, bool)> = self.unanswered.iter().cloned().map(|i| (i, false)).collect();
                     // An input taken but not sent yet goes after those, kept when sent; one
                     // being sent again is in `unanswered` already.
                     if let Some((i, true)) = self.next.take() {
                         resend.push_back((i, true));
                     }
+                    // So do inputs queued and never sent (a checkpoint request).
+                    resend.extend(std::mem::take(&mut self.resend).into_iter().filter(|(_, new)| *new));
                     let replayed = self.unanswered.len();
                     self.resend = resend;
                     self.tx = Some(tx);
@@ -312,7 +412,7 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
                     self.lease = lease;
                     self.failovers += 1;
                     self.pool.failovers.inc();
-                    tracing::warn!(service = self.pool.service, from = %r.from, to = %to, cause = %r.cause, replayed, anchored = self.anchor.is_some(), "downstream replica failed: the stream continues on another");
+                    tracing::warn!(service = self.pool.service, from = %r.from, to = %to, cause = %r.cause, replayed, anchored = self.anchor.is_some(), restored = self.checkpoint.is_some(), "downstream replica failed: the stream continues on another");
                     self.reported = Some(Failover { from: r.from, to, why: r.cause, replayed });
                 }
                 Err(status) => {
@@ -335,6 +435,8 @@ struct Reopening<I, O> {
     why: FusionError,
     cause: String,
     attempt: Option<(Lease, CallFuture<I, O>)>,
+    /// Answers of the opening messages to drop.
+    skip: usize,
 }
 
 async fn reserve<I>(tx: Option<&mpsc::Sender<I>>) -> Result<mpsc::Permit<'_, I>, mpsc::error::SendError<()>> {

@@ -116,6 +116,7 @@ impl Inner {
             counts: counts.clone(),
             metrics: self.metrics.clone(),
             every_frame: self.config.estimate_every_frame,
+            checkpoints: self.config.magloc_checkpoints,
             names: (self.downstream.preprocess_name.clone(), self.downstream.magloc_name.clone()),
             queue_cap,
             magnetic_timeout: Duration::from_millis(self.config.magnetic_timeout_ms),
@@ -123,6 +124,8 @@ impl Inner {
             vision_restarts_on_failover,
             snapshots,
             resumed_notice: resumed_notice.take(),
+            awaiting_checkpoint: None,
+            checkpoint_id: 0,
         };
         let mut reader = Box::pin(reader.run(inbound));
         let mut joiner = Box::pin(joiner.run(events_rx));
