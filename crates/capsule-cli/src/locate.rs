@@ -245,7 +245,6 @@ fn with_workspace(start: &v1::TrackStart, (lo, hi): ([f64; 3], [f64; 3])) -> v1:
     options.workspace_min_m = Some(v1::Vector3 { x: lo[0], y: lo[1], z: lo[2] });
     options.workspace_max_m = Some(v1::Vector3 { x: hi[0], y: hi[1], z: hi[2] });
     start
-    resume_state: Vec::new(),
 }
 
 /// Of the candidate workspaces, the one where the first sample's global fit is OK with the

@@ -171,7 +171,6 @@ impl RecordedSession {
             options: None,
             resume_state: Vec::new(),
         }
-        resume_state: Vec::new(),
     }
 
     /// Writes the session (inputs, ground truth and `estimates`, each logged at its own

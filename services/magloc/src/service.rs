@@ -121,10 +121,10 @@ impl MaglocService {
                     .into());
                 }
                 Some(v1::TrackInput { input: None }) => {
-                    return Err(
-                        StreamError::InvalidMessage(format!("message {received} is empty: expected a sample or a checkpoint request"))
-                            .into()
-                    );
+                    return Err(StreamError::InvalidMessage(format!(
+                        "message {received} is empty: expected a sample or a checkpoint request"
+                    ))
+                    .into());
                 }
             };
             self.metrics.samples.inc();

@@ -588,7 +588,10 @@ fn resuming(rig: &MagneticRig, state: &[u8]) -> v1::TrackInput {
     start
 }
 
-async fn answers(client: &mut MagneticLocalizerClient<Channel>, messages: Vec<v1::TrackInput>) -> Vec<v1::MagneticPose> {
+async fn answers(
+    client: &mut MagneticLocalizerClient<Channel>,
+    messages: Vec<v1::TrackInput>,
+) -> Vec<v1::MagneticPose> {
     let mut stream = client.track(tokio_stream::iter(messages)).await.unwrap().into_inner();
     let mut out = Vec::new();
     while let Some(pose) = stream.message().await.unwrap() {

@@ -305,7 +305,9 @@ impl Inner {
         let (frame_anchor, sample_restart) = match &resumed {
             Some((snap, _, _)) => (
                 match snap.frame_anchor.clone() {
-                    Some(f) => Restart::Anchor(v1::PreprocessInput { input: Some(v1::preprocess_input::Input::Frame(f)) }),
+                    Some(f) => {
+                        Restart::Anchor(v1::PreprocessInput { input: Some(v1::preprocess_input::Input::Frame(f)) })
+                    }
                     None => Restart::Fresh,
                 },
                 match (&setup.track_start, snap.sample_anchor.clone()) {

@@ -261,7 +261,10 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
         }
         let Some(c) = self.checkpoint.as_mut() else { return };
         if c.since.len() >= MAX_SINCE_CHECKPOINT {
-            tracing::debug!(service = self.pool.service, "no checkpoint for {MAX_SINCE_CHECKPOINT} answers: a failover replays the anchor");
+            tracing::debug!(
+                service = self.pool.service,
+                "no checkpoint for {MAX_SINCE_CHECKPOINT} answers: a failover replays the anchor"
+            );
             self.checkpoint = None;
         } else if let Some(i) = input {
             c.since.push(i.clone());
