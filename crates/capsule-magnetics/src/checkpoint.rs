@@ -166,10 +166,11 @@ pub(crate) fn encode(state: &TrackState) -> Vec<u8> {
     put_u32(&mut out, u32::try_from(state.channels).unwrap_or(u32::MAX));
     put_u32(&mut out, u32::try_from(state.coils).unwrap_or(u32::MAX));
     let clock = state.selfcal.as_ref().is_some_and(|s| s.last_time_s.is_some());
-    let flags = u32::from(state.last.is_some()) * HAS_ORDER
-        | u32::from(state.prior.is_some()) * HAS_PRIOR
-        | u32::from(state.selfcal.is_some()) * HAS_SELFCAL
-        | u32::from(clock) * HAS_CLOCK;
+    let flag = |on: bool, bit: u32| if on { bit } else { 0 };
+    let flags = flag(state.last.is_some(), HAS_ORDER)
+        | flag(state.prior.is_some(), HAS_PRIOR)
+        | flag(state.selfcal.is_some(), HAS_SELFCAL)
+        | flag(clock, HAS_CLOCK);
     put_u32(&mut out, flags);
     let (seq, ts) = state.last.unwrap_or((0, 0));
     put_u64(&mut out, seq);
@@ -286,7 +287,7 @@ pub(crate) fn decode(bytes: &[u8]) -> Result<TrackState, StateError> {
     } else {
         None
     };
-    let selfcal = (flags & HAS_SELFCAL != 0).then(|| SelfCalState {
+    let selfcal = (flags & HAS_SELFCAL != 0).then_some(SelfCalState {
         info,
         rhs,
         psi,

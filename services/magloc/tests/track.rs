@@ -641,7 +641,7 @@ async fn a_checkpoint_resumes_a_new_stream_exactly_and_a_damaged_one_is_refused(
     messages.extend(samples[AT..].iter().cloned().map(sample_message));
     let fresh = answers(&mut server.client, messages).await;
     let moved = fresh.iter().zip(&after).map(|(a, b)| (v(&a.position_m) - v(&b.position_m)).norm()).fold(0.0, f64::max);
-    println!("a fresh stream from the checkpoint's sample differs by up to {:.3e} m", moved);
+    println!("a fresh stream from the checkpoint's sample differs by up to {moved:.3e} m");
     assert!(moved > 0.0);
     // A checkpoint of a fresh stream: no sample yet.
     let first = answers(&mut server.client, vec![start_message(&rig), checkpoint_message(1)]).await;
