@@ -104,6 +104,7 @@ fn read_session(path: &Path) -> anyhow::Result<Recording> {
         coils: Some(header.coil_layout),
         magnet: Some(header.magnet),
         options: None,
+        resume_state: Vec::new(),
     };
     Ok(Recording { start, samples, truth })
 }
@@ -208,6 +209,7 @@ fn read_csv(path: &Path, background: Option<&Path>) -> anyhow::Result<Recording>
         coils: None,
         magnet: Some(v1::MagnetDescription { moment_am2: 0.0, fit_moment: true }),
         options: None,
+        resume_state: Vec::new(),
     };
     Ok(Recording { start, samples, truth })
 }

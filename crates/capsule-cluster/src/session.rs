@@ -169,6 +169,7 @@ impl RecordedSession {
             coils: Some(self.header.coil_layout.clone()),
             magnet: Some(self.header.magnet),
             options: None,
+            resume_state: Vec::new(),
         }
     }
 
