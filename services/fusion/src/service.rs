@@ -229,6 +229,9 @@ struct SessionResume {
     /// A resumed session: its snapshot, and its core rebuilt from it (with whether its EKF
     /// restarted).
     from: Option<(Snapshot, SessionCore, bool)>,
+    /// Why the magnetic localizer refused the snapshot's checkpoint, when it did: its `Track`
+    /// stream then restarted from the last well-fitted sample (self-calibration relearnt).
+    magnetic_state_refused: Option<String>,
 }
 
 #[tonic::async_trait]

@@ -290,6 +290,9 @@ enum Snapshot {
     /// Without the magnetic localizer's checkpoint, as a build before it wrote them: the
     /// resumed `Track` stream replays the anchor sample and relearns its self-calibration.
     WithoutMagneticState,
+    /// With the checkpoint damaged (one byte changed): the localizer refuses it, and the
+    /// resumed `Track` stream falls back to the anchor sample, said once in-band.
+    DamagedMagneticState,
 }
 
 /// One model's case: an uninterrupted run, then the same session interrupted by `kill -9` of
@@ -341,8 +344,15 @@ async fn kill_and_resume(
     assert_eq!(files.len(), 1, "{files:?}");
     let mut snap = capsule_fusion_service::resume::decode(&std::fs::read(&files[0]).unwrap()).unwrap();
     assert!(!snap.magnetic_state.is_empty(), "{model}: the snapshot carries the magnetic stream's checkpoint");
-    if snapshot == Snapshot::WithoutMagneticState {
-        snap.magnetic_state.clear();
+    match snapshot {
+        Snapshot::AsWritten => {}
+        Snapshot::WithoutMagneticState => snap.magnetic_state.clear(),
+        Snapshot::DamagedMagneticState => {
+            let middle = snap.magnetic_state.len() / 2;
+            snap.magnetic_state[middle] ^= 0x5a;
+        }
+    }
+    if snapshot != Snapshot::AsWritten {
         std::fs::write(&files[0], capsule_fusion_service::resume::encode(&snap)).unwrap();
     }
 
@@ -448,6 +458,19 @@ async fn a_session_killed_with_its_fusion_replica_resumes_on_another_exactly() {
     let worst = reference.iter().map(|(k, p)| largest_difference(p, &combined[k])).fold(0.0, f64::max);
     println!("{NETWORK} from a snapshot without the magnetic checkpoint: largest difference {worst:.3e}");
     assert!(worst < 1e-2, "{NETWORK}: from an older snapshot the resumed trajectory drifts by {worst:e}");
+    // A damaged checkpoint is refused by the localizer; the session still resumes, from the
+    // anchor sample, and the client is told why once.
+    let (reference, combined, after) =
+        kill_and_resume(&mut cluster, NETWORK, &alice, &bob, Snapshot::DamagedMagneticState).await;
+    let notices = after
+        .iter()
+        .filter(|e| e.error.as_ref().is_some_and(|x| x.message.contains("magnetic localizer refused the snapshot's state")))
+        .count();
+    assert_eq!(notices, 1, "{after:?}");
+    assert_eq!(combined.keys().collect::<Vec<_>>(), reference.keys().collect::<Vec<_>>());
+    let worst = reference.iter().map(|(k, p)| largest_difference(p, &combined[k])).fold(0.0, f64::max);
+    println!("{NETWORK} from a snapshot with a damaged magnetic checkpoint: largest difference {worst:.3e}");
+    assert!(worst < 1e-2, "{NETWORK}: from a refused checkpoint the resumed trajectory drifts by {worst:e}");
 
     let (reference, combined, after) = kill_and_resume(&mut cluster, EKF_VO, &alice, &bob, Snapshot::AsWritten).await;
     let notices = after

@@ -141,6 +141,15 @@ fn prior(m: &v1::MagneticPose) -> Anchor {
     }
 }
 
+/// A resumed `Track` stream without the localizer's checkpoint: the last well-fitted sample
+/// replayed (the tracker's prior only; the self-calibration starts again), or a fresh start.
+fn replay(anchor: Option<v1::HallSample>) -> Restart<v1::TrackInput> {
+    match anchor {
+        Some(h) => Restart::Anchor(v1::TrackInput { input: Some(v1::track_input::Input::Sample(h)) }),
+        None => Restart::Fresh,
+    }
+}
+
 /// A checkpoint reply restores the `Track` stream from a start with its state.
 fn restore_track(header: &v1::TrackInput, reply: &v1::MagneticPose) -> Option<v1::TrackInput> {
     let state = &reply.checkpoint.as_ref()?.track_state;
@@ -317,11 +326,16 @@ impl Inner {
                             ..track.clone()
                         })),
                     }),
-                    (_, Some(h)) => Restart::Anchor(v1::TrackInput { input: Some(v1::track_input::Input::Sample(h)) }),
-                    (_, None) => Restart::Fresh,
+                    (_, anchor) => replay(anchor),
                 },
             ),
             None => (Restart::Fresh, Restart::Fresh),
+        };
+        // If the localizer refuses the checkpoint's state (a localizer of another version, or a
+        // damaged snapshot), the stream starts again from the anchor as an older snapshot's.
+        let sample_fallback = match (&resumed, &sample_restart) {
+            (Some((snap, _, _)), Restart::From(_)) => Some(replay(snap.sample_anchor.clone())),
+            _ => None,
         };
         let (pre_tx, pre_inbox) = mpsc::channel(self.config.frame_queue);
         let pre_header = v1::PreprocessInput { input: Some(v1::preprocess_input::Input::Config(pre_config)) };
@@ -335,34 +349,46 @@ impl Inner {
             limit,
             frame_anchor,
         );
-        let (mag_tx, open_mag) = match &setup.track_start {
-            Some(track) => {
+        let open_track = |restart: Restart<v1::TrackInput>| {
+            setup.track_start.as_ref().map(|track| {
                 let (tx, inbox) = mpsc::channel(self.config.sample_queue);
                 let header = v1::TrackInput { input: Some(v1::track_input::Input::Start(track.clone())) };
                 let open = Link::open(
                     d.magloc.clone(),
-                    mag_opener,
+                    mag_opener.clone(),
                     header,
                     self.config.sample_queue,
                     inbox,
                     prior,
                     limit,
-                    sample_restart,
+                    restart,
                 );
-                (Some(tx), Some(open))
-            }
-            None => (None, None),
+                (tx, open)
+            })
         };
+        let (mag_tx, open_mag) = open_track(sample_restart).unzip();
         let open_mag = async move {
             match open_mag {
                 Some(open) => Some(open.await),
                 None => None,
             }
         };
-        let (pre, mag) = tokio::join!(open_pre, open_mag);
+        let (pre, mut mag) = tokio::join!(open_pre, open_mag);
         let pre_link = pre.map_err(|(s, url)| {
             open_error(&format!("the preprocessing service at {url}"), "preprocessing config", &s)
         })?;
+        let mut mag_tx = mag_tx;
+        let mut magnetic_state_refused = None;
+        if let (Some(Err((status, url))), Some(fallback)) = (&mag, sample_fallback) {
+            if status.code() == tonic::Code::InvalidArgument {
+                tracing::warn!(endpoint = %url, cause = %status.message(), "the magnetic localizer refused the snapshot's state: the Track stream restarts from the last well-fitted sample");
+                magnetic_state_refused = Some(status.message().to_string());
+                if let Some((tx, open)) = open_track(fallback) {
+                    mag_tx = Some(tx);
+                    mag = Some(open.await);
+                }
+            }
+        }
         let mag = match (mag, mag_tx) {
             (Some(r), Some(tx)) => Some((
                 tx,
@@ -415,7 +441,14 @@ impl Inner {
                     )
                 })?;
                 let identity = snapshot.identity.clone();
-                Some(SessionResume { token, lease, start, identity, from: Some((snapshot, core, approximate)) })
+                Some(SessionResume {
+                    token,
+                    lease,
+                    start,
+                    identity,
+                    from: Some((snapshot, core, approximate)),
+                    magnetic_state_refused,
+                })
             }
             None => match &self.resume {
                 Some(store) => match Token::random().map_err(resume::ResumeError::Io).and_then(|t| {
@@ -423,7 +456,14 @@ impl Inner {
                     Ok((t, lease))
                 }) {
                     Ok((token, lease)) => {
-                        Some(SessionResume { token, lease, start, identity: identity.map(str::to_string), from: None })
+                        Some(SessionResume {
+                            token,
+                            lease,
+                            start,
+                            identity: identity.map(str::to_string),
+                            from: None,
+                            magnetic_state_refused: None,
+                        })
                     }
                     Err(e) => {
                         // The session runs, it just cannot be resumed.

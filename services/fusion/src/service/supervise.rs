@@ -45,16 +45,28 @@ impl Inner {
                 samples_done = snap.after_sample;
                 last_sample = snap.after_sample;
                 resumes = snap.resumes + 1;
+                let mut what = Vec::new();
                 if approximate {
+                    what.push(format!(
+                        "the {} filter restarts at the snapshot's estimate (its covariance and the classical VO's \
+                         chain are not carried over)",
+                        model.version()
+                    ));
+                }
+                if let Some(why) = &r.magnetic_state_refused {
+                    what.push(format!(
+                        "the magnetic localizer refused the snapshot's state ({why}), so its stream restarts from \
+                         the last well-fitted sample and relearns its self-calibration"
+                    ));
+                }
+                if !what.is_empty() {
                     resumed_notice = Some(InBand {
                         code: v1::ErrorCode::Aborted,
                         reason: "resume",
                         message: format!(
-                            "the session resumed after frame {} on another fusion replica: the {} filter restarts \
-                             at the snapshot's estimate (its covariance and the classical VO's chain are not \
-                             carried over)",
+                            "the session resumed after frame {} on another fusion replica: {}",
                             snap.after_frame,
-                            model.version()
+                            what.join("; ")
                         ),
                         sequence: snap.after_frame,
                         timestamp_ns: snap.keyframe_ns,
