@@ -225,9 +225,10 @@ pub struct Config {
     /// Ask the magnetic localizer for a checkpoint of each session's `Track` stream at every
     /// keyframe (`true` or `false`): a resume snapshot carries it and a magloc failover
     /// restores it, so that both continue the stream exactly, its self-calibration included.
-    /// Off: both replay the last well-fitted sample (the tracker's prior only). Turn it off
-    /// while magloc replicas older than the checkpoint request still serve (they end a stream
-    /// that sends one).
+    /// Off: both replay the last well-fitted sample (the tracker's prior only), and a resume
+    /// does not send a snapshot's checkpoint either. Turn it off while magloc replicas older
+    /// than the checkpoint request still serve (they end a stream that sends one, and would
+    /// start a resumed stream fresh, ignoring its state).
     #[arg(long, env = "FUSION_MAGLOC_CHECKPOINTS", default_value_t = true, action = clap::ArgAction::Set)]
     pub magloc_checkpoints: bool,
     /// The session store `capsule.v1.Sessions` serves (every session, its estimates, the audit

@@ -11,6 +11,7 @@ use capsule_proto::v1::magnetic_localizer_client::MagneticLocalizerClient;
 use capsule_proto::v1::preprocess_client::PreprocessClient;
 use capsule_service::reload::Reloadable;
 use capsule_service::stream;
+use prost::Message as _;
 use tokio::sync::mpsc;
 use tonic::metadata::AsciiMetadataValue;
 use tonic::{Status, Streaming};
@@ -141,13 +142,9 @@ fn prior(m: &v1::MagneticPose) -> Anchor {
     }
 }
 
-/// A resumed `Track` stream without the localizer's checkpoint: the last well-fitted sample
-/// replayed (the tracker's prior only; the self-calibration starts again), or a fresh start.
-fn replay(anchor: Option<v1::HallSample>) -> Restart<v1::TrackInput> {
-    match anchor {
-        Some(h) => Restart::Anchor(v1::TrackInput { input: Some(v1::track_input::Input::Sample(h)) }),
-        None => Restart::Fresh,
-    }
+/// A Hall sample as a `Track` input (a resumed stream's anchor).
+fn sample_input(h: v1::HallSample) -> v1::TrackInput {
+    v1::TrackInput { input: Some(v1::track_input::Input::Sample(h)) }
 }
 
 /// A checkpoint reply restores the `Track` stream from a start with its state.
@@ -319,23 +316,26 @@ impl Inner {
                     }
                     None => Restart::Fresh,
                 },
+                // Only with checkpoints on: a localizer too old to know `resume_state` would
+                // ignore it and start fresh without a word (see `--magloc-checkpoints`). If the
+                // localizer refuses the state, the link starts from the anchor instead.
                 match (&setup.track_start, snap.sample_anchor.clone()) {
-                    (Some(track), _) if !snap.magnetic_state.is_empty() => Restart::From(v1::TrackInput {
-                        input: Some(v1::track_input::Input::Start(v1::TrackStart {
-                            resume_state: snap.magnetic_state.clone(),
-                            ..track.clone()
-                        })),
-                    }),
-                    (_, anchor) => replay(anchor),
+                    (Some(track), anchor) if self.config.magloc_checkpoints && !snap.magnetic_state.is_empty() => {
+                        Restart::From(
+                            v1::TrackInput {
+                                input: Some(v1::track_input::Input::Start(v1::TrackStart {
+                                    resume_state: snap.magnetic_state.clone(),
+                                    ..track.clone()
+                                })),
+                            },
+                            anchor.map(sample_input),
+                        )
+                    }
+                    (_, Some(h)) => Restart::Anchor(sample_input(h)),
+                    (_, None) => Restart::Fresh,
                 },
             ),
             None => (Restart::Fresh, Restart::Fresh),
-        };
-        // If the localizer refuses the checkpoint's state (a localizer of another version, or a
-        // damaged snapshot), the stream starts again from the anchor as an older snapshot's.
-        let sample_fallback = match (&resumed, &sample_restart) {
-            (Some((snap, _, _)), Restart::From(_)) => Some(replay(snap.sample_anchor.clone())),
-            _ => None,
         };
         let (pre_tx, pre_inbox) = mpsc::channel(self.config.frame_queue);
         let pre_header = v1::PreprocessInput { input: Some(v1::preprocess_input::Input::Config(pre_config)) };
@@ -349,50 +349,45 @@ impl Inner {
             limit,
             frame_anchor,
         );
-        let open_track = |restart: Restart<v1::TrackInput>| {
-            setup.track_start.as_ref().map(|track| {
+        let (mag_tx, open_mag) = match &setup.track_start {
+            Some(track) => {
                 let (tx, inbox) = mpsc::channel(self.config.sample_queue);
                 let header = v1::TrackInput { input: Some(v1::track_input::Input::Start(track.clone())) };
                 let open = Link::open(
                     d.magloc.clone(),
-                    mag_opener.clone(),
+                    mag_opener,
                     header,
                     self.config.sample_queue,
                     inbox,
                     prior,
                     limit,
-                    restart,
+                    sample_restart,
                 );
-                (tx, open)
-            })
+                (Some(tx), Some(open))
+            }
+            None => (None, None),
         };
-        let (mag_tx, open_mag) = open_track(sample_restart).unzip();
         let open_mag = async move {
             match open_mag {
                 Some(open) => Some(open.await),
                 None => None,
             }
         };
-        let (pre, mut mag) = tokio::join!(open_pre, open_mag);
+        let (pre, mag) = tokio::join!(open_pre, open_mag);
         let pre_link = pre.map_err(|(s, url)| {
             open_error(&format!("the preprocessing service at {url}"), "preprocessing config", &s)
         })?;
-        let mut mag_tx = mag_tx;
         let mut magnetic_state_refused = None;
-        if let (Some(Err((status, url))), Some(fallback)) = (&mag, sample_fallback) {
-            if status.code() == tonic::Code::InvalidArgument {
-                tracing::warn!(endpoint = %url, cause = %status.message(), "the magnetic localizer refused the snapshot's state: the Track stream restarts from the last well-fitted sample");
-                magnetic_state_refused = Some(status.message().to_string());
-                if let Some((tx, open)) = open_track(fallback) {
-                    mag_tx = Some(tx);
-                    mag = Some(open.await);
-                }
-            }
-        }
         let mag = match (mag, mag_tx) {
             (Some(r), Some(tx)) => Some((
                 tx,
-                r.map(|link| link.with_checkpoints(restore_track)).map_err(|(s, url)| {
+                r.map(|mut link| {
+                    // A resume whose checkpoint the localizer refused went on from the anchor
+                    // sample (as an older snapshot's): said in-band.
+                    magnetic_state_refused = link.take_refused();
+                    link.with_checkpoints(restore_track, |i| i.encoded_len())
+                })
+                .map_err(|(s, url)| {
                     open_error(
                         &format!("the magnetic localizer at {url}"),
                         "sensor layout, coils, magnet or resume state",

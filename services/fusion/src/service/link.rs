@@ -45,6 +45,9 @@ pub(super) const MAX_FAILOVERS: u32 = 8;
 /// samples at 100 Hz; keyframes, and so checkpoints, come several times a second). Past it the
 /// checkpoint is dropped and a failover falls back to the anchor.
 pub(super) const MAX_SINCE_CHECKPOINT: usize = 512;
+/// Bytes of answered inputs kept after the last checkpoint (each input's size as the link's
+/// `size` function counts it): past it, as past [`MAX_SINCE_CHECKPOINT`].
+pub(super) const MAX_SINCE_CHECKPOINT_BYTES: usize = 4 << 20;
 
 /// How a link's first call starts the downstream session.
 #[derive(Debug, Clone)]
@@ -54,18 +57,28 @@ pub(super) enum Restart<I> {
     /// Sends this input after the opening message and drops its answer (a resumed session's
     /// anchor, as after a failover).
     Anchor(I),
-    /// Opens with this message instead, which restores the downstream state (a checkpoint's).
-    From(I),
+    /// Opens with this message instead, which restores the downstream state (a checkpoint's);
+    /// the anchor is what a failover replays if the state cannot be used (it is refused, or no
+    /// checkpoint follows within the bound).
+    From(I, Option<I>),
 }
 
 /// Makes the opening message that restores the state an answer carries, if it is a checkpoint
 /// (from the plain opening message and the answer).
 pub(super) type Restorer<I, O> = fn(&I, &O) -> Option<I>;
 
-/// The latest checkpoint: the opening message restoring it, and the inputs answered since.
+/// The latest checkpoint: the opening message restoring it, and the inputs answered since
+/// (with their size).
 struct Checkpoint<I> {
     header: I,
     since: Vec<I>,
+    bytes: usize,
+}
+
+impl<I> Checkpoint<I> {
+    fn new(header: I) -> Self {
+        Self { header, since: Vec::new(), bytes: 0 }
+    }
 }
 
 type OpenFuture<O> = Pin<Box<dyn Future<Output = Result<Streaming<O>, Status>> + Send>>;
@@ -139,6 +152,11 @@ pub(super) struct Link<I, O> {
     restorer: Option<Restorer<I, O>>,
     /// The latest checkpoint, while it can be used.
     checkpoint: Option<Checkpoint<I>>,
+    /// An input's size, for the bound on the inputs kept after a checkpoint.
+    size: fn(&I) -> usize,
+    /// Why a downstream replica refused to restore a checkpoint, once (the stream went on
+    /// from the anchor instead).
+    refused: Option<String>,
 }
 
 impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
@@ -160,8 +178,10 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
         let (anchor, checkpoint) = match restart {
             Restart::Fresh => (None, None),
             Restart::Anchor(i) => (Some(i), None),
-            Restart::From(h) => (None, Some(Checkpoint { header: h, since: Vec::new() })),
+            Restart::From(h, anchor) => (anchor, Some(Checkpoint::new(h))),
         };
+        let mut checkpoint = checkpoint;
+        let mut refused = None;
         let mut tried = Vec::new();
         loop {
             let lease = match pool.lease(&tried) {
@@ -170,9 +190,9 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
             };
             let url = lease.replica.url.clone();
             tried.push(url.clone());
-            let opening = match &checkpoint {
-                Some(c) => vec![c.header.clone()],
-                None => std::iter::once(header.clone()).chain(anchor.clone()).collect(),
+            let (opening, skip) = match &checkpoint {
+                Some(c) => (vec![c.header.clone()], 0),
+                None => (std::iter::once(header.clone()).chain(anchor.clone()).collect(), usize::from(anchor.is_some())),
             };
             match call(opener.clone(), lease.channel.clone(), url.clone(), opening, queue, limit).await {
                 Ok((tx, rx)) => {
@@ -190,7 +210,7 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
                         next: None,
                         resend: VecDeque::new(),
                         unanswered: VecDeque::new(),
-                        skip: usize::from(anchor.is_some()),
+                        skip,
                         anchor,
                         anchors,
                         failovers: 0,
@@ -198,7 +218,17 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
                         reopening: None,
                         restorer: None,
                         checkpoint,
+                        size: |_| 0,
+                        refused,
                     });
+                }
+                Err(status) if status.code() == Code::InvalidArgument && checkpoint.is_some() => {
+                    // The replica cannot restore the state (another version, a damaged state):
+                    // the same replica again, from the anchor.
+                    tracing::warn!(service = pool.service, endpoint = %url, %status, "downstream replica refused to restore the checkpoint: the stream starts from the anchor instead");
+                    refused = Some(status.message().to_string());
+                    checkpoint = None;
+                    tried.pop();
                 }
                 Err(status) if retryable(&status) || status.code() == Code::ResourceExhausted => {
                     if status.code() != Code::ResourceExhausted {
@@ -221,9 +251,17 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
 
     /// Follows checkpoints: `restorer` tells a checkpoint answer and makes the opening message
     /// that restores it (see the module's docs).
-    pub(super) fn with_checkpoints(mut self, restorer: Restorer<I, O>) -> Self {
+    /// `size` measures an input, for the bound on those kept after a checkpoint.
+    pub(super) fn with_checkpoints(mut self, restorer: Restorer<I, O>, size: fn(&I) -> usize) -> Self {
         self.restorer = Some(restorer);
+        self.size = size;
         self
+    }
+
+    /// Why a replica refused to restore the checkpoint the stream was to start or fail over
+    /// from (it went on from the anchor instead), once.
+    pub(super) fn take_refused(&mut self) -> Option<String> {
+        self.refused.take()
     }
 
     /// Sends `input` (one the joiner makes, such as a checkpoint request) after the inputs
@@ -256,18 +294,22 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
     fn follow_checkpoint(&mut self, input: Option<&I>, answer: &O) {
         let Some(restorer) = self.restorer else { return };
         if let Some(header) = restorer(&self.header, answer) {
-            self.checkpoint = Some(Checkpoint { header, since: Vec::new() });
+            self.checkpoint = Some(Checkpoint::new(header));
             return;
         }
         let Some(c) = self.checkpoint.as_mut() else { return };
-        if c.since.len() >= MAX_SINCE_CHECKPOINT {
+        let size = input.map_or(0, self.size);
+        if c.since.len() >= MAX_SINCE_CHECKPOINT || c.bytes + size > MAX_SINCE_CHECKPOINT_BYTES {
             tracing::debug!(
                 service = self.pool.service,
-                "no checkpoint for {MAX_SINCE_CHECKPOINT} answers: a failover replays the anchor"
+                "no checkpoint for {} answers ({} bytes): a failover replays the anchor",
+                c.since.len(),
+                c.bytes
             );
             self.checkpoint = None;
         } else if let Some(i) = input {
             c.since.push(i.clone());
+            c.bytes += size;
         }
     }
 
@@ -417,6 +459,15 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
                     self.pool.failovers.inc();
                     tracing::warn!(service = self.pool.service, from = %r.from, to = %to, cause = %r.cause, replayed, anchored = self.anchor.is_some(), restored = self.checkpoint.is_some(), "downstream replica failed: the stream continues on another");
                     self.reported = Some(Failover { from: r.from, to, why: r.cause, replayed });
+                }
+                Err(status) if status.code() == Code::InvalidArgument && self.checkpoint.is_some() => {
+                    // It cannot restore the checkpoint (another version): not a failed replica;
+                    // the same one again, from the anchor.
+                    tracing::warn!(service = self.pool.service, endpoint = %lease.replica.url, %status, "downstream replica refused to restore the checkpoint: the stream continues from the anchor instead");
+                    self.refused = Some(status.message().to_string());
+                    self.checkpoint = None;
+                    r.tried.pop();
+                    self.try_next(r)?;
                 }
                 Err(status) => {
                     lease.replica.mark_failed();
