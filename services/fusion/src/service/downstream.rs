@@ -11,6 +11,7 @@ use capsule_proto::v1::magnetic_localizer_client::MagneticLocalizerClient;
 use capsule_proto::v1::preprocess_client::PreprocessClient;
 use capsule_service::reload::Reloadable;
 use capsule_service::stream;
+use prost::Message as _;
 use tokio::sync::mpsc;
 use tonic::metadata::AsciiMetadataValue;
 use tonic::{Status, Streaming};
@@ -139,6 +140,11 @@ fn prior(m: &v1::MagneticPose) -> Anchor {
         Ok(v1::FitStatus::Rejected | v1::FitStatus::Unspecified) | Err(_) => Anchor::Keep,
         Ok(_) => Anchor::Clear,
     }
+}
+
+/// A Hall sample as a `Track` input (a resumed stream's anchor).
+fn sample_input(h: v1::HallSample) -> v1::TrackInput {
+    v1::TrackInput { input: Some(v1::track_input::Input::Sample(h)) }
 }
 
 /// A checkpoint reply restores the `Track` stream from a start with its state.
@@ -310,14 +316,22 @@ impl Inner {
                     }
                     None => Restart::Fresh,
                 },
+                // Only with checkpoints on: a localizer too old to know `resume_state` would
+                // ignore it and start fresh without a word (see `--magloc-checkpoints`). If the
+                // localizer refuses the state, the link starts from the anchor instead.
                 match (&setup.track_start, snap.sample_anchor.clone()) {
-                    (Some(track), _) if !snap.magnetic_state.is_empty() => Restart::From(v1::TrackInput {
-                        input: Some(v1::track_input::Input::Start(v1::TrackStart {
-                            resume_state: snap.magnetic_state.clone(),
-                            ..track.clone()
-                        })),
-                    }),
-                    (_, Some(h)) => Restart::Anchor(v1::TrackInput { input: Some(v1::track_input::Input::Sample(h)) }),
+                    (Some(track), anchor) if self.config.magloc_checkpoints && !snap.magnetic_state.is_empty() => {
+                        Restart::From(
+                            v1::TrackInput {
+                                input: Some(v1::track_input::Input::Start(v1::TrackStart {
+                                    resume_state: snap.magnetic_state.clone(),
+                                    ..track.clone()
+                                })),
+                            },
+                            anchor.map(sample_input),
+                        )
+                    }
+                    (_, Some(h)) => Restart::Anchor(sample_input(h)),
                     (_, None) => Restart::Fresh,
                 },
             ),
@@ -363,10 +377,17 @@ impl Inner {
         let pre_link = pre.map_err(|(s, url)| {
             open_error(&format!("the preprocessing service at {url}"), "preprocessing config", &s)
         })?;
+        let mut magnetic_state_refused = None;
         let mag = match (mag, mag_tx) {
             (Some(r), Some(tx)) => Some((
                 tx,
-                r.map(|link| link.with_checkpoints(restore_track)).map_err(|(s, url)| {
+                r.map(|mut link| {
+                    // A resume whose checkpoint the localizer refused went on from the anchor
+                    // sample (as an older snapshot's): said in-band.
+                    magnetic_state_refused = link.take_refused();
+                    link.with_checkpoints(restore_track, |i| i.encoded_len())
+                })
+                .map_err(|(s, url)| {
                     open_error(
                         &format!("the magnetic localizer at {url}"),
                         "sensor layout, coils, magnet or resume state",
@@ -415,7 +436,14 @@ impl Inner {
                     )
                 })?;
                 let identity = snapshot.identity.clone();
-                Some(SessionResume { token, lease, start, identity, from: Some((snapshot, core, approximate)) })
+                Some(SessionResume {
+                    token,
+                    lease,
+                    start,
+                    identity,
+                    from: Some((snapshot, core, approximate)),
+                    magnetic_state_refused,
+                })
             }
             None => match &self.resume {
                 Some(store) => match Token::random().map_err(resume::ResumeError::Io).and_then(|t| {
@@ -423,7 +451,14 @@ impl Inner {
                     Ok((t, lease))
                 }) {
                     Ok((token, lease)) => {
-                        Some(SessionResume { token, lease, start, identity: identity.map(str::to_string), from: None })
+                        Some(SessionResume {
+                            token,
+                            lease,
+                            start,
+                            identity: identity.map(str::to_string),
+                            from: None,
+                            magnetic_state_refused: None,
+                        })
                     }
                     Err(e) => {
                         // The session runs, it just cannot be resumed.
