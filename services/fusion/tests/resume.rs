@@ -464,7 +464,9 @@ async fn a_session_killed_with_its_fusion_replica_resumes_on_another_exactly() {
         kill_and_resume(&mut cluster, NETWORK, &alice, &bob, Snapshot::DamagedMagneticState).await;
     let notices = after
         .iter()
-        .filter(|e| e.error.as_ref().is_some_and(|x| x.message.contains("magnetic localizer refused the snapshot's state")))
+        .filter(|e| {
+            e.error.as_ref().is_some_and(|x| x.message.contains("magnetic localizer refused the snapshot's state"))
+        })
         .count();
     assert_eq!(notices, 1, "{after:?}");
     assert_eq!(combined.keys().collect::<Vec<_>>(), reference.keys().collect::<Vec<_>>());

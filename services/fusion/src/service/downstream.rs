@@ -450,16 +450,14 @@ impl Inner {
                     let lease = store.lease(&t)?;
                     Ok((t, lease))
                 }) {
-                    Ok((token, lease)) => {
-                        Some(SessionResume {
-                            token,
-                            lease,
-                            start,
-                            identity: identity.map(str::to_string),
-                            from: None,
-                            magnetic_state_refused: None,
-                        })
-                    }
+                    Ok((token, lease)) => Some(SessionResume {
+                        token,
+                        lease,
+                        start,
+                        identity: identity.map(str::to_string),
+                        from: None,
+                        magnetic_state_refused: None,
+                    }),
                     Err(e) => {
                         // The session runs, it just cannot be resumed.
                         tracing::warn!(error = %e, "no resume token for this session");

@@ -272,6 +272,10 @@ impl Joiner {
     /// the last sample answered and the magnetic stream's state, all as of the reply (which
     /// follows the answers of every sample before it).
     fn on_checkpoint(&mut self, reply: v1::MagneticPose) {
+        // A reply to an earlier request (one no snapshot waited for) is not this one's.
+        if reply.checkpoint.as_ref().is_some_and(|c| c.id != self.checkpoint_id) {
+            return;
+        }
         let Some(mut snapshot) = self.awaiting_checkpoint.take() else { return };
         let Some(s) = &self.snapshots else { return };
         let Some(core) = self.core.snapshot() else { return };

@@ -192,7 +192,9 @@ impl<I: Clone + Send + 'static, O: Send + 'static> Link<I, O> {
             tried.push(url.clone());
             let (opening, skip) = match &checkpoint {
                 Some(c) => (vec![c.header.clone()], 0),
-                None => (std::iter::once(header.clone()).chain(anchor.clone()).collect(), usize::from(anchor.is_some())),
+                None => {
+                    (std::iter::once(header.clone()).chain(anchor.clone()).collect(), usize::from(anchor.is_some()))
+                }
             };
             match call(opener.clone(), lease.channel.clone(), url.clone(), opening, queue, limit).await {
                 Ok((tx, rx)) => {
