@@ -215,6 +215,10 @@ pub struct Pipeline {
     flow_enhance: Option<EnhanceParams>,
     reference: Option<Reference>,
     size: Option<(usize, usize)>,
+    /// Start each decision flow from the previous frame's (same reference keyframe).
+    warm_decision: bool,
+    /// The last decision flow since the reference keyframe (with `warm_decision`).
+    last_decision: Option<FlowField>,
 }
 
 impl std::fmt::Debug for Pipeline {
@@ -268,7 +272,17 @@ impl Pipeline {
         let (decision_enhance, flow_enhance) = config.checked()?;
         let flow = Farneback::new(config.flow)?;
         let decision = Farneback::new(config.decision_flow)?;
-        Ok(Self { config, flow, decision, decision_enhance, flow_enhance, reference: None, size: None })
+        Ok(Self {
+            config,
+            flow,
+            decision,
+            decision_enhance,
+            flow_enhance,
+            reference: None,
+            size: None,
+            warm_decision: false,
+            last_decision: None,
+        })
     }
 
     /// The configuration.
@@ -280,6 +294,15 @@ impl Pipeline {
     pub fn reset(&mut self) {
         self.reference = None;
         self.size = None;
+        self.last_decision = None;
+    }
+
+    /// Starts each frame's decision flow from the previous frame's flow to the same reference
+    /// keyframe (`OPTFLOW_USE_INITIAL_FLOW`) instead of from zero; the keyframe flow is then
+    /// always computed on its own, from zero, with [`PipelineConfig::flow`].
+    pub fn set_warm_decision(&mut self, on: bool) {
+        self.warm_decision = on;
+        self.last_decision = None;
     }
 
     /// Decodes and processes one frame. A bad frame (undecodable, wrong size, zero size, too
@@ -350,7 +373,7 @@ impl Pipeline {
         let decision_plane = analysis_frame(base, k, self.decision_enhance.as_ref(), &mut enhance_time)?;
         let decision_frame = self.decision.prepare(&decision_plane)?;
         let r = self.config.flow_reduction;
-        let shared = r == k && self.config.flow == self.config.decision_flow;
+        let shared = r == k && self.config.flow == self.config.decision_flow && !self.warm_decision;
         let flow_enhance = self.flow_enhance.as_ref();
         let prepare_flow_frame = |flow: &Farneback, enhance_time: &mut Duration| -> Result<PreparedFrame> {
             if r == k {
@@ -368,7 +391,8 @@ impl Pipeline {
             timings.enhance += enhance_time;
             return Ok(FrameResult { outcome: FrameOutcome::First, timings });
         };
-        let decision_flow = self.decision.flow_prepared(&reference.decision, &decision_frame, None)?;
+        let initial = if self.warm_decision { self.last_decision.as_ref() } else { None };
+        let decision_flow = self.decision.flow_prepared(&reference.decision, &decision_frame, initial)?;
         let mean_magnitude = if k == 1 {
             decision_flow.mean_magnitude()
         } else {
@@ -379,8 +403,12 @@ impl Pipeline {
         timings.decide = t.elapsed().saturating_sub(enhance_time);
         timings.enhance += enhance_time;
         if mean_magnitude < self.config.tau {
+            if self.warm_decision {
+                self.last_decision = Some(decision_flow);
+            }
             return Ok(FrameResult { outcome: FrameOutcome::Skip { mean_magnitude }, timings });
         }
+        self.last_decision = None;
         let t = Instant::now();
         let mut enhance_time = Duration::ZERO;
         let (full, mut flow) = if shared {
@@ -466,6 +494,47 @@ mod tests {
                     assert_eq!(quantized.range(), 200.0);
                 }
                 o => panic!("{o:?}"),
+            }
+        }
+    }
+
+    #[test]
+    fn a_warm_decision_tracks_the_served_one_and_keeps_the_keyframe_flow() {
+        let (w, h) = (160, 120);
+        let config = PipelineConfig {
+            enhance: None,
+            tau: 7.5,
+            decision_reduction: 1,
+            flow_reduction: 1,
+            quantize: QuantizeParams { output_size: Some((40, 30)), ..QuantizeParams::default() },
+            ..PipelineConfig::default()
+        };
+        // A cheap warm decision, and a warm decision with the served parameters (whose flow
+        // must not be reused as the keyframe flow: it started from the previous frame's).
+        for decision in [FarnebackParams { levels: 0, iterations: 2, ..config.decision_flow }, config.decision_flow] {
+            let mut served = Pipeline::new(config.clone()).unwrap();
+            let mut warm = Pipeline::new(PipelineConfig { decision_flow: decision, ..config.clone() }).unwrap();
+            warm.set_warm_decision(true);
+            // One pixel a frame (this texture repeats every 30 px: larger shifts are ambiguous).
+            for step in 0..=8 {
+                let f = texture(w, h, step as f32);
+                let (a, b) = (served.process(raw(&f, w, h)).unwrap(), warm.process(raw(&f, w, h)).unwrap());
+                match (a.outcome, b.outcome) {
+                    (FrameOutcome::First, FrameOutcome::First) => {}
+                    (FrameOutcome::Skip { mean_magnitude: m }, FrameOutcome::Skip { mean_magnitude: n }) => {
+                        assert!((m - n).abs() < 0.1, "shift {step}: served {m}, warm {n}");
+                    }
+                    (
+                        FrameOutcome::Keyframe { flow: fa, quantized: qa, .. },
+                        FrameOutcome::Keyframe { flow: fb, quantized: qb, .. },
+                    ) => {
+                        assert_eq!(step, 8);
+                        // The keyframe flow is computed on its own with the served parameters.
+                        assert!(fa.as_interleaved() == fb.as_interleaved(), "{decision:?}");
+                        assert_eq!(qa, qb);
+                    }
+                    (a, b) => panic!("shift {step}: served {a:?}, warm {b:?}"),
+                }
             }
         }
     }
