@@ -227,6 +227,7 @@ impl std::fmt::Debug for Pipeline {
             .field("config", &self.config)
             .field("has_reference", &self.reference.is_some())
             .field("size", &self.size)
+            .field("warm_decision", &self.warm_decision)
             .finish_non_exhaustive()
     }
 }
