@@ -13,7 +13,9 @@
 //!
 //! Prints, for the network's stream (no VO) and the `ekf-vo` stream (the VO on), the mean and
 //! p50/p99 wall time of each stage and of the whole frame, and the thread's CPU time per frame
-//! (from `/proc/thread-self/schedstat`, so a busy machine shows as wall > CPU). The stream
+//! (from `/proc/thread-self/schedstat`, so a busy machine shows as wall > CPU; on kernels that
+//! account it per scheduler tick, as this project's 2-core host does, single frames read as
+//! multiples of 4 ms and only the mean is meaningful). The stream
 //! configuration is the served one: the service's defaults under the default bundles'
 //! `keyframe_threshold_px` of 8.
 
