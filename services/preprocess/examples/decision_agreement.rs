@@ -18,24 +18,27 @@ use capsule_vision::{FarnebackParams, FrameBytes, FrameOutcome, Pipeline, Pipeli
 
 struct Variant {
     name: &'static str,
-    levels: usize,
-    iterations: usize,
+    /// Farneback levels and iterations of the decision; `None`: the served configuration's.
+    decision: Option<(usize, usize)>,
     warm: bool,
 }
 
+/// The first is the served decision, the reference of the others.
 const VARIANTS: [Variant; 7] = [
-    Variant { name: "served (levels 5, 10 iterations, from zero)", levels: 5, iterations: 10, warm: false },
-    Variant { name: "levels 5, 3 iterations, from zero", levels: 5, iterations: 3, warm: false },
-    Variant { name: "levels 5, 3 iterations, warm", levels: 5, iterations: 3, warm: true },
-    Variant { name: "levels 5, 2 iterations, warm", levels: 5, iterations: 2, warm: true },
-    Variant { name: "one level, 3 iterations, warm", levels: 0, iterations: 3, warm: true },
-    Variant { name: "one level, 2 iterations, warm", levels: 0, iterations: 2, warm: true },
-    Variant { name: "one level, 1 iteration, warm", levels: 0, iterations: 1, warm: true },
+    Variant { name: "served (levels 5, 10 iterations, from zero)", decision: None, warm: false },
+    Variant { name: "levels 5, 3 iterations, from zero", decision: Some((5, 3)), warm: false },
+    Variant { name: "levels 5, 3 iterations, warm", decision: Some((5, 3)), warm: true },
+    Variant { name: "levels 5, 2 iterations, warm", decision: Some((5, 2)), warm: true },
+    Variant { name: "one level, 3 iterations, warm", decision: Some((0, 3)), warm: true },
+    Variant { name: "one level, 2 iterations, warm", decision: Some((0, 2)), warm: true },
+    Variant { name: "one level, 1 iteration, warm", decision: Some((0, 1)), warm: true },
 ];
 
 fn keyframes(frames: &[Vec<u8>], config: &PipelineConfig, v: &Variant) -> anyhow::Result<(Vec<usize>, Duration)> {
     let mut config = config.clone();
-    config.decision_flow = FarnebackParams { levels: v.levels, iterations: v.iterations, ..config.decision_flow };
+    if let Some((levels, iterations)) = v.decision {
+        config.decision_flow = FarnebackParams { levels, iterations, ..config.decision_flow };
+    }
     let mut p = Pipeline::new(config)?;
     p.set_warm_decision(v.warm);
     let mut out = Vec::new();
@@ -61,6 +64,8 @@ fn main() -> anyhow::Result<()> {
     let n = VARIANTS.len();
     let (mut total, mut same, mut shift_sum, mut shift_max, mut shifted) =
         (vec![0; n], vec![0; n], vec![0; n], vec![0; n], vec![0; n]);
+    // Keyframes of a variant in a session where the served decision selected none.
+    let mut unmatched = vec![0; n];
     let mut time = vec![Duration::ZERO; n];
     for &(stomach, camera, trajectory) in &sessions {
         let spec = capsule_sim::SessionSpec {
@@ -84,17 +89,20 @@ fn main() -> anyhow::Result<()> {
             let (k, t) = keyframes(&frames, &config, v)?;
             time[i] += t;
             total[i] += k.len();
+            let mut same_here = 0;
             for &f in &k {
-                let nearest = reference.iter().map(|&r| f.abs_diff(r)).min().unwrap_or(usize::MAX);
-                if nearest == 0 {
-                    same[i] += 1;
-                } else {
-                    shifted[i] += 1;
-                    shift_sum[i] += nearest;
-                    shift_max[i] = shift_max[i].max(nearest);
+                match reference.iter().map(|&r| f.abs_diff(r)).min() {
+                    None => unmatched[i] += 1,
+                    Some(0) => same_here += 1,
+                    Some(shift) => {
+                        shifted[i] += 1;
+                        shift_sum[i] += shift;
+                        shift_max[i] = shift_max[i].max(shift);
+                    }
                 }
             }
-            print!(" | {}: {} ({} same)", i, k.len(), k.iter().filter(|f| reference.contains(f)).count());
+            same[i] += same_here;
+            print!(" | {i}: {} ({same_here} same)", k.len());
         }
         println!();
     }
@@ -115,6 +123,9 @@ fn main() -> anyhow::Result<()> {
             mean_shift,
             shift_max[i]
         );
+    }
+    if unmatched.iter().any(|&u| u > 0) {
+        println!("keyframes in sessions where the served decision selected none, per variant: {unmatched:?}");
     }
     Ok(())
 }

@@ -177,8 +177,8 @@ fn run(frames: &[v1::Frame], camera: &v1::CameraDescription, vo: bool, label: &s
 fn main() -> anyhow::Result<()> {
     let args = parse()?;
     let mut spec = args.spec;
-    let session = capsule_sim::Session::new(capsule_sim::SessionSpec { seconds: 1.0, ..spec.clone() })?;
-    spec.seconds = args.frames as f64 / session.frame_rate_hz() + 0.5;
+    // `validate` gives the frame rate the session will use (the camera's own).
+    spec.seconds = args.frames as f64 / spec.validate()? + 0.5;
     let session = capsule_sim::Session::new(spec.clone())?;
     let t = Instant::now();
     let c = session.camera();
